@@ -1,0 +1,56 @@
+"""The library entry point :func:`plan`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from .options import PlannerOptions
+from .planner import Callback, Planner
+from .result import PlanResult, build_result
+from .scenario import Scenario
+
+
+def resolve_options(scenario: Scenario, **options: Any) -> PlannerOptions:
+    """Defaults, then the scenario's ``planner`` table, then explicit options (None = not given)."""
+    base = PlannerOptions.from_mapping(scenario.planner)
+    given = {k: v for k, v in options.items() if v is not None}
+    return PlannerOptions.from_mapping(given, base)
+
+
+def plan(
+    scenario: Scenario | str | Path = "paper",
+    *,
+    callback: Callback | None = None,
+    **options: Any,
+) -> PlanResult:
+    """Plan a risk-bounded trajectory and its output-feedback controller with OFDR-RRT*.
+
+    Parameters
+    ----------
+    scenario : Scenario, str or path
+        A scenario, the name of a built-in one (``"paper"``, ``"paper-code"``) or a TOML file.
+    callback : callable, optional
+        ``callback(iteration, planner)`` after every iteration; return True to stop early.
+    **options
+        Any field of :class:`~ofdr.options.PlannerOptions` (``mode``, ``alpha``,
+        ``risk_allocation``, ``risk_bound``, ``iterations``, ``time_budget``, ``seed``, ...).
+        Options a scenario sets in its ``planner`` table are its defaults.
+
+    Returns
+    -------
+    PlanResult
+
+    Raises
+    ------
+    OptionError, ScenarioError
+        For invalid or incompatible options and invalid scenarios.
+    """
+    if not isinstance(scenario, Scenario):
+        from .scenarios import get
+
+        scenario = get(scenario)
+    opts = resolve_options(scenario, **options)
+    planner = Planner(scenario, opts)
+    planner.run(callback)
+    return build_result(planner)

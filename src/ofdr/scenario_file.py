@@ -1,0 +1,176 @@
+"""Reading scenarios from dictionaries and TOML files.
+
+The file schema is checked by pydantic (unknown keys and wrong types are reported with their key
+path); the numerical checks (shapes, symmetry, PSD, convexity, start/goal placement) are those of
+the dataclasses in :mod:`ofdr.scenario`.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+
+from .errors import ScenarioError
+from .geometry import ConvexPolygon
+from .scenario import Controller, Obstacle, RobotModel, Scenario
+
+Matrix = list[list[float]]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class _Robot(_Strict):
+    dt: float = 0.1
+    position_index: list[int] = [0, 1]
+    A: Matrix
+    B: Matrix
+    G: Matrix
+
+
+class _Sensor(_Strict):
+    C: Matrix
+    H: Matrix
+
+
+class _Noise(_Strict):
+    W: Matrix
+    V: Matrix
+
+
+class _Start(_Strict):
+    mean: list[float]
+    cov: Matrix
+
+
+class _Controller(_Strict):
+    horizon: int = 5
+    Q: Matrix
+    R: Matrix
+    QT: Matrix | None = None
+
+
+class _Region(_Strict):
+    """A convex region given by exactly one of ``vertices``, ``box`` or ``rect``."""
+
+    name: str = ""
+    vertices: Matrix | None = None
+    box: list[float] | None = None
+    rect: list[float] | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> _Region:
+        given = [k for k in ("vertices", "box", "rect") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError("give exactly one of vertices, box = [xmin, xmax, ymin, ymax], "
+                             "rect = [x_left, y_bottom, width, height]")
+        for k in ("box", "rect"):
+            if getattr(self, k) is not None and len(getattr(self, k)) != 4:
+                raise ValueError(f"{k} needs 4 numbers")
+        return self
+
+    def polygon(self, label: str) -> ConvexPolygon:
+        if self.vertices is not None:
+            return ConvexPolygon.from_vertices(self.vertices, label)
+        if self.box is not None:
+            return ConvexPolygon.box(*self.box, name=label)
+        assert self.rect is not None
+        return ConvexPolygon.rect(*self.rect, name=label)
+
+
+class _Scenario(_Strict):
+    name: str = "custom"
+    description: str = ""
+    root: str = "measured"
+    robot: _Robot
+    sensor: _Sensor
+    noise: _Noise
+    start: _Start
+    controller: _Controller
+    workspace: _Region
+    goal: _Region
+    obstacles: list[_Region] = []
+    planner: dict[str, Any] = {}
+
+
+def _format_pydantic(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key (check its spelling against the README's scenario format)"
+    elif first["type"] == "missing":
+        msg = "required key is missing"
+    more = f" (and {len(err.errors()) - 1} more problems)" if len(err.errors()) > 1 else ""
+    return f"{source}: {loc or 'scenario'}: {msg}{more}"
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
+    """Build and validate a :class:`Scenario` from the plain form of :meth:`Scenario.to_dict`.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the key that is wrong and how to fix it.
+    """
+    try:
+        s = _Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ScenarioError(_format_pydantic(err, source)) from None
+    try:
+        robot = RobotModel(
+            A=s.robot.A, B=s.robot.B, G=s.robot.G, C=s.sensor.C, H=s.sensor.H,
+            W=s.noise.W, V=s.noise.V, dt=s.robot.dt, position_index=tuple(s.robot.position_index),
+        )
+        ctrl = Controller(
+            s.controller.horizon, s.controller.Q, s.controller.R,
+            s.controller.QT if s.controller.QT is not None else s.controller.Q,
+        )
+        obstacles = tuple(
+            Obstacle(o.polygon(f"obstacles[{i}]"), o.name or f"O{i + 1}")
+            for i, o in enumerate(s.obstacles)
+        )
+        return Scenario(
+            name=s.name, description=s.description, robot=robot, controller=ctrl,
+            start_mean=s.start.mean, start_cov=s.start.cov, root=s.root,
+            workspace=s.workspace.polygon("workspace"), goal=s.goal.polygon("goal"),
+            obstacles=obstacles, planner=dict(s.planner),
+        )
+    except ScenarioError as err:
+        raise ScenarioError(f"{source}: {err}") from None
+
+
+def load_scenario_file(path: str | Path) -> Scenario:
+    """Load a scenario from a TOML file.
+
+    Raises
+    ------
+    ScenarioError
+        If the file is missing, is not valid TOML, or holds an invalid scenario.
+    """
+    p = Path(path)
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario file {p}: not found; give a path or a built-in name "
+                            "(see `ofdr scenarios`)") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ScenarioError(f"scenario file {p}: cannot be read ({err})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"scenario file {p}: not valid TOML ({err})") from None
+    return scenario_from_dict(data, source=f"scenario file {p}")
+
+
+def dump_scenario_toml(scenario: Scenario) -> str:
+    """The scenario as TOML text that :func:`load_scenario_file` reads back."""
+    import tomli_w
+
+    d = scenario.to_dict()
+    d["planner"] = {k: v for k, v in d["planner"].items() if v is not None}
+    return tomli_w.dumps(d)

@@ -1,0 +1,107 @@
+"""Storage of the belief tree: growable arrays, one row per node."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class BeliefTree:
+    """Nodes of the OFDR-RRT* tree.
+
+    Row ``i`` holds node ``i``: the target it steers to, its parent, its depth (edges from the
+    root), its edge's per-step true-state means (index 0 = the parent's terminal mean; for the
+    root, the root mean repeated), the edge's risk bounds per step and obstacle, the edge cost and
+    the cost-to-come. Covariances are not stored per node: they are a function of depth
+    (:class:`ofdr.belief.CovarianceCache`).
+
+    Parameters
+    ----------
+    horizon : int
+    nz : int
+    n_obs : int
+    """
+
+    def __init__(self, horizon: int, nz: int, n_obs: int, capacity: int = 1024) -> None:
+        self.T, self.nz, self.n_obs = horizon, nz, n_obs
+        self.n = 0
+        self.target = np.zeros((capacity, 2))
+        self.parent = np.full(capacity, -1, dtype=np.intp)
+        self.depth = np.zeros(capacity, dtype=np.intp)
+        self.means = np.zeros((capacity, horizon + 1, nz))
+        self.risk = np.zeros((capacity, horizon + 1, n_obs))
+        self.edge_cost = np.zeros(capacity)
+        self.cost = np.zeros(capacity)
+        self.in_goal = np.zeros(capacity, dtype=bool)
+        self.children: list[list[int]] = []
+
+    _ARRAYS = ("target", "parent", "depth", "means", "risk", "edge_cost", "cost", "in_goal")
+
+    def _grow(self) -> None:
+        cap = self.target.shape[0]
+        for name in self._ARRAYS:
+            old = getattr(self, name)
+            new = np.zeros((2 * cap,) + old.shape[1:], dtype=old.dtype)
+            new[:cap] = old
+            setattr(self, name, new)
+
+    def add(
+        self,
+        parent: int,
+        target: np.ndarray,
+        means: np.ndarray,
+        risk: np.ndarray,
+        edge_cost: float,
+        in_goal: bool,
+    ) -> int:
+        """Append a node and return its id."""
+        if self.n == self.target.shape[0]:
+            self._grow()
+        i = self.n
+        self.target[i] = target
+        self.parent[i] = parent
+        self.depth[i] = 0 if parent < 0 else self.depth[parent] + 1
+        self.means[i] = means
+        self.risk[i] = risk
+        self.edge_cost[i] = edge_cost
+        self.cost[i] = edge_cost + (self.cost[parent] if parent >= 0 else 0.0)
+        self.in_goal[i] = in_goal
+        self.children.append([])
+        if parent >= 0:
+            self.children[parent].append(i)
+        self.n += 1
+        return i
+
+    def terminal(self, ids: np.ndarray | int) -> np.ndarray:
+        """Terminal means of nodes, shape ``(..., nz)``."""
+        return self.means[ids, -1]
+
+    def ancestors(self, i: int) -> set[int]:
+        """The node itself and every node on its path to the root."""
+        out = set()
+        while i >= 0:
+            out.add(i)
+            i = int(self.parent[i])
+        return out
+
+    def path_to(self, i: int) -> list[int]:
+        """Node ids from the root to ``i``."""
+        out = []
+        while i >= 0:
+            out.append(i)
+            i = int(self.parent[i])
+        return out[::-1]
+
+    def subtree(self, i: int) -> list[int]:
+        """Node ``i`` and all its descendants, breadth first."""
+        out, frontier = [i], [i]
+        while frontier:
+            nxt = [c for j in frontier for c in self.children[j]]
+            out.extend(nxt)
+            frontier = nxt
+        return out
+
+    def reparent(self, i: int, new_parent: int) -> None:
+        old = int(self.parent[i])
+        self.children[old].remove(i)
+        self.children[new_parent].append(i)
+        self.parent[i] = new_parent

@@ -1,0 +1,31 @@
+"""Shared fixtures: small scenarios that plan quickly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import ofdr
+from ofdr.geometry import ConvexPolygon
+from ofdr.scenario import Obstacle
+
+
+@pytest.fixture(scope="session")
+def paper() -> ofdr.Scenario:
+    return ofdr.scenarios.paper()
+
+
+@pytest.fixture(scope="session")
+def one_obstacle() -> ofdr.Scenario:
+    """The paper's robot in a 2 m x 2 m room with a single obstacle between start and goal."""
+    base = ofdr.scenarios.paper()
+    return base.replace(
+        name="one-obstacle",
+        workspace=ConvexPolygon.box(-1.0, 1.0, -0.2, 1.8, "workspace"),
+        goal=ConvexPolygon.box(-0.2, 0.2, 1.3, 1.6, "goal"),
+        obstacles=(Obstacle(ConvexPolygon.rect(-0.4, 0.6, 0.6, 0.25, "O1"), "O1"),),
+    )
+
+
+def rng(seed: int = 0) -> np.random.Generator:
+    return np.random.default_rng(seed)

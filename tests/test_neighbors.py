@@ -1,0 +1,30 @@
+"""KD-tree + buffer index against brute force, with insertions and moves."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ofdr.neighbors import NeighborIndex
+
+
+def test_index_matches_brute_force_under_adds_and_moves():
+    rng = np.random.default_rng(0)
+    idx = NeighborIndex(4, min_buffer=16)
+    pts = np.zeros((0, 4))
+    for step in range(1500):
+        p = rng.normal(size=4)
+        idx.add(step, p)
+        pts = np.vstack([pts, p])
+        if step > 10 and rng.random() < 0.3:
+            j = int(rng.integers(0, step))
+            pts[j] = rng.normal(size=4)
+            idx.move(j, pts[j])
+        if step % 37 == 0:
+            q = rng.normal(size=4)
+            d = np.linalg.norm(pts - q, axis=1)
+            assert idx.nearest(q) == int(np.argmin(d))
+            r = 0.8
+            np.testing.assert_array_equal(idx.within(q, r), np.flatnonzero(d <= r))
+            k = 7
+            np.testing.assert_array_equal(np.sort(idx.k_nearest(q, k)), np.sort(np.argsort(d)[:k]))
+    assert idx.rebuilds > 3, "the test must exercise the KD-tree, not only the buffer"
