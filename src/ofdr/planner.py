@@ -413,15 +413,7 @@ class Planner:
                    if self.scenario.root == "prior" else "")
             )
         if self.tree.n == 1:
-            # Report the margin an edge from the root needs, from the cache.
-            kappa = float(tightening(o.mode, o.alpha))
-            sig = self.cache.face_sigma[1 : self.T + 1]
-            margin = kappa * float(sig.max()) if sig.size else 0.0
-            return (
-                f"no edge from the root was feasible in {self.stats.iterations} iterations: "
-                f"under mode {o.mode} each step needs a clearance of up to {margin:.3g} m "
-                f"(kappa {kappa:.3g} x face std up to {float(sig.max()) if sig.size else 0:.3g} m)"
-            )
+            return self._explain_stuck_root()
         term = self.tree.means[: self.tree.n, -1][:, self._pos]
         g = self.scenario.goal
         dist = np.min(np.linalg.norm(term - g.vertices.mean(axis=0), axis=1))
@@ -429,4 +421,39 @@ class Planner:
             f"the tree has {self.tree.n} nodes but none ends in the goal region; the closest "
             f"terminal mean is {dist:.3g} m from the goal's centre (try more iterations or a "
             "larger goal_bias)"
+        )
+
+    def _explain_stuck_root(self, n_dir: int = 32) -> str:
+        """Probe edges from the root in ``n_dir`` directions and report the best one's bottleneck."""
+        o = self.options
+        names = self.env.obstacle_names
+        step = o.max_step if o.max_step is not None else 0.2
+        th = np.linspace(0.0, 2 * np.pi, n_dir, endpoint=False)
+        root = self.tree.means[0, -1]
+        targets = root[self._pos] + step * np.stack([np.cos(th), np.sin(th)], axis=1)
+        starts = np.broadcast_to(root, (n_dir, self.env.nz))
+        _, chk = self._steer_check(starts, targets, np.zeros(n_dir, dtype=np.intp))
+        kappa = float(tightening(o.mode, o.alpha))
+        sig = float(self.cache.face_sigma[1 : self.T + 1].max()) if self.env.n_obstacles else 0.0
+        head = (
+            f"no edge from the root was feasible in {self.stats.iterations} iterations under mode "
+            f"{o.mode} (allocation {o.risk_allocation}); the position std grows to {sig:.3g} m "
+            f"in the first edge, a margin of {kappa * sig:.3g} m per face at alpha {o.alpha:g}"
+        )
+        if self.env.n_obstacles == 0:
+            return head
+        inside = chk.inside_workspace
+        if not inside.any():
+            return head + "; every probe edge leaves the workspace"
+        total = chk.risk[:, 1:].sum(axis=-1)  # (n_dir, T)
+        worst_step = total.max(axis=1)
+        worst_step = np.where(inside, worst_step, np.inf)
+        b = int(np.argmin(worst_step))
+        t = int(np.argmax(total[b])) + 1
+        r = chk.risk[b, t]
+        big = int(np.argmax(r))
+        return (
+            head + f"; best of {n_dir} probe edges of {step:g} m: step {t} has risk bound "
+            f"{total[b, t - 1]:.3g} summed over obstacles (largest {names[big]}: {r[big]:.3g})"
+            + ("" if chk.step_ok[b].all() else f" > alpha {o.alpha:g}")
         )

@@ -80,7 +80,8 @@ def draw_plan(ax: plt.Axes, result: PlanResult, title: str | None = None,
     ax.set_aspect("equal")
     o = result.options
     cost = f"{result.path.cost:.2f}" if result.path is not None else "no path"
-    ax.set_title(title or f"{o.mode}, alpha={o.alpha:g}: {n} nodes, cost {cost}", fontsize=9)
+    ax.set_title(title or f"{o.mode} ({o.risk_allocation}), alpha={o.alpha:g}: {n} nodes, cost {cost}",
+                 fontsize=9)
     ax.tick_params(labelsize=7)
 
 

@@ -1,0 +1,66 @@
+"""Planning-time benchmark on the built-in paper scenario.
+
+Run:  python benchmarks/bench_plan.py [--repeats 5] [--iterations 1200]
+
+Every configuration is run ``repeats`` times with seeds 0..repeats-1, interleaved (so machine load
+hits all alike); the table gives the median and the spread (min-max) of planning time, the median
+node count and whether the goal was reached. Ratios are of medians measured in the same run.
+``dr`` (optimal allocation) cannot leave the root on the paper map (see the README), so it does
+almost no work; ``dr/per-obstacle`` is the DR planner that grows a full tree and is the one to
+compare with ``det`` and ``cc``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import ofdr
+
+CONFIGS = [
+    ("det", dict(mode="det")),
+    ("cc", dict(mode="cc")),
+    ("dr", dict(mode="dr")),
+    ("dr/per-obstacle", dict(mode="dr", risk_allocation="per-obstacle")),
+    ("dr/polytope/per-obstacle", dict(mode="dr", risk_bound="polytope", risk_allocation="per-obstacle")),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--iterations", type=int, default=1200)
+    ap.add_argument("--scenario", default="paper")
+    args = ap.parse_args()
+    scenario = ofdr.scenarios.get(args.scenario)
+    ofdr.plan(scenario, mode="det", iterations=50)  # warm-up (imports, caches)
+    times: dict[str, list[float]] = {k: [] for k, _ in CONFIGS}
+    nodes: dict[str, list[int]] = {k: [] for k, _ in CONFIGS}
+    reached: dict[str, int] = {k: 0 for k, _ in CONFIGS}
+    t_all = time.perf_counter()
+    for seed in range(args.repeats):
+        for name, kw in CONFIGS:
+            r = ofdr.plan(scenario, iterations=args.iterations, seed=seed, **kw)
+            times[name].append(r.planning_s)
+            nodes[name].append(r.n_nodes)
+            reached[name] += r.goal_reached
+    print(f"# ofdr {ofdr.__version__} on {platform.processor() or platform.machine()}, "
+          f"python {platform.python_version()}, scenario {args.scenario}, "
+          f"{args.iterations} iterations, {args.repeats} seeds")
+    print(f"{'planner':26s} {'median s':>9s} {'min..max s':>14s} {'it/s':>7s} {'nodes':>6s} {'goal':>5s}")
+    med = {}
+    for name, _ in CONFIGS:
+        ts = times[name]
+        med[name] = statistics.median(ts)
+        print(f"{name:26s} {med[name]:9.3f} {min(ts):6.3f}..{max(ts):6.3f} "
+              f"{args.iterations / med[name]:7.0f} {statistics.median(nodes[name]):6.0f} "
+              f"{reached[name]:>2d}/{args.repeats}")
+    for a, b in (("dr/per-obstacle", "det"), ("dr/per-obstacle", "cc"), ("cc", "det")):
+        print(f"ratio {a} / {b}: {med[a] / med[b]:.2f}")
+    print(f"# total wall time {time.perf_counter() - t_all:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
