@@ -9,6 +9,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from . import __version__
 from .errors import OfdrError
 
@@ -174,12 +176,24 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if not res.goal_reached:
             print(f"ofdr: {label}: no path to the goal: {res.message}", file=sys.stderr)
     out = Path(args.out) if args.out else None
+    vrows: list[dict[str, Any]] = []
+    if args.validate:
+        for label, res in results:
+            if res.goal_reached:
+                vrows.extend(_validate_rows(label, _validate_one(res, args, label)))
+        print()
+        if vrows:
+            _print_table(vrows)
+        else:
+            print("ofdr: no planner reached the goal; nothing to validate", file=sys.stderr)
     if out is not None:
         for label, res in results:
             write_result(res, out / label.replace("/", "_"), figure=False)
         write_json(out / "compare.json", {
             "ofdr_version": __version__, "scenario": scenario.name,
             "seed": results[0][1].options.seed, "rows": rows,
+            "validation": vrows or None,
+            "validation_samples": args.samples if args.validate else None,
         })
     if not args.no_figure:
         from .plotting import save_compare_figure
@@ -187,6 +201,60 @@ def cmd_compare(args: argparse.Namespace) -> int:
         fig = (out / "compare.png") if out is not None else Path(args.figure)
         save_compare_figure(results, fig)
         print(f"wrote {fig}")
+    return 0
+
+
+DEFAULT_FAMILIES = "gaussian,uniform,laplace,student-t,sparse,worst-case"
+
+
+def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
+    rows = []
+    alpha = report.plan.alpha
+    for name, fr in report.families.items():
+        t = int(np.argmax(fr.step_total))
+        rows.append({
+            "planner": label,
+            "noise": name,
+            "worst_step_violation": f"{fr.step_total[t]:.4f} [{fr.step_total_ci[0][t]:.4f}, "
+                                    f"{fr.step_total_ci[1][t]:.4f}]",
+            "alpha": alpha,
+            "exceeds_alpha": bool(fr.step_total_ci[0][t] > alpha),
+            "worst_ratio": round(fr.worst_ratio, 3),
+            "path_collision": round(fr.path_collision, 4),
+            "moment_err": f"{fr.mean_error.max():.3f}/{fr.cov_error.max():.3f}",
+        })
+    return rows
+
+
+def _validate_one(source: Any, args: argparse.Namespace, label: str) -> Any:
+    from .noise import parse_families
+    from .resultfile import load_plan
+    from .validate import validate
+
+    families = parse_families(args.noise)
+    if args.samples < 1:
+        raise OfdrError(f"--samples: must be >= 1, got {args.samples}")
+    plan = load_plan(source)
+    return validate(plan, families, samples=args.samples, seed=args.validate_seed)
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from .outputs import write_json
+
+    report = _validate_one(args.result, args, "plan")
+    rows = _validate_rows(report.plan.mode, report)
+    _print_table(rows)
+    print(f"{report.samples} rollouts per family, {report.rollout_steps_per_s / 1e6:.1f} M "
+          f"rollout-steps/s")
+    if args.out:
+        out = Path(args.out)
+        write_json(out / "validate.json", report.to_dict())
+        print(f"wrote {out / 'validate.json'}")
+        if not args.no_figure:
+            from .plotting import save_validate_figure
+
+            save_validate_figure(report, out / "validate.png")
+            print(f"wrote {out / 'validate.png'}")
     return 0
 
 
@@ -212,6 +280,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"ofdr {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
+    def validation_flags(p: argparse.ArgumentParser, seed_flag: str = "--validate-seed") -> None:
+        p.add_argument("--samples", type=int, default=10000,
+                       help="rollouts per noise family (default 10000)")
+        p.add_argument("--noise", default=DEFAULT_FAMILIES,
+                       help="comma-separated families: gaussian, uniform, laplace, student-t[:nu], "
+                       f"sparse[:p], worst-case (default {DEFAULT_FAMILIES})")
+        p.add_argument(seed_flag, dest="validate_seed", type=int, default=0,
+                       help="seed of the Monte Carlo draws (default 0)")
+
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--scenario", default="paper",
                        help="built-in name (see `ofdr scenarios`) or TOML file (default paper)")
@@ -235,7 +312,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="directory for compare.png, compare.json and one result per mode")
     p.add_argument("--figure", default="compare.png",
                    help="figure path when --out is not given (default compare.png)")
+    p.add_argument("--validate", action="store_true",
+                   help="Monte Carlo check of every path found (see `ofdr validate`)")
+    validation_flags(p)
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("validate", help="Monte Carlo check of a plan's risk under several noises")
+    p.add_argument("result", help="result.json (or the directory holding it) from `ofdr plan --out`")
+    validation_flags(p, seed_flag="--seed")
+    p.add_argument("--out", help="directory for validate.json and validate.png")
+    p.add_argument("--no-figure", action="store_true", help="do not draw the figure")
+    p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios")
     p.add_argument("--dump", metavar="NAME", help="print a scenario as TOML (a template to edit)")

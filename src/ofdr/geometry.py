@@ -242,3 +242,26 @@ def pad_polygons(polys: list[ConvexPolygon]) -> tuple[np.ndarray, np.ndarray, np
         normals[i, :f] = p.normals
         offsets[i, :f] = p.offsets
     return verts, normals, offsets
+
+
+def pad_polygons_halfspaces(
+    polys: list[tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stack half-space polygons ``(normals (K, 2), offsets (K,))`` padded to a common ``K``.
+
+    Padding faces have a zero normal and offset 1 (always satisfied), as in :func:`pad_polygons`.
+
+    Returns
+    -------
+    normals : numpy.ndarray, shape (n, K, 2)
+    offsets : numpy.ndarray, shape (n, K)
+    """
+    k = max((len(o) for _, o in polys), default=1)
+    normals = np.zeros((len(polys), k, 2))
+    offsets = np.ones((len(polys), k))
+    for i, (nrm, off) in enumerate(polys):
+        if nrm.ndim != 2 or nrm.shape[1] != 2 or off.shape != (nrm.shape[0],):
+            raise ValueError("normals must be (K, 2) and offsets (K,)")
+        normals[i, : len(off)] = nrm
+        offsets[i, : len(off)] = off
+    return normals, offsets

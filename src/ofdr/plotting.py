@@ -19,6 +19,7 @@ from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
 
 from .outputs import atomic_write_bytes  # noqa: E402
 from .result import PlanResult  # noqa: E402
+from .validate import ValidationReport  # noqa: E402
 
 
 def ellipse_params(cov: np.ndarray, n_sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -106,4 +107,49 @@ def save_compare_figure(results: Sequence[tuple[str, PlanResult]], path: Path) -
     for ax, (label, res) in zip(axes[0], results, strict=True):
         cost = f"{res.path.cost:.2f} m" if res.path is not None else "no path"
         draw_plan(ax, res, title=f"{label}: {res.n_nodes} nodes, cost {cost}")
+    _save(fig, path)
+
+
+def save_validate_figure(report: ValidationReport, path: Path) -> None:
+    """Plan with rollouts over it (colliding ones in red) and per-step violation per family."""
+    plan = report.plan
+    fig, (ax, bx) = plt.subplots(2, 1, figsize=(7.5, 9.5), gridspec_kw={"height_ratios": [1.25, 1]})
+    ws = plan.doc.get("scenario", {}).get("workspace", {}).get("vertices")
+    if ws is not None:
+        ax.add_patch(MplPolygon(np.array(ws), closed=True, fill=False, ec="k", lw=1.2))
+    for ob in plan.doc.get("scenario", {}).get("obstacles", []):
+        ax.add_patch(MplPolygon(np.array(ob["vertices"]), closed=True, fc="0.35", ec="k", lw=0.8))
+    goal = plan.doc.get("scenario", {}).get("goal", {}).get("vertices")
+    if goal is not None:
+        ax.add_patch(MplPolygon(np.array(goal), closed=True, fc="tab:green", alpha=0.35, ec="g"))
+    first = next(iter(report.families.values()))
+    if first.rollouts_xy is not None and first.rollouts_xy.shape[0]:
+        xy, hit = first.rollouts_xy, first.rollouts_hit
+        ok = [r for r, h in zip(xy, hit, strict=True) if not h]
+        bad = [r for r, h in zip(xy, hit, strict=True) if h]
+        ax.add_collection(LineCollection(ok, colors="tab:blue", lw=0.3, alpha=0.35))
+        if bad:
+            ax.add_collection(LineCollection(bad, colors="tab:red", lw=0.6, alpha=0.9))
+    pos = list(plan.position_index)
+    m = plan.mean[:, pos]
+    ax.plot(m[:, 0], m[:, 1], color="tab:orange", lw=2.0, label="planned mean")
+    ax.autoscale_view()
+    ax.set_aspect("equal")
+    ax.set_title(f"{plan.mode} ({plan.risk_allocation}), alpha={plan.alpha:g}: "
+                 f"{first.rollouts_xy.shape[0] if first.rollouts_xy is not None else 0} "
+                 f"{first.family} rollouts (red: touch an obstacle)", fontsize=9)
+    steps = np.arange(plan.steps + 1)
+    alloc = next(iter(report.families.values())).allocated.sum(axis=1)
+    bx.plot(steps, alloc, "k--", lw=1.2, label="allocated (sum over obstacles)")
+    bx.axhline(plan.alpha, color="k", lw=0.8, ls=":", label=f"alpha = {plan.alpha:g}")
+    for name, fr in report.families.items():
+        line, = bx.plot(steps, fr.step_total, lw=1.2, label=name)
+        bx.fill_between(steps, fr.step_total_ci[0], fr.step_total_ci[1], color=line.get_color(),
+                        alpha=0.2)
+    bx.set_xlabel("step")
+    bx.set_ylabel("P(inside an obstacle)")
+    bx.set_yscale("symlog", linthresh=1e-3)
+    bx.set_ylim(0, 1)
+    bx.legend(fontsize=7, ncol=2)
+    bx.set_title(f"{report.samples} rollouts per family, 95 % Wilson intervals", fontsize=9)
     _save(fig, path)
