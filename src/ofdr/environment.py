@@ -57,6 +57,10 @@ class Environment:
     vertices: np.ndarray
     n_faces: np.ndarray
     obstacle_names: tuple[str, ...]
+    prior_mean: np.ndarray
+    prior_cov: np.ndarray
+    obstacle_z_index: tuple[tuple[int, int] | None, ...]
+    """For each obstacle, the two indices of ``Z`` holding its position (None if known)."""
 
     @property
     def nz(self) -> int:
@@ -76,26 +80,109 @@ class Environment:
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> Environment:
+        """Stack the robot and every estimated obstacle into ``Z`` (robot first)."""
         r = scenario.robot
-        nz = r.n
+        dt = r.dt
+        blocks_A, blocks_G, blocks_W = [r.A], [r.G], [r.W]
+        means, covs = [scenario.start_mean], [scenario.start_cov]
+        z_index: list[tuple[int, int] | None] = []
+        sensors: list[tuple[str, int, np.ndarray]] = []
+        start = r.n
+        for ob in scenario.obstacles:
+            if ob.kind == "known":
+                z_index.append(None)
+                continue
+            d = ob.state_dim
+            if ob.motion == "constant-velocity":
+                Ao = np.block([[np.eye(2), dt * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+                Go = np.vstack([0.5 * dt**2 * np.eye(2), dt * np.eye(2)])
+            else:
+                Ao, Go = np.eye(2), np.eye(2)
+            blocks_A.append(Ao)
+            if ob.process_cov is not None:
+                blocks_G.append(Go)
+                blocks_W.append(ob.process_cov)
+            else:
+                blocks_G.append(np.zeros((d, 0)))
+                blocks_W.append(np.zeros((0, 0)))
+            means.append(ob.mean)
+            covs.append(ob.cov)
+            z_index.append((start, start + 1))
+            if ob.sensor != "none":
+                sensors.append((ob.sensor, start, ob.sensor_cov))
+            start += d
+        nz = start
+        A = _blockdiag(blocks_A)
+        G = _blockdiag(blocks_G)
+        W = _blockdiag(blocks_W)
+        B = np.zeros((nz, r.m))
+        B[: r.n] = r.B
         P = np.zeros((2, nz))
         P[0, r.position_index[0]] = P[1, r.position_index[1]] = 1.0
+        C_rows = [np.hstack([r.C, np.zeros((r.C.shape[0], nz - r.n))])]
+        H_blocks, V_blocks = [r.H], [r.V]
+        for kind, i0, Vo in sensors:
+            row = np.zeros((2, nz))
+            row[:, i0 : i0 + 2] = np.eye(2)
+            if kind == "relative":
+                row -= P
+            C_rows.append(row)
+            H_blocks.append(np.eye(2))
+            V_blocks.append(Vo)
+        C = np.vstack(C_rows)
+        H = _blockdiag(H_blocks)
+        V = _blockdiag(V_blocks)
         polys = [ob.shape for ob in scenario.obstacles]
         verts, normals, offsets = pad_polygons(polys)
         n_obs = len(polys)
         rel = np.broadcast_to(P, (n_obs, 2, nz)).copy()
+        for i, zi in enumerate(z_index):
+            if zi is not None:
+                rel[i, 0, zi[0]] -= 1.0
+                rel[i, 1, zi[1]] -= 1.0
         rows = np.einsum("ifk,ikz->ifz", normals, rel)
         return cls(
-            A=r.A, B=r.B, G=r.G, C=r.C, H=r.H, W=r.W, V=r.V,
+            A=A, B=B, G=G, C=C, H=H, W=W, V=V,
             n_robot=r.n, position_index=r.position_index, rel=rel,
             face_normals=normals, face_offsets=offsets, face_rows=rows, vertices=verts,
             n_faces=np.array([p.n_faces for p in polys], dtype=int),
             obstacle_names=tuple(ob.name for ob in scenario.obstacles),
+            prior_mean=np.concatenate(means), prior_cov=_blockdiag(covs),
+            obstacle_z_index=tuple(z_index),
         )
+
+    def obstacle_means(self, steps: int) -> np.ndarray:
+        """Mean reference point of every obstacle at steps ``0..steps``, shape (steps+1, n_obs, 2).
+
+        Obstacle states evolve autonomously (the robot's input does not act on them), so their
+        means follow ``A`` alone; a known obstacle's reference point is the origin of its shape.
+        """
+        out = np.zeros((steps + 1, self.n_obstacles, 2))
+        z = self.prior_mean.copy()
+        for t in range(steps + 1):
+            for i, zi in enumerate(self.obstacle_z_index):
+                if zi is not None:
+                    out[t, i] = z[list(zi)]
+            z = self.A @ z
+        return out
 
     def to_dict(self) -> dict:
         return {
+            "n_robot": self.n_robot,
             "A": self.A.tolist(), "B": self.B.tolist(), "G": self.G.tolist(),
             "C": self.C.tolist(), "H": self.H.tolist(), "W": self.W.tolist(),
             "V": self.V.tolist(), "position_index": list(self.position_index),
         }
+
+
+def _blockdiag(blocks: list[np.ndarray]) -> np.ndarray:
+    """Block-diagonal matrix of possibly non-square (or empty) blocks."""
+    rows = sum(b.shape[0] for b in blocks)
+    cols = sum(b.shape[1] for b in blocks)
+    out = np.zeros((rows, cols))
+    r = c = 0
+    for b in blocks:
+        out[r : r + b.shape[0], c : c + b.shape[1]] = b
+        r += b.shape[0]
+        c += b.shape[1]
+    return out

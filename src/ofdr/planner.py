@@ -72,7 +72,7 @@ class Planner:
         self.gains = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, c.horizon)
         self.Kz, self.Fp = embed_gains(env, self.gains)
         self.T = c.horizon
-        self.S0, self.L0 = root_belief(env, scenario.start_cov, scenario.root == "measured")
+        self.S0, self.L0 = root_belief(env, env.prior_cov, scenario.root == "measured")
         self.cache = CovarianceCache(env, self.Kz, self.S0, self.L0)
         self.cache.ensure(4 * self.T)
         self.meanmap = MeanMap(env, self.Kz, self.Fp)
@@ -98,8 +98,15 @@ class Planner:
             boxes.append((np.array([xmin, ymin]), np.array([xmax - xmin, ymax - ymin]),
                           region.normals, region.offsets))
         self._goal_box, self._ws_box = boxes
+        keep = [i for i, ob in enumerate(scenario.obstacles) if ob.motion == "static"]
+        shift = np.zeros((env.n_obstacles, 2))
+        for i, zi in enumerate(env.obstacle_z_index):
+            if zi is not None:
+                shift[i] = env.prior_mean[list(zi)]
+        self._reject_normals = env.face_normals[keep]
+        self._reject_offsets = (env.face_offsets + np.einsum("ifk,ik->if", env.face_normals, shift))[keep]
         self.tree = BeliefTree(self.T, env.nz, env.n_obstacles)
-        m0 = scenario.start_mean.copy()
+        m0 = env.prior_mean.copy()
         root_risk = self.checker.point_risk(m0[None], np.array([0]))[0]
         self.root_risk = root_risk
         self.tree.add(
@@ -166,10 +173,11 @@ class Planner:
         return sc.goal.vertices.mean(axis=0) if goal else sc.start_position
 
     def _in_obstacle(self, p: np.ndarray) -> bool:
-        env = self.env
-        if env.n_obstacles == 0:
+        # Known obstacles and static estimated ones (at their prior mean); moving ones are not
+        # used: a sample inside one's prior position may be a good place to be later.
+        if self._reject_offsets.shape[0] == 0:
             return False
-        s = env.face_normals @ p - env.face_offsets
+        s = self._reject_normals @ p - self._reject_offsets
         return bool(np.any(np.all(s < 0.0, axis=1)))
 
     def cov_cost(self, depth: int) -> float:

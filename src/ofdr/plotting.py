@@ -43,9 +43,58 @@ def ellipse_params(cov: np.ndarray, n_sigma: float = 1.0) -> tuple[np.ndarray, n
     return 2 * n_sigma * np.sqrt(w[:, 1]), 2 * n_sigma * np.sqrt(w[:, 0]), angle
 
 
+def _draw_estimated(ax: plt.Axes, result: PlanResult, times: Sequence[float] | None) -> None:
+    """Estimated obstacles: mean position and 1-σ ellipse of ``c`` at chosen times, mean paths."""
+    pl, sc = result.planner, result.scenario
+    env = pl.env
+    est = [i for i, zi in enumerate(env.obstacle_z_index) if zi is not None]
+    if not est:
+        return
+    dt = sc.robot.dt
+    horizon = result.path.steps if result.path is not None else 10 * pl.T
+    if times is None:
+        moving = any(sc.obstacles[i].motion == "constant-velocity" for i in est)
+        times = np.arange(0.0, horizon * dt + 1e-9, 1.0) if moving else [0.0]
+    steps = sorted({min(int(round(t / dt)), horizon) for t in times})
+    pl.cache.ensure(max(steps[-1], horizon))
+    means = env.obstacle_means(horizon)
+    cmap = plt.get_cmap("viridis")
+    for i in est:
+        zi = list(env.obstacle_z_index[i])
+        ob = sc.obstacles[i]
+        if ob.motion == "constant-velocity":
+            ax.plot(means[:, i, 0], means[:, i, 1], ":", color="0.3", lw=1.0)
+        for k, t in enumerate(steps):
+            c = means[t, i]
+            shade = cmap(k / max(len(steps) - 1, 1)) if len(steps) > 1 else "0.35"
+            ax.add_patch(MplPolygon(ob.shape.vertices + c, closed=True, fc=shade, ec="k", lw=0.6,
+                                    alpha=0.55 if len(steps) > 1 else 0.8))
+            cov = pl.cache.true_cov(t)[np.ix_(zi, zi)]
+            w, h, a = ellipse_params(cov[None])
+            ax.add_collection(EllipseCollection(
+                w, h, a, units="xy", offsets=c[None], offset_transform=ax.transData,
+                facecolors="none", edgecolors="k", linewidths=0.8,
+            ))
+            if len(steps) > 1:
+                ax.annotate(f"{t * dt:.0f}s", c, fontsize=6, ha="center", va="center")
+    if result.path is not None and len(steps) > 1:
+        # The robot's mean at the same times, in the same colours: who passes where when.
+        pos = list(env.position_index)
+        for k, t in enumerate(steps):
+            p = result.path.mean[min(t, result.path.steps), pos]
+            ax.plot(p[0], p[1], "o", ms=7, mec="k", mew=0.6,
+                    color=cmap(k / max(len(steps) - 1, 1)), zorder=5)
+            ax.annotate(f"{t * dt:.0f}s", p, xytext=(5, -3), textcoords="offset points", fontsize=6)
+
+
 def draw_plan(ax: plt.Axes, result: PlanResult, title: str | None = None,
-              ellipses: bool = True) -> None:
-    """Draw a result's tree, ellipses at node ends, obstacles, start, goal and best path."""
+              ellipses: bool = True, times: Sequence[float] | None = None) -> None:
+    """Draw a result's tree, ellipses at node ends, obstacles, start, goal and best path.
+
+    Estimated obstacles are drawn at their mean position with the 1-σ ellipse of their position
+    at ``times`` (seconds; default every second along the best path for moving obstacles, the
+    start for static ones).
+    """
     sc, pl = result.scenario, result.planner
     t = pl.tree
     n = t.n
@@ -53,7 +102,9 @@ def draw_plan(ax: plt.Axes, result: PlanResult, title: str | None = None,
     ws = sc.workspace
     ax.add_patch(MplPolygon(ws.vertices, closed=True, fill=False, ec="k", lw=1.2))
     for ob in sc.obstacles:
-        ax.add_patch(MplPolygon(ob.shape.vertices, closed=True, fc="0.35", ec="k", lw=0.8))
+        if ob.kind == "known":
+            ax.add_patch(MplPolygon(ob.shape.vertices, closed=True, fc="0.35", ec="k", lw=0.8))
+    _draw_estimated(ax, result, times)
     ax.add_patch(MplPolygon(sc.goal.vertices, closed=True, fc="tab:green", alpha=0.35, ec="g"))
     if n > 1:
         seg = t.means[1:n][:, :, pos]

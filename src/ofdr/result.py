@@ -106,17 +106,21 @@ class PlanResult:
         return result_document(self)
 
 
-def min_clearance(means_xy: np.ndarray, planner: Planner) -> float:
-    """Smallest distance from a polyline ``(N + 1, 2)`` to the obstacles (inf with none)."""
+def min_clearance(means: np.ndarray, planner: Planner) -> float:
+    """Smallest distance of the mean path to the (mean) obstacles, m (inf with none).
+
+    Parameters
+    ----------
+    means : numpy.ndarray, shape (N + 1, nz)
+        Z-means along the path; each obstacle is tested in its own frame (``p − c``), so moving
+        obstacles are compared with their mean position at the same step.
+    """
     env = planner.env
-    if env.n_obstacles == 0 or means_xy.shape[0] < 2:
+    if env.n_obstacles == 0 or means.shape[0] < 2:
         return float("inf")
-    p0 = means_xy[:-1, None, :]
-    p1 = means_xy[1:, None, :]
+    rel = np.einsum("iaz,tz->tia", env.rel, means)  # (N+1, n_obs, 2)
     d = segment_polygon_distance(
-        np.broadcast_to(p0, (p0.shape[0], env.n_obstacles, 2)),
-        np.broadcast_to(p1, (p1.shape[0], env.n_obstacles, 2)),
-        env.vertices[None], env.face_normals[None], env.face_offsets[None],
+        rel[:-1], rel[1:], env.vertices[None], env.face_normals[None], env.face_offsets[None],
     )
     return float(d.min())
 
@@ -140,7 +144,6 @@ def extract_path(planner: Planner, node: int) -> PathData:
     risk_a = np.concatenate(risk)
     K_a = np.concatenate(K) if K else np.zeros((0, planner.Kz.shape[1], nz))
     k_a = np.concatenate(k) if k else np.zeros((0, planner.Kz.shape[1]))
-    pos = list(planner.env.position_index)
     return PathData(
         nodes=nodes,
         cost=float(tree.cost[node]),
@@ -153,7 +156,7 @@ def extract_path(planner: Planner, node: int) -> PathData:
         K=K_a,
         k=k_a,
         L=cache.L[1 : N + 1].copy(),
-        min_clearance=min_clearance(mean_a[:, pos], planner),
+        min_clearance=min_clearance(mean_a, planner),
     )
 
 
@@ -229,6 +232,15 @@ def _arr(a: np.ndarray) -> list:
     return np.asarray(a, dtype=float).tolist()
 
 
+def _obstacle_entry(ob: Any, zi: tuple[int, int] | None) -> dict[str, Any]:
+    d: dict[str, Any] = {"name": ob.name, "kind": ob.kind, **ob.shape.to_dict()}
+    if zi is not None:
+        d["z_index"] = list(zi)
+        d["motion"] = ob.motion
+        d["sensor"] = ob.sensor
+    return d
+
+
 def result_document(res: PlanResult) -> dict[str, Any]:
     """``result.json`` content of a :class:`PlanResult`."""
     pl = res.planner
@@ -236,7 +248,7 @@ def result_document(res: PlanResult) -> dict[str, Any]:
     o = res.options
     model = env.to_dict()
     model.update({
-        "root_mean": _arr(res.scenario.start_mean),
+        "root_mean": _arr(env.prior_mean),
         "root_cov": _arr(pl.S0),
         "root_gain": _arr(pl.L0),
         "dt": res.scenario.robot.dt,
@@ -257,10 +269,8 @@ def result_document(res: PlanResult) -> dict[str, Any]:
         "options": o.to_dict(),
         "scenario": res.scenario.to_dict(),
         "model": model,
-        "obstacles": [
-            {"name": ob.name, "kind": "known", **ob.shape.to_dict()}
-            for ob in res.scenario.obstacles
-        ],
+        "obstacles": [_obstacle_entry(ob, zi) for ob, zi in
+                      zip(res.scenario.obstacles, env.obstacle_z_index, strict=True)],
         "goal": res.scenario.goal.to_dict(),
         "workspace": res.scenario.workspace.to_dict(),
         "tree": {"nodes": pl.tree.n, "goal_nodes": len(pl.goal_nodes)},

@@ -61,6 +61,8 @@ class PlanFile:
     obstacle_normals: np.ndarray
     obstacle_offsets: np.ndarray
     obstacle_names: tuple[str, ...]
+    rel: np.ndarray
+    """``rel[i] @ Z`` is the robot position relative to obstacle ``i``, shape (n_obs, 2, nz)."""
     workspace_normals: np.ndarray
     workspace_offsets: np.ndarray
     mode: str
@@ -139,6 +141,15 @@ def plan_from_document(doc: dict[str, Any], source: str = "result") -> PlanFile:
         )
     except (KeyError, TypeError, ValueError):
         raise ResultFileError(f"{source}: obstacles must each have normals and offsets") from None
+    rel = np.zeros((len(obstacles), 2, nz))
+    for i, o in enumerate(obstacles):
+        rel[i, 0, pos[0]] = rel[i, 1, pos[1]] = 1.0
+        if o.get("kind", "known") == "estimated":
+            zi = o.get("z_index")
+            if not (isinstance(zi, list) and len(zi) == 2 and all(0 <= int(j) < nz for j in zi)):
+                raise ResultFileError(f"{source}: obstacle {i} is estimated but has no valid z_index")
+            rel[i, 0, int(zi[0])] -= 1.0
+            rel[i, 1, int(zi[1])] -= 1.0
     if rpo.shape != (N + 1, len(obstacles)):
         raise ResultFileError(f"{source}: path.risk_per_obstacle does not fit the path and obstacles")
     pm, pc = propagate_policy(m["A"], m["B"], m["G"], m["C"], m["H"], m["W"], m["V"],
@@ -156,6 +167,7 @@ def plan_from_document(doc: dict[str, Any], source: str = "result") -> PlanFile:
         K=arr["K"], k=arr["k"], L=arr["L"], mean=mean, cov=cov, risk_per_obstacle=rpo,
         obstacle_normals=normals, obstacle_offsets=offsets,
         obstacle_names=tuple(str(o.get("name", f"O{i + 1}")) for i, o in enumerate(obstacles)),
+        rel=rel,
         workspace_normals=np.array(ws["normals"], float), workspace_offsets=np.array(ws["offsets"], float),
         mode=str(doc.get("mode")), risk_allocation=str(doc.get("risk_allocation")),
         alpha=float(doc.get("alpha")), doc=doc,

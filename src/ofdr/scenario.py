@@ -115,19 +115,112 @@ class Controller:
         return Controller(int(self.horizon), Q, R, QT)
 
 
+OBSTACLE_KINDS = ("known", "estimated")
+MOTIONS = ("static", "random-walk", "constant-velocity")
+SENSORS = ("none", "absolute", "relative")
+
+
 @dataclass(frozen=True, eq=False)
 class Obstacle:
-    """A known, static convex obstacle.
+    """A convex obstacle: a shape translated by a known or an estimated position ``c``.
 
     Attributes
     ----------
     shape : ConvexPolygon
+        For a ``known`` obstacle, in world coordinates. For an ``estimated`` one, relative to its
+        reference point ``c``: inside ⇔ ``normals · (p − c) <= offsets``.
     name : str
+    kind : {"known", "estimated"}
+    motion : {"static", "random-walk", "constant-velocity"}
+        Model of ``c`` (estimated only). ``static``: ``c+ = c``, no noise; ``random-walk``:
+        ``c+ = c + w``, ``Cov(w) = process_cov``; ``constant-velocity``: state ``[c; ċ]``,
+        ``c+ = c + dt ċ + dt²/2 a``, ``ċ+ = ċ + dt a``, ``Cov(a) = process_cov``.
+    mean : numpy.ndarray, shape (2,) or (4,)
+        Prior mean of the obstacle state (``[cx, cy]``, or ``[cx, cy, vx, vy]`` for
+        constant-velocity).
+    cov : numpy.ndarray, shape (2, 2) or (4, 4)
+        Prior covariance of the obstacle state.
+    process_cov : numpy.ndarray, shape (2, 2) or None
+        Process noise covariance (random-walk step or acceleration); zero if None.
+    sensor : {"none", "absolute", "relative"}
+        ``absolute``: the robot measures ``c + v``; ``relative``: it measures ``c − p + v`` (which
+        correlates robot and obstacle estimates); ``none``: not measured.
+    sensor_cov : numpy.ndarray, shape (2, 2) or None
+        Covariance of ``v`` (positive definite when a sensor is on).
     """
 
     shape: ConvexPolygon
     name: str = ""
     kind: str = "known"
+    motion: str = "static"
+    mean: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    process_cov: np.ndarray | None = None
+    sensor: str = "none"
+    sensor_cov: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        label = f"obstacle {self.name}" if self.name else "obstacle"
+        if self.kind not in OBSTACLE_KINDS:
+            raise ScenarioError(f"{label}.kind: must be one of {', '.join(OBSTACLE_KINDS)}, "
+                                f"got {self.kind!r}")
+        if self.kind == "known":
+            extra = [k for k in ("mean", "cov", "process_cov", "sensor_cov")
+                     if getattr(self, k) is not None]
+            if extra or self.sensor != "none" or self.motion != "static":
+                raise ScenarioError(f"{label}: {', '.join(extra) or 'motion/sensor'} given for a "
+                                    "known obstacle; set kind = \"estimated\" to estimate it")
+            return
+        if self.motion not in MOTIONS:
+            raise ScenarioError(f"{label}.motion: must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
+        if self.sensor not in SENSORS:
+            raise ScenarioError(f"{label}.sensor: must be one of {', '.join(SENSORS)}, got {self.sensor!r}")
+        dim = 4 if self.motion == "constant-velocity" else 2
+        if self.mean is None or self.cov is None:
+            raise ScenarioError(f"{label}: an estimated obstacle needs a prior mean and cov")
+        mean = np.asarray(self.mean, dtype=float)
+        if mean.shape != (dim,):
+            what = "[cx, cy, vx, vy]" if dim == 4 else "[cx, cy]"
+            raise ScenarioError(f"{label}.mean: motion {self.motion!r} has a {dim}-dimensional state "
+                                f"{what}, got {mean.size} numbers")
+        object.__setattr__(self, "mean", as_vector(f"{label}.mean", mean, dim))
+        object.__setattr__(self, "cov", check_covariance(f"{label}.cov", self.cov, dim))
+        if self.process_cov is not None:
+            if self.motion == "static":
+                raise ScenarioError(f"{label}.process_cov: a static obstacle has no process noise; "
+                                    "use motion = \"random-walk\"")
+            object.__setattr__(self, "process_cov",
+                               check_covariance(f"{label}.process_cov", self.process_cov, 2))
+        if self.sensor == "none":
+            if self.sensor_cov is not None:
+                raise ScenarioError(f"{label}.sensor_cov: given but sensor is \"none\"")
+        else:
+            if self.sensor_cov is None:
+                raise ScenarioError(f"{label}.sensor_cov: a {self.sensor} sensor needs a noise covariance")
+            Vo = check_covariance(f"{label}.sensor_cov", self.sensor_cov, 2)
+            if np.min(np.linalg.eigvalsh(Vo)) <= 1e-12 * max(float(np.abs(Vo).max()), 1e-300):
+                raise ScenarioError(
+                    f"{label}.sensor_cov: must be positive definite, or the innovation covariance "
+                    "of its measurement is singular (give both coordinates some noise)"
+                )
+            object.__setattr__(self, "sensor_cov", Vo)
+
+    @property
+    def state_dim(self) -> int:
+        if self.kind == "known":
+            return 0
+        return 4 if self.motion == "constant-velocity" else 2
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"name": self.name, "vertices": self.shape.vertices.tolist()}
+        if self.kind == "estimated":
+            d.update(kind="estimated", motion=self.motion, mean=self.mean.tolist(),
+                     cov=self.cov.tolist(), sensor=self.sensor)
+            if self.process_cov is not None:
+                d["process_cov"] = self.process_cov.tolist()
+            if self.sensor_cov is not None:
+                d["sensor_cov"] = self.sensor_cov.tolist()
+        return d
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,15 +276,24 @@ class Scenario:
                 "move the start or enlarge the workspace"
             )
         for i, ob in enumerate(self.obstacles):
-            if ob.shape.contains(p):
-                label = ob.name or f"#{i}"
+            label = ob.name or f"#{i}"
+            if ob.kind == "known" and ob.shape.contains(p):
                 raise ScenarioError(
                     f"start.mean: start position ({p[0]:g}, {p[1]:g}) is inside obstacle "
                     f"{label}; move the start or the obstacle"
                 )
+            if ob.kind == "estimated":
+                # The prior of the obstacle, 3 standard deviations wide, must not cover the start.
+                sd = np.sqrt(np.einsum("fk,kl,fl->f", ob.shape.normals, ob.cov[:2, :2], ob.shape.normals))
+                if np.all(ob.shape.normals @ (p - ob.mean[:2]) <= ob.shape.offsets + 3 * sd):
+                    raise ScenarioError(
+                        f"obstacle {label}.mean: its prior (within 3 standard deviations) overlaps "
+                        f"the start ({p[0]:g}, {p[1]:g}); move the obstacle or the start"
+                    )
         if not self.workspace.contains_polygon(self.goal):
             raise ScenarioError("goal: the goal region must lie inside the workspace")
-        free = [ob for ob in self.obstacles if ob.shape.contains_polygon(self.goal)]
+        free = [ob for ob in self.obstacles
+                if ob.kind == "known" and ob.shape.contains_polygon(self.goal)]
         if free:
             raise ScenarioError(f"goal: the goal region lies entirely inside obstacle {free[0].name}")
 
@@ -234,8 +336,6 @@ class Scenario:
             },
             "workspace": {"vertices": self.workspace.vertices.tolist()},
             "goal": {"vertices": self.goal.vertices.tolist()},
-            "obstacles": [
-                {"name": ob.name, "vertices": ob.shape.vertices.tolist()} for ob in self.obstacles
-            ],
+            "obstacles": [ob.to_dict() for ob in self.obstacles],
             "planner": dict(self.planner),
         }

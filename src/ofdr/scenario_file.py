@@ -82,6 +82,16 @@ class _Region(_Strict):
         return ConvexPolygon.rect(*self.rect, name=label)
 
 
+class _Obstacle(_Region):
+    kind: str = "known"
+    motion: str = "static"
+    mean: list[float] | None = None
+    cov: Matrix | None = None
+    process_cov: Matrix | None = None
+    sensor: str = "none"
+    sensor_cov: Matrix | None = None
+
+
 class _Scenario(_Strict):
     name: str = "custom"
     description: str = ""
@@ -93,7 +103,7 @@ class _Scenario(_Strict):
     controller: _Controller
     workspace: _Region
     goal: _Region
-    obstacles: list[_Region] = []
+    obstacles: list[_Obstacle] = []
     planner: dict[str, Any] = {}
 
 
@@ -131,7 +141,11 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
             s.controller.QT if s.controller.QT is not None else s.controller.Q,
         )
         obstacles = tuple(
-            Obstacle(o.polygon(f"obstacles[{i}]"), o.name or f"O{i + 1}")
+            Obstacle(
+                o.polygon(f"obstacles[{i}]"), o.name or f"O{i + 1}", kind=o.kind, motion=o.motion,
+                mean=o.mean, cov=o.cov, process_cov=o.process_cov, sensor=o.sensor,
+                sensor_cov=o.sensor_cov,
+            )
             for i, o in enumerate(s.obstacles)
         )
         return Scenario(

@@ -89,7 +89,56 @@ def paper_code() -> Scenario:
     )
 
 
-BUILTIN: dict[str, Callable[[], Scenario]] = {"paper": paper, "paper-code": paper_code}
+def paper_uncertain(position_std: float = 0.03, sensor_std: float = 0.02) -> Scenario:
+    """The paper's map with every obstacle's position known to ``position_std`` m (prior) and
+    measured by the robot relative to itself with noise ``sensor_std`` m per axis.
+
+    Each obstacle is ``estimated``, ``static``, its shape relative to its centre; relative sensing
+    correlates robot and obstacle estimates, and the tightening uses ``Cov(p − c)`` exactly.
+    """
+    base = paper()
+    obstacles = []
+    for i, (x, y, w, h) in enumerate(PAPER_OBSTACLES):
+        shape = ConvexPolygon.rect(-w / 2, -h / 2, w, h, name=f"O{i + 1}")
+        obstacles.append(Obstacle(
+            shape, f"O{i + 1}", kind="estimated", motion="static",
+            mean=np.array([x + w / 2, y + h / 2]), cov=position_std**2 * np.eye(2),
+            sensor="relative", sensor_cov=sensor_std**2 * np.eye(2),
+        ))
+    return base.replace(
+        name="paper-uncertain",
+        description="The paper's map; obstacle positions known to 3 cm and measured relative to the robot",
+        obstacles=tuple(obstacles),
+    )
+
+
+def crossing() -> Scenario:
+    """A cart crosses the room from left to right at 0.35 m/s with growing uncertainty.
+
+    The cart (0.4 m square) has a constant-velocity model with acceleration noise std 0.05 m/s²
+    and is not measured, so its position uncertainty grows over time; it crosses the robot's
+    straight line to the goal about 3.7 s after the start. The plan must pass before or behind it.
+    """
+    base = paper()
+    cart = Obstacle(
+        ConvexPolygon.rect(-0.2, -0.2, 0.4, 0.4, name="cart"), "cart", kind="estimated",
+        motion="constant-velocity", mean=np.array([-1.3, 1.0, 0.35, 0.0]),
+        cov=np.diag([0.02**2, 0.02**2, 0.01**2, 0.01**2]), process_cov=0.05**2 * np.eye(2),
+        sensor="none",
+    )
+    return base.replace(
+        name="crossing",
+        description="A cart crosses the robot's way with growing uncertainty; pass before or behind it",
+        workspace=ConvexPolygon.box(-1.5, 1.5, -0.2, 2.2, "workspace"),
+        goal=ConvexPolygon.box(-0.25, 0.25, 1.85, 2.1, "goal"),
+        obstacles=(cart,),
+    )
+
+
+BUILTIN: dict[str, Callable[[], Scenario]] = {
+    "paper": paper, "paper-code": paper_code, "paper-uncertain": paper_uncertain,
+    "crossing": crossing,
+}
 
 
 def get(name_or_path: str | Path) -> Scenario:

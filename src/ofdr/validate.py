@@ -178,19 +178,13 @@ class ClosedLoop:
         self.n_obs, self.F = n_obs, F
         self._on = plan.obstacle_normals.transpose(1, 0, 2).reshape(F * n_obs, 2).T.copy()
         self._oo = plan.obstacle_offsets.T.reshape(-1)
+        # Relative positions p − c_i of all obstacles: one (2 n_obs, nz) product per step.
+        self._rel = plan.rel.reshape(2 * n_obs, -1) if n_obs else np.zeros((0, plan.A.shape[0]))
         self._pos = list(plan.position_index)
         # Noise as it enters: w_t -> G Fw η, v -> H Fv η (row-vector form for batches).
         self._GFwT = (plan.G @ self.Fw).T
         self._HFvT = (plan.H @ self.Fv).T
 
-    def inside(self, pos: np.ndarray) -> np.ndarray:
-        """Inside (closed) each obstacle, ``(R, 2) -> (R, n_obs)``."""
-        s = pos @ self._on - self._oo
-        n = self.n_obs
-        out = s[:, :n] <= 0.0
-        for f in range(1, self.F):
-            out &= s[:, f * n : (f + 1) * n] <= 0.0
-        return out
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
         """Positions in the stacked noise η of the initial state, each ``w_t`` and each ``v_{t+1}``."""
@@ -228,24 +222,27 @@ class ClosedLoop:
                  for i in range(self.n_obs)]
         best = (np.inf, 0, 0, None, None)
         for t in range(self.N + 1):
-            cp = p.cov[t][np.ix_(self._pos, self._pos)]
-            w, U = np.linalg.eigh(cp)
-            if np.min(w) <= 1e-300:
-                continue
-            Wh = (U / np.sqrt(w)).T  # whitening: Wh cp Whᵀ = I
-            mu = Wh @ p.mean[t, self._pos]
             for i, v in enumerate(polys):
+                # The frame of p − c_i: its mean and covariance (cross-covariance included).
+                cp = p.rel[i] @ p.cov[t] @ p.rel[i].T
+                w, U = np.linalg.eigh(cp)
+                if np.min(w) <= 1e-300:
+                    continue
+                Wh = (U / np.sqrt(w)).T  # whitening: Wh cp Whᵀ = I
+                mu = Wh @ (p.rel[i] @ p.mean[t])
                 vw = v @ Wh.T
                 near = _nearest_on_polygon(mu, vw)
                 dist = float(np.linalg.norm(near - mu))
                 if dist < best[0]:
-                    best = (dist, t, i, Wh, (near, vw.mean(axis=0)))
-        d, t, i, Wh, (near, centre) = best
+                    best = (dist, t, i, Wh, (near, vw.mean(axis=0), mu))
+        d, t, i, Wh, (near, centre, mu) = best
+        if Wh is None:
+            raise OptionError("--noise worst-case: no step of the plan has position uncertainty")
         target = near + 1e-6 * (centre - near)  # a hair inside, next to the nearest point
-        v = target - mu_of(p, t, self._pos, Wh)
+        v = target - mu
         dprime = float(np.linalg.norm(v))
         vhat = v / dprime
-        M = (Wh @ self._sensitivity(t)[: self.nz][self._pos])  # whitened position rows (2, D)
+        M = Wh @ p.rel[i] @ self._sensitivity(t)[: self.nz]  # whitened relative rows (2, D)
         g = vhat @ M
         u = np.array([-vhat[1], vhat[0]]) @ M
         return WorstCase(int(t), int(i), float(d), 1.0 / (1.0 + dprime**2),
@@ -307,8 +304,9 @@ class ClosedLoop:
                 zh = pred + p.L[j] @ (y - C @ pred)
             pos = z[pos_idx]
             if n_obs:
-                # Inner dimension 2: broadcasting beats a matrix product here.
-                sv = on[:, :1] * pos[0] + on[:, 1:] * pos[1] - oo
+                rp = self._rel @ z  # (2 n_obs, R): rows x_0, y_0, x_1, y_1, ...
+                rx, ry = np.tile(rp[0::2], (F, 1)), np.tile(rp[1::2], (F, 1))
+                sv = on[:, :1] * rx + on[:, 1:] * ry - oo
                 ins = sv[:n_obs] <= 0.0
                 for f in range(1, F):
                     ins &= sv[f * n_obs : (f + 1) * n_obs] <= 0.0
@@ -324,11 +322,6 @@ class ClosedLoop:
                 xy[:, t] = pos[:, :k].T
         return {"inside_counts": inside_counts, "any_counts": any_counts, "hit": hit,
                 "exit": exit_, "dev_sum": dev_sum, "dev_outer": dev_outer, "xy": xy}
-
-
-def mu_of(plan: PlanFile, t: int, pos: list[int], Wh: np.ndarray) -> np.ndarray:
-    """Whitened planned mean position at step ``t``."""
-    return Wh @ plan.mean[t, pos]
 
 
 def _polygon_vertices(normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:

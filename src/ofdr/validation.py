@@ -75,6 +75,9 @@ def check_covariance(
     Returns the matrix, exactly symmetrised, as a read-only array.
     """
     arr = np.array(as_matrix(name, value, (n, n), error))
+    if n == 0:
+        arr.setflags(write=False)
+        return arr
     scale = max(float(np.max(np.abs(arr))), 1e-300)
     if np.max(np.abs(arr - arr.T)) > 1e-8 * scale:
         raise error(f"{name}: covariance must be symmetric (entry [i,j] must equal [j,i])")
