@@ -60,6 +60,44 @@ def main() -> None:
     for a, b in (("dr/per-obstacle", "det"), ("dr/per-obstacle", "cc"), ("cc", "det")):
         print(f"ratio {a} / {b}: {med[a] / med[b]:.2f}")
     print(f"# total wall time {time.perf_counter() - t_all:.1f} s")
+    check_microbenchmark(scenario, args.repeats)
+
+
+def check_microbenchmark(scenario: ofdr.Scenario, repeats: int) -> None:
+    """The same batch of 15 edges checked by every mode: the cost of the risk check alone."""
+    import numpy as np
+
+    from ofdr.options import PlannerOptions
+    from ofdr.planner import Planner
+
+    rng = np.random.default_rng(0)
+    n = 15
+    starts = np.c_[rng.uniform([-1.2, -0.1], [1.2, 2.1], (n, 2)), rng.normal(0, 0.3, (n, 2))]
+    targets = starts[:, :2] + rng.uniform(-0.2, 0.2, (n, 2))
+    depth = rng.integers(0, 6, n)
+    print("# one check of the same 15 edges (us, median of repeats x 2000 calls)")
+    print(f"{'kernel':8s} {'det':>7s} {'cc':>7s} {'dr':>7s} {'dr/det':>7s} {'dr/cc':>7s}")
+    for kernel in ("numba", "numpy"):
+        res = {}
+        for mode in ("det", "cc", "dr"):
+            try:
+                pl = Planner(scenario, PlannerOptions(mode=mode, kernel=kernel))
+            except ofdr.OptionError:
+                break
+            means = pl.meanmap.propagate(starts, targets)
+            tau0 = depth * pl.T
+            pl.cache.ensure(int(tau0.max()) + pl.T)
+            pl.checker.check(means, tau0)
+            times = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                for _ in range(2000):
+                    pl.checker.check(means, tau0)
+                times.append((time.perf_counter() - t) / 2000 * 1e6)
+            res[mode] = statistics.median(times)
+        if len(res) == 3:
+            print(f"{kernel:8s} {res['det']:7.1f} {res['cc']:7.1f} {res['dr']:7.1f} "
+                  f"{res['dr'] / res['det']:7.2f} {res['dr'] / res['cc']:7.2f}")
 
 
 if __name__ == "__main__":

@@ -69,17 +69,16 @@ class MeanMap:
         ----------
         m0 : numpy.ndarray, shape (N, nz)
             Start means (the parents' terminal means).
-        target : numpy.ndarray, shape (N, 2)
-            Target positions.
+        target : numpy.ndarray, shape (N, 2) or (2,)
+            Target positions (one shared by all edges when 1-D).
 
         Returns
         -------
         numpy.ndarray, shape (N, T + 1, nz)
             Index 0 is ``m0`` itself.
         """
-        n = m0.shape[0]
         out = m0 @ self._PhiT + target @ self._PsiT
-        return out.reshape(n, self.horizon + 1, -1)
+        return out.reshape(out.shape[0], self.horizon + 1, -1)
 
 
 class CovarianceCache:

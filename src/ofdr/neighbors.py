@@ -21,12 +21,16 @@ class NeighborIndex:
     dim : int
         Coordinate dimension.
     min_buffer : int
-        Buffer size below which the tree is not rebuilt (brute force is faster for few points).
+        Buffer size below which the tree is not rebuilt.
+    brute_max : int
+        Up to this many points every query is a vectorised scan of all of them (faster than a
+        KD-tree query's overhead for small sets); the KD-tree is built only beyond it.
     """
 
-    def __init__(self, dim: int, min_buffer: int = 64) -> None:
+    def __init__(self, dim: int, min_buffer: int = 64, brute_max: int = 3000) -> None:
         self.dim = dim
         self.min_buffer = min_buffer
+        self.brute_max = brute_max
         self.points = np.zeros((256, dim))
         self.n = 0
         self._tree: cKDTree | None = None
@@ -65,8 +69,9 @@ class NeighborIndex:
             self._maybe_rebuild()
 
     def _maybe_rebuild(self) -> None:
-        if len(self._buffer) > max(self.min_buffer, 4.0 * np.sqrt(self.n)):
+        if self.n > self.brute_max and len(self._buffer) > max(self.min_buffer, 4.0 * np.sqrt(self.n)):
             self.rebuild()
+
 
     def rebuild(self) -> None:
         """Rebuild the KD-tree over all current points and empty the buffer."""
@@ -81,6 +86,9 @@ class NeighborIndex:
 
     def nearest(self, q: np.ndarray) -> int:
         """Id of the point nearest to ``q`` (shape ``(dim,)``)."""
+        if self.n <= self.brute_max:
+            d = self.points[: self.n] - q
+            return int(np.argmin(np.einsum("ij,ij->i", d, d)))
         best, best_d = -1, np.inf
         if self._buffer:
             ids = self._buffer_ids()
@@ -105,6 +113,9 @@ class NeighborIndex:
 
     def within(self, q: np.ndarray, r: float) -> np.ndarray:
         """Ids of all points within distance ``r`` of ``q``, sorted."""
+        if self.n <= self.brute_max:
+            d = self.points[: self.n] - q
+            return np.flatnonzero(np.einsum("ij,ij->i", d, d) <= r * r)
         parts = []
         if self._tree is not None:
             idx = np.asarray(self._tree.query_ball_point(q, r), dtype=np.intp)
@@ -119,6 +130,10 @@ class NeighborIndex:
 
     def k_nearest(self, q: np.ndarray, k: int) -> np.ndarray:
         """Ids of the ``k`` nearest points (fewer if there are fewer), nearest first."""
+        if self.n <= self.brute_max:
+            d = self.points[: self.n] - q
+            d2 = np.einsum("ij,ij->i", d, d)
+            return np.argsort(d2, kind="stable")[:k]
         cand_ids, cand_d = [], []
         if self._tree is not None:
             n_tree = self._tree_ids.shape[0]

@@ -13,6 +13,7 @@ from .risk import ALLOCATIONS, BOUNDS, MODES
 METRICS = ("lqr", "euclidean")
 NEAR_RULES = ("radius", "knearest")
 EDGE_COSTS = ("length", "lqg")
+KERNELS = ("auto", "numba", "numpy")
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,9 @@ class PlannerOptions:
         Edge cost: path length of the mean trajectory (m) or the expected LQG steering cost.
     rewire : bool
         Run the RRT* rewiring step (False gives RRT with best-parent choice).
+    kernel : {"auto", "numba", "numpy"}
+        Implementation of the edge check: the compiled numba kernel (``auto`` uses it when numba
+        is installed and the bound is ``face``) or the numpy reference. Results are the same.
     """
 
     mode: str = "dr"
@@ -72,6 +76,7 @@ class PlannerOptions:
     mu_max: float | None = None
     edge_cost: str = "length"
     rewire: bool = True
+    kernel: str = "auto"
 
     def __post_init__(self) -> None:
         def choice(name: str, allowed: tuple[str, ...]) -> None:
@@ -86,6 +91,13 @@ class PlannerOptions:
         choice("metric", METRICS)
         choice("near", NEAR_RULES)
         choice("edge_cost", EDGE_COSTS)
+        choice("kernel", KERNELS)
+        if self.kernel == "numba":
+            from .kernels import HAVE_NUMBA
+
+            if not HAVE_NUMBA:
+                raise OptionError("kernel: 'numba' needs numba installed (pip install 'ofdr[fast]'); "
+                                  "use kernel 'auto' or 'numpy'")
         if not isinstance(self.alpha, int | float) or not (0.0 < self.alpha <= 0.5):
             raise OptionError(f"alpha: must be in (0, 0.5], got {self.alpha!r}")
         if not isinstance(self.iterations, int) or self.iterations < 1:

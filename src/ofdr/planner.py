@@ -78,7 +78,7 @@ class Planner:
         self.meanmap = MeanMap(env, self.Kz, self.Fp)
         self.checker = RiskChecker(
             env, self.cache, scenario.workspace, options.mode, options.alpha,
-            options.risk_allocation, options.risk_bound,
+            options.risk_allocation, options.risk_bound, options.kernel,
         )
         self.rng = np.random.default_rng(options.seed)
         self._pos = list(env.position_index)
@@ -213,8 +213,10 @@ class Planner:
         """
         if self.options.edge_cost == "length":
             pos = means[:, :, self._pos]
-            return np.sqrt(np.sum(np.diff(pos, axis=1) ** 2, axis=-1)).sum(axis=1)
+            d = pos[:, 1:] - pos[:, :-1]
+            return np.sqrt(np.einsum("ntk,ntk->nt", d, d)).sum(axis=1)
         c, nr, T = self.scenario.controller, self._nr, self.T
+        target = np.broadcast_to(target, (means.shape[0], 2))
         xs = np.zeros((means.shape[0], nr))
         xs[:, self._pos] = target
         e = means[:, :, :nr] - xs[:, None]
@@ -249,14 +251,12 @@ class Planner:
         near = self._near(self._query_point(p))
         cand = np.union1d(near, [nearest])
         depth = tree.depth[cand]
-        means, chk = self._steer_check(
-            tree.means[cand, -1], np.broadcast_to(p, (cand.size, 2)), depth
-        )
+        means, chk = self._steer_check(tree.means[cand, -1], p, depth)
         k_nearest = int(np.searchsorted(cand, nearest))
         if not chk.feasible[k_nearest]:
             st.nearest_infeasible += 1
             return
-        costs = tree.cost[cand] + self.edge_costs(means, np.broadcast_to(p, (cand.size, 2)), depth)
+        costs = tree.cost[cand] + self.edge_costs(means, p, depth)
         costs = np.where(chk.feasible, costs, np.inf)
         b = int(np.argmin(costs))
         parent = int(cand[b])
@@ -276,7 +276,7 @@ class Planner:
     def _rewire(self, new: int, others: np.ndarray) -> None:
         tree, st = self.tree, self.stats
         d = np.full(others.size, tree.depth[new])
-        starts = np.broadcast_to(tree.means[new, -1], (others.size, self.env.nz))
+        starts = tree.means[new, -1][None]
         targets = tree.target[others]
         means, chk = self._steer_check(starts, targets, d)
         ecost = self.edge_costs(means, targets, d)

@@ -43,7 +43,7 @@ def tightening(mode: str, alpha: np.ndarray | float) -> np.ndarray:
     if mode == "det":
         return np.zeros_like(a)
     if mode == "cc":
-        return ndtri(1.0 - a)
+        return -ndtri(a)  # = Φ⁻¹(1 − α), exact also for tiny α
     if mode == "dr":
         return np.sqrt((1.0 - a) / a)
     raise ValueError(f"unknown mode {mode!r}")
@@ -129,6 +129,7 @@ class RiskChecker:
         alpha: float,
         allocation: str = "optimal",
         bound: str = "face",
+        kernel: str = "auto",
     ) -> None:
         self.env, self.cache, self.mode, self.alpha = env, cache, mode, float(alpha)
         self.allocation, self.bound = allocation, bound
@@ -145,6 +146,11 @@ class RiskChecker:
         self._limit = {"optimal": self.alpha, "uniform": self.alpha / max(n_obs, 1),
                        "per-obstacle": self.alpha}[allocation]
         self._kappa_limit = float(tightening(mode, self._limit))
+        from . import kernels
+
+        self.kernel = "numba" if (kernel != "numpy" and kernels.HAVE_NUMBA and bound == "face"
+                                  and n_obs > 0) else "numpy"
+        self._codes = (kernels.MODE_CODES[mode], kernels.ALLOC_CODES[allocation])
 
     def check(self, means: np.ndarray, tau0: np.ndarray) -> EdgeCheck:
         """Check a batch of edges.
@@ -160,6 +166,17 @@ class RiskChecker:
         -------
         EdgeCheck
         """
+        if self.kernel == "numba":
+            from .kernels import check_kernel
+
+            c = self.cache
+            out = check_kernel(
+                np.ascontiguousarray(means), np.asarray(tau0, dtype=np.int64), self._rows,
+                self._offsets, c.sigma_fm, c.inv_sigma_fm, self._ws_normals, self._ws_offsets,
+                self._pos[0], self._pos[1], self._codes[0], self._codes[1], self.alpha,
+                self._limit, self._kappa_limit, self.n_obs, self._F,
+            )
+            return EdgeCheck(out[0], out[1], out[2], out[3], out[4])
         N, T1, _ = means.shape
         pos = means[:, :, self._pos]
         ws = pos @ self._ws_normals.T - self._ws_offsets

@@ -1,0 +1,196 @@
+"""Optional compiled (numba) kernel for the edge check.
+
+The numpy implementation in :mod:`ofdr.risk` is the reference; this kernel computes the same
+check in one pass of plain loops, which removes the numpy call overhead that dominates small
+batches. It is used when numba is installed (``pip install 'ofdr[fast]'``) and the option
+``kernel`` is ``auto`` or ``numba``; the tests compare both implementations.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # pragma: no cover - exercised where numba is installed
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    numba = None
+    HAVE_NUMBA = False
+
+MODE_CODES = {"det": 0, "cc": 1, "dr": 2}
+ALLOC_CODES = {"optimal": 0, "uniform": 1, "per-obstacle": 2}
+
+
+def _njit(f):
+    if HAVE_NUMBA:
+        return numba.njit(cache=True, fastmath=False)(f)
+    return f
+
+
+@_njit
+def _ndtri(p: float) -> float:
+    """Inverse standard normal CDF: Acklam's rational approximation refined by Newton steps.
+
+    The refinement works on the lower tail (``p <= 0.5``), where ``Φ`` has full relative
+    precision; the upper tail is taken by symmetry.
+    """
+    if p > 0.5:
+        return -_ndtri(1.0 - p)
+    a = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02,
+         1.383577518672690e02, -3.066479806614716e01, 2.506628277459239e00)
+    b = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02,
+         6.680131188771972e01, -1.328068155288572e01)
+    c = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00,
+         -2.549732539343734e00, 4.374664141464968e00, 2.938163982698783e00)
+    d = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00,
+         3.754408661907416e00)
+    if p <= 0.0:
+        return -math.inf
+    if p >= 1.0:
+        return math.inf
+    if p < 0.02425:
+        q = math.sqrt(-2.0 * math.log(p))
+        x = (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / (
+            (((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1.0)
+    elif p <= 1.0 - 0.02425:
+        q = p - 0.5
+        r = q * q
+        x = (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q / (
+            ((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1.0)
+    else:
+        q = math.sqrt(-2.0 * math.log(1.0 - p))
+        x = -(((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / (
+            (((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1.0)
+    for _ in range(1):  # one Newton step on Φ(x) = p: Acklam (~1e-9) -> machine precision
+        e = 0.5 * math.erfc(-x / math.sqrt(2.0)) - p
+        x -= e * math.sqrt(2.0 * math.pi) * math.exp(0.5 * x * x)
+    return x
+
+
+@_njit
+def _kappa(mode: int, a: float) -> float:
+    if mode == 0:
+        return 0.0
+    if mode == 1:
+        return -_ndtri(a)
+    return math.sqrt((1.0 - a) / a)
+
+
+@_njit
+def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals, ws_offsets,
+                 pos0, pos1, mode, alloc, alpha, limit, kappa_limit, n_obs, n_faces):
+    """The edge check of :meth:`ofdr.risk.RiskChecker.check` (face bound) in loops.
+
+    Parameters are the checker's face-major arrays; returns ``(feasible (N,), risk (N, T1,
+    n_obs), step_ok (N, T1), segment_ok (N, T1 - 1), inside_ws (N,))``.
+    """
+    N, T1, nz = means.shape
+    nF = n_obs * n_faces
+    feasible = np.zeros(N, np.bool_)
+    risk = np.zeros((N, T1, n_obs))
+    step_ok = np.ones((N, T1), np.bool_)
+    segment_ok = np.ones((N, T1 - 1), np.bool_)
+    inside_ws = np.ones(N, np.bool_)
+    s = np.empty((T1, nF))
+    kap = np.empty((T1, n_obs))
+    for n in range(N):
+        for t in range(T1):
+            px = means[n, t, pos0]
+            py = means[n, t, pos1]
+            for k in range(ws_offsets.shape[0]):
+                if ws_normals[k, 0] * px + ws_normals[k, 1] * py - ws_offsets[k] > 1e-12:
+                    inside_ws[n] = False
+            for col in range(nF):
+                acc = -offsets[col]
+                for z in range(nz):
+                    acc += means[n, t, z] * rows[z, col]
+                s[t, col] = acc
+        all_ok = True
+        for t in range(T1):
+            tau = tau0[n] + t
+            total = 0.0
+            worst = 0.0
+            for i in range(n_obs):
+                if mode == 0:
+                    smax = -math.inf
+                    for f in range(n_faces):
+                        v = s[t, f * n_obs + i]
+                        if v > smax:
+                            smax = v
+                    r = 1.0 if smax < 0.0 else 0.0
+                else:
+                    dmax = -math.inf
+                    for f in range(n_faces):
+                        col = f * n_obs + i
+                        v = s[t, col] * inv_sigma_fm[tau, col]
+                        if v > dmax:
+                            dmax = v
+                    if mode == 2:
+                        dp = dmax if dmax > 0.0 else 0.0
+                        r = 1.0 / (1.0 + dp * dp)
+                    else:
+                        r = 0.5 * math.erfc(dmax / math.sqrt(2.0))
+                risk[n, t, i] = r
+                total += r
+                if r > worst:
+                    worst = r
+            ok = total <= alpha if alloc == 0 else worst <= limit
+            step_ok[n, t] = ok
+            if not ok:
+                all_ok = False
+        if not (all_ok and inside_ws[n]):
+            continue
+        # Margins per step and obstacle from the allocation (see RiskChecker._segment_hits).
+        for t in range(T1):
+            if alloc == 0:
+                total = 0.0
+                for i in range(n_obs):
+                    total += risk[n, t, i]
+                slack = (alpha - total) / n_obs
+                for i in range(n_obs):
+                    a = risk[n, t, i] + slack
+                    a = min(max(a, 1e-300), alpha)
+                    kap[t, i] = _kappa(mode, a)
+            else:
+                for i in range(n_obs):
+                    kap[t, i] = kappa_limit
+        seg_all = True
+        for t in range(T1 - 1):
+            hit_any = False
+            for i in range(n_obs):
+                clear = False
+                for f in range(n_faces):
+                    col = f * n_obs + i
+                    m0 = kap[t, i] * sigma_fm[tau0[n] + t, col]
+                    m1 = kap[t + 1, i] * sigma_fm[tau0[n] + t + 1, col]
+                    m = m0 if m0 > m1 else m1
+                    if s[t, col] >= m and s[t + 1, col] >= m:
+                        clear = True
+                        break
+                if clear:
+                    continue
+                lo, hi, flat_ok = 0.0, 1.0, True
+                for f in range(n_faces):
+                    col = f * n_obs + i
+                    m0 = kap[t, i] * sigma_fm[tau0[n] + t, col]
+                    m1 = kap[t + 1, i] * sigma_fm[tau0[n] + t + 1, col]
+                    m = m0 if m0 > m1 else m1
+                    ds = s[t + 1, col] - s[t, col]
+                    gap = m - s[t, col]
+                    if ds > 0.0:
+                        hi = min(hi, gap / ds)
+                    elif ds < 0.0:
+                        lo = max(lo, gap / ds)
+                    elif not gap > 0.0:
+                        flat_ok = False
+                if flat_ok and lo < hi:
+                    hit_any = True
+                    break
+            if hit_any:
+                segment_ok[n, t] = False
+                seg_all = False
+        feasible[n] = seg_all
+    return feasible, risk, step_ok, segment_ok, inside_ws

@@ -1,0 +1,67 @@
+"""The compiled edge-check kernel against the numpy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.special import ndtri
+
+import ofdr
+from ofdr import kernels
+from ofdr.options import PlannerOptions
+from ofdr.planner import Planner
+
+needs_numba = pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed")
+
+
+def test_ndtri_matches_scipy():
+    p = np.geomspace(1e-300, 0.5, 400)
+    ours = np.array([kernels._ndtri(float(x)) for x in p])
+    np.testing.assert_allclose(ours, ndtri(p), rtol=1e-13, atol=1e-14)
+    q = np.linspace(0.5, 1 - 1e-9, 200)
+    np.testing.assert_allclose([kernels._ndtri(float(x)) for x in q], ndtri(q), rtol=1e-8, atol=1e-12)
+
+
+@needs_numba
+@pytest.mark.parametrize("mode", ["det", "cc", "dr"])
+@pytest.mark.parametrize("alloc", ["optimal", "uniform", "per-obstacle"])
+@pytest.mark.parametrize("scenario", ["paper", "paper-uncertain"])
+def test_kernel_equals_numpy_on_random_edges(mode, alloc, scenario):
+    sc = ofdr.scenarios.get(scenario)
+    fast = Planner(sc, PlannerOptions(mode=mode, risk_allocation=alloc, kernel="numba"))
+    ref = Planner(sc, PlannerOptions(mode=mode, risk_allocation=alloc, kernel="numpy"))
+    assert fast.checker.kernel == "numba" and ref.checker.kernel == "numpy"
+    rng = np.random.default_rng(0)
+    n = 600
+    starts = np.tile(fast.env.prior_mean, (n, 1))
+    starts[:, :2] = rng.uniform([-1.2, -0.1], [1.2, 2.1], size=(n, 2))
+    starts[:, 2:4] = rng.normal(0, 0.3, (n, 2))
+    targets = starts[:, :2] + rng.uniform(-0.25, 0.25, size=(n, 2))
+    depth = rng.integers(0, 8, size=n)
+    m, a = fast._steer_check(starts, targets, depth)
+    _, b = ref._steer_check(starts, targets, depth)
+    np.testing.assert_array_equal(a.feasible, b.feasible)
+    np.testing.assert_array_equal(a.step_ok, b.step_ok)
+    np.testing.assert_array_equal(a.inside_workspace, b.inside_workspace)
+    np.testing.assert_allclose(a.risk, b.risk, rtol=1e-12, atol=1e-15)
+    ok = a.step_ok.all(axis=1) & a.inside_workspace
+    np.testing.assert_array_equal(a.segment_ok[ok], b.segment_ok[ok])
+    assert 0 < a.feasible.sum() < n, "the batch must mix feasible and infeasible edges"
+
+
+@needs_numba
+def test_kernel_plans_the_same_tree():
+    for mode in ("cc", "dr"):
+        a = ofdr.plan("paper", mode=mode, risk_allocation="per-obstacle", iterations=400, kernel="numba")
+        b = ofdr.plan("paper", mode=mode, risk_allocation="per-obstacle", iterations=400, kernel="numpy")
+        assert a.n_nodes == b.n_nodes
+        np.testing.assert_array_equal(a.planner.tree.parent[: a.n_nodes], b.planner.tree.parent[: b.n_nodes])
+        np.testing.assert_allclose(a.planner.tree.means[: a.n_nodes], b.planner.tree.means[: b.n_nodes])
+
+
+def test_numpy_kernel_is_used_without_numba(monkeypatch):
+    monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
+    pl = Planner(ofdr.scenarios.paper(), PlannerOptions(mode="dr"))
+    assert pl.checker.kernel == "numpy"
+    with pytest.raises(ofdr.OptionError, match="numba"):
+        PlannerOptions(kernel="numba")
