@@ -137,3 +137,18 @@ def test_polytope_bound_is_less_conservative(one_obstacle):
     poly = _run(one_obstacle, mode="dr", risk_bound="polytope", iterations=400, seed=4)
     # Same samples; the polytope bound accepts every edge the face bound accepts, usually more.
     assert poly.stats.nearest_infeasible <= face.stats.nearest_infeasible
+
+
+def test_incremental_best_equals_brute_force(paper):
+    def cb(it, pl):
+        t = pl.tree
+        ids = np.flatnonzero(t.in_goal[: t.n])
+        if ids.size:
+            c = t.cost[ids]
+            expect = int(ids[np.flatnonzero(c == c.min())[0]])
+            assert pl.best_node() == expect
+        else:
+            assert pl.best_node() is None
+
+    pl = _run(paper, callback=cb, mode="det", iterations=600, goal_bias=0.3, seed=4)
+    assert pl.best_node() is not None

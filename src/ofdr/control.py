@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,7 +65,7 @@ def lqr_tracking(
         Pn = P[t + 1]
         beta = R + B.T @ Pn @ B
         rhs = np.hstack([B.T @ Pn @ A, B.T @ M])
-        sol = sla.solve(beta, rhs, assume_a="pos")
+        sol = np.linalg.solve(beta, rhs)
         K[t] = -sol[:, :n]
         F[t] = -sol[:, n:]
         Acl = A + B @ K[t]
@@ -104,7 +103,7 @@ def kalman_update(S_pred: np.ndarray, C: np.ndarray, HVH: np.ndarray) -> tuple[n
     if C.shape[0] == 0:
         return np.zeros((n, 0)), S_pred.copy()
     innov = C @ S_pred @ C.T + HVH
-    L = sla.solve(innov, C @ S_pred, assume_a="pos").T
+    L = np.linalg.solve(innov, C @ S_pred).T
     IKC = np.eye(n) - L @ C
     S = IKC @ S_pred @ IKC.T + L @ HVH @ L.T
     return L, 0.5 * (S + S.T)

@@ -10,7 +10,6 @@ never a scan of all nodes once the tree is large.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 class NeighborIndex:
@@ -33,10 +32,11 @@ class NeighborIndex:
         self.brute_max = brute_max
         self.points = np.zeros((256, dim))
         self.n = 0
-        self._tree: cKDTree | None = None
+        self._tree = None  # scipy.spatial.cKDTree, imported when first needed
         self._tree_ids = np.zeros(0, dtype=np.intp)
         self._stale = np.zeros(256, dtype=bool)  # True: not (correctly) represented in the tree
-        self._buffer: list[int] = []
+        self._buf = np.zeros(256, dtype=np.intp)  # ids added or moved since the last rebuild
+        self._nbuf = 0
         self.rebuilds = 0
 
     def _grow(self, need: int) -> None:
@@ -57,32 +57,40 @@ class NeighborIndex:
         self.points[i] = x
         self.n = i + 1
         self._stale[i] = True
-        self._buffer.append(i)
+        self._push(i)
         self._maybe_rebuild()
+
+    def _push(self, i: int) -> None:
+        if self._nbuf == self._buf.shape[0]:
+            self._buf = np.concatenate([self._buf, np.zeros_like(self._buf)])
+        self._buf[self._nbuf] = i
+        self._nbuf += 1
 
     def move(self, i: int, x: np.ndarray) -> None:
         """Change the coordinates of an existing point."""
         self.points[i] = x
         if not self._stale[i]:
             self._stale[i] = True
-            self._buffer.append(i)
+            self._push(i)
             self._maybe_rebuild()
 
     def _maybe_rebuild(self) -> None:
-        if self.n > self.brute_max and len(self._buffer) > max(self.min_buffer, 4.0 * np.sqrt(self.n)):
+        if self.n > self.brute_max and self._nbuf > max(self.min_buffer, 4.0 * np.sqrt(self.n)):
             self.rebuild()
 
 
     def rebuild(self) -> None:
         """Rebuild the KD-tree over all current points and empty the buffer."""
+        from scipy.spatial import cKDTree
+
         self._tree = cKDTree(self.points[: self.n])
         self._tree_ids = np.arange(self.n)
         self._stale[: self.n] = False
-        self._buffer = []
+        self._nbuf = 0
         self.rebuilds += 1
 
     def _buffer_ids(self) -> np.ndarray:
-        return np.fromiter(self._buffer, dtype=np.intp, count=len(self._buffer))
+        return self._buf[: self._nbuf]
 
     def nearest(self, q: np.ndarray) -> int:
         """Id of the point nearest to ``q`` (shape ``(dim,)``)."""
@@ -90,7 +98,7 @@ class NeighborIndex:
             d = self.points[: self.n] - q
             return int(np.argmin(np.einsum("ij,ij->i", d, d)))
         best, best_d = -1, np.inf
-        if self._buffer:
+        if self._nbuf:
             ids = self._buffer_ids()
             d = np.sum((self.points[ids] - q) ** 2, axis=1)
             j = int(np.argmin(d))
@@ -120,7 +128,7 @@ class NeighborIndex:
         if self._tree is not None:
             idx = np.asarray(self._tree.query_ball_point(q, r), dtype=np.intp)
             parts.append(idx[~self._stale[idx]])
-        if self._buffer:
+        if self._nbuf:
             ids = self._buffer_ids()
             d = np.sum((self.points[ids] - q) ** 2, axis=1)
             parts.append(ids[d <= r * r])
@@ -137,13 +145,13 @@ class NeighborIndex:
         cand_ids, cand_d = [], []
         if self._tree is not None:
             n_tree = self._tree_ids.shape[0]
-            kk = min(n_tree, k + len(self._buffer))
+            kk = min(n_tree, k + self._nbuf)
             dist, idx = self._tree.query(q, k=kk)
             dist, idx = np.atleast_1d(dist), np.atleast_1d(idx)
             fresh = ~self._stale[idx]
             cand_ids.append(idx[fresh])
             cand_d.append(dist[fresh] ** 2)
-        if self._buffer:
+        if self._nbuf:
             ids = self._buffer_ids()
             cand_ids.append(ids)
             cand_d.append(np.sum((self.points[ids] - q) ** 2, axis=1))

@@ -117,6 +117,7 @@ class Planner:
         self.index.add(0, self._coords(m0[None])[0])
         self.root_feasible = self._step_ok(root_risk)
         self.goal_nodes: set[int] = {0} if self.tree.in_goal[0] else set()
+        self._best: tuple[int, float] | None = (0, 0.0) if self.tree.in_goal[0] else None
         self.stats = PlannerStats()
         self.elapsed = 0.0
         self.interrupted = False
@@ -266,6 +267,7 @@ class Planner:
         self.index.add(new, self._coords(means[b, -1][None])[0])
         if in_goal:
             self.goal_nodes.add(new)
+            self._offer_best(new)
         if o.rewire:
             ancestors = tree.ancestors(new)
             others = np.array([j for j in near if j not in ancestors], dtype=np.intp)
@@ -351,22 +353,37 @@ class Planner:
         in_goal = goal.contains(all_means[:, -1, pos])
         tree.in_goal[ids] = in_goal
         coords = self._coords(all_means[:, -1])
+        best_left = False
         for i, node in enumerate(ids):
             node = int(node)
             self.index.move(node, coords[i])
             if in_goal[i]:
                 self.goal_nodes.add(node)
+                self._offer_best(node)
             else:
                 self.goal_nodes.discard(node)
+                best_left |= self._best is not None and self._best[0] == node
+        if best_left:  # the best goal node was moved out of the goal region: search again
+            self._best = None
+            for node in self.goal_nodes:
+                self._offer_best(node)
+        elif self._best is not None:  # its cost may have dropped
+            b = self._best[0]
+            self._best = (b, float(tree.cost[b]))
         st.rewires_accepted += 1
         return True
 
+    def _offer_best(self, node: int) -> None:
+        c = float(self.tree.cost[node])
+        if self._best is None or c < self._best[1] or (c == self._best[1] and node < self._best[0]):
+            self._best = (node, c)
+
     def best_node(self) -> int | None:
-        """The goal node of least cost-to-come, or None."""
-        if not self.goal_nodes:
-            return None
-        ids = np.fromiter(self.goal_nodes, dtype=np.intp)
-        return int(ids[np.argmin(self.tree.cost[ids])])
+        """The goal node of least cost-to-come (lowest id among equals), or None.
+
+        Kept incrementally: costs only fall, and goal membership changes only on add/rewire.
+        """
+        return None if self._best is None else self._best[0]
 
     def _record_best(self, iteration: int) -> None:
         b = self.best_node()

@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtr, ndtri
 
 from .belief import CovarianceCache
 from .environment import Environment
@@ -43,6 +42,8 @@ def tightening(mode: str, alpha: np.ndarray | float) -> np.ndarray:
     if mode == "det":
         return np.zeros_like(a)
     if mode == "cc":
+        from scipy.special import ndtri  # lazy: scipy.special is slow to import
+
         return -ndtri(a)  # = Φ⁻¹(1 − α), exact also for tiny α
     if mode == "dr":
         return np.sqrt((1.0 - a) / a)
@@ -55,6 +56,8 @@ def risk_from_distance(mode: str, d: np.ndarray) -> np.ndarray:
     if mode == "det":
         return (d < 0).astype(float)
     if mode == "cc":
+        from scipy.special import ndtr
+
         return ndtr(-d)
     if mode == "dr":
         return np.where(d > 0, 1.0 / (1.0 + np.square(np.where(d > 0, d, 0.0))), 1.0)
@@ -256,6 +259,8 @@ class RiskChecker:
                 dpos = np.maximum(dmax, 0.0)
                 risk = 1.0 / (1.0 + dpos * dpos)
             else:
+                from scipy.special import ndtr
+
                 risk = ndtr(-dmax)
         return risk, s, sigma
 
