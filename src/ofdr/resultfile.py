@@ -12,6 +12,7 @@ import numpy as np
 from .errors import ResultFileError
 from .geometry import pad_polygons_halfspaces
 from .result import SCHEMA_VERSION, PlanResult, propagate_policy, result_document
+from .validation import read_text_file
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,12 +182,7 @@ def load_plan(source: str | Path | PlanResult) -> PlanFile:
     p = Path(source)
     if p.is_dir():
         p = p / "result.json"
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise ResultFileError(f"result file {p}: not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ResultFileError(f"result file {p}: cannot be read ({err})") from None
+    text = read_text_file(p, "result file", ResultFileError)
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as err:

@@ -154,6 +154,9 @@ class RiskChecker:
         self.kernel = "numba" if (kernel != "numpy" and kernels.HAVE_NUMBA and bound == "face"
                                   and n_obs > 0) else "numpy"
         self._codes = (kernels.MODE_CODES[mode], kernels.ALLOC_CODES[allocation])
+        if self.kernel == "numba":
+            # Load (or compile) the kernel now, so that planning time does not include it.
+            self.check(np.zeros((1, 2, env.nz)), np.zeros(1, dtype=np.int64))
 
     def check(self, means: np.ndarray, tau0: np.ndarray) -> EdgeCheck:
         """Check a batch of edges.

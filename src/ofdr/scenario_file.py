@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 from .errors import ScenarioError
 from .geometry import ConvexPolygon
 from .scenario import Controller, Obstacle, RobotModel, Scenario
+from .validation import read_text_file
 
 Matrix = list[list[float]]
 
@@ -167,13 +168,8 @@ def load_scenario_file(path: str | Path) -> Scenario:
         If the file is missing, is not valid TOML, or holds an invalid scenario.
     """
     p = Path(path)
-    try:
-        text = p.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise ScenarioError(f"scenario file {p}: not found; give a path or a built-in name "
-                            "(see `ofdr scenarios`)") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ScenarioError(f"scenario file {p}: cannot be read ({err})") from None
+    text = read_text_file(p, "scenario file", ScenarioError,
+                          "; give a path or a built-in name (see `ofdr scenarios`)")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

@@ -176,10 +176,16 @@ class ClosedLoop:
         # Obstacles, face-major flat: column f * n_obs + i.
         n_obs, F = plan.obstacle_offsets.shape if plan.n_obstacles else (0, 1)
         self.n_obs, self.F = n_obs, F
-        self._on = plan.obstacle_normals.transpose(1, 0, 2).reshape(F * n_obs, 2).T.copy()
         self._oo = plan.obstacle_offsets.T.reshape(-1)
-        # Relative positions p − c_i of all obstacles: one (2 n_obs, nz) product per step.
-        self._rel = plan.rel.reshape(2 * n_obs, -1) if n_obs else np.zeros((0, plan.A.shape[0]))
+        # Face values as a linear map of Z: row f * n_obs + i is normal_fi · rel_i (face-major).
+        if n_obs:
+            nrm = plan.obstacle_normals.transpose(1, 0, 2)  # (F, n_obs, 2)
+            M = np.einsum("fik,ikz->fiz", nrm, plan.rel).reshape(F * n_obs, -1)
+        else:
+            M = np.zeros((0, plan.A.shape[0]))
+        # Only the columns of Z that matter (robot position, estimated obstacles' positions):
+        # a few broadcast multiply-adds beat a matrix product with a tiny inner dimension.
+        self._face_cols = [(j, M[:, j : j + 1].copy()) for j in range(M.shape[1]) if np.any(M[:, j])]
         self._pos = list(plan.position_index)
         # Noise as it enters: w_t -> G Fw η, v -> H Fv η (row-vector form for batches).
         self._GFwT = (plan.G @ self.Fw).T
@@ -281,7 +287,7 @@ class ClosedLoop:
         init, ws, vs = self.slices()
         A, B, C = p.A, p.B, p.C
         GFw, HFv = self._GFwT.T, self._HFvT.T
-        on, oo = self._on.T, self._oo[:, None]  # (F n_obs, 2), (F n_obs, 1)
+        oo = self._oo[:, None]  # (F n_obs, 1)
         wn, wo = p.workspace_normals, p.workspace_offsets[:, None]
         z = p.root_mean[:, None] + self.F0 @ eta[init]
         zh = np.repeat(p.root_mean[:, None], R, axis=1)
@@ -304,9 +310,9 @@ class ClosedLoop:
                 zh = pred + p.L[j] @ (y - C @ pred)
             pos = z[pos_idx]
             if n_obs:
-                rp = self._rel @ z  # (2 n_obs, R): rows x_0, y_0, x_1, y_1, ...
-                rx, ry = np.tile(rp[0::2], (F, 1)), np.tile(rp[1::2], (F, 1))
-                sv = on[:, :1] * rx + on[:, 1:] * ry - oo
+                sv = -oo
+                for j, col in self._face_cols:
+                    sv = sv + col * z[j]
                 ins = sv[:n_obs] <= 0.0
                 for f in range(1, F):
                     ins &= sv[f * n_obs : (f + 1) * n_obs] <= 0.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -97,3 +98,13 @@ def check_index(name: str, value: Sequence[int], n: int) -> tuple[int, ...]:
     if len(set(idx)) != len(idx) or any(i < 0 or i >= n for i in idx):
         raise ScenarioError(f"{name}: indices must be distinct and in [0, {n}), got {list(idx)}")
     return idx
+
+
+def read_text_file(path: Path, label: str, error: type[Exception], hint: str = "") -> str:
+    """A file's UTF-8 text, or ``error`` saying it is missing or unreadable (``label`` names it)."""
+    try:
+        return Path(path).read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise error(f"{label} {path}: not found{hint}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise error(f"{label} {path}: cannot be read ({err})") from None
