@@ -65,3 +65,29 @@ def test_numpy_kernel_is_used_without_numba(monkeypatch):
     assert pl.checker.kernel == "numpy"
     with pytest.raises(ofdr.OptionError, match="numba"):
         PlannerOptions(kernel="numba")
+
+
+def _mixed_scenario():
+    from ofdr.geometry import ConvexPolygon
+    from ofdr.scenario import Obstacle
+
+    base = ofdr.scenarios.paper()
+    tri = ConvexPolygon.from_vertices([[0.3, 0.6], [0.8, 0.7], [0.5, 1.1]], "tri")
+    pent = ConvexPolygon.from_vertices(
+        [[-0.5 + 0.25 * np.cos(a), 1.4 + 0.25 * np.sin(a)] for a in np.linspace(0, 2 * np.pi, 6)[:-1]],
+        "pent")
+    return base.replace(name="mixed", obstacles=(Obstacle(tri, "tri"), Obstacle(pent, "pent")))
+
+
+@pytest.mark.parametrize("mode", ["cc", "dr"])
+def test_mixed_face_counts_plan_and_validate(mode):
+    sc = _mixed_scenario()
+    kinds = ["numpy"] + (["numba"] if kernels.HAVE_NUMBA else [])
+    res = {k: ofdr.plan(sc, mode=mode, iterations=400, seed=3, kernel=k) for k in kinds}
+    ref = res["numpy"]
+    for r in res.values():
+        assert r.n_nodes == ref.n_nodes
+        np.testing.assert_allclose(r.planner.tree.means[: r.n_nodes], ref.planner.tree.means[: ref.n_nodes])
+    assert ref.n_nodes > 50
+    empty = ofdr.plan(sc.replace(obstacles=()), mode=mode, iterations=200, seed=3)
+    assert empty.n_nodes > ref.n_nodes * 0.5 and empty.goal_reached

@@ -304,11 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="directory for result.json, tree.npz and plan.png")
     p.set_defaults(func=cmd_plan)
 
-    p = sub.add_parser("compare", help="plan det, cc and dr with the same seed, side by side")
+    p = sub.add_parser("compare", help="plan det, cc, dr (and dr/per-obstacle) with the same seed")
     common(p)
-    p.add_argument("--modes", default="det,cc,dr",
-                   help="comma-separated modes, each optionally mode/allocation "
-                   "(e.g. det,cc,dr,dr/per-obstacle)")
+    p.add_argument("--modes", default="det,cc,dr,dr/per-obstacle",
+                   help="comma-separated modes, each optionally mode/allocation (default "
+                   "det,cc,dr,dr/per-obstacle: the paper's three and DR with alpha per obstacle, "
+                   "as the authors' code)")
     p.add_argument("--out", help="directory for compare.png, compare.json and one result per mode")
     p.add_argument("--figure", default="compare.png",
                    help="figure path when --out is not given (default compare.png)")
