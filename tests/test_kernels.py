@@ -91,3 +91,15 @@ def test_mixed_face_counts_plan_and_validate(mode):
     assert ref.n_nodes > 50
     empty = ofdr.plan(sc.replace(obstacles=()), mode=mode, iterations=200, seed=3)
     assert empty.n_nodes > ref.n_nodes * 0.5 and empty.goal_reached
+
+
+@needs_numba
+def test_length_kernel_equals_numpy():
+    sc = ofdr.scenarios.paper()
+    fast = Planner(sc, PlannerOptions(kernel="numba"))
+    ref = Planner(sc, PlannerOptions(kernel="numpy"))
+    assert fast._fast_length and not ref._fast_length
+    m = np.random.default_rng(2).normal(size=(40, 6, 4))
+    d = np.zeros(40, dtype=int)
+    np.testing.assert_allclose(fast.edge_costs(m, m[:, -1, :2], d), ref.edge_costs(m, m[:, -1, :2], d),
+                               rtol=1e-13)

@@ -194,3 +194,18 @@ def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals,
                 seg_all = False
         feasible[n] = seg_all
     return feasible, risk, step_ok, segment_ok, inside_ws
+
+
+@_njit
+def path_length_kernel(means, pos0, pos1):
+    """Length of each edge's mean polyline: ``means (N, T1, nz) -> (N,)``."""
+    N, T1, _ = means.shape
+    out = np.zeros(N)
+    for n in range(N):
+        acc = 0.0
+        for t in range(T1 - 1):
+            dx = means[n, t + 1, pos0] - means[n, t, pos0]
+            dy = means[n, t + 1, pos1] - means[n, t, pos1]
+            acc += math.sqrt(dx * dx + dy * dy)
+        out[n] = acc
+    return out

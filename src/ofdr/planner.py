@@ -92,6 +92,7 @@ class Planner:
             self._metric = None
             self.index = NeighborIndex(2)
         self._cov_cost: list[float] = []
+        self._fast_length = self.checker.kernel == "numba"
         boxes = []
         for region in (scenario.goal, scenario.workspace):
             xmin, xmax, ymin, ymax = region.bounds
@@ -213,6 +214,10 @@ class Planner:
         numpy.ndarray, shape (N,)
         """
         if self.options.edge_cost == "length":
+            if self._fast_length:
+                from .kernels import path_length_kernel
+
+                return path_length_kernel(means, self._pos[0], self._pos[1])
             pos = means[:, :, self._pos]
             d = pos[:, 1:] - pos[:, :-1]
             return np.sqrt(np.einsum("ntk,ntk->nt", d, d)).sum(axis=1)
@@ -261,7 +266,8 @@ class Planner:
         costs = np.where(chk.feasible, costs, np.inf)
         b = int(np.argmin(costs))
         parent = int(cand[b])
-        in_goal = bool(self.scenario.goal.contains(means[b, -1, self._pos]))
+        g = self.scenario.goal
+        in_goal = bool(np.all(g.normals @ means[b, -1, self._pos] <= g.offsets))
         new = tree.add(parent, p, means[b], chk.risk[b], float(costs[b] - tree.cost[parent]), in_goal)
         st.nodes_added += 1
         self.index.add(new, self._coords(means[b, -1][None])[0])
