@@ -133,10 +133,20 @@ def test_options_plan_consistent_trees(one_obstacle, kw):
 
 
 def test_polytope_bound_is_less_conservative(one_obstacle):
-    face = _run(one_obstacle, mode="dr", iterations=400, seed=4)
-    poly = _run(one_obstacle, mode="dr", risk_bound="polytope", iterations=400, seed=4)
-    # Same samples; the polytope bound accepts every edge the face bound accepts, usually more.
-    assert poly.stats.nearest_infeasible <= face.stats.nearest_infeasible
+    """The exact polytope bound never exceeds the face bound, so every step that passes under
+    the face bound passes under the polytope bound (same edges, same depths)."""
+    face = Planner(one_obstacle, PlannerOptions(mode="dr"))
+    poly = Planner(one_obstacle, PlannerOptions(mode="dr", risk_bound="polytope"))
+    rng = np.random.default_rng(4)
+    n = 400
+    starts = np.c_[rng.uniform([-1.0, -0.2], [1.0, 1.8], size=(n, 2)), np.zeros((n, 2))]
+    targets = starts[:, :2] + rng.uniform(-0.2, 0.2, size=(n, 2))
+    depth = rng.integers(1, 6, size=n)
+    a = face._steer_check(starts, targets, depth)[1]
+    b = poly._steer_check(starts, targets, depth)[1]
+    assert np.all(b.risk <= a.risk + 1e-12)
+    assert np.all(b.step_ok >= a.step_ok)
+    assert (b.step_ok & ~a.step_ok).any(), "the polytope bound must accept some step the face bound refuses"
 
 
 def test_incremental_best_equals_brute_force(paper):
@@ -152,3 +162,14 @@ def test_incremental_best_equals_brute_force(paper):
 
     pl = _run(paper, callback=cb, mode="det", iterations=600, goal_bias=0.3, seed=4)
     assert pl.best_node() is not None
+
+
+
+def test_plan_accepts_none_as_a_value(paper):
+    """``max_step=None`` (no truncation) given to ofdr.plan reaches the planner and overrides the
+    0.2 m default (it used to be dropped as "not given")."""
+    free = ofdr.plan(paper, mode="det", iterations=60, seed=1, max_step=None)
+    trunc = ofdr.plan(paper, mode="det", iterations=60, seed=1)
+    assert free.planner.options.max_step is None and trunc.planner.options.max_step == 0.2
+    n = min(free.n_nodes, trunc.n_nodes)
+    assert not np.array_equal(free.planner.tree.target[:n], trunc.planner.tree.target[:n])

@@ -12,10 +12,11 @@ from .scenario import Scenario
 
 
 def resolve_options(scenario: Scenario, **options: Any) -> PlannerOptions:
-    """Defaults, then the scenario's ``planner`` table, then explicit options (None = not given)."""
-    base = PlannerOptions.from_mapping(scenario.planner)
-    given = {k: v for k, v in options.items() if v is not None}
-    return PlannerOptions.from_mapping(given, base)
+    """Defaults, then the scenario's ``planner`` table, then the options given.
+
+    A given ``None`` is a value (``max_step=None``: no truncation), not "not given".
+    """
+    return PlannerOptions.from_mapping(options, PlannerOptions.from_mapping(scenario.planner))
 
 
 def plan(

@@ -16,6 +16,33 @@ from .control import LQRGains, kalman_predict, kalman_update
 from .environment import Environment
 
 
+def closed_loop(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, G: np.ndarray, H: np.ndarray,
+    K: np.ndarray, L: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One step of true state and estimate stacked, ``[Z; Ẑ]+ = Ā [Z; Ẑ] + B̄ k + Ḡ [w; v]``.
+
+    Parameters
+    ----------
+    A, B, C, G, H : numpy.ndarray
+        Z-space model, shapes (nz, nz), (nz, m), (p, nz), (nz, q), (p, r).
+    K : numpy.ndarray, shape (m, nz)
+        Feedback gain of the step.
+    L : numpy.ndarray, shape (nz, p)
+        Kalman gain applied with the step's measurement.
+
+    Returns
+    -------
+    Abar : numpy.ndarray, shape (2 nz, 2 nz)
+    Gbar : numpy.ndarray, shape (2 nz, q + r)
+    """
+    nz = A.shape[0]
+    LC = L @ C
+    Abar = np.block([[A, B @ K], [LC @ A, A - LC @ A + B @ K]])
+    Gbar = np.block([[G, np.zeros((nz, H.shape[1]))], [LC @ G, L @ H]])
+    return Abar, Gbar
+
+
 def embed_gains(env: Environment, gains: LQRGains) -> tuple[np.ndarray, np.ndarray]:
     """LQR gains in Z-space with a position-only target.
 
@@ -160,11 +187,7 @@ class CovarianceCache:
             K = self.Kz[(tau - 1) % self.T]
             S_pred = kalman_predict(self.S[tau - 1], A, self._GWG)
             L, S = kalman_update(S_pred, C, self._HVH)
-            LC = L @ C
-            Abar = np.block([[A, B @ K], [LC @ A, A - LC @ A + B @ K]])
-            Gbar = np.block(
-                [[G, np.zeros((nz, H.shape[1]))], [LC @ G, L @ H]]
-            )
+            Abar, Gbar = closed_loop(A, B, C, G, H, K, L)
             Pi = Abar @ self.Pi[tau - 1] @ Abar.T + Gbar @ self._noise @ Gbar.T
             self.Pi[tau] = 0.5 * (Pi + Pi.T)
             self.S[tau], self.L[tau] = S, L

@@ -46,7 +46,6 @@ def _option_values(args: argparse.Namespace) -> dict[str, Any]:
             out[name] = v
     if args.no_max_step:
         out["max_step"] = None
-        out["_max_step_off"] = True
     if args.no_rewire:
         out["rewire"] = False
     return out
@@ -80,10 +79,7 @@ def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "")
     from .planner import Planner
     from .result import build_result
 
-    off = opts.pop("_max_step_off", False)
     options = resolve_options(scenario, **opts)
-    if off:
-        options = options.from_mapping({"max_step": None}, options)
     planner = Planner(scenario, options)
     show = not quiet and sys.stderr.isatty()
     with _Stopper() as stopper, tqdm(
@@ -125,7 +121,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     scenario = get(args.scenario)
     opts = _option_values(args)
-    opts["mode"] = args.mode
+    if args.mode is not None:
+        opts["mode"] = args.mode
     res = _run_plan(scenario, opts, args.quiet)
     _print_table([_summary_row(res.options.mode, res)])
     if res.interrupted:

@@ -78,7 +78,6 @@ class NeighborIndex:
         if self.n > self.brute_max and self._nbuf > max(self.min_buffer, 4.0 * np.sqrt(self.n)):
             self.rebuild()
 
-
     def rebuild(self) -> None:
         """Rebuild the KD-tree over all current points and empty the buffer."""
         from scipy.spatial import cKDTree

@@ -93,6 +93,10 @@ class Planner:
             self.index = NeighborIndex(2)
         self._cov_cost: list[float] = []
         self._fast_length = self.checker.kernel == "numba"
+        if self._fast_length:
+            from .kernels import path_length_kernel
+
+            self._length_kernel = path_length_kernel
         boxes = []
         for region in (scenario.goal, scenario.workspace):
             xmin, xmax, ymin, ymax = region.bounds
@@ -215,9 +219,7 @@ class Planner:
         """
         if self.options.edge_cost == "length":
             if self._fast_length:
-                from .kernels import path_length_kernel
-
-                return path_length_kernel(means, self._pos[0], self._pos[1])
+                return self._length_kernel(means, self._pos[0], self._pos[1])
             pos = means[:, :, self._pos]
             d = pos[:, 1:] - pos[:, :-1]
             return np.sqrt(np.einsum("ntk,ntk->nt", d, d)).sum(axis=1)
@@ -266,8 +268,7 @@ class Planner:
         costs = np.where(chk.feasible, costs, np.inf)
         b = int(np.argmin(costs))
         parent = int(cand[b])
-        g = self.scenario.goal
-        in_goal = bool(np.all(g.normals @ means[b, -1, self._pos] <= g.offsets))
+        in_goal = bool(self.scenario.goal.contains(means[b, -1, self._pos]))
         new = tree.add(parent, p, means[b], chk.risk[b], float(costs[b] - tree.cost[parent]), in_goal)
         st.nodes_added += 1
         self.index.add(new, self._coords(means[b, -1][None])[0])

@@ -60,7 +60,9 @@ def risk_from_distance(mode: str, d: np.ndarray) -> np.ndarray:
 
         return ndtr(-d)
     if mode == "dr":
-        return np.where(d > 0, 1.0 / (1.0 + np.square(np.where(d > 0, d, 0.0))), 1.0)
+        # 1 / (1 + d²) for d > 0, and 1 for d <= 0 (where max(d, 0) = 0).
+        dpos = np.maximum(d, 0.0)
+        return 1.0 / (1.0 + dpos * dpos)
     raise ValueError(f"unknown mode {mode!r}")
 
 
@@ -154,6 +156,7 @@ class RiskChecker:
         self.kernel = "numba" if (kernel != "numpy" and kernels.HAVE_NUMBA and bound == "face"
                                   and n_obs > 0) else "numpy"
         self._codes = (kernels.MODE_CODES[mode], kernels.ALLOC_CODES[allocation])
+        self._kernel_fn = kernels.check_kernel
         if self.kernel == "numba":
             # Load (or compile) the kernel now, so that planning time does not include it.
             self.check(np.zeros((1, 2, env.nz)), np.zeros(1, dtype=np.int64))
@@ -173,10 +176,8 @@ class RiskChecker:
         EdgeCheck
         """
         if self.kernel == "numba":
-            from .kernels import check_kernel
-
             c = self.cache
-            out = check_kernel(
+            out = self._kernel_fn(
                 np.ascontiguousarray(means), np.asarray(tau0, dtype=np.int64), self._rows,
                 self._offsets, c.sigma_fm, c.inv_sigma_fm, self._ws_normals, self._ws_offsets,
                 self._pos[0], self._pos[1], self._codes[0], self._codes[1], self.alpha,
@@ -257,14 +258,7 @@ class RiskChecker:
             risk = self._polytope_risk(means, taus, s)
         else:
             dmax = _max_over_faces(s * self.cache.inv_sigma_fm[taus], self._F)
-            if self.mode == "dr":
-                # 1 / (1 + d²) for d > 0, and 1 for d <= 0 (where max(d, 0) = 0).
-                dpos = np.maximum(dmax, 0.0)
-                risk = 1.0 / (1.0 + dpos * dpos)
-            else:
-                from scipy.special import ndtr
-
-                risk = ndtr(-dmax)
+            risk = risk_from_distance(self.mode, dmax)
         return risk, s, sigma
 
     def _polytope_risk(self, means: np.ndarray, taus: np.ndarray, s: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from .belief import closed_loop
 from .errors import OptionError
 from .noise import NoiseFamily, sqrt_factor
 from .resultfile import PlanFile
@@ -187,10 +188,9 @@ class ClosedLoop:
         # a few broadcast multiply-adds beat a matrix product with a tiny inner dimension.
         self._face_cols = [(j, M[:, j : j + 1].copy()) for j in range(M.shape[1]) if np.any(M[:, j])]
         self._pos = list(plan.position_index)
-        # Noise as it enters: w_t -> G Fw η, v -> H Fv η (row-vector form for batches).
-        self._GFwT = (plan.G @ self.Fw).T
-        self._HFvT = (plan.H @ self.Fv).T
-
+        # Noise as it enters: w_t -> G Fw η, v -> H Fv η.
+        self._GFw = plan.G @ self.Fw
+        self._HFv = plan.H @ self.Fv
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
         """Positions in the stacked noise η of the initial state, each ``w_t`` and each ``v_{t+1}``."""
@@ -207,15 +207,11 @@ class ClosedLoop:
         init, ws, vs = self.slices()
         S = np.zeros((2 * nz, self.D))
         S[:nz, init] = self.F0
-        A, B, C, G, H = p.A, p.B, p.C, p.G, p.H
         for j in range(t):
-            LC = p.L[j] @ C
-            Abar = np.block([[A, B @ p.K[j]], [LC @ A, A + B @ p.K[j] - LC @ A]])
-            Sn = Abar @ S
-            Sn[:nz, ws[j]] += G @ self.Fw
-            Sn[nz:, ws[j]] += LC @ G @ self.Fw
-            Sn[nz:, vs[j]] += p.L[j] @ H @ self.Fv
-            S = Sn
+            Abar, Gbar = closed_loop(p.A, p.B, p.C, p.G, p.H, p.K[j], p.L[j])
+            S = Abar @ S
+            S[:, ws[j]] += Gbar[:, : self.q] @ self.Fw
+            S[:, vs[j]] += Gbar[:, self.q :] @ self.Fv
         return S
 
     def worst_case(self) -> WorstCase:
@@ -286,7 +282,7 @@ class ClosedLoop:
         N, nz, n_obs, F = self.N, self.nz, self.n_obs, self.F
         init, ws, vs = self.slices()
         A, B, C = p.A, p.B, p.C
-        GFw, HFv = self._GFwT.T, self._HFvT.T
+        GFw, HFv = self._GFw, self._HFv
         oo = self._oo[:, None]  # (F n_obs, 1)
         wn, wo = p.workspace_normals, p.workspace_offsets[:, None]
         z = p.root_mean[:, None] + self.F0 @ eta[init]
