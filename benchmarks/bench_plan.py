@@ -39,6 +39,7 @@ def main() -> None:
     times: dict[str, list[float]] = {k: [] for k, _ in CONFIGS}
     nodes: dict[str, list[int]] = {k: [] for k, _ in CONFIGS}
     reached: dict[str, int] = {k: 0 for k, _ in CONFIGS}
+    costs: dict[str, list[float]] = {k: [] for k, _ in CONFIGS}
     t_all = time.perf_counter()
     for seed in range(args.repeats):
         for name, kw in CONFIGS:
@@ -46,17 +47,21 @@ def main() -> None:
             times[name].append(r.planning_s)
             nodes[name].append(r.n_nodes)
             reached[name] += r.goal_reached
+            if r.goal_reached:
+                costs[name].append(r.path.cost)
     print(f"# ofdr {ofdr.__version__} on {platform.processor() or platform.machine()}, "
           f"python {platform.python_version()}, scenario {args.scenario}, "
           f"{args.iterations} iterations, {args.repeats} seeds")
-    print(f"{'planner':26s} {'median s':>9s} {'min..max s':>14s} {'it/s':>7s} {'nodes':>6s} {'goal':>5s}")
+    print(f"{'planner':26s} {'median s':>9s} {'min..max s':>14s} {'it/s':>7s} {'nodes':>6s} {'goal':>5s} "
+          f"{'path costs m':>14s}")
     med = {}
     for name, _ in CONFIGS:
         ts = times[name]
         med[name] = statistics.median(ts)
         print(f"{name:26s} {med[name]:9.3f} {min(ts):6.3f}..{max(ts):6.3f} "
               f"{args.iterations / med[name]:7.0f} {statistics.median(nodes[name]):6.0f} "
-              f"{reached[name]:>2d}/{args.repeats}")
+              f"{reached[name]:>2d}/{args.repeats} "
+              f"{', '.join(f'{c:.2f}' for c in costs[name]) or '-':>14s}")
     for a, b in (("dr/per-obstacle", "det"), ("dr/per-obstacle", "cc"), ("cc", "det")):
         print(f"ratio {a} / {b}: {med[a] / med[b]:.2f}")
     print(f"# total wall time {time.perf_counter() - t_all:.1f} s")
