@@ -111,8 +111,10 @@ def test_unconditioned_root_is_explained(paper):
 
 def test_stuck_root_is_explained(paper):
     res = ofdr.plan(paper, mode="dr", iterations=50)
-    assert not res.goal_reached
-    assert res.message  # says why: root infeasible or no edge from the root
+    assert not res.goal_reached and res.n_nodes == 1
+    # The paper's DR-with-sum case: names the bottleneck obstacle and the bound against alpha.
+    assert "no edge from the root was feasible" in res.message
+    assert "largest O3" in res.message and "> alpha 0.05" in res.message
 
 
 def test_callback_stop_and_time_budget(paper):

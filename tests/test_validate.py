@@ -110,7 +110,7 @@ def test_same_seed_same_figures(plans):
     assert a == b and a != c
 
 
-def test_chunking_does_not_change_counts(plans):
+def test_chunking_keeps_the_statistics(plans):
     plan = load_plan(plans["cc"])
     fam = [NoiseFamily("gaussian")]
     big = validate(plan, fam, samples=3000, seed=2, chunk_floats=10**9)
