@@ -14,7 +14,7 @@ import argparse
 import statistics
 import time
 
-from ofdr.scenarios import PAPER_OBSTACLES
+from ofdr.problem.builtin import PAPER_OBSTACLES
 
 
 def run(iterations: int, seed: int) -> tuple[float, float | None, int]:

@@ -73,7 +73,7 @@ def check_microbenchmark(scenario: ofdr.Scenario, repeats: int) -> None:
     import numpy as np
 
     from ofdr.options import PlannerOptions
-    from ofdr.planner import Planner
+    from ofdr.planning.planner import Planner
 
     rng = np.random.default_rng(0)
     n = 15

@@ -21,7 +21,7 @@ import json, resource, sys, time
 import numpy as np
 import ofdr
 from ofdr.options import PlannerOptions
-from ofdr.planner import Planner
+from ofdr.planning.planner import Planner
 n, mode, alloc = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 ofdr.plan("paper", mode="det", iterations=20)  # compile / warm caches outside the timing
 pl = Planner(ofdr.scenarios.paper(), PlannerOptions(mode=mode, risk_allocation=alloc, iterations=n))

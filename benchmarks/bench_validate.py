@@ -13,9 +13,9 @@ import argparse
 import statistics
 
 import ofdr
-from ofdr.noise import parse_families
-from ofdr.resultfile import load_plan
-from ofdr.validate import validate
+from ofdr.montecarlo.noise import parse_families
+from ofdr.montecarlo.validate import validate
+from ofdr.results.schema import load_plan
 
 
 def main() -> None:

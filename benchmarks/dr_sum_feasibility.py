@@ -13,7 +13,7 @@ import numpy as np
 
 import ofdr
 from ofdr.options import PlannerOptions
-from ofdr.planner import Planner
+from ofdr.planning.planner import Planner
 
 
 def main() -> None:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import ofdr
-from ofdr.geometry import ConvexPolygon
-from ofdr.scenario import Obstacle
+from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.scenario import Obstacle
 
 
 @pytest.fixture(scope="session")

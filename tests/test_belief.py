@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ofdr.belief.closed_loop import propagate_policy
 from ofdr.options import PlannerOptions
-from ofdr.planner import Planner
-from ofdr.result import propagate_policy
+from ofdr.planning.planner import Planner
 
 
 def _planner(scenario, **kw):

@@ -10,7 +10,7 @@ import numpy as np
 
 import ofdr
 from ofdr.cli import main
-from ofdr.scenario_file import dump_scenario_toml, load_scenario_file
+from ofdr.problem.files import dump_scenario_toml, load_scenario_file
 
 
 def test_plan_writes_outputs(tmp_path, capsys):

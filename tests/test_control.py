@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ofdr.control import kalman_predict, kalman_update, lqr_tracking
-from ofdr.scenarios import double_integrator
+from ofdr.belief.kalman import kalman_predict, kalman_update
+from ofdr.belief.lqr import lqr_tracking
+from ofdr.problem.builtin import double_integrator
 
 
 def _qp_optimal_inputs(A, B, Q, R, QT, T, x0, xs):

@@ -8,9 +8,9 @@ import pytest
 import ofdr
 from ofdr.cli import main
 from ofdr.errors import OptionError, ScenarioError
-from ofdr.geometry import ConvexPolygon
-from ofdr.scenario import Obstacle, RobotModel
-from ofdr.scenario_file import dump_scenario_toml
+from ofdr.problem.files import dump_scenario_toml
+from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.scenario import Obstacle, RobotModel
 
 
 def _robot(**kw):

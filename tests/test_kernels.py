@@ -7,9 +7,9 @@ import pytest
 from scipy.special import ndtri
 
 import ofdr
-from ofdr import kernels
 from ofdr.options import PlannerOptions
-from ofdr.planner import Planner
+from ofdr.planning.planner import Planner
+from ofdr.risk import kernels
 
 needs_numba = pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed")
 
@@ -68,8 +68,8 @@ def test_numpy_kernel_is_used_without_numba(monkeypatch):
 
 
 def _mixed_scenario():
-    from ofdr.geometry import ConvexPolygon
-    from ofdr.scenario import Obstacle
+    from ofdr.problem.geometry import ConvexPolygon
+    from ofdr.problem.scenario import Obstacle
 
     base = ofdr.scenarios.paper()
     tri = ConvexPolygon.from_vertices([[0.3, 0.6], [0.8, 0.7], [0.5, 1.1]], "tri")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ofdr.neighbors import NeighborIndex
+from ofdr.planning.neighbors import NeighborIndex
 
 
 def test_index_matches_brute_force_under_adds_and_moves():

@@ -9,15 +9,15 @@ import pytest
 
 import ofdr
 from ofdr.errors import ScenarioError
-from ofdr.geometry import ConvexPolygon
-from ofdr.noise import parse_families
+from ofdr.montecarlo.noise import parse_families
+from ofdr.montecarlo.validate import ClosedLoop, validate
 from ofdr.options import PlannerOptions
-from ofdr.outputs import write_result
-from ofdr.planner import Planner
-from ofdr.resultfile import load_plan
-from ofdr.scenario import Obstacle
-from ofdr.scenario_file import dump_scenario_toml, load_scenario_file
-from ofdr.validate import ClosedLoop, validate
+from ofdr.planning.planner import Planner
+from ofdr.problem.files import dump_scenario_toml, load_scenario_file
+from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.scenario import Obstacle
+from ofdr.results.files import write_result
+from ofdr.results.schema import load_plan
 
 
 def _estimated(one_obstacle, **kw):

@@ -7,7 +7,7 @@ import pytest
 
 import ofdr
 from ofdr.options import PlannerOptions
-from ofdr.planner import Planner
+from ofdr.planning.planner import Planner
 
 
 def _run(scenario, callback=None, **kw):

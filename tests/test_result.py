@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import ofdr
-from ofdr.outputs import write_result
-from ofdr.result import propagate_policy
+from ofdr.belief.closed_loop import propagate_policy
+from ofdr.results.files import write_result
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_result_json_fields(det_result, tmp_path):
     # The paper's first obstacle (0.2, 1.2, 0.2, 0.5): its centre is inside, a point right of it not.
     assert np.all(n @ [0.3, 1.45] <= b) and not np.all(n @ [0.5, 1.45] <= b)
     # The scenario in the file re-creates the same scenario.
-    from ofdr.scenario_file import scenario_from_dict
+    from ofdr.problem.files import scenario_from_dict
 
     again = scenario_from_dict(doc["scenario"])
     np.testing.assert_array_equal(again.robot.A, det_result.scenario.robot.A)

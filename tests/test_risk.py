@@ -6,14 +6,10 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from ofdr.geometry import (
-    ConvexPolygon,
-    segment_hits_halfspaces,
-    segment_polygon_distance,
-)
 from ofdr.options import PlannerOptions
-from ofdr.planner import Planner
-from ofdr.risk import risk_from_distance, tightening
+from ofdr.planning.planner import Planner
+from ofdr.problem.geometry import ConvexPolygon, segment_hits_halfspaces, segment_polygon_distance
+from ofdr.risk.bounds import risk_from_distance, tightening
 
 
 def test_tightening_closed_form_and_order():

@@ -10,10 +10,10 @@ import pytest
 import ofdr
 from ofdr.cli import main
 from ofdr.errors import OptionError, ResultFileError
-from ofdr.noise import FAMILIES, NoiseFamily, parse_families, parse_family
-from ofdr.outputs import write_result
-from ofdr.resultfile import load_plan
-from ofdr.validate import ClosedLoop, validate, wilson_interval
+from ofdr.montecarlo.noise import FAMILIES, NoiseFamily, parse_families, parse_family
+from ofdr.montecarlo.validate import ClosedLoop, validate, wilson_interval
+from ofdr.results.files import write_result
+from ofdr.results.schema import load_plan
 
 ALL = "gaussian,uniform,laplace,student-t,sparse,worst-case"
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .options import PlannerOptions
-from .planner import Callback, Planner
-from .result import PlanResult, build_result
-from .scenario import Scenario
+from ofdr.options import PlannerOptions
+from ofdr.planning.planner import Callback, Planner
+from ofdr.problem.scenario import Scenario
+from ofdr.results.result import PlanResult, build_result
 
 
 def resolve_options(scenario: Scenario, **options: Any) -> PlannerOptions:
@@ -48,7 +48,7 @@ def plan(
         For invalid or incompatible options and invalid scenarios.
     """
     if not isinstance(scenario, Scenario):
-        from .scenarios import get
+        from ofdr.problem.builtin import get
 
         scenario = get(scenario)
     opts = resolve_options(scenario, **options)

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
-from .errors import OfdrError
+from ofdr import __version__
+from ofdr.errors import OfdrError
 
 OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--alpha", dict(type=float, help="total risk per step, in (0, 0.5] (default 0.05)")),
@@ -75,9 +75,9 @@ class _Stopper:
 def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "") -> Any:
     from tqdm import tqdm
 
-    from .api import resolve_options
-    from .planner import Planner
-    from .result import build_result
+    from ofdr.api import resolve_options
+    from ofdr.planning.planner import Planner
+    from ofdr.results.result import build_result
 
     options = resolve_options(scenario, **opts)
     planner = Planner(scenario, options)
@@ -117,7 +117,7 @@ def _print_table(rows: list[dict[str, Any]]) -> None:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from .scenarios import get
+    from ofdr.problem.builtin import get
 
     scenario = get(args.scenario)
     opts = _option_values(args)
@@ -130,7 +130,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if not res.goal_reached:
         print(f"ofdr: no path to the goal: {res.message}", file=sys.stderr)
     if args.out:
-        from .outputs import write_result
+        from ofdr.results.files import write_result
 
         for p in write_result(res, Path(args.out), figure=not args.no_figure):
             print(f"wrote {p}")
@@ -154,8 +154,8 @@ def _parse_modes(text: str) -> list[tuple[str, dict[str, Any]]]:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .outputs import write_json, write_result
-    from .scenarios import get
+    from ofdr.problem.builtin import get
+    from ofdr.results.files import write_json, write_result
 
     scenario = get(args.scenario)
     base = _option_values(args)
@@ -193,7 +193,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             "validation_samples": args.samples if args.validate else None,
         })
     if not args.no_figure:
-        from .plotting import save_compare_figure
+        from ofdr.plotting import save_compare_figure
 
         fig = (out / "compare.png") if out is not None else Path(args.figure)
         save_compare_figure(results, fig)
@@ -224,9 +224,9 @@ def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
 
 
 def _validate_one(source: Any, args: argparse.Namespace, label: str) -> Any:
-    from .noise import parse_families
-    from .resultfile import load_plan
-    from .validate import validate
+    from ofdr.montecarlo.noise import parse_families
+    from ofdr.montecarlo.validate import validate
+    from ofdr.results.schema import load_plan
 
     families = parse_families(args.noise)
     if args.samples < 1:
@@ -236,7 +236,7 @@ def _validate_one(source: Any, args: argparse.Namespace, label: str) -> Any:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from .outputs import write_json
+    from ofdr.results.files import write_json
 
     report = _validate_one(args.result, args, "plan")
     rows = _validate_rows(report.plan.mode, report)
@@ -248,7 +248,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
         write_json(out / "validate.json", report.to_dict())
         print(f"wrote {out / 'validate.json'}")
         if not args.no_figure:
-            from .plotting import save_validate_figure
+            from ofdr.plotting import save_validate_figure
 
             save_validate_figure(report, out / "validate.png")
             print(f"wrote {out / 'validate.png'}")
@@ -256,10 +256,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
-    from .scenarios import BUILTIN, get
+    from ofdr.problem.builtin import BUILTIN, get
 
     if args.dump:
-        from .scenario_file import dump_scenario_toml
+        from ofdr.problem.files import dump_scenario_toml
 
         sys.stdout.write(dump_scenario_toml(get(args.dump)))
         return 0

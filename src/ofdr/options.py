@@ -7,8 +7,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from .errors import OptionError
-from .risk import ALLOCATIONS, BOUNDS, MODES
+from ofdr.errors import OptionError
+from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, MODES
 
 METRICS = ("lqr", "euclidean")
 NEAR_RULES = ("radius", "knearest")
@@ -93,7 +93,7 @@ class PlannerOptions:
         choice("edge_cost", EDGE_COSTS)
         choice("kernel", KERNELS)
         if self.kernel == "numba":
-            from .kernels import HAVE_NUMBA
+            from ofdr.risk.kernels import HAVE_NUMBA
 
             if not HAVE_NUMBA:
                 raise OptionError("kernel: 'numba' needs numba installed (pip install 'ofdr[fast]'); "

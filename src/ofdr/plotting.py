@@ -17,9 +17,9 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import EllipseCollection, LineCollection  # noqa: E402
 from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
 
-from .outputs import atomic_write_bytes  # noqa: E402
-from .result import PlanResult  # noqa: E402
-from .validate import ValidationReport  # noqa: E402
+from ofdr.montecarlo.validate import ValidationReport  # noqa: E402
+from ofdr.results.files import atomic_write_bytes  # noqa: E402
+from ofdr.results.result import PlanResult  # noqa: E402
 
 
 def ellipse_params(cov: np.ndarray, n_sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -13,10 +13,10 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
-from .errors import ScenarioError
-from .geometry import ConvexPolygon
-from .scenario import Controller, Obstacle, RobotModel, Scenario
-from .validation import read_text_file
+from ofdr.errors import ScenarioError
+from ofdr.problem.checks import read_text_file
+from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
 
 Matrix = list[list[float]]
 

@@ -19,51 +19,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .belief import CovarianceCache
-from .environment import Environment
-from .geometry import (
+from ofdr.belief.linear import CovarianceCache
+from ofdr.problem.geometry import (
     ConvexPolygon,
     point_segment_distance,
     segment_hits_halfspaces,
     segment_polygon_distance,
 )
-
-MODES = ("det", "cc", "dr")
-ALLOCATIONS = ("optimal", "uniform", "per-obstacle")
-BOUNDS = ("face", "polytope")
-
-
-def tightening(mode: str, alpha: np.ndarray | float) -> np.ndarray:
-    """Tightening factor ``κ(α)``: the face must hold with margin ``κ σ``.
-
-    ``det``: 0; ``cc``: ``Φ⁻¹(1 − α)``; ``dr``: ``sqrt((1 − α) / α)``.
-    """
-    a = np.asarray(alpha, dtype=float)
-    if mode == "det":
-        return np.zeros_like(a)
-    if mode == "cc":
-        from scipy.special import ndtri  # lazy: scipy.special is slow to import
-
-        return -ndtri(a)  # = Φ⁻¹(1 − α), exact also for tiny α
-    if mode == "dr":
-        return np.sqrt((1.0 - a) / a)
-    raise ValueError(f"unknown mode {mode!r}")
-
-
-def risk_from_distance(mode: str, d: np.ndarray) -> np.ndarray:
-    """Risk bound of a half-space (or, for ``dr``, a polytope) at standardised distance ``d``."""
-    d = np.asarray(d, dtype=float)
-    if mode == "det":
-        return (d < 0).astype(float)
-    if mode == "cc":
-        from scipy.special import ndtr
-
-        return ndtr(-d)
-    if mode == "dr":
-        # 1 / (1 + d²) for d > 0, and 1 for d <= 0 (where max(d, 0) = 0).
-        dpos = np.maximum(d, 0.0)
-        return 1.0 / (1.0 + dpos * dpos)
-    raise ValueError(f"unknown mode {mode!r}")
+from ofdr.problem.model import Environment
+from ofdr.risk.bounds import risk_from_distance, tightening
 
 
 @dataclass(frozen=True)
@@ -151,7 +115,7 @@ class RiskChecker:
         self._limit = {"optimal": self.alpha, "uniform": self.alpha / max(n_obs, 1),
                        "per-obstacle": self.alpha}[allocation]
         self._kappa_limit = float(tightening(mode, self._limit))
-        from . import kernels
+        from ofdr.risk import kernels
 
         self.kernel = "numba" if (kernel != "numpy" and kernels.HAVE_NUMBA and bound == "face"
                                   and n_obs > 0) else "numpy"

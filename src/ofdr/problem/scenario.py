@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ScenarioError
-from .geometry import ConvexPolygon
-from .validation import as_matrix, as_vector, check_covariance, check_index
+from ofdr.errors import ScenarioError
+from ofdr.problem.checks import as_matrix, as_vector, check_covariance, check_index
+from ofdr.problem.geometry import ConvexPolygon
 
 ROOT_BELIEFS = ("measured", "prior")
 

@@ -12,35 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .control import LQRGains, kalman_predict, kalman_update
-from .environment import Environment
-
-
-def closed_loop(
-    A: np.ndarray, B: np.ndarray, C: np.ndarray, G: np.ndarray, H: np.ndarray,
-    K: np.ndarray, L: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """One step of true state and estimate stacked, ``[Z; Ẑ]+ = Ā [Z; Ẑ] + B̄ k + Ḡ [w; v]``.
-
-    Parameters
-    ----------
-    A, B, C, G, H : numpy.ndarray
-        Z-space model, shapes (nz, nz), (nz, m), (p, nz), (nz, q), (p, r).
-    K : numpy.ndarray, shape (m, nz)
-        Feedback gain of the step.
-    L : numpy.ndarray, shape (nz, p)
-        Kalman gain applied with the step's measurement.
-
-    Returns
-    -------
-    Abar : numpy.ndarray, shape (2 nz, 2 nz)
-    Gbar : numpy.ndarray, shape (2 nz, q + r)
-    """
-    nz = A.shape[0]
-    LC = L @ C
-    Abar = np.block([[A, B @ K], [LC @ A, A - LC @ A + B @ K]])
-    Gbar = np.block([[G, np.zeros((nz, H.shape[1]))], [LC @ G, L @ H]])
-    return Abar, Gbar
+from ofdr.belief.closed_loop import closed_loop
+from ofdr.belief.kalman import kalman_predict, kalman_update
+from ofdr.belief.lqr import LQRGains
+from ofdr.problem.model import Environment
 
 
 def embed_gains(env: Environment, gains: LQRGains) -> tuple[np.ndarray, np.ndarray]:

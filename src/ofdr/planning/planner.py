@@ -19,14 +19,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .belief import CovarianceCache, MeanMap, embed_gains, root_belief
-from .control import lqr_tracking
-from .environment import Environment
-from .neighbors import NeighborIndex
-from .options import PlannerOptions
-from .risk import RiskChecker, tightening
-from .scenario import Scenario
-from .tree import BeliefTree
+from ofdr.belief.linear import CovarianceCache, MeanMap, embed_gains, root_belief
+from ofdr.belief.lqr import lqr_tracking
+from ofdr.options import PlannerOptions
+from ofdr.planning.neighbors import NeighborIndex
+from ofdr.planning.tree import BeliefTree
+from ofdr.problem.model import Environment
+from ofdr.problem.scenario import Scenario
+from ofdr.risk.bounds import tightening
+from ofdr.risk.checker import RiskChecker
 
 _COST_EPS = 1e-12
 
@@ -94,7 +95,7 @@ class Planner:
         self._cov_cost: list[float] = []
         self._fast_length = self.checker.kernel == "numba"
         if self._fast_length:
-            from .kernels import path_length_kernel
+            from ofdr.risk.kernels import path_length_kernel
 
             self._length_kernel = path_length_kernel
         boxes = []

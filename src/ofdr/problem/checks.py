@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ScenarioError
+from ofdr.errors import ScenarioError
 
 #: Relative tolerance for symmetry and positive semi-definiteness checks.
 REL_TOL = 1e-9

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import OptionError
+from ofdr.errors import OptionError
 
 FAMILIES = ("gaussian", "uniform", "laplace", "student-t", "sparse", "worst-case")
 

@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
-from .geometry import segment_polygon_distance
-from .options import PlannerOptions
-from .planner import Planner
-from .scenario import Scenario
+from ofdr import __version__
+from ofdr.options import PlannerOptions
+from ofdr.planning.planner import Planner
+from ofdr.problem.geometry import segment_polygon_distance
+from ofdr.problem.scenario import Scenario
 
 SCHEMA_VERSION = 1
 
@@ -168,64 +168,6 @@ def build_result(planner: Planner) -> PlanResult:
         scenario=planner.scenario, options=planner.options, planner=planner, path=path,
         planning_s=planner.elapsed, message=planner.explain(), interrupted=planner.interrupted,
     )
-
-
-def propagate_policy(
-    A: np.ndarray, B: np.ndarray, G: np.ndarray, C: np.ndarray, H: np.ndarray,
-    W: np.ndarray, V: np.ndarray, root_mean: np.ndarray, root_cov: np.ndarray,
-    K: np.ndarray, k: np.ndarray, L: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and covariance of the true state under a given output-feedback policy.
-
-    An independent, step-by-step implementation of the closed loop (true state and estimate
-    stacked), used to check that a result's policy reproduces its path.
-
-    Parameters
-    ----------
-    A, B, G, C, H : numpy.ndarray
-        Z-space model, shapes (nz, nz), (nz, m), (nz, q), (p, nz), (p, r).
-    W, V : numpy.ndarray
-        Process and measurement noise covariances, (q, q) and (r, r).
-    root_mean : numpy.ndarray, shape (nz,)
-        Mean of the true state at the root; the root estimate equals it.
-    root_cov : numpy.ndarray, shape (nz, nz)
-        Covariance of the true state around the (known) root estimate.
-    K : numpy.ndarray, shape (N, m, nz)
-    k : numpy.ndarray, shape (N, m)
-    L : numpy.ndarray, shape (N, nz, p)
-
-    Returns
-    -------
-    mean : numpy.ndarray, shape (N + 1, nz)
-    cov : numpy.ndarray, shape (N + 1, nz, nz)
-    """
-    nz = A.shape[0]
-    N = K.shape[0]
-    mz = np.concatenate([root_mean, root_mean])
-    Pi = np.zeros((2 * nz, 2 * nz))
-    Pi[:nz, :nz] = root_cov
-    means, covs = [root_mean.copy()], [root_cov.copy()]
-    for t in range(N):
-        # True: z+ = A z + B (K ẑ + k) + G w;  estimate: ẑ+ = ẑ⁻ + L (C z+ + H v − C ẑ⁻).
-        Az = np.zeros((2 * nz, 2 * nz))
-        Az[:nz, :nz] = A
-        Az[:nz, nz:] = B @ K[t]
-        pred = np.hstack([np.zeros((nz, nz)), A + B @ K[t]])
-        true_next = Az[:nz]
-        Az[nz:] = pred + L[t] @ C @ (true_next - pred)
-        q, r = G.shape[1], H.shape[1]
-        Gz = np.zeros((2 * nz, q + r))
-        Gz[:nz, :q] = G
-        Gz[nz:, :q] = L[t] @ C @ G
-        Gz[nz:, q:] = L[t] @ H
-        bz = np.concatenate([B @ k[t], B @ k[t]])
-        noise = np.zeros((q + r, q + r))
-        noise[:q, :q], noise[q:, q:] = W, V
-        mz = Az @ mz + bz
-        Pi = Az @ Pi @ Az.T + Gz @ noise @ Gz.T
-        means.append(mz[:nz].copy())
-        covs.append(Pi[:nz, :nz].copy())
-    return np.array(means), np.array(covs)
 
 
 def _arr(a: np.ndarray) -> list:

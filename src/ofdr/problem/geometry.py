@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ScenarioError
+from ofdr.errors import ScenarioError
 
 
 @dataclass(frozen=True, eq=False)

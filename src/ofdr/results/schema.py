@@ -9,10 +9,11 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ResultFileError
-from .geometry import pad_polygons_halfspaces
-from .result import SCHEMA_VERSION, PlanResult, propagate_policy, result_document
-from .validation import read_text_file
+from ofdr.belief.closed_loop import propagate_policy
+from ofdr.errors import ResultFileError
+from ofdr.problem.checks import read_text_file
+from ofdr.problem.geometry import pad_polygons_halfspaces
+from ofdr.results.result import SCHEMA_VERSION, PlanResult, result_document
 
 
 @dataclass(frozen=True, eq=False)

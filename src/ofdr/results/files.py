@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .result import PlanResult
+from ofdr.results.result import PlanResult
 
 
 def _umask() -> int:
@@ -88,7 +88,7 @@ def write_result(result: PlanResult, out_dir: Path, figure: bool = True) -> list
     atomic_write_bytes(p, buf.getvalue())
     paths.append(p)
     if figure:
-        from .plotting import save_plan_figure
+        from ofdr.plotting import save_plan_figure
 
         p = out_dir / "plan.png"
         save_plan_figure(result, p)

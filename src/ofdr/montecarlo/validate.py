@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from .belief import closed_loop
-from .errors import OptionError
-from .noise import NoiseFamily, sqrt_factor
-from .resultfile import PlanFile
+from ofdr.belief.closed_loop import closed_loop
+from ofdr.errors import OptionError
+from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
+from ofdr.results.schema import PlanFile
 
 _Z95 = 1.959963984540054
 
@@ -140,7 +140,7 @@ class ValidationReport:
     elapsed_s: float
 
     def to_dict(self) -> dict[str, Any]:
-        from . import __version__
+        from ofdr import __version__
 
         return {
             "ofdr_version": __version__,

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import pad_polygons
-from .scenario import Scenario
+from ofdr.problem.geometry import pad_polygons
+from ofdr.problem.scenario import Scenario
 
 
 @dataclass(frozen=True, eq=False)

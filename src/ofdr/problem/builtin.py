@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ScenarioError
-from .geometry import ConvexPolygon
-from .scenario import Controller, Obstacle, RobotModel, Scenario
+from ofdr.errors import ScenarioError
+from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
 
 #: The paper's obstacles, ``(x_left, y_bottom, width, height)`` (DESIGN §6).
 PAPER_OBSTACLES = (
@@ -151,6 +151,6 @@ def get(name_or_path: str | Path) -> Scenario:
             f"scenario: {name_or_path!r} is neither a built-in scenario "
             f"({', '.join(BUILTIN)}) nor a .toml file"
         )
-    from .scenario_file import load_scenario_file
+    from ofdr.problem.files import load_scenario_file
 
     return load_scenario_file(p)

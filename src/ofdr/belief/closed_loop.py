@@ -1,0 +1,94 @@
+"""The closed loop of true state and estimate under the Kalman filter + LQR policy (DESIGN §2).
+
+``[Z; Ẑ]+ = Ā [Z; Ẑ] + B̄ k + Ḡ [w; v]``: one step, and an independent step-by-step propagation of a
+given policy's moments (the check that a result's policy reproduces its path).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def closed_loop(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, G: np.ndarray, H: np.ndarray,
+    K: np.ndarray, L: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One step of true state and estimate stacked, ``[Z; Ẑ]+ = Ā [Z; Ẑ] + B̄ k + Ḡ [w; v]``.
+
+    Parameters
+    ----------
+    A, B, C, G, H : numpy.ndarray
+        Z-space model, shapes (nz, nz), (nz, m), (p, nz), (nz, q), (p, r).
+    K : numpy.ndarray, shape (m, nz)
+        Feedback gain of the step.
+    L : numpy.ndarray, shape (nz, p)
+        Kalman gain applied with the step's measurement.
+
+    Returns
+    -------
+    Abar : numpy.ndarray, shape (2 nz, 2 nz)
+    Gbar : numpy.ndarray, shape (2 nz, q + r)
+    """
+    nz = A.shape[0]
+    LC = L @ C
+    Abar = np.block([[A, B @ K], [LC @ A, A - LC @ A + B @ K]])
+    Gbar = np.block([[G, np.zeros((nz, H.shape[1]))], [LC @ G, L @ H]])
+    return Abar, Gbar
+
+
+def propagate_policy(
+    A: np.ndarray, B: np.ndarray, G: np.ndarray, C: np.ndarray, H: np.ndarray,
+    W: np.ndarray, V: np.ndarray, root_mean: np.ndarray, root_cov: np.ndarray,
+    K: np.ndarray, k: np.ndarray, L: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of the true state under a given output-feedback policy.
+
+    An independent, step-by-step implementation of the closed loop (true state and estimate
+    stacked), used to check that a result's policy reproduces its path.
+
+    Parameters
+    ----------
+    A, B, G, C, H : numpy.ndarray
+        Z-space model, shapes (nz, nz), (nz, m), (nz, q), (p, nz), (p, r).
+    W, V : numpy.ndarray
+        Process and measurement noise covariances, (q, q) and (r, r).
+    root_mean : numpy.ndarray, shape (nz,)
+        Mean of the true state at the root; the root estimate equals it.
+    root_cov : numpy.ndarray, shape (nz, nz)
+        Covariance of the true state around the (known) root estimate.
+    K : numpy.ndarray, shape (N, m, nz)
+    k : numpy.ndarray, shape (N, m)
+    L : numpy.ndarray, shape (N, nz, p)
+
+    Returns
+    -------
+    mean : numpy.ndarray, shape (N + 1, nz)
+    cov : numpy.ndarray, shape (N + 1, nz, nz)
+    """
+    nz = A.shape[0]
+    N = K.shape[0]
+    mz = np.concatenate([root_mean, root_mean])
+    Pi = np.zeros((2 * nz, 2 * nz))
+    Pi[:nz, :nz] = root_cov
+    means, covs = [root_mean.copy()], [root_cov.copy()]
+    for t in range(N):
+        # True: z+ = A z + B (K ẑ + k) + G w;  estimate: ẑ+ = ẑ⁻ + L (C z+ + H v − C ẑ⁻).
+        Az = np.zeros((2 * nz, 2 * nz))
+        Az[:nz, :nz] = A
+        Az[:nz, nz:] = B @ K[t]
+        pred = np.hstack([np.zeros((nz, nz)), A + B @ K[t]])
+        true_next = Az[:nz]
+        Az[nz:] = pred + L[t] @ C @ (true_next - pred)
+        q, r = G.shape[1], H.shape[1]
+        Gz = np.zeros((2 * nz, q + r))
+        Gz[:nz, :q] = G
+        Gz[nz:, :q] = L[t] @ C @ G
+        Gz[nz:, q:] = L[t] @ H
+        bz = np.concatenate([B @ k[t], B @ k[t]])
+        noise = np.zeros((q + r, q + r))
+        noise[:q, :q], noise[q:, q:] = W, V
+        mz = Az @ mz + bz
+        Pi = Az @ Pi @ Az.T + Gz @ noise @ Gz.T
+        means.append(mz[:nz].copy())
+        covs.append(Pi[:nz, :nz].copy())
+    return np.array(means), np.array(covs)
