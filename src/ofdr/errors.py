@@ -1,7 +1,7 @@
-"""Exceptions raised for bad input.
+"""Exceptions raised for bad input, and the warning issued for questionable input.
 
 Every error names the offending field and says how to fix it; the CLI prints the message on one
-line and exits with status 2.
+line (``ofdr: error: <field>: <what is wrong and how to fix it>``) and exits with status 2.
 """
 
 from __future__ import annotations
@@ -21,3 +21,7 @@ class OptionError(OfdrError):
 
 class ResultFileError(OfdrError):
     """A result file is missing, unreadable or inconsistent with its model."""
+
+
+class ScenarioWarning(UserWarning):
+    """A scenario is valid but probably not what was meant (the CLI prints ``ofdr: warning: ...``)."""

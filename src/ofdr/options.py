@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
+
+import numpy as np
 
 from ofdr.errors import OptionError
 from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, MODES
@@ -14,6 +17,58 @@ METRICS = ("lqr", "euclidean")
 NEAR_RULES = ("radius", "knearest")
 EDGE_COSTS = ("length", "lqg")
 KERNELS = ("auto", "numba", "numpy")
+
+#: Largest seed: ``numpy.random.default_rng`` takes any integer, but ``tree.npz`` stores it as uint64.
+MAX_SEED = 2**64 - 1
+
+#: Options that may be "none" (no limit). Library keywords take ``None``; a scenario file's
+#: ``[planner]`` table, which TOML gives no null for, takes the string ``"none"``; ``inf`` means
+#: the same (no limit) and is stored as ``None``.
+NONE_OK = ("time_budget", "max_step", "mu_max")
+_FLOATS = ("alpha", "goal_bias", "gamma", "time_budget", "max_step", "mu_max")
+_INTS = ("iterations", "seed")
+_BOOLS = ("rewire",)
+
+
+def _normalise(name: str, value: Any) -> Any:
+    """The option's value in its canonical Python type, or an OptionError naming the key.
+
+    Numpy scalars count as the numbers they hold; booleans are not numbers and numbers are not
+    booleans; strings are never converted (``"20"`` is refused: write the number without quotes),
+    except ``"none"`` for the options in :data:`NONE_OK`.
+    """
+    none_hint = ' (or "none" for no limit)' if name in NONE_OK else ""
+    if value is None or (isinstance(value, str) and value == "none"):
+        if name in NONE_OK:
+            return None
+        raise OptionError(f"{name}: must be given; only {', '.join(NONE_OK)} may be none")
+    is_bool = isinstance(value, bool | np.bool_)
+    if name in _BOOLS:
+        if not is_bool:
+            raise OptionError(f"{name}: expected true or false, got {value!r}")
+        return bool(value)
+    if name in _INTS or name in _FLOATS:
+        want = "an integer" if name in _INTS else "a number"
+        if is_bool:
+            raise OptionError(f"{name}: expected {want}{none_hint}, got the boolean {value!r}")
+        if isinstance(value, str):
+            raise OptionError(f"{name}: expected {want}{none_hint}, got the string {value!r} "
+                              "(write numbers without quotes)")
+        if name in _INTS:
+            if not isinstance(value, numbers.Integral):
+                raise OptionError(f"{name}: expected an integer, got {value!r}")
+            return int(value)
+        if not isinstance(value, numbers.Real):
+            raise OptionError(f"{name}: expected {want}{none_hint}, got {value!r}")
+        x = float(value)
+        if math.isnan(x):
+            raise OptionError(f"{name}: expected {want}{none_hint}, got NaN")
+        if name in NONE_OK and x == math.inf:
+            return None
+        return x
+    if not isinstance(value, str):
+        raise OptionError(f"{name}: expected a name (string), got {value!r}")
+    return str(value)
 
 
 @dataclass(frozen=True)
@@ -37,7 +92,7 @@ class PlannerOptions:
     time_budget : float or None
         Stop after this many seconds of planning (None: no limit).
     seed : int
-        Seed of the ``numpy.random.Generator`` that draws the samples.
+        Seed of the ``numpy.random.Generator`` that draws the samples, in ``[0, 2**64 - 1]``.
     goal_bias : float
         Probability in [0, 1) of sampling the goal region instead of the workspace.
     max_step : float or None
@@ -59,6 +114,11 @@ class PlannerOptions:
     kernel : {"auto", "numba", "numpy"}
         Implementation of the edge check: the compiled numba kernel (``auto`` uses it when numba
         is installed and the bound is ``face``) or the numpy reference. Results are the same.
+
+    Types are strict: numpy scalars are accepted as the numbers they hold, booleans and strings
+    are refused for numbers (and numbers for ``rewire``). ``time_budget``, ``max_step`` and
+    ``mu_max`` take ``None``, the string ``"none"`` (for TOML, which has no null) or ``inf``, all
+    stored as ``None``.
     """
 
     mode: str = "dr"
@@ -79,6 +139,9 @@ class PlannerOptions:
     kernel: str = "auto"
 
     def __post_init__(self) -> None:
+        for f in fields(self):
+            object.__setattr__(self, f.name, _normalise(f.name, getattr(self, f.name)))
+
         def choice(name: str, allowed: tuple[str, ...]) -> None:
             if getattr(self, name) not in allowed:
                 raise OptionError(
@@ -98,22 +161,25 @@ class PlannerOptions:
             if not HAVE_NUMBA:
                 raise OptionError("kernel: 'numba' needs numba installed (pip install 'ofdr[fast]'); "
                                   "use kernel 'auto' or 'numpy'")
-        if not isinstance(self.alpha, int | float) or not (0.0 < self.alpha <= 0.5):
+        if not (0.0 < self.alpha <= 0.5):
             raise OptionError(f"alpha: must be in (0, 0.5], got {self.alpha!r}")
-        if not isinstance(self.iterations, int) or self.iterations < 1:
+        if self.iterations < 1:
             raise OptionError(f"iterations: must be an integer >= 1, got {self.iterations!r}")
         if self.time_budget is not None and not (self.time_budget > 0):
-            raise OptionError(f"time_budget: must be a positive number of seconds, got {self.time_budget!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise OptionError(f"seed: must be a non-negative integer, got {self.seed!r}")
+            raise OptionError(f"time_budget: must be a positive number of seconds (or none for no "
+                              f"limit), got {self.time_budget!r}")
+        if not (0 <= self.seed <= MAX_SEED):
+            raise OptionError(f"seed: must be an integer in [0, 2**64 - 1] (what numpy and tree.npz "
+                              f"store), got {self.seed!r}")
         if not (0.0 <= self.goal_bias < 1.0):
             raise OptionError(f"goal_bias: must be in [0, 1), got {self.goal_bias!r}")
-        if self.max_step is not None and not (self.max_step > 0 and math.isfinite(self.max_step)):
-            raise OptionError(f"max_step: must be a positive distance in metres, got {self.max_step!r}")
+        if self.max_step is not None and not (self.max_step > 0):
+            raise OptionError(f"max_step: must be a positive distance in metres (or none for no "
+                              f"truncation), got {self.max_step!r}")
         if not (self.gamma > 0 and math.isfinite(self.gamma)):
-            raise OptionError(f"gamma: must be positive, got {self.gamma!r}")
+            raise OptionError(f"gamma: must be a positive finite number, got {self.gamma!r}")
         if self.mu_max is not None and not (self.mu_max > 0):
-            raise OptionError(f"mu_max: must be positive (or None for no cap), got {self.mu_max!r}")
+            raise OptionError(f"mu_max: must be positive (or none for no cap), got {self.mu_max!r}")
         if self.risk_bound == "polytope" and self.mode != "dr":
             raise OptionError(
                 "risk_bound: 'polytope' is the exact distributionally robust bound and applies to "

@@ -45,18 +45,19 @@ def ellipse_params(cov: np.ndarray, n_sigma: float = 1.0) -> tuple[np.ndarray, n
 
 def _draw_estimated(ax: plt.Axes, result: PlanResult, times: Sequence[float] | None) -> None:
     """Estimated obstacles: mean position and 1-σ ellipse of ``c`` at chosen times, mean paths."""
-    pl, sc = result.planner, result.scenario
-    env = pl.env
+    sc, env = result.scenario, result.model
     est = [i for i, zi in enumerate(env.obstacle_z_index) if zi is not None]
     if not est:
         return
     dt = sc.robot.dt
-    horizon = result.path.steps if result.path is not None else 10 * pl.T
+    # Obstacle covariances over time come from the path's beliefs; without a path only the
+    # root's is known (the mean motion is drawn all the same).
+    path_cov = result.path.cov if result.path is not None else result.root_cov[None]
+    horizon = result.path.steps if result.path is not None else 10 * result.horizon
     if times is None:
         moving = any(sc.obstacles[i].motion == "constant-velocity" for i in est)
         times = np.arange(0.0, horizon * dt + 1e-9, 1.0) if moving else [0.0]
     steps = sorted({min(int(round(t / dt)), horizon) for t in times})
-    pl.cache.ensure(max(steps[-1], horizon))
     means = env.obstacle_means(horizon)
     cmap = plt.get_cmap("viridis")
     for i in est:
@@ -69,12 +70,13 @@ def _draw_estimated(ax: plt.Axes, result: PlanResult, times: Sequence[float] | N
             shade = cmap(k / max(len(steps) - 1, 1)) if len(steps) > 1 else "0.35"
             ax.add_patch(MplPolygon(ob.shape.vertices + c, closed=True, fc=shade, ec="k", lw=0.6,
                                     alpha=0.55 if len(steps) > 1 else 0.8))
-            cov = pl.cache.true_cov(t)[np.ix_(zi, zi)]
-            w, h, a = ellipse_params(cov[None])
-            ax.add_collection(EllipseCollection(
-                w, h, a, units="xy", offsets=c[None], offset_transform=ax.transData,
-                facecolors="none", edgecolors="k", linewidths=0.8,
-            ))
+            if t < path_cov.shape[0]:
+                cov = path_cov[t][np.ix_(zi, zi)]
+                w, h, a = ellipse_params(cov[None])
+                ax.add_collection(EllipseCollection(
+                    w, h, a, units="xy", offsets=c[None], offset_transform=ax.transData,
+                    facecolors="none", edgecolors="k", linewidths=0.8,
+                ))
             if len(steps) > 1:
                 ax.annotate(f"{t * dt:.0f}s", c, fontsize=6, ha="center", va="center")
     if result.path is not None and len(steps) > 1:
@@ -95,10 +97,9 @@ def draw_plan(ax: plt.Axes, result: PlanResult, title: str | None = None,
     at ``times`` (seconds; default every second along the best path for moving obstacles, the
     start for static ones).
     """
-    sc, pl = result.scenario, result.planner
-    t = pl.tree
-    n = t.n
-    pos = list(pl.env.position_index)
+    sc, t = result.scenario, result.tree
+    n = t.n_nodes
+    pos = list(result.model.position_index)
     ws = sc.workspace
     ax.add_patch(MplPolygon(ws.vertices, closed=True, fill=False, ec="k", lw=1.2))
     for ob in sc.obstacles:
@@ -110,10 +111,7 @@ def draw_plan(ax: plt.Axes, result: PlanResult, title: str | None = None,
         seg = t.means[1:n][:, :, pos]
         ax.add_collection(LineCollection(list(seg), colors="tab:blue", lw=0.5, alpha=0.7))
         if ellipses:
-            depth = t.depth[1:n]
-            taus = depth * pl.T
-            pl.cache.ensure(int(taus.max()))
-            cov = pl.cache.true_cov(taus)[:, pos][:, :, pos]
+            cov = t.terminal_cov[1:n][:, pos][:, :, pos]
             wdt, hgt, ang = ellipse_params(cov)
             ax.add_collection(EllipseCollection(
                 wdt, hgt, ang, units="xy", offsets=t.means[1:n, -1][:, pos],

@@ -5,7 +5,9 @@ Two facts make this cheap (DESIGN §3):
 * the **mean** of the true state equals the mean of the estimate and is an affine map of the
   edge's start mean and target, the same for every edge (:class:`MeanMap`);
 * the **covariances** do not depend on means or targets; with a time-invariant model and a fixed
-  horizon they depend only on the time index ``τ = depth · T + j`` (:class:`CovarianceCache`).
+  horizon they depend only on the time index ``τ = depth · T + j`` (:class:`DepthCovariances`).
+
+:class:`LinearPropagator` is the :class:`~ofdr.belief.propagator.BeliefPropagator` built on both.
 """
 
 from __future__ import annotations
@@ -14,11 +16,13 @@ import numpy as np
 
 from ofdr.belief.closed_loop import closed_loop
 from ofdr.belief.kalman import kalman_predict, kalman_update
-from ofdr.belief.lqr import LQRGains
-from ofdr.problem.model import Environment
+from ofdr.belief.lqr import LQRGains, lqr_tracking
+from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
+from ofdr.problem.model import StateModel
+from ofdr.problem.scenario import Scenario
 
 
-def embed_gains(env: Environment, gains: LQRGains) -> tuple[np.ndarray, np.ndarray]:
+def embed_gains(env: StateModel, gains: LQRGains) -> tuple[np.ndarray, np.ndarray]:
     """LQR gains in Z-space with a position-only target.
 
     Returns
@@ -42,12 +46,12 @@ class MeanMap:
 
     Parameters
     ----------
-    env : Environment
+    env : StateModel
     Kz, Fp : numpy.ndarray
         From :func:`embed_gains`.
     """
 
-    def __init__(self, env: Environment, Kz: np.ndarray, Fp: np.ndarray) -> None:
+    def __init__(self, env: StateModel, Kz: np.ndarray, Fp: np.ndarray) -> None:
         T = Kz.shape[0]
         nz = env.nz
         Phi = np.zeros((T + 1, nz, nz))
@@ -83,145 +87,130 @@ class MeanMap:
         return out.reshape(out.shape[0], self.horizon + 1, -1)
 
 
-class CovarianceCache:
-    """Per-time-index covariances of the closed loop, grown on demand.
+class DepthCovariances:
+    """Covariances of the closed loop per time index ``τ``, grown on demand into a store.
 
-    For ``τ = 0, 1, ...``: ``Pi[τ]`` is the joint covariance of ``[Z; Ẑ]`` (shape ``(2nz, 2nz)``),
-    ``S[τ]`` the filter's error covariance, ``L[τ]`` the Kalman gain that produced the estimate at
-    ``τ`` (``L[0]`` is the root's, zero for an unconditioned root), and ``face_sigma[τ]`` the
-    standard deviation of every obstacle face value (shape ``(n_obs, F)``).
+    With a time-invariant model and a fixed horizon, every edge that starts at depth ``d`` has
+    the same covariances: row ``τ = d · T + j`` of the store is step ``j`` of such an edge
+    (DESIGN §3). Row 0 is the root: its estimate is known, so ``Pi[0] = diag(S0, 0)``;
+    ``L[0]`` is the root update's gain (zero for an unconditioned root).
 
     Parameters
     ----------
-    env : Environment
+    model : StateModel
     Kz : numpy.ndarray, shape (T, m, nz)
     S0 : numpy.ndarray, shape (nz, nz)
-        Root estimation-error covariance; the root's estimate is known, so ``Pi[0] = diag(S0, 0)``.
+        Root estimation-error covariance.
     L0 : numpy.ndarray, shape (nz, p)
-        Gain of the root update (zeros when the root is the unconditioned prior).
+        Gain of the root update.
     """
 
-    def __init__(self, env: Environment, Kz: np.ndarray, S0: np.ndarray, L0: np.ndarray) -> None:
-        self.env = env
+    def __init__(self, model: StateModel, Kz: np.ndarray, S0: np.ndarray, L0: np.ndarray) -> None:
+        self.model = model
         self.Kz = Kz
         self.T = Kz.shape[0]
-        nz = env.nz
-        self._GWG = env.G @ env.W @ env.G.T
-        self._HVH = env.H @ env.V @ env.H.T
-        self._noise = np.zeros((env.G.shape[1] + env.H.shape[1],) * 2)
-        q = env.G.shape[1]
-        self._noise[:q, :q] = env.W
-        self._noise[q:, q:] = env.V
+        nz = model.nz
+        self.step = ClosedLoopStep(model)
+        self.store = BeliefStore(nz, model.C.shape[0], capacity=8 * self.T + 1)
         Pi0 = np.zeros((2 * nz, 2 * nz))
         Pi0[:nz, :nz] = S0
-        self._n = 1
-        cap = 8 * self.T + 1
-        self.Pi = np.zeros((cap, 2 * nz, 2 * nz))
-        self.S = np.zeros((cap, nz, nz))
-        self.L = np.zeros((cap, nz, env.C.shape[0]))
-        self.Pi[0], self.S[0], self.L[0] = Pi0, S0, L0
-        self.face_sigma = np.zeros((cap, env.n_obstacles, env.face_offsets.shape[1]))
-        self.face_sigma[0] = self._sigmas(S0)
-        # Face-major flat copies (index f * n_obs + i) for the checker's fast kernels.
-        self.sigma_fm = np.zeros((cap, self.face_sigma.shape[2] * env.n_obstacles))
-        self.inv_sigma_fm = np.zeros_like(self.sigma_fm)
-        self._store_fm(0)
-        self._whiten: np.ndarray | None = None
-
-    @property
-    def size(self) -> int:
-        """Number of time indices computed so far."""
-        return self._n
-
-    def _sigmas(self, Sigma: np.ndarray) -> np.ndarray:
-        rows = self.env.face_rows
-        return np.sqrt(np.maximum(np.einsum("ifz,zy,ify->if", rows, Sigma, rows), 0.0))
-
-    def _store_fm(self, tau: int) -> None:
-        fm = self.face_sigma[tau].T.reshape(-1)
-        self.sigma_fm[tau] = fm
-        # Zero-std faces (no uncertainty, or padding) get a huge factor that keeps the sign of s.
-        self.inv_sigma_fm[tau] = 1.0 / np.maximum(fm, 1e-150)
+        self.store.append(Pi0, S0, L0)
 
     def ensure(self, tau_max: int) -> None:
         """Make sure every index up to and including ``tau_max`` is computed."""
-        if tau_max < self._n:
+        st = self.store
+        if tau_max < st.size:
             return
-        cap = self.Pi.shape[0]
-        if tau_max >= cap:
-            new = max(2 * cap, tau_max + 1 + self.T)
-            for name in ("Pi", "S", "L", "face_sigma", "sigma_fm", "inv_sigma_fm"):
-                old = getattr(self, name)
-                grown = np.zeros((new,) + old.shape[1:])
-                grown[: self._n] = old[: self._n]
-                setattr(self, name, grown)
-        env = self.env
-        nz = env.nz
-        A, B, C, G, H = env.A, env.B, env.C, env.G, env.H
-        for tau in range(self._n, tau_max + 1):
-            K = self.Kz[(tau - 1) % self.T]
-            S_pred = kalman_predict(self.S[tau - 1], A, self._GWG)
-            L, S = kalman_update(S_pred, C, self._HVH)
-            Abar, Gbar = closed_loop(A, B, C, G, H, K, L)
-            Pi = Abar @ self.Pi[tau - 1] @ Abar.T + Gbar @ self._noise @ Gbar.T
-            self.Pi[tau] = 0.5 * (Pi + Pi.T)
-            self.S[tau], self.L[tau] = S, L
-            self.face_sigma[tau] = self._sigmas(self.Pi[tau, :nz, :nz])
-            self._store_fm(tau)
-        self._n = tau_max + 1
-        self._whiten = None
+        st.reserve(tau_max + 1 + self.T)
+        for tau in range(st.size, tau_max + 1):
+            Pi, S, L = self.step(st.Pi[tau - 1], st.S[tau - 1], self.Kz[(tau - 1) % self.T])
+            st.append(Pi, S, L)
 
-    def true_cov(self, tau: np.ndarray | int) -> np.ndarray:
-        """Covariance of the true state ``Z`` at ``τ``, shape ``(..., nz, nz)``."""
-        nz = self.env.nz
-        return self.Pi[tau, :nz, :nz]
 
-    def estimate_cov(self, tau: np.ndarray | int) -> np.ndarray:
-        """Covariance of the estimate ``Ẑ`` at ``τ``, shape ``(..., nz, nz)``."""
-        nz = self.env.nz
-        return self.Pi[tau, nz:, nz:]
+class ClosedLoopStep:
+    """One step of the closed loop's covariances: ``(Pi, S)`` and the step's feedback gain
+    ``K`` to the next ``(Pi, S, L)`` (Kalman predict/update, then the joint propagation)."""
 
-    def whitened_obstacles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Obstacles in the whitened frame of ``Cov(p − c)`` at every computed ``τ``.
+    def __init__(self, model: StateModel) -> None:
+        self.model = model
+        self._GWG = model.G @ model.W @ model.G.T
+        self._HVH = model.H @ model.V @ model.H.T
+        q = model.G.shape[1]
+        self._noise = np.zeros((q + model.H.shape[1],) * 2)
+        self._noise[:q, :q] = model.W
+        self._noise[q:, q:] = model.V
 
-        Returns
-        -------
-        Wh : numpy.ndarray, shape (n_tau, n_obs, 2, 2)
-            Whitening matrices (``Wh Cov Whᵀ = I``).
-        vertices : numpy.ndarray, shape (n_tau, n_obs, F, 2)
-        normals : numpy.ndarray, shape (n_tau, n_obs, F, 2)
-            Unit outward normals (zero on padded faces).
-        offsets : numpy.ndarray, shape (n_tau, n_obs, F)
+    def __call__(self, Pi: np.ndarray, S: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Next step's joint covariance, filter covariance and Kalman gain.
+
+        Parameters
+        ----------
+        Pi : numpy.ndarray, shape (2 nz, 2 nz)
+        S : numpy.ndarray, shape (nz, nz)
+        K : numpy.ndarray, shape (m, nz)
         """
-        if self._whiten is not None and self._whiten[0].shape[0] == self._n:
-            return self._whiten
-        env = self.env
-        nz = env.nz
-        Sig = self.Pi[: self._n, :nz, :nz]
-        cov = np.einsum("iaz,tzy,iby->tiab", env.rel, Sig, env.rel)
-        jitter = 1e-12 * np.maximum(np.trace(cov, axis1=-2, axis2=-1), 1e-24)
-        cov = cov + jitter[..., None, None] * np.eye(2)
-        Lc = np.linalg.cholesky(cov)
-        Wh = np.linalg.inv(Lc)
-        verts = np.einsum("tiab,ifb->tifa", Wh, env.vertices)
-        # a·x <= b with x = Wh⁻¹ q  ⇔  (Wh⁻ᵀ a)·q <= b; Wh⁻¹ = Lc.
-        nrm = np.einsum("tiba,ifb->tifa", Lc, env.face_normals)
-        length = np.linalg.norm(nrm, axis=-1)
-        safe = np.where(length > 0, length, 1.0)
-        normals = nrm / safe[..., None]
-        offsets = np.where(length > 0, env.face_offsets[None] / safe, 1.0)
-        self._whiten = (Wh, verts, normals, offsets)
-        return self._whiten
+        m = self.model
+        S_pred = kalman_predict(S, m.A, self._GWG)
+        L, S_new = kalman_update(S_pred, m.C, self._HVH)
+        Abar, Gbar = closed_loop(m.A, m.B, m.C, m.G, m.H, K, L)
+        Pi_new = Abar @ Pi @ Abar.T + Gbar @ self._noise @ Gbar.T
+        return 0.5 * (Pi_new + Pi_new.T), S_new, L
+
+
+class LinearPropagator:
+    """Beliefs of the linear model under Kalman filter + LQR steering (the paper's setting).
+
+    Means follow the affine :class:`MeanMap`; covariances depend only on the time index and are
+    computed once per index (:class:`DepthCovariances`): the key of step ``j`` of an edge that
+    starts at key ``τ`` is ``τ + j``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    model : StateModel, optional
+        The scenario's state model (built from the scenario when not given).
+    """
+
+    def __init__(self, scenario: Scenario, model: StateModel | None = None) -> None:
+        self.model = model = model if model is not None else StateModel.from_scenario(scenario)
+        c, r = scenario.controller, scenario.robot
+        self.horizon = T = c.horizon
+        self.gains = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, T)
+        self.Kz, self.Fp = embed_gains(model, self.gains)
+        self.root_cov, self.root_gain = root_belief(model, model.prior_cov, scenario.root == "measured")
+        self.covariances = DepthCovariances(model, self.Kz, self.root_cov, self.root_gain)
+        self.covariances.ensure(4 * T)
+        self.store = self.covariances.store
+        self.meanmap = MeanMap(model, self.Kz, self.Fp)
+        self.root_mean = model.prior_mean.copy()
+        self.root_key = 0
+        self.metric = self.gains.P[0]
+        self._steps = np.arange(T + 1)
+
+    def propagate(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray) -> EdgeBeliefs:
+        """Beliefs along a batch of edges (see :meth:`BeliefPropagator.propagate`)."""
+        means = self.meanmap.propagate(start_means, targets)
+        keys = np.asarray(start_keys)[:, None] + self._steps
+        self.covariances.ensure(int(keys[:, -1].max()))
+        return EdgeBeliefs(means, keys)
+
+    def policy(self, start_keys: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``K (N, T, m, nz)`` (the same on every edge) and ``k (N, T, m)`` linear in the target."""
+        targets = np.atleast_2d(targets)
+        N = max(len(start_keys), targets.shape[0])
+        K = np.broadcast_to(self.Kz, (N,) + self.Kz.shape)
+        k = np.einsum("tmk,nk->ntm", self.Fp, np.broadcast_to(targets, (N, 2)))
+        return K, k
 
 
 def root_belief(
-    env: Environment, prior_cov: np.ndarray, measured: bool
+    env: StateModel, prior_cov: np.ndarray, measured: bool
 ) -> tuple[np.ndarray, np.ndarray]:
     """Root estimation-error covariance and the gain of its update.
 
     Parameters
     ----------
-    env : Environment
+    env : StateModel
     prior_cov : numpy.ndarray, shape (nz, nz)
     measured : bool
         Condition the prior on the first measurement ``y_0`` (one Kalman update).

@@ -10,9 +10,9 @@ class BeliefTree:
 
     Row ``i`` holds node ``i``: the target it steers to, its parent, its depth (edges from the
     root), its edge's per-step true-state means (index 0 = the parent's terminal mean; for the
-    root, the root mean repeated), the edge's risk bounds per step and obstacle, the edge cost and
-    the cost-to-come. Covariances are not stored per node: they are a function of depth
-    (:class:`ofdr.belief.CovarianceCache`).
+    root, the root mean repeated) and the keys of their covariances in the belief propagator's
+    store, the edge's risk bounds per step and obstacle, the edge cost and the cost-to-come.
+    Children are kept as lists (rewiring moves subtrees).
 
     Parameters
     ----------
@@ -28,13 +28,14 @@ class BeliefTree:
         self.parent = np.full(capacity, -1, dtype=np.intp)
         self.depth = np.zeros(capacity, dtype=np.intp)
         self.means = np.zeros((capacity, horizon + 1, nz))
+        self.keys = np.zeros((capacity, horizon + 1), dtype=np.intp)
         self.risk = np.zeros((capacity, horizon + 1, n_obs))
         self.edge_cost = np.zeros(capacity)
         self.cost = np.zeros(capacity)
         self.in_goal = np.zeros(capacity, dtype=bool)
         self.children: list[list[int]] = []
 
-    _ARRAYS = ("target", "parent", "depth", "means", "risk", "edge_cost", "cost", "in_goal")
+    _ARRAYS = ("target", "parent", "depth", "means", "keys", "risk", "edge_cost", "cost", "in_goal")
 
     def _grow(self) -> None:
         cap = self.target.shape[0]
@@ -49,6 +50,7 @@ class BeliefTree:
         parent: int,
         target: np.ndarray,
         means: np.ndarray,
+        keys: np.ndarray,
         risk: np.ndarray,
         edge_cost: float,
         in_goal: bool,
@@ -61,6 +63,7 @@ class BeliefTree:
         self.parent[i] = parent
         self.depth[i] = 0 if parent < 0 else self.depth[parent] + 1
         self.means[i] = means
+        self.keys[i] = keys
         self.risk[i] = risk
         self.edge_cost[i] = edge_cost
         self.cost[i] = edge_cost + (self.cost[parent] if parent >= 0 else 0.0)
@@ -74,6 +77,10 @@ class BeliefTree:
     def terminal(self, ids: np.ndarray | int) -> np.ndarray:
         """Terminal means of nodes, shape ``(..., nz)``."""
         return self.means[ids, -1]
+
+    def terminal_keys(self, ids: np.ndarray | int) -> np.ndarray:
+        """Store keys of the nodes' terminal covariances, shape ``(...)``."""
+        return self.keys[ids, -1]
 
     def ancestors(self, i: int) -> set[int]:
         """The node itself and every node on its path to the root."""
@@ -91,16 +98,8 @@ class BeliefTree:
             i = int(self.parent[i])
         return out[::-1]
 
-    def subtree(self, i: int) -> list[int]:
-        """Node ``i`` and all its descendants, breadth first."""
-        out, frontier = [i], [i]
-        while frontier:
-            nxt = [c for j in frontier for c in self.children[j]]
-            out.extend(nxt)
-            frontier = nxt
-        return out
-
     def reparent(self, i: int, new_parent: int) -> None:
+        """Move node ``i`` (and so its subtree) under ``new_parent``; depths are the caller's."""
         old = int(self.parent[i])
         self.children[old].remove(i)
         self.children[new_parent].append(i)

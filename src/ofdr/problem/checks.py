@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -11,6 +12,48 @@ from ofdr.errors import ScenarioError
 
 #: Relative tolerance for symmetry and positive semi-definiteness checks.
 REL_TOL = 1e-9
+
+#: Largest magnitude accepted for any matrix entry, vector entry or coordinate of a scenario.
+#: Products of a few such numbers stay far from float64 overflow (1.8e308); anything larger is a
+#: unit mistake (rescale: metres and seconds keep the paper's numbers between 1e-4 and 1e2).
+MAX_MAGNITUDE = 1e12
+
+#: Memory the planner may reserve up front for the covariance cache and the tree's first block of
+#: nodes (see :func:`planner_reserve_bytes`). A scenario that needs more is refused before any
+#: work: such a horizon would take minutes per edge and fail allocating.
+MEMORY_LIMIT_BYTES = 1 << 30
+
+#: Relative tolerance of the rank tests (singular values below ``RANK_TOL · largest`` are zero).
+RANK_TOL = 1e-9
+
+
+def _check_magnitude(name: str, arr: np.ndarray, error: type[Exception]) -> None:
+    if not np.all(np.isfinite(arr)):
+        raise error(f"{name}: contains NaN or infinite entries")
+    if arr.size and float(np.max(np.abs(arr))) > MAX_MAGNITUDE:
+        k = np.unravel_index(int(np.argmax(np.abs(arr))), arr.shape)
+        where = "[" + ", ".join(map(str, k)) + "]"
+        raise error(
+            f"{name}: entry {where} = {float(arr[k]):.3g} is beyond the limit ±{MAX_MAGNITUDE:.0e}; "
+            "rescale the units (metres, seconds) so that entries stay moderate"
+        )
+
+
+def _reject_bool_or_str(name: str, value: object, what: str, error: type[Exception]) -> None:
+    """Refuse booleans and strings anywhere in ``value`` (numpy would turn them into numbers)."""
+    if isinstance(value, bool | np.bool_ | str | bytes):
+        kind = "a boolean" if isinstance(value, bool | np.bool_) else "a string"
+        raise error(f"{name}: expected {what}, got {kind} {value!r}")
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind in "bUS":
+            raise error(f"{name}: expected {what}, got an array of {value.dtype}")
+        if value.dtype.kind == "O":
+            for v in value.ravel():
+                _reject_bool_or_str(name, v, what, error)
+        return
+    if isinstance(value, list | tuple):
+        for v in value:
+            _reject_bool_or_str(name, v, what, error)
 
 
 def as_matrix(
@@ -26,7 +69,7 @@ def as_matrix(
     name : str
         Field name used in the error message.
     value : array_like
-        The candidate matrix.
+        The candidate matrix (booleans and strings are refused, not converted).
     shape : tuple of (int or None)
         Required shape; ``None`` accepts any size along that axis.
 
@@ -35,6 +78,7 @@ def as_matrix(
     numpy.ndarray
         A read-only float64 copy, shape ``shape``.
     """
+    _reject_bool_or_str(name, value, "a numeric matrix", error)
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
@@ -45,8 +89,7 @@ def as_matrix(
         want = " x ".join("any" if s is None else str(s) for s in shape)
         got = " x ".join(map(str, arr.shape)) if arr.ndim else "a scalar"
         raise error(f"{name}: expected shape {want}, got {got}; fix the matrix dimensions")
-    if not np.all(np.isfinite(arr)):
-        raise error(f"{name}: contains NaN or infinite entries")
+    _check_magnitude(name, arr, error)
     arr.setflags(write=False)
     return arr
 
@@ -55,6 +98,7 @@ def as_vector(
     name: str, value: object, size: int | None, error: type[Exception] = ScenarioError
 ) -> np.ndarray:
     """Convert ``value`` to a finite float vector of length ``size`` (any length if None)."""
+    _reject_bool_or_str(name, value, "a list of numbers", error)
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
@@ -62,10 +106,32 @@ def as_vector(
     if arr.ndim != 1 or (size is not None and arr.shape[0] != size):
         got = arr.shape[0] if arr.ndim == 1 else f"shape {arr.shape}"
         raise error(f"{name}: expected {size} numbers, got {got}")
-    if not np.all(np.isfinite(arr)):
-        raise error(f"{name}: contains NaN or infinite entries")
+    _check_magnitude(name, arr, error)
     arr.setflags(write=False)
     return arr
+
+
+def check_coordinates(name: str, value: object, error: type[Exception] = ScenarioError) -> None:
+    """Refuse non-finite or absurdly large coordinates of a region before it is built."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        return  # the polygon constructor reports the shape problem
+    _check_magnitude(name, arr, error)
+
+
+def as_real(name: str, value: object, error: type[Exception] = ScenarioError) -> float:
+    """A real number (Python or numpy, not a boolean or string) as ``float``."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise error(f"{name}: expected a number, got {value!r}")
+    return float(value)
+
+
+def as_int(name: str, value: object, error: type[Exception] = ScenarioError) -> int:
+    """An integer (Python or numpy, not a boolean, float or string) as ``int``."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
+        raise error(f"{name}: expected an integer, got {value!r}")
+    return int(value)
 
 
 def check_covariance(
@@ -94,10 +160,80 @@ def check_covariance(
 
 def check_index(name: str, value: Sequence[int], n: int) -> tuple[int, ...]:
     """Validate a tuple of distinct state indices in ``[0, n)``."""
-    idx = tuple(int(i) for i in value)
+    if isinstance(value, str | bytes):
+        raise ScenarioError(f"{name}: expected a list of state indices, got {value!r}")
+    idx = tuple(as_int(name, i) for i in value)
     if len(set(idx)) != len(idx) or any(i < 0 or i >= n for i in idx):
         raise ScenarioError(f"{name}: indices must be distinct and in [0, {n}), got {list(idx)}")
     return idx
+
+
+def _rank(M: np.ndarray) -> tuple[int, np.ndarray]:
+    """Numerical rank and an orthonormal basis (rows) of the row space of ``M``."""
+    if M.size == 0:
+        return 0, np.zeros((0, M.shape[1]))
+    _, s, Vt = np.linalg.svd(M, full_matrices=False)
+    r = int(np.sum(s > RANK_TOL * max(float(s[0]), 1e-300))) if s.size and s[0] > 0 else 0
+    return r, Vt[:r]
+
+
+def _normalised(blocks: list[np.ndarray]) -> list[np.ndarray]:
+    """The blocks, each scaled to unit largest entry (keeps powers of A comparable)."""
+    out = []
+    for b in blocks:
+        s = float(np.max(np.abs(b))) if b.size else 0.0
+        out.append(b / s if s > 0 else b)
+    return out
+
+
+def uncontrollable_position(A: np.ndarray, B: np.ndarray, position_index: Sequence[int]) -> int:
+    """Rank deficit of the position in the controllability matrix ``[B, AB, ..., A^(n-1) B]``.
+
+    Zero when inputs can move the planar position anywhere (what steering to a sample needs);
+    ``2`` when they cannot move it at all (for example ``B = 0``).
+    """
+    n = A.shape[0]
+    blocks, Ak_B = [], B
+    for _ in range(n):
+        blocks.append(Ak_B)
+        Ak_B = A @ Ak_B
+    Kc = np.hstack(_normalised(blocks))
+    r, _ = _rank(Kc[list(position_index)])
+    return 2 - r
+
+
+def unobservable_position(A: np.ndarray, C: np.ndarray, position_index: Sequence[int]) -> int:
+    """How many position coordinates are not determined by the noise-free outputs ``y_0..y_(n-1)``.
+
+    The position is observable when both unit rows ``e_px, e_py`` lie in the row space of the
+    observability matrix ``[C; CA; ...; C A^(n-1)]``; otherwise its estimate never improves on the
+    prior and its covariance grows without bound under process noise.
+    """
+    n = A.shape[0]
+    blocks, C_Ak = [], C
+    for _ in range(n):
+        blocks.append(C_Ak)
+        C_Ak = C_Ak @ A
+    O = np.vstack(_normalised(blocks)) if C.shape[0] else np.zeros((0, n))
+    _, basis = _rank(O)
+    E = np.zeros((len(position_index), n))
+    E[np.arange(len(position_index)), list(position_index)] = 1.0
+    residual = E - (E @ basis.T) @ basis
+    return int(np.sum(np.linalg.norm(residual, axis=1) > 1e-6))
+
+
+def planner_reserve_bytes(horizon: int, nz: int, n_obs: int, n_faces: int, p: int) -> int:
+    """Memory the planner reserves before its first iteration, roughly, in bytes.
+
+    The covariance cache holds per time index the joint covariance of true state and estimate
+    ``(2 nz)²``, the filter covariance ``nz²``, the Kalman gain ``nz p`` and three copies of the
+    face standard deviations ``n_obs F``, for ``8 T + 1`` indices (eight edges deep; it doubles as
+    the tree deepens). The tree reserves 1024 nodes of ``T + 1`` means ``nz`` and risks ``n_obs``.
+    Everything is float64 (8 bytes).
+    """
+    cache = (8 * horizon + 1) * ((2 * nz) ** 2 + nz * nz + nz * p + 3 * n_obs * n_faces)
+    tree = 1024 * (horizon + 1) * (nz + n_obs)
+    return 8 * (cache + tree)
 
 
 def read_text_file(path: Path, label: str, error: type[Exception], hint: str = "") -> str:

@@ -265,3 +265,45 @@ def pad_polygons_halfspaces(
         normals[i, : len(off)] = nrm
         offsets[i, : len(off)] = off
     return normals, offsets
+
+
+#: Relative jitter added to a covariance before whitening (keeps Cholesky defined when the
+#: position is known exactly, e.g. at a root without uncertainty).
+WHITEN_JITTER = 1e-12
+
+
+def whiten_polygons(
+    cov: np.ndarray, vertices: np.ndarray, normals: np.ndarray, offsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Polygons in the whitened frame of a 2-D covariance (Mahalanobis distances become Euclidean).
+
+    With ``Lc Lcᵀ = cov`` (plus ``WHITEN_JITTER · trace`` on the diagonal) and ``Wh = Lc⁻¹``, a
+    point ``p`` maps to ``Wh p``; the face ``a·p <= b`` becomes ``(Lcᵀ a)·q <= b``, renormalised.
+
+    Parameters
+    ----------
+    cov : numpy.ndarray, shape (..., n, 2, 2)
+        Covariance of the point relative to each polygon's frame.
+    vertices : numpy.ndarray, shape (n, F, 2)
+        Padded polygons (see :func:`pad_polygons`).
+    normals : numpy.ndarray, shape (n, F, 2)
+    offsets : numpy.ndarray, shape (n, F)
+
+    Returns
+    -------
+    Wh : numpy.ndarray, shape (..., n, 2, 2)
+    vertices : numpy.ndarray, shape (..., n, F, 2)
+    normals : numpy.ndarray, shape (..., n, F, 2)
+        Unit normals (zero on padded faces).
+    offsets : numpy.ndarray, shape (..., n, F)
+        (1 on padded faces.)
+    """
+    jitter = WHITEN_JITTER * np.maximum(np.trace(cov, axis1=-2, axis2=-1), 1e-24)
+    cov = cov + jitter[..., None, None] * np.eye(2)
+    Lc = np.linalg.cholesky(cov)
+    Wh = np.linalg.inv(Lc)
+    verts = np.einsum("...iab,ifb->...ifa", Wh, vertices)
+    nrm = np.einsum("...iba,ifb->...ifa", Lc, normals)
+    length = np.linalg.norm(nrm, axis=-1)
+    safe = np.where(length > 0, length, 1.0)
+    return Wh, verts, nrm / safe[..., None], np.where(length > 0, offsets / safe, 1.0)

@@ -15,8 +15,8 @@ from ofdr.problem.scenario import Scenario
 
 
 @dataclass(frozen=True, eq=False)
-class Environment:
-    """Z-space matrices of a scenario.
+class StateModel:
+    """The model of the environment state ``Z``: dynamics, sensors, noise, prior and obstacle faces.
 
     Attributes
     ----------
@@ -79,7 +79,7 @@ class Environment:
         return P
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario) -> Environment:
+    def from_scenario(cls, scenario: Scenario) -> StateModel:
         """Stack the robot and every estimated obstacle into ``Z`` (robot first)."""
         r = scenario.robot
         dt = r.dt

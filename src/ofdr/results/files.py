@@ -53,24 +53,11 @@ def tree_arrays(result: PlanResult) -> dict[str, np.ndarray]:
         ``in_goal (N,)``, ``means (N, T+1, nz)`` (index 0 = parent's terminal mean),
         ``covs (N, T+1, nz, nz)`` true-state covariances, ``risk (N, T+1, n_obs)``, ``seed``.
     """
-    pl = result.planner
-    t = pl.tree
-    n, T = t.n, pl.T
-    depth = t.depth[:n]
-    taus = np.clip((depth[:, None] - 1) * T + np.arange(T + 1), 0, None)
-    pl.cache.ensure(int(taus.max()) if n else 0)
-    covs = pl.cache.true_cov(taus)
+    t = result.tree
     return {
-        "parent": t.parent[:n].copy(),
-        "depth": depth.copy(),
-        "target": t.target[:n].copy(),
-        "cost": t.cost[:n].copy(),
-        "edge_cost": t.edge_cost[:n].copy(),
-        "in_goal": t.in_goal[:n].copy(),
-        "means": t.means[:n].copy(),
-        "covs": covs,
-        "risk": t.risk[:n].copy(),
-        "seed": np.array(result.options.seed),
+        "parent": t.parent, "depth": t.depth, "target": t.target, "cost": t.cost,
+        "edge_cost": t.edge_cost, "in_goal": t.in_goal, "means": t.means, "covs": t.step_covs(),
+        "risk": t.risk, "seed": np.array(result.options.seed),
         "best_node": np.array(-1 if result.path is None else result.path.nodes[-1]),
     }
 

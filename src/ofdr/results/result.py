@@ -1,17 +1,24 @@
-"""Plan results: the best path, its beliefs and the policy that flies it, and their export."""
+"""Plan results as plain data: the best path, its beliefs and the policy that flies it, and the tree.
+
+A :class:`PlanResult` holds arrays and small dataclasses only (no planner, no caches), so it pickles
+small and can be sent between processes; :func:`build_result` extracts it from a finished planner.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ofdr import __version__
 from ofdr.options import PlannerOptions
-from ofdr.planning.planner import Planner
 from ofdr.problem.geometry import segment_polygon_distance
+from ofdr.problem.model import StateModel
 from ofdr.problem.scenario import Scenario
+
+if TYPE_CHECKING:
+    from ofdr.planning.planner import Planner
 
 SCHEMA_VERSION = 1
 
@@ -65,18 +72,82 @@ class PathData:
         return int(self.K.shape[0])
 
 
+@dataclass(frozen=True, eq=False)
+class TreeData:
+    """The tree as arrays, one row per node (``n`` nodes, ``T`` steps per edge).
+
+    Attributes
+    ----------
+    parent : numpy.ndarray of int, shape (n,)
+        ``-1`` for the root.
+    depth : numpy.ndarray of int, shape (n,)
+    target : numpy.ndarray, shape (n, 2)
+    cost : numpy.ndarray, shape (n,)
+        Cost-to-come.
+    edge_cost : numpy.ndarray, shape (n,)
+    in_goal : numpy.ndarray of bool, shape (n,)
+    means : numpy.ndarray, shape (n, T + 1, nz)
+        The edge's true-state means; index 0 is the parent's terminal mean (the root repeats its
+        mean).
+    risk : numpy.ndarray, shape (n, T + 1, n_obs)
+        Risk bound of every obstacle at every step of the edge, as checked.
+    cov_index : numpy.ndarray of int, shape (n, T + 1)
+        Row of ``covariances`` for every step of every edge.
+    covariances : numpy.ndarray, shape (n_cov, nz, nz)
+        The distinct true-state covariances of the tree (few rows for the linear model, whose
+        covariances depend only on depth).
+    """
+
+    parent: np.ndarray
+    depth: np.ndarray
+    target: np.ndarray
+    cost: np.ndarray
+    edge_cost: np.ndarray
+    in_goal: np.ndarray
+    means: np.ndarray
+    risk: np.ndarray
+    cov_index: np.ndarray
+    covariances: np.ndarray
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.parent.shape[0])
+
+    @property
+    def terminal_mean(self) -> np.ndarray:
+        """Means at the nodes, shape (n, nz)."""
+        return self.means[:, -1]
+
+    @property
+    def terminal_cov(self) -> np.ndarray:
+        """True-state covariances at the nodes, shape (n, nz, nz)."""
+        return self.covariances[self.cov_index[:, -1]]
+
+    def step_covs(self) -> np.ndarray:
+        """True-state covariance of every step of every edge, shape (n, T + 1, nz, nz)."""
+        return self.covariances[self.cov_index]
+
+
 @dataclass(eq=False)
 class PlanResult:
-    """Outcome of one planning run.
+    """Outcome of one planning run, as plain data.
 
     Attributes
     ----------
     scenario : Scenario
     options : PlannerOptions
-    planner : Planner
-        The planner with its tree and caches (for figures and the tree export).
+    model : StateModel
+        The environment-state model the plan was made with.
+    root_cov : numpy.ndarray, shape (nz, nz)
+        Covariance of the true state around the root estimate.
+    root_gain : numpy.ndarray, shape (nz, p)
+        Kalman gain of the root update (zeros for an unconditioned root).
+    tree : TreeData
     path : PathData or None
         The best goal-reaching path, None when no node reached the goal.
+    stats : dict
+        The planner's counters (``PlannerStats.to_dict()``).
+    n_goal_nodes : int
     planning_s : float
     message : str
         Why no path was found (empty when one was).
@@ -86,12 +157,16 @@ class PlanResult:
 
     scenario: Scenario
     options: PlannerOptions
-    planner: Planner
+    model: StateModel
+    root_cov: np.ndarray
+    root_gain: np.ndarray
+    tree: TreeData
     path: PathData | None
+    stats: dict[str, Any]
+    n_goal_nodes: int
     planning_s: float
     message: str = ""
     interrupted: bool = False
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def goal_reached(self) -> bool:
@@ -99,14 +174,18 @@ class PlanResult:
 
     @property
     def n_nodes(self) -> int:
-        return self.planner.tree.n
+        return self.tree.n_nodes
+
+    @property
+    def horizon(self) -> int:
+        return int(self.tree.means.shape[1] - 1)
 
     def to_dict(self) -> dict[str, Any]:
         """The ``result.json`` document (see the README for its fields)."""
         return result_document(self)
 
 
-def min_clearance(means: np.ndarray, planner: Planner) -> float:
+def min_clearance(means: np.ndarray, model: StateModel) -> float:
     """Smallest distance of the mean path to the (mean) obstacles, m (inf with none).
 
     Parameters
@@ -114,58 +193,75 @@ def min_clearance(means: np.ndarray, planner: Planner) -> float:
     means : numpy.ndarray, shape (N + 1, nz)
         Z-means along the path; each obstacle is tested in its own frame (``p − c``), so moving
         obstacles are compared with their mean position at the same step.
+    model : StateModel
     """
-    env = planner.env
-    if env.n_obstacles == 0 or means.shape[0] < 2:
+    if model.n_obstacles == 0 or means.shape[0] < 2:
         return float("inf")
-    rel = np.einsum("iaz,tz->tia", env.rel, means)  # (N+1, n_obs, 2)
+    rel = np.einsum("iaz,tz->tia", model.rel, means)  # (N+1, n_obs, 2)
     d = segment_polygon_distance(
-        rel[:-1], rel[1:], env.vertices[None], env.face_normals[None], env.face_offsets[None],
+        rel[:-1], rel[1:], model.vertices[None], model.face_normals[None], model.face_offsets[None],
     )
     return float(d.min())
 
 
 def extract_path(planner: Planner, node: int) -> PathData:
     """Per-step beliefs and policy along the tree path from the root to ``node``."""
-    tree, cache = planner.tree, planner.cache
+    tree, prop = planner.tree, planner.propagator
+    store = prop.store
     nodes = tree.path_to(node)
-    mean = [tree.means[0, 0][None]]
-    risk = [tree.risk[0, 0][None]]
-    K, k = [], []
-    for q in nodes[1:]:
-        mean.append(tree.means[q, 1:])
-        risk.append(tree.risk[q, 1:])
-        K.append(planner.Kz)
-        k.append(np.einsum("tmk,k->tm", planner.Fp, tree.target[q]))
-    mean_a = np.concatenate(mean)
-    N = mean_a.shape[0] - 1
-    cache.ensure(N)
-    nz = planner.env.nz
-    risk_a = np.concatenate(risk)
-    K_a = np.concatenate(K) if K else np.zeros((0, planner.Kz.shape[1], nz))
-    k_a = np.concatenate(k) if k else np.zeros((0, planner.Kz.shape[1]))
+    edges = nodes[1:]
+    mean = np.concatenate([tree.means[0, :1]] + [tree.means[q, 1:] for q in edges])
+    keys = np.concatenate([tree.keys[0, :1]] + [tree.keys[q, 1:] for q in edges])
+    risk = np.concatenate([tree.risk[0, :1]] + [tree.risk[q, 1:] for q in edges])
+    m = planner.model.B.shape[1]
+    nz = planner.model.nz
+    if edges:
+        ids = np.array(edges)
+        K, k = prop.policy(tree.keys[ids, 0], tree.target[ids])
+        K_a = K.reshape(-1, m, nz)
+        k_a = k.reshape(-1, m)
+    else:
+        K_a, k_a = np.zeros((0, m, nz)), np.zeros((0, m))
     return PathData(
         nodes=nodes,
         cost=float(tree.cost[node]),
-        mean=mean_a,
-        cov=cache.Pi[: N + 1, :nz, :nz].copy(),
-        estimate_cov=cache.Pi[: N + 1, nz:, nz:].copy(),
-        filter_cov=cache.S[: N + 1].copy(),
-        risk=risk_a.sum(axis=-1),
-        risk_per_obstacle=risk_a,
+        mean=mean,
+        cov=store.true_cov(keys).copy(),
+        estimate_cov=store.estimate_cov(keys).copy(),
+        filter_cov=store.filter_cov(keys).copy(),
+        risk=risk.sum(axis=-1),
+        risk_per_obstacle=risk,
         K=K_a,
         k=k_a,
-        L=cache.L[1 : N + 1].copy(),
-        min_clearance=min_clearance(mean_a, planner),
+        L=store.gain(keys[1:]).copy(),
+        min_clearance=min_clearance(mean, planner.model),
+    )
+
+
+def tree_data(planner: Planner) -> TreeData:
+    """The planner's tree as plain arrays (covariances de-duplicated by store key)."""
+    t, n = planner.tree, planner.tree.n
+    keys = t.keys[:n]
+    uniq, inverse = np.unique(keys, return_inverse=True)
+    return TreeData(
+        parent=t.parent[:n].copy(), depth=t.depth[:n].copy(), target=t.target[:n].copy(),
+        cost=t.cost[:n].copy(), edge_cost=t.edge_cost[:n].copy(), in_goal=t.in_goal[:n].copy(),
+        means=t.means[:n].copy(), risk=t.risk[:n].copy(),
+        cov_index=inverse.reshape(keys.shape), covariances=planner.propagator.store.true_cov(uniq).copy(),
     )
 
 
 def build_result(planner: Planner) -> PlanResult:
-    """Collect a finished (or interrupted) planner's outcome."""
+    """Collect a finished (or interrupted) planner's outcome as plain data."""
     best = planner.best_node()
-    path = extract_path(planner, best) if best is not None else None
+    prop = planner.propagator
     return PlanResult(
-        scenario=planner.scenario, options=planner.options, planner=planner, path=path,
+        scenario=planner.scenario, options=planner.options, model=planner.model,
+        root_cov=prop.store.true_cov(prop.root_key).copy(),
+        root_gain=prop.store.gain(prop.root_key).copy(),
+        tree=tree_data(planner),
+        path=extract_path(planner, best) if best is not None else None,
+        stats=planner.stats.to_dict(), n_goal_nodes=len(planner.goal_nodes),
         planning_s=planner.elapsed, message=planner.explain(), interrupted=planner.interrupted,
     )
 
@@ -185,16 +281,15 @@ def _obstacle_entry(ob: Any, zi: tuple[int, int] | None) -> dict[str, Any]:
 
 def result_document(res: PlanResult) -> dict[str, Any]:
     """``result.json`` content of a :class:`PlanResult`."""
-    pl = res.planner
-    env = pl.env
+    env = res.model
     o = res.options
     model = env.to_dict()
     model.update({
         "root_mean": _arr(env.prior_mean),
-        "root_cov": _arr(pl.S0),
-        "root_gain": _arr(pl.L0),
+        "root_cov": _arr(res.root_cov),
+        "root_gain": _arr(res.root_gain),
         "dt": res.scenario.robot.dt,
-        "horizon": pl.T,
+        "horizon": res.horizon,
     })
     doc: dict[str, Any] = {
         "schema_version": SCHEMA_VERSION,
@@ -204,7 +299,7 @@ def result_document(res: PlanResult) -> dict[str, Any]:
         "risk_allocation": o.risk_allocation,
         "risk_bound": o.risk_bound,
         "seed": o.seed,
-        "iterations": pl.stats.iterations,
+        "iterations": res.stats["iterations"],
         "goal_reached": res.goal_reached,
         "message": res.message,
         "interrupted": res.interrupted,
@@ -215,8 +310,8 @@ def result_document(res: PlanResult) -> dict[str, Any]:
                       zip(res.scenario.obstacles, env.obstacle_z_index, strict=True)],
         "goal": res.scenario.goal.to_dict(),
         "workspace": res.scenario.workspace.to_dict(),
-        "tree": {"nodes": pl.tree.n, "goal_nodes": len(pl.goal_nodes)},
-        "stats": pl.stats.to_dict(),
+        "tree": {"nodes": res.n_nodes, "goal_nodes": res.n_goal_nodes},
+        "stats": res.stats,
         "timing": {"planning_s": res.planning_s},
         "path": None,
         "policy": None,

@@ -19,15 +19,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ofdr.belief.linear import CovarianceCache
+from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.problem.geometry import (
     ConvexPolygon,
     point_segment_distance,
     segment_hits_halfspaces,
     segment_polygon_distance,
+    whiten_polygons,
 )
-from ofdr.problem.model import Environment
+from ofdr.problem.model import StateModel
+from ofdr.risk import bounds
 from ofdr.risk.bounds import risk_from_distance, tightening
+
+#: Tolerance on the workspace test of a mean (m): a mean on the boundary is inside.
+WORKSPACE_TOL = 1e-12
+#: Smallest face standard deviation used as a divisor; zero-std faces (no uncertainty, or
+#: padding) get a huge factor that keeps the sign of the face value.
+MIN_SIGMA = 1e-150
 
 
 @dataclass(frozen=True)
@@ -74,25 +82,94 @@ def _any_over_faces(x: np.ndarray, n_faces: int) -> np.ndarray:
     return out
 
 
+class FaceStatistics:
+    """Per-key statistics of every obstacle face, derived from a belief store and kept in step
+    with it as it grows: ``sigma[k]`` the std of each face value (shape ``(n_obs, F)``), its
+    face-major flat copies for the fast paths, and (on request) the obstacles whitened by each
+    key's ``Cov(p − c)``.
+
+    Parameters
+    ----------
+    model : StateModel
+    store : BeliefStore
+    """
+
+    def __init__(self, model: StateModel, store: BeliefStore) -> None:
+        self.model, self.store = model, store
+        n_obs = model.n_obstacles
+        F = model.face_offsets.shape[1] if n_obs else 0
+        self._n = 0
+        self.sigma = np.zeros((0, n_obs, F))
+        self.sigma_fm = np.zeros((0, F * n_obs))
+        self.inv_sigma_fm = np.zeros((0, F * n_obs))
+        self._whitened: tuple[np.ndarray, ...] | None = None
+        self.sync()
+
+    def sync(self) -> None:
+        """Derive the statistics of store rows added since the last call."""
+        n_new = self.store.size
+        if n_new == self._n:
+            return
+        cap = self.sigma.shape[0]
+        if n_new > cap:
+            new = max(2 * cap, n_new)
+            for name in ("sigma", "sigma_fm", "inv_sigma_fm"):
+                old = getattr(self, name)
+                grown = np.zeros((new,) + old.shape[1:])
+                grown[: self._n] = old[: self._n]
+                setattr(self, name, grown)
+        rows = self.model.face_rows
+        cov = self.store.true_cov(np.arange(self._n, n_new))
+        sig = np.sqrt(np.maximum(np.einsum("ifz,kzy,ify->kif", rows, cov, rows), 0.0))
+        self.sigma[self._n : n_new] = sig
+        fm = sig.transpose(0, 2, 1).reshape(n_new - self._n, -1)
+        self.sigma_fm[self._n : n_new] = fm
+        self.inv_sigma_fm[self._n : n_new] = 1.0 / np.maximum(fm, MIN_SIGMA)
+        self._n = n_new
+        self._whitened = None
+
+    def whitened(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Obstacles in the whitened frame of ``Cov(p − c)`` at every key.
+
+        Returns
+        -------
+        Wh : numpy.ndarray, shape (n_keys, n_obs, 2, 2)
+            Whitening matrices (``Wh Cov Whᵀ = I``).
+        vertices : numpy.ndarray, shape (n_keys, n_obs, F, 2)
+        normals : numpy.ndarray, shape (n_keys, n_obs, F, 2)
+            Unit outward normals (zero on padded faces).
+        offsets : numpy.ndarray, shape (n_keys, n_obs, F)
+        """
+        self.sync()
+        if self._whitened is None:
+            m = self.model
+            Sig = self.store.true_cov(np.arange(self._n))
+            cov = np.einsum("iaz,tzy,iby->tiab", m.rel, Sig, m.rel)
+            self._whitened = whiten_polygons(cov, m.vertices, m.face_normals, m.face_offsets)
+        return self._whitened  # type: ignore[return-value]
+
+
 class RiskChecker:
     """Checks batches of edges against the obstacles and the workspace.
 
     Parameters
     ----------
-    env : Environment
-    cache : CovarianceCache
+    model : StateModel
+    store : BeliefStore
+        The propagator's covariance store that the edges' keys address.
     workspace : ConvexPolygon
     mode : {"det", "cc", "dr"}
     alpha : float
         Total risk per step, in (0, 0.5].
     allocation : {"optimal", "uniform", "per-obstacle"}
     bound : {"face", "polytope"}
+    kernel : {"auto", "numba", "numpy"}
     """
 
     def __init__(
         self,
-        env: Environment,
-        cache: CovarianceCache,
+        model: StateModel,
+        store: BeliefStore,
         workspace: ConvexPolygon,
         mode: str,
         alpha: float,
@@ -100,96 +177,93 @@ class RiskChecker:
         bound: str = "face",
         kernel: str = "auto",
     ) -> None:
-        self.env, self.cache, self.mode, self.alpha = env, cache, mode, float(alpha)
+        self.model, self.mode, self.alpha = model, mode, float(alpha)
         self.allocation, self.bound = allocation, bound
-        n_obs = env.n_obstacles
+        self.faces = FaceStatistics(model, store)
+        n_obs = model.n_obstacles
         self.n_obs = n_obs
-        F = env.face_offsets.shape[1] if n_obs else 0
+        F = model.face_offsets.shape[1] if n_obs else 0
         self._F = F
         # Face-major order (index f * n_obs + i), see _max_over_faces.
-        self._rows = env.face_rows.transpose(1, 0, 2).reshape(F * n_obs, env.nz).T.copy()
-        self._offsets = env.face_offsets.T.reshape(-1)
-        self._pos = list(env.position_index)
+        self._rows = model.face_rows.transpose(1, 0, 2).reshape(F * n_obs, model.nz).T.copy()
+        self._offsets = model.face_offsets.T.reshape(-1)
+        self._pos = list(model.position_index)
         self._ws_normals = workspace.normals
         self._ws_offsets = workspace.offsets
-        self._limit = {"optimal": self.alpha, "uniform": self.alpha / max(n_obs, 1),
-                       "per-obstacle": self.alpha}[allocation]
+        self._limit = bounds.obstacle_limit(allocation, self.alpha, n_obs)
         self._kappa_limit = float(tightening(mode, self._limit))
         from ofdr.risk import kernels
 
         self.kernel = "numba" if (kernel != "numpy" and kernels.HAVE_NUMBA and bound == "face"
                                   and n_obs > 0) else "numpy"
-        self._codes = (kernels.MODE_CODES[mode], kernels.ALLOC_CODES[allocation])
         self._kernel_fn = kernels.check_kernel
+        self._kernel_problem = kernels.CheckProblem(
+            rows=self._rows, offsets=self._offsets, ws_normals=self._ws_normals,
+            ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1],
+            mode=bounds.MODE_CODE[mode], allocation=bounds.ALLOCATION_CODE[allocation],
+            alpha=self.alpha, limit=self._limit, kappa_limit=self._kappa_limit,
+            n_obs=n_obs, n_faces=F, ws_tol=WORKSPACE_TOL,
+        )
         if self.kernel == "numba":
             # Load (or compile) the kernel now, so that planning time does not include it.
-            self.check(np.zeros((1, 2, env.nz)), np.zeros(1, dtype=np.int64))
+            self.check(EdgeBeliefs(np.zeros((1, 2, model.nz)), np.zeros((1, 2), dtype=np.intp)))
 
-    def check(self, means: np.ndarray, tau0: np.ndarray) -> EdgeCheck:
+    def check(self, edges: EdgeBeliefs) -> EdgeCheck:
         """Check a batch of edges.
 
         Parameters
         ----------
-        means : numpy.ndarray, shape (N, T + 1, nz)
-            Per-step true-state means, index 0 the edge's start (its parent's terminal mean).
-        tau0 : numpy.ndarray of int, shape (N,)
-            Time index of each edge's start (``parent depth · T``).
+        edges : EdgeBeliefs
+            Per-step means ``(N, T + 1, nz)`` (index 0 the edge's start, its parent's terminal
+            mean) and the store keys ``(N, T + 1)`` of their covariances.
 
         Returns
         -------
         EdgeCheck
         """
+        means, keys = edges.means, edges.keys
+        self.faces.sync()
         if self.kernel == "numba":
-            c = self.cache
+            f = self.faces
             out = self._kernel_fn(
-                np.ascontiguousarray(means), np.asarray(tau0, dtype=np.int64), self._rows,
-                self._offsets, c.sigma_fm, c.inv_sigma_fm, self._ws_normals, self._ws_offsets,
-                self._pos[0], self._pos[1], self._codes[0], self._codes[1], self.alpha,
-                self._limit, self._kappa_limit, self.n_obs, self._F,
+                np.ascontiguousarray(means), np.ascontiguousarray(keys, dtype=np.int64),
+                f.sigma_fm, f.inv_sigma_fm, self._kernel_problem,
             )
             return EdgeCheck(out[0], out[1], out[2], out[3], out[4])
         N, T1, _ = means.shape
         pos = means[:, :, self._pos]
         ws = pos @ self._ws_normals.T - self._ws_offsets
-        inside_ws = ws.reshape(N, -1).max(axis=1) <= 1e-12
+        inside_ws = ws.reshape(N, -1).max(axis=1) <= WORKSPACE_TOL
         n_obs = self.n_obs
         if n_obs == 0:
             z = np.zeros((N, T1, 0))
             ok = np.ones((N, T1), bool)
             return EdgeCheck(inside_ws, z, ok, np.ones((N, T1 - 1), bool), inside_ws)
-        taus = tau0[:, None] + np.arange(T1)
-        risk, s, sigma = self._risk(means, taus)
-        if self.allocation == "optimal":
-            total = risk.sum(axis=-1)
-            step_ok = total <= self.alpha
-        else:
-            step_ok = risk.max(axis=-1) <= self._limit
+        risk, s, sigma = self._risk(means, keys)
+        step_ok = bounds.step_ok(risk, self.allocation, self.alpha)
         segment_ok = np.ones((N, T1 - 1), bool)
         cand = inside_ws & step_ok.all(axis=1)
         if cand.any():
             # Segments only for edges whose steps all pass (most rejected edges stop here).
             idx = np.flatnonzero(cand)
-            segment_ok[idx] = ~self._segment_hits(means[idx], taus[idx], risk[idx], s[idx], sigma[idx])
+            segment_ok[idx] = ~self._segment_hits(means[idx], keys[idx], risk[idx], s[idx], sigma[idx])
         feasible = cand & segment_ok.all(axis=1)
         return EdgeCheck(feasible, risk, step_ok, segment_ok, inside_ws)
 
     def _segment_hits(
-        self, means: np.ndarray, taus: np.ndarray, risk: np.ndarray, s: np.ndarray, sigma: np.ndarray
+        self, means: np.ndarray, keys: np.ndarray, risk: np.ndarray, s: np.ndarray, sigma: np.ndarray
     ) -> np.ndarray:
         """Whether each segment enters an obstacle inflated by its allocated margin, (N, T)."""
-        F, n_obs = self._F, self.n_obs
+        F = self._F
         if self.allocation == "optimal":
-            # Share the unused risk equally: α_i = r_i + (α − Σ r) / n, a valid allocation.
-            slack = (self.alpha - risk.sum(axis=-1)) / n_obs
-            alloc = np.clip(risk + slack[..., None], 1e-300, self.alpha)
-            kappa = tightening(self.mode, alloc)
+            kappa = tightening(self.mode, bounds.allocated(risk, self.allocation, self.alpha))
             if self.bound == "polytope":
-                return self._polytope_segments(means, taus, kappa)
+                return self._polytope_segments(means, keys, kappa)
             margin = np.tile(kappa, F) * sigma
         else:
             if self.bound == "polytope":
                 kappa = np.full(risk.shape, self._kappa_limit)
-                return self._polytope_segments(means, taus, kappa)
+                return self._polytope_segments(means, keys, kappa)
             margin = self._kappa_limit * sigma
         # The obstacle inflated by the larger of its two endpoint margins.
         margin = np.maximum(margin[:, :-1], margin[:, 1:])
@@ -210,39 +284,39 @@ class RiskChecker:
         return hits
 
     def _risk(
-        self, means: np.ndarray, taus: np.ndarray
+        self, means: np.ndarray, keys: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per-obstacle risk ``(N, T1, n_obs)``; face values and face sigmas, face-major
         ``(N, T1, F * n_obs)``."""
         s = means @ self._rows - self._offsets
-        sigma = self.cache.sigma_fm[taus]
+        sigma = self.faces.sigma_fm[keys]
         if self.mode == "det":
             risk = (_max_over_faces(s, self._F) < 0).astype(float)
         elif self.bound == "polytope":
-            risk = self._polytope_risk(means, taus, s)
+            risk = self._polytope_risk(means, keys, s)
         else:
-            dmax = _max_over_faces(s * self.cache.inv_sigma_fm[taus], self._F)
+            dmax = _max_over_faces(s * self.faces.inv_sigma_fm[keys], self._F)
             risk = risk_from_distance(self.mode, dmax)
         return risk, s, sigma
 
-    def _polytope_risk(self, means: np.ndarray, taus: np.ndarray, s: np.ndarray) -> np.ndarray:
-        Wh, verts, normals, offsets = self.cache.whitened_obstacles()
-        rel = np.einsum("iaz,ntz->ntia", self.env.rel, means)
-        q = np.einsum("ntiab,ntib->ntia", Wh[taus], rel)
-        v = verts[taus]
+    def _polytope_risk(self, means: np.ndarray, keys: np.ndarray, s: np.ndarray) -> np.ndarray:
+        Wh, verts, normals, offsets = self.faces.whitened()
+        rel = np.einsum("iaz,ntz->ntia", self.model.rel, means)
+        q = np.einsum("ntiab,ntib->ntia", Wh[keys], rel)
+        v = verts[keys]
         v_next = np.roll(v, -1, axis=-2)
         dist = point_segment_distance(q[..., None, :], v, v_next).min(axis=-1)
         inside = _max_over_faces(s, self._F) < 0
         return risk_from_distance("dr", np.where(inside, -1.0, dist))
 
     def _polytope_segments(
-        self, means: np.ndarray, taus: np.ndarray, kappa: np.ndarray
+        self, means: np.ndarray, keys: np.ndarray, kappa: np.ndarray
     ) -> np.ndarray:
-        Wh, verts, normals, offsets = self.cache.whitened_obstacles()
-        rel = np.einsum("iaz,ntz->ntia", self.env.rel, means)
+        Wh, verts, normals, offsets = self.faces.whitened()
+        rel = np.einsum("iaz,ntz->ntia", self.model.rel, means)
         hit = np.zeros((means.shape[0], means.shape[1] - 1, self.n_obs), bool)
         for end in (0, 1):  # whitening of each endpoint's covariance
-            t = taus[:, end : taus.shape[1] - 1 + end]
+            t = keys[:, end : keys.shape[1] - 1 + end]
             W = Wh[t]
             q0 = np.einsum("ntiab,ntib->ntia", W, rel[:, :-1])
             q1 = np.einsum("ntiab,ntib->ntia", W, rel[:, 1:])
@@ -251,13 +325,14 @@ class RiskChecker:
             hit |= d < k
         return hit.any(axis=-1)
 
-    def point_risk(self, means: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    def point_risk(self, means: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """Risk bound of every obstacle at single beliefs.
 
         Parameters
         ----------
         means : numpy.ndarray, shape (N, nz)
-        tau : numpy.ndarray of int, shape (N,)
+        keys : numpy.ndarray of int, shape (N,)
+            Store keys of their covariances.
 
         Returns
         -------
@@ -265,5 +340,6 @@ class RiskChecker:
         """
         if self.n_obs == 0:
             return np.zeros((means.shape[0], 0))
-        risk, _, _ = self._risk(means[:, None, :], np.asarray(tau)[:, None])
+        self.faces.sync()
+        risk, _, _ = self._risk(means[:, None, :], np.asarray(keys)[:, None])
         return risk[:, 0]

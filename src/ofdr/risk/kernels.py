@@ -9,28 +9,46 @@ batches. It is used when numba is installed (``pip install 'ofdr[fast]'``) and t
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
-try:  # pragma: no cover - exercised where numba is installed
-    import numba
+from ofdr.risk._jit import HAVE_NUMBA, njit
+from ofdr.risk.bounds import allocated_scalar, step_ok_scalar
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    numba = None
-    HAVE_NUMBA = False
-
-MODE_CODES = {"det": 0, "cc": 1, "dr": 2}
-ALLOC_CODES = {"optimal": 0, "uniform": 1, "per-obstacle": 2}
+__all__ = ["HAVE_NUMBA", "CheckProblem", "check_kernel", "path_length_kernel"]
 
 
-def _njit(f):
-    if HAVE_NUMBA:
-        return numba.njit(cache=True, fastmath=False)(f)
-    return f
+class CheckProblem(NamedTuple):
+    """What the edge-check kernel needs besides the edges: faces, workspace and the risk rule.
+
+    Face arrays are face-major (column ``f * n_obs + i``) as in :class:`ofdr.risk.checker.RiskChecker`.
+    """
+
+    rows: np.ndarray
+    """``(nz, F * n_obs)``: face value ``s = Zᵀ rows − offsets``."""
+    offsets: np.ndarray
+    """``(F * n_obs,)``."""
+    ws_normals: np.ndarray
+    """``(K, 2)`` workspace half-spaces: inside ⇔ ``normals @ p <= offsets``."""
+    ws_offsets: np.ndarray
+    pos0: int
+    pos1: int
+    mode: int
+    """:data:`ofdr.risk.bounds.MODE_CODE`."""
+    allocation: int
+    """:data:`ofdr.risk.bounds.ALLOCATION_CODE`."""
+    alpha: float
+    limit: float
+    """:func:`ofdr.risk.bounds.obstacle_limit`."""
+    kappa_limit: float
+    """Tightening factor of ``limit``."""
+    n_obs: int
+    n_faces: int
+    ws_tol: float
 
 
-@_njit
+@njit
 def _ndtri(p: float) -> float:
     """Inverse standard normal CDF: Acklam's rational approximation refined by Newton steps.
 
@@ -70,7 +88,7 @@ def _ndtri(p: float) -> float:
     return x
 
 
-@_njit
+@njit
 def _kappa(mode: int, a: float) -> float:
     if mode == 0:
         return 0.0
@@ -79,14 +97,28 @@ def _kappa(mode: int, a: float) -> float:
     return math.sqrt((1.0 - a) / a)
 
 
-@_njit
-def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals, ws_offsets,
-                 pos0, pos1, mode, alloc, alpha, limit, kappa_limit, n_obs, n_faces):
-    """The edge check of :meth:`ofdr.risk.RiskChecker.check` (face bound) in loops.
+@njit
+def check_kernel(means, keys, sigma_fm, inv_sigma_fm, problem):
+    """The edge check of :meth:`ofdr.risk.checker.RiskChecker.check` (face bound) in loops.
 
-    Parameters are the checker's face-major arrays; returns ``(feasible (N,), risk (N, T1,
-    n_obs), step_ok (N, T1), segment_ok (N, T1 - 1), inside_ws (N,))``.
+    Parameters
+    ----------
+    means : numpy.ndarray, shape (N, T1, nz)
+    keys : numpy.ndarray of int64, shape (N, T1)
+        Store keys of each step's covariances (rows of ``sigma_fm``).
+    sigma_fm, inv_sigma_fm : numpy.ndarray, shape (n_keys, F * n_obs)
+        Face standard deviations per key and their inverses, face-major.
+    problem : CheckProblem
+
+    Returns
+    -------
+    ``(feasible (N,), risk (N, T1, n_obs), step_ok (N, T1), segment_ok (N, T1 - 1), inside_ws (N,))``
     """
+    rows, offsets = problem.rows, problem.offsets
+    ws_normals, ws_offsets = problem.ws_normals, problem.ws_offsets
+    pos0, pos1, mode, alloc = problem.pos0, problem.pos1, problem.mode, problem.allocation
+    alpha, limit, kappa_limit = problem.alpha, problem.limit, problem.kappa_limit
+    n_obs, n_faces, ws_tol = problem.n_obs, problem.n_faces, problem.ws_tol
     N, T1, nz = means.shape
     nF = n_obs * n_faces
     feasible = np.zeros(N, np.bool_)
@@ -101,7 +133,7 @@ def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals,
             px = means[n, t, pos0]
             py = means[n, t, pos1]
             for k in range(ws_offsets.shape[0]):
-                if ws_normals[k, 0] * px + ws_normals[k, 1] * py - ws_offsets[k] > 1e-12:
+                if ws_normals[k, 0] * px + ws_normals[k, 1] * py - ws_offsets[k] > ws_tol:
                     inside_ws[n] = False
             for col in range(nF):
                 acc = -offsets[col]
@@ -110,7 +142,7 @@ def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals,
                 s[t, col] = acc
         all_ok = True
         for t in range(T1):
-            tau = tau0[n] + t
+            tau = keys[n, t]
             total = 0.0
             worst = 0.0
             for i in range(n_obs):
@@ -137,7 +169,7 @@ def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals,
                 total += r
                 if r > worst:
                     worst = r
-            ok = total <= alpha if alloc == 0 else worst <= limit
+            ok = step_ok_scalar(total, worst, alloc, alpha, limit)
             step_ok[n, t] = ok
             if not ok:
                 all_ok = False
@@ -149,11 +181,8 @@ def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals,
                 total = 0.0
                 for i in range(n_obs):
                     total += risk[n, t, i]
-                slack = (alpha - total) / n_obs
                 for i in range(n_obs):
-                    a = risk[n, t, i] + slack
-                    a = min(max(a, 1e-300), alpha)
-                    kap[t, i] = _kappa(mode, a)
+                    kap[t, i] = _kappa(mode, allocated_scalar(risk[n, t, i], total, n_obs, alloc, alpha, limit))
             else:
                 for i in range(n_obs):
                     kap[t, i] = kappa_limit
@@ -164,8 +193,8 @@ def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals,
                 clear = False
                 for f in range(n_faces):
                     col = f * n_obs + i
-                    m0 = kap[t, i] * sigma_fm[tau0[n] + t, col]
-                    m1 = kap[t + 1, i] * sigma_fm[tau0[n] + t + 1, col]
+                    m0 = kap[t, i] * sigma_fm[keys[n, t], col]
+                    m1 = kap[t + 1, i] * sigma_fm[keys[n, t + 1], col]
                     m = m0 if m0 > m1 else m1
                     if s[t, col] >= m and s[t + 1, col] >= m:
                         clear = True
@@ -175,8 +204,8 @@ def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals,
                 lo, hi, flat_ok = 0.0, 1.0, True
                 for f in range(n_faces):
                     col = f * n_obs + i
-                    m0 = kap[t, i] * sigma_fm[tau0[n] + t, col]
-                    m1 = kap[t + 1, i] * sigma_fm[tau0[n] + t + 1, col]
+                    m0 = kap[t, i] * sigma_fm[keys[n, t], col]
+                    m1 = kap[t + 1, i] * sigma_fm[keys[n, t + 1], col]
                     m = m0 if m0 > m1 else m1
                     ds = s[t + 1, col] - s[t, col]
                     gap = m - s[t, col]
@@ -196,7 +225,7 @@ def check_kernel(means, tau0, rows, offsets, sigma_fm, inv_sigma_fm, ws_normals,
     return feasible, risk, step_ok, segment_ok, inside_ws
 
 
-@_njit
+@njit
 def path_length_kernel(means, pos0, pos1):
     """Length of each edge's mean polyline: ``means (N, T1, nz) -> (N,)``."""
     N, T1, _ = means.shape
