@@ -59,8 +59,8 @@ def test_scenarios_list_and_dump_round_trip(tmp_path, capsys):
         assert again.root == orig.root and again.planner == orig.planner
         a = ofdr.plan(again, mode="det", iterations=40)
         b = ofdr.plan(orig, mode="det", iterations=40)
-        np.testing.assert_array_equal(a.planner.tree.means[: a.n_nodes],
-                                      b.planner.tree.means[: b.n_nodes])
+        np.testing.assert_array_equal(a.tree.means,
+                                      b.tree.means)
 
 
 def test_console_script_runs():

@@ -55,3 +55,14 @@ def test_fingerprint_detects_a_change():
     got = make_golden.record(case)
     assert got["parent_sha256"] != RECORDS[0]["parent_sha256"] or got["cost_sum"] != RECORDS[0]["cost_sum"]
     assert hashlib.sha256(b"x").hexdigest() != RECORDS[0]["parent_sha256"]
+
+
+NUMPY_CASES = [r for r in RECORDS if r["case"]["seed"] == 0 and r["case"].get("risk_bound") != "polytope"]
+
+
+@pytest.mark.parametrize("rec", NUMPY_CASES, ids=_id)
+def test_numpy_reference_gives_the_same_tree(rec):
+    """The numpy edge check (the fallback without numba) reproduces the golden trees too."""
+    got = make_golden.record(dict(rec["case"], kernel="numpy"))
+    assert got["n_nodes"] == rec["n_nodes"] and got["parent_sha256"] == rec["parent_sha256"]
+    assert got["cost_sum"] == pytest.approx(rec["cost_sum"], rel=1e-12)

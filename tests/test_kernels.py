@@ -7,6 +7,7 @@ import pytest
 from scipy.special import ndtri
 
 import ofdr
+from ofdr.belief.propagator import EdgeBeliefs
 from ofdr.options import PlannerOptions
 from ofdr.planning.planner import Planner
 from ofdr.risk import kernels
@@ -33,13 +34,13 @@ def test_kernel_equals_numpy_on_random_edges(mode, alloc, scenario):
     assert fast.checker.kernel == "numba" and ref.checker.kernel == "numpy"
     rng = np.random.default_rng(0)
     n = 600
-    starts = np.tile(fast.env.prior_mean, (n, 1))
+    starts = np.tile(fast.model.prior_mean, (n, 1))
     starts[:, :2] = rng.uniform([-1.2, -0.1], [1.2, 2.1], size=(n, 2))
     starts[:, 2:4] = rng.normal(0, 0.3, (n, 2))
     targets = starts[:, :2] + rng.uniform(-0.25, 0.25, size=(n, 2))
-    depth = rng.integers(0, 8, size=n)
-    m, a = fast._steer_check(starts, targets, depth)
-    _, b = ref._steer_check(starts, targets, depth)
+    keys = rng.integers(0, 8, size=n) * fast.T
+    _, a = fast.steer_and_check(starts, keys, targets)
+    _, b = ref.steer_and_check(starts, keys, targets)
     np.testing.assert_array_equal(a.feasible, b.feasible)
     np.testing.assert_array_equal(a.step_ok, b.step_ok)
     np.testing.assert_array_equal(a.inside_workspace, b.inside_workspace)
@@ -55,8 +56,8 @@ def test_kernel_plans_the_same_tree():
         a = ofdr.plan("paper", mode=mode, risk_allocation="per-obstacle", iterations=400, kernel="numba")
         b = ofdr.plan("paper", mode=mode, risk_allocation="per-obstacle", iterations=400, kernel="numpy")
         assert a.n_nodes == b.n_nodes
-        np.testing.assert_array_equal(a.planner.tree.parent[: a.n_nodes], b.planner.tree.parent[: b.n_nodes])
-        np.testing.assert_allclose(a.planner.tree.means[: a.n_nodes], b.planner.tree.means[: b.n_nodes])
+        np.testing.assert_array_equal(a.tree.parent, b.tree.parent)
+        np.testing.assert_allclose(a.tree.means, b.tree.means)
 
 
 def test_numpy_kernel_is_used_without_numba(monkeypatch):
@@ -87,7 +88,7 @@ def test_mixed_face_counts_plan_and_validate(mode):
     ref = res["numpy"]
     for r in res.values():
         assert r.n_nodes == ref.n_nodes
-        np.testing.assert_allclose(r.planner.tree.means[: r.n_nodes], ref.planner.tree.means[: ref.n_nodes])
+        np.testing.assert_allclose(r.tree.means, ref.tree.means)
     assert ref.n_nodes > 50
     empty = ofdr.plan(sc.replace(obstacles=()), mode=mode, iterations=200, seed=3)
     assert empty.n_nodes > ref.n_nodes * 0.5 and empty.goal_reached
@@ -98,8 +99,8 @@ def test_length_kernel_equals_numpy():
     sc = ofdr.scenarios.paper()
     fast = Planner(sc, PlannerOptions(kernel="numba"))
     ref = Planner(sc, PlannerOptions(kernel="numpy"))
-    assert fast._fast_length and not ref._fast_length
+    assert fast.edge_cost._length_kernel is not None and ref.edge_cost._length_kernel is None
     m = np.random.default_rng(2).normal(size=(40, 6, 4))
-    d = np.zeros(40, dtype=int)
-    np.testing.assert_allclose(fast.edge_costs(m, m[:, -1, :2], d), ref.edge_costs(m, m[:, -1, :2], d),
+    edges = EdgeBeliefs(m, np.zeros((40, 6), dtype=int))
+    np.testing.assert_allclose(fast.edge_cost(edges, m[:, -1, :2]), ref.edge_cost(edges, m[:, -1, :2]),
                                rtol=1e-13)

@@ -35,11 +35,11 @@ def test_zero_uncertainty_estimated_obstacle_plans_like_known(one_obstacle):
         a = ofdr.plan(one_obstacle, mode=mode, iterations=300, seed=5)
         b = ofdr.plan(est, mode=mode, iterations=300, seed=5)
         assert a.n_nodes == b.n_nodes
-        np.testing.assert_array_equal(a.planner.tree.parent[: a.n_nodes], b.planner.tree.parent[: b.n_nodes])
-        np.testing.assert_allclose(a.planner.tree.means[: a.n_nodes],
-                                   b.planner.tree.means[: b.n_nodes, :, :4], atol=1e-12)
+        np.testing.assert_array_equal(a.tree.parent, b.tree.parent)
+        np.testing.assert_allclose(a.tree.means,
+                                   b.tree.means[:, :, :4], atol=1e-12)
         # The obstacle block stays at the obstacle's (fixed) position.
-        np.testing.assert_allclose(b.planner.tree.means[: b.n_nodes, :, 4:],
+        np.testing.assert_allclose(b.tree.means[:, :, 4:],
                                    np.broadcast_to(est.obstacles[0].mean, (b.n_nodes, 6, 2)))
 
 
@@ -53,16 +53,18 @@ def test_relative_sensing_correlates_and_tightening_uses_it(one_obstacle):
                     cov=0.05**2 * np.eye(2), sensor="relative", sensor_cov=0.01**2 * np.eye(2))
     res = ofdr.plan(sc, mode="det", iterations=500, seed=1)
     assert res.goal_reached
-    pl = res.planner
     t = res.path.steps // 2
     S = res.path.cov[t]
     cross = S[np.ix_([0, 1], [4, 5])]
     assert np.abs(cross).max() > 1e-4, "relative sensing must correlate robot and obstacle"
-    a = pl.env.face_normals[0, 0]
-    rel = pl.env.rel[0]
+    a = res.model.face_normals[0, 0]
+    rel = res.model.rel[0]
     exact = np.sqrt(a @ rel @ S @ rel.T @ a)
     ignoring = np.sqrt(a @ (S[:2, :2] + S[4:, 4:]) @ a)
-    np.testing.assert_allclose(pl.cache.face_sigma[t, 0, 0], exact, rtol=1e-12)
+    pl = Planner(sc, PlannerOptions(mode="det"))
+    pl.propagator.covariances.ensure(t)
+    pl.checker.faces.sync()
+    np.testing.assert_allclose(pl.checker.faces.sigma[t, 0, 0], exact, rtol=1e-12)
     assert ignoring > 1.5 * exact, (exact, ignoring)
     # Monte Carlo of the closed loop: the face value's std is the exact one, not the uncorrelated one.
     plan = load_plan(res)
@@ -80,15 +82,15 @@ def test_unmeasured_random_walk_uncertainty_grows_linearly_and_planner_keeps_awa
     W = 0.01**2 * np.eye(2)
     sc = _estimated(one_obstacle, motion="random-walk", cov=0.02**2 * np.eye(2), process_cov=W)
     pl = Planner(sc, PlannerOptions(mode="dr"))
-    pl.cache.ensure(100)
+    pl.propagator.covariances.ensure(100)
     for tau in (0, 1, 10, 50, 100):
-        np.testing.assert_allclose(pl.cache.true_cov(tau)[4:, 4:], 0.02**2 * np.eye(2) + tau * W,
+        np.testing.assert_allclose(pl.propagator.store.true_cov(tau)[4:, 4:], 0.02**2 * np.eye(2) + tau * W,
                                    rtol=1e-10, atol=1e-16)
     # The same edge, passing below the obstacle, is feasible early and refused later.
     ob = sc.obstacles[0]
     below = ob.mean + np.array([0.0, -0.45])
     start = np.r_[below + [-0.2, 0.0], 0.0, 0.0, ob.mean]
-    feas = [pl._steer_check(start[None], below[None], np.array([d]))[1].feasible[0]
+    feas = [pl.steer_and_check(start[None], np.array([d * pl.T]), below[None])[1].feasible[0]
             for d in (2, 4, 20)]
     assert feas[0] and not feas[-1], feas
 
@@ -157,5 +159,5 @@ def test_toml_round_trip_of_estimated_scenarios(tmp_path):
             np.testing.assert_array_equal(a.cov, b.cov)
         r1 = ofdr.plan(sc, mode="cc", iterations=60)
         r2 = ofdr.plan(again, mode="cc", iterations=60)
-        np.testing.assert_array_equal(r1.planner.tree.means[: r1.n_nodes],
-                                      r2.planner.tree.means[: r2.n_nodes])
+        np.testing.assert_array_equal(r1.tree.means,
+                                      r2.tree.means)

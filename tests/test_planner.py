@@ -8,6 +8,7 @@ import pytest
 import ofdr
 from ofdr.options import PlannerOptions
 from ofdr.planning.planner import Planner
+from ofdr.planning.termination import IterationLimit
 
 
 def _run(scenario, callback=None, **kw):
@@ -20,27 +21,28 @@ def _check_tree_invariants(pl: Planner) -> None:
     """Every stored belief equals a fresh propagation from the root along its current path,
     every edge is feasible, depths, costs and child lists are consistent."""
     t = pl.tree
-    fresh = np.zeros((t.n, pl.T + 1, pl.env.nz))
+    fresh = np.zeros((t.n, pl.T + 1, pl.model.nz))
     fresh[0] = t.means[0]
     cost = np.zeros(t.n)
+    root_key = pl.propagator.root_key
     for i in range(1, t.n):
         path = t.path_to(i)
         assert t.depth[i] == len(path) - 1
-        m = t.means[0, -1][None]
+        m, k = t.means[0, -1][None], np.array([root_key])
         c = 0.0
-        for d, q in enumerate(path[1:]):
-            means, chk = pl._steer_check(m, t.target[q][None], np.array([d]))
+        for q in path[1:]:
+            edges, chk = pl.steer_and_check(m, k, t.target[q][None])
             assert chk.feasible[0], f"node {q} infeasible on its current path"
-            c += pl.edge_costs(means, t.target[q][None], np.array([d]))[0]
-            m = means[:, -1]
-        fresh[i] = means[0]
+            c += pl.edge_cost(edges, t.target[q][None])[0]
+            m, k = edges.terminal_means, edges.terminal_keys
+        fresh[i] = edges.means[0]
+        np.testing.assert_array_equal(t.keys[i], edges.keys[0])
         cost[i] = c
     np.testing.assert_allclose(t.means[: t.n], fresh, atol=1e-9)
     np.testing.assert_allclose(t.cost[: t.n], cost, rtol=1e-9, atol=1e-9)
+    # Child lists are exactly the inverse of the parent array.
     for i in range(t.n):
-        for c in t.children[i]:
-            assert t.parent[c] == i
-    assert sum(len(c) for c in t.children) == t.n - 1
+        assert sorted(t.children[i]) == np.flatnonzero(t.parent[: t.n] == i).tolist()
     goal = pl.scenario.goal.contains(t.means[: t.n, -1][:, :2])
     np.testing.assert_array_equal(t.in_goal[: t.n], goal)
     assert pl.goal_nodes == set(np.flatnonzero(goal).tolist())
@@ -119,9 +121,13 @@ def test_stuck_root_is_explained(paper):
 
 def test_callback_stop_and_time_budget(paper):
     res = ofdr.plan(paper, mode="det", iterations=1000, callback=lambda it, pl: it >= 10)
-    assert res.interrupted and res.planner.stats.iterations == 10
+    assert res.interrupted and res.stats["iterations"] == 10 and res.stats["stop_reason"] == "callback"
     res = ofdr.plan(paper, mode="det", iterations=10**6, time_budget=0.2)
-    assert res.planner.stats.iterations < 10**6
+    # Stopped by the budget (not by iterations), and not before it was spent.
+    assert res.stats["stop_reason"] == "time_budget" and not res.interrupted
+    assert res.planning_s >= 0.2
+    res = ofdr.plan(paper, mode="det", iterations=7)
+    assert res.stats["stop_reason"] == "iterations" and res.stats["iterations"] == 7
 
 
 @pytest.mark.parametrize("kw", [dict(metric="euclidean"), dict(near="knearest"),
@@ -144,8 +150,8 @@ def test_polytope_bound_is_less_conservative(one_obstacle):
     starts = np.c_[rng.uniform([-1.0, -0.2], [1.0, 1.8], size=(n, 2)), np.zeros((n, 2))]
     targets = starts[:, :2] + rng.uniform(-0.2, 0.2, size=(n, 2))
     depth = rng.integers(1, 6, size=n)
-    a = face._steer_check(starts, targets, depth)[1]
-    b = poly._steer_check(starts, targets, depth)[1]
+    a = face.steer_and_check(starts, depth * face.T, targets)[1]
+    b = poly.steer_and_check(starts, depth * poly.T, targets)[1]
     assert np.all(b.risk <= a.risk + 1e-12)
     assert np.all(b.step_ok >= a.step_ok)
     assert (b.step_ok & ~a.step_ok).any(), "the polytope bound must accept some step the face bound refuses"
@@ -172,6 +178,57 @@ def test_plan_accepts_none_as_a_value(paper):
     0.2 m default (it used to be dropped as "not given")."""
     free = ofdr.plan(paper, mode="det", iterations=60, seed=1, max_step=None)
     trunc = ofdr.plan(paper, mode="det", iterations=60, seed=1)
-    assert free.planner.options.max_step is None and trunc.planner.options.max_step == 0.2
+    assert free.options.max_step is None and trunc.options.max_step == 0.2
     n = min(free.n_nodes, trunc.n_nodes)
-    assert not np.array_equal(free.planner.tree.target[:n], trunc.planner.tree.target[:n])
+    assert not np.array_equal(free.tree.target[:n], trunc.tree.target[:n])
+
+
+def _tree_state(pl: Planner) -> dict:
+    t = pl.tree
+    arrays = {name: getattr(t, name)[: t.n].copy() for name in t._ARRAYS}
+    return {"arrays": arrays, "children": [list(c) for c in t.children], "goal": set(pl.goal_nodes),
+            "best": pl._best, "index": (pl.index.n, pl.index.points[: pl.index.n].copy())}
+
+
+def _assert_same_state(a: dict, b: dict) -> None:
+    for name, arr in a["arrays"].items():
+        np.testing.assert_array_equal(arr, b["arrays"][name], err_msg=name)
+    assert a["children"] == b["children"] and a["goal"] == b["goal"] and a["best"] == b["best"]
+    assert a["index"][0] == b["index"][0]
+    np.testing.assert_array_equal(a["index"][1], b["index"][1])
+
+
+def test_rejected_rewire_leaves_the_tree_bit_identical(paper):
+    """Every rejected re-parenting (infeasible subtree or a cost that would rise) changes nothing."""
+    pl = Planner(paper, PlannerOptions(mode="dr", risk_allocation="per-obstacle", seed=3))
+    seen = {"rejected": 0, "accepted": 0}
+    orig = pl._try_reparent
+
+    def spy(*args):
+        before = _tree_state(pl)
+        ok = orig(*args)
+        if not ok:
+            _assert_same_state(before, _tree_state(pl))
+            seen["rejected"] += 1
+        else:
+            seen["accepted"] += 1
+        return ok
+
+    pl._try_reparent = spy
+    pl.run(termination=IterationLimit(700))
+    assert seen["rejected"] > 0 and seen["accepted"] > 0, seen
+
+
+def test_neighbour_index_matches_terminal_means_after_a_run(paper):
+    """After adds and rewires, the index holds every node at its current terminal mean."""
+    for metric in ("lqr", "euclidean"):
+        pl = Planner(paper, PlannerOptions(mode="cc", seed=5, metric=metric))
+        pl.index.brute_max = 40  # exercise the KD-tree + buffer path, not only the scan
+        pl.run(termination=IterationLimit(500))
+        assert pl.stats.rewires_accepted > 0 and pl.index.rebuilds > 0
+        n = pl.tree.n
+        coords = pl._coords(pl.tree.means[:n, -1])
+        assert pl.index.n == n
+        np.testing.assert_allclose(pl.index.points[:n], coords, atol=1e-12)
+        for i in range(0, n, 7):  # the queries find each node where it now is
+            assert i in pl.index.within(coords[i], 1e-9)

@@ -48,8 +48,8 @@ def _brute_mahalanobis(poly: ConvexPolygon, mu, cov, n=20000):
 def test_polytope_bound_is_exact_and_below_face_bound(one_obstacle):
     pl_face = Planner(one_obstacle, PlannerOptions(mode="dr"))
     pl_poly = Planner(one_obstacle, PlannerOptions(mode="dr", risk_bound="polytope"))
-    pl_poly.cache.ensure(20)
-    pl_face.cache.ensure(20)
+    pl_poly.propagator.covariances.ensure(20)
+    pl_face.propagator.covariances.ensure(20)
     poly = one_obstacle.obstacles[0].shape
     rng = np.random.default_rng(5)
     for _ in range(40):
@@ -60,7 +60,7 @@ def test_polytope_bound_is_exact_and_below_face_bound(one_obstacle):
         m = np.r_[mu, 0.0, 0.0]
         r_poly = pl_poly.checker.point_risk(m[None], np.array([tau]))[0, 0]
         r_face = pl_face.checker.point_risk(m[None], np.array([tau]))[0, 0]
-        cov = pl_poly.cache.true_cov(tau)[:2, :2]
+        cov = pl_poly.propagator.store.true_cov(tau)[:2, :2]
         dC = _brute_mahalanobis(poly, mu, cov)
         np.testing.assert_allclose(r_poly, 1 / (1 + dC**2), rtol=2e-3)
         assert r_poly <= r_face + 1e-12
@@ -114,7 +114,7 @@ def test_feasible_sets_are_nested_det_cc_dr(paper, alloc):
     starts = np.c_[rng.uniform([-1.2, -0.1], [1.2, 2.1], size=(n, 2)), rng.normal(0, 0.3, (n, 2))]
     targets = starts[:, :2] + rng.uniform(-0.2, 0.2, size=(n, 2))
     depth = rng.integers(0, 6, size=n)
-    feas = {m: pl._steer_check(starts, targets, depth)[1].feasible for m, pl in pls.items()}
+    feas = {m: pl.steer_and_check(starts, depth * pl.T, targets)[1].feasible for m, pl in pls.items()}
     assert np.all(feas["det"] >= feas["cc"]) and np.all(feas["cc"] >= feas["dr"])
     assert feas["dr"].sum() > 0 and feas["det"].sum() > feas["dr"].sum()
 
@@ -124,7 +124,7 @@ def test_edge_through_obstacle_is_infeasible_in_every_mode(one_obstacle):
         pl = Planner(one_obstacle, PlannerOptions(mode=mode))
         # Fast pass straight through the obstacle: endpoints on either side, segment crosses it.
         start = np.array([[-0.1, 0.4, 0.0, 3.0]])
-        means, chk = pl._steer_check(start, np.array([[-0.1, 1.1]]), np.array([2]))
+        _, chk = pl.steer_and_check(start, np.array([2 * pl.T]), np.array([[-0.1, 1.1]]))
         assert not chk.feasible[0]
         assert not chk.segment_ok[0].all() or not chk.step_ok[0].all()
 
@@ -133,7 +133,7 @@ def test_optimal_allocation_risk_sum_within_alpha(paper):
     pl = Planner(paper, PlannerOptions(mode="cc"))
     rng = np.random.default_rng(3)
     starts = np.c_[rng.uniform([-1.2, -0.1], [1.2, 2.1], size=(300, 2)), np.zeros((300, 2))]
-    _, chk = pl._steer_check(starts, starts[:, :2] + 0.1, np.full(300, 3))
+    _, chk = pl.steer_and_check(starts, np.full(300, 3 * pl.T), starts[:, :2] + 0.1)
     ok = chk.feasible
     assert ok.any()
     assert np.all(chk.risk[ok].sum(axis=-1) <= 0.05 + 1e-12)

@@ -60,7 +60,9 @@ def _normalise(name: str, value: Any) -> Any:
             return int(value)
         if not isinstance(value, numbers.Real):
             raise OptionError(f"{name}: expected {want}{none_hint}, got {value!r}")
-        x = float(value)
+        # A float32 sweep value means its shortest decimal (np.float32(0.05) is 0.05, not
+        # 0.0500000007...): the number the user wrote, not its binary neighbour.
+        x = float(str(value)) if isinstance(value, np.floating) and value.dtype.itemsize < 8 else float(value)
         if math.isnan(x):
             raise OptionError(f"{name}: expected {want}{none_hint}, got NaN")
         if name in NONE_OK and x == math.inf:

@@ -8,10 +8,11 @@ shape differs.
 * ``uniform`` — ``U(−√3, √3)`` per coordinate.
 * ``laplace`` — Laplace with scale ``1/√2`` per coordinate.
 * ``student-t[:ν]`` — Student-t with ``ν > 2`` degrees of freedom, scaled by ``sqrt((ν − 2)/ν)``
-  (default ν = 5).
+  (default ν = 5). ν must be finite: ``student-t:inf`` is refused (its limit is ``gaussian``; ask
+  for that by name) rather than drawn as ``t(∞) · sqrt(∞/∞)`` = NaN.
 * ``sparse[:p]`` — 0 with probability ``1 − p``, ``±1/√p`` with probability ``p/2`` each, per
   coordinate: rare, large shocks (default p = 0.05).
-* ``worst-case`` — built per plan (see :mod:`ofdr.validate`): the stacked noise is
+* ``worst-case`` — built per plan (see :mod:`ofdr.montecarlo.validate`): the stacked noise is
   ``η = ĝ ξ + (I − ĝĝᵀ) ζ`` with ``ξ`` the two-point variable that makes Cantelli's bound tight on
   the plan's most critical face and ``ζ`` Gaussian.
 """
@@ -27,6 +28,30 @@ from ofdr.errors import OptionError
 FAMILIES = ("gaussian", "uniform", "laplace", "student-t", "sparse", "worst-case")
 
 
+_DEFAULT_PARAM = {"student-t": 5.0, "sparse": 0.05}
+
+
+def _check_family(name: str, param: float | None) -> str | None:
+    """Why ``(name, param)`` is not a usable family, or None when it is."""
+    if name not in FAMILIES:
+        return f"unknown family {name!r} (known: {', '.join(FAMILIES)})"
+    if name not in _DEFAULT_PARAM:
+        return None if param is None else f"family {name} takes no parameter"
+    if param is None:
+        return f"{name} needs a parameter"
+    if isinstance(param, bool) or not isinstance(param, int | float | np.integer | np.floating):
+        return f"{name} parameter must be a number, got {param!r}"
+    value = float(param)
+    if not np.isfinite(value):
+        hint = " (its limit is the gaussian family: ask for gaussian)" if name == "student-t" else ""
+        return f"{name} parameter must be finite, got {value:g}{hint}"
+    if name == "student-t" and not value > 2:
+        return f"student-t needs nu > 2 for a finite covariance, got {value:g}"
+    if name == "sparse" and not (0 < value <= 1):
+        return f"sparse needs p in (0, 1], got {value:g}"
+    return None
+
+
 @dataclass(frozen=True)
 class NoiseFamily:
     """A noise family and its shape parameter.
@@ -36,11 +61,26 @@ class NoiseFamily:
     name : str
         One of :data:`FAMILIES`.
     param : float or None
-        ν for ``student-t``, p for ``sparse``, unused otherwise.
+        ν for ``student-t`` (finite, > 2), p for ``sparse`` (in (0, 1]), None otherwise; None for
+        those two means the default (5 and 0.05).
+
+    Raises
+    ------
+    OptionError
+        For an unknown name or a parameter out of range, NaN or infinite.
     """
 
     name: str
     param: float | None = None
+
+    def __post_init__(self) -> None:
+        param = self.param
+        if param is None and self.name in _DEFAULT_PARAM:
+            param = _DEFAULT_PARAM[self.name]
+        problem = _check_family(self.name, param)
+        if problem is not None:
+            raise OptionError(f"noise family: {problem}")
+        object.__setattr__(self, "param", None if param is None else float(param))
 
     @property
     def label(self) -> str:
@@ -55,11 +95,12 @@ class NoiseFamily:
             return rng.uniform(-np.sqrt(3.0), np.sqrt(3.0), shape)
         if n == "laplace":
             return rng.laplace(0.0, 1.0 / np.sqrt(2.0), shape)
+        assert self.param is not None
         if n == "student-t":
-            nu = float(self.param)
+            nu = self.param
             return rng.standard_t(nu, shape) * np.sqrt((nu - 2.0) / nu)
         if n == "sparse":
-            p = float(self.param)
+            p = self.param
             u = rng.random(shape)
             mag = 1.0 / np.sqrt(p)
             return np.where(u < p / 2, mag, np.where(u < p, -mag, 0.0))
@@ -67,24 +108,25 @@ class NoiseFamily:
 
 
 def parse_family(text: str) -> NoiseFamily:
-    """Parse ``name[:param]``; raises :class:`OptionError` naming the problem."""
+    """Parse ``name[:param]``; raises :class:`OptionError` naming the problem.
+
+    Parameters must be finite numbers: ``student-t:inf``, ``sparse:nan`` are refused.
+    """
     name, _, param = text.strip().partition(":")
     if name not in FAMILIES:
         raise OptionError(f"--noise: unknown family {name!r} (known: {', '.join(FAMILIES)})")
-    if name in ("student-t", "sparse"):
-        default = 5.0 if name == "student-t" else 0.05
+    value: float | None = None
+    if name in _DEFAULT_PARAM:
         try:
-            value = float(param) if param else default
+            value = float(param) if param else _DEFAULT_PARAM[name]
         except ValueError:
             raise OptionError(f"--noise: {name} parameter must be a number, got {param!r}") from None
-        if name == "student-t" and not value > 2:
-            raise OptionError(f"--noise: student-t needs nu > 2 for a finite covariance, got {value:g}")
-        if name == "sparse" and not (0 < value <= 1):
-            raise OptionError(f"--noise: sparse needs p in (0, 1], got {value:g}")
-        return NoiseFamily(name, value)
-    if param:
+    elif param:
         raise OptionError(f"--noise: family {name} takes no parameter")
-    return NoiseFamily(name)
+    problem = _check_family(name, value)
+    if problem is not None:
+        raise OptionError(f"--noise: {problem}")
+    return NoiseFamily(name, value)
 
 
 def parse_families(text: str) -> list[NoiseFamily]:
@@ -92,6 +134,10 @@ def parse_families(text: str) -> list[NoiseFamily]:
     fams = [parse_family(t) for t in text.split(",") if t.strip()]
     if not fams:
         raise OptionError("--noise: give at least one family, e.g. gaussian,sparse,worst-case")
+    labels = [f.label for f in fams]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise OptionError(f"--noise: family {dup[0]} is listed twice")
     return fams
 
 

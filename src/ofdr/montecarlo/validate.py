@@ -66,16 +66,6 @@ class WorstCase:
     dprime: float = 0.0
 
 
-def _nearest_on_polygon(q: np.ndarray, verts: np.ndarray) -> np.ndarray:
-    """Nearest boundary point of a polygon (vertices (K, 2)) to ``q`` (2,)."""
-    a, b = verts, np.roll(verts, -1, axis=0)
-    ab = b - a
-    den = np.maximum(np.sum(ab * ab, axis=1), 1e-300)
-    t = np.clip(np.sum((q - a) * ab, axis=1) / den, 0.0, 1.0)
-    pts = a + t[:, None] * ab
-    return pts[np.argmin(np.sum((pts - q) ** 2, axis=1))]
-
-
 @dataclass(eq=False)
 class FamilyReport:
     """Monte Carlo figures of one noise family (arrays over steps ``0..N``, step 0 the root)."""

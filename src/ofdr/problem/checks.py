@@ -113,6 +113,8 @@ def as_vector(
 
 def check_coordinates(name: str, value: object, error: type[Exception] = ScenarioError) -> None:
     """Refuse non-finite or absurdly large coordinates of a region before it is built."""
+    if value is None:
+        return
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):

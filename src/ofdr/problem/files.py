@@ -1,8 +1,11 @@
 """Reading scenarios from dictionaries and TOML files.
 
-The file schema is checked by pydantic (unknown keys and wrong types are reported with their key
-path); the numerical checks (shapes, symmetry, PSD, convexity, start/goal placement) are those of
-the dataclasses in :mod:`ofdr.scenario`.
+The file schema is checked by pydantic in strict mode (unknown keys and wrong types are reported
+with their key path; ``"1"`` or ``true`` are not numbers, ``5.0`` is not an integer); the numerical
+checks (shapes, symmetry, PSD, convexity, start/goal placement, controllability, ...) are those of
+the dataclasses in :mod:`ofdr.problem.scenario`, and the ``[planner]`` table is checked as
+:class:`~ofdr.options.PlannerOptions` (``"none"`` stands for no limit in ``max_step``,
+``time_budget`` and ``mu_max``). Every error names the file.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
 from ofdr.errors import ScenarioError
-from ofdr.problem.checks import read_text_file
+from ofdr.problem.checks import check_coordinates, read_text_file
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
 
@@ -22,7 +25,7 @@ Matrix = list[list[float]]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class _Robot(_Strict):
@@ -58,7 +61,7 @@ class _Controller(_Strict):
 class _Region(_Strict):
     """A convex region given by exactly one of ``vertices``, ``box`` or ``rect``."""
 
-    name: str = ""
+    name: str | None = None
     vertices: Matrix | None = None
     box: list[float] | None = None
     rect: list[float] | None = None
@@ -75,6 +78,8 @@ class _Region(_Strict):
         return self
 
     def polygon(self, label: str) -> ConvexPolygon:
+        for form in ("vertices", "box", "rect"):
+            check_coordinates(f"{label}.{form}", getattr(self, form))
         if self.vertices is not None:
             return ConvexPolygon.from_vertices(self.vertices, label)
         if self.box is not None:
@@ -108,16 +113,47 @@ class _Scenario(_Strict):
     planner: dict[str, Any] = {}
 
 
+_EXPECTED = {"float_type": "a number", "int_type": "an integer", "string_type": "a string",
+             "list_type": "a list", "dict_type": "a table", "model_type": "a table",
+             "bool_type": "true or false"}
+
+
 def _format_pydantic(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"])
+    loc = _location(first["loc"])
     msg = first["msg"]
     if first["type"] == "extra_forbidden":
         msg = "unknown key (check its spelling against the README's scenario format)"
     elif first["type"] == "missing":
         msg = "required key is missing"
+    elif first["type"] in _EXPECTED:
+        got = first.get("input")
+        kind = ("the boolean " if isinstance(got, bool) else "the string " if isinstance(got, str)
+                else "")
+        hint = " (write numbers without quotes)" if isinstance(got, str) and first["type"] in (
+            "float_type", "int_type") else ""
+        msg = f"expected {_EXPECTED[first['type']]}, got {kind}{_toml_repr(got)}{hint}"
     more = f" (and {len(err.errors()) - 1} more problems)" if len(err.errors()) > 1 else ""
     return f"{source}: {loc or 'scenario'}: {msg}{more}"
+
+
+def _location(loc: tuple) -> str:
+    """``("obstacles", 2, "mean", 0)`` → ``obstacles[2].mean[0]``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def _toml_repr(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, dict | list) and len(repr(value)) > 60:
+        return "a " + ("table" if isinstance(value, dict) else "list")
+    return repr(value)
 
 
 def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
@@ -141,6 +177,10 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
             s.controller.horizon, s.controller.Q, s.controller.R,
             s.controller.QT if s.controller.QT is not None else s.controller.Q,
         )
+        for i, o in enumerate(s.obstacles):
+            if o.name is not None and not o.name.strip():
+                raise ScenarioError(f"obstacles[{i}].name: is empty; give a name or leave the key out "
+                                    f"for the default O{i + 1}")
         obstacles = tuple(
             Obstacle(
                 o.polygon(f"obstacles[{i}]"), o.name or f"O{i + 1}", kind=o.kind, motion=o.motion,
@@ -182,5 +222,6 @@ def dump_scenario_toml(scenario: Scenario) -> str:
     import tomli_w
 
     d = scenario.to_dict()
-    d["planner"] = {k: v for k, v in d["planner"].items() if v is not None}
+    # TOML has no null: an option set to None (no limit) is written as the string "none".
+    d["planner"] = {k: ("none" if v is None else v) for k, v in d["planner"].items()}
     return tomli_w.dumps(d)

@@ -307,3 +307,100 @@ def whiten_polygons(
     length = np.linalg.norm(nrm, axis=-1)
     safe = np.where(length > 0, length, 1.0)
     return Wh, verts, nrm / safe[..., None], np.where(length > 0, offsets / safe, 1.0)
+
+
+def nearest_boundary_point(q: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest point on the boundary of polygons to query points, and its distance.
+
+    The boundary is the closed chain of edges ``vertices[k] → vertices[k+1]`` (the last back to the
+    first); padded polygons (last vertex repeated, see :func:`pad_polygons`) are fine, their padding
+    edges have zero length. A point inside the polygon gets the nearest point of the boundary too.
+
+    Parameters
+    ----------
+    q : numpy.ndarray, shape (..., 2)
+    vertices : numpy.ndarray, shape (..., K, 2)
+        Broadcast against ``q``.
+
+    Returns
+    -------
+    point : numpy.ndarray, shape (..., 2)
+    distance : numpy.ndarray, shape (...)
+    """
+    q = np.asarray(q, dtype=float)
+    a = np.asarray(vertices, dtype=float)
+    b = np.roll(a, -1, axis=-2)
+    ab = b - a
+    qa = q[..., None, :] - a
+    den = np.sum(ab * ab, axis=-1)
+    t = np.clip(np.sum(qa * ab, axis=-1) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+    pts = a + t[..., None] * ab
+    d2 = np.sum((q[..., None, :] - pts) ** 2, axis=-1)
+    k = np.argmin(d2, axis=-1)
+    point = np.take_along_axis(pts, k[..., None, None], axis=-2)[..., 0, :]
+    dist = np.sqrt(np.take_along_axis(d2, k[..., None], axis=-1)[..., 0])
+    return point, dist
+
+
+def halfspaces_to_vertices(normals: np.ndarray, offsets: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Vertices, counter-clockwise, of the bounded convex polygon ``{p : normals @ p <= offsets}``.
+
+    Faces with a zero normal (padding, see :func:`pad_polygons`) are ignored; redundant faces are
+    allowed (every pairwise intersection of face lines is tried and kept when it satisfies all
+    faces, then duplicates are merged).
+
+    Parameters
+    ----------
+    normals : numpy.ndarray, shape (K, 2)
+        Outward normals (any non-zero length).
+    offsets : numpy.ndarray, shape (K,)
+    tol : float
+        Relative tolerance for "satisfies a face" and for merging vertices.
+
+    Returns
+    -------
+    numpy.ndarray, shape (V, 2)
+
+    Raises
+    ------
+    ValueError
+        If the half-spaces are not finite, leave the region unbounded, or bound no polygon of
+        positive area.
+    """
+    nrm = np.asarray(normals, dtype=float)
+    off = np.asarray(offsets, dtype=float)
+    if nrm.ndim != 2 or nrm.shape[1] != 2 or off.shape != (nrm.shape[0],):
+        raise ValueError("normals must be (K, 2) and offsets (K,)")
+    if not (np.all(np.isfinite(nrm)) and np.all(np.isfinite(off))):
+        raise ValueError("half-spaces contain NaN or infinite values")
+    length = np.linalg.norm(nrm, axis=1)
+    real = length > 0
+    nrm, off = nrm[real] / length[real, None], off[real] / length[real]
+    if nrm.shape[0] < 3:
+        raise ValueError("fewer than 3 half-spaces cannot bound a polygon")
+    ang = np.sort(np.arctan2(nrm[:, 1], nrm[:, 0]))
+    gaps = np.diff(np.concatenate([ang, ang[:1] + 2 * np.pi]))
+    if gaps.max() >= np.pi - 1e-12:
+        raise ValueError("the half-spaces leave the region unbounded")
+    i, j = np.triu_indices(nrm.shape[0], k=1)
+    det = nrm[i, 0] * nrm[j, 1] - nrm[i, 1] * nrm[j, 0]
+    ok = np.abs(det) > 1e-12
+    i, j, det = i[ok], j[ok], det[ok]
+    x = (off[i] * nrm[j, 1] - nrm[i, 1] * off[j]) / det
+    y = (nrm[i, 0] * off[j] - off[i] * nrm[j, 0]) / det
+    pts = np.stack([x, y], axis=1)
+    scale = max(1.0, float(np.abs(off).max()))
+    pts = pts[np.all(pts @ nrm.T <= off + tol * scale, axis=1)]
+    keep: list[np.ndarray] = []
+    for p in pts:
+        if not any(np.linalg.norm(p - k) <= tol * scale for k in keep):
+            keep.append(p)
+    if len(keep) < 3:
+        raise ValueError("the half-spaces bound no polygon of positive area")
+    v = np.array(keep)
+    c = v.mean(axis=0)
+    v = v[np.argsort(np.arctan2(v[:, 1] - c[1], v[:, 0] - c[0]))]
+    area2 = float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
+    if area2 <= (tol * scale) ** 2:
+        raise ValueError("the half-spaces bound no polygon of positive area")
+    return v

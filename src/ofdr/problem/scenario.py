@@ -2,18 +2,42 @@
 
 A :class:`Scenario` is a validated, immutable description of one planning problem. It converts to
 and from a plain dictionary (the ``scenario`` entry of ``result.json``) and loads from TOML files
-with the same content (:mod:`ofdr.scenario_file`).
+with the same content (:mod:`ofdr.problem.files`).
+
+Besides shapes, symmetry and definiteness, a scenario is refused up front when it cannot be planned
+sensibly: inputs that cannot move the position (controllability), LQR gains that overflow,
+magnitudes beyond :data:`~ofdr.problem.checks.MAX_MAGNITUDE`, a horizon whose covariance cache would
+exceed :data:`~ofdr.problem.checks.MEMORY_LIMIT_BYTES`, a start on the workspace boundary, duplicate
+or empty names, a random walk without process noise and an invalid ``planner`` table. Two things
+are only warned about (:class:`~ofdr.errors.ScenarioWarning`), because they can be meant: sensors
+that cannot locate the position (dead reckoning; ``det`` plans are unaffected) and an obstacle
+entirely outside the workspace (a wall beyond the boundary still adds risk).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ofdr.errors import ScenarioError
-from ofdr.problem.checks import as_matrix, as_vector, check_covariance, check_index
+from ofdr.errors import OfdrError, ScenarioError, ScenarioWarning
+from ofdr.problem.checks import (
+    MAX_MAGNITUDE,
+    MEMORY_LIMIT_BYTES,
+    as_int,
+    as_matrix,
+    as_real,
+    as_vector,
+    check_covariance,
+    check_index,
+    planner_reserve_bytes,
+    uncontrollable_position,
+    unobservable_position,
+)
 from ofdr.problem.geometry import ConvexPolygon
 
 ROOT_BELIEFS = ("measured", "prior")
@@ -67,14 +91,23 @@ class RobotModel:
                 "noise.V / sensor.H: the measurement noise covariance H V H^T is singular; every "
                 "measured output needs some noise (give V positive variances)"
             )
-        if not (np.isfinite(self.dt) and self.dt > 0):
+        dt = as_real("robot.dt", self.dt)
+        if not (np.isfinite(dt) and 0 < dt <= MAX_MAGNITUDE):
             raise ScenarioError(f"robot.dt: must be a positive number of seconds, got {self.dt}")
         pos = check_index("robot.position_index", self.position_index, n)
         if len(pos) != 2:
             raise ScenarioError("robot.position_index: must name exactly two state indices (x, y)")
+        deficit = uncontrollable_position(A, B, pos)
+        if deficit:
+            what = "B is zero" if not np.any(B) else f"{deficit} of the 2 position directions cannot be reached"
+            raise ScenarioError(
+                f"robot.B: (A, B) cannot steer the position (states {pos[0]}, {pos[1]}): the position rows "
+                f"of [B, AB, ..., A^{n - 1}B] have rank {2 - deficit} < 2 ({what}); every planar "
+                "direction needs an input that moves it"
+            )
         for k, v in dict(A=A, B=B, G=G, C=C, H=H, W=W, V=V, position_index=pos).items():
             object.__setattr__(self, k, v)
-        object.__setattr__(self, "dt", float(self.dt))
+        object.__setattr__(self, "dt", dt)
 
     @property
     def n(self) -> int:
@@ -105,14 +138,42 @@ class Controller:
     QT: np.ndarray
 
     def check(self, robot: RobotModel) -> Controller:
-        if int(self.horizon) != self.horizon or self.horizon < 1:
+        horizon = as_int("controller.horizon", self.horizon)
+        if horizon < 1:
             raise ScenarioError(f"controller.horizon: must be an integer >= 1, got {self.horizon}")
         Q = check_covariance("controller.Q", self.Q, robot.n)
         QT = check_covariance("controller.QT", self.QT, robot.n)
+        try:
+            R_shape = np.shape(np.array(self.R, dtype=float))
+        except (TypeError, ValueError):
+            R_shape = ()
+        if len(R_shape) == 2 and R_shape[0] == R_shape[1] and R_shape[0] != robot.m:
+            # R is a well-formed weight for R_shape[0] inputs; B disagrees on the input count.
+            raise ScenarioError(
+                f"robot.B: has {robot.m} columns (inputs) but controller.R weighs {R_shape[0]}; "
+                f"expected robot.B of shape {robot.n} x {R_shape[0]} (one column per input), or give "
+                f"controller.R as {robot.m} x {robot.m}"
+            )
         R = check_covariance("controller.R", self.R, robot.m)
         if np.min(np.linalg.eigvalsh(R)) <= 0:
             raise ScenarioError("controller.R: must be positive definite (every input needs a cost)")
-        return Controller(int(self.horizon), Q, R, QT)
+        return Controller(horizon, Q, R, QT)
+
+
+def _check_polygon_magnitude(name: str, poly: ConvexPolygon) -> None:
+    if float(np.abs(poly.vertices).max()) > MAX_MAGNITUDE:
+        raise ScenarioError(f"{name}: coordinates beyond ±{MAX_MAGNITUDE:.0e}; rescale the units")
+
+
+def _disjoint(region: ConvexPolygon, vertices: np.ndarray, shape: ConvexPolygon) -> bool:
+    """Whether the polygon with ``vertices`` (faces of ``shape``) has no interior point in ``region``.
+
+    Separating-axis test over the faces of both convex polygons (touching counts as disjoint).
+    """
+    if np.any(np.min(vertices @ region.normals.T - region.offsets, axis=0) >= 0):
+        return True
+    offsets = shape.offsets + shape.normals @ (vertices[0] - shape.vertices[0])
+    return bool(np.any(np.min(region.vertices @ shape.normals.T - offsets, axis=0) >= 0))
 
 
 OBSTACLE_KINDS = ("known", "estimated")
@@ -160,6 +221,11 @@ class Obstacle:
     sensor_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str):
+            raise ScenarioError(f"obstacle name: expected a string, got {self.name!r}")
+        if not isinstance(self.shape, ConvexPolygon):
+            raise ScenarioError(f"obstacle {self.name}: shape must be a ConvexPolygon, got "
+                                f"{type(self.shape).__name__}")
         label = f"obstacle {self.name}" if self.name else "obstacle"
         if self.kind not in OBSTACLE_KINDS:
             raise ScenarioError(f"{label}.kind: must be one of {', '.join(OBSTACLE_KINDS)}, "
@@ -185,6 +251,11 @@ class Obstacle:
                                 f"{what}, got {mean.size} numbers")
         object.__setattr__(self, "mean", as_vector(f"{label}.mean", mean, dim))
         object.__setattr__(self, "cov", check_covariance(f"{label}.cov", self.cov, dim))
+        if self.process_cov is None and self.motion == "random-walk":
+            raise ScenarioError(
+                f"{label}.process_cov: motion \"random-walk\" needs process_cov (the covariance of "
+                "its step); without it the obstacle does not move, so say motion = \"static\""
+            )
         if self.process_cov is not None:
             if self.motion == "static":
                 raise ScenarioError(f"{label}.process_cov: a static obstacle has no process noise; "
@@ -262,21 +333,43 @@ class Scenario:
     description: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ScenarioError(f"name: must be a non-empty string (it names outputs and figures), "
+                                f"got {self.name!r}")
+        if not isinstance(self.description, str):
+            raise ScenarioError(f"description: expected a string, got {self.description!r}")
+        for key, cls in (("robot", RobotModel), ("controller", Controller),
+                         ("workspace", ConvexPolygon), ("goal", ConvexPolygon)):
+            if not isinstance(getattr(self, key), cls):
+                raise ScenarioError(f"{key}: expected a {cls.__name__}, got {type(getattr(self, key)).__name__}")
         n = self.robot.n
         object.__setattr__(self, "controller", self.controller.check(self.robot))
         object.__setattr__(self, "start_mean", as_vector("start.mean", self.start_mean, n))
         object.__setattr__(self, "start_cov", check_covariance("start.cov", self.start_cov, n))
-        object.__setattr__(self, "obstacles", tuple(self.obstacles))
+        object.__setattr__(self, "obstacles", self._named_obstacles())
         if self.root not in ROOT_BELIEFS:
             raise ScenarioError(f"root: must be one of {', '.join(ROOT_BELIEFS)}, got {self.root!r}")
+        object.__setattr__(self, "planner", self._checked_planner())
+        for key in ("workspace", "goal"):
+            _check_polygon_magnitude(key, getattr(self, key))
+        for i, ob in enumerate(self.obstacles):
+            _check_polygon_magnitude(f"obstacles[{i}]", ob.shape)
         p = self.start_mean[list(self.robot.position_index)]
         if not self.workspace.contains(p):
             raise ScenarioError(
                 f"start.mean: start position ({p[0]:g}, {p[1]:g}) is outside the workspace; "
                 "move the start or enlarge the workspace"
             )
+        ws = self.workspace
+        size = max(float(np.ptp(ws.vertices, axis=0).max()), 1e-300)
+        if np.max(ws.normals @ p - ws.offsets) >= -1e-9 * size:
+            raise ScenarioError(
+                f"start.mean: start position ({p[0]:g}, {p[1]:g}) is on the workspace boundary; "
+                "move it inside (on the boundary half of the start's uncertainty lies outside the "
+                "workspace, as touching an obstacle counts as inside it)"
+            )
         for i, ob in enumerate(self.obstacles):
-            label = ob.name or f"#{i}"
+            label = ob.name
             if ob.kind == "known" and ob.shape.contains(p):
                 raise ScenarioError(
                     f"start.mean: start position ({p[0]:g}, {p[1]:g}) is inside obstacle "
@@ -296,6 +389,118 @@ class Scenario:
                 if ob.kind == "known" and ob.shape.contains_polygon(self.goal)]
         if free:
             raise ScenarioError(f"goal: the goal region lies entirely inside obstacle {free[0].name}")
+        self._check_observable()
+        self._check_memory()
+        self._check_gains()
+        self._warn_outside()
+
+    def _named_obstacles(self) -> tuple[Obstacle, ...]:
+        """The obstacles, unnamed ones called ``O<i+1>``; names must be unique."""
+        out: list[Obstacle] = []
+        seen: dict[str, int] = {}
+        for i, ob in enumerate(self.obstacles):
+            if not isinstance(ob, Obstacle):
+                raise ScenarioError(f"obstacles[{i}]: expected an Obstacle, got {type(ob).__name__}")
+            if not ob.name.strip():
+                if ob.name:
+                    raise ScenarioError(f"obstacles[{i}].name: is blank; give a name or leave it out "
+                                        f"for the default O{i + 1}")
+                ob = dataclasses.replace(ob, name=f"O{i + 1}")
+            if ob.name in seen:
+                raise ScenarioError(
+                    f"obstacles[{i}].name: {ob.name!r} is also the name of obstacles[{seen[ob.name]}]; "
+                    "give each obstacle its own name (messages and result files refer to obstacles by "
+                    "name; unnamed obstacles are called O1, O2, ... by position)"
+                )
+            seen[ob.name] = i
+            out.append(ob)
+        return tuple(out)
+
+    def _checked_planner(self) -> dict[str, Any]:
+        """The ``planner`` table validated as planner options, values in canonical types."""
+        from ofdr.options import PlannerOptions
+
+        if not isinstance(self.planner, Mapping):
+            raise ScenarioError(f"planner: expected a table of planner options, got {self.planner!r}")
+        try:
+            opts = PlannerOptions.from_mapping(self.planner)
+        except OfdrError as err:
+            raise ScenarioError(f"planner.{err}") from None
+        return {k: getattr(opts, k) for k in self.planner}
+
+    def _check_observable(self) -> None:
+        """Warn when the robot's sensors cannot locate its position (a rank test of (A, C)).
+
+        A warning, not an error: planning stays correct (the risk checks use the growing
+        uncertainty, and ``det`` ignores it), as for a robot that navigates by dead reckoning.
+        Skipped when an estimated obstacle is measured relative to the robot: the robot is then
+        located relative to that obstacle, which is what its risk depends on.
+        """
+        if any(ob.kind == "estimated" and ob.sensor == "relative" for ob in self.obstacles):
+            return
+        r = self.robot
+        missing = unobservable_position(r.A, r.C, r.position_index)
+        if missing:
+            what = "the robot has no sensor rows" if r.C.shape[0] == 0 else (
+                f"{missing} of the 2 position coordinates cannot be inferred from y = C x + H v")
+            warnings.warn(
+                f"sensor.C: (A, C) cannot locate the position (states {r.position_index[0]}, "
+                f"{r.position_index[1]}): {what}, so its uncertainty only grows and cc/dr plans will "
+                "stall after a few edges; measure the position, or an obstacle relative to the robot",
+                ScenarioWarning, stacklevel=4,
+            )
+
+    def _check_memory(self) -> None:
+        nz = self.robot.n + sum(ob.state_dim for ob in self.obstacles)
+        p = self.robot.C.shape[0] + sum(2 for ob in self.obstacles
+                                        if ob.kind == "estimated" and ob.sensor != "none")
+        faces = max((ob.shape.n_faces for ob in self.obstacles), default=0)
+        T = self.controller.horizon
+        need = planner_reserve_bytes(T, nz, len(self.obstacles), faces, p)
+        if need > MEMORY_LIMIT_BYTES:
+            raise ScenarioError(
+                f"controller.horizon: {T} steps per edge need about {need / 2**30:.1f} GiB before "
+                f"planning starts (covariance cache and tree, {nz} states), more than the limit "
+                f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB; use fewer steps per edge (a horizon of "
+                f"{int(T * MEMORY_LIMIT_BYTES / need)} or less fits)"
+            )
+
+    def _check_gains(self) -> None:
+        """The LQR recursion of the steering law must give finite gains."""
+        from ofdr.belief.lqr import lqr_tracking
+
+        r, c = self.robot, self.controller
+        try:
+            with np.errstate(all="ignore"):
+                g = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, c.horizon)
+            finite = all(np.all(np.isfinite(a)) for a in (g.K, g.F, g.P))
+        except np.linalg.LinAlgError:
+            finite = False
+        if not finite:
+            big = max((("robot.A", r.A), ("robot.B", r.B), ("controller.Q", c.Q),
+                       ("controller.QT", c.QT)), key=lambda kv: float(np.abs(kv[1]).max()))
+            raise ScenarioError(
+                f"{big[0]}: the LQR steering gains overflow over the horizon of {c.horizon} steps "
+                f"(largest entry {float(np.abs(big[1]).max()):.3g}); rescale the model's units or "
+                "shorten controller.horizon"
+            )
+
+    def _warn_outside(self) -> None:
+        """Warn about obstacles that lie entirely outside the workspace (they still add risk)."""
+        for i, ob in enumerate(self.obstacles):
+            if ob.kind == "known":
+                shape = ob.shape.vertices
+            elif ob.motion == "static":
+                shape = ob.shape.vertices + ob.mean[:2]
+            else:
+                continue  # a moving obstacle may enter later
+            if _disjoint(self.workspace, shape, ob.shape):
+                warnings.warn(
+                    f"obstacles[{i}] ({ob.name}): lies entirely outside the workspace; the mean path "
+                    "cannot reach it but its risk still counts near the boundary (fine for a wall "
+                    "beyond the boundary, otherwise check its coordinates)",
+                    ScenarioWarning, stacklevel=4,
+                )
 
     @property
     def position_index(self) -> tuple[int, int]:

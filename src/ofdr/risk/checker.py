@@ -96,8 +96,7 @@ class FaceStatistics:
 
     def __init__(self, model: StateModel, store: BeliefStore) -> None:
         self.model, self.store = model, store
-        n_obs = model.n_obstacles
-        F = model.face_offsets.shape[1] if n_obs else 0
+        n_obs, F = model.face_offsets.shape
         self._n = 0
         self.sigma = np.zeros((0, n_obs, F))
         self.sigma_fm = np.zeros((0, F * n_obs))
@@ -254,7 +253,7 @@ class RiskChecker:
         self, means: np.ndarray, keys: np.ndarray, risk: np.ndarray, s: np.ndarray, sigma: np.ndarray
     ) -> np.ndarray:
         """Whether each segment enters an obstacle inflated by its allocated margin, (N, T)."""
-        F = self._F
+        F, n_obs = self._F, self.n_obs
         if self.allocation == "optimal":
             kappa = tightening(self.mode, bounds.allocated(risk, self.allocation, self.alpha))
             if self.bound == "polytope":
