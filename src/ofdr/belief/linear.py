@@ -19,7 +19,7 @@ from ofdr.belief.kalman import kalman_predict, kalman_update
 from ofdr.belief.lqr import LQRGains, lqr_tracking
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.problem.model import StateModel
-from ofdr.problem.scenario import Scenario
+from ofdr.problem.scenario import RobotModel, Scenario
 
 
 def embed_gains(env: StateModel, gains: LQRGains) -> tuple[np.ndarray, np.ndarray]:
@@ -177,7 +177,7 @@ class LinearPropagator:
         self.horizon = T = c.horizon
         self.gains = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, T)
         self.Kz, self.Fp = embed_gains(model, self.gains)
-        self.root_cov, self.root_gain = root_belief(model, model.prior_cov, scenario.root == "measured")
+        self.root_cov, self.root_gain = root_belief(model, model.prior_cov, scenario.root, scenario.robot)
         self.covariances = DepthCovariances(model, self.Kz, self.root_cov, self.root_gain)
         self.covariances.ensure(4 * T)
         self.store = self.covariances.store
@@ -203,8 +203,42 @@ class LinearPropagator:
         return K, k
 
 
+#: Convergence of the stationary filter: relative change of the covariance per step.
+STATIONARY_RTOL = 1e-12
+STATIONARY_MAX_STEPS = 100_000
+
+
+def stationary_filter(A: np.ndarray, G: np.ndarray, W: np.ndarray, C: np.ndarray, H: np.ndarray,
+                      V: np.ndarray, S0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Kalman filter's steady state, reached by running predict/update from ``S0``.
+
+    A robot that waits at rest with its filter running ends with this estimation-error
+    covariance (the paper's numbers: position std 0.020 m, velocity std 0.080 m/s).
+
+    Returns
+    -------
+    S : numpy.ndarray, shape (n, n)
+        Filtered (after-update) steady-state covariance.
+    L : numpy.ndarray, shape (n, p)
+        Its Kalman gain.
+
+    Raises
+    ------
+    ValueError
+        When the recursion does not settle (an unobservable, unstable mode).
+    """
+    GWG, HVH = G @ W @ G.T, H @ V @ H.T
+    S = np.asarray(S0, dtype=float)
+    for _ in range(STATIONARY_MAX_STEPS):
+        L, S_new = kalman_update(kalman_predict(S, A, GWG), C, HVH)
+        if np.abs(S_new - S).max() <= STATIONARY_RTOL * max(np.abs(S_new).max(), 1e-300):
+            return S_new, L
+        S = S_new
+    raise ValueError("the Kalman filter has no steady state (an unobservable mode grows)")
+
+
 def root_belief(
-    env: StateModel, prior_cov: np.ndarray, measured: bool
+    env: StateModel, prior_cov: np.ndarray, root: str, robot: RobotModel | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Root estimation-error covariance and the gain of its update.
 
@@ -212,15 +246,33 @@ def root_belief(
     ----------
     env : StateModel
     prior_cov : numpy.ndarray, shape (nz, nz)
-    measured : bool
-        Condition the prior on the first measurement ``y_0`` (one Kalman update).
+    root : {"measured", "prior", "stationary"}
+        ``prior``: the unconditioned prior. ``measured``: the prior conditioned on the first
+        measurement ``y_0`` (one Kalman update). ``stationary``: the robot waited at rest at the
+        start with its filter running: its block is the robot filter's steady state
+        (:func:`stationary_filter`); estimated obstacles keep the ``measured`` reading (their
+        states would move or shrink while the robot waits, which the scenario does not say).
+    robot : RobotModel
+        Needed for ``stationary``.
 
     Returns
     -------
     S0 : numpy.ndarray, shape (nz, nz)
     L0 : numpy.ndarray, shape (nz, p)
     """
-    if not measured:
-        return np.array(prior_cov, dtype=float), np.zeros((env.nz, env.C.shape[0]))
-    L0, S0 = kalman_update(np.asarray(prior_cov, float), env.C, env.H @ env.V @ env.H.T)
+    prior_cov = np.asarray(prior_cov, dtype=float)
+    if root == "prior":
+        return prior_cov.copy(), np.zeros((env.nz, env.C.shape[0]))
+    L0, S0 = kalman_update(prior_cov, env.C, env.H @ env.V @ env.H.T)
+    if root == "stationary":
+        if robot is None:
+            raise ValueError("root 'stationary' needs the robot model")
+        n = robot.n
+        Sr, _ = stationary_filter(robot.A, robot.G, robot.W, robot.C, robot.H, robot.V, prior_cov[:n, :n])
+        S0 = S0.copy()
+        S0[:n, :] = 0.0
+        S0[:, :n] = 0.0
+        S0[:n, :n] = Sr
+        # The root's estimate is given, not computed by an update from the prior: no root gain.
+        L0 = np.zeros_like(L0)
     return S0, L0

@@ -86,7 +86,8 @@ class Planner:
         self.T = prop.horizon
         self.checker = RiskChecker(
             model, prop.store, scenario.workspace, options.mode, options.alpha,
-            options.risk_allocation, options.risk_bound, options.kernel,
+            options.risk_allocation, options.resolved_risk_bound, options.kernel,
+            walls=options.walls, between_steps=options.between_steps,
         )
         self.edge_cost = EdgeCost(options.edge_cost, prop, scenario.controller,
                                   compiled=self.checker.kernel == "numba")
@@ -104,15 +105,14 @@ class Planner:
             self.index = NeighborIndex(2)
         self.tree = BeliefTree(self.T, model.nz, model.n_obstacles)
         m0, k0 = prop.root_mean, prop.root_key
-        root_risk = self.checker.point_risk(m0[None], np.array([k0]))[0]
+        root_risk, self.root_feasible, root_value, root_method = self.checker.root_check(m0, k0)
         self.root_risk = root_risk
         self.tree.add(
             -1, m0[self.pos], np.repeat(m0[None], self.T + 1, axis=0), np.full(self.T + 1, k0),
-            np.repeat(root_risk[None], self.T + 1, axis=0), 0.0,
-            bool(scenario.goal.contains(m0[self.pos])),
+            np.repeat(root_risk[None], self.T + 1, axis=0), np.full(self.T + 1, root_value),
+            np.full(self.T + 1, root_method), 0.0, bool(scenario.goal.contains(m0[self.pos])),
         )
         self.index.add(0, self._coords(m0[None])[0])
-        self.root_feasible = bool(bounds.step_ok(root_risk, options.risk_allocation, options.alpha))
         self.goal_nodes: set[int] = {0} if self.tree.in_goal[0] else set()
         self._best: tuple[int, float] | None = (0, 0.0) if self.tree.in_goal[0] else None
         self.stats = PlannerStats()
@@ -174,14 +174,15 @@ class Planner:
         near = self._near(self._query_point(p))
         cand = np.union1d(near, [nearest])
         edges, chk = self.steer_and_check(tree.means[cand, -1], tree.terminal_keys(cand), p)
-        if not chk.feasible[int(np.searchsorted(cand, nearest))]:
+        if not self.checker.resolve(edges, chk, int(np.searchsorted(cand, nearest))):
             st.nearest_infeasible += 1
             return
-        costs = np.where(chk.feasible, tree.cost[cand] + self.edge_cost(edges, p), np.inf)
-        b = int(np.argmin(costs))
+        costs = tree.cost[cand] + self.edge_cost(edges, p)
+        b = self._best_parent(edges, chk, costs)
         parent = int(cand[b])
         in_goal = bool(self.scenario.goal.contains(edges.means[b, -1, self.pos]))
-        new = tree.add(parent, p, edges.means[b], edges.keys[b], chk.risk[b],
+        srisk, smeth = self.checker.step_record(chk)
+        new = tree.add(parent, p, edges.means[b], edges.keys[b], chk.risk[b], srisk[b], smeth[b],
                        float(costs[b] - tree.cost[parent]), in_goal)
         st.nodes_added += 1
         self.index.add(new, self._coords(edges.means[b, -1][None])[0])
@@ -195,6 +196,17 @@ class Planner:
                 self._rewire(new, others)
         self._record_best(iteration)
 
+    def _best_parent(self, edges: EdgeBeliefs, chk: EdgeCheck, costs: np.ndarray) -> int:
+        """The candidate of least cost among the feasible ones (exact decisions taken lazily, in
+        cost order, so that the SDP runs only for candidates that could win)."""
+        if chk.undecided is None:
+            return int(np.argmin(np.where(chk.feasible, costs, np.inf)))
+        open_costs = np.where(chk.feasible | chk.undecided, costs, np.inf)
+        for b in np.argsort(open_costs, kind="stable"):
+            if self.checker.resolve(edges, chk, int(b)):
+                return int(b)
+        raise AssertionError("the nearest candidate was feasible")
+
     def _rewire(self, new: int, others: np.ndarray) -> None:
         """Algorithm 1's rewiring: offer ``new`` as parent to each of ``others``, best gain first."""
         tree, st = self.tree, self.stats
@@ -204,7 +216,8 @@ class Planner:
         ecost = self.edge_cost(edges, tree.target[others])
         new_cost = tree.cost[new] + ecost
         gain = tree.cost[others] - new_cost
-        ok = chk.feasible & (gain > COST_RTOL * np.maximum(1.0, np.abs(tree.cost[others])))
+        open_ = chk.feasible if chk.undecided is None else chk.feasible | chk.undecided
+        ok = open_ & (gain > COST_RTOL * np.maximum(1.0, np.abs(tree.cost[others])))
         for k in np.argsort(-gain):
             if not ok[k]:
                 continue
@@ -212,11 +225,15 @@ class Planner:
             # Earlier rewires in this loop may have lowered cost[j] already.
             if not new_cost[k] < tree.cost[j] - COST_RTOL * max(1.0, abs(tree.cost[j])):
                 continue
+            if not self.checker.resolve(edges, chk, int(k)):
+                continue
             st.rewires_tried += 1
-            self._try_reparent(j, new, edges.means[k], edges.keys[k], chk.risk[k], float(ecost[k]))
+            srisk, smeth = self.checker.step_record(chk)
+            self._try_reparent(j, new, edges.means[k], edges.keys[k],
+                               (chk.risk[k], srisk[k], smeth[k]), float(ecost[k]))
 
     def _try_reparent(self, j: int, new: int, means_j: np.ndarray, keys_j: np.ndarray,
-                      risk_j: np.ndarray, ecost_j: float) -> bool:
+                      risk_j: tuple[np.ndarray, np.ndarray, np.ndarray], ecost_j: float) -> bool:
         """Re-propagate ``j``'s subtree under parent ``new``; commit if all feasible and no cost rises.
 
         Nothing in the tree changes unless the whole subtree passes.
@@ -224,7 +241,8 @@ class Planner:
         tree, st = self.tree, self.stats
         levels = [np.array([j])]
         upd_means, upd_keys = [means_j[None]], [keys_j[None]]
-        upd_risk, upd_ecost = [risk_j[None]], [np.array([ecost_j])]
+        upd_risk = [r[None] for r in risk_j]
+        upd_ecost = [np.array([ecost_j])]
         upd_cost = [np.array([tree.cost[new] + ecost_j])]
         frontier = levels[0]
         f_means, f_keys, f_cost = means_j[None, -1], keys_j[None, -1], upd_cost[0]
@@ -240,7 +258,7 @@ class Planner:
             slot_a = np.array(slot, dtype=np.intp)
             targets = tree.target[kids_a]
             edges, chk = self.steer_and_check(f_means[slot_a], f_keys[slot_a], targets)
-            if not chk.feasible.all():
+            if not self.checker.resolve_all(edges, chk):
                 st.rewires_rejected_infeasible += 1
                 return False
             ecost = self.edge_cost(edges, targets)
@@ -251,24 +269,26 @@ class Planner:
             levels.append(kids_a)
             upd_means.append(edges.means)
             upd_keys.append(edges.keys)
-            upd_risk.append(chk.risk)
+            srisk, smeth = self.checker.step_record(chk)
+            upd_risk = [np.concatenate([a, b]) for a, b in zip(upd_risk, (chk.risk, srisk, smeth), strict=True)]
             upd_ecost.append(ecost)
             upd_cost.append(cost)
             frontier, f_means, f_keys, f_cost = kids_a, edges.means[:, -1], edges.keys[:, -1], cost
         self._commit_subtree(j, new, levels, np.concatenate(upd_means), np.concatenate(upd_keys),
-                             np.concatenate(upd_risk), np.concatenate(upd_ecost), np.concatenate(upd_cost))
+                             tuple(upd_risk), np.concatenate(upd_ecost), np.concatenate(upd_cost))
         st.rewires_accepted += 1
         return True
 
     def _commit_subtree(self, j: int, new: int, levels: list[np.ndarray], means: np.ndarray,
-                        keys: np.ndarray, risk: np.ndarray, ecost: np.ndarray, cost: np.ndarray) -> None:
+                        keys: np.ndarray, risk: tuple[np.ndarray, ...], ecost: np.ndarray,
+                        cost: np.ndarray) -> None:
         """Write a re-propagated subtree (rooted at ``j``, now a child of ``new``) into the tree."""
         tree = self.tree
         ids = np.concatenate(levels)
         tree.reparent(j, new)
         tree.means[ids] = means
         tree.keys[ids] = keys
-        tree.risk[ids] = risk
+        tree.risk[ids], tree.step_risk[ids], tree.step_method[ids] = risk
         tree.edge_cost[ids] = ecost
         tree.cost[ids] = cost
         depth = int(tree.depth[new]) + 1

@@ -30,12 +30,15 @@ class BeliefTree:
         self.means = np.zeros((capacity, horizon + 1, nz))
         self.keys = np.zeros((capacity, horizon + 1), dtype=np.intp)
         self.risk = np.zeros((capacity, horizon + 1, n_obs))
+        self.step_risk = np.zeros((capacity, horizon + 1))
+        self.step_method = np.zeros((capacity, horizon + 1), dtype=np.int8)
         self.edge_cost = np.zeros(capacity)
         self.cost = np.zeros(capacity)
         self.in_goal = np.zeros(capacity, dtype=bool)
         self.children: list[list[int]] = []
 
-    _ARRAYS = ("target", "parent", "depth", "means", "keys", "risk", "edge_cost", "cost", "in_goal")
+    _ARRAYS = ("target", "parent", "depth", "means", "keys", "risk", "step_risk", "step_method",
+               "edge_cost", "cost", "in_goal")
 
     def _grow(self) -> None:
         cap = self.target.shape[0]
@@ -52,6 +55,8 @@ class BeliefTree:
         means: np.ndarray,
         keys: np.ndarray,
         risk: np.ndarray,
+        step_risk: np.ndarray,
+        step_method: np.ndarray,
         edge_cost: float,
         in_goal: bool,
     ) -> int:
@@ -65,6 +70,8 @@ class BeliefTree:
         self.means[i] = means
         self.keys[i] = keys
         self.risk[i] = risk
+        self.step_risk[i] = step_risk
+        self.step_method[i] = step_method
         self.edge_cost[i] = edge_cost
         self.cost[i] = edge_cost + (self.cost[parent] if parent >= 0 else 0.0)
         self.in_goal[i] = in_goal

@@ -1,13 +1,22 @@
-"""numba's ``njit`` when numba is installed (``pip install 'ofdr[fast]'``), else the identity."""
+"""numba's ``njit`` when numba is installed (``pip install 'ofdr[fast]'``), else the identity.
+
+Setting the environment variable ``OFDR_DISABLE_NUMBA=1`` makes ofdr behave as if numba were not
+installed (the numpy reference everywhere); CI runs the test suite both ways.
+"""
 
 from __future__ import annotations
+
+import os
 
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+numba: Any
 try:  # pragma: no cover - exercised where numba is installed
+    if os.environ.get("OFDR_DISABLE_NUMBA", "") not in ("", "0"):
+        raise ImportError("disabled by OFDR_DISABLE_NUMBA")
     import numba
 
     HAVE_NUMBA = True

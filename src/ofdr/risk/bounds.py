@@ -14,7 +14,8 @@ from ofdr.risk._jit import njit
 
 MODES = ("det", "cc", "dr")
 ALLOCATIONS = ("optimal", "uniform", "per-obstacle")
-BOUNDS = ("face", "polytope")
+BOUNDS = ("auto", "face", "polytope", "union")
+WALLS = ("mean", "risk")
 
 
 def tightening(mode: str, alpha: np.ndarray | float) -> np.ndarray:

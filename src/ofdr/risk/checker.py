@@ -15,6 +15,7 @@ the whole polytope ``1 / (1 + d_C²)`` with ``d_C`` the Mahalanobis distance fro
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,8 @@ from ofdr.risk.bounds import risk_from_distance, tightening
 
 #: Tolerance on the workspace test of a mean (m): a mean on the boundary is inside.
 WORKSPACE_TOL = 1e-12
+#: A wall is seen by the compiled union screen as a rectangle this many room sizes deep.
+WALL_DEPTH = 1e4
 #: Smallest face standard deviation used as a divisor; zero-std faces (no uncertainty, or
 #: padding) get a huge factor that keeps the sign of the face value.
 MIN_SIGMA = 1e-150
@@ -52,6 +55,16 @@ class EdgeCheck:
     segment_ok : numpy.ndarray of bool, shape (N, T)
         The segment from step ``j`` to ``j + 1`` avoids the inflated obstacles.
     inside_workspace : numpy.ndarray of bool, shape (N,)
+    undecided : numpy.ndarray of bool, shape (N,), optional
+        Union bound only: edges whose cheap bounds could not decide some step (``feasible`` is
+        False for them until :meth:`RiskChecker.resolve` runs the exact SDP).
+    step_risk : numpy.ndarray, shape (N, T + 1), optional
+        Union bound only: the step's risk as decided (exact where the SDP or the slab test ran,
+        else the bound that decided; see ``step_method``).
+    step_method : numpy.ndarray of int8, shape (N, T + 1), optional
+        Union bound only: index into :data:`ofdr.risk.kernels.UNION_METHODS`.
+    between_risk, between_method : numpy.ndarray, shape (N, T, K), optional
+        Union bound only: the same at the ``K`` interpolated beliefs between consecutive steps.
     """
 
     feasible: np.ndarray
@@ -59,6 +72,15 @@ class EdgeCheck:
     step_ok: np.ndarray
     segment_ok: np.ndarray
     inside_workspace: np.ndarray
+    undecided: np.ndarray | None = None
+    step_risk: np.ndarray | None = None
+    step_method: np.ndarray | None = None
+    between_risk: np.ndarray | None = None
+    between_method: np.ndarray | None = None
+
+    def step_values(self) -> np.ndarray:
+        """Each step's total risk, shape (N, T + 1): the union value, or the summed bounds."""
+        return self.step_risk if self.step_risk is not None else self.risk.sum(axis=-1)
 
 
 def _max_over_faces(x: np.ndarray, n_faces: int) -> np.ndarray:
@@ -175,8 +197,13 @@ class RiskChecker:
         allocation: str = "optimal",
         bound: str = "face",
         kernel: str = "auto",
+        walls: str = "mean",
+        between_steps: int = 3,
     ) -> None:
         self.model, self.mode, self.alpha = model, mode, float(alpha)
+        self.walls, self.between_steps = walls, between_steps
+        self.sdp_solves = 0
+        self.sdp_seconds = 0.0
         self.allocation, self.bound = allocation, bound
         self.faces = FaceStatistics(model, store)
         n_obs = model.n_obstacles
@@ -193,8 +220,10 @@ class RiskChecker:
         self._kappa_limit = float(tightening(mode, self._limit))
         from ofdr.risk import kernels
 
-        self.kernel = "numba" if (kernel != "numpy" and kernels.HAVE_NUMBA and bound == "face"
+        self.kernel = "numba" if (kernel != "numpy" and kernels.HAVE_NUMBA and bound in ("face", "union")
                                   and n_obs > 0) else "numpy"
+        if bound == "union":
+            self._setup_union(workspace)
         self._kernel_fn = kernels.check_kernel
         self._kernel_problem = kernels.CheckProblem(
             rows=self._rows, offsets=self._offsets, ws_normals=self._ws_normals,
@@ -203,7 +232,7 @@ class RiskChecker:
             alpha=self.alpha, limit=self._limit, kappa_limit=self._kappa_limit,
             n_obs=n_obs, n_faces=F, ws_tol=WORKSPACE_TOL,
         )
-        if self.kernel == "numba":
+        if self.kernel == "numba" or bound == "union":
             # Load (or compile) the kernel now, so that planning time does not include it.
             self.check(EdgeBeliefs(np.zeros((1, 2, model.nz)), np.zeros((1, 2), dtype=np.intp)))
 
@@ -222,6 +251,8 @@ class RiskChecker:
         """
         means, keys = edges.means, edges.keys
         self.faces.sync()
+        if self.bound == "union":
+            return self._check_union(edges)
         if self.kernel == "numba":
             f = self.faces
             out = self._kernel_fn(
@@ -323,6 +354,193 @@ class RiskChecker:
             k = kappa[:, end : kappa.shape[1] - 1 + end]
             hit |= d < k
         return hit.any(axis=-1)
+
+    # ------------------------------------------------------------------ union bound
+    def _setup_union(self, workspace: ConvexPolygon) -> None:
+        """Obstacles (and, with ``walls = "risk"``, the room's walls) for the union bound.
+
+        The compiled screen sees every obstacle as a 2-D polygon in its own relative frame; a
+        wall is the half-plane outside one workspace edge, which the screen sees as a rectangle
+        reaching ``WALL_DEPTH`` room sizes outside the room (its worst-case probability differs from
+        the half-plane's by less than ``1 / WALL_DEPTH²``-relative amounts; the exact SDP uses the half-plane).
+        """
+        from ofdr.risk import kernels
+
+        m = self.model
+        n_obs, F = m.face_offsets.shape
+        rel = [m.rel[i] for i in range(n_obs)]
+        verts = [m.vertices[i] for i in range(n_obs)]
+        frame = [0 if zi is None else 1 + i for i, zi in enumerate(m.obstacle_z_index)]
+        # Exact SDP: obstacles as polyhedra in Z, {Z : rows Z <= offsets}, padding rows dropped.
+        sdp = []
+        for i in range(n_obs):
+            keep = np.linalg.norm(m.face_normals[i], axis=1) > 0
+            sdp.append((m.face_rows[i][keep], m.face_offsets[i][keep]))
+        P = m.position_selector
+        if self.walls == "risk":
+            xmin, xmax, ymin, ymax = workspace.bounds
+            depth = WALL_DEPTH * max(xmax - xmin, ymax - ymin)
+            for a, b in zip(workspace.normals, workspace.offsets, strict=True):
+                # Outside the room across this edge: a·p >= b, i.e. (−a)·p <= −b.
+                sdp.append(((-a @ P)[None], np.array([-b])))
+                t = np.array([-a[1], a[0]])
+                o = a * b  # a point on the edge line (a is a unit normal)
+                quad = np.array([o - depth * t, o + depth * t, o + depth * t + depth * a, o - depth * t + depth * a])
+                pad = np.concatenate([quad, np.repeat(quad[-1:], max(F - 4, 0), axis=0)])
+                verts.append(pad)
+                rel.append(P)
+                frame.append(0)
+            F = max(F, 4)
+            verts = [np.concatenate([v, np.repeat(v[-1:], F - v.shape[0], axis=0)]) for v in verts]
+        self._union_sdp_obstacles = sdp
+        self._union_rel = np.array(rel).reshape(len(rel), 2, m.nz)
+        self._union_problem = kernels.UnionProblem(
+            rel=self._union_rel, vertices=np.ascontiguousarray(np.array(verts, dtype=float)),
+            frame=np.array(frame, dtype=np.int64), ws_normals=self._ws_normals,
+            ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
+            n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
+        )
+        self._union_relcov = np.zeros((0, len(rel), 2, 2))
+        self._union_kernel = kernels.union_check_kernel
+        from ofdr.risk.union import CertificatePool
+
+        self.certificates = CertificatePool(m.nz)
+        self.certified = 0
+
+    def _relcov(self) -> np.ndarray:
+        """Covariance of every obstacle's relative position at every key, (n_keys, n_obs, 2, 2)."""
+        n = self.faces.store.size
+        have = self._union_relcov.shape[0]
+        if have < n:
+            cov = self.faces.store.true_cov(np.arange(have, n))
+            new = np.einsum("iaz,kzy,iby->kiab", self._union_rel, cov, self._union_rel)
+            self._union_relcov = np.concatenate([self._union_relcov, new])
+        return self._union_relcov
+
+    def _check_union(self, edges: EdgeBeliefs) -> EdgeCheck:
+        from ofdr.risk import kernels
+
+        means = np.ascontiguousarray(edges.means)
+        keys = np.ascontiguousarray(edges.keys, dtype=np.int64)
+        # Steps only: the between-step beliefs and any SDP wait until the planner asks about an
+        # edge it may accept (resolve), which is a small share of the candidates.
+        inside_ws, risk, sval, smeth, bval, bmeth = self._union_kernel(
+            means, keys, self._relcov(), self._union_problem, False)
+        step_ok = ~np.isin(smeth, (kernels.M_SINGLE, kernels.M_INSIDE))
+        bmeth[:] = kernels.M_PENDING
+        open_ = inside_ws & step_ok.all(axis=1)
+        return EdgeCheck(
+            feasible=np.zeros_like(open_), risk=risk[:, :, : self.n_obs], step_ok=step_ok,
+            segment_ok=np.ones(bmeth.shape[:2], bool), inside_workspace=inside_ws, undecided=open_,
+            step_risk=sval, step_method=smeth, between_risk=bval, between_method=bmeth,
+        )
+
+    def resolve(self, edges: EdgeBeliefs, chk: EdgeCheck, n: int) -> bool:
+        """Decide edge ``n`` of a checked batch exactly (the SDP for its undecided beliefs).
+
+        Updates ``chk`` in place (``feasible``, ``undecided``, the step and between values and
+        methods) and returns the edge's feasibility. A no-op for decided edges.
+        """
+        if chk.undecided is None or not chk.undecided[n]:
+            return bool(chk.feasible[n])
+        from ofdr.risk import kernels
+        from ofdr.risk.union import certified_quadratic, union_sdp
+
+        assert chk.step_method is not None and chk.step_risk is not None
+        assert chk.between_method is not None and chk.between_risk is not None
+        store = self.faces.store
+        means, keys = edges.means[n], edges.keys[n]
+        ok = True
+        if chk.between_method[n].size and chk.between_method[n].flat[0] == kernels.M_PENDING:
+            _, _, _, _, bval, bmeth = self._union_kernel(
+                np.ascontiguousarray(means[None]), np.ascontiguousarray(keys[None], dtype=np.int64),
+                self._relcov(), self._union_problem, True)
+            chk.between_risk[n], chk.between_method[n] = bval[0], bmeth[0]
+            refused = np.isin(bmeth[0], (kernels.M_SINGLE, kernels.M_INSIDE))
+            if refused.any():
+                chk.segment_ok[n] = ~refused.any(axis=-1)
+                chk.undecided[n] = False
+                return False
+
+        def decide(mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float, int]:
+            # The screen left this belief open (its cheap bounds straddle alpha): first the
+            # quadratics of earlier SDPs (valid certificates for any step), then a new SDP.
+            b = self.certificates.bound(mean, cov)
+            if b <= self.alpha:
+                self.certified += 1
+                return True, b, kernels.M_CERTIFICATE
+            t0 = time.perf_counter()
+            sol = union_sdp(mean, cov, self._union_sdp_obstacles)
+            self.sdp_seconds += time.perf_counter() - t0
+            self.sdp_solves += 1
+            if sol.status not in ("Solved", "AlmostSolved"):
+                return False, min(b, 1.0), kernels.M_CHEAP  # refused, conservatively
+            self.certificates.add(certified_quadratic(sol, self._union_sdp_obstacles))
+            return sol.value <= self.alpha, sol.value, kernels.M_SDP
+
+        for t in np.flatnonzero(chk.step_method[n] == kernels.M_UNDECIDED):
+            f, v, meth = decide(means[t], store.true_cov(int(keys[t])))
+            chk.step_risk[n, t], chk.step_method[n, t] = v, meth
+            chk.step_ok[n, t] = f
+            ok &= f
+            if not ok:
+                break
+        if ok:
+            K = self.between_steps
+            for t, j in zip(*np.nonzero(chk.between_method[n] == kernels.M_UNDECIDED), strict=True):
+                s = (j + 1.0) / (K + 1.0)
+                cov = (1 - s) * store.true_cov(int(keys[t])) + s * store.true_cov(int(keys[t + 1]))
+                f, v, meth = decide((1 - s) * means[t] + s * means[t + 1], cov)
+                chk.between_risk[n, t, j], chk.between_method[n, t, j] = v, meth
+                if not f:
+                    chk.segment_ok[n, t] = False
+                    ok = False
+                    break
+        chk.undecided[n] = False
+        chk.feasible[n] = ok
+        return ok
+
+    def resolve_all(self, edges: EdgeBeliefs, chk: EdgeCheck) -> bool:
+        """Whether every edge of the batch is feasible (deciding undecided ones exactly, in order,
+        and stopping at the first infeasible one)."""
+        if chk.undecided is None:
+            return bool(chk.feasible.all())
+        if not (chk.feasible | chk.undecided).all():
+            return False
+        return all(self.resolve(edges, chk, i) for i in range(chk.feasible.shape[0]))
+
+    def step_record(self, chk: EdgeCheck) -> tuple[np.ndarray, np.ndarray]:
+        """Per-step risk values and methods to store with accepted edges, each (N, T + 1).
+
+        Union bound: the value as decided and its method index; otherwise the summed obstacle
+        bounds and method -1 (not applicable).
+        """
+        if chk.step_risk is not None and chk.step_method is not None:
+            return chk.step_risk, chk.step_method
+        return chk.risk.sum(axis=-1), np.full(chk.risk.shape[:2], -1, dtype=np.int8)
+
+    def root_check(self, mean: np.ndarray, key: int) -> tuple[np.ndarray, bool, float, int]:
+        """Risk bound of every obstacle at one belief and whether the belief is feasible.
+
+        Returns
+        -------
+        risk : numpy.ndarray, shape (n_obs,)
+        feasible : bool
+            Under the union bound: the union's worst-case probability is at most α (decided
+            exactly); otherwise the allocation's test of the obstacles' bounds.
+        value : float
+            The step's risk as in :meth:`step_record`.
+        method : int
+            As in :meth:`step_record`.
+        """
+        if self.bound != "union":
+            risk = self.point_risk(mean[None], np.array([key]))[0]
+            return risk, bool(bounds.step_ok(risk, self.allocation, self.alpha)), float(risk.sum()), -1
+        edges = EdgeBeliefs(mean[None, None], np.array([[key]]))
+        chk = self.check(edges)
+        ok = self.resolve(edges, chk, 0)
+        srisk, smeth = self.step_record(chk)
+        return chk.risk[0, 0], bool(ok and chk.step_ok[0, 0]), float(srisk[0, 0]), int(smeth[0, 0])
 
     def point_risk(self, means: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """Risk bound of every obstacle at single beliefs.

@@ -15,6 +15,7 @@ import numpy as np
 
 from ofdr.risk._jit import HAVE_NUMBA, njit
 from ofdr.risk.bounds import allocated_scalar, step_ok_scalar
+from ofdr.risk.union import union_screen_kernel
 
 __all__ = ["HAVE_NUMBA", "CheckProblem", "check_kernel", "path_length_kernel"]
 
@@ -238,3 +239,145 @@ def path_length_kernel(means, pos0, pos1):
             acc += math.sqrt(dx * dx + dy * dy)
         out[n] = acc
     return out
+
+
+# --------------------------------------------------------------------------- union bound
+#: How each step's union risk was decided (``EdgeCheck.step_method``); see :mod:`ofdr.risk.union`.
+UNION_METHODS = ("summed", "slab", "cheap", "sdp", "single", "inside", "undecided", "certificate",
+                 "pending")
+M_SUMMED, M_SLAB, M_CHEAP, M_SDP, M_SINGLE, M_INSIDE, M_UNDECIDED, M_CERTIFICATE, M_PENDING = range(9)
+
+
+class UnionProblem(NamedTuple):
+    """What the union-bound kernel needs besides the edges (2-D relative positions per obstacle)."""
+
+    rel: np.ndarray
+    """``(n_obs, 2, nz)``: ``rel[i] @ Z`` is the position seen by obstacle (or wall) ``i``."""
+    vertices: np.ndarray
+    """``(n_obs, F, 2)`` polygons in those coordinates, padded by repeating the last vertex."""
+    frame: np.ndarray
+    """``(n_obs,)`` int64: obstacles sharing a frame share their whitening (known obstacles: 0)."""
+    ws_normals: np.ndarray
+    ws_offsets: np.ndarray
+    pos0: int
+    pos1: int
+    alpha: float
+    n_between: int
+    """Interpolated beliefs checked between consecutive steps."""
+    ws_tol: float
+    jitter: float
+
+
+@njit
+def _screen_belief(z, c, problem, q, W):
+    """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``.
+
+    Returns ``(r (n_obs,), value, method)`` with ``method`` one of the ``M_*`` codes.
+    """
+    rel, verts = problem.rel, problem.vertices
+    n_obs, F = verts.shape[0], verts.shape[1]
+    nz = z.shape[0]
+    for i in range(n_obs):
+        px = 0.0
+        py = 0.0
+        for k in range(nz):
+            px += rel[i, 0, k] * z[k]
+            py += rel[i, 1, k] * z[k]
+        jit = problem.jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
+        l00 = math.sqrt(c[i, 0, 0] + jit)
+        l10 = c[i, 1, 0] / l00
+        l11 = math.sqrt(max(c[i, 1, 1] + jit - l10 * l10, jit))
+        q[i, 0] = px / l00
+        q[i, 1] = (py - l10 * q[i, 0]) / l11
+        for v in range(F):
+            w0 = verts[i, v, 0] / l00
+            W[i, v, 0] = w0
+            W[i, v, 1] = (verts[i, v, 1] - l10 * w0) / l11
+    r, summed, cheap, exact, code = union_screen_kernel(q, W, problem.frame, problem.alpha)
+    largest = 0.0
+    for i in range(n_obs):
+        if r[i] > largest:
+            largest = r[i]
+    if code == 0:
+        if largest >= 1.0:
+            return r, 1.0, M_INSIDE
+        return r, largest, M_SINGLE
+    if summed <= problem.alpha:
+        return r, summed, M_SUMMED
+    if exact:
+        return r, cheap, M_SLAB
+    if code == 1:
+        return r, cheap, M_CHEAP
+    return r, cheap, M_UNDECIDED
+
+
+@njit
+def union_check_kernel(means, keys, relcov, problem, between):
+    """Union-bound screen of a batch of edges, at every step and (if ``between``) between steps.
+
+    Parameters
+    ----------
+    means : numpy.ndarray, shape (N, T1, nz)
+    keys : numpy.ndarray of int64, shape (N, T1)
+    relcov : numpy.ndarray, shape (n_keys, n_obs, 2, 2)
+        Covariance of every obstacle's relative position at every store key.
+    problem : UnionProblem
+    between : bool
+        Also screen the interpolated beliefs between steps (the planner asks for them only for
+        the edges it may accept).
+
+    Returns
+    -------
+    ``(inside_ws (N,), risk (N, T1, n_obs), step_value (N, T1), step_method (N, T1),
+    between_value (N, T1 - 1, K), between_method (N, T1 - 1, K))`` with ``K = n_between``;
+    the values are the bound that decided (or, for undecided steps, the cheapest upper bound).
+    """
+    N, T1, nz = means.shape
+    n_obs, F = problem.vertices.shape[0], problem.vertices.shape[1]
+    K = problem.n_between
+    inside_ws = np.ones(N, np.bool_)
+    risk = np.zeros((N, T1, n_obs))
+    step_value = np.zeros((N, T1))
+    step_method = np.zeros((N, T1), np.int8)
+    between_value = np.zeros((N, T1 - 1, K))
+    between_method = np.zeros((N, T1 - 1, K), np.int8)
+    q = np.empty((n_obs, 2))
+    W = np.empty((n_obs, F, 2))
+    z = np.empty(nz)
+    c = np.empty((n_obs, 2, 2))
+    ws_normals, ws_offsets = problem.ws_normals, problem.ws_offsets
+    for n in range(N):
+        for t in range(T1):
+            px = means[n, t, problem.pos0]
+            py = means[n, t, problem.pos1]
+            for k in range(ws_offsets.shape[0]):
+                if ws_normals[k, 0] * px + ws_normals[k, 1] * py - ws_offsets[k] > problem.ws_tol:
+                    inside_ws[n] = False
+        if not inside_ws[n]:
+            continue
+        refused = False
+        for t in range(T1):
+            r, val, meth = _screen_belief(means[n, t], relcov[keys[n, t]], problem, q, W)
+            for i in range(n_obs):
+                risk[n, t, i] = r[i]
+            step_value[n, t] = val
+            step_method[n, t] = meth
+            if meth == M_SINGLE or meth == M_INSIDE:
+                refused = True
+        if refused or not between:
+            continue  # an edge with a refused step needs no between-step checks
+        for t in range(T1 - 1):
+            c0 = relcov[keys[n, t]]
+            c1 = relcov[keys[n, t + 1]]
+            for j in range(K):
+                s = (j + 1.0) / (K + 1.0)
+                for k in range(nz):
+                    z[k] = (1.0 - s) * means[n, t, k] + s * means[n, t + 1, k]
+                for i in range(n_obs):
+                    for a in range(2):
+                        for b in range(2):
+                            c[i, a, b] = (1.0 - s) * c0[i, a, b] + s * c1[i, a, b]
+                r, val, meth = _screen_belief(z, c, problem, q, W)
+                between_value[n, t, j] = val
+                between_method[n, t, j] = meth
+    return inside_ws, risk, step_value, step_method, between_value, between_method
