@@ -29,8 +29,8 @@ def test_ndtri_matches_scipy():
 @pytest.mark.parametrize("scenario", ["paper", "paper-uncertain"])
 def test_kernel_equals_numpy_on_random_edges(mode, alloc, scenario):
     sc = ofdr.scenarios.get(scenario)
-    fast = Planner(sc, PlannerOptions(mode=mode, risk_allocation=alloc, kernel="numba"))
-    ref = Planner(sc, PlannerOptions(mode=mode, risk_allocation=alloc, kernel="numpy"))
+    fast = Planner(sc, PlannerOptions(mode=mode, risk_allocation=alloc, risk_bound="face", kernel="numba"))
+    ref = Planner(sc, PlannerOptions(mode=mode, risk_allocation=alloc, risk_bound="face", kernel="numpy"))
     assert fast.checker.kernel == "numba" and ref.checker.kernel == "numpy"
     rng = np.random.default_rng(0)
     n = 600
@@ -104,3 +104,31 @@ def test_length_kernel_equals_numpy():
     edges = EdgeBeliefs(m, np.zeros((40, 6), dtype=int))
     np.testing.assert_allclose(fast.edge_cost(edges, m[:, -1, :2]), ref.edge_cost(edges, m[:, -1, :2]),
                                rtol=1e-13)
+
+
+@needs_numba
+@pytest.mark.parametrize("scenario,walls", [("paper", "mean"), ("paper", "risk"), ("paper-uncertain", "mean")])
+def test_union_kernel_equals_its_python_twin(monkeypatch, scenario, walls):
+    """The compiled union screen of whole edges (steps and between steps) against the same code
+    run as plain Python (every inner function too)."""
+    from ofdr.risk import union
+
+    sc = ofdr.scenarios.get(scenario).replace(root="stationary")
+    pl = Planner(sc, PlannerOptions(walls=walls))
+    rng = np.random.default_rng(1)
+    n = 200
+    starts = np.tile(pl.model.prior_mean, (n, 1))
+    starts[:, :2] = rng.uniform([-1.2, -0.1], [1.2, 2.1], size=(n, 2))
+    starts[:, 2:4] = rng.normal(0, 0.3, (n, 2))
+    edges = pl.propagator.propagate(starts, rng.integers(0, 8, size=n) * pl.T,
+                                    starts[:, :2] + rng.uniform(-0.25, 0.25, size=(n, 2)))
+    args = (np.ascontiguousarray(edges.means), edges.keys.astype(np.int64), pl.checker._relcov(),
+            pl.checker._union_problem, True)
+    fast = kernels.union_check_kernel(*args)
+    monkeypatch.setattr(kernels, "_screen_belief", kernels._screen_belief.py_func)
+    monkeypatch.setattr(kernels, "union_screen_kernel", union.union_screen_python)
+    slow = kernels.union_check_kernel.py_func(*args)
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+    methods = set(np.unique(fast[3]).tolist())
+    assert {kernels.M_SUMMED, kernels.M_SINGLE} <= methods, methods

@@ -24,6 +24,15 @@ def explain(planner: Planner) -> str:
         r = pl.root_risk
         worst = int(np.argmax(r))
         std = np.sqrt(np.diag(pl.propagator.store.true_cov(pl.propagator.root_key))[pl.pos])
+        if pl.checker.bound == "union":
+            name, rmax = _union_largest(pl, pl.tree.means[0, 0], int(pl.tree.keys[0, 0]))
+            return (
+                f"the root belief is infeasible under mode {o.mode}: the worst-case probability of "
+                f"the union is {pl.tree.step_risk[0, 0]:.3g} > alpha {o.alpha:g} (largest single: "
+                f"{name} {rmax:.3g}"
+                + ("; the walls count as obstacles (walls = 'risk')" if o.walls == "risk" else "")
+                + f"); the root position std is ({std[0]:.3g}, {std[1]:.3g}) m"
+            )
         if o.risk_allocation == "optimal":
             against = f"(total {r.sum():.3g}) > alpha {o.alpha:g}"
         else:
@@ -65,10 +74,12 @@ def explain_stuck_root(planner: Planner, n_dir: int = 32) -> str:
         sig = float(pl.checker.faces.sigma[edges.keys[0, 1:]].max())
     else:
         sig = 0.0
+    rule = "union bound" if pl.checker.bound == "union" else f"allocation {o.risk_allocation}"
     head = (
         f"no edge from the root was feasible in {pl.stats.iterations} iterations under mode "
-        f"{o.mode} (allocation {o.risk_allocation}); the position std grows to {sig:.3g} m "
-        f"in the first edge, a margin of {kappa * sig:.3g} m per face at alpha {o.alpha:g}"
+        f"{o.mode} ({rule}); the position std grows to {sig:.3g} m in the first edge"
+        + ("" if pl.checker.bound == "union" else
+           f", a margin of {kappa * sig:.3g} m per face at alpha {o.alpha:g}")
     )
     if pl.model.n_obstacles == 0:
         return head
@@ -76,6 +87,8 @@ def explain_stuck_root(planner: Planner, n_dir: int = 32) -> str:
     inside = chk.inside_workspace & pl.scenario.workspace.contains(targets)
     if not inside.any():
         return head + "; every probe edge leaves the workspace"
+    if pl.checker.bound == "union":
+        return head + _union_bottleneck(pl, edges, chk, inside, n_dir, step)
     total = chk.risk[:, 1:].sum(axis=-1)  # (n_dir, T)
     worst_step = total.max(axis=1)
     worst_step = np.where(inside, worst_step, np.inf)
@@ -88,5 +101,36 @@ def explain_stuck_root(planner: Planner, n_dir: int = 32) -> str:
         head + f"; best of {n_dir} probe edges of {step:g} m: step {t} has risk bound "
         f"{total[b, t - 1]:.3g} summed over obstacles (largest {names[big]}: {r[big]:.3g})"
         + ("" if chk.step_ok[b].all() else
-           f" > alpha {o.alpha:g}" if o.risk_allocation == "optimal" else f" vs limit {limit:.3g} per obstacle")
+           f" > alpha {o.alpha:g}" if o.risk_allocation == "optimal"
+           else f" vs limit {limit:.3g} per obstacle")
     )
+
+
+def _union_bottleneck(pl: Planner, edges, chk, inside: np.ndarray, n_dir: int, step: float) -> str:
+    """The best probe edge under the union bound: its worst step, the union value there and the
+    obstacle (or wall) with the largest single bound."""
+    assert chk.step_risk is not None
+    for i in np.flatnonzero(inside):
+        pl.checker.resolve(edges, chk, int(i))
+    worst = np.where(inside, chk.step_risk[:, 1:].max(axis=1), np.inf)
+    b = int(np.argmin(worst))
+    t = int(np.argmax(chk.step_risk[b, 1:])) + 1
+    name, rmax = _union_largest(pl, edges.means[b, t], int(edges.keys[b, t]))
+    o = pl.options
+    return (
+        f"; best of {n_dir} probe edges of {step:g} m: step {t} has union risk {chk.step_risk[b, t]:.3g} "
+        f"(largest single: {name} {rmax:.3g}) > alpha {o.alpha:g}"
+        + ("; the walls count as obstacles (walls = 'risk')" if o.walls == "risk" else "")
+        + ("" if pl.scenario.root == "stationary" else "; a robot that waited at the start has a smaller "
+           "covariance (root = 'stationary')")
+    )
+
+
+def _union_largest(pl: Planner, mean: np.ndarray, key: int) -> tuple[str, float]:
+    """The obstacle or wall with the largest single bound at one belief, and that bound."""
+    from ofdr.risk.union import cheap_union_bound
+
+    obs = pl.checker._union_sdp_obstacles
+    cb = cheap_union_bound(mean, pl.propagator.store.true_cov(key), obs)
+    big = int(np.argmax(cb.r))
+    return pl.checker.union_names[big], float(cb.r[big])

@@ -36,7 +36,6 @@ from ofdr.planning.termination import (
 )
 from ofdr.planning.tree import BeliefTree
 from ofdr.problem.scenario import Scenario
-from ofdr.risk import bounds
 from ofdr.risk.checker import EdgeCheck, RiskChecker
 
 #: Relative tolerance of cost comparisons (a rewire must lower a cost by more than this).
@@ -270,7 +269,8 @@ class Planner:
             upd_means.append(edges.means)
             upd_keys.append(edges.keys)
             srisk, smeth = self.checker.step_record(chk)
-            upd_risk = [np.concatenate([a, b]) for a, b in zip(upd_risk, (chk.risk, srisk, smeth), strict=True)]
+            upd_risk = [np.concatenate([a, b])
+                        for a, b in zip(upd_risk, (chk.risk, srisk, smeth), strict=True)]
             upd_ecost.append(ecost)
             upd_cost.append(cost)
             frontier, f_means, f_keys, f_cost = kids_a, edges.means[:, -1], edges.keys[:, -1], cost

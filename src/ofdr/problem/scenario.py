@@ -40,7 +40,7 @@ from ofdr.problem.checks import (
 )
 from ofdr.problem.geometry import ConvexPolygon
 
-ROOT_BELIEFS = ("measured", "prior")
+ROOT_BELIEFS = ("measured", "prior", "stationary")
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,7 +99,8 @@ class RobotModel:
             raise ScenarioError("robot.position_index: must name exactly two state indices (x, y)")
         deficit = uncontrollable_position(A, B, pos)
         if deficit:
-            what = "B is zero" if not np.any(B) else f"{deficit} of the 2 position directions cannot be reached"
+            what = ("B is zero" if not np.any(B)
+                    else f"{deficit} of the 2 position directions cannot be reached")
             raise ScenarioError(
                 f"robot.B: (A, B) cannot steer the position (states {pos[0]}, {pos[1]}): the position rows "
                 f"of [B, AB, ..., A^{n - 1}B] have rank {2 - deficit} < 2 ({what}); every planar "
@@ -312,9 +313,12 @@ class Scenario:
     goal : ConvexPolygon
         Goal region for the terminal mean position.
     obstacles : tuple of Obstacle
-    root : {"measured", "prior"}
+    root : {"measured", "prior", "stationary"}
         ``measured``: the robot takes its first measurement before planning, so the root belief
         is the prior conditioned on ``y_0``. ``prior``: the root is the unconditioned prior.
+        ``stationary``: the robot waited at rest at the start with its filter running, so its
+        root covariance is the Kalman filter's steady state (see
+        :func:`ofdr.belief.linear.root_belief`).
     planner : dict
         Default planner options for this scenario (overridden by explicit arguments).
     description : str
@@ -341,7 +345,8 @@ class Scenario:
         for key, cls in (("robot", RobotModel), ("controller", Controller),
                          ("workspace", ConvexPolygon), ("goal", ConvexPolygon)):
             if not isinstance(getattr(self, key), cls):
-                raise ScenarioError(f"{key}: expected a {cls.__name__}, got {type(getattr(self, key)).__name__}")
+                got = type(getattr(self, key)).__name__
+                raise ScenarioError(f"{key}: expected a {cls.__name__}, got {got}")
         n = self.robot.n
         object.__setattr__(self, "controller", self.controller.check(self.robot))
         object.__setattr__(self, "start_mean", as_vector("start.mean", self.start_mean, n))
@@ -368,7 +373,7 @@ class Scenario:
                 "move it inside (on the boundary half of the start's uncertainty lies outside the "
                 "workspace, as touching an obstacle counts as inside it)"
             )
-        for i, ob in enumerate(self.obstacles):
+        for ob in self.obstacles:
             label = ob.name
             if ob.kind == "known" and ob.shape.contains(p):
                 raise ScenarioError(

@@ -7,7 +7,6 @@ installed (the numpy reference everywhere); CI runs the test suite both ways.
 from __future__ import annotations
 
 import os
-
 from collections.abc import Callable
 from typing import Any, TypeVar
 

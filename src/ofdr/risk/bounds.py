@@ -118,7 +118,8 @@ def step_ok_scalar(total: float, worst: float, allocation: int, alpha: float, li
 
 
 @njit
-def allocated_scalar(r: float, total: float, n_obs: int, allocation: int, alpha: float, limit: float) -> float:
+def allocated_scalar(r: float, total: float, n_obs: int, allocation: int, alpha: float,
+                     limit: float) -> float:
     """:func:`allocated` of one obstacle at one step (for compiled loops)."""
     if allocation != 0:
         return limit

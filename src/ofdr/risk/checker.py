@@ -362,7 +362,7 @@ class RiskChecker:
         The compiled screen sees every obstacle as a 2-D polygon in its own relative frame; a
         wall is the half-plane outside one workspace edge, which the screen sees as a rectangle
         reaching ``WALL_DEPTH`` room sizes outside the room (its worst-case probability differs from
-        the half-plane's by less than ``1 / WALL_DEPTH²``-relative amounts; the exact SDP uses the half-plane).
+        the half-plane's by ``O(1 / WALL_DEPTH²)``); the exact SDP uses the half-plane.
         """
         from ofdr.risk import kernels
 
@@ -377,15 +377,18 @@ class RiskChecker:
             keep = np.linalg.norm(m.face_normals[i], axis=1) > 0
             sdp.append((m.face_rows[i][keep], m.face_offsets[i][keep]))
         P = m.position_selector
+        self.union_names = list(m.obstacle_names)
         if self.walls == "risk":
             xmin, xmax, ymin, ymax = workspace.bounds
             depth = WALL_DEPTH * max(xmax - xmin, ymax - ymin)
             for a, b in zip(workspace.normals, workspace.offsets, strict=True):
                 # Outside the room across this edge: a·p >= b, i.e. (−a)·p <= −b.
                 sdp.append(((-a @ P)[None], np.array([-b])))
+                self.union_names.append(_wall_name(a, b))
                 t = np.array([-a[1], a[0]])
                 o = a * b  # a point on the edge line (a is a unit normal)
-                quad = np.array([o - depth * t, o + depth * t, o + depth * t + depth * a, o - depth * t + depth * a])
+                quad = np.array([o - depth * t, o + depth * t,
+                                 o + depth * t + depth * a, o - depth * t + depth * a])
                 pad = np.concatenate([quad, np.repeat(quad[-1:], max(F - 4, 0), axis=0)])
                 verts.append(pad)
                 rel.append(P)
@@ -395,7 +398,8 @@ class RiskChecker:
         self._union_sdp_obstacles = sdp
         self._union_rel = np.array(rel).reshape(len(rel), 2, m.nz)
         self._union_problem = kernels.UnionProblem(
-            rel=self._union_rel, vertices=np.ascontiguousarray(np.array(verts, dtype=float)),
+            rel=self._union_rel,
+            vertices=np.ascontiguousarray(np.array(verts, dtype=float).reshape(len(verts), F, 2)),
             frame=np.array(frame, dtype=np.int64), ws_normals=self._ws_normals,
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
             n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
@@ -560,3 +564,11 @@ class RiskChecker:
         self.faces.sync()
         risk, _, _ = self._risk(means[:, None, :], np.asarray(keys)[:, None])
         return risk[:, 0]
+
+
+def _wall_name(a: np.ndarray, b: float) -> str:
+    """A readable name for the wall outside ``a·p <= b`` (e.g. ``wall y < -0.1``)."""
+    for k, axis in enumerate("xy"):
+        if abs(abs(a[k]) - 1.0) < 1e-9:
+            return f"wall {axis} {'>' if a[k] > 0 else '<'} {b * a[k]:g}"
+    return f"wall {a[0]:.2g}·x + {a[1]:.2g}·y > {b:g}"

@@ -183,7 +183,8 @@ def check_kernel(means, keys, sigma_fm, inv_sigma_fm, problem):
                 for i in range(n_obs):
                     total += risk[n, t, i]
                 for i in range(n_obs):
-                    kap[t, i] = _kappa(mode, allocated_scalar(risk[n, t, i], total, n_obs, alloc, alpha, limit))
+                    a = allocated_scalar(risk[n, t, i], total, n_obs, alloc, alpha, limit)
+                    kap[t, i] = _kappa(mode, a)
             else:
                 for i in range(n_obs):
                     kap[t, i] = kappa_limit

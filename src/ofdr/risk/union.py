@@ -47,7 +47,6 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -56,7 +55,7 @@ from ofdr.errors import OfdrError
 from ofdr.risk._jit import HAVE_NUMBA, njit
 
 if TYPE_CHECKING:
-    import clarabel
+    pass
 
 
 __all__ = [
