@@ -5,9 +5,9 @@ Run:  python benchmarks/bench_plan.py [--repeats 5] [--iterations 1200]
 Every configuration is run ``repeats`` times with seeds 0..repeats-1, interleaved (so machine load
 hits all alike); the table gives the median and the spread (min-max) of planning time, the median
 node count and whether the goal was reached. Ratios are of medians measured in the same run.
-``dr`` (optimal allocation) cannot leave the root on the paper map (see the README), so it does
-almost no work; ``dr/per-obstacle`` is the DR planner that grows a full tree and is the one to
-compare with ``det`` and ``cc``.
+``dr`` is the union bound (the default); ``dr/face`` the paper's summed face bounds, which cannot
+leave the root on the paper map (see the README), so it does almost no work; ``dr/per-obstacle``
+is the authors' code's reading (alpha per obstacle, no guarantee on the sum).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ CONFIGS = [
     ("det", dict(mode="det")),
     ("cc", dict(mode="cc")),
     ("dr", dict(mode="dr")),
+    ("dr/face", dict(mode="dr", risk_bound="face")),
     ("dr/per-obstacle", dict(mode="dr", risk_allocation="per-obstacle")),
     ("dr/polytope/per-obstacle", dict(mode="dr", risk_bound="polytope", risk_allocation="per-obstacle")),
 ]
@@ -62,7 +63,8 @@ def main() -> None:
               f"{args.iterations / med[name]:7.0f} {statistics.median(nodes[name]):6.0f} "
               f"{reached[name]:>2d}/{args.repeats} "
               f"{', '.join(f'{c:.2f}' for c in costs[name]) or '-':>14s}")
-    for a, b in (("dr/per-obstacle", "det"), ("dr/per-obstacle", "cc"), ("cc", "det")):
+    pairs = (("dr/per-obstacle", "det"), ("dr/per-obstacle", "cc"), ("cc", "det"), ("dr", "dr/per-obstacle"))
+    for a, b in pairs:
         print(f"ratio {a} / {b}: {med[a] / med[b]:.2f}")
     print(f"# total wall time {time.perf_counter() - t_all:.1f} s")
     check_microbenchmark(scenario, args.repeats)
@@ -80,24 +82,22 @@ def check_microbenchmark(scenario: ofdr.Scenario, repeats: int) -> None:
     starts = np.c_[rng.uniform([-1.2, -0.1], [1.2, 2.1], (n, 2)), rng.normal(0, 0.3, (n, 2))]
     targets = starts[:, :2] + rng.uniform(-0.2, 0.2, (n, 2))
     depth = rng.integers(0, 6, n)
-    print("# one check of the same 15 edges (us, median of repeats x 2000 calls)")
+    print("# one check of the same 15 edges, face bounds (us, median of repeats x 2000 calls)")
     print(f"{'kernel':8s} {'det':>7s} {'cc':>7s} {'dr':>7s} {'dr/det':>7s} {'dr/cc':>7s}")
     for kernel in ("numba", "numpy"):
         res = {}
         for mode in ("det", "cc", "dr"):
             try:
-                pl = Planner(scenario, PlannerOptions(mode=mode, kernel=kernel))
+                pl = Planner(scenario, PlannerOptions(mode=mode, kernel=kernel, risk_bound="face"))
             except ofdr.OptionError:
                 break
-            means = pl.meanmap.propagate(starts, targets)
-            tau0 = depth * pl.T
-            pl.cache.ensure(int(tau0.max()) + pl.T)
-            pl.checker.check(means, tau0)
+            edges = pl.propagator.propagate(starts, depth * pl.T, targets)
+            pl.checker.check(edges)
             times = []
             for _ in range(repeats):
                 t = time.perf_counter()
                 for _ in range(2000):
-                    pl.checker.check(means, tau0)
+                    pl.checker.check(edges)
                 times.append((time.perf_counter() - t) / 2000 * 1e6)
             res[mode] = statistics.median(times)
         if len(res) == 3:

@@ -115,6 +115,4 @@ def test_cli_bad_inputs(capsys, tmp_path):
 
 
 def test_cli_unknown_flag_exits_2(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["plan", "--alpah", "0.1"])
-    assert e.value.code == 2
+    assert "--alpah" in _cli_error(capsys, ["plan", "--alpah", "0.1"])

@@ -107,7 +107,8 @@ def test_length_kernel_equals_numpy():
 
 
 @needs_numba
-@pytest.mark.parametrize("scenario,walls", [("paper", "mean"), ("paper", "risk"), ("paper-uncertain", "mean")])
+@pytest.mark.parametrize("scenario,walls",
+                         [("paper", "mean"), ("paper", "risk"), ("paper-uncertain", "mean")])
 def test_union_kernel_equals_its_python_twin(monkeypatch, scenario, walls):
     """The compiled union screen of whole edges (steps and between steps) against the same code
     run as plain Python (every inner function too)."""
@@ -126,7 +127,8 @@ def test_union_kernel_equals_its_python_twin(monkeypatch, scenario, walls):
             pl.checker._union_problem, True)
     fast = kernels.union_check_kernel(*args)
     monkeypatch.setattr(kernels, "_screen_belief", kernels._screen_belief.py_func)
-    monkeypatch.setattr(kernels, "union_screen_kernel", union.union_screen_python)
+    monkeypatch.setattr(kernels, "obstacle_bounds_kernel", union._obstacle_bounds)
+    monkeypatch.setattr(kernels, "anchor_bound_kernel", union._anchor_bound)
     slow = kernels.union_check_kernel.py_func(*args)
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)

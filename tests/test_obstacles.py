@@ -90,8 +90,10 @@ def test_unmeasured_random_walk_uncertainty_grows_linearly_and_planner_keeps_awa
     ob = sc.obstacles[0]
     below = ob.mean + np.array([0.0, -0.45])
     start = np.r_[below + [-0.2, 0.0], 0.0, 0.0, ob.mean]
-    feas = [pl.steer_and_check(start[None], np.array([d * pl.T]), below[None])[1].feasible[0]
-            for d in (2, 4, 20)]
+    feas = []
+    for d in (2, 4, 20):
+        edges, chk = pl.steer_and_check(start[None], np.array([d * pl.T]), below[None])
+        feas.append(pl.checker.resolve(edges, chk, 0))
     assert feas[0] and not feas[-1], feas
 
 

@@ -108,11 +108,13 @@ def test_more_uncertainty_aware_modes_keep_further_away(paper):
 def test_unconditioned_root_is_explained(paper):
     res = ofdr.plan(paper.replace(root="prior"), mode="dr", iterations=20)
     assert not res.goal_reached and res.n_nodes == 1
-    assert "root belief is infeasible" in res.message and "obstacle" in res.message
+    assert "root belief is infeasible" in res.message and "O3" in res.message
+    face = ofdr.plan(paper.replace(root="prior"), mode="dr", risk_bound="face", iterations=20)
+    assert "root belief is infeasible" in face.message and "obstacle O3" in face.message
 
 
 def test_stuck_root_is_explained(paper):
-    res = ofdr.plan(paper, mode="dr", iterations=50)
+    res = ofdr.plan(paper, mode="dr", risk_bound="face", iterations=50)
     assert not res.goal_reached and res.n_nodes == 1
     # The paper's DR-with-sum case: names the bottleneck obstacle and the bound against alpha.
     assert "no edge from the root was feasible" in res.message
@@ -143,7 +145,7 @@ def test_options_plan_consistent_trees(one_obstacle, kw):
 def test_polytope_bound_is_less_conservative(one_obstacle):
     """The exact polytope bound never exceeds the face bound, so every step that passes under
     the face bound passes under the polytope bound (same edges, same depths)."""
-    face = Planner(one_obstacle, PlannerOptions(mode="dr"))
+    face = Planner(one_obstacle, PlannerOptions(mode="dr", risk_bound="face"))
     poly = Planner(one_obstacle, PlannerOptions(mode="dr", risk_bound="polytope"))
     rng = np.random.default_rng(4)
     n = 400

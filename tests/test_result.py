@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import pickle
+from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -74,10 +76,51 @@ def test_optimal_allocation_path_risk_within_alpha(paper):
         pytest.skip("cc found no path with this seed")
 
 
-def test_plan_figure_written(det_result, tmp_path):
+def test_plan_figure_written_with_the_run_id(det_result, tmp_path):
+    from PIL import Image
+
     paths = write_result(det_result, tmp_path, figure=True)
     png = tmp_path / "plan.png"
-    assert png in paths and png.stat().st_size > 10000
+    assert png in paths
+    with Image.open(png) as im:  # what it draws is checked in test_plotting
+        assert im.format == "PNG" and im.text["Description"] == f"ofdr run_id={det_result.run_id}"
+
+
+def _same(a, b, where=""):
+    if hasattr(a, "__dataclass_fields__"):
+        assert type(a) is type(b), where
+        for f in fields(a):
+            _same(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, where
+        assert np.array_equal(a, b), where
+    elif isinstance(a, list | tuple) and a and hasattr(a[0], "__dataclass_fields__"):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+def test_pickle_round_trip_equals(paper):
+    res = ofdr.plan(paper, mode="dr", risk_allocation="per-obstacle", iterations=600, seed=0)
+    again = pickle.loads(pickle.dumps(res))
+    for name in ("tree", "path", "model", "root_cov", "root_gain", "stats", "n_goal_nodes", "message",
+                 "interrupted", "run_id", "options"):
+        _same(getattr(res, name), getattr(again, name), name)
+    assert again.scenario.to_dict() == res.scenario.to_dict()
+    np.testing.assert_array_equal(again.tree.terminal_cov, res.tree.terminal_cov)
+
+
+def test_tree_pickles_without_its_redundant_columns(paper):
+    res = ofdr.plan(paper, mode="cc", iterations=600, seed=0)
+    t = res.tree
+    plain = len(pickle.dumps(dict(t.__dict__)))  # the arrays as they are
+    size = len(pickle.dumps(t))
+    # Step 0 of every edge repeats its parent's last step: one of T + 1 columns is not stored.
+    assert size < plain - (t.means.nbytes + t.risk.nbytes) / (t.means.shape[1]) * 0.9
+    child = t.parent >= 0
+    np.testing.assert_array_equal(t.means[child, 0], t.means[t.parent[child], -1])
 
 
 def test_ellipse_parameters():

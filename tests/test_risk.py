@@ -107,7 +107,8 @@ def test_segment_polygon_distance_against_dense_sampling():
 @pytest.mark.parametrize("alloc", ["optimal", "uniform", "per-obstacle"])
 def test_feasible_sets_are_nested_det_cc_dr(paper, alloc):
     """An edge feasible under dr is feasible under cc, and one feasible under cc under det."""
-    pls = {m: Planner(paper.replace(root="measured"), PlannerOptions(mode=m, risk_allocation=alloc))
+    pls = {m: Planner(paper.replace(root="measured"),
+                      PlannerOptions(mode=m, risk_allocation=alloc, risk_bound="face"))
            for m in ("det", "cc", "dr")}
     rng = np.random.default_rng(11)
     n = 400

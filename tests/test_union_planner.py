@@ -93,7 +93,8 @@ def test_certificates_do_not_change_decisions(paper):
     b.checker.certificates.bound = lambda mean, cov: np.inf  # never reuse
     a.run(termination=IterationLimit(400))
     b.run(termination=IterationLimit(400))
-    assert a.checker.certified > 0 and b.checker.certified == 0 and b.checker.sdp_solves > a.checker.sdp_solves
+    assert a.checker.certified > 0 and b.checker.certified == 0
+    assert b.checker.sdp_solves > a.checker.sdp_solves
     n = a.tree.n
     assert n == b.tree.n > 50
     np.testing.assert_array_equal(a.tree.parent[:n], b.tree.parent[:n])
@@ -124,7 +125,8 @@ def test_union_accepts_every_step_the_summed_bounds_accept(paper):
     for e, t in sdp_steps[:20]:
         v = union_sdp(edges.means[e, t], uni.propagator.store.true_cov(edges.keys[e, t]),
                       uni.checker._union_sdp_obstacles).value
-        assert (v <= ALPHA + 1e-7) == bool(b.step_ok[e, t]) and v == pytest.approx(b.step_risk[e, t], abs=1e-7)
+        assert (v <= ALPHA + 1e-7) == bool(b.step_ok[e, t])
+        assert v == pytest.approx(b.step_risk[e, t], abs=1e-7)
 
 
 def test_walls_as_risk_keep_the_robot_in_the_room(one_obstacle):

@@ -42,7 +42,8 @@ def test_family_shapes_differ():
 
 def test_parse_errors():
     for bad, msg in [("cauchy", "unknown family"), ("student-t:2", "nu > 2"), ("sparse:0", "p in"),
-                     ("sparse:1.5", "p in"), ("gaussian:3", "no parameter"), ("", "at least one")]:
+                     ("sparse:1.5", "p in"), ("gaussian:3", "no parameter"), ("", "at least one"),
+                     ("student-t:inf", "finite"), ("student-t:nan", "finite"), ("sparse:nan", "finite")]:
         with pytest.raises(OptionError, match=msg):
             parse_families(bad)
     assert set(FAMILIES) == {f.name for f in parse_families(ALL)}

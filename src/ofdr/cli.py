@@ -1,53 +1,220 @@
-"""Command-line interface: ``ofdr plan``, ``ofdr compare``, ``ofdr scenarios``."""
+"""Command-line interface: ``ofdr plan``, ``ofdr compare``, ``ofdr validate``, ``ofdr scenarios``.
+
+Conventions shared by every command:
+
+* every planner option (every field of :class:`~ofdr.options.PlannerOptions`) is a flag of
+  ``plan`` and ``compare`` (``--risk-allocation`` for ``risk_allocation``); ``--max-step``,
+  ``--time-budget`` and ``--mu-max`` take ``none`` (no limit), ``--no-max-step`` is
+  ``--max-step none``;
+* ``--quiet`` is accepted by every command that runs (no progress bar);
+* ``--seed`` is the planner's seed in ``plan`` and ``compare`` and the Monte Carlo seed in
+  ``validate``; the Monte Carlo seed is ``--validate-seed`` in ``compare`` (and an alias in
+  ``validate``);
+* ``--modes`` items are ``mode[/bound][/allocation]`` (``dr/polytope/per-obstacle``); a row's
+  label is its effective mode, bound and allocation with the defaults left out (the bound the
+  default ``risk_bound`` gives that mode, and ``optimal``), so ``dr/per-obstacle`` reads the same
+  whether the allocation came from the item, a flag or the scenario's ``[planner]`` table;
+* contradictory or duplicated arguments are refused before any work;
+* every error is one line ``ofdr: error: <field>: <what is wrong and how to fix it>`` on stderr
+  with exit status 2 (argument errors included); warnings are one line ``ofdr: warning: ...``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import signal
 import sys
+import warnings
 from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ofdr import __version__
-from ofdr.errors import OfdrError
+from ofdr.errors import OfdrError, OptionError
+from ofdr.options import PlannerOptions
+from ofdr.risk.bounds import ALLOCATIONS, BOUNDS
+
+#: Figure formats ``--figure`` writes (by the path's suffix).
+FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
+
+DEFAULT_MODES = "det,cc,dr,dr/per-obstacle"
+DEFAULT_FAMILIES = "gaussian,uniform,laplace,student-t,sparse,worst-case"
+DEFAULT_SAMPLES = 10000
+
+
+def _number_or_none(text: str) -> float | str:
+    """A float, or the string ``"none"`` (no limit) that :class:`PlannerOptions` understands."""
+    if text.strip().lower() == "none":
+        return "none"
+    return float(text)
+
+
+_number_or_none.__name__ = "number (or none)"
 
 OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--alpha", dict(type=float, help="total risk per step, in (0, 0.5] (default 0.05)")),
-    ("--risk-allocation", dict(choices=["optimal", "uniform", "per-obstacle"],
+    ("--risk-allocation", dict(choices=list(ALLOCATIONS),
                                help="split of alpha over obstacles (default optimal)")),
-    ("--risk-bound", dict(choices=["face", "polytope"],
-                          help="obstacle bound: best face (paper) or exact DR polytope (default face)")),
+    ("--risk-bound", dict(choices=list(BOUNDS),
+                          help=f"obstacle risk bound (default {PlannerOptions().risk_bound}; see README)")),
     ("--iterations", dict(type=int, help="iterations to run (default 1200)")),
-    ("--time-budget", dict(type=float, help="stop after this many seconds of planning")),
-    ("--seed", dict(type=int, help="random seed (default 0)")),
+    ("--time-budget", dict(type=_number_or_none, metavar="S",
+                           help="stop after this many seconds of planning, or none (default none)")),
+    ("--seed", dict(type=int, help="seed of the planner's sampling, in [0, 2**64 - 1] (default 0)")),
     ("--goal-bias", dict(type=float, help="probability of sampling the goal (default 0.05)")),
-    ("--max-step", dict(type=float, help="truncate samples to this distance in m (default 0.2)")),
-    ("--no-max-step", dict(action="store_true", help="do not truncate samples")),
+    ("--max-step", dict(type=_number_or_none, metavar="M",
+                        help="truncate samples to this distance in m, or none (default 0.2)")),
+    ("--no-max-step", dict(action="store_true", help="do not truncate samples (= --max-step none)")),
     ("--metric", dict(choices=["lqr", "euclidean"], help="nearest/near metric (default lqr)")),
     ("--near", dict(choices=["radius", "knearest"], help="near-set rule (default radius)")),
     ("--gamma", dict(type=float, help="RRT* radius constant, metric units (default 20)")),
-    ("--mu-max", dict(type=float, help="cap on the near radius, metric units (default none)")),
+    ("--mu-max", dict(type=_number_or_none, metavar="MU",
+                      help="cap on the near radius, metric units, or none (default none)")),
     ("--edge-cost", dict(choices=["length", "lqg"], help="edge cost (default length)")),
     ("--no-rewire", dict(action="store_true", help="skip the RRT* rewiring step")),
+    ("--kernel", dict(choices=["auto", "numba", "numpy"],
+                      help="edge-check implementation (default auto: numba when installed)")),
 ]
+
+#: Switch flags: destination -> (option, value it sets).
+_SWITCHES: dict[str, tuple[str, Any]] = {"no_max_step": ("max_step", "none"), "no_rewire": ("rewire", False)}
+
+
+def _generated_flags() -> None:
+    """A flag for every PlannerOptions field without one above, so each option is a flag."""
+    covered = {flag[2:].replace("-", "_") for flag, _ in OPTION_FLAGS} | {o for o, _ in _SWITCHES.values()}
+    for f in fields(PlannerOptions):
+        if f.name in covered or f.name == "mode":  # mode: plan --mode, compare --modes
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        kind = str(f.type)
+        if kind == "bool":
+            dest = ("no_" if f.default else "") + f.name
+            _SWITCHES[dest] = (f.name, not f.default)
+            flag = "--" + dest.replace("_", "-")
+            OPTION_FLAGS.append((flag, dict(action="store_true", help=f"set {f.name} to {not f.default}")))
+        elif "None" in kind:
+            OPTION_FLAGS.append((flag, dict(type=_number_or_none, help=f"{f.name}, or none "
+                                            f"(default {f.default})")))
+        else:
+            conv = {"int": int, "float": float}.get(kind, str)
+            OPTION_FLAGS.append((flag, dict(type=conv, help=f"{f.name} (default {f.default})")))
+
+
+_generated_flags()
 
 
 def _option_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The planner options given on the command line (only those given)."""
     out: dict[str, Any] = {}
     for flag, _ in OPTION_FLAGS:
         name = flag[2:].replace("-", "_")
-        if name in ("no_max_step", "no_rewire"):
+        if name in _SWITCHES:
             continue
         v = getattr(args, name)
         if v is not None:
             out[name] = v
-    if args.no_max_step:
-        out["max_step"] = None
-    if args.no_rewire:
-        out["rewire"] = False
+    for dest, (name, value) in _SWITCHES.items():
+        if getattr(args, dest):
+            if name in out:
+                given = name.replace("_", "-")
+                raise OptionError(f"--{dest.replace('_', '-')}: contradicts --{given} {out[name]}; "
+                                  "give one of them")
+            out[name] = value
+    return out
+
+
+def _scenario_where(name: str) -> str:
+    from ofdr.problem.builtin import BUILTIN
+
+    return f"scenario {name}" if name in BUILTIN else f"scenario file {name}"
+
+
+def _resolve(scenario: Any, opts: dict[str, Any], where: str,
+             item: tuple[str, dict[str, Any]] | None = None) -> Any:
+    """The options a run will use, checked before any work; errors name where a value came from."""
+    from ofdr.api import resolve_options
+
+    try:
+        return resolve_options(scenario, **opts)
+    except OptionError as err:
+        key = str(err).split(":", 1)[0].strip()
+        if item is not None and key in item[1] and key != "mode":
+            raise OptionError(f"--modes: {item[0]}: {err}") from None
+        if item is not None and key == "risk_bound" and "risk_bound" not in item[1]:
+            raise OptionError(f"{err}; to compare polytope DR beside det and cc, give the bound per "
+                              "mode: --modes det,cc,dr/polytope") from None
+        if key in scenario.planner and key not in opts:
+            raise OptionError(f"{where}: planner.{err} (a command-line flag overrides the "
+                              "scenario's [planner] table)") from None
+        raise
+
+
+def _default_bound(mode: str, risk_allocation: str) -> str:
+    """The bound a planner uses when ``risk_bound`` is left at its default."""
+    o = PlannerOptions(mode=mode, risk_allocation=risk_allocation)
+    return str(getattr(o, "resolved_risk_bound", o.risk_bound))
+
+
+def _label(mode: str, risk_bound: str | None = None, risk_allocation: str = "optimal") -> str:
+    """``mode[/bound][/allocation]`` with the defaults left out (``det`` has no allocation).
+
+    The bound is shown when it differs from the one the default ``risk_bound`` gives this mode and
+    allocation; the allocation when it is not ``optimal``.
+    """
+    parts = [mode]
+    default = _default_bound(mode, risk_allocation)
+    if risk_bound not in (None, default, PlannerOptions().risk_bound):
+        parts.append(risk_bound)
+    if mode != "det" and risk_allocation != "optimal":
+        parts.append(risk_allocation)
+    return "/".join(parts)
+
+
+def _effective(options: Any) -> tuple[str, str, str]:
+    bound = str(getattr(options, "resolved_risk_bound", options.risk_bound))
+    return options.mode, bound, options.risk_allocation
+
+
+def _options_label(options: Any) -> str:
+    return _label(*_effective(options))
+
+
+def _planner_key(options: Any) -> tuple:
+    """Options that plan the same tree compare equal (``auto`` and the bound it stands for)."""
+    d = options.to_dict()
+    d["risk_bound"] = _effective(options)[1]
+    return tuple(sorted(d.items()))
+
+
+def _parse_modes(text: str) -> list[tuple[str, dict[str, Any]]]:
+    """``--modes`` items: ``mode[/bound][/allocation]``, e.g. ``det,cc,dr/polytope/per-obstacle``."""
+    from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, MODES
+
+    grammar = (f"each item is mode[/bound][/allocation] with mode {'|'.join(MODES)}, bound "
+               f"{'|'.join(BOUNDS)}, allocation {'|'.join(ALLOCATIONS)} (e.g. det,cc,dr/polytope)")
+    out = []
+    for k, raw in enumerate(text.split(",")):
+        item = raw.strip()
+        if not item:
+            raise OptionError(f"--modes: item {k + 1} of {text!r} is empty; {grammar}")
+        mode, *rest = [p.strip() for p in item.split("/")]
+        if mode not in MODES:
+            raise OptionError(f"--modes: {item!r}: unknown mode {mode!r}; {grammar}")
+        extra: dict[str, Any] = {"mode": mode}
+        for part in rest:
+            key = "risk_bound" if part in BOUNDS else "risk_allocation" if part in ALLOCATIONS else None
+            if key is None:
+                raise OptionError(f"--modes: {item!r}: {part!r} is neither a bound nor an allocation; "
+                                  f"{grammar}")
+            if key in extra:
+                raise OptionError(f"--modes: {item!r}: gives the {key.split('_')[1]} twice; {grammar}")
+            extra[key] = part
+        out.append((item, extra))
     return out
 
 
@@ -116,6 +283,25 @@ def _print_table(rows: list[dict[str, Any]]) -> None:
         print("  ".join(v.ljust(w) for v, w in zip(row, widths, strict=True)))
 
 
+def _figure_path(args: argparse.Namespace, default: Path) -> Path | None:
+    """Where the figure goes (None with --no-figure); the suffix must name a format we write."""
+    if args.figure is not None and args.no_figure:
+        raise OptionError("--figure: contradicts --no-figure; give one of them")
+    if args.no_figure:
+        return None
+    path = Path(args.figure) if args.figure is not None else default
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise OptionError(f"--figure: {str(path)!r} must end in {', '.join(FIGURE_SUFFIXES)} (the "
+                          "suffix chooses the format)")
+    return path
+
+
+def _interrupted_note(what: str, out: str | None) -> str:
+    if out:
+        return f"ofdr: interrupted{what}; writing what was found"
+    return f"ofdr: interrupted{what}; showing what was found (nothing is written without --out)"
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from ofdr.problem.builtin import get
 
@@ -123,10 +309,15 @@ def cmd_plan(args: argparse.Namespace) -> int:
     opts = _option_values(args)
     if args.mode is not None:
         opts["mode"] = args.mode
+    _resolve(scenario, opts, _scenario_where(args.scenario))
+    if args.out:
+        from ofdr.results.files import check_output_dir
+
+        check_output_dir(args.out)
     res = _run_plan(scenario, opts, args.quiet)
-    _print_table([_summary_row(res.options.mode, res)])
+    _print_table([_summary_row(_options_label(res.options), res)])
     if res.interrupted:
-        print("ofdr: interrupted; writing what was found", file=sys.stderr)
+        print(_interrupted_note("", args.out), file=sys.stderr)
     if not res.goal_reached:
         print(f"ofdr: no path to the goal: {res.message}", file=sys.stderr)
     if args.out:
@@ -137,71 +328,104 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_modes(text: str) -> list[tuple[str, dict[str, Any]]]:
-    out = []
-    for item in text.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        mode, _, alloc = item.partition("/")
-        extra: dict[str, Any] = {"mode": mode}
-        if alloc:
-            extra["risk_allocation"] = alloc
-        out.append((item, extra))
-    if not out:
-        raise OfdrError("--modes: give at least one of det, cc, dr (e.g. det,cc,dr)")
-    return out
+def _validation_settings(args: argparse.Namespace, command: str) -> tuple[list[Any], int, int]:
+    """Families, samples and Monte Carlo seed, checked before any work."""
+    from ofdr.montecarlo.noise import parse_families
+
+    if command == "compare" and not args.validate:
+        given = [f for f, v in (("--samples", args.samples), ("--noise", args.noise),
+                                ("--validate-seed", args.validate_seed)) if v is not None]
+        if given:
+            raise OptionError(f"{given[0]}: only used with --validate; add --validate or drop {given[0]}")
+        return [], 0, 0
+    samples = DEFAULT_SAMPLES if args.samples is None else args.samples
+    if samples < 1:
+        raise OptionError(f"--samples: must be >= 1, got {samples}")
+    seed = 0 if args.validate_seed is None else args.validate_seed
+    if not 0 <= seed <= 2**64 - 1:
+        raise OptionError(f"--{'seed' if command == 'validate' else 'validate-seed'}: the Monte Carlo "
+                          f"seed must be in [0, 2**64 - 1], got {seed}")
+    return parse_families(args.noise if args.noise is not None else DEFAULT_FAMILIES), samples, seed
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from ofdr.problem.builtin import get
-    from ofdr.results.files import write_json, write_result
 
     scenario = get(args.scenario)
+    where = _scenario_where(args.scenario)
     base = _option_values(args)
+    settings = _validation_settings(args, "compare")
+    out = Path(args.out) if args.out else None
+    figure = _figure_path(args, (out / "compare.png") if out is not None else Path("compare.png"))
+    explicit = args.modes is not None
+    runs: list[tuple[str, dict[str, Any]]] = []
+    seen: dict[Any, str] = {}
+    for item, extra in _parse_modes(args.modes if explicit else DEFAULT_MODES):
+        opts = {**base, **extra}
+        options = _resolve(scenario, opts, where, (item, extra))
+        label = _options_label(options)
+        key = _planner_key(options)
+        if key in seen:
+            same = ("is listed twice" if item == seen[key]
+                    else f"is the same planner as {seen[key]!r} ({label} with these options)")
+            if explicit:
+                raise OptionError(f"--modes: {item!r} {same}; list each planner once")
+            # The default list collapses when flags or the scenario make two items equal.
+            print(f"ofdr: note: {item!r} {same}; planned once", file=sys.stderr)
+            continue
+        seen[key] = item
+        runs.append((label, opts))
+    from ofdr.results.files import COMPARE_FILES, check_output_dir, check_output_file, result_dir_name
+
+    if out is not None:
+        check_output_dir(out, COMPARE_FILES + tuple(f"{result_dir_name(label)}/{name}" for label, _ in runs
+                                                    for name in ("result.json", "tree.npz")))
+    if figure is not None:
+        check_output_file(figure)
     results = []
-    for label, extra in _parse_modes(args.modes):
-        opts = dict(base)
-        opts.update(extra)
+    for label, opts in runs:
         res = _run_plan(scenario, opts, args.quiet, label)
         results.append((label, res))
         if res.interrupted:
+            left = len(runs) - len(results)
+            print(_interrupted_note(f" during {label}" + (f" ({left} more not planned)" if left else ""),
+                                    args.out), file=sys.stderr)
             break
     rows = [_summary_row(label, res) for label, res in results]
     _print_table(rows)
     for label, res in results:
         if not res.goal_reached:
             print(f"ofdr: {label}: no path to the goal: {res.message}", file=sys.stderr)
-    out = Path(args.out) if args.out else None
     vrows: list[dict[str, Any]] = []
     if args.validate:
+        families, samples, seed = settings
         for label, res in results:
             if res.goal_reached:
-                vrows.extend(_validate_rows(label, _validate_one(res, args, label)))
+                report = _validate_one(res, families, samples, seed, args.quiet, args.force)
+                vrows.extend(_validate_rows(label, report))
+                if report.interrupted:
+                    break
         print()
         if vrows:
             _print_table(vrows)
         else:
             print("ofdr: no planner reached the goal; nothing to validate", file=sys.stderr)
     if out is not None:
-        for label, res in results:
-            write_result(res, out / label.replace("/", "_"), figure=False)
-        write_json(out / "compare.json", {
-            "ofdr_version": __version__, "scenario": scenario.name,
+        from ofdr.results.files import write_compare
+
+        write_compare(out, results, figure=figure, summary={
+            "scenario": scenario.name,
             "seed": results[0][1].options.seed, "rows": rows,
             "validation": vrows or None,
-            "validation_samples": args.samples if args.validate else None,
+            "validation_samples": settings[1] if args.validate else None,
+            "validation_seed": settings[2] if args.validate else None,
         })
-    if not args.no_figure:
+    if figure is not None:
         from ofdr.plotting import save_compare_figure
 
-        fig = (out / "compare.png") if out is not None else Path(args.figure)
-        save_compare_figure(results, fig)
-        print(f"wrote {fig}")
+        save_compare_figure(results, figure)
+        print(f"wrote {figure}")
     return 0
-
-
-DEFAULT_FAMILIES = "gaussian,uniform,laplace,student-t,sparse,worst-case"
 
 
 def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
@@ -223,36 +447,44 @@ def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
     return rows
 
 
-def _validate_one(source: Any, args: argparse.Namespace, label: str) -> Any:
-    from ofdr.montecarlo.noise import parse_families
+def _validate_one(source: Any, families: list[Any], samples: int, seed: int, quiet: bool,
+                  force: bool = False) -> Any:
     from ofdr.montecarlo.validate import validate
     from ofdr.results.schema import load_plan
 
-    families = parse_families(args.noise)
-    if args.samples < 1:
-        raise OfdrError(f"--samples: must be >= 1, got {args.samples}")
     plan = load_plan(source)
-    return validate(plan, families, samples=args.samples, seed=args.validate_seed)
+    report = validate(plan, families, samples=samples, seed=seed, quiet=quiet, force=force)
+    for note in report.notes:
+        print(f"ofdr: note: {note}", file=sys.stderr)
+    if report.interrupted:
+        done = ", ".join(f"{k} {v}" for k, v in report.samples_run.items()) or "none"
+        print(f"ofdr: interrupted; rollouts done per family: {done} (of {report.samples}); "
+              "the report is marked interrupted", file=sys.stderr)
+    return report
+
+
+def _plan_label(plan: Any) -> str:
+    doc = getattr(plan, "doc", None) or {}
+    bound = doc.get("risk_bound")
+    return _label(str(plan.mode), None if bound is None else str(bound), str(plan.risk_allocation))
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from ofdr.results.files import write_json
+    from ofdr.results.files import VALIDATE_FILES, check_output_dir, write_validation
 
-    report = _validate_one(args.result, args, "plan")
-    rows = _validate_rows(report.plan.mode, report)
-    _print_table(rows)
-    print(f"{report.samples} rollouts per family, {report.rollout_steps_per_s / 1e6:.1f} M "
-          f"rollout-steps/s")
+    families, samples, seed = _validation_settings(args, "validate")
     if args.out:
-        out = Path(args.out)
-        write_json(out / "validate.json", report.to_dict())
-        print(f"wrote {out / 'validate.json'}")
-        if not args.no_figure:
-            from ofdr.plotting import save_validate_figure
-
-            save_validate_figure(report, out / "validate.png")
-            print(f"wrote {out / 'validate.png'}")
-    return 0
+        check_output_dir(args.out, VALIDATE_FILES)
+    report = _validate_one(args.result, families, samples, seed, args.quiet, args.force)
+    rows = _validate_rows(_plan_label(report.plan), report)
+    if rows:
+        _print_table(rows)
+    print(f"{report.samples} rollouts per family{' asked, interrupted' if report.interrupted else ''}, "
+          f"{report.rollout_steps_per_s / 1e6:.1f} M rollout-steps/s")
+    if args.out:
+        for p in write_validation(report, Path(args.out), figure=not args.no_figure):
+            print(f"wrote {p}")
+    return 130 if report.interrupted else 0
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -264,34 +496,87 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         sys.stdout.write(dump_scenario_toml(get(args.dump)))
         return 0
     for name, make in BUILTIN.items():
-        print(f"{name:12s} {make().description}")
+        print(f"{name:16s} {make().description}")
     return 0
 
 
+class _UsageError(Exception):
+    """A command-line mistake found by argparse, already worded as ``<field>: <problem>``."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``<field>: <what is wrong>`` and where to find help."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise _UsageError(_reword(message, self.prog))
+
+
+def _reword(message: str, prog: str) -> str:
+    help_hint = f"see `{prog} --help`"
+    if message.startswith("the following arguments are required:"):
+        names = message.split(":", 1)[1].strip()
+        if names == "command":
+            return f"command: missing; give one of plan, compare, validate, scenarios ({help_hint})"
+        return f"{names}: missing ({help_hint})"
+    if message.startswith("ambiguous option: "):
+        option, _, rest = message[len("ambiguous option: "):].partition(" ")
+        return f"{option}: ambiguous abbreviation, {rest}; spell the option out ({help_hint})"
+    if message.startswith("argument "):
+        field, _, rest = message[len("argument "):].partition(": ")
+        field = field.split("/")[-1]
+        return f"{field}: {rest} ({help_hint})"
+    return f"{message} ({help_hint})"
+
+
+def _unknown_arguments(extra: list[str], parser: argparse.ArgumentParser) -> str:
+    first = extra[0]
+    known = [s for a in parser._actions for s in a.option_strings]
+    if first.startswith("-"):
+        close = difflib.get_close_matches(first.split("=")[0], known, n=1)
+        hint = f"did you mean {close[0]}? " if close else ""
+        return f"{first}: unknown option of `{parser.prog}` ({hint}see `{parser.prog} --help`)"
+    return f"{first}: unexpected argument of `{parser.prog}` (see `{parser.prog} --help`)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="ofdr",
         description="OFDR-RRT*: risk-bounded motion planning with output feedback and "
         "distributionally robust chance constraints.",
     )
     ap.add_argument("--version", action="version", version=f"ofdr {__version__}")
-    sub = ap.add_subparsers(dest="command", required=True)
+    sub = ap.add_subparsers(dest="command", required=True, metavar="command")
 
-    def validation_flags(p: argparse.ArgumentParser, seed_flag: str = "--validate-seed") -> None:
-        p.add_argument("--samples", type=int, default=10000,
-                       help="rollouts per noise family (default 10000)")
-        p.add_argument("--noise", default=DEFAULT_FAMILIES,
+    def quiet(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def samples_arg(text: str) -> int:
+        from ofdr.montecarlo.validate import parse_samples
+
+        try:
+            return parse_samples(text)
+        except OptionError as err:
+            raise argparse.ArgumentTypeError(str(err).removeprefix("--samples: ")) from None
+
+    def validation_flags(p: argparse.ArgumentParser, seed_flags: tuple[str, ...]) -> None:
+        p.add_argument("--samples", type=samples_arg, default=None,
+                       help=f"rollouts per noise family, e.g. 20000 or 2e4 (default {DEFAULT_SAMPLES}); "
+                       "a run estimated over an hour is refused without --force")
+        p.add_argument("--force", action="store_true",
+                       help="run the Monte Carlo check however long it is estimated to take")
+        p.add_argument("--noise", default=None,
                        help="comma-separated families: gaussian, uniform, laplace, student-t[:nu], "
                        f"sparse[:p], worst-case (default {DEFAULT_FAMILIES})")
-        p.add_argument(seed_flag, dest="validate_seed", type=int, default=0,
-                       help="seed of the Monte Carlo draws (default 0)")
+        p.add_argument(*seed_flags, dest="validate_seed", type=int, default=None,
+                       help="seed of the Monte Carlo draws (noise and initial states), not the "
+                       "planner's seed (default 0)")
 
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--scenario", default="paper",
                        help="built-in name (see `ofdr scenarios`) or TOML file (default paper)")
         for flag, kw in OPTION_FLAGS:
             p.add_argument(flag, **kw)
-        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        quiet(p)
         p.add_argument("--no-figure", action="store_true", help="do not draw figures")
 
     p = sub.add_parser("plan", help="plan one tree and its best path")
@@ -303,43 +588,76 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="plan det, cc, dr (and dr/per-obstacle) with the same seed")
     common(p)
-    p.add_argument("--modes", default="det,cc,dr,dr/per-obstacle",
-                   help="comma-separated modes, each optionally mode/allocation (default "
-                   "det,cc,dr,dr/per-obstacle: the paper's three and DR with alpha per obstacle, "
-                   "as the authors' code)")
+    p.add_argument("--modes", default=None,
+                   help="comma-separated planners, each mode[/bound][/allocation]: mode det|cc|dr, "
+                   f"bound {'|'.join(BOUNDS)}, allocation {'|'.join(ALLOCATIONS)} (e.g. "
+                   f"det,cc,dr/polytope,dr/per-obstacle; default {DEFAULT_MODES}: the paper's three "
+                   "and DR with alpha per obstacle, as the authors' code)")
     p.add_argument("--out", help="directory for compare.png, compare.json and one result per mode")
-    p.add_argument("--figure", default="compare.png",
-                   help="figure path when --out is not given (default compare.png)")
+    p.add_argument("--figure", default=None,
+                   help="figure path, .png, .svg or .pdf (default compare.png, or DIR/compare.png "
+                   "with --out)")
     p.add_argument("--validate", action="store_true",
                    help="Monte Carlo check of every path found (see `ofdr validate`)")
-    validation_flags(p)
+    validation_flags(p, ("--validate-seed",))
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("validate", help="Monte Carlo check of a plan's risk under several noises")
     p.add_argument("result", help="result.json (or the directory holding it) from `ofdr plan --out`")
-    validation_flags(p, seed_flag="--seed")
+    validation_flags(p, ("--seed", "--validate-seed"))
+    quiet(p)
     p.add_argument("--out", help="directory for validate.json and validate.png")
     p.add_argument("--no-figure", action="store_true", help="do not draw the figure")
     p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios")
     p.add_argument("--dump", metavar="NAME", help="print a scenario as TOML (a template to edit)")
+    quiet(p)
     p.set_defaults(func=cmd_scenarios)
+    ap.subparsers = sub  # type: ignore[attr-defined]
     return ap
 
 
+def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                      file: Any = None, line: str | None = None) -> None:
+    text = " ".join(str(message).split())
+    print(f"ofdr: warning: {text}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args))
-    except OfdrError as err:
-        print(f"ofdr: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("ofdr: aborted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        return 0
+    """Run the command line; returns the exit status (2 for every input error, one line on stderr)."""
+    from ofdr.errors import ScenarioWarning
+
+    ap = build_parser()
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", ScenarioWarning)
+        warnings.showwarning = _one_line_warning
+        try:
+            args, extra = ap.parse_known_args(argv)
+            if extra:
+                parser = ap.subparsers.choices.get(args.command, ap)  # type: ignore[attr-defined]
+                raise _UsageError(_unknown_arguments(extra, parser))
+        except _UsageError as err:
+            print(f"ofdr: error: {err}", file=sys.stderr)
+            return 2
+        try:
+            return int(args.func(args))
+        except OfdrError as err:
+            print(f"ofdr: error: {' '.join(str(err).split())}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("ofdr: aborted", file=sys.stderr)
+            return 130
+        except BrokenPipeError:
+            return 0
+        except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as err:
+            print(f"ofdr: error: numerics: {type(err).__name__} ({err}); the scenario's numbers are "
+                  "out of range for float64 arithmetic: rescale its units", file=sys.stderr)
+            return 2
+        except MemoryError:
+            print("ofdr: error: memory: the run does not fit in memory; use fewer --iterations or a "
+                  "shorter controller.horizon", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

@@ -23,5 +23,9 @@ class ResultFileError(OfdrError):
     """A result file is missing, unreadable or inconsistent with its model."""
 
 
+class OutputError(OfdrError):
+    """An output location cannot take the files (checked before any work), or writing them failed."""
+
+
 class ScenarioWarning(UserWarning):
     """A scenario is valid but probably not what was meant (the CLI prints ``ofdr: warning: ...``)."""

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from ofdr.errors import OptionError
-from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, MODES
+from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, MODES, WALLS
 
 METRICS = ("lqr", "euclidean")
 NEAR_RULES = ("radius", "knearest")
@@ -26,7 +26,7 @@ MAX_SEED = 2**64 - 1
 #: the same (no limit) and is stored as ``None``.
 NONE_OK = ("time_budget", "max_step", "mu_max")
 _FLOATS = ("alpha", "goal_bias", "gamma", "time_budget", "max_step", "mu_max")
-_INTS = ("iterations", "seed")
+_INTS = ("iterations", "seed", "between_steps")
 _BOOLS = ("rewire",)
 
 
@@ -50,7 +50,7 @@ def _normalise(name: str, value: Any) -> Any:
     if name in _INTS or name in _FLOATS:
         want = "an integer" if name in _INTS else "a number"
         if is_bool:
-            raise OptionError(f"{name}: expected {want}{none_hint}, got the boolean {value!r}")
+            raise OptionError(f"{name}: expected {want}{none_hint}, got a boolean ({value!r})")
         if isinstance(value, str):
             raise OptionError(f"{name}: expected {want}{none_hint}, got the string {value!r} "
                               "(write numbers without quotes)")
@@ -87,8 +87,13 @@ class PlannerOptions:
     risk_allocation : {"optimal", "uniform", "per-obstacle"}
         How α is split over obstacles: ``optimal`` (sum of the obstacles' bounds <= α), ``uniform``
         (α / n each) or ``per-obstacle`` (α each; no guarantee on the sum, as in the authors' code).
-    risk_bound : {"face", "polytope"}
-        Obstacle bound from its best face (the paper) or, for ``dr`` only, the exact polytope bound.
+    risk_bound : {"auto", "face", "polytope", "union"}
+        ``union`` (``dr`` only): a step is feasible iff the worst-case probability of being inside
+        *any* obstacle, over all laws with the step's mean and covariance, is at most α (exact,
+        by an SDP where cheap bounds cannot decide). ``face``: each obstacle's bound from its best
+        face (the paper); ``polytope`` (``dr`` only): each obstacle's exact bound; both are split
+        by ``risk_allocation``. ``auto``: ``union`` for ``dr`` with the ``optimal`` allocation,
+        ``face`` otherwise.
     iterations : int
         Iterations (samples) to run, >= 1.
     time_budget : float or None
@@ -113,6 +118,12 @@ class PlannerOptions:
         Edge cost: path length of the mean trajectory (m) or the expected LQG steering cost.
     rewire : bool
         Run the RRT* rewiring step (False gives RRT with best-parent choice).
+    walls : {"mean", "risk"}
+        ``mean``: only the mean must stay in the workspace (the paper). ``risk`` (``union`` only):
+        the region outside each workspace edge is an obstacle and joins the union.
+    between_steps : int
+        ``union`` only: interpolated beliefs (mean on the segment, covariance blended) checked
+        between consecutive steps, >= 0.
     kernel : {"auto", "numba", "numpy"}
         Implementation of the edge check: the compiled numba kernel (``auto`` uses it when numba
         is installed and the bound is ``face``) or the numpy reference. Results are the same.
@@ -126,7 +137,7 @@ class PlannerOptions:
     mode: str = "dr"
     alpha: float = 0.05
     risk_allocation: str = "optimal"
-    risk_bound: str = "face"
+    risk_bound: str = "auto"
     iterations: int = 1200
     time_budget: float | None = None
     seed: int = 0
@@ -138,6 +149,8 @@ class PlannerOptions:
     mu_max: float | None = None
     edge_cost: str = "length"
     rewire: bool = True
+    walls: str = "mean"
+    between_steps: int = 3
     kernel: str = "auto"
 
     def __post_init__(self) -> None:
@@ -153,6 +166,7 @@ class PlannerOptions:
         choice("mode", MODES)
         choice("risk_allocation", ALLOCATIONS)
         choice("risk_bound", BOUNDS)
+        choice("walls", WALLS)
         choice("metric", METRICS)
         choice("near", NEAR_RULES)
         choice("edge_cost", EDGE_COSTS)
@@ -182,11 +196,29 @@ class PlannerOptions:
             raise OptionError(f"gamma: must be a positive finite number, got {self.gamma!r}")
         if self.mu_max is not None and not (self.mu_max > 0):
             raise OptionError(f"mu_max: must be positive (or none for no cap), got {self.mu_max!r}")
-        if self.risk_bound == "polytope" and self.mode != "dr":
+        if self.risk_bound in ("polytope", "union") and self.mode != "dr":
             raise OptionError(
-                "risk_bound: 'polytope' is the exact distributionally robust bound and applies to "
-                f"mode 'dr' only; use risk_bound 'face' with mode {self.mode!r}"
+                f"risk_bound: {self.risk_bound!r} is an exact distributionally robust bound and applies "
+                f"to mode 'dr' only; use risk_bound 'face' with mode {self.mode!r}"
             )
+        if self.risk_bound == "union" and self.risk_allocation != "optimal":
+            raise OptionError(
+                f"risk_allocation: {self.risk_allocation!r} splits alpha over per-obstacle bounds; the "
+                "union bound has no split (the whole step's risk is <= alpha). Use risk_bound 'face' "
+                "or 'polytope' with it, or leave risk_allocation at 'optimal'"
+            )
+        if self.walls == "risk" and self.resolved_risk_bound != "union":
+            raise OptionError("walls: 'risk' makes the walls obstacles of the union bound; it needs "
+                              "mode 'dr' with risk_bound 'union' (or 'auto' and the optimal allocation)")
+        if self.between_steps < 0:
+            raise OptionError(f"between_steps: must be an integer >= 0, got {self.between_steps!r}")
+
+    @property
+    def resolved_risk_bound(self) -> str:
+        """The bound ``auto`` stands for: ``union`` for ``dr`` with the optimal allocation, else ``face``."""
+        if self.risk_bound != "auto":
+            return self.risk_bound
+        return "union" if (self.mode == "dr" and self.risk_allocation == "optimal") else "face"
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], base: PlannerOptions | None = None) -> PlannerOptions:

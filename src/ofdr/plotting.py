@@ -1,6 +1,15 @@
-"""Figures: the belief tree with 1-σ ellipses, obstacles, start, goal and the best path.
+"""Figures: the belief tree with 1-σ ellipses, obstacles, start, goal and the best path; the
+Monte Carlo check of a plan.
 
-Imported only when a figure is drawn (matplotlib is slow to import).
+Figures are built on :class:`matplotlib.figure.Figure` and rendered by the backend of the output
+format (Agg for PNG), never through ``pyplot``: importing or using this module leaves the user's
+matplotlib backend and pyplot state alone. Imported only when a figure is drawn (matplotlib is
+slow to import).
+
+Artists that tests and users may want to find carry a ``gid``: ``"workspace"``, ``"goal"``,
+``"obstacle:NAME"`` (polygons), ``"label:NAME"`` (obstacle names), ``"path"``, ``"start"``,
+``"tree"``, ``"planned-mean"``, ``"rollouts"``, ``"rollouts-hit"``, ``"band:FAMILY"``,
+``"violation:FAMILY"``, ``"allocated"``.
 """
 
 from __future__ import annotations
@@ -8,18 +17,26 @@ from __future__ import annotations
 import io
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.collections import EllipseCollection, LineCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import Polygon as MplPolygon
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.collections import EllipseCollection, LineCollection  # noqa: E402
-from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
+from ofdr.errors import OutputError
+from ofdr.results.atomic import atomic_write_bytes
 
-from ofdr.montecarlo.validate import ValidationReport  # noqa: E402
-from ofdr.results.files import atomic_write_bytes  # noqa: E402
-from ofdr.results.result import PlanResult  # noqa: E402
+if TYPE_CHECKING:
+    from ofdr.montecarlo.validate import ValidationReport
+    from ofdr.results.result import PlanResult
+
+#: Formats a figure is written in, chosen by the file's suffix.
+FIGURE_FORMATS = ("png", "svg", "pdf")
+
+OBSTACLE_COLOR = "0.35"
 
 
 def ellipse_params(cov: np.ndarray, n_sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -43,7 +60,67 @@ def ellipse_params(cov: np.ndarray, n_sigma: float = 1.0) -> tuple[np.ndarray, n
     return 2 * n_sigma * np.sqrt(w[:, 1]), 2 * n_sigma * np.sqrt(w[:, 0]), angle
 
 
-def _draw_estimated(ax: plt.Axes, result: PlanResult, times: Sequence[float] | None) -> None:
+def _polygon(ax: Axes, vertices: np.ndarray, gid: str, **kw: Any) -> MplPolygon:
+    patch = MplPolygon(np.asarray(vertices, dtype=float), closed=True, **kw)
+    patch.set_gid(gid)
+    ax.add_patch(patch)
+    return patch
+
+
+def _obstacle(ax: Axes, name: str, vertices: np.ndarray, **kw: Any) -> None:
+    """An obstacle polygon with its name written at its centroid."""
+    kw = {"fc": OBSTACLE_COLOR, "ec": "k", "lw": 0.8, **kw}
+    _polygon(ax, vertices, f"obstacle:{name}", **kw)
+    c = np.asarray(vertices, dtype=float).mean(axis=0)
+    t = ax.text(c[0], c[1], name, ha="center", va="center", fontsize=7, color="w",
+                fontweight="bold", zorder=6,
+                bbox={"boxstyle": "round,pad=0.15", "fc": OBSTACLE_COLOR, "ec": "none", "alpha": 0.9})
+    t.set_gid(f"label:{name}")
+
+
+def _axes_in_metres(ax: Axes, bounds: tuple[float, float, float, float]) -> None:
+    xmin, xmax, ymin, ymax = bounds
+    pad = 0.05 * max(xmax - xmin, ymax - ymin)
+    ax.set_xlim(xmin - pad, xmax + pad)
+    ax.set_ylim(ymin - pad, ymax + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]", fontsize=8)
+    ax.set_ylabel("y [m]", fontsize=8)
+    ax.tick_params(labelsize=7)
+
+
+def label(mode: str, risk_bound: str, risk_allocation: str) -> str:
+    """``mode[/bound][/allocation]`` as the CLI labels planners: the bound when it is not the one
+    the default ``risk_bound`` gives this mode and allocation, the allocation when it is not
+    ``optimal`` (``det`` has none)."""
+    from ofdr.options import PlannerOptions
+
+    default = PlannerOptions(mode=mode, risk_allocation=risk_allocation)
+    parts = [mode]
+    if risk_bound not in (default.risk_bound, getattr(default, "resolved_risk_bound", default.risk_bound)):
+        parts.append(risk_bound)
+    if mode != "det" and risk_allocation != "optimal":
+        parts.append(risk_allocation)
+    return "/".join(parts)
+
+
+def plan_label(options: Any) -> str:
+    """:func:`label` of a planner's options (``auto`` read as the bound it stands for)."""
+    bound = str(getattr(options, "resolved_risk_bound", options.risk_bound))
+    return label(options.mode, bound, options.risk_allocation)
+
+
+def plan_title(result: PlanResult, label: str | None = None) -> str:
+    """``label, α: n nodes, path cost c m`` or ``..., no path to the goal``."""
+    o = result.options
+    head = f"{label or plan_label(o)}, α = {o.alpha:g}: {result.n_nodes} nodes"
+    if result.path is None:
+        return f"{head}, no path to the goal"
+    unit = " m" if o.edge_cost == "length" else ""
+    return f"{head}, path cost {result.path.cost:.2f}{unit}"
+
+
+def _draw_estimated(ax: Axes, result: PlanResult, times: Sequence[float] | None) -> None:
     """Estimated obstacles: mean position and 1-σ ellipse of ``c`` at chosen times, mean paths."""
     sc, env = result.scenario, result.model
     est = [i for i, zi in enumerate(env.obstacle_z_index) if zi is not None]
@@ -56,20 +133,25 @@ def _draw_estimated(ax: plt.Axes, result: PlanResult, times: Sequence[float] | N
     horizon = result.path.steps if result.path is not None else 10 * result.horizon
     if times is None:
         moving = any(sc.obstacles[i].motion == "constant-velocity" for i in est)
-        times = np.arange(0.0, horizon * dt + 1e-9, 1.0) if moving else [0.0]
+        times = list(np.arange(0.0, horizon * dt + 1e-9, 1.0)) if moving else [0.0]
     steps = sorted({min(int(round(t / dt)), horizon) for t in times})
     means = env.obstacle_means(horizon)
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     for i in est:
-        zi = list(env.obstacle_z_index[i])
+        zi_i = env.obstacle_z_index[i]
+        assert zi_i is not None
+        zi = list(zi_i)
         ob = sc.obstacles[i]
         if ob.motion == "constant-velocity":
             ax.plot(means[:, i, 0], means[:, i, 1], ":", color="0.3", lw=1.0)
         for k, t in enumerate(steps):
             c = means[t, i]
-            shade = cmap(k / max(len(steps) - 1, 1)) if len(steps) > 1 else "0.35"
-            ax.add_patch(MplPolygon(ob.shape.vertices + c, closed=True, fc=shade, ec="k", lw=0.6,
-                                    alpha=0.55 if len(steps) > 1 else 0.8))
+            shade = cmap(k / max(len(steps) - 1, 1)) if len(steps) > 1 else OBSTACLE_COLOR
+            verts = ob.shape.vertices + c
+            if k == 0:
+                _obstacle(ax, ob.name, verts, fc=shade, lw=0.6, alpha=0.55 if len(steps) > 1 else 0.8)
+            else:
+                _polygon(ax, verts, f"obstacle:{ob.name}@{t}", fc=shade, ec="k", lw=0.6, alpha=0.55)
             if t < path_cov.shape[0]:
                 cov = path_cov[t][np.ix_(zi, zi)]
                 w, h, a = ellipse_params(cov[None])
@@ -77,8 +159,8 @@ def _draw_estimated(ax: plt.Axes, result: PlanResult, times: Sequence[float] | N
                     w, h, a, units="xy", offsets=c[None], offset_transform=ax.transData,
                     facecolors="none", edgecolors="k", linewidths=0.8,
                 ))
-            if len(steps) > 1:
-                ax.annotate(f"{t * dt:.0f}s", c, fontsize=6, ha="center", va="center")
+            if len(steps) > 1 and k > 0:
+                ax.annotate(f"{t * dt:.0f} s", (c[0], c[1]), fontsize=6, ha="center", va="center")
     if result.path is not None and len(steps) > 1:
         # The robot's mean at the same times, in the same colours: who passes where when.
         pos = list(env.position_index)
@@ -86,10 +168,11 @@ def _draw_estimated(ax: plt.Axes, result: PlanResult, times: Sequence[float] | N
             p = result.path.mean[min(t, result.path.steps), pos]
             ax.plot(p[0], p[1], "o", ms=7, mec="k", mew=0.6,
                     color=cmap(k / max(len(steps) - 1, 1)), zorder=5)
-            ax.annotate(f"{t * dt:.0f}s", p, xytext=(5, -3), textcoords="offset points", fontsize=6)
+            ax.annotate(f"{t * dt:.0f} s", (p[0], p[1]), xytext=(5, -3), textcoords="offset points",
+                        fontsize=6)
 
 
-def draw_plan(ax: plt.Axes, result: PlanResult, title: str | None = None,
+def draw_plan(ax: Axes, result: PlanResult, title: str | None = None,
               ellipses: bool = True, times: Sequence[float] | None = None) -> None:
     """Draw a result's tree, ellipses at node ends, obstacles, start, goal and best path.
 
@@ -101,15 +184,17 @@ def draw_plan(ax: plt.Axes, result: PlanResult, title: str | None = None,
     n = t.n_nodes
     pos = list(result.model.position_index)
     ws = sc.workspace
-    ax.add_patch(MplPolygon(ws.vertices, closed=True, fill=False, ec="k", lw=1.2))
+    _polygon(ax, ws.vertices, "workspace", fill=False, ec="k", lw=1.2)
     for ob in sc.obstacles:
         if ob.kind == "known":
-            ax.add_patch(MplPolygon(ob.shape.vertices, closed=True, fc="0.35", ec="k", lw=0.8))
+            _obstacle(ax, ob.name, ob.shape.vertices)
     _draw_estimated(ax, result, times)
-    ax.add_patch(MplPolygon(sc.goal.vertices, closed=True, fc="tab:green", alpha=0.35, ec="g"))
+    _polygon(ax, sc.goal.vertices, "goal", fc="tab:green", alpha=0.35, ec="g")
     if n > 1:
         seg = t.means[1:n][:, :, pos]
-        ax.add_collection(LineCollection(list(seg), colors="tab:blue", lw=0.5, alpha=0.7))
+        tree = LineCollection(list(seg), colors="tab:blue", lw=0.5, alpha=0.7)
+        tree.set_gid("tree")
+        ax.add_collection(tree)
         if ellipses:
             cov = t.terminal_cov[1:n][:, pos][:, :, pos]
             wdt, hgt, ang = ellipse_params(cov)
@@ -120,85 +205,166 @@ def draw_plan(ax: plt.Axes, result: PlanResult, title: str | None = None,
             ))
     if result.path is not None:
         p = result.path.mean[:, pos]
-        ax.plot(p[:, 0], p[:, 1], color="tab:orange", lw=2.2, label="best path")
+        ax.plot(p[:, 0], p[:, 1], color="tab:orange", lw=2.2, label="best path", gid="path")
     s = sc.start_position
-    ax.plot(s[0], s[1], "o", color="k", ms=6, label="start")
-    xmin, xmax, ymin, ymax = ws.bounds
-    pad = 0.05 * max(xmax - xmin, ymax - ymin)
-    ax.set_xlim(xmin - pad, xmax + pad)
-    ax.set_ylim(ymin - pad, ymax + pad)
-    ax.set_aspect("equal")
-    o = result.options
-    cost = f"{result.path.cost:.2f}" if result.path is not None else "no path"
-    ax.set_title(title or f"{o.mode} ({o.risk_allocation}), alpha={o.alpha:g}: {n} nodes, cost {cost}",
-                 fontsize=9)
-    ax.tick_params(labelsize=7)
+    ax.plot(s[0], s[1], "o", color="k", ms=6, label="start", gid="start")
+    _axes_in_metres(ax, ws.bounds)
+    ax.set_title(title or plan_title(result), fontsize=9)
 
 
-def _save(fig: plt.Figure, path: Path) -> None:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=130, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(Path(path), buf.getvalue())
+def plan_figure(result: PlanResult, title: str | None = None) -> Figure:
+    """The figure of one plan."""
+    fig = Figure(figsize=(6, 5.6))
+    draw_plan(fig.add_subplot(), result, title)
+    return fig
 
 
-def save_plan_figure(result: PlanResult, path: Path) -> None:
-    """Write the plan figure of one result as PNG."""
-    fig, ax = plt.subplots(figsize=(6, 5.6))
-    draw_plan(ax, result)
-    _save(fig, path)
-
-
-def save_compare_figure(results: Sequence[tuple[str, PlanResult]], path: Path) -> None:
-    """Write the side-by-side figure of several results (one panel each)."""
+def compare_figure(results: Sequence[tuple[str, PlanResult]]) -> Figure:
+    """Several plans side by side (one panel each, titled by its label)."""
     k = len(results)
-    fig, axes = plt.subplots(1, k, figsize=(4.6 * k, 4.6), squeeze=False)
-    for ax, (label, res) in zip(axes[0], results, strict=True):
-        cost = f"{res.path.cost:.2f} m" if res.path is not None else "no path"
-        draw_plan(ax, res, title=f"{label}: {res.n_nodes} nodes, cost {cost}")
-    _save(fig, path)
+    fig = Figure(figsize=(4.6 * k, 4.8))
+    axes = fig.subplots(1, k, squeeze=False)[0]
+    for ax, (label, res) in zip(axes, results, strict=True):
+        draw_plan(ax, res, title=plan_title(res, label))
+    return fig
 
 
-def save_validate_figure(report: ValidationReport, path: Path) -> None:
-    """Plan with rollouts over it (colliding ones in red) and per-step violation per family."""
+def validate_figure(report: ValidationReport) -> Figure:
+    """The plan with rollouts over it (those touching an obstacle in red), and per family the
+    per-step probability of being inside an obstacle with its 95 % interval, against the risk the
+    plan allocated and α (one panel per family, so the intervals do not hide each other)."""
     plan = report.plan
-    fig, (ax, bx) = plt.subplots(2, 1, figsize=(7.5, 9.5), gridspec_kw={"height_ratios": [1.25, 1]})
-    ws = plan.doc.get("scenario", {}).get("workspace", {}).get("vertices")
-    if ws is not None:
-        ax.add_patch(MplPolygon(np.array(ws), closed=True, fill=False, ec="k", lw=1.2))
-    for ob in plan.doc.get("scenario", {}).get("obstacles", []):
-        ax.add_patch(MplPolygon(np.array(ob["vertices"]), closed=True, fc="0.35", ec="k", lw=0.8))
-    goal = plan.doc.get("scenario", {}).get("goal", {}).get("vertices")
-    if goal is not None:
-        ax.add_patch(MplPolygon(np.array(goal), closed=True, fc="tab:green", alpha=0.35, ec="g"))
-    first = next(iter(report.families.values()))
-    if first.rollouts_xy is not None and first.rollouts_xy.shape[0]:
-        xy, hit = first.rollouts_xy, first.rollouts_hit
-        ok = [r for r, h in zip(xy, hit, strict=True) if not h]
-        bad = [r for r, h in zip(xy, hit, strict=True) if h]
-        ax.add_collection(LineCollection(ok, colors="tab:blue", lw=0.3, alpha=0.35))
-        if bad:
-            ax.add_collection(LineCollection(bad, colors="tab:red", lw=0.6, alpha=0.9))
-    pos = list(plan.position_index)
+    model = plan.model
+    fams = list(report.families.values())
+    cols = min(3, max(len(fams), 1))
+    rows = -(-len(fams) // cols)
+    fig = Figure(figsize=(3.2 * cols + 1.0, 6.0 + 2.3 * rows))
+    gs = fig.add_gridspec(1 + rows, cols, height_ratios=[6.0] + [2.3] * rows, hspace=0.55, wspace=0.3)
+    ax = fig.add_subplot(gs[0, :])
+    _polygon(ax, plan.workspace.vertices, "workspace", fill=False, ec="k", lw=1.2)
+    _polygon(ax, plan.goal.vertices, "goal", fc="tab:green", alpha=0.35, ec="g")
+    for i, name in enumerate(model.obstacle_names):
+        verts = model.vertices[i, : model.n_faces[i]]
+        zi = model.obstacle_z_index[i]
+        if zi is None:
+            _obstacle(ax, name, verts)
+            continue
+        # An estimated obstacle's polygon is relative to its reference point: draw it at the
+        # planned mean of that point (at the start; moving ones also at the end, and their track).
+        track = plan.mean[:, list(zi)]
+        _obstacle(ax, name, verts + track[0], alpha=0.8)
+        if np.ptp(track, axis=0).max() > 1e-9:
+            ax.plot(track[:, 0], track[:, 1], ":", color="0.3", lw=1.0, gid=f"track:{name}")
+            _polygon(ax, verts + track[-1], f"obstacle:{name}@end", fill=False, ec="0.3", ls="--",
+                     lw=0.8)
+    first = fams[0] if fams else None
+    n_roll = 0
+    if first is not None and first.rollouts_xy is not None and first.rollouts_xy.shape[0]:
+        xy, hit = first.rollouts_xy, np.asarray(first.rollouts_hit, bool)
+        n_roll = xy.shape[0]
+        ok = LineCollection(list(xy[~hit]), colors="tab:blue", lw=0.3, alpha=0.35)
+        ok.set_gid("rollouts")
+        ax.add_collection(ok)
+        if hit.any():
+            bad = LineCollection(list(xy[hit]), colors="tab:red", lw=0.6, alpha=0.9)
+            bad.set_gid("rollouts-hit")
+            ax.add_collection(bad)
+    pos = list(model.position_index)
     m = plan.mean[:, pos]
-    ax.plot(m[:, 0], m[:, 1], color="tab:orange", lw=2.0, label="planned mean")
-    ax.autoscale_view()
-    ax.set_aspect("equal")
-    ax.set_title(f"{plan.mode} ({plan.risk_allocation}), alpha={plan.alpha:g}: "
-                 f"{first.rollouts_xy.shape[0] if first.rollouts_xy is not None else 0} "
-                 f"{first.family} rollouts (red: touch an obstacle)", fontsize=9)
+    ax.plot(m[:, 0], m[:, 1], color="tab:orange", lw=2.0, label="planned mean", gid="planned-mean")
+    ax.plot(m[0, 0], m[0, 1], "o", color="k", ms=6, gid="start")
+    _axes_in_metres(ax, plan.workspace.bounds)
+    name = label(plan.mode, plan.risk_bound, plan.risk_allocation)
+    ax.set_title(f"{name}, α = {plan.alpha:g}: {n_roll} of {report.samples} "
+                 f"{first.family if first else ''} rollouts (red: touch an obstacle)\n"
+                 f"below: P(inside an obstacle) per step, {report.samples} rollouts per family, "
+                 "95 % Wilson intervals", fontsize=9)
     steps = np.arange(plan.steps + 1)
-    alloc = next(iter(report.families.values())).allocated.sum(axis=1)
-    bx.plot(steps, alloc, "k--", lw=1.2, label="allocated (sum over obstacles)")
-    bx.axhline(plan.alpha, color="k", lw=0.8, ls=":", label=f"alpha = {plan.alpha:g}")
-    for name, fr in report.families.items():
-        line, = bx.plot(steps, fr.step_total, lw=1.2, label=name)
-        bx.fill_between(steps, fr.step_total_ci[0], fr.step_total_ci[1], color=line.get_color(),
-                        alpha=0.2)
-    bx.set_xlabel("step")
-    bx.set_ylabel("P(inside an obstacle)")
-    bx.set_yscale("symlog", linthresh=1e-3)
-    bx.set_ylim(0, 1)
-    bx.legend(fontsize=7, ncol=2)
-    bx.set_title(f"{report.samples} rollouts per family, 95 % Wilson intervals", fontsize=9)
-    _save(fig, path)
+    alloc = plan.allocated().sum(axis=1)
+    colors = matplotlib.colormaps["tab10"]
+    share = None
+    for j, fr in enumerate(fams):
+        bx = fig.add_subplot(gs[1 + j // cols, j % cols], sharex=share, sharey=share)
+        share = share or bx
+        c = colors(j % 10)
+        band = bx.fill_between(steps, fr.step_total_ci[0], fr.step_total_ci[1], color=c, alpha=0.3,
+                               lw=0, label="95 % interval")
+        band.set_gid(f"band:{fr.family}")
+        bx.plot(steps, fr.step_total, color=c, lw=1.2, label="P(inside)", gid=f"violation:{fr.family}")
+        bx.plot(steps, alloc, "k--", lw=1.0, label="allocated", gid="allocated")
+        bx.axhline(plan.alpha, color="k", lw=0.8, ls=":", label=f"α = {plan.alpha:g}")
+        bx.set_yscale("symlog", linthresh=1e-3)
+        bx.set_ylim(0, 1)
+        bx.set_title(fr.family, fontsize=8, color=c)
+        bx.tick_params(labelsize=6)
+        if j // cols == rows - 1:
+            bx.set_xlabel(f"step (Δt = {plan.dt:g} s)", fontsize=7)
+        if j % cols == 0:
+            bx.set_ylabel("P(inside an obstacle)", fontsize=7)
+        if j == 0:
+            bx.legend(fontsize=6, loc="upper left")
+    return fig
+
+
+def render(fig: Figure, fmt: str = "png", run_id: str | None = None) -> bytes:
+    """The figure as a file's bytes in ``fmt`` (``png``, ``svg`` or ``pdf``), with the run id (if
+    given) in its metadata (PNG/SVG ``Description``, PDF ``Subject``) and no creation date (the
+    same figure gives the same bytes)."""
+    if fmt not in FIGURE_FORMATS:
+        raise ValueError(f"unknown figure format {fmt!r} (known: {', '.join(FIGURE_FORMATS)})")
+    note = f"ofdr run_id={run_id}" if run_id else "ofdr"
+    metadata: dict[str, Any] = {"Description": note}
+    if fmt == "svg":
+        metadata["Date"] = None
+    elif fmt == "pdf":
+        metadata = {"Subject": note, "CreationDate": None}
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)  # attaches itself to the figure: no pyplot, no global backend
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, metadata=metadata, dpi=130, bbox_inches="tight")
+    return buf.getvalue()
+
+
+def figure_format(path: str | Path) -> str:
+    """The format a figure path's suffix names (``.png`` → ``png``)."""
+    fmt = Path(path).suffix.lower().lstrip(".")
+    if fmt not in FIGURE_FORMATS:
+        raise ValueError(f"{path}: the suffix must be one of "
+                         f"{', '.join('.' + f for f in FIGURE_FORMATS)} (it chooses the format)")
+    return fmt
+
+
+def save_figure(fig: Figure, path: str | Path, run_id: str | None = None) -> None:
+    """Write a figure atomically in the format its suffix names.
+
+    Raises
+    ------
+    OutputError
+        If the suffix names no format, or the file cannot be written (one line).
+    """
+    try:
+        fmt = figure_format(path)
+    except ValueError as err:
+        raise OutputError(str(err)) from None
+    data = render(fig, fmt, run_id)
+    try:
+        atomic_write_bytes(Path(path), data)
+    except OSError as err:
+        raise OutputError(f"{path}: could not write: {err.strerror or err}") from None
+
+
+def save_plan_figure(result: PlanResult, path: str | Path) -> None:
+    """Write the plan figure of one result (format by suffix)."""
+    save_figure(plan_figure(result), path, result.run_id)
+
+
+def save_compare_figure(results: Sequence[tuple[str, PlanResult]], path: str | Path,
+                        run_id: str | None = None) -> None:
+    """Write the side-by-side figure of several results (format by suffix)."""
+    save_figure(compare_figure(results), path, run_id)
+
+
+def save_validate_figure(report: ValidationReport, path: str | Path, run_id: str | None = None) -> None:
+    """Write the Monte Carlo figure of a validation (format by suffix)."""
+    save_figure(validate_figure(report), path, run_id)

@@ -140,7 +140,8 @@ class ClosedLoopStep:
         self._noise[:q, :q] = model.W
         self._noise[q:, q:] = model.V
 
-    def __call__(self, Pi: np.ndarray, S: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(self, Pi: np.ndarray, S: np.ndarray,
+                 K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Next step's joint covariance, filter covariance and Kalman gain.
 
         Parameters

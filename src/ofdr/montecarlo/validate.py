@@ -9,22 +9,57 @@ allocated.
 
 The root is the planning-time belief: the true initial state is ``root_mean + F₀ η₀`` with
 ``F₀ F₀ᵀ = root_cov`` and the initial estimate equals ``root_mean``.
+
+Trust rules:
+
+* A non-finite number anywhere is an error, never counted as "outside every obstacle": in the
+  plan's arrays :class:`~ofdr.errors.ResultFileError`, in a noise draw, a simulated state or a
+  reported figure :class:`MonteCarloError`.
+* A plan of 0 steps (the start already inside the goal) validates the root alone.
+* ``worst-case`` needs something to attack; on a plan without obstacles (or without position
+  uncertainty) it is skipped with a note in :attr:`ValidationReport.skipped` — unless it is the
+  only family asked for, which is an :class:`~ofdr.errors.OptionError`.
+* A run can be stopped (Ctrl-C, i.e. :class:`KeyboardInterrupt`, or the ``progress`` callback
+  returning True): the report keeps every completed chunk of rollouts, is marked ``interrupted``
+  and says how many rollouts each family actually ran.
+* Before the bulk of the work the rate is measured on the first chunk (at most ``chunk_floats``
+  noise values, a fraction of a second to a few seconds); a run estimated to take longer than
+  ``time_limit_s`` (default :data:`TIME_LIMIT_S`, one hour) is refused unless ``force``.
 """
 
 from __future__ import annotations
 
+import numbers
+import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from ofdr.belief.closed_loop import closed_loop
-from ofdr.errors import OptionError
+from ofdr.errors import OfdrError, OptionError, ResultFileError
 from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
+from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons
+from ofdr.problem.model import StateModel
 from ofdr.results.schema import PlanFile
 
 _Z95 = 1.959963984540054
+
+#: Default limit, in seconds, on the estimated run time of :func:`validate` (``force`` lifts it).
+TIME_LIMIT_S = 3600.0
+
+#: Largest request accepted for ``samples`` at all (counts stay exact in int64 far beyond this).
+MAX_SAMPLES = 10**15
+
+
+class MonteCarloError(OfdrError):
+    """A Monte Carlo run produced (or was given) a non-finite number: never reported as safe."""
+
+
+class NothingToAttack(OptionError):
+    """The ``worst-case`` family has no obstacle (or no uncertain step) to attack on this plan."""
 
 
 def wilson_interval(k: np.ndarray, n: int, z: float = _Z95) -> tuple[np.ndarray, np.ndarray]:
@@ -37,6 +72,23 @@ def wilson_interval(k: np.ndarray, n: int, z: float = _Z95) -> tuple[np.ndarray,
     lo = np.where(k <= 0, 0.0, np.clip(centre - half, 0.0, 1.0))
     hi = np.where(k >= n, 1.0, np.clip(centre + half, 0.0, 1.0))
     return lo, hi
+
+
+def parse_samples(text: str | int) -> int:
+    """Rollouts per family from the command line: an integer, also written ``2e4`` or ``20_000``.
+
+    Raises
+    ------
+    OptionError
+        Naming ``--samples`` unless the value is a whole number in ``[1, MAX_SAMPLES]``.
+    """
+    try:
+        value = float(str(text).replace("_", ""))
+    except ValueError:
+        raise OptionError(f"--samples: must be a whole number >= 1, got {text!r}") from None
+    if not (np.isfinite(value) and value == int(value) and 1 <= value <= MAX_SAMPLES):
+        raise OptionError(f"--samples: must be a whole number in [1, {MAX_SAMPLES:.0e}], got {text!r}")
+    return int(value)
 
 
 @dataclass(frozen=True)
@@ -88,9 +140,12 @@ class FamilyReport:
     worst_case: WorstCase | None = None
     rollouts_xy: np.ndarray | None = None
     rollouts_hit: np.ndarray | None = None
+    samples: int = 0
+    """Rollouts actually run for this family (fewer than requested after an interruption)."""
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {
+            "samples": self.samples,
             "violation": self.violation.tolist(),
             "ci_low": self.ci_low.tolist(),
             "ci_high": self.ci_high.tolist(),
@@ -117,10 +172,33 @@ class FamilyReport:
                                "mass": w.mass}
         return d
 
+    def check_finite(self) -> None:
+        """Raise :class:`MonteCarloError` if any reported figure is NaN or infinite."""
+        items: dict[str, Any] = {
+            "violation": self.violation, "ci_low": self.ci_low, "ci_high": self.ci_high,
+            "step_total": self.step_total, "step_total_ci": self.step_total_ci,
+            "worst_ratio": self.worst_ratio, "path_collision": self.path_collision,
+            "path_collision_ci": self.path_collision_ci, "workspace_exit": self.workspace_exit,
+            "moment_error.mean": self.mean_error, "moment_error.cov": self.cov_error,
+        }
+        for key, value in items.items():
+            if not np.all(np.isfinite(np.asarray(value, dtype=float))):
+                raise MonteCarloError(
+                    f"validate: family {self.family}: {key} is not finite (NaN or infinite); "
+                    "the run is not a valid check"
+                )
+
 
 @dataclass(eq=False)
 class ValidationReport:
-    """Monte Carlo validation of one plan under several noise families."""
+    """Monte Carlo validation of one plan under several noise families.
+
+    ``samples`` is the number of rollouts per family *asked for*; each family's
+    :attr:`FamilyReport.samples` is the number actually run. After an interruption
+    ``interrupted`` is True, the family that was running holds the completed chunks, and the
+    families never started are listed in ``not_run``. ``skipped`` maps a family label to the
+    reason it was not run (``worst-case`` on a plan without obstacles).
+    """
 
     plan: PlanFile
     samples: int
@@ -128,14 +206,37 @@ class ValidationReport:
     families: dict[str, FamilyReport]
     rollout_steps_per_s: float
     elapsed_s: float
+    interrupted: bool = False
+    skipped: dict[str, str] = field(default_factory=dict)
+    not_run: list[str] = field(default_factory=list)
+
+    @property
+    def notes(self) -> list[str]:
+        """One line per skipped family, for the user."""
+        return [f"{name} skipped: {why}" for name, why in self.skipped.items()]
+
+    @property
+    def samples_run(self) -> dict[str, int]:
+        return {k: v.samples for k, v in self.families.items()}
 
     def to_dict(self) -> dict[str, Any]:
         from ofdr import __version__
 
+        plan = self.plan
         return {
             "ofdr_version": __version__,
             "samples": self.samples,
+            "samples_run": self.samples_run,
+            "interrupted": self.interrupted,
+            "not_run": list(self.not_run),
+            "skipped": dict(self.skipped),
             "seed": self.seed,
+            "plan": {
+                "path": None if plan.path is None else str(plan.path),
+                "run_id": plan.run_id,
+                "seed": plan.seed,
+                "sha256": plan.sha256,
+            },
             "mode": self.plan.mode,
             "alpha": self.plan.alpha,
             "risk_allocation": self.plan.risk_allocation,
@@ -150,37 +251,46 @@ class ValidationReport:
 class ClosedLoop:
     """The plan's closed loop, ready to simulate.
 
+    The model (A, B, G, C, H, W, V), the relative-position maps ``rel``, the obstacle faces
+    (``face_rows``, ``face_offsets``) and polygons (``vertices``, ``n_faces``) are ``plan.model``'s;
+    nothing is rebuilt here. The rollouts are flown
+    step by step as the robot would (predict, measure, correct) — an implementation independent
+    of :func:`ofdr.belief.closed_loop.closed_loop`, whose matrices give the noise sensitivity that
+    the ``worst-case`` attack needs (tests check that the two agree).
+
     Parameters
     ----------
     plan : PlanFile
+
+    Raises
+    ------
+    ResultFileError
+        If any array of the plan is NaN or infinite.
     """
 
     def __init__(self, plan: PlanFile) -> None:
         self.plan = plan
-        nz = plan.A.shape[0]
-        self.nz, self.q, self.r = nz, plan.G.shape[1], plan.H.shape[1]
+        self.model = geo = plan.model
+        _check_plan_finite(plan, geo)
+        nz = geo.A.shape[0]
+        self.nz, self.q, self.r = nz, geo.G.shape[1], geo.H.shape[1]
         self.N = plan.steps
         self.F0 = sqrt_factor(plan.root_cov)
-        self.Fw = sqrt_factor(plan.W)
-        self.Fv = sqrt_factor(plan.V)
+        self.Fw = sqrt_factor(geo.W)
+        self.Fv = sqrt_factor(geo.V)
         self.D = nz + self.N * (self.q + self.r)
-        # Obstacles, face-major flat: column f * n_obs + i.
-        n_obs, F = plan.obstacle_offsets.shape if plan.n_obstacles else (0, 1)
+        # Obstacles, face-major flat: row f * n_obs + i is face f of obstacle i.
+        n_obs, F = geo.face_offsets.shape if geo.face_offsets.shape[0] else (0, 1)
         self.n_obs, self.F = n_obs, F
-        self._oo = plan.obstacle_offsets.T.reshape(-1)
-        # Face values as a linear map of Z: row f * n_obs + i is normal_fi · rel_i (face-major).
-        if n_obs:
-            nrm = plan.obstacle_normals.transpose(1, 0, 2)  # (F, n_obs, 2)
-            M = np.einsum("fik,ikz->fiz", nrm, plan.rel).reshape(F * n_obs, -1)
-        else:
-            M = np.zeros((0, plan.A.shape[0]))
+        self._oo = geo.face_offsets.T.reshape(-1)
+        M = geo.face_rows.transpose(1, 0, 2).reshape(F * n_obs, nz) if n_obs else np.zeros((0, nz))
         # Only the columns of Z that matter (robot position, estimated obstacles' positions):
         # a few broadcast multiply-adds beat a matrix product with a tiny inner dimension.
         self._face_cols = [(j, M[:, j : j + 1].copy()) for j in range(M.shape[1]) if np.any(M[:, j])]
         self._pos = list(plan.position_index)
         # Noise as it enters: w_t -> G Fw η, v -> H Fv η.
-        self._GFw = plan.G @ self.Fw
-        self._HFv = plan.H @ self.Fv
+        self._GFw = geo.G @ self.Fw
+        self._HFv = geo.H @ self.Fv
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
         """Positions in the stacked noise η of the initial state, each ``w_t`` and each ``v_{t+1}``."""
@@ -193,52 +303,67 @@ class ClosedLoop:
 
     def _sensitivity(self, t: int) -> np.ndarray:
         """``∂[Z; Ẑ]_t / ∂η``, shape (2 nz, D)."""
-        p, nz = self.plan, self.nz
+        p, g, nz = self.plan, self.model, self.nz
         init, ws, vs = self.slices()
         S = np.zeros((2 * nz, self.D))
         S[:nz, init] = self.F0
         for j in range(t):
-            Abar, Gbar = closed_loop(p.A, p.B, p.C, p.G, p.H, p.K[j], p.L[j])
+            Abar, Gbar = closed_loop(g.A, g.B, g.C, g.G, g.H, p.K[j], p.L[j])
             S = Abar @ S
             S[:, ws[j]] += Gbar[:, : self.q] @ self.Fw
             S[:, vs[j]] += Gbar[:, self.q :] @ self.Fv
         return S
 
+    def critical(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Mahalanobis geometry of every step and obstacle, in the planner's whitened frames.
+
+        Returns
+        -------
+        dist : (N+1, n_obs) distance from the planned mean to the obstacle's boundary (``inf``
+            where the relative position has no uncertainty)
+        Wh : (N+1, n_obs, 2, 2) whitening maps (:func:`ofdr.problem.geometry.whiten_polygons`)
+        mu : (N+1, n_obs, 2) whitened planned mean
+        near : (N+1, n_obs, 2) its nearest boundary point
+        centre : (N+1, n_obs, 2) mean of the whitened polygon's vertices
+        """
+        p, g = self.plan, self.model
+        cp = np.einsum("iaz,tzw,ibw->tiab", g.rel, p.cov, g.rel)
+        Wh, vw, _, _ = whiten_polygons(cp, g.vertices, g.face_normals, g.face_offsets)
+        mu = np.einsum("tiab,ibz,tz->tia", Wh, g.rel, p.mean)
+        near, dist = nearest_boundary_point(mu, vw)
+        real = np.arange(g.vertices.shape[1])[None, :] < g.n_faces[:, None]  # (n_obs, F')
+        centre = (vw * real[..., None]).sum(axis=-2) / g.n_faces[:, None]
+        lam = np.linalg.eigvalsh(cp)
+        certain = lam[..., 0] <= WHITEN_JITTER * np.maximum(lam[..., 1], 1e-300)
+        return np.where(certain, np.inf, dist), Wh, mu, near, centre
+
     def worst_case(self) -> WorstCase:
         """The most critical (step, obstacle) of the path — least Mahalanobis distance from the
-        planned mean to the obstacle — and the noise directions that attack it."""
-        p = self.plan
+        planned mean to the obstacle — and the noise directions that attack it.
+
+        Raises
+        ------
+        NothingToAttack
+            If the plan has no obstacles or no step with position uncertainty.
+        """
+        g = self.model
         if self.n_obs == 0:
-            raise OptionError("--noise worst-case: the plan has no obstacles to attack")
-        polys = [_polygon_vertices(p.obstacle_normals[i], p.obstacle_offsets[i])
-                 for i in range(self.n_obs)]
-        best = (np.inf, 0, 0, None, None)
-        for t in range(self.N + 1):
-            for i, v in enumerate(polys):
-                # The frame of p − c_i: its mean and covariance (cross-covariance included).
-                cp = p.rel[i] @ p.cov[t] @ p.rel[i].T
-                w, U = np.linalg.eigh(cp)
-                if np.min(w) <= 1e-300:
-                    continue
-                Wh = (U / np.sqrt(w)).T  # whitening: Wh cp Whᵀ = I
-                mu = Wh @ (p.rel[i] @ p.mean[t])
-                vw = v @ Wh.T
-                near = _nearest_on_polygon(mu, vw)
-                dist = float(np.linalg.norm(near - mu))
-                if dist < best[0]:
-                    best = (dist, t, i, Wh, (near, vw.mean(axis=0), mu))
-        d, t, i, Wh, (near, centre, mu) = best
-        if Wh is None:
-            raise OptionError("--noise worst-case: no step of the plan has position uncertainty")
+            raise NothingToAttack("--noise worst-case: the plan has no obstacles to attack")
+        dist, Wh_all, mu_all, near_all, centre_all = self.critical()
+        if not np.any(np.isfinite(dist)):
+            raise NothingToAttack("--noise worst-case: no step of the plan has position uncertainty")
+        t, i = np.unravel_index(int(np.argmin(dist)), dist.shape)
+        d, Wh, mu = float(dist[t, i]), Wh_all[t, i], mu_all[t, i]
+        near, centre = near_all[t, i], centre_all[t, i]
         target = near + 1e-6 * (centre - near)  # a hair inside, next to the nearest point
         v = target - mu
         dprime = float(np.linalg.norm(v))
         vhat = v / dprime
-        M = Wh @ p.rel[i] @ self._sensitivity(t)[: self.nz]  # whitened relative rows (2, D)
-        g = vhat @ M
+        M = Wh @ g.rel[i] @ self._sensitivity(int(t))[: self.nz]  # whitened relative rows (2, D)
+        gg = vhat @ M
         u = np.array([-vhat[1], vhat[0]]) @ M
-        return WorstCase(int(t), int(i), float(d), 1.0 / (1.0 + dprime**2),
-                         g / np.linalg.norm(g), u / np.linalg.norm(u), dprime)
+        return WorstCase(int(t), int(i), d, 1.0 / (1.0 + dprime**2),
+                         gg / np.linalg.norm(gg), u / np.linalg.norm(u), dprime)
 
     def draw(self, family: NoiseFamily, rng: np.random.Generator, R: int,
              wc: WorstCase | None) -> np.ndarray:
@@ -255,23 +380,34 @@ class ClosedLoop:
             eta += np.outer(wc.u, z2 - wc.u @ eta)
         return eta
 
-    def simulate(self, eta: np.ndarray, keep: int = 0) -> dict[str, np.ndarray]:
+    def simulate(self, eta: np.ndarray, keep: int = 0, estimate: bool = False) -> dict[str, Any]:
         """Fly ``R`` rollouts with stacked standardised noise ``eta``, shape (D, R).
 
         States are kept column-wise, ``(nz, R)``, so each step is a few dense matrix products.
 
+        Parameters
+        ----------
+        eta : numpy.ndarray, shape (D, R)
+        keep : int
+            Positions of the first ``keep`` rollouts are returned (for the figure).
+        estimate : bool
+            Also return the moments of the estimate and of the filter error.
+
         Returns
         -------
         dict
-            ``inside_counts (N+1, n_obs)``, ``any_counts (N+1,)``, ``hit (R,)``, ``exit (R,)``,
-            ``dev_sum (N+1, nz)``, ``dev_outer (N+1, nz, nz)`` (sums of deviations from the planned
-            mean), and ``xy (keep, N+1, 2)`` of the first ``keep`` rollouts.
+            ``inside_counts (N+1, n_obs)``, ``any_counts (N+1,)``, ``hit_count``, ``exit_count``
+            (rollouts that touch an obstacle / leave the workspace at some step), ``dev_sum (N+1,
+            nz)``, ``dev_outer (N+1, nz, nz)`` (sums of deviations of the true state from the
+            planned mean), ``xy (keep, N+1, 2)`` and ``hit_keep (keep,)`` of the first ``keep``
+            rollouts; with ``estimate`` also ``est_sum``, ``est_outer`` (the estimate's deviation
+            from the planned mean) and ``err_sum``, ``err_outer`` (true state minus estimate).
         """
-        p = self.plan
+        p, g = self.plan, self.model
         R = eta.shape[1]
         N, nz, n_obs, F = self.N, self.nz, self.n_obs, self.F
         init, ws, vs = self.slices()
-        A, B, C = p.A, p.B, p.C
+        A, B, C = g.A, g.B, g.C
         GFw, HFv = self._GFw, self._HFv
         oo = self._oo[:, None]  # (F n_obs, 1)
         wn, wo = p.workspace_normals, p.workspace_offsets[:, None]
@@ -281,6 +417,10 @@ class ClosedLoop:
         any_counts = np.zeros(N + 1, dtype=np.int64)
         dev_sum = np.zeros((N + 1, nz))
         dev_outer = np.zeros((N + 1, nz, nz))
+        extra: dict[str, np.ndarray] = {}
+        if estimate:
+            extra = {k: np.zeros((N + 1, nz)) for k in ("est_sum", "err_sum")}
+            extra.update({k: np.zeros((N + 1, nz, nz)) for k in ("est_outer", "err_outer")})
         hit = np.zeros(R, bool)
         exit_ = np.zeros(R, bool)
         k = min(keep, R)
@@ -310,24 +450,113 @@ class ClosedLoop:
             dev = z - p.mean[t][:, None]
             dev_sum[t] = dev.sum(axis=1)
             dev_outer[t] = dev @ dev.T
+            if estimate:
+                e = zh - p.mean[t][:, None]
+                extra["est_sum"][t] = e.sum(axis=1)
+                extra["est_outer"][t] = e @ e.T
+                e = z - zh
+                extra["err_sum"][t] = e.sum(axis=1)
+                extra["err_outer"][t] = e @ e.T
             if k:
                 xy[:, t] = pos[:, :k].T
-        return {"inside_counts": inside_counts, "any_counts": any_counts, "hit": hit,
-                "exit": exit_, "dev_sum": dev_sum, "dev_outer": dev_outer, "xy": xy}
+        return {"inside_counts": inside_counts, "any_counts": any_counts,
+                "hit_count": int(np.count_nonzero(hit)), "exit_count": int(np.count_nonzero(exit_)),
+                "dev_sum": dev_sum, "dev_outer": dev_outer, "xy": xy, "hit_keep": hit[:k].copy(),
+                **extra}
 
 
-def _polygon_vertices(normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Vertices (in order) of a convex polygon given by (padded) half-spaces."""
-    real = np.linalg.norm(normals, axis=1) > 0
-    n, o = normals[real], offsets[real]
-    ang = np.arctan2(n[:, 1], n[:, 0])
-    order = np.argsort(ang)
-    n, o = n[order], o[order]
-    n2, o2 = np.roll(n, -1, axis=0), np.roll(o, -1)
-    det = n[:, 0] * n2[:, 1] - n[:, 1] * n2[:, 0]
-    x = (o * n2[:, 1] - n[:, 1] * o2) / det
-    y = (n[:, 0] * o2 - o * n2[:, 0]) / det
-    return np.stack([x, y], axis=1)
+def _check_plan_finite(plan: PlanFile, geo: StateModel) -> None:
+    arrays = {
+        "model.A": geo.A, "model.B": geo.B, "model.G": geo.G, "model.C": geo.C, "model.H": geo.H,
+        "model.W": geo.W, "model.V": geo.V, "model.root_mean": plan.root_mean,
+        "model.root_cov": plan.root_cov, "policy.K": plan.K, "policy.k": plan.k, "policy.L": plan.L,
+        "path.mean": plan.mean, "path.cov": plan.cov, "path.risk_per_obstacle": plan.risk_per_obstacle,
+        "obstacles.normals": geo.face_normals, "obstacles.offsets": geo.face_offsets,
+        "workspace.normals": plan.workspace_normals, "workspace.offsets": plan.workspace_offsets,
+    }
+    for key, a in arrays.items():
+        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
+            raise ResultFileError(f"plan: {key} contains NaN or infinite values; nothing to validate")
+
+
+def _check_chunk_finite(eta: np.ndarray, out: dict[str, Any], label: str) -> None:
+    if not np.all(np.isfinite(eta)):
+        raise MonteCarloError(f"validate: family {label} drew NaN or infinite noise; the run is not a "
+                              "valid check")
+    # Every true state of every step enters dev_sum / dev_outer: one NaN or inf anywhere shows here.
+    if not (np.all(np.isfinite(out["dev_sum"])) and np.all(np.isfinite(out["dev_outer"]))):
+        raise MonteCarloError(
+            f"validate: family {label}: a simulated state became NaN or infinite (the closed loop "
+            "overflows); the run is not a valid check"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class _Acc:
+    """Sums over the completed chunks of one family (replaced whole, never updated in place, so an
+    interruption between two chunks leaves a consistent state)."""
+
+    n: int = 0
+    inside: Any = 0
+    any: Any = 0
+    dev_sum: Any = 0
+    dev_outer: Any = 0
+    hit: int = 0
+    exit: int = 0
+    xy: np.ndarray | None = None
+    hit_keep: np.ndarray | None = None
+
+    def add(self, R: int, out: dict[str, Any]) -> _Acc:
+        first = self.xy is None
+        return _Acc(
+            self.n + R, self.inside + out["inside_counts"], self.any + out["any_counts"],
+            self.dev_sum + out["dev_sum"], self.dev_outer + out["dev_outer"],
+            self.hit + out["hit_count"], self.exit + out["exit_count"],
+            out["xy"] if first else self.xy, out["hit_keep"] if first else self.hit_keep,
+        )
+
+
+def _family_report(plan: PlanFile, label: str, acc: _Acc, allocated: np.ndarray,
+                   wc: WorstCase | None) -> FamilyReport:
+    n = acc.n
+    viol = acc.inside / n
+    lo, hi = wilson_interval(acc.inside, n)
+    tot = acc.any / n
+    tlo, thi = wilson_interval(acc.any, n)
+    alloc_tot = allocated.sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(alloc_tot > 0, tot / alloc_tot, np.where(tot > 0, np.inf, 0.0))
+    plo, phi = wilson_interval(np.array(acc.hit), n)
+    mean_dev = acc.dev_sum / n
+    cov_emp = acc.dev_outer / n - np.einsum("ti,tj->tij", mean_dev, mean_dev)
+    if n > 1:
+        cov_emp *= n / (n - 1)
+    scale = np.sqrt(np.maximum(np.trace(plan.cov, axis1=1, axis2=2), 1e-300))
+    mean_err = np.linalg.norm(mean_dev, axis=1) / scale
+    cov_norm = np.maximum(np.linalg.norm(plan.cov, axis=(1, 2)), 1e-300)
+    cov_err = np.linalg.norm(cov_emp - plan.cov, axis=(1, 2)) / cov_norm
+    rep = FamilyReport(
+        family=label, violation=viol, ci_low=lo, ci_high=hi, allocated=allocated,
+        bound=plan.risk_per_obstacle, step_total=tot, step_total_ci=(tlo, thi),
+        worst_ratio=float(ratio.max()), worst_step=int(ratio.argmax()),
+        path_collision=acc.hit / n, path_collision_ci=(float(plo), float(phi)),
+        workspace_exit=acc.exit / n, mean_error=mean_err, cov_error=cov_err, worst_case=wc,
+        rollouts_xy=acc.xy, rollouts_hit=acc.hit_keep, samples=n,
+    )
+    rep.check_finite()
+    return rep
+
+
+def _duration(s: float) -> str:
+    if s < 120:
+        return f"{s:.0f} s"
+    if s < 2 * 3600:
+        return f"{s / 60:.0f} min"
+    if s < 2 * 86400:
+        return f"{s / 3600:.1f} h"
+    if s < 2 * 365 * 86400:
+        return f"{s / 86400:.1f} days"
+    return f"{s / (365 * 86400):.3g} years"
 
 
 def validate(
@@ -337,84 +566,128 @@ def validate(
     seed: int = 0,
     keep: int = 300,
     chunk_floats: int = 4_000_000,
+    *,
+    quiet: bool = False,
+    progress: Callable[[str, int, int], bool | None] | None = None,
+    time_limit_s: float | None = TIME_LIMIT_S,
+    force: bool = False,
 ) -> ValidationReport:
     """Monte Carlo validation of a plan.
 
     Parameters
     ----------
     plan : PlanFile
-        From :func:`ofdr.resultfile.load_plan`.
+        From :func:`ofdr.results.schema.load_plan`.
     families : list of NoiseFamily
+        Distinct families. ``worst-case`` is skipped with a note when the plan has nothing to
+        attack, unless it is the only one (then :class:`NothingToAttack`).
     samples : int
-        Rollouts per family, >= 1.
+        Rollouts per family, in ``[1, MAX_SAMPLES]``.
     seed : int
         Each family draws from its own child of ``numpy.random.SeedSequence(seed)``.
     keep : int
         Rollouts per family whose positions are kept for the figure.
     chunk_floats : int
         Rollouts are simulated in chunks of about this many noise values (bounded memory).
+    quiet : bool
+        No progress bar. Without it a bar is drawn on stderr when stderr is a terminal.
+    progress : callable, optional
+        ``progress(family_label, rollouts_done, samples)`` after every chunk; returning True stops
+        the run as Ctrl-C does (the report is marked interrupted).
+    time_limit_s : float or None
+        Refuse (:class:`OptionError` naming ``--samples``) a run estimated, from the rate of its
+        first chunk, to take longer than this (default one hour). None: no limit.
+    force : bool
+        Run whatever the estimate.
 
     Returns
     -------
     ValidationReport
+        Marked ``interrupted`` when stopped by :class:`KeyboardInterrupt` or ``progress``; the
+        completed chunks are kept.
+
+    Raises
+    ------
+    OptionError
+        Bad ``samples``, ``seed``, ``families``, or a run over the time limit.
+    MonteCarloError
+        A non-finite number in the noise, the simulated states or the figures.
     """
-    if not isinstance(samples, int) or samples < 1:
-        raise OptionError(f"--samples: must be an integer >= 1, got {samples!r}")
-    if not isinstance(seed, int) or seed < 0:
+    if isinstance(samples, bool) or not isinstance(samples, numbers.Integral) or not (
+            1 <= samples <= MAX_SAMPLES):
+        raise OptionError(f"--samples: must be an integer in [1, {MAX_SAMPLES:.0e}], got {samples!r}")
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
         raise OptionError(f"--seed: must be a non-negative integer, got {seed!r}")
+    samples, seed = int(samples), int(seed)
     if not families:
         raise OptionError("--noise: give at least one family")
+    labels = [f.label for f in families]
+    if len(set(labels)) != len(labels):
+        raise OptionError(f"--noise: a family is listed twice ({', '.join(labels)})")
     loop = ClosedLoop(plan)
+    wcs: dict[str, WorstCase] = {}
+    skipped: dict[str, str] = {}
+    for fam in families:
+        if fam.name == "worst-case":
+            try:
+                wcs[fam.label] = loop.worst_case()
+            except NothingToAttack as err:
+                if len(families) == 1:
+                    raise
+                skipped[fam.label] = str(err).removeprefix("--noise worst-case: ")
+    run = [f for f in families if f.label not in skipped]
     chunk = max(256, min(samples, chunk_floats // max(loop.D, 1)))
-    children = np.random.SeedSequence(seed).spawn(len(families))
+    children = dict(zip(labels, np.random.SeedSequence(seed).spawn(len(families)), strict=True))
     allocated = plan.allocated()
     reports: dict[str, FamilyReport] = {}
+    interrupted = False
+    not_run: list[str] = []
+    total = samples * len(run)
     t0 = time.perf_counter()
-    for fam, ss in zip(families, children, strict=True):
-        rng = np.random.default_rng(ss)
-        wc = loop.worst_case() if fam.name == "worst-case" else None
-        acc: dict[str, Any] = {}
-        hits, exits, xy = [], [], None
-        done = 0
-        while done < samples:
-            R = min(chunk, samples - done)
-            eta = loop.draw(fam, rng, R, wc)
-            out = loop.simulate(eta, keep=keep if done == 0 else 0)
-            for k in ("inside_counts", "any_counts", "dev_sum", "dev_outer"):
-                acc[k] = acc.get(k, 0) + out[k]
-            hits.append(out["hit"])
-            exits.append(out["exit"])
-            if done == 0:
-                xy = out["xy"]
-                hit_keep = out["hit"][: out["xy"].shape[0]].copy()
-            done += R
-        n = samples
-        viol = acc["inside_counts"] / n
-        lo, hi = wilson_interval(acc["inside_counts"], n)
-        tot = acc["any_counts"] / n
-        tlo, thi = wilson_interval(acc["any_counts"], n)
-        alloc_tot = allocated.sum(axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(alloc_tot > 0, tot / alloc_tot, np.where(tot > 0, np.inf, 0.0))
-        hit_n = int(np.concatenate(hits).sum())
-        plo, phi = wilson_interval(np.array(hit_n), n)
-        mean_dev = acc["dev_sum"] / n
-        cov_emp = acc["dev_outer"] / n - np.einsum("ti,tj->tij", mean_dev, mean_dev)
-        if n > 1:
-            cov_emp *= n / (n - 1)
-        scale = np.sqrt(np.maximum(np.trace(plan.cov, axis1=1, axis2=2), 1e-300))
-        mean_err = np.linalg.norm(mean_dev, axis=1) / scale
-        cov_norm = np.maximum(np.linalg.norm(plan.cov, axis=(1, 2)), 1e-300)
-        cov_err = np.linalg.norm(cov_emp - plan.cov, axis=(1, 2)) / cov_norm
-        reports[fam.label] = FamilyReport(
-            family=fam.label, violation=viol, ci_low=lo, ci_high=hi, allocated=allocated,
-            bound=plan.risk_per_obstacle, step_total=tot, step_total_ci=(tlo, thi),
-            worst_ratio=float(ratio.max()), worst_step=int(ratio.argmax()),
-            path_collision=hit_n / n, path_collision_ci=(float(plo), float(phi)),
-            workspace_exit=float(np.concatenate(exits).mean()),
-            mean_error=mean_err, cov_error=cov_err, worst_case=wc,
-            rollouts_xy=xy, rollouts_hit=hit_keep,
-        )
+    from tqdm import tqdm
+
+    show = not quiet and sys.stderr.isatty()
+    with tqdm(total=total, disable=not show, unit="rollout", unit_scale=True, leave=False,
+              file=sys.stderr, desc="validate") as bar:
+        for fi, fam in enumerate(run):
+            bar.set_description(fam.label)
+            rng = np.random.default_rng(children[fam.label])
+            wc = wcs.get(fam.label)
+            acc = _Acc()
+            try:
+                while acc.n < samples:
+                    probing = fi == 0 and acc.n == 0
+                    R = min(chunk, samples - acc.n)
+                    tc = time.perf_counter()
+                    # Overflow and NaN are caught by the explicit check below, not as warnings.
+                    with np.errstate(over="ignore", invalid="ignore"):
+                        eta = loop.draw(fam, rng, R, wc)
+                        out = loop.simulate(eta, keep=keep if acc.n == 0 else 0)
+                    _check_chunk_finite(eta, out, fam.label)
+                    acc = acc.add(R, out)
+                    bar.update(R)
+                    if probing and not force and time_limit_s is not None:
+                        per = (time.perf_counter() - tc) / R
+                        est = per * (total - R)
+                        if est > time_limit_s:
+                            raise OptionError(
+                                f"--samples: {samples:,} rollouts x {len(run)} "
+                                f"{'family' if len(run) == 1 else 'families'} would take "
+                                f"about {_duration(est)} at the measured "
+                                f"{(plan.steps + 1) / per / 1e6:.2g} M rollout-steps/s, over the "
+                                f"limit of {_duration(time_limit_s)}; lower --samples or pass --force"
+                            )
+                    if progress is not None and progress(fam.label, acc.n, samples):
+                        interrupted = True
+                        break
+            except KeyboardInterrupt:
+                interrupted = True
+            if acc.n:
+                reports[fam.label] = _family_report(plan, fam.label, acc, allocated, wc)
+            if interrupted:
+                not_run = [f.label for f in run[fi + (1 if acc.n else 0):]]
+                break
     elapsed = time.perf_counter() - t0
-    steps = samples * len(families) * (plan.steps + 1)
-    return ValidationReport(plan, samples, seed, reports, steps / max(elapsed, 1e-12), elapsed)
+    steps = sum(r.samples for r in reports.values()) * (plan.steps + 1)
+    return ValidationReport(plan, samples, seed, reports, steps / max(elapsed, 1e-12), elapsed,
+                            interrupted=interrupted, skipped=skipped, not_run=not_run)

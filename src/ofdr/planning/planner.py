@@ -54,6 +54,11 @@ class PlannerStats:
     rewires_rejected_infeasible: int = 0
     rewires_rejected_cost: int = 0
     stop_reason: str = ""
+    sdp_solves: int = 0
+    """Union bound: exact SDPs solved (the cheap bounds and earlier certificates decided the rest)."""
+    sdp_seconds: float = 0.0
+    certified: int = 0
+    """Union bound: beliefs decided by an earlier SDP's quadratic (no new solve)."""
     best_cost_history: list[tuple[int, float]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -376,7 +381,10 @@ class Planner:
             # Only between consistent states: step() commits each change in one block.
             reason = "stop-request"
         self.interrupted = reason in INTERRUPTING
-        self.stats.stop_reason = reason
+        st = self.stats
+        st.stop_reason = reason
+        st.sdp_solves, st.sdp_seconds = self.checker.sdp_solves, self.checker.sdp_seconds
+        st.certified = getattr(self.checker, "certified", 0)
         self.elapsed += time.perf_counter() - t0
 
     def explain(self) -> str:

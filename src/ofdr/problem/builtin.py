@@ -11,7 +11,7 @@ from ofdr.errors import ScenarioError
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
 
-#: The paper's obstacles, ``(x_left, y_bottom, width, height)`` (DESIGN §6).
+#: The paper's obstacles, ``(x_left, y_bottom, width, height)`` (docs/design.md §6).
 PAPER_OBSTACLES = (
     (0.2, 1.2, 0.2, 0.5),
     (-0.9, 1.2, 0.25, 0.5),
@@ -36,7 +36,7 @@ def double_integrator(dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
 
 
 def paper() -> Scenario:
-    """The experiment of Renganathan, Shames & Summers (IFAC 2020), read as DESIGN §2/§6 says.
+    """The experiment of Renganathan, Shames & Summers (IFAC 2020), read as docs/design.md §2/§6 says.
 
     ``G = B`` with the 2-D force disturbance ``W = 0.1 [[2, 1], [1, 2]]``, ``V = 1e-3 I``, prior
     ``0.1 I`` conditioned on the first position measurement, ``T = 5``,
@@ -143,6 +143,9 @@ BUILTIN: dict[str, Callable[[], Scenario]] = {
 
 def get(name_or_path: str | Path) -> Scenario:
     """A built-in scenario by name, or a scenario loaded from a TOML file path."""
+    if not isinstance(name_or_path, str | Path):
+        raise ScenarioError(f"scenario: expected a built-in name ({', '.join(BUILTIN)}) or a .toml "
+                            f"path, got {name_or_path!r}")
     if isinstance(name_or_path, str) and name_or_path in BUILTIN:
         return BUILTIN[name_or_path]()
     p = Path(name_or_path)

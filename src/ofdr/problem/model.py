@@ -6,11 +6,13 @@ no change to the core. With only known obstacles the obstacle block is empty and
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from ofdr.problem.geometry import pad_polygons
+from ofdr.problem.geometry import ConvexPolygon, pad_polygons
 from ofdr.problem.scenario import Scenario
 
 
@@ -132,20 +134,10 @@ class StateModel:
         C = np.vstack(C_rows)
         H = _blockdiag(H_blocks)
         V = _blockdiag(V_blocks)
-        polys = [ob.shape for ob in scenario.obstacles]
-        verts, normals, offsets = pad_polygons(polys)
-        n_obs = len(polys)
-        rel = np.broadcast_to(P, (n_obs, 2, nz)).copy()
-        for i, zi in enumerate(z_index):
-            if zi is not None:
-                rel[i, 0, zi[0]] -= 1.0
-                rel[i, 1, zi[1]] -= 1.0
-        rows = np.einsum("ifk,ikz->ifz", normals, rel)
+        faces = obstacle_faces([ob.shape for ob in scenario.obstacles], z_index, r.position_index, nz)
         return cls(
             A=A, B=B, G=G, C=C, H=H, W=W, V=V,
-            n_robot=r.n, position_index=r.position_index, rel=rel,
-            face_normals=normals, face_offsets=offsets, face_rows=rows, vertices=verts,
-            n_faces=np.array([p.n_faces for p in polys], dtype=int),
+            n_robot=r.n, position_index=r.position_index, **faces,
             obstacle_names=tuple(ob.name for ob in scenario.obstacles),
             prior_mean=np.concatenate(means), prior_cov=_blockdiag(covs),
             obstacle_z_index=tuple(z_index),
@@ -166,13 +158,97 @@ class StateModel:
             z = self.A @ z
         return out
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, JSON-serialisable form that :meth:`from_dict` reads back into an equal model.
+
+        Keys: ``n_robot``, ``position_index``, the matrices ``A, B, G, C, H, W, V``, ``prior_mean``,
+        ``prior_cov`` and ``obstacles``: for each, ``name``, ``vertices`` (its polygon, counter-
+        clockwise, relative to its reference point when estimated) and ``z_index`` (the two indices
+        of ``Z`` holding its position, or None when known). The face matrices are not stored; they
+        are rebuilt from the polygons by :func:`obstacle_faces`.
+        """
         return {
             "n_robot": self.n_robot,
+            "position_index": list(self.position_index),
             "A": self.A.tolist(), "B": self.B.tolist(), "G": self.G.tolist(),
             "C": self.C.tolist(), "H": self.H.tolist(), "W": self.W.tolist(),
-            "V": self.V.tolist(), "position_index": list(self.position_index),
+            "V": self.V.tolist(),
+            "prior_mean": self.prior_mean.tolist(), "prior_cov": self.prior_cov.tolist(),
+            "obstacles": [
+                {"name": name, "vertices": self.vertices[i, : self.n_faces[i]].tolist(),
+                 "z_index": None if zi is None else list(zi)}
+                for i, (name, zi) in enumerate(zip(self.obstacle_names, self.obstacle_z_index, strict=True))
+            ],
         }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> StateModel:
+        """The model written by :meth:`to_dict` (extra keys are ignored).
+
+        The input is trusted to be well formed (``ofdr.results.schema`` checks a file's ``model``
+        entry key by key before calling this); a polygon that is not convex raises ScenarioError.
+        """
+        def mat(key: str) -> np.ndarray:
+            return np.array(data[key], dtype=float)
+
+        A = mat("A")
+        nz = A.shape[0]
+        pos = tuple(int(i) for i in data["position_index"])
+        obstacles = data["obstacles"]
+        names = tuple(str(o["name"]) for o in obstacles)
+        z_index = tuple(None if o["z_index"] is None else (int(o["z_index"][0]), int(o["z_index"][1]))
+                        for o in obstacles)
+        polys = [ConvexPolygon.from_vertices(o["vertices"], n) for o, n in zip(obstacles, names, strict=True)]
+        return cls(
+            A=A, B=mat("B").reshape(nz, -1), G=mat("G").reshape(nz, -1), C=mat("C").reshape(-1, nz),
+            H=mat("H"), W=mat("W"), V=mat("V"),
+            n_robot=int(data["n_robot"]), position_index=(pos[0], pos[1]),
+            **obstacle_faces(polys, z_index, (pos[0], pos[1]), nz),
+            obstacle_names=names, prior_mean=mat("prior_mean"), prior_cov=mat("prior_cov"),
+            obstacle_z_index=z_index,
+        )
+
+
+def obstacle_faces(
+    polygons: Sequence[ConvexPolygon],
+    z_index: Sequence[tuple[int, int] | None],
+    position_index: tuple[int, int],
+    nz: int,
+) -> dict[str, np.ndarray]:
+    """The obstacle face matrices of a :class:`StateModel` — the one place they are built.
+
+    Parameters
+    ----------
+    polygons : sequence of ConvexPolygon
+        Each obstacle's shape, relative to its reference point when estimated.
+    z_index : sequence of (int, int) or None
+        Per obstacle, the two indices of ``Z`` holding its reference point (None: known obstacle).
+    position_index : (int, int)
+        Indices of the robot position in ``Z``.
+    nz : int
+
+    Returns
+    -------
+    dict
+        The :class:`StateModel` fields ``rel (n_obs, 2, nz)``, ``face_normals (n_obs, F, 2)``,
+        ``face_offsets (n_obs, F)``, ``face_rows (n_obs, F, nz)``, ``vertices (n_obs, F, 2)`` and
+        ``n_faces (n_obs,)``, padded to a common face count ``F`` (see
+        :func:`~ofdr.problem.geometry.pad_polygons`).
+    """
+    verts, normals, offsets = pad_polygons(list(polygons))
+    n_obs = len(polygons)
+    P = np.zeros((2, nz))
+    P[0, position_index[0]] = P[1, position_index[1]] = 1.0
+    rel = np.broadcast_to(P, (n_obs, 2, nz)).copy()
+    for i, zi in enumerate(z_index):
+        if zi is not None:
+            rel[i, 0, zi[0]] -= 1.0
+            rel[i, 1, zi[1]] -= 1.0
+    rows = np.einsum("ifk,ikz->ifz", normals, rel)
+    return {
+        "rel": rel, "face_normals": normals, "face_offsets": offsets, "face_rows": rows,
+        "vertices": verts, "n_faces": np.array([p.n_faces for p in polygons], dtype=int),
+    }
 
 
 def _blockdiag(blocks: list[np.ndarray]) -> np.ndarray:

@@ -2,16 +2,17 @@
 
 A :class:`PlanResult` holds arrays and small dataclasses only (no planner, no caches), so it pickles
 small and can be sent between processes; :func:`build_result` extracts it from a finished planner.
+Its file form (``result.json``) is written and read by :mod:`ofdr.results.schema`.
 """
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ofdr import __version__
 from ofdr.options import PlannerOptions
 from ofdr.problem.geometry import segment_polygon_distance
 from ofdr.problem.model import StateModel
@@ -19,8 +20,6 @@ from ofdr.problem.scenario import Scenario
 
 if TYPE_CHECKING:
     from ofdr.planning.planner import Planner
-
-SCHEMA_VERSION = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,6 +126,62 @@ class TreeData:
         """True-state covariance of every step of every edge, shape (n, T + 1, nz, nz)."""
         return self.covariances[self.cov_index]
 
+    # Pickled compactly: step 0 of an edge repeats its parent's last step (means, risk, covariance
+    # row), so it is stored only for the rows where it does not (the root, and any edge whose step
+    # 0 was computed apart); integer arrays are stored in the smallest dtype that holds them. The
+    # rebuilt arrays are bit-identical, dtypes included.
+    _EDGE_ARRAYS = ("means", "risk", "cov_index")
+    _INT_ARRAYS = ("parent", "depth", "cov_index")
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        if self.means.shape[1] > 1:
+            from_parent = np.maximum(self.parent, 0)
+            for k in self._EDGE_ARRAYS:
+                a = getattr(self, k)
+                same = (_bits(a[:, 0]) == _bits(a[from_parent, -1])).reshape(a.shape[0], -1).all(axis=1)
+                same &= self.parent >= 0
+                state[k] = a[:, 1:]
+                state[f"_{k}_own0"] = np.flatnonzero(~same)
+                state[f"_{k}_first"] = a[~same, 0]
+        for k in self._INT_ARRAYS:
+            state[k] = _small_int(state[k])
+            state[f"_{k}_dtype"] = getattr(self, k).dtype.str
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        for k in self._INT_ARRAYS:
+            state[k] = state[k].astype(np.dtype(state.pop(f"_{k}_dtype")))
+        if "_means_own0" in state:
+            from_parent = np.maximum(state["parent"], 0)
+            for k in self._EDGE_ARRAYS:
+                tail = state[k]
+                full = np.empty((tail.shape[0], tail.shape[1] + 1) + tail.shape[2:], dtype=tail.dtype)
+                full[:, 1:] = tail
+                full[:, 0] = tail[from_parent, -1]
+                full[state.pop(f"_{k}_own0"), 0] = state.pop(f"_{k}_first")
+                state[k] = full
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    """The values' bit patterns (so that -0.0 differs from 0.0 and NaN equals itself)."""
+    a = np.ascontiguousarray(a)
+    return a.view(f"u{a.dtype.itemsize}") if a.dtype.itemsize in (1, 2, 4, 8) else a
+
+
+def _small_int(a: np.ndarray) -> np.ndarray:
+    """``a`` in the smallest signed integer dtype that holds its values."""
+    if a.size == 0:
+        return a.astype(np.int8)
+    lo, hi = int(a.min()), int(a.max())
+    for dt in (np.int8, np.int16, np.int32):
+        if np.iinfo(dt).min <= lo and hi <= np.iinfo(dt).max:
+            return a.astype(dt)
+    return a
+
 
 @dataclass(eq=False)
 class PlanResult:
@@ -153,6 +208,9 @@ class PlanResult:
         Why no path was found (empty when one was).
     interrupted : bool
         Stopped early by a stop request (Ctrl-C or callback).
+    run_id : str
+        A fresh ``uuid4`` hex per result; every file written from it records it, so a set of
+        files can be checked to come from one run.
     """
 
     scenario: Scenario
@@ -167,6 +225,7 @@ class PlanResult:
     planning_s: float
     message: str = ""
     interrupted: bool = False
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
 
     @property
     def goal_reached(self) -> bool:
@@ -181,7 +240,9 @@ class PlanResult:
         return int(self.tree.means.shape[1] - 1)
 
     def to_dict(self) -> dict[str, Any]:
-        """The ``result.json`` document (see the README for its fields)."""
+        """The ``result.json`` document (strict JSON; see :mod:`ofdr.results.schema`)."""
+        from ofdr.results.schema import result_document
+
         return result_document(self)
 
 
@@ -265,70 +326,3 @@ def build_result(planner: Planner) -> PlanResult:
         planning_s=planner.elapsed, message=planner.explain(), interrupted=planner.interrupted,
     )
 
-
-def _arr(a: np.ndarray) -> list:
-    return np.asarray(a, dtype=float).tolist()
-
-
-def _obstacle_entry(ob: Any, zi: tuple[int, int] | None) -> dict[str, Any]:
-    d: dict[str, Any] = {"name": ob.name, "kind": ob.kind, **ob.shape.to_dict()}
-    if zi is not None:
-        d["z_index"] = list(zi)
-        d["motion"] = ob.motion
-        d["sensor"] = ob.sensor
-    return d
-
-
-def result_document(res: PlanResult) -> dict[str, Any]:
-    """``result.json`` content of a :class:`PlanResult`."""
-    env = res.model
-    o = res.options
-    model = env.to_dict()
-    model.update({
-        "root_mean": _arr(env.prior_mean),
-        "root_cov": _arr(res.root_cov),
-        "root_gain": _arr(res.root_gain),
-        "dt": res.scenario.robot.dt,
-        "horizon": res.horizon,
-    })
-    doc: dict[str, Any] = {
-        "schema_version": SCHEMA_VERSION,
-        "ofdr_version": __version__,
-        "mode": o.mode,
-        "alpha": o.alpha,
-        "risk_allocation": o.risk_allocation,
-        "risk_bound": o.risk_bound,
-        "seed": o.seed,
-        "iterations": res.stats["iterations"],
-        "goal_reached": res.goal_reached,
-        "message": res.message,
-        "interrupted": res.interrupted,
-        "options": o.to_dict(),
-        "scenario": res.scenario.to_dict(),
-        "model": model,
-        "obstacles": [_obstacle_entry(ob, zi) for ob, zi in
-                      zip(res.scenario.obstacles, env.obstacle_z_index, strict=True)],
-        "goal": res.scenario.goal.to_dict(),
-        "workspace": res.scenario.workspace.to_dict(),
-        "tree": {"nodes": res.n_nodes, "goal_nodes": res.n_goal_nodes},
-        "stats": res.stats,
-        "timing": {"planning_s": res.planning_s},
-        "path": None,
-        "policy": None,
-    }
-    if res.path is not None:
-        p = res.path
-        doc["path"] = {
-            "cost": p.cost,
-            "steps": p.steps,
-            "nodes": p.nodes,
-            "min_clearance": p.min_clearance,
-            "mean": _arr(p.mean),
-            "cov": _arr(p.cov),
-            "estimate_cov": _arr(p.estimate_cov),
-            "filter_cov": _arr(p.filter_cov),
-            "risk": _arr(p.risk),
-            "risk_per_obstacle": _arr(p.risk_per_obstacle),
-        }
-        doc["policy"] = {"K": _arr(p.K), "k": _arr(p.k), "L": _arr(p.L)}
-    return doc

@@ -204,6 +204,7 @@ class RiskChecker:
         self.walls, self.between_steps = walls, between_steps
         self.sdp_solves = 0
         self.sdp_seconds = 0.0
+        self.certified = 0
         self.allocation, self.bound = allocation, bound
         self.faces = FaceStatistics(model, store)
         n_obs = model.n_obstacles
@@ -409,7 +410,6 @@ class RiskChecker:
         from ofdr.risk.union import CertificatePool
 
         self.certificates = CertificatePool(m.nz)
-        self.certified = 0
 
     def _relcov(self) -> np.ndarray:
         """Covariance of every obstacle's relative position at every key, (n_keys, n_obs, 2, 2)."""
@@ -430,7 +430,7 @@ class RiskChecker:
         # edge it may accept (resolve), which is a small share of the candidates.
         inside_ws, risk, sval, smeth, bval, bmeth = self._union_kernel(
             means, keys, self._relcov(), self._union_problem, False)
-        step_ok = ~np.isin(smeth, (kernels.M_SINGLE, kernels.M_INSIDE))
+        step_ok = ~((smeth == kernels.M_SINGLE) | (smeth == kernels.M_INSIDE))
         bmeth[:] = kernels.M_PENDING
         open_ = inside_ws & step_ok.all(axis=1)
         return EdgeCheck(
@@ -445,26 +445,43 @@ class RiskChecker:
         Updates ``chk`` in place (``feasible``, ``undecided``, the step and between values and
         methods) and returns the edge's feasibility. A no-op for decided edges.
         """
-        if chk.undecided is None or not chk.undecided[n]:
+        und = chk.undecided
+        if und is None or not und[n]:
             return bool(chk.feasible[n])
-        from ofdr.risk import kernels
+        from ofdr.risk.kernels import M_INSIDE, M_PENDING, M_SINGLE, M_UNDECIDED
+
+        assert chk.step_method is not None and chk.step_risk is not None
+        assert chk.between_method is not None and chk.between_risk is not None
+        means, keys = edges.means[n], edges.keys[n]
+        bm = chk.between_method[n]
+        if self.between_steps > 0 and bm.shape[0] and bm[0, 0] == M_PENDING:
+            out = self._union_kernel(np.ascontiguousarray(means[None]),
+                                     np.ascontiguousarray(keys[None], dtype=np.int64),
+                                     self._relcov(), self._union_problem, True)
+            chk.between_risk[n], bm[:] = out[4][0], out[5][0]
+            refused = (bm == M_SINGLE) | (bm == M_INSIDE)
+            if refused.any():
+                chk.segment_ok[n] = ~refused.any(axis=-1)
+                und[n] = False
+                return False
+        open_steps = np.flatnonzero(chk.step_method[n] == M_UNDECIDED)
+        open_between = np.argwhere(bm == M_UNDECIDED)
+        ok = True
+        if open_steps.size or open_between.size:
+            ok = self._resolve_exactly(chk, n, means, keys, open_steps, open_between)
+        und[n] = False
+        chk.feasible[n] = ok
+        return ok
+
+    def _resolve_exactly(self, chk: EdgeCheck, n: int, means: np.ndarray, keys: np.ndarray,
+                         open_steps: np.ndarray, open_between: np.ndarray) -> bool:
+        """The beliefs of edge ``n`` that the screen left open: certificates, then SDPs."""
+        from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_SDP
         from ofdr.risk.union import certified_quadratic, union_sdp
 
         assert chk.step_method is not None and chk.step_risk is not None
         assert chk.between_method is not None and chk.between_risk is not None
         store = self.faces.store
-        means, keys = edges.means[n], edges.keys[n]
-        ok = True
-        if chk.between_method[n].size and chk.between_method[n].flat[0] == kernels.M_PENDING:
-            _, _, _, _, bval, bmeth = self._union_kernel(
-                np.ascontiguousarray(means[None]), np.ascontiguousarray(keys[None], dtype=np.int64),
-                self._relcov(), self._union_problem, True)
-            chk.between_risk[n], chk.between_method[n] = bval[0], bmeth[0]
-            refused = np.isin(bmeth[0], (kernels.M_SINGLE, kernels.M_INSIDE))
-            if refused.any():
-                chk.segment_ok[n] = ~refused.any(axis=-1)
-                chk.undecided[n] = False
-                return False
 
         def decide(mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float, int]:
             # The screen left this belief open (its cheap bounds straddle alpha): first the
@@ -472,37 +489,32 @@ class RiskChecker:
             b = self.certificates.bound(mean, cov)
             if b <= self.alpha:
                 self.certified += 1
-                return True, b, kernels.M_CERTIFICATE
+                return True, b, M_CERTIFICATE
             t0 = time.perf_counter()
             sol = union_sdp(mean, cov, self._union_sdp_obstacles)
             self.sdp_seconds += time.perf_counter() - t0
             self.sdp_solves += 1
             if sol.status not in ("Solved", "AlmostSolved"):
-                return False, min(b, 1.0), kernels.M_CHEAP  # refused, conservatively
+                return False, min(b, 1.0), M_CHEAP  # refused, conservatively
             self.certificates.add(certified_quadratic(sol, self._union_sdp_obstacles))
-            return sol.value <= self.alpha, sol.value, kernels.M_SDP
+            return sol.value <= self.alpha, sol.value, M_SDP
 
-        for t in np.flatnonzero(chk.step_method[n] == kernels.M_UNDECIDED):
+        for t in open_steps:
             f, v, meth = decide(means[t], store.true_cov(int(keys[t])))
             chk.step_risk[n, t], chk.step_method[n, t] = v, meth
             chk.step_ok[n, t] = f
-            ok &= f
-            if not ok:
-                break
-        if ok:
-            K = self.between_steps
-            for t, j in zip(*np.nonzero(chk.between_method[n] == kernels.M_UNDECIDED), strict=True):
-                s = (j + 1.0) / (K + 1.0)
-                cov = (1 - s) * store.true_cov(int(keys[t])) + s * store.true_cov(int(keys[t + 1]))
-                f, v, meth = decide((1 - s) * means[t] + s * means[t + 1], cov)
-                chk.between_risk[n, t, j], chk.between_method[n, t, j] = v, meth
-                if not f:
-                    chk.segment_ok[n, t] = False
-                    ok = False
-                    break
-        chk.undecided[n] = False
-        chk.feasible[n] = ok
-        return ok
+            if not f:
+                return False
+        K = self.between_steps
+        for t, j in open_between:
+            s = (j + 1.0) / (K + 1.0)
+            cov = (1 - s) * store.true_cov(int(keys[t])) + s * store.true_cov(int(keys[t + 1]))
+            f, v, meth = decide((1 - s) * means[t] + s * means[t + 1], cov)
+            chk.between_risk[n, t, j], chk.between_method[n, t, j] = v, meth
+            if not f:
+                chk.segment_ok[n, t] = False
+                return False
+        return True
 
     def resolve_all(self, edges: EdgeBeliefs, chk: EdgeCheck) -> bool:
         """Whether every edge of the batch is feasible (deciding undecided ones exactly, in order,

@@ -15,7 +15,7 @@ import numpy as np
 
 from ofdr.risk._jit import HAVE_NUMBA, njit
 from ofdr.risk.bounds import allocated_scalar, step_ok_scalar
-from ofdr.risk.union import union_screen_kernel
+from ofdr.risk.union import anchor_bound_kernel, obstacle_bounds_kernel
 
 __all__ = ["HAVE_NUMBA", "CheckProblem", "check_kernel", "path_length_kernel"]
 
@@ -294,17 +294,22 @@ def _screen_belief(z, c, problem, q, W):
             w0 = verts[i, v, 0] / l00
             W[i, v, 0] = w0
             W[i, v, 1] = (verts[i, v, 1] - l10 * w0) / l11
-    r, summed, cheap, exact, code = union_screen_kernel(q, W, problem.frame, problem.alpha)
-    largest = 0.0
-    for i in range(n_obs):
-        if r[i] > largest:
-            largest = r[i]
-    if code == 0:
-        if largest >= 1.0:
-            return r, 1.0, M_INSIDE
+    # The per-obstacle bounds decide most beliefs; the anchors' quadratics only the rest (the
+    # same tests, in the same order, as ofdr.risk.union.union_screen_python).
+    r, dist, ux, uy, summed, largest, any_inside = obstacle_bounds_kernel(q, W)
+    alpha = problem.alpha
+    if any_inside:
+        return r, 1.0, M_INSIDE
+    if largest > alpha:
         return r, largest, M_SINGLE
-    if summed <= problem.alpha:
+    if summed <= alpha:
         return r, summed, M_SUMMED
+    cheap, exact = anchor_bound_kernel(q, W, problem.frame, r, dist, ux, uy)
+    if exact:
+        cheap = largest
+    elif cheap > 1.0:
+        cheap = 1.0
+    code = 1 if (exact or cheap <= alpha) else -1
     if exact:
         return r, cheap, M_SLAB
     if code == 1:

@@ -409,13 +409,14 @@ def _reduce(mean, cov, obstacles, geometry: bool = True) -> _Reduced:
         ht = bk - Rk @ mean
         scale = np.linalg.norm(Gt, axis=1)
         G, h = Gt / scale[:, None], ht / scale
+        if not geometry:  # the SDP needs the faces only (no basis, vertices or distances)
+            polys.append(_Poly(index=i, rows=rows, G=G, h=h, scale=scale, B=np.zeros((k, 0)),
+                               vertices=np.zeros((0, 0)), rays=np.zeros((0, 0)), dist=np.nan,
+                               nearest=np.full(k, np.nan)))
+            continue
         _, s2, vt2 = np.linalg.svd(G, full_matrices=False)
         ki = int(np.sum(s2 > _RANK_TOL * s2[0]))
         B = vt2[:ki].T
-        if not geometry:
-            polys.append(_Poly(index=i, rows=rows, G=G, h=h, scale=scale, B=B, vertices=np.zeros((0, ki)),
-                               rays=np.zeros((0, ki)), dist=np.nan, nearest=np.full(k, np.nan)))
-            continue
         Gw = G @ B
         if ki == 2:
             w, verts, rays = _geometry_2d(Gw, h)
@@ -825,38 +826,9 @@ def decide_union(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[Obstacle
 # --------------------------------------------------------------------------------------------------
 
 
-def union_screen_python(q: np.ndarray, W: np.ndarray, frame: np.ndarray, alpha: float):
-    """2-D union screen (plain Python; :func:`union_screen_kernel` is its compiled twin).
-
-    Parameters
-    ----------
-    q : ndarray, float64, shape (n_obs, 2)
-        Whitened mean of the relative position seen by each obstacle (see
-        :func:`whiten_polygons_2d`).
-    W : ndarray, float64, shape (n_obs, F, 2)
-        Whitened convex polygons (either orientation), padded by repeating the last vertex.
-    frame : ndarray, int64, shape (n_obs,)
-        Obstacles with the same frame share one whitening and one ``q`` (e.g. every known obstacle
-        frame 0, each estimated obstacle its own frame). ``m_i`` is computed only within a frame,
-        otherwise ``m_i = 0`` (valid, since the anchor's quadratic then varies along directions the
-        other obstacle does not constrain).
-    alpha : float
-        Risk budget.
-
-    Returns
-    -------
-    r : ndarray, shape (n_obs,)
-        Marshall--Olkin bound of each obstacle.
-    summed : float
-    cheap : float
-        Nearest-quadratic bound, every obstacle tried as anchor, capped at 1 (1.0 if the mean is in
-        an obstacle; equal to ``max r`` when ``exact``).
-    exact : bool
-        ``cheap`` is the exact union value (slab test, at most one obstacle, or inside).
-    code : int
-        1 feasible, 0 infeasible, -1 undecided (the SDP is needed). Order as in
-        :func:`decide_union`.
-    """
+def _obstacle_bounds(q: np.ndarray, W: np.ndarray):
+    """Per-obstacle part of the screen: Marshall--Olkin bound ``r``, whitened distance, unit
+    direction to the nearest point, and whether the mean is inside any polygon."""
     n = q.shape[0]
     nf = W.shape[1]
     r = np.zeros(n)
@@ -919,9 +891,14 @@ def union_screen_python(q: np.ndarray, W: np.ndarray, frame: np.ndarray, alpha: 
         summed += r[i]
         if r[i] > largest:
             largest = r[i]
-    if any_inside:
-        code = 1 if alpha >= 1.0 else 0
-        return r, summed, 1.0, True, code
+    return r, dist, ux, uy, summed, largest, any_inside
+
+
+def _anchor_bound(q: np.ndarray, W: np.ndarray, frame: np.ndarray, r: np.ndarray, dist: np.ndarray,
+                  ux: np.ndarray, uy: np.ndarray):
+    """Nearest-quadratic part of the screen: every obstacle as anchor; ``(cheap, exact)``."""
+    n = q.shape[0]
+    nf = W.shape[1]
     cheap = np.inf
     exact = n <= 1
     for j in range(n):
@@ -954,6 +931,50 @@ def union_screen_python(q: np.ndarray, W: np.ndarray, frame: np.ndarray, alpha: 
             cheap = total
         if all_hit:
             exact = True
+    return cheap, exact
+
+
+obstacle_bounds_kernel = njit(_obstacle_bounds)
+anchor_bound_kernel = njit(_anchor_bound)
+
+
+def union_screen_python(q: np.ndarray, W: np.ndarray, frame: np.ndarray, alpha: float):
+    """2-D union screen (plain Python; :func:`union_screen_kernel` is its compiled twin).
+
+    Parameters
+    ----------
+    q : ndarray, float64, shape (n_obs, 2)
+        Whitened mean of the relative position seen by each obstacle (see
+        :func:`whiten_polygons_2d`).
+    W : ndarray, float64, shape (n_obs, F, 2)
+        Whitened convex polygons (either orientation), padded by repeating the last vertex.
+    frame : ndarray, int64, shape (n_obs,)
+        Obstacles with the same frame share one whitening and one ``q`` (e.g. every known obstacle
+        frame 0, each estimated obstacle its own frame). ``m_i`` is computed only within a frame,
+        otherwise ``m_i = 0`` (valid, since the anchor's quadratic then varies along directions the
+        other obstacle does not constrain).
+    alpha : float
+        Risk budget.
+
+    Returns
+    -------
+    r : ndarray, shape (n_obs,)
+        Marshall--Olkin bound of each obstacle.
+    summed : float
+    cheap : float
+        Nearest-quadratic bound, every obstacle tried as anchor, capped at 1 (1.0 if the mean is in
+        an obstacle; equal to ``max r`` when ``exact``).
+    exact : bool
+        ``cheap`` is the exact union value (slab test, at most one obstacle, or inside).
+    code : int
+        1 feasible, 0 infeasible, -1 undecided (the SDP is needed). Order as in
+        :func:`decide_union`.
+    """
+    r, dist, ux, uy, summed, largest, any_inside = obstacle_bounds_kernel(q, W)
+    if any_inside:
+        code = 1 if alpha >= 1.0 else 0
+        return r, summed, 1.0, True, code
+    cheap, exact = anchor_bound_kernel(q, W, frame, r, dist, ux, uy)
     if exact:
         cheap = largest
     elif cheap > 1.0:

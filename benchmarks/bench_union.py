@@ -1,0 +1,49 @@
+"""The union bound's cost: ``dr`` (union, default) against ``dr --risk-allocation per-obstacle``.
+
+Run:  python benchmarks/bench_union.py [--repeats 5] [--iterations 3000]
+
+Both planners run on the paper scenario with seeds 0..repeats-1, interleaved (machine load hits
+both alike). Printed per seed: planning time of each, their ratio, and for the union planner the
+number of exact SDPs solved, their total time, and the beliefs decided by an earlier SDP's
+quadratic (a certificate, no new solve). The issue's budget is a ratio of medians <= 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+
+import ofdr
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--iterations", type=int, default=3000)
+    ap.add_argument("--scenario", default="paper")
+    args = ap.parse_args()
+    sc = ofdr.scenarios.get(args.scenario)
+    ofdr.plan(sc, iterations=50)  # warm-up: imports, compiled kernels, the solver
+    ofdr.plan(sc, iterations=50, risk_allocation="per-obstacle")
+    print(f"# ofdr {ofdr.__version__}, python {platform.python_version()}, {args.scenario}, "
+          f"{args.iterations} iterations")
+    print(f"{'seed':>4s} {'union s':>8s} {'per-obs s':>9s} {'ratio':>6s} {'SDPs':>5s} {'SDP s':>6s} "
+          f"{'ms/SDP':>7s} {'certified':>9s} {'goal':>5s} {'cost m':>7s}")
+    tu, tp = [], []
+    for seed in range(args.repeats):
+        u = ofdr.plan(sc, iterations=args.iterations, seed=seed)
+        p = ofdr.plan(sc, iterations=args.iterations, seed=seed, risk_allocation="per-obstacle")
+        tu.append(u.planning_s)
+        tp.append(p.planning_s)
+        st = u.stats
+        per = 1e3 * st["sdp_seconds"] / max(st["sdp_solves"], 1)
+        print(f"{seed:4d} {u.planning_s:8.2f} {p.planning_s:9.2f} {u.planning_s / p.planning_s:6.2f} "
+              f"{st['sdp_solves']:5d} {st['sdp_seconds']:6.2f} {per:7.2f} {st['certified']:9d} "
+              f"{'yes' if u.goal_reached else 'no':>5s} {u.path.cost if u.path else float('nan'):7.3f}")
+    print(f"median: union {statistics.median(tu):.2f} s, per-obstacle {statistics.median(tp):.2f} s, "
+          f"ratio of medians {statistics.median(tu) / statistics.median(tp):.2f}")
+
+
+if __name__ == "__main__":
+    main()
