@@ -158,3 +158,23 @@ def test_union_options_are_checked():
     assert PlannerOptions(risk_allocation="per-obstacle").resolved_risk_bound == "face"
     assert PlannerOptions(mode="cc").resolved_risk_bound == "face"
     assert PlannerOptions().resolved_risk_bound == "union"
+
+
+def test_result_file_records_how_each_step_was_decided(union_plan, tmp_path):
+    from ofdr.results.files import write_result
+    from ofdr.results.schema import load_plan
+
+    pl, res = union_plan
+    doc = res.to_dict()
+    assert doc["risk_bound"] == "union" and doc["walls"] == "mean"
+    methods = doc["path"]["risk_method"]
+    assert len(methods) == res.path.steps + 1
+    assert set(methods) <= {"summed", "slab", "cheap", "sdp", "certificate"}
+    assert {"summed", "certificate"} <= set(methods) or "sdp" in methods
+    risk = np.array(doc["path"]["risk"])
+    assert risk.max() <= ALPHA + 1e-9
+    # An upper bound at least as large as the largest single obstacle (a lower bound on the union).
+    assert np.all(risk >= np.array(doc["path"]["risk_per_obstacle"]).max(axis=1) - 1e-12)
+    write_result(res, tmp_path, figure=False)
+    plan = load_plan(tmp_path)
+    assert plan.risk_method == tuple(methods) and plan.walls == "mean" and plan.risk_bound == "union"

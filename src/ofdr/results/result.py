@@ -41,8 +41,14 @@ class PathData:
     filter_cov : numpy.ndarray, shape (N + 1, nz, nz)
         Kalman filter error covariance ``S_t`` (``cov = estimate_cov + filter_cov``).
     risk : numpy.ndarray, shape (N + 1,)
-        Risk bound of every step as checked, summed over obstacles.
+        Risk of every step as checked: under the union bound the worst-case probability of the
+        union as decided (see ``risk_method``), else the obstacles' bounds summed.
     risk_per_obstacle : numpy.ndarray, shape (N + 1, n_obs)
+        Each obstacle's own bound (the exact polytope bound under ``union``).
+    risk_method : tuple of str or None
+        Union bound only: how each step's ``risk`` was decided — ``"sdp"`` or ``"slab"`` (the exact
+        value), ``"summed"``, ``"cheap"`` or ``"certificate"`` (an upper bound that proved the step
+        within α). None for the face and polytope bounds.
     K : numpy.ndarray, shape (N, m, nz)
         Feedback gains: ``u_t = K_t ẑ_t + k_t``.
     k : numpy.ndarray, shape (N, m)
@@ -65,6 +71,7 @@ class PathData:
     k: np.ndarray
     L: np.ndarray
     min_clearance: float
+    risk_method: tuple[str, ...] | None = None
 
     @property
     def steps(self) -> int:
@@ -274,6 +281,13 @@ def extract_path(planner: Planner, node: int) -> PathData:
     mean = np.concatenate([tree.means[0, :1]] + [tree.means[q, 1:] for q in edges])
     keys = np.concatenate([tree.keys[0, :1]] + [tree.keys[q, 1:] for q in edges])
     risk = np.concatenate([tree.risk[0, :1]] + [tree.risk[q, 1:] for q in edges])
+    step_risk = np.concatenate([tree.step_risk[0, :1]] + [tree.step_risk[q, 1:] for q in edges])
+    step_method = np.concatenate([tree.step_method[0, :1]] + [tree.step_method[q, 1:] for q in edges])
+    method: tuple[str, ...] | None = None
+    if planner.checker.bound == "union":
+        from ofdr.risk.kernels import UNION_METHODS
+
+        method = tuple(UNION_METHODS[int(c)] for c in step_method)
     m = planner.model.B.shape[1]
     nz = planner.model.nz
     if edges:
@@ -290,8 +304,9 @@ def extract_path(planner: Planner, node: int) -> PathData:
         cov=store.true_cov(keys).copy(),
         estimate_cov=store.estimate_cov(keys).copy(),
         filter_cov=store.filter_cov(keys).copy(),
-        risk=risk.sum(axis=-1),
+        risk=step_risk,
         risk_per_obstacle=risk,
+        risk_method=method,
         K=K_a,
         k=k_a,
         L=store.gain(keys[1:]).copy(),

@@ -133,6 +133,7 @@ def result_document(res: PlanResult) -> dict[str, Any]:
         "alpha": o.alpha,
         "risk_allocation": o.risk_allocation,
         "risk_bound": str(getattr(o, "resolved_risk_bound", o.risk_bound)),  # the bound used
+        "walls": o.walls,
         "seed": o.seed,
         "iterations": res.stats["iterations"],
         "goal_reached": res.goal_reached,
@@ -164,6 +165,7 @@ def result_document(res: PlanResult) -> dict[str, Any]:
             "filter_cov": _arr(p.filter_cov),
             "risk": _arr(p.risk),
             "risk_per_obstacle": _arr(p.risk_per_obstacle),
+            "risk_method": None if p.risk_method is None else list(p.risk_method),
         }
         doc["policy"] = {"K": _arr(p.K), "k": _arr(p.k), "L": _arr(p.L)}
     return json_ready(doc)
@@ -228,6 +230,8 @@ class PlanFile:
     filter_cov: np.ndarray
     risk: np.ndarray
     risk_per_obstacle: np.ndarray
+    risk_method: tuple[str, ...] | None
+    walls: str
     cost: float
     min_clearance: float
     workspace: ConvexPolygon
@@ -551,6 +555,7 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
         r.fail("alpha", f"expected a number in (0, 1), got {alpha!r}")
     allocation = r.string("risk_allocation", bounds.ALLOCATIONS)
     risk_bound = r.string("risk_bound", bounds.BOUNDS)
+    walls = r.string("walls", bounds.WALLS)
     seed = r.integer("seed", lo=0)
     r.integer("iterations", lo=0)
     goal_reached = r.boolean("goal_reached")
@@ -680,6 +685,7 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
             for k in ("cov", "estimate_cov", "filter_cov")}
     risk = r.array("path.risk", (N + 1,), "(N+1,)")
     rpo = r.array("path.risk_per_obstacle", (N + 1, n_obs), "(N+1, n_obs)")
+    risk_method = _risk_method(r, N, risk_bound)
     K = r.array("policy.K", (N, n_m, nz), "(N, m, nz)")
     k = r.array("policy.k", (N, n_m), "(N, m)")
     L = r.array("policy.L", (N, nz, n_p), "(N, nz, p)")
@@ -695,11 +701,30 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
     return PlanFile(
         model=model, root_mean=root_mean, root_cov=root_cov, root_gain=root_gain,
         K=K, k=k, L=L, mean=mean, cov=covs["cov"], estimate_cov=covs["estimate_cov"],
-        filter_cov=covs["filter_cov"], risk=risk, risk_per_obstacle=rpo, cost=cost,
+        filter_cov=covs["filter_cov"], risk=risk, risk_per_obstacle=rpo, risk_method=risk_method,
+        walls=walls, cost=cost,
         min_clearance=clearance, workspace=workspace, goal=goal, options=options, mode=mode,
         risk_allocation=allocation, risk_bound=risk_bound, alpha=alpha, seed=seed, run_id=run_id,
         dt=dt, horizon=horizon, source=source, path=path, sha256=sha256, doc=doc,
     )
+
+
+def _risk_method(r: _Reader, N: int, risk_bound: str) -> tuple[str, ...] | None:
+    """``path.risk_method``: one method name per step under the union bound, else null."""
+    from ofdr.risk.kernels import UNION_METHODS
+
+    v = r.get("path.risk_method")
+    if risk_bound != "union":
+        if v is not None:
+            r.fail("path.risk_method", f"expected null for risk_bound {risk_bound!r}, got a value")
+        return None
+    if not isinstance(v, list) or len(v) != N + 1:
+        r.fail("path.risk_method", f"expected a list of N+1 = {N + 1} method names, got {str(v)[:40]}")
+    decided = [m for m in UNION_METHODS if m not in ("undecided", "pending")]
+    for i, m in enumerate(v):
+        if m not in decided:
+            r.fail(f"path.risk_method[{i}]", f"expected one of {', '.join(decided)}, got {m!r}")
+    return tuple(v)
 
 
 def load_plan(source: str | Path | PlanResult) -> PlanFile:
