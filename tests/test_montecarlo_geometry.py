@@ -1,15 +1,13 @@
-"""The geometry the Monte Carlo attack uses: nearest boundary points and half-spaces → vertices,
+"""The geometry the Monte Carlo attack uses: nearest boundary points,
 against brute force on random polygons, and the attack's distance against a brute-force
 Mahalanobis distance."""
 
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from ofdr.problem.geometry import (
     ConvexPolygon,
-    halfspaces_to_vertices,
     nearest_boundary_point,
     pad_polygons,
     whiten_polygons,
@@ -72,38 +70,6 @@ def test_nearest_boundary_point_broadcasts_over_padded_polygons():
         p1, d1 = nearest_boundary_point(q[:, i], poly.vertices)
         np.testing.assert_allclose(dist[:, i], d1, rtol=1e-14)
         np.testing.assert_allclose(pt[:, i], p1, rtol=1e-14, atol=1e-14)
-
-
-def test_halfspaces_to_vertices_round_trips_random_polygons():
-    rng = np.random.default_rng(2)
-    for _ in range(60):
-        poly = random_polygon(rng, int(rng.integers(3, 10)))
-        perm = rng.permutation(poly.n_faces)  # face order must not matter
-        v = halfspaces_to_vertices(poly.normals[perm], poly.offsets[perm])
-        assert v.shape == poly.vertices.shape
-        # Same vertex set, counter-clockwise, starting anywhere.
-        k = int(np.argmin(np.linalg.norm(v - poly.vertices[0], axis=1)))
-        np.testing.assert_allclose(np.roll(v, -k, axis=0), poly.vertices, atol=1e-9)
-
-
-def test_halfspaces_to_vertices_ignores_padding_and_redundant_faces():
-    sq = ConvexPolygon.box(0, 1, 0, 1)
-    n = np.vstack([sq.normals, [[0.0, 0.0]], [[1.0, 1.0]], [[-2.0, 0.0]]])
-    o = np.concatenate([sq.offsets, [1.0], [5.0], [4.0]])  # padding, two redundant faces
-    v = halfspaces_to_vertices(n, o)
-    assert ConvexPolygon.from_vertices(v).contains_polygon(sq) and len(v) == 4
-    np.testing.assert_allclose(sorted(map(tuple, v)), sorted(map(tuple, sq.vertices)), atol=1e-12)
-
-
-@pytest.mark.parametrize("normals, offsets, msg", [
-    ([[1, 0], [-1, 0], [0, 1]], [1, 1, 1], "unbounded"),
-    ([[1, 0], [0, 1], [-1, -1], [0, 0]], [1, 1, -5, 1], "positive area"),  # empty
-    ([[1, 0], [-1, 0]], [1, 1], "fewer than 3"),
-    ([[1, 0], [-1, 0], [0, 1], [0, -1]], [1, 1, np.nan, 1], "NaN"),
-])
-def test_halfspaces_to_vertices_refuses_what_is_no_polygon(normals, offsets, msg):
-    with pytest.raises(ValueError, match=msg):
-        halfspaces_to_vertices(np.array(normals, float), np.array(offsets, float))
 
 
 def test_whitened_distance_is_the_brute_force_mahalanobis_distance():

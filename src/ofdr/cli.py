@@ -223,7 +223,7 @@ class _Stopper:
 
     def __init__(self) -> None:
         self.stop = False
-        self._old = None
+        self._old: signal._HANDLER = None  # typeshed's alias for what signal.signal returns / takes
 
     def __enter__(self) -> _Stopper:
         def handler(signum: int, frame: object) -> None:

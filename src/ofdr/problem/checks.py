@@ -10,8 +10,8 @@ import numpy as np
 
 from ofdr.errors import ScenarioError
 
-#: Relative tolerance for symmetry and positive semi-definiteness checks.
-REL_TOL = 1e-9
+#: Relative tolerance (to the largest entry) of the symmetry and positive semi-definiteness checks.
+COV_RTOL = 1e-8
 
 #: Largest magnitude accepted for any matrix entry, vector entry or coordinate of a scenario.
 #: Products of a few such numbers stay far from float64 overflow (1.8e308); anything larger is a
@@ -148,10 +148,10 @@ def check_covariance(
         arr.setflags(write=False)
         return arr
     scale = max(float(np.max(np.abs(arr))), 1e-300)
-    if np.max(np.abs(arr - arr.T)) > 1e-8 * scale:
+    if np.max(np.abs(arr - arr.T)) > COV_RTOL * scale:
         raise error(f"{name}: covariance must be symmetric (entry [i,j] must equal [j,i])")
     arr = 0.5 * (arr + arr.T)
-    if n and np.min(np.linalg.eigvalsh(arr)) < -1e-8 * scale:
+    if n and np.min(np.linalg.eigvalsh(arr)) < -COV_RTOL * scale:
         raise error(
             f"{name}: covariance must be positive semi-definite (it has a negative eigenvalue "
             f"{np.min(np.linalg.eigvalsh(arr)):.3g})"

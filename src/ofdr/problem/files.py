@@ -14,6 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
 from ofdr.errors import ScenarioError
@@ -83,9 +84,11 @@ class _Region(_Strict):
         if self.vertices is not None:
             return ConvexPolygon.from_vertices(self.vertices, label)
         if self.box is not None:
-            return ConvexPolygon.box(*self.box, name=label)
+            xmin, xmax, ymin, ymax = self.box  # 4 numbers (checked by _one_form)
+            return ConvexPolygon.box(xmin, xmax, ymin, ymax, name=label)
         assert self.rect is not None
-        return ConvexPolygon.rect(*self.rect, name=label)
+        x, y, w, h = self.rect
+        return ConvexPolygon.rect(x, y, w, h, name=label)
 
 
 class _Obstacle(_Region):
@@ -156,6 +159,39 @@ def _toml_repr(value: Any) -> str:
     return repr(value)
 
 
+def _array(name: str, value: list[float] | Matrix) -> np.ndarray:
+    """A schema-checked list of numbers (or of rows) as the float array the scenario dataclasses take.
+
+    The dataclasses check shapes and entries; only ragged rows cannot become an array, and they are
+    reported here with the dataclasses' message for a matrix that is not one.
+    """
+    try:
+        return np.asarray(value, dtype=float)
+    except ValueError:
+        raise ScenarioError(f"{name}: expected a numeric matrix, got {value!r}") from None
+
+
+def _optional_array(name: str, value: list[float] | Matrix | None) -> np.ndarray | None:
+    return None if value is None else _array(name, value)
+
+
+def _obstacle(o: _Obstacle, i: int) -> Obstacle:
+    name = o.name or f"O{i + 1}"
+    label = f"obstacle {name}"  # as Obstacle labels its fields
+    return Obstacle(
+        o.polygon(f"obstacles[{i}]"), name, kind=o.kind, motion=o.motion,
+        mean=_optional_array(f"{label}.mean", o.mean), cov=_optional_array(f"{label}.cov", o.cov),
+        process_cov=_optional_array(f"{label}.process_cov", o.process_cov), sensor=o.sensor,
+        sensor_cov=_optional_array(f"{label}.sensor_cov", o.sensor_cov),
+    )
+
+
+def _position_index(value: list[int]) -> tuple[int, int]:
+    if len(value) != 2:  # the message of RobotModel, which checks the indices themselves
+        raise ScenarioError("robot.position_index: must name exactly two state indices (x, y)")
+    return value[0], value[1]
+
+
 def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
     """Build and validate a :class:`Scenario` from the plain form of :meth:`Scenario.to_dict`.
 
@@ -170,28 +206,25 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
         raise ScenarioError(_format_pydantic(err, source)) from None
     try:
         robot = RobotModel(
-            A=s.robot.A, B=s.robot.B, G=s.robot.G, C=s.sensor.C, H=s.sensor.H,
-            W=s.noise.W, V=s.noise.V, dt=s.robot.dt, position_index=tuple(s.robot.position_index),
+            A=_array("robot.A", s.robot.A), B=_array("robot.B", s.robot.B), G=_array("robot.G", s.robot.G),
+            C=_array("sensor.C", s.sensor.C), H=_array("sensor.H", s.sensor.H),
+            W=_array("noise.W", s.noise.W), V=_array("noise.V", s.noise.V), dt=s.robot.dt,
+            position_index=_position_index(s.robot.position_index),
         )
+        Q = _array("controller.Q", s.controller.Q)
         ctrl = Controller(
-            s.controller.horizon, s.controller.Q, s.controller.R,
-            s.controller.QT if s.controller.QT is not None else s.controller.Q,
+            s.controller.horizon, Q, _array("controller.R", s.controller.R),
+            _array("controller.QT", s.controller.QT) if s.controller.QT is not None else Q,
         )
         for i, o in enumerate(s.obstacles):
             if o.name is not None and not o.name.strip():
                 raise ScenarioError(f"obstacles[{i}].name: is empty; give a name or leave the key out "
                                     f"for the default O{i + 1}")
-        obstacles = tuple(
-            Obstacle(
-                o.polygon(f"obstacles[{i}]"), o.name or f"O{i + 1}", kind=o.kind, motion=o.motion,
-                mean=o.mean, cov=o.cov, process_cov=o.process_cov, sensor=o.sensor,
-                sensor_cov=o.sensor_cov,
-            )
-            for i, o in enumerate(s.obstacles)
-        )
+        obstacles = tuple(_obstacle(o, i) for i, o in enumerate(s.obstacles))
         return Scenario(
             name=s.name, description=s.description, robot=robot, controller=ctrl,
-            start_mean=s.start.mean, start_cov=s.start.cov, root=s.root,
+            start_mean=_array("start.mean", s.start.mean), start_cov=_array("start.cov", s.start.cov),
+            root=s.root,
             workspace=s.workspace.polygon("workspace"), goal=s.goal.polygon("goal"),
             obstacles=obstacles, planner=dict(s.planner),
         )

@@ -244,29 +244,6 @@ def pad_polygons(polys: list[ConvexPolygon]) -> tuple[np.ndarray, np.ndarray, np
     return verts, normals, offsets
 
 
-def pad_polygons_halfspaces(
-    polys: list[tuple[np.ndarray, np.ndarray]],
-) -> tuple[np.ndarray, np.ndarray]:
-    """Stack half-space polygons ``(normals (K, 2), offsets (K,))`` padded to a common ``K``.
-
-    Padding faces have a zero normal and offset 1 (always satisfied), as in :func:`pad_polygons`.
-
-    Returns
-    -------
-    normals : numpy.ndarray, shape (n, K, 2)
-    offsets : numpy.ndarray, shape (n, K)
-    """
-    k = max((len(o) for _, o in polys), default=1)
-    normals = np.zeros((len(polys), k, 2))
-    offsets = np.ones((len(polys), k))
-    for i, (nrm, off) in enumerate(polys):
-        if nrm.ndim != 2 or nrm.shape[1] != 2 or off.shape != (nrm.shape[0],):
-            raise ValueError("normals must be (K, 2) and offsets (K,)")
-        normals[i, : len(off)] = nrm
-        offsets[i, : len(off)] = off
-    return normals, offsets
-
-
 #: Relative jitter added to a covariance before whitening (keeps Cholesky defined when the
 #: position is known exactly, e.g. at a root without uncertainty).
 WHITEN_JITTER = 1e-12
@@ -340,67 +317,3 @@ def nearest_boundary_point(q: np.ndarray, vertices: np.ndarray) -> tuple[np.ndar
     point = np.take_along_axis(pts, k[..., None, None], axis=-2)[..., 0, :]
     dist = np.sqrt(np.take_along_axis(d2, k[..., None], axis=-1)[..., 0])
     return point, dist
-
-
-def halfspaces_to_vertices(normals: np.ndarray, offsets: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-    """Vertices, counter-clockwise, of the bounded convex polygon ``{p : normals @ p <= offsets}``.
-
-    Faces with a zero normal (padding, see :func:`pad_polygons`) are ignored; redundant faces are
-    allowed (every pairwise intersection of face lines is tried and kept when it satisfies all
-    faces, then duplicates are merged).
-
-    Parameters
-    ----------
-    normals : numpy.ndarray, shape (K, 2)
-        Outward normals (any non-zero length).
-    offsets : numpy.ndarray, shape (K,)
-    tol : float
-        Relative tolerance for "satisfies a face" and for merging vertices.
-
-    Returns
-    -------
-    numpy.ndarray, shape (V, 2)
-
-    Raises
-    ------
-    ValueError
-        If the half-spaces are not finite, leave the region unbounded, or bound no polygon of
-        positive area.
-    """
-    nrm = np.asarray(normals, dtype=float)
-    off = np.asarray(offsets, dtype=float)
-    if nrm.ndim != 2 or nrm.shape[1] != 2 or off.shape != (nrm.shape[0],):
-        raise ValueError("normals must be (K, 2) and offsets (K,)")
-    if not (np.all(np.isfinite(nrm)) and np.all(np.isfinite(off))):
-        raise ValueError("half-spaces contain NaN or infinite values")
-    length = np.linalg.norm(nrm, axis=1)
-    real = length > 0
-    nrm, off = nrm[real] / length[real, None], off[real] / length[real]
-    if nrm.shape[0] < 3:
-        raise ValueError("fewer than 3 half-spaces cannot bound a polygon")
-    ang = np.sort(np.arctan2(nrm[:, 1], nrm[:, 0]))
-    gaps = np.diff(np.concatenate([ang, ang[:1] + 2 * np.pi]))
-    if gaps.max() >= np.pi - 1e-12:
-        raise ValueError("the half-spaces leave the region unbounded")
-    i, j = np.triu_indices(nrm.shape[0], k=1)
-    det = nrm[i, 0] * nrm[j, 1] - nrm[i, 1] * nrm[j, 0]
-    ok = np.abs(det) > 1e-12
-    i, j, det = i[ok], j[ok], det[ok]
-    x = (off[i] * nrm[j, 1] - nrm[i, 1] * off[j]) / det
-    y = (nrm[i, 0] * off[j] - off[i] * nrm[j, 0]) / det
-    pts = np.stack([x, y], axis=1)
-    scale = max(1.0, float(np.abs(off).max()))
-    pts = pts[np.all(pts @ nrm.T <= off + tol * scale, axis=1)]
-    keep: list[np.ndarray] = []
-    for p in pts:
-        if not any(np.linalg.norm(p - k) <= tol * scale for k in keep):
-            keep.append(p)
-    if len(keep) < 3:
-        raise ValueError("the half-spaces bound no polygon of positive area")
-    v = np.array(keep)
-    c = v.mean(axis=0)
-    v = v[np.argsort(np.arctan2(v[:, 1] - c[1], v[:, 0] - c[0]))]
-    area2 = float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
-    if area2 <= (tol * scale) ** 2:
-        raise ValueError("the half-spaces bound no polygon of positive area")
-    return v

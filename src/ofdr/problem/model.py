@@ -107,10 +107,13 @@ class StateModel:
             else:
                 blocks_G.append(np.zeros((d, 0)))
                 blocks_W.append(np.zeros((0, 0)))
+            # Obstacle requires a mean and cov when estimated, and a sensor_cov when it has a sensor
+            assert ob.mean is not None and ob.cov is not None
             means.append(ob.mean)
             covs.append(ob.cov)
             z_index.append((start, start + 1))
             if ob.sensor != "none":
+                assert ob.sensor_cov is not None
                 sensors.append((ob.sensor, start, ob.sensor_cov))
             start += d
         nz = start

@@ -286,6 +286,7 @@ class Obstacle:
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"name": self.name, "vertices": self.shape.vertices.tolist()}
         if self.kind == "estimated":
+            assert self.mean is not None and self.cov is not None  # __post_init__ requires both
             d.update(kind="estimated", motion=self.motion, mean=self.mean.tolist(),
                      cov=self.cov.tolist(), sensor=self.sensor)
             if self.process_cov is not None:
@@ -382,6 +383,7 @@ class Scenario:
                 )
             if ob.kind == "estimated":
                 # The prior of the obstacle, 3 standard deviations wide, must not cover the start.
+                assert ob.mean is not None and ob.cov is not None  # required by Obstacle for "estimated"
                 sd = np.sqrt(np.einsum("fk,kl,fl->f", ob.shape.normals, ob.cov[:2, :2], ob.shape.normals))
                 if np.all(ob.shape.normals @ (p - ob.mean[:2]) <= ob.shape.offsets + 3 * sd):
                     raise ScenarioError(
@@ -496,6 +498,7 @@ class Scenario:
             if ob.kind == "known":
                 shape = ob.shape.vertices
             elif ob.motion == "static":
+                assert ob.mean is not None  # an estimated obstacle (not "known") always has a mean
                 shape = ob.shape.vertices + ob.mean[:2]
             else:
                 continue  # a moving obstacle may enter later

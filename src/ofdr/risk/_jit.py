@@ -27,5 +27,5 @@ except ImportError:  # pragma: no cover
 def njit(f: F) -> F:
     """Compile ``f`` with numba (cached on disk) when available; plain Python otherwise."""
     if HAVE_NUMBA:
-        return numba.njit(cache=True, fastmath=False)(f)  # type: ignore[no-any-return]
+        return numba.njit(cache=True, fastmath=False)(f)
     return f

@@ -354,7 +354,9 @@ class RiskChecker:
             d = segment_polygon_distance(q0, q1, verts[t], normals[t], offsets[t])
             k = kappa[:, end : kappa.shape[1] - 1 + end]
             hit |= d < k
-        return hit.any(axis=-1)
+        out = hit.any(axis=-1)
+        assert isinstance(out, np.ndarray)  # hit is 3-D: reducing one axis leaves an array, not a scalar
+        return out
 
     # ------------------------------------------------------------------ union bound
     def _setup_union(self, workspace: ConvexPolygon) -> None:

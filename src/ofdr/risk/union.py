@@ -420,11 +420,13 @@ def _reduce(mean, cov, obstacles, geometry: bool = True) -> _Reduced:
         Gw = G @ B
         if ki == 2:
             w, verts, rays = _geometry_2d(Gw, h)
+            if w is None:
+                continue  # empty polyhedron
         else:
             w = _min_norm_point(Gw, h)
-            verts, rays = _vertices_and_rays(Gw, h) if w is not None else (None, None)
-        if w is None:
-            continue  # empty polyhedron
+            if w is None:
+                continue  # empty polyhedron
+            verts, rays = _vertices_and_rays(Gw, h)
         dist = float(np.linalg.norm(w))
         if dist <= 0.0:
             inside = True
@@ -1138,8 +1140,8 @@ def _sdp_atoms(red: _Reduced, Mz: np.ndarray, Zs: list[np.ndarray], box: float) 
                       np.concatenate([p.h - _LAW_MARGIN, np.full(2 * k, box)]))
         if reg.ok:
             pts.extend(reg.minimise(Q, c, c0, count=2))
-    pts = np.array(pts).reshape(-1, k)
-    return pts[np.all(np.isfinite(pts), axis=1) & (np.abs(pts).max(axis=1, initial=0.0) <= box)]
+    atoms = np.array(pts).reshape(-1, k)
+    return atoms[np.all(np.isfinite(atoms), axis=1) & (np.abs(atoms).max(axis=1, initial=0.0) <= box)]
 
 
 def _primal_lp(red: _Reduced, seed: np.ndarray | None, box: float, max_iter: int, tol: float):
@@ -1165,7 +1167,7 @@ def _primal_lp(red: _Reduced, seed: np.ndarray | None, box: float, max_iter: int
     opts = dict(primal_feasibility_tolerance=1e-10, dual_feasibility_tolerance=1e-10)
     converged = False
     it = 0
-    best = None  # (result, atoms) of the last LP solved to optimality
+    best: tuple[Any, np.ndarray] | None = None  # (result, atoms) of the last LP solved to optimality
     for it in range(1, max_iter + 1):  # noqa: B007
         val = _in_union(red, Z, 0.5 * _LAW_MARGIN).astype(float)
         from scipy.optimize import linprog  # lazy: slow to import
@@ -1181,7 +1183,7 @@ def _primal_lp(red: _Reduced, seed: np.ndarray | None, box: float, max_iter: int
         Q = np.zeros((k, k))
         Q[a, b] = lam[1 + k:]
         Q = 0.5 * (Q + Q.T)
-        new = []
+        new: list[np.ndarray] = []
         for reg, target in regions:
             cand = reg.minimise(Q, c, c0, count=4)
             if len(cand) == 0:
@@ -1189,11 +1191,13 @@ def _primal_lp(red: _Reduced, seed: np.ndarray | None, box: float, max_iter: int
             qv = np.einsum("ni,ij,nj->n", cand, Q, cand) + cand @ c + c0
             gain = np.maximum(target, _in_union(red, cand, 0.5 * _LAW_MARGIN).astype(float)) - qv
             new.append(cand[gain > tol])
-        new = np.vstack(new) if new else np.zeros((0, k))
-        if len(new) == 0:
+        added = np.vstack(new) if new else np.zeros((0, k))
+        if len(added) == 0:
             converged = True
             break
-        Z = np.vstack([Z, new])
+        Z = np.vstack([Z, added])
+    # the first round either solves its LP to optimality or raises, so best is set (max_iter >= 1)
+    assert best is not None
     res, Z = best
     w = np.clip(np.asarray(res.x), 0.0, None)
     keep = w > 1e-14
@@ -1205,6 +1209,7 @@ def _lp_setup(mean, cov, obstacles, seed_with_sdp: bool, box: float, tol: float)
     seed = None
     if not (red.inside or red.deterministic or not red.polys) and seed_with_sdp:
         _, extra = _union_sdp_reduced(red, tol)
+        assert extra is not None  # None only in the inside / deterministic / no-obstacle cases excluded above
         Mz, _, Zs = extra
         seed = _sdp_atoms(red, Mz, Zs, box)
     return red, seed
