@@ -36,7 +36,8 @@ import numpy as np
 from ofdr import __version__
 from ofdr.errors import OfdrError, OptionError
 from ofdr.options import PlannerOptions
-from ofdr.risk.bounds import ALLOCATIONS, BOUNDS
+from ofdr.problem.scenario import ROOT_BELIEFS
+from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, WALLS
 
 #: Figure formats ``--figure`` writes (by the path's suffix).
 FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
@@ -78,6 +79,12 @@ OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--no-rewire", dict(action="store_true", help="skip the RRT* rewiring step")),
     ("--kernel", dict(choices=["auto", "numba", "numpy"],
                       help="edge-check implementation (default auto: numba when installed)")),
+    ("--walls", dict(choices=list(WALLS),
+                     help="mean: only the mean stays in the room (paper); risk: the outside of each "
+                     "workspace edge is an obstacle of the union bound (default mean)")),
+    ("--between-steps", dict(type=int, metavar="K",
+                             help="union bound: interpolated beliefs checked between consecutive "
+                             "steps (default 3)")),
 ]
 
 #: Switch flags: destination -> (option, value it sets).
@@ -106,6 +113,11 @@ def _generated_flags() -> None:
 
 
 _generated_flags()
+
+
+def _with_root(scenario: Any, root: str | None) -> Any:
+    """The scenario with ``--root`` applied (unchanged without it)."""
+    return scenario if root is None else scenario.replace(root=root)
 
 
 def _option_values(args: argparse.Namespace) -> dict[str, Any]:
@@ -305,7 +317,7 @@ def _interrupted_note(what: str, out: str | None) -> str:
 def cmd_plan(args: argparse.Namespace) -> int:
     from ofdr.problem.builtin import get
 
-    scenario = get(args.scenario)
+    scenario = _with_root(get(args.scenario), args.root)
     opts = _option_values(args)
     if args.mode is not None:
         opts["mode"] = args.mode
@@ -351,7 +363,7 @@ def _validation_settings(args: argparse.Namespace, command: str) -> tuple[list[A
 def cmd_compare(args: argparse.Namespace) -> int:
     from ofdr.problem.builtin import get
 
-    scenario = get(args.scenario)
+    scenario = _with_root(get(args.scenario), args.root)
     where = _scenario_where(args.scenario)
     base = _option_values(args)
     settings = _validation_settings(args, "compare")
@@ -574,6 +586,10 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--scenario", default="paper",
                        help="built-in name (see `ofdr scenarios`) or TOML file (default paper)")
+        p.add_argument("--root", choices=list(ROOT_BELIEFS), default=None,
+                       help="root belief: measured (prior conditioned on y0), prior, or stationary "
+                       "(the robot waited at the start with its filter running); default: the "
+                       "scenario's")
         for flag, kw in OPTION_FLAGS:
             p.add_argument(flag, **kw)
         quiet(p)

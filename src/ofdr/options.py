@@ -203,9 +203,10 @@ class PlannerOptions:
             )
         if self.risk_bound == "union" and self.risk_allocation != "optimal":
             raise OptionError(
-                f"risk_allocation: {self.risk_allocation!r} splits alpha over per-obstacle bounds; the "
-                "union bound has no split (the whole step's risk is <= alpha). Use risk_bound 'face' "
-                "or 'polytope' with it, or leave risk_allocation at 'optimal'"
+                f"risk_allocation: {self.risk_allocation!r} gives each obstacle its own share of alpha, "
+                "which needs per-obstacle bounds; the union bound has no shares (the whole step's risk "
+                "is <= alpha). Use risk_bound 'face' or 'polytope' with it, or leave risk_allocation "
+                "at 'optimal'"
             )
         if self.walls == "risk" and self.resolved_risk_bound != "union":
             raise OptionError("walls: 'risk' makes the walls obstacles of the union bound; it needs "

@@ -12,9 +12,13 @@ shape differs.
   for that by name) rather than drawn as ``t(∞) · sqrt(∞/∞)`` = NaN.
 * ``sparse[:p]`` — 0 with probability ``1 − p``, ``±1/√p`` with probability ``p/2`` each, per
   coordinate: rare, large shocks (default p = 0.05).
-* ``worst-case`` — built per plan (see :mod:`ofdr.montecarlo.validate`): the stacked noise is
+* ``worst-case[:union|obstacle]`` — built per plan. ``obstacle`` (see
+  :meth:`ofdr.montecarlo.validate.ClosedLoop.worst_case`): the stacked noise is
   ``η = ĝ ξ + (I − ĝĝᵀ) ζ`` with ``ξ`` the two-point variable that makes Cantelli's bound tight on
-  the plan's most critical face and ``ζ`` Gaussian.
+  the plan's most critical obstacle and ``ζ`` Gaussian. ``union`` (see
+  :mod:`ofdr.montecarlo.attack`): at the step of the largest exact union value, the state follows
+  the union SDP's worst-case law, ``η = Q y + (I − QQᵀ) ζ``. Plain ``worst-case`` is ``union`` on a
+  plan of ``risk_bound = "union"`` and ``obstacle`` on every other plan.
 """
 
 from __future__ import annotations
@@ -29,6 +33,9 @@ FAMILIES = ("gaussian", "uniform", "laplace", "student-t", "sparse", "worst-case
 
 
 _DEFAULT_PARAM = {"student-t": 5.0, "sparse": 0.05}
+
+#: The targets of the ``worst-case`` family (``worst-case:union``, ``worst-case:obstacle``).
+ATTACKS = ("union", "obstacle")
 
 
 def _check_family(name: str, param: float | None) -> str | None:
@@ -63,6 +70,8 @@ class NoiseFamily:
     param : float or None
         ν for ``student-t`` (finite, > 2), p for ``sparse`` (in (0, 1]), None otherwise; None for
         those two means the default (5 and 0.05).
+    attack : {"union", "obstacle"} or None
+        ``worst-case`` only: what it attacks (None: ``union`` on a union plan, else ``obstacle``).
 
     Raises
     ------
@@ -72,8 +81,14 @@ class NoiseFamily:
 
     name: str
     param: float | None = None
+    attack: str | None = None
 
     def __post_init__(self) -> None:
+        if self.attack is not None and (self.name != "worst-case" or self.attack not in ATTACKS):
+            raise OptionError(f"noise family: {self.name} has no target {self.attack!r}"
+                              if self.name != "worst-case" else
+                              f"noise family: worst-case attacks one of {', '.join(ATTACKS)}, "
+                              f"got {self.attack!r}")
         param = self.param
         if param is None and self.name in _DEFAULT_PARAM:
             param = _DEFAULT_PARAM[self.name]
@@ -84,6 +99,8 @@ class NoiseFamily:
 
     @property
     def label(self) -> str:
+        if self.attack is not None:
+            return f"{self.name}:{self.attack}"
         return self.name if self.param is None else f"{self.name}:{self.param:g}"
 
     def standard(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
@@ -111,10 +128,16 @@ def parse_family(text: str) -> NoiseFamily:
     """Parse ``name[:param]``; raises :class:`OptionError` naming the problem.
 
     Parameters must be finite numbers: ``student-t:inf``, ``sparse:nan`` are refused.
+    ``worst-case`` takes a target instead: ``worst-case:union`` or ``worst-case:obstacle``.
     """
     name, _, param = text.strip().partition(":")
     if name not in FAMILIES:
         raise OptionError(f"--noise: unknown family {name!r} (known: {', '.join(FAMILIES)})")
+    if name == "worst-case" and param:
+        if param not in ATTACKS:
+            raise OptionError(f"--noise: worst-case attacks {' or '.join(ATTACKS)} "
+                              f"(worst-case:union, worst-case:obstacle), got {param!r}")
+        return NoiseFamily(name, attack=param)
     value: float | None = None
     if name in _DEFAULT_PARAM:
         try:

@@ -5,7 +5,19 @@ exported gains ``L_t`` and the policy ``u_t = K_t ẑ_t + k_t`` — vectorised o
 operation per time step for a whole chunk of rollouts), with noise of the chosen family but
 exactly the planned means and covariances. Reported per step and obstacle: the empirical
 probability of being inside the obstacle with a 95 % Wilson interval, against the risk the plan
-allocated.
+allocated; per step, the probability of being inside **any** obstacle (the union of the events,
+``step_total``), against the plan's total allowance.
+
+Union plans (``risk_bound = "union"``): the per-step union probability is also compared with the
+planned union value ``path.risk`` (:attr:`FamilyReport.union_planned`: ratio, and whether the
+interval's lower end exceeds α or the planned value), and ``worst-case`` is the union attack of
+:mod:`ofdr.montecarlo.attack` (the SDP's worst-case law at the step of the largest union value;
+``worst-case:union`` runs it on any plan, ``worst-case:obstacle`` the single-obstacle attack on
+any plan). With ``walls = "risk"`` the walls are members of the union: a rollout outside the room
+at a step is inside the union there (``step_total``, ``path_collision`` count it) and the
+per-step exit probability is compared with what the plan allowed (:attr:`FamilyReport.exit_step`).
+With ``walls = "mean"`` leaving the room is reported separately (``workspace_exit``, ``exit_step``)
+and is no violation.
 
 The root is the planning-time belief: the true initial state is ``root_mean + F₀ η₀`` with
 ``F₀ F₀ᵀ = root_cov`` and the initial estimate equals ``root_mean``.
@@ -40,6 +52,13 @@ import numpy as np
 
 from ofdr.belief.closed_loop import closed_loop
 from ofdr.errors import OfdrError, OptionError, ResultFileError
+from ofdr.montecarlo.attack import (
+    UnionAttack,
+    build_union_attack,
+    union_obstacles,
+    union_values,
+    walls_are_risk,
+)
 from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
 from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons
 from ofdr.problem.model import StateModel
@@ -117,6 +136,8 @@ class WorstCase:
     """Unit noise direction moving the position across ``v``, shape (D,)."""
     dprime: float = 0.0
 
+    kind = "obstacle"
+
 
 @dataclass(eq=False)
 class FamilyReport:
@@ -137,11 +158,86 @@ class FamilyReport:
     workspace_exit: float
     mean_error: np.ndarray
     cov_error: np.ndarray
-    worst_case: WorstCase | None = None
+    worst_case: WorstCase | UnionAttack | None = None
     rollouts_xy: np.ndarray | None = None
     rollouts_hit: np.ndarray | None = None
     samples: int = 0
     """Rollouts actually run for this family (fewer than requested after an interruption)."""
+    alpha: float = 0.05
+    exit_step: np.ndarray | None = None
+    """Per step, the empirical probability of being outside the room, shape (N+1,)."""
+    exit_step_ci: tuple[np.ndarray, np.ndarray] | None = None
+    walls_counted: bool = False
+    """Leaving the room is a violation (``walls = "risk"``): ``step_total`` and ``path_collision``
+    count it."""
+    exit_bound: np.ndarray | None = None
+    """``walls = "risk"``: per step, the exact worst-case probability of being outside the room for
+    the planned moments (the walls' union alone, by the SDP); what the plan allowed the walls."""
+    union_planned: np.ndarray | None = None
+    """Union plans: ``path.risk``, the per-step union value as the planner decided it (≤ α)."""
+    union_method: tuple[str, ...] | None = None
+
+    @property
+    def union_ratio(self) -> np.ndarray | None:
+        """Union plans: per step, empirical union probability over the planned union value (NaN
+        where the planned value is 0 and the empirical one is not; 0 where both are 0)."""
+        if self.union_planned is None:
+            return None
+        return _ratio(self.step_total, self.union_planned)
+
+    def _union_dict(self) -> dict[str, Any]:
+        planned, lo = self.union_planned, self.step_total_ci[0]
+        assert planned is not None
+        ratio = _ratio(self.step_total, planned)
+        finite = np.where(np.isfinite(ratio), ratio, np.inf)
+        t = int(np.argmax(self.step_total))
+        return {
+            "walls": "risk" if self.walls_counted else "mean",
+            "planned": planned.tolist(),
+            "method": None if self.union_method is None else list(self.union_method),
+            "ratio": [None if not np.isfinite(x) else float(x) for x in ratio],
+            "worst_ratio": None if not np.isfinite(finite.max()) else float(finite.max()),
+            "worst_ratio_step": int(np.argmax(finite)),
+            "worst_step": t,
+            "worst_violation": float(self.step_total[t]),
+            "worst_violation_ci": [float(lo[t]), float(self.step_total_ci[1][t])],
+            "over_alpha": np.flatnonzero(lo > self.alpha).tolist(),
+            "over_planned": np.flatnonzero(lo > planned + 1e-12).tolist(),
+        }
+
+    def _exit_dict(self) -> dict[str, Any]:
+        assert self.exit_step is not None and self.exit_step_ci is not None
+        lo, hi = self.exit_step_ci
+        t = int(np.argmax(self.exit_step))
+        d: dict[str, Any] = {
+            "counted_as_violation": self.walls_counted,
+            "path": self.workspace_exit,
+            "per_step": self.exit_step.tolist(), "ci_low": lo.tolist(), "ci_high": hi.tolist(),
+            "worst_step": t, "worst": float(self.exit_step[t]),
+            "worst_ci": [float(lo[t]), float(hi[t])],
+            "allowed": None, "bound": None, "over_allowed": None,
+        }
+        if self.walls_counted and self.union_planned is not None:
+            # The walls share each step's union budget: the plan allowed P(outside) <= path.risk.
+            d["allowed"] = self.union_planned.tolist()
+            d["over_allowed"] = np.flatnonzero(lo > self.union_planned + 1e-12).tolist()
+        if self.exit_bound is not None:
+            d["bound"] = self.exit_bound.tolist()
+            d["over_bound"] = np.flatnonzero(lo > self.exit_bound + 1e-12).tolist()
+        return d
+
+    def _worst_case_dict(self) -> dict[str, Any]:
+        w = self.worst_case
+        assert w is not None
+        t = w.step
+        if isinstance(w, UnionAttack):
+            d = w.to_dict(self.alpha)
+            d["measured"] = float(self.step_total[t])
+            d["measured_ci"] = [float(self.step_total_ci[0][t]), float(self.step_total_ci[1][t])]
+            return d
+        return {"kind": "obstacle", "step": t, "obstacle": w.obstacle, "d": w.d, "mass": w.mass,
+                "measured": float(self.violation[t, w.obstacle]),
+                "measured_ci": [float(self.ci_low[t, w.obstacle]), float(self.ci_high[t, w.obstacle])]}
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -166,10 +262,12 @@ class FamilyReport:
                 "max_cov": float(self.cov_error.max()),
             },
         }
+        if self.exit_step is not None:
+            d["exit"] = self._exit_dict()
+        if self.union_planned is not None:
+            d["union"] = self._union_dict()
         if self.worst_case is not None:
-            w = self.worst_case
-            d["worst_case"] = {"step": w.step, "obstacle": w.obstacle, "d": w.d,
-                               "mass": w.mass}
+            d["worst_case"] = self._worst_case_dict()
         return d
 
     def check_finite(self) -> None:
@@ -181,6 +279,12 @@ class FamilyReport:
             "path_collision_ci": self.path_collision_ci, "workspace_exit": self.workspace_exit,
             "moment_error.mean": self.mean_error, "moment_error.cov": self.cov_error,
         }
+        if self.exit_step is not None:
+            items["exit_step"] = self.exit_step
+        if self.union_planned is not None:
+            items["union.planned"] = self.union_planned
+        if isinstance(self.worst_case, UnionAttack):
+            items["worst_case.mass"] = self.worst_case.mass
         for key, value in items.items():
             if not np.all(np.isfinite(np.asarray(value, dtype=float))):
                 raise MonteCarloError(
@@ -240,6 +344,8 @@ class ValidationReport:
             "mode": self.plan.mode,
             "alpha": self.plan.alpha,
             "risk_allocation": self.plan.risk_allocation,
+            "risk_bound": self.plan.risk_bound,
+            "walls": self.plan.walls,
             "steps": self.plan.steps,
             "obstacles": list(self.plan.obstacle_names),
             "rollout_steps_per_s": self.rollout_steps_per_s,
@@ -291,6 +397,8 @@ class ClosedLoop:
         # Noise as it enters: w_t -> G Fw η, v -> H Fv η.
         self._GFw = geo.G @ self.Fw
         self._HFv = geo.H @ self.Fv
+        # With walls = "risk" leaving the room is inside the union (a violation).
+        self.walls_risk = walls_are_risk(plan)
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
         """Positions in the stacked noise η of the initial state, each ``w_t`` and each ``v_{t+1}``."""
@@ -365,10 +473,29 @@ class ClosedLoop:
         return WorstCase(int(t), int(i), d, 1.0 / (1.0 + dprime**2),
                          gg / np.linalg.norm(gg), u / np.linalg.norm(u), dprime)
 
+    def union_attack(self) -> UnionAttack:
+        """The union attack (:mod:`ofdr.montecarlo.attack`): at the step of the largest exact union
+        value, noise whose state there follows the union SDP's worst-case law, all moments exact.
+
+        Raises
+        ------
+        NothingToAttack
+            If the union is empty or its worst-case value is 0 at every step.
+        """
+        return build_union_attack(self)
+
+    def exit_bound(self) -> np.ndarray:
+        """Per step, the exact worst-case probability of being outside the room (the walls' union
+        alone, one SDP per step), shape (N+1,)."""
+        walls, _ = union_obstacles(self.plan, walls=True, obstacles=False)
+        return union_values(self.plan, walls)
+
     def draw(self, family: NoiseFamily, rng: np.random.Generator, R: int,
-             wc: WorstCase | None) -> np.ndarray:
+             wc: WorstCase | UnionAttack | None) -> np.ndarray:
         """Stacked standardised noise for ``R`` rollouts, shape (D, R) (one column a rollout)."""
         eta = family.standard(rng, (self.D, R))
+        if family.name == "worst-case" and isinstance(wc, UnionAttack):
+            return wc.draw(rng, eta)
         if family.name == "worst-case":
             assert wc is not None
             q = 1.0 / (1.0 + wc.dprime**2)
@@ -396,8 +523,10 @@ class ClosedLoop:
         Returns
         -------
         dict
-            ``inside_counts (N+1, n_obs)``, ``any_counts (N+1,)``, ``hit_count``, ``exit_count``
-            (rollouts that touch an obstacle / leave the workspace at some step), ``dev_sum (N+1,
+            ``inside_counts (N+1, n_obs)``, ``any_counts (N+1,)`` (rollouts inside the union at each
+            step: inside any obstacle, or outside the room when :attr:`walls_risk`),
+            ``exit_counts (N+1,)`` (outside the room at each step), ``hit_count``, ``exit_count``
+            (rollouts inside the union / outside the workspace at some step), ``dev_sum (N+1,
             nz)``, ``dev_outer (N+1, nz, nz)`` (sums of deviations of the true state from the
             planned mean), ``xy (keep, N+1, 2)`` and ``hit_keep (keep,)`` of the first ``keep``
             rollouts; with ``estimate`` also ``est_sum``, ``est_outer`` (the estimate's deviation
@@ -415,6 +544,7 @@ class ClosedLoop:
         zh = np.repeat(p.root_mean[:, None], R, axis=1)
         inside_counts = np.zeros((N + 1, n_obs), dtype=np.int64)
         any_counts = np.zeros(N + 1, dtype=np.int64)
+        exit_counts = np.zeros(N + 1, dtype=np.int64)
         dev_sum = np.zeros((N + 1, nz))
         dev_outer = np.zeros((N + 1, nz, nz))
         extra: dict[str, np.ndarray] = {}
@@ -435,6 +565,11 @@ class ClosedLoop:
                 y = C @ z + HFv @ eta[vs[j]]
                 zh = pred + p.L[j] @ (y - C @ pred)
             pos = z[pos_idx]
+            outside = (wn @ pos > wo).any(axis=0)
+            exit_counts[t] = np.count_nonzero(outside)
+            exit_ |= outside
+            # The union event of the step: inside any obstacle (or outside the room with walls = risk).
+            anyi = outside.copy() if self.walls_risk else np.zeros(R, bool)
             if n_obs:
                 sv = -oo
                 for j, col in self._face_cols:
@@ -443,10 +578,9 @@ class ClosedLoop:
                 for f in range(1, F):
                     ins &= sv[f * n_obs : (f + 1) * n_obs] <= 0.0
                 inside_counts[t] += np.count_nonzero(ins, axis=1)
-                anyi = ins.any(axis=0)
-                any_counts[t] += int(np.count_nonzero(anyi))
-                hit |= anyi
-            exit_ |= (wn @ pos > wo).any(axis=0)
+                anyi |= ins.any(axis=0)
+            any_counts[t] += int(np.count_nonzero(anyi))
+            hit |= anyi
             dev = z - p.mean[t][:, None]
             dev_sum[t] = dev.sum(axis=1)
             dev_outer[t] = dev @ dev.T
@@ -459,7 +593,7 @@ class ClosedLoop:
                 extra["err_outer"][t] = e @ e.T
             if k:
                 xy[:, t] = pos[:, :k].T
-        return {"inside_counts": inside_counts, "any_counts": any_counts,
+        return {"inside_counts": inside_counts, "any_counts": any_counts, "exit_counts": exit_counts,
                 "hit_count": int(np.count_nonzero(hit)), "exit_count": int(np.count_nonzero(exit_)),
                 "dev_sum": dev_sum, "dev_outer": dev_outer, "xy": xy, "hit_keep": hit[:k].copy(),
                 **extra}
@@ -474,6 +608,8 @@ def _check_plan_finite(plan: PlanFile, geo: StateModel) -> None:
         "obstacles.normals": geo.face_normals, "obstacles.offsets": geo.face_offsets,
         "workspace.normals": plan.workspace_normals, "workspace.offsets": plan.workspace_offsets,
     }
+    if plan.risk_bound == "union":
+        arrays["path.risk"] = plan.risk  # the planned union value the report compares with
     for key, a in arrays.items():
         if not np.all(np.isfinite(np.asarray(a, dtype=float))):
             raise ResultFileError(f"plan: {key} contains NaN or infinite values; nothing to validate")
@@ -505,6 +641,7 @@ class _Acc:
     exit: int = 0
     xy: np.ndarray | None = None
     hit_keep: np.ndarray | None = None
+    exit_step: Any = 0
 
     def add(self, R: int, out: dict[str, Any]) -> _Acc:
         first = self.xy is None
@@ -513,19 +650,32 @@ class _Acc:
             self.dev_sum + out["dev_sum"], self.dev_outer + out["dev_outer"],
             self.hit + out["hit_count"], self.exit + out["exit_count"],
             out["xy"] if first else self.xy, out["hit_keep"] if first else self.hit_keep,
+            self.exit_step + out["exit_counts"],
         )
 
 
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """``num / den`` elementwise; 0 where both are 0, NaN where only ``den`` is 0."""
+    num, den = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.where(num > 0, np.nan, 0.0))
+
+
 def _family_report(plan: PlanFile, label: str, acc: _Acc, allocated: np.ndarray,
-                   wc: WorstCase | None) -> FamilyReport:
+                   wc: WorstCase | UnionAttack | None, exit_bound: np.ndarray | None = None,
+                   walls_counted: bool = False) -> FamilyReport:
     n = acc.n
     viol = acc.inside / n
     lo, hi = wilson_interval(acc.inside, n)
     tot = acc.any / n
     tlo, thi = wilson_interval(acc.any, n)
-    alloc_tot = allocated.sum(axis=1)
+    union = plan.risk_bound == "union"
+    # The step's total allowance: the planned union value for a union plan (what the step was
+    # decided against, <= alpha), else the sum of the obstacles' allocations.
+    alloc_tot = np.asarray(plan.risk, dtype=float) if union else allocated.sum(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(alloc_tot > 0, tot / alloc_tot, np.where(tot > 0, np.inf, 0.0))
+    exit_step = acc.exit_step / n
     plo, phi = wilson_interval(np.array(acc.hit), n)
     mean_dev = acc.dev_sum / n
     cov_emp = acc.dev_outer / n - np.einsum("ti,tj->tij", mean_dev, mean_dev)
@@ -541,7 +691,10 @@ def _family_report(plan: PlanFile, label: str, acc: _Acc, allocated: np.ndarray,
         worst_ratio=float(ratio.max()), worst_step=int(ratio.argmax()),
         path_collision=acc.hit / n, path_collision_ci=(float(plo), float(phi)),
         workspace_exit=acc.exit / n, mean_error=mean_err, cov_error=cov_err, worst_case=wc,
-        rollouts_xy=acc.xy, rollouts_hit=acc.hit_keep, samples=n,
+        rollouts_xy=acc.xy, rollouts_hit=acc.hit_keep, samples=n, alpha=plan.alpha,
+        exit_step=exit_step, exit_step_ci=wilson_interval(acc.exit_step, n), walls_counted=walls_counted,
+        exit_bound=exit_bound, union_planned=np.asarray(plan.risk, dtype=float) if union else None,
+        union_method=plan.risk_method if union else None,
     )
     rep.check_finite()
     return rep
@@ -625,16 +778,26 @@ def validate(
     if len(set(labels)) != len(labels):
         raise OptionError(f"--noise: a family is listed twice ({', '.join(labels)})")
     loop = ClosedLoop(plan)
-    wcs: dict[str, WorstCase] = {}
+    wcs: dict[str, WorstCase | UnionAttack] = {}
     skipped: dict[str, str] = {}
+    attacks: dict[str, WorstCase | UnionAttack | NothingToAttack] = {}
     for fam in families:
         if fam.name == "worst-case":
-            try:
-                wcs[fam.label] = loop.worst_case()
-            except NothingToAttack as err:
+            kind = fam.attack or ("union" if plan.risk_bound == "union" else "obstacle")
+            if kind not in attacks:
+                try:
+                    attacks[kind] = loop.union_attack() if kind == "union" else loop.worst_case()
+                except NothingToAttack as err:
+                    attacks[kind] = err
+            got = attacks[kind]
+            if isinstance(got, NothingToAttack):
                 if len(families) == 1:
-                    raise
-                skipped[fam.label] = str(err).removeprefix("--noise worst-case: ")
+                    raise got
+                skipped[fam.label] = str(got).removeprefix("--noise worst-case: ")
+            else:
+                wcs[fam.label] = got
+    walls_counted = loop.walls_risk
+    exit_bound = loop.exit_bound() if walls_counted else None
     run = [f for f in families if f.label not in skipped]
     chunk = max(256, min(samples, chunk_floats // max(loop.D, 1)))
     children = dict(zip(labels, np.random.SeedSequence(seed).spawn(len(families)), strict=True))
@@ -683,7 +846,8 @@ def validate(
             except KeyboardInterrupt:
                 interrupted = True
             if acc.n:
-                reports[fam.label] = _family_report(plan, fam.label, acc, allocated, wc)
+                reports[fam.label] = _family_report(plan, fam.label, acc, allocated, wc, exit_bound,
+                                                    walls_counted)
             if interrupted:
                 not_run = [f.label for f in run[fi + (1 if acc.n else 0):]]
                 break

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
@@ -91,6 +91,13 @@ class _Region(_Strict):
         return ConvexPolygon.rect(x, y, w, h, name=label)
 
 
+class _Workspace(_Region):
+    """The workspace, and how its walls count: ``mean`` (the paper) or ``risk`` (the planner option
+    ``walls``; a ``[planner]`` table may set it too, but not differently)."""
+
+    walls: Literal["mean", "risk"] | None = None
+
+
 class _Obstacle(_Region):
     kind: str = "known"
     motion: str = "static"
@@ -110,7 +117,7 @@ class _Scenario(_Strict):
     noise: _Noise
     start: _Start
     controller: _Controller
-    workspace: _Region
+    workspace: _Workspace
     goal: _Region
     obstacles: list[_Obstacle] = []
     planner: dict[str, Any] = {}
@@ -221,12 +228,17 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
                 raise ScenarioError(f"obstacles[{i}].name: is empty; give a name or leave the key out "
                                     f"for the default O{i + 1}")
         obstacles = tuple(_obstacle(o, i) for i, o in enumerate(s.obstacles))
+        planner = dict(s.planner)
+        if s.workspace.walls is not None:
+            if planner.setdefault("walls", s.workspace.walls) != s.workspace.walls:
+                raise ScenarioError(f"planner.walls: {planner['walls']!r} contradicts workspace.walls "
+                                    f"{s.workspace.walls!r}; give one of them")
         return Scenario(
             name=s.name, description=s.description, robot=robot, controller=ctrl,
             start_mean=_array("start.mean", s.start.mean), start_cov=_array("start.cov", s.start.cov),
             root=s.root,
             workspace=s.workspace.polygon("workspace"), goal=s.goal.polygon("goal"),
-            obstacles=obstacles, planner=dict(s.planner),
+            obstacles=obstacles, planner=planner,
         )
     except ScenarioError as err:
         raise ScenarioError(f"{source}: {err}") from None

@@ -567,6 +567,61 @@ def _settings(tol: float) -> Any:
     return s
 
 
+@functools.lru_cache(maxsize=64)
+def _sdp_structure(k: int, nf: tuple[int, ...]):
+    """The SDP's constant parts for a reduced dimension ``k`` and face counts ``nf``.
+
+    Returns the CSC pattern of the constraint matrix (``indices``, ``indptr``, ``shape``), the
+    permutation ``perm`` from the COO value order to CSC order, the template values, the COO
+    slots where each obstacle's face normals and offsets go, ``b``, ``q`` and the cone sizes.
+    """
+    import scipy.sparse as sp
+
+    m1 = k + 1
+    N = m1 * (m1 + 1) // 2
+    rows, cols = _svec_index(m1)
+    diag_idx = np.flatnonzero(rows == cols)
+    T = int(sum(nf))
+    nvar = N + T
+    off_last = k * (k + 1) // 2  # svec index of (0, k); (a, k) is off_last + a
+    ii, jj, vv = [np.arange(N)], [np.arange(N)], [-np.ones(N)]  # block 0: s = svec(M) in PSD
+    bvec = np.zeros(N * (1 + len(nf)) + T)
+    g_slots, h_slots = [], []
+    pos, t0 = N, N
+    for i, F in enumerate(nf):
+        r0 = N * (i + 1)
+        ii.append(r0 + np.arange(N))
+        jj.append(np.arange(N))
+        vv.append(-np.ones(N))
+        pos += N
+        # -svec(G_j) on tau_ij: entries (a, k) -> g_a / sqrt 2 (svec scaling of g_a / 2), (k, k) -> -h
+        a_rows = r0 + off_last + np.arange(k)
+        ii.append(np.repeat(a_rows[None, :], F, axis=0).ravel())
+        jj.append(np.repeat(t0 + np.arange(F), k))
+        vv.append(np.zeros(F * k))
+        g_slots.append(pos + np.arange(F * k))
+        pos += F * k
+        ii.append(np.full(F, r0 + N - 1))
+        jj.append(t0 + np.arange(F))
+        vv.append(np.zeros(F))
+        h_slots.append(pos + np.arange(F))
+        pos += F
+        bvec[r0 + N - 1] = -1.0  # -svec(e e^T)
+        t0 += F
+    r0 = N * (1 + len(nf))
+    ii.append(r0 + np.arange(T))
+    jj.append(N + np.arange(T))
+    vv.append(-np.ones(T))
+    ii_a, jj_a, vv_a = np.concatenate(ii), np.concatenate(jj), np.concatenate(vv)
+    shape = (bvec.size, nvar)
+    order = sp.csc_matrix((np.arange(1, vv_a.size + 1, dtype=float), (ii_a, jj_a)), shape=shape)
+    perm = order.data.astype(np.int64) - 1
+    qvec = np.zeros(nvar)
+    qvec[diag_idx] = 1.0  # tr(M Omega) with Omega = I
+    return (order.indices.copy(), order.indptr.copy(), shape, perm, vv_a, tuple(g_slots),
+            tuple(h_slots), bvec, qvec, N, T)
+
+
 def _solve_reduced_sdp(red: _Reduced, tol: float):
     """Solve the SDP in whitened coordinates (Omega = I). Returns (value, Mz, tau_z list, Z list, sol)."""
     import clarabel
@@ -574,46 +629,15 @@ def _solve_reduced_sdp(red: _Reduced, tol: float):
 
     k = red.k
     m1 = k + 1
-    N = m1 * (m1 + 1) // 2
-    rows, cols = _svec_index(m1)
-    diag_idx = np.flatnonzero(rows == cols)
     polys = red.polys
-    nf = [p.G.shape[0] for p in polys]
-    T = int(sum(nf))
-    nvar = N + T
-    off_last = k * (k + 1) // 2  # svec index of (0, k); (a, k) is off_last + a
-    ii, jj, vv = [], [], []
-    # block 0: s = svec(M) in PSD
-    ii.append(np.arange(N))
-    jj.append(np.arange(N))
-    vv.append(-np.ones(N))
-    bvec = np.zeros(N * (1 + len(polys)) + T)
-    t0 = N
-    for i, p in enumerate(polys):
-        r0 = N * (i + 1)
-        ii.append(r0 + np.arange(N))
-        jj.append(np.arange(N))
-        vv.append(-np.ones(N))
-        F = p.G.shape[0]
-        # -svec(G_j) on tau_ij: entries (a, k) -> g_a / sqrt 2 (svec scaling of g_a / 2), (k, k) -> -h
-        a_rows = r0 + off_last + np.arange(k)
-        ii.append(np.repeat(a_rows[None, :], F, axis=0).ravel())
-        jj.append(np.repeat(t0 + np.arange(F), k))
-        vv.append((-p.G / np.sqrt(2.0)).ravel())
-        ii.append(np.full(F, r0 + N - 1))
-        jj.append(t0 + np.arange(F))
-        vv.append(p.h.copy())
-        bvec[r0 + N - 1] = -1.0  # -svec(e e^T)
-        t0 += F
-    r0 = N * (1 + len(polys))
-    ii.append(r0 + np.arange(T))
-    jj.append(N + np.arange(T))
-    vv.append(-np.ones(T))
-    A = sp.csc_matrix((np.concatenate(vv), (np.concatenate(ii), np.concatenate(jj))),
-                      shape=(bvec.size, nvar))
-    qvec = np.zeros(nvar)
-    qvec[diag_idx] = 1.0  # tr(M Omega) with Omega = I
-    P = sp.csc_matrix((nvar, nvar))
+    nf = tuple(p.G.shape[0] for p in polys)
+    indices, indptr, shape, perm, template, g_slots, h_slots, bvec, qvec, N, T = _sdp_structure(k, nf)
+    vv = template.copy()
+    for p, gs, hs in zip(polys, g_slots, h_slots, strict=True):
+        vv[gs] = (-p.G / np.sqrt(2.0)).ravel()
+        vv[hs] = p.h
+    A = sp.csc_matrix((vv[perm], indices, indptr), shape=shape)
+    P = sp.csc_matrix(shape[1:] * 2)
     cones = [clarabel.PSDTriangleConeT(m1) for _ in range(1 + len(polys))]
     if T:
         cones.append(clarabel.NonnegativeConeT(T))
@@ -1344,18 +1368,14 @@ def certified_quadratic(solution: UnionSolution, obstacles: Sequence[ObstacleLik
     M = 0.5 * (solution.M + solution.M.T)
     n1 = M.shape[0]
     deficit = max(0.0, -float(np.linalg.eigvalsh(M)[0]))
-    e = np.zeros(n1)
-    e[-1] = 1.0
     for (R, b), tau in zip(obstacles, solution.tau, strict=True):
-        C = M - np.outer(e, e)
-        for r, bj, t in zip(np.asarray(R, float), np.asarray(b, float), tau, strict=True):
-            if t == 0.0:
-                continue
-            A = np.zeros((n1, n1))
-            A[:-1, -1] = A[-1, :-1] = 0.5 * r
-            A[-1, -1] = -bj
-            C = C + t * A
-        deficit = max(deficit, -float(np.linalg.eigvalsh(0.5 * (C + C.T))[0]))
+        # M - e eᵀ + Σ_j τ_j [[0, r_j/2], [r_jᵀ/2, -b_j]] = M - e eᵀ + [[0, g/2], [gᵀ/2, -τ·b]], g = Rᵀτ.
+        g = np.asarray(R, float).T @ tau
+        C = M.copy()
+        C[:-1, -1] += 0.5 * g
+        C[-1, :-1] += 0.5 * g
+        C[-1, -1] -= 1.0 + float(np.asarray(b, float) @ tau)
+        deficit = max(deficit, -float(np.linalg.eigvalsh(C)[0]))
     return M + (deficit * (1.0 + 1e-9) + 1e-15) * np.eye(n1)
 
 
