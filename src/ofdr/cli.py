@@ -453,6 +453,8 @@ def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
             "alpha": alpha,
             "exceeds_alpha": bool(fr.step_total_ci[0][t] > alpha),
             "worst_ratio": round(fr.worst_ratio, 3),
+            "attack_mass": (None if fr.worst_case is None
+                            else f"{fr.worst_case.kind} {fr.worst_case.mass:.4f} @{fr.worst_case.step}"),
             "path_collision": round(fr.path_collision, 4),
             "moment_err": f"{fr.mean_error.max():.3f}/{fr.cov_error.max():.3f}",
         })
@@ -578,7 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="run the Monte Carlo check however long it is estimated to take")
         p.add_argument("--noise", default=None,
                        help="comma-separated families: gaussian, uniform, laplace, student-t[:nu], "
-                       f"sparse[:p], worst-case (default {DEFAULT_FAMILIES})")
+                       "sparse[:p], worst-case[:union|obstacle] (worst-case: the union attack on a "
+                       f"union plan, the single-obstacle attack otherwise) (default {DEFAULT_FAMILIES})")
         p.add_argument(*seed_flags, dest="validate_seed", type=int, default=None,
                        help="seed of the Monte Carlo draws (noise and initial states), not the "
                        "planner's seed (default 0)")
