@@ -25,26 +25,11 @@ def union_plan():
 
 
 def _cvxpy_union(mean, cov, obstacles):
-    """The union SDP written independently in cvxpy (DESIGN §9), in the position coordinates."""
-    cp = pytest.importorskip("cvxpy")
-    n = mean.shape[0]
-    Om = np.block([[cov + np.outer(mean, mean), mean[:, None]], [mean[None, :], np.ones((1, 1))]])
-    M = cp.Variable((n + 1, n + 1), symmetric=True)
-    e = np.zeros((n + 1, n + 1))
-    e[n, n] = 1.0
-    cons = [M >> 0]
-    for R, b in obstacles:
-        tau = cp.Variable(len(b), nonneg=True)
-        S = M - e
-        for j in range(len(b)):
-            A = np.zeros((n + 1, n + 1))
-            A[:n, n] = A[n, :n] = R[j] / 2
-            A[n, n] = -b[j]
-            S = S + tau[j] * A
-        cons.append(S >> 0)
-    prob = cp.Problem(cp.Minimize(cp.trace(M @ Om)), cons)
-    prob.solve(solver="CLARABEL")
-    return float(prob.value)
+    """The union SDP written independently in cvxpy (the formulation of ``tests/test_union.py``)."""
+    pytest.importorskip("cvxpy")
+    from test_union import cvxpy_union
+
+    return cvxpy_union(mean, cov, obstacles)
 
 
 def test_union_is_the_default_of_dr_and_reaches_the_goal(union_plan):

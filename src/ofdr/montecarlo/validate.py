@@ -497,7 +497,7 @@ class ClosedLoop:
         if family.name == "worst-case" and isinstance(wc, UnionAttack):
             return wc.draw(rng, eta)
         if family.name == "worst-case":
-            assert wc is not None
+            assert isinstance(wc, WorstCase)
             q = 1.0 / (1.0 + wc.dprime**2)
             rare = rng.random(R) < q
             xi = np.where(rare, wc.dprime, -1.0 / wc.dprime)
