@@ -199,3 +199,24 @@ def test_compare_panels_titled_by_label(det_plan):
     titles = [ax.get_title() for ax in fig.axes]
     assert titles[0].startswith("det, α") and titles[1].startswith("cc/uniform, α")
     assert all(ax.get_xlabel() == "x [m]" for ax in fig.axes)
+
+
+def test_validate_figure_draws_the_planned_union_risk_for_union_plans(one_obstacle):
+    """Under the union bound the dashed allowance is the plan's per-step union value (<= alpha),
+    not the per-obstacle allocation summed (which can exceed alpha)."""
+    from ofdr.montecarlo.noise import parse_families
+    from ofdr.montecarlo.validate import validate
+    from ofdr.plotting import validate_figure
+    from ofdr.results.schema import load_plan
+
+    res = ofdr.plan(one_obstacle, iterations=300, seed=1)
+    assert res.goal_reached and res.options.resolved_risk_bound == "union"
+    plan = load_plan(res)
+    rep = validate(plan, parse_families("gaussian"), samples=500, seed=0, quiet=True)
+    fig = validate_figure(rep)
+    lines = _by_gid(fig, "allocated")
+    assert lines
+    for ln in lines:
+        np.testing.assert_allclose(ln.get_ydata(), plan.risk)
+        assert ln.get_label() == "planned union risk"
+    assert max(np.max(ln.get_ydata()) for ln in lines) <= plan.alpha + 1e-12

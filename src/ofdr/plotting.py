@@ -280,7 +280,11 @@ def validate_figure(report: ValidationReport) -> Figure:
                  f"below: P(inside an obstacle) per step, {report.samples} rollouts per family, "
                  "95 % Wilson intervals", fontsize=9)
     steps = np.arange(plan.steps + 1)
-    alloc = plan.allocated().sum(axis=1)
+    # The step's allowance: under the union bound its planned union value (<= alpha), otherwise
+    # the per-obstacle allocation summed.
+    union = plan.risk_bound == "union"
+    alloc = np.asarray(plan.risk, dtype=float) if union else plan.allocated().sum(axis=1)
+    alloc_label = "planned union risk" if union else "allocated"
     colors = matplotlib.colormaps["tab10"]
     share = None
     for j, fr in enumerate(fams):
@@ -291,7 +295,7 @@ def validate_figure(report: ValidationReport) -> Figure:
                                lw=0, label="95 % interval")
         band.set_gid(f"band:{fr.family}")
         bx.plot(steps, fr.step_total, color=c, lw=1.2, label="P(inside)", gid=f"violation:{fr.family}")
-        bx.plot(steps, alloc, "k--", lw=1.0, label="allocated", gid="allocated")
+        bx.plot(steps, alloc, "k--", lw=1.0, label=alloc_label, gid="allocated")
         bx.axhline(plan.alpha, color="k", lw=0.8, ls=":", label=f"α = {plan.alpha:g}")
         bx.set_yscale("symlog", linthresh=1e-3)
         bx.set_ylim(0, 1)
