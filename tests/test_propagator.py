@@ -37,8 +37,11 @@ class PerEdgeLinearPropagator:
 
     def propagate(self, start_means, start_keys, targets):
         m, T = self.model, self.horizon
-        N = start_means.shape[0]
+        targets = np.atleast_2d(targets)
+        N = max(start_means.shape[0], targets.shape[0])
         targets = np.broadcast_to(targets, (N, 2))
+        start_means = np.broadcast_to(start_means, (N, m.nz))
+        start_keys = np.broadcast_to(start_keys, (N,))
         means = np.zeros((N, T + 1, m.nz))
         keys = np.zeros((N, T + 1), dtype=np.intp)
         st = self.store

@@ -186,13 +186,21 @@ class LinearPropagator:
         self.root_mean = model.prior_mean.copy()
         self.root_key = 0
         self.metric = self.gains.P[0]
-        self._steps = np.arange(T + 1)
+        self._steps = np.arange(T + 1, dtype=np.intp)
 
     def propagate(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray) -> EdgeBeliefs:
         """Beliefs along a batch of edges (see :meth:`BeliefPropagator.propagate`)."""
         means = self.meanmap.propagate(start_means, targets)
-        keys = np.asarray(start_keys)[:, None] + self._steps
-        self.covariances.ensure(int(keys[:, -1].max()))
+        N = means.shape[0]
+        if start_keys.shape[0] == 1:  # one start (a rewire from one node): the same keys for all
+            top = int(start_keys[0]) + self.horizon
+            keys = np.empty((N, self.horizon + 1), dtype=np.intp)
+            keys[:] = self._steps + (top - self.horizon)
+        else:
+            keys = start_keys[:, None] + self._steps
+            top = int(keys[:, -1].max())
+        if top >= self.store.size:
+            self.covariances.ensure(top)
         return EdgeBeliefs(means, keys)
 
     def policy(self, start_keys: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

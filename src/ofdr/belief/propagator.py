@@ -142,9 +142,9 @@ class BeliefPropagator(Protocol):
 
         Parameters
         ----------
-        start_means : numpy.ndarray, shape (N, nz)
-            The parents' terminal means.
-        start_keys : numpy.ndarray of int, shape (N,)
+        start_means : numpy.ndarray, shape (N, nz) or (1, nz)
+            The parents' terminal means (one row: the same start for every target).
+        start_keys : numpy.ndarray of int, shape (N,) or (1,)
             The parents' terminal keys.
         targets : numpy.ndarray, shape (N, 2) or (2,)
             Target positions (one shared by all edges when 1-D).

@@ -111,10 +111,13 @@ class Planner:
         m0, k0 = prop.root_mean, prop.root_key
         root_risk, self.root_feasible, root_value, root_method = self.checker.root_check(m0, k0)
         self.root_risk = root_risk
+        union = self.checker.bound == "union"
         self.tree.add(
             -1, m0[self.pos], np.repeat(m0[None], self.T + 1, axis=0), np.full(self.T + 1, k0),
-            np.repeat(root_risk[None], self.T + 1, axis=0), np.full(self.T + 1, root_value),
-            np.full(self.T + 1, root_method), 0.0, bool(scenario.goal.contains(m0[self.pos])),
+            np.repeat(root_risk[None], self.T + 1, axis=0),
+            np.full(self.T + 1, root_value) if union else None,
+            np.full(self.T + 1, root_method) if union else None,
+            0.0, bool(scenario.goal.contains(m0[self.pos])),
         )
         self.index.add(0, self._coords(m0[None])[0])
         self.goal_nodes: set[int] = {0} if self.tree.in_goal[0] else set()
@@ -177,16 +180,21 @@ class Planner:
                 p = q + (p - q) * (o.max_step / dist)
         near = self._near(self._query_point(p))
         cand = np.union1d(near, [nearest])
-        edges, chk = self.steer_and_check(tree.means[cand, -1], tree.terminal_keys(cand), p)
-        if not self.checker.resolve(edges, chk, int(np.searchsorted(cand, nearest))):
+        edges, chk = self.steer_and_check(tree.means[cand, -1], tree.keys[cand, -1], p)
+        k_nearest = int(np.searchsorted(cand, nearest))
+        if not (chk.feasible[k_nearest] if chk.undecided is None
+                else self.checker.resolve(edges, chk, k_nearest)):
             st.nearest_infeasible += 1
             return
         costs = tree.cost[cand] + self.edge_cost(edges, p)
-        b = self._best_parent(edges, chk, costs)
+        if chk.undecided is None:
+            b = int(np.argmin(np.where(chk.feasible, costs, np.inf)))
+        else:
+            b = self._best_parent(edges, chk, costs)
         parent = int(cand[b])
         in_goal = bool(self.scenario.goal.contains(edges.means[b, -1, self.pos]))
-        srisk, smeth = self.checker.step_record(chk)
-        new = tree.add(parent, p, edges.means[b], edges.keys[b], chk.risk[b], srisk[b], smeth[b],
+        srisk, smeth = self.checker.step_record(chk, b)
+        new = tree.add(parent, p, edges.means[b], edges.keys[b], chk.risk[b], srisk, smeth,
                        float(costs[b] - tree.cost[parent]), in_goal)
         st.nodes_added += 1
         self.index.add(new, self._coords(edges.means[b, -1][None])[0])
@@ -203,8 +211,7 @@ class Planner:
     def _best_parent(self, edges: EdgeBeliefs, chk: EdgeCheck, costs: np.ndarray) -> int:
         """The candidate of least cost among the feasible ones (exact decisions taken lazily, in
         cost order, so that the SDP runs only for candidates that could win)."""
-        if chk.undecided is None:
-            return int(np.argmin(np.where(chk.feasible, costs, np.inf)))
+        assert chk.undecided is not None
         open_costs = np.where(chk.feasible | chk.undecided, costs, np.inf)
         for b in np.argsort(open_costs, kind="stable"):
             if self.checker.resolve(edges, chk, int(b)):
@@ -214,9 +221,8 @@ class Planner:
     def _rewire(self, new: int, others: np.ndarray) -> None:
         """Algorithm 1's rewiring: offer ``new`` as parent to each of ``others``, best gain first."""
         tree, st = self.tree, self.stats
-        n = others.size
-        starts = np.broadcast_to(tree.means[new, -1], (n, self.model.nz))
-        edges, chk = self.steer_and_check(starts, np.full(n, tree.terminal_keys(new)), tree.target[others])
+        edges, chk = self.steer_and_check(tree.means[new, -1][None], tree.keys[new, -1:],
+                                          tree.target[others])
         ecost = self.edge_cost(edges, tree.target[others])
         new_cost = tree.cost[new] + ecost
         gain = tree.cost[others] - new_cost
@@ -229,15 +235,16 @@ class Planner:
             # Earlier rewires in this loop may have lowered cost[j] already.
             if not new_cost[k] < tree.cost[j] - COST_RTOL * max(1.0, abs(tree.cost[j])):
                 continue
-            if not self.checker.resolve(edges, chk, int(k)):
+            if chk.undecided is not None and not self.checker.resolve(edges, chk, int(k)):
                 continue
             st.rewires_tried += 1
-            srisk, smeth = self.checker.step_record(chk)
+            srisk, smeth = self.checker.step_record(chk, int(k))
             self._try_reparent(j, new, edges.means[k], edges.keys[k],
-                               (chk.risk[k], srisk[k], smeth[k]), float(ecost[k]))
+                               (chk.risk[k], srisk, smeth), float(ecost[k]))
 
     def _try_reparent(self, j: int, new: int, means_j: np.ndarray, keys_j: np.ndarray,
-                      risk_j: tuple[np.ndarray, np.ndarray, np.ndarray], ecost_j: float) -> bool:
+                      risk_j: tuple[np.ndarray, np.ndarray | None, np.ndarray | None],
+                      ecost_j: float) -> bool:
         """Re-propagate ``j``'s subtree under parent ``new``; commit if all feasible and no cost rises.
 
         Nothing in the tree changes unless the whole subtree passes.
@@ -245,7 +252,11 @@ class Planner:
         tree, st = self.tree, self.stats
         levels = [np.array([j])]
         upd_means, upd_keys = [means_j[None]], [keys_j[None]]
-        upd_risk = [r[None] for r in risk_j]
+        r0, s0, m0 = risk_j
+        union = s0 is not None and m0 is not None
+        upd_risk = [r0[None]]
+        upd_srisk: list[np.ndarray] = [s0[None]] if s0 is not None else []
+        upd_smeth: list[np.ndarray] = [m0[None]] if m0 is not None else []
         upd_ecost = [np.array([ecost_j])]
         upd_cost = [np.array([tree.cost[new] + ecost_j])]
         frontier = levels[0]
@@ -262,7 +273,7 @@ class Planner:
             slot_a = np.array(slot, dtype=np.intp)
             targets = tree.target[kids_a]
             edges, chk = self.steer_and_check(f_means[slot_a], f_keys[slot_a], targets)
-            if not self.checker.resolve_all(edges, chk):
+            if not (chk.feasible.all() if chk.undecided is None else self.checker.resolve_all(edges, chk)):
                 st.rewires_rejected_infeasible += 1
                 return False
             ecost = self.edge_cost(edges, targets)
@@ -273,19 +284,25 @@ class Planner:
             levels.append(kids_a)
             upd_means.append(edges.means)
             upd_keys.append(edges.keys)
-            srisk, smeth = self.checker.step_record(chk)
-            upd_risk = [np.concatenate([a, b])
-                        for a, b in zip(upd_risk, (chk.risk, srisk, smeth), strict=True)]
+            upd_risk.append(chk.risk)
+            if union:
+                assert chk.step_risk is not None and chk.step_method is not None
+                upd_srisk.append(chk.step_risk)
+                upd_smeth.append(chk.step_method)
             upd_ecost.append(ecost)
             upd_cost.append(cost)
             frontier, f_means, f_keys, f_cost = kids_a, edges.means[:, -1], edges.keys[:, -1], cost
         self._commit_subtree(j, new, levels, np.concatenate(upd_means), np.concatenate(upd_keys),
-                             tuple(upd_risk), np.concatenate(upd_ecost), np.concatenate(upd_cost))
+                             (np.concatenate(upd_risk),
+                              np.concatenate(upd_srisk) if union else None,
+                              np.concatenate(upd_smeth) if union else None),
+                             np.concatenate(upd_ecost), np.concatenate(upd_cost))
         st.rewires_accepted += 1
         return True
 
     def _commit_subtree(self, j: int, new: int, levels: list[np.ndarray], means: np.ndarray,
-                        keys: np.ndarray, risk: tuple[np.ndarray, ...], ecost: np.ndarray,
+                        keys: np.ndarray, risk: tuple[np.ndarray, np.ndarray | None, np.ndarray | None],
+                        ecost: np.ndarray,
                         cost: np.ndarray) -> None:
         """Write a re-propagated subtree (rooted at ``j``, now a child of ``new``) into the tree."""
         tree = self.tree
@@ -293,7 +310,9 @@ class Planner:
         tree.reparent(j, new)
         tree.means[ids] = means
         tree.keys[ids] = keys
-        tree.risk[ids], tree.step_risk[ids], tree.step_method[ids] = risk
+        tree.risk[ids] = risk[0]
+        if risk[1] is not None and risk[2] is not None:
+            tree.step_risk[ids], tree.step_method[ids] = risk[1], risk[2]
         tree.edge_cost[ids] = ecost
         tree.cost[ids] = cost
         depth = int(tree.depth[new]) + 1

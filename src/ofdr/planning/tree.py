@@ -55,8 +55,8 @@ class BeliefTree:
         means: np.ndarray,
         keys: np.ndarray,
         risk: np.ndarray,
-        step_risk: np.ndarray,
-        step_method: np.ndarray,
+        step_risk: np.ndarray | None,
+        step_method: np.ndarray | None,
         edge_cost: float,
         in_goal: bool,
     ) -> int:
@@ -70,8 +70,9 @@ class BeliefTree:
         self.means[i] = means
         self.keys[i] = keys
         self.risk[i] = risk
-        self.step_risk[i] = step_risk
-        self.step_method[i] = step_method
+        if step_risk is not None and step_method is not None:  # union: decided values, else the sum
+            self.step_risk[i] = step_risk
+            self.step_method[i] = step_method
         self.edge_cost[i] = edge_cost
         self.cost[i] = edge_cost + (self.cost[parent] if parent >= 0 else 0.0)
         self.in_goal[i] = in_goal

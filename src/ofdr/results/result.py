@@ -281,13 +281,15 @@ def extract_path(planner: Planner, node: int) -> PathData:
     mean = np.concatenate([tree.means[0, :1]] + [tree.means[q, 1:] for q in edges])
     keys = np.concatenate([tree.keys[0, :1]] + [tree.keys[q, 1:] for q in edges])
     risk = np.concatenate([tree.risk[0, :1]] + [tree.risk[q, 1:] for q in edges])
-    step_risk = np.concatenate([tree.step_risk[0, :1]] + [tree.step_risk[q, 1:] for q in edges])
-    step_method = np.concatenate([tree.step_method[0, :1]] + [tree.step_method[q, 1:] for q in edges])
     method: tuple[str, ...] | None = None
     if planner.checker.bound == "union":
         from ofdr.risk.kernels import UNION_METHODS
 
+        step_risk = np.concatenate([tree.step_risk[0, :1]] + [tree.step_risk[q, 1:] for q in edges])
+        step_method = np.concatenate([tree.step_method[0, :1]] + [tree.step_method[q, 1:] for q in edges])
         method = tuple(UNION_METHODS[int(c)] for c in step_method)
+    else:
+        step_risk = risk.sum(axis=-1)
     m = planner.model.B.shape[1]
     nz = planner.model.nz
     if edges:

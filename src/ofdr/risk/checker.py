@@ -41,7 +41,7 @@ WALL_DEPTH = 1e4
 MIN_SIGMA = 1e-150
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class EdgeCheck:
     """Result of checking a batch of edges.
 
@@ -251,14 +251,15 @@ class RiskChecker:
         EdgeCheck
         """
         means, keys = edges.means, edges.keys
-        self.faces.sync()
+        faces = self.faces
+        if faces._n != faces.store.size:
+            faces.sync()
         if self.bound == "union":
             return self._check_union(edges)
         if self.kernel == "numba":
-            f = self.faces
             out = self._kernel_fn(
                 np.ascontiguousarray(means), np.ascontiguousarray(keys, dtype=np.int64),
-                f.sigma_fm, f.inv_sigma_fm, self._kernel_problem,
+                faces.sigma_fm, faces.inv_sigma_fm, self._kernel_problem,
             )
             return EdgeCheck(out[0], out[1], out[2], out[3], out[4])
         N, T1, _ = means.shape
@@ -527,15 +528,16 @@ class RiskChecker:
             return False
         return all(self.resolve(edges, chk, i) for i in range(chk.feasible.shape[0]))
 
-    def step_record(self, chk: EdgeCheck) -> tuple[np.ndarray, np.ndarray]:
-        """Per-step risk values and methods to store with accepted edges, each (N, T + 1).
-
-        Union bound: the value as decided and its method index; otherwise the summed obstacle
-        bounds and method -1 (not applicable).
-        """
-        if chk.step_risk is not None and chk.step_method is not None:
+    def step_record(self, chk: EdgeCheck, row: int | None = None
+                    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Union bound: each step's risk as decided and its method index, to store with accepted
+        edges — shape (T + 1,) for one ``row`` of the batch, else (N, T + 1). Other bounds:
+        ``(None, None)`` (a step's risk is then the sum of its obstacles' bounds)."""
+        if chk.step_risk is None or chk.step_method is None:
+            return None, None
+        if row is None:
             return chk.step_risk, chk.step_method
-        return chk.risk.sum(axis=-1), np.full(chk.risk.shape[:2], -1, dtype=np.int8)
+        return chk.step_risk[row], chk.step_method[row]
 
     def root_check(self, mean: np.ndarray, key: int) -> tuple[np.ndarray, bool, float, int]:
         """Risk bound of every obstacle at one belief and whether the belief is feasible.
@@ -557,8 +559,9 @@ class RiskChecker:
         edges = EdgeBeliefs(mean[None, None], np.array([[key]]))
         chk = self.check(edges)
         ok = self.resolve(edges, chk, 0)
-        srisk, smeth = self.step_record(chk)
-        return chk.risk[0, 0], bool(ok and chk.step_ok[0, 0]), float(srisk[0, 0]), int(smeth[0, 0])
+        assert chk.step_risk is not None and chk.step_method is not None
+        return (chk.risk[0, 0], bool(ok and chk.step_ok[0, 0]), float(chk.step_risk[0, 0]),
+                int(chk.step_method[0, 0]))
 
     def point_risk(self, means: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """Risk bound of every obstacle at single beliefs.
