@@ -41,7 +41,7 @@ def test_union_is_the_default_of_dr_and_reaches_the_goal(union_plan):
 
 
 def test_every_path_step_is_within_alpha_by_an_independent_sdp(union_plan):
-    """Re-check each exported step with a cvxpy formulation of the SDP in position coordinates."""
+    """Re-check every exported step with a cvxpy formulation of the SDP in position coordinates."""
     pl, res = union_plan
     p, m = res.path, res.model
     obstacles = []
@@ -50,7 +50,7 @@ def test_every_path_step_is_within_alpha_by_an_independent_sdp(union_plan):
         obstacles.append((m.face_normals[i][keep], m.face_offsets[i][keep]))
     pos = list(m.position_index)
     worst = 0.0
-    for t in range(0, p.steps + 1, 3):
+    for t in range(p.steps + 1):
         worst = max(worst, _cvxpy_union(p.mean[t, pos], p.cov[t][np.ix_(pos, pos)], obstacles))
     assert worst <= ALPHA + 1e-6, worst
     assert worst > 0.5 * ALPHA, "the path must come near its budget for this test to mean anything"
