@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ofdr
-from ofdr.errors import ScenarioError
+from ofdr.errors import ScenarioError, ScenarioWarning
 from ofdr.montecarlo.noise import parse_families
 from ofdr.montecarlo.validate import ClosedLoop, validate
 from ofdr.options import PlannerOptions
@@ -49,8 +49,10 @@ def test_relative_sensing_correlates_and_tightening_uses_it(one_obstacle):
     r = one_obstacle.robot
     robot = ofdr.RobotModel(A=r.A, B=r.B, G=r.G, C=np.zeros((0, 4)), H=np.zeros((0, 0)),
                             W=r.W, V=np.zeros((0, 0)), dt=r.dt)
-    sc = _estimated(one_obstacle.replace(robot=robot, start_cov=np.diag([0.01, 0.01, 0.1, 0.1])),
-                    cov=0.05**2 * np.eye(2), sensor="relative", sensor_cov=0.01**2 * np.eye(2))
+    # Without the relative sensor (the intermediate scenario) the robot cannot be located: a warning.
+    with pytest.warns(ScenarioWarning, match="sensor.C"):
+        blind = one_obstacle.replace(robot=robot, start_cov=np.diag([0.01, 0.01, 0.1, 0.1]))
+    sc = _estimated(blind, cov=0.05**2 * np.eye(2), sensor="relative", sensor_cov=0.01**2 * np.eye(2))
     res = ofdr.plan(sc, mode="det", iterations=500, seed=1)
     assert res.goal_reached
     t = res.path.steps // 2
