@@ -163,3 +163,19 @@ def test_result_file_records_how_each_step_was_decided(union_plan, tmp_path):
     write_result(res, tmp_path, figure=False)
     plan = load_plan(tmp_path)
     assert plan.risk_method == tuple(methods) and plan.walls == "mean" and plan.risk_bound == "union"
+
+
+def test_option_and_input_mistakes_around_the_union_bound(tmp_path, one_obstacle):
+    from ofdr.results.schema import load_plan
+
+    with pytest.raises(ofdr.OptionError, match="between_steps"):
+        PlannerOptions(between_steps=10**6)
+    with pytest.raises(ofdr.OptionError, match="polytope"):
+        PlannerOptions(risk_bound="polytope", kernel="numba")
+    with pytest.raises(ofdr.ScenarioError, match="walls"):
+        one_obstacle.replace(walls="risk")
+    (tmp_path / "cmp" / "dr").mkdir(parents=True)
+    (tmp_path / "cmp" / "compare.json").write_text("{}")
+    (tmp_path / "cmp" / "dr" / "result.json").write_text("{}")
+    with pytest.raises(ofdr.ResultFileError, match="compare directory.*dr"):
+        load_plan(tmp_path / "cmp")

@@ -158,8 +158,9 @@ def _resolve(scenario: Any, opts: dict[str, Any], where: str,
         if item is not None and key in item[1] and key != "mode":
             raise OptionError(f"--modes: {item[0]}: {err}") from None
         if item is not None and key == "risk_bound" and "risk_bound" not in item[1]:
-            raise OptionError(f"{err}; to compare polytope DR beside det and cc, give the bound per "
-                              "mode: --modes det,cc,dr/polytope") from None
+            bound = opts.get("risk_bound", "polytope")
+            raise OptionError(f"{err}; to compare {bound} DR beside det and cc, give the bound per "
+                              f"mode: --modes det,cc,dr/{bound}") from None
         if key in scenario.planner and key not in opts:
             raise OptionError(f"{where}: planner.{err} (a command-line flag overrides the "
                               "scenario's [planner] table)") from None

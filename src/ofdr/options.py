@@ -18,6 +18,9 @@ NEAR_RULES = ("radius", "knearest")
 EDGE_COSTS = ("length", "lqg")
 KERNELS = ("auto", "numba", "numpy")
 
+#: Most interpolated beliefs per segment under the union bound (each costs a screen per edge).
+MAX_BETWEEN_STEPS = 64
+
 #: Largest seed: ``numpy.random.default_rng`` takes any integer, but ``tree.npz`` stores it as uint64.
 MAX_SEED = 2**64 - 1
 
@@ -211,8 +214,12 @@ class PlannerOptions:
         if self.walls == "risk" and self.resolved_risk_bound != "union":
             raise OptionError("walls: 'risk' makes the walls obstacles of the union bound; it needs "
                               "mode 'dr' with risk_bound 'union' (or 'auto' and the optimal allocation)")
-        if self.between_steps < 0:
-            raise OptionError(f"between_steps: must be an integer >= 0, got {self.between_steps!r}")
+        if not 0 <= self.between_steps <= MAX_BETWEEN_STEPS:
+            raise OptionError(f"between_steps: must be an integer in [0, {MAX_BETWEEN_STEPS}] (points "
+                              f"checked per segment), got {self.between_steps!r}")
+        if self.kernel == "numba" and self.resolved_risk_bound == "polytope":
+            raise OptionError("kernel: 'numba' has no compiled polytope bound; use kernel 'auto' or "
+                              "'numpy' with risk_bound 'polytope'")
 
     @property
     def resolved_risk_bound(self) -> str:

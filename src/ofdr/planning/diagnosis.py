@@ -97,6 +97,13 @@ def explain_stuck_root(planner: Planner, n_dir: int = 32) -> str:
     r = chk.risk[b, t]
     big = int(np.argmax(r))
     limit = bounds.obstacle_limit(o.risk_allocation, o.alpha, pl.model.n_obstacles)
+    if chk.step_ok[b].all():
+        return (
+            head + f"; best of {n_dir} probe edges of {step:g} m: every step is within its allocation "
+            f"(largest summed bound {total[b].max():.3g}; largest obstacle {names[big]}), but the "
+            "segments between steps enter obstacles inflated by their allocated margins (the "
+            "segment test); the union bound (risk_bound 'union') has no such inflation"
+        )
     return (
         head + f"; best of {n_dir} probe edges of {step:g} m: step {t} has risk bound "
         f"{total[b, t - 1]:.3g} summed over obstacles (largest {names[big]}: {r[big]:.3g})"

@@ -521,6 +521,10 @@ class Scenario:
     def replace(self, **changes: Any) -> Scenario:
         """A copy with some fields changed (validated again)."""
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        unknown = sorted(set(changes) - set(d))
+        if unknown:
+            hint = " (walls is a planner option: ofdr.plan(..., walls=...))" if "walls" in unknown else ""
+            raise ScenarioError(f"{unknown[0]}: not a scenario field (fields: {', '.join(d)}){hint}")
         d.update(changes)
         return Scenario(**d)
 

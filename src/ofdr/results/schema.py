@@ -739,6 +739,10 @@ def load_plan(source: str | Path | PlanResult) -> PlanFile:
                                   sha256=hashlib.sha256(text.encode()).hexdigest())
     p = Path(source)
     if p.is_dir():
+        if not (p / "result.json").exists() and (p / "compare.json").exists():
+            subs = sorted(q.name for q in p.iterdir() if (q / "result.json").is_file())
+            raise ResultFileError(f"result file {p}: a compare directory; validate one of its plans: "
+                                  + ", ".join(str(p / q) for q in subs))
         p = p / "result.json"
     raw = read_text_file(p, "result file", ResultFileError)
     try:
