@@ -170,7 +170,10 @@ def test_option_and_input_mistakes_around_the_union_bound(tmp_path, one_obstacle
 
     with pytest.raises(ofdr.OptionError, match="between_steps"):
         PlannerOptions(between_steps=10**6)
-    with pytest.raises(ofdr.OptionError, match="polytope"):
+    from ofdr.risk.kernels import HAVE_NUMBA
+
+    # Refused either way: no compiled polytope bound (or, without numba, no compiled kernel at all).
+    with pytest.raises(ofdr.OptionError, match="polytope" if HAVE_NUMBA else "needs numba"):
         PlannerOptions(risk_bound="polytope", kernel="numba")
     with pytest.raises(ofdr.ScenarioError, match="walls"):
         one_obstacle.replace(walls="risk")
