@@ -29,3 +29,22 @@ def one_obstacle() -> ofdr.Scenario:
 
 def rng(seed: int = 0) -> np.random.Generator:
     return np.random.default_rng(seed)
+
+
+def assert_same(a, b, where: str = "") -> None:
+    """Field-by-field equality of (nested) dataclasses, arrays included (dtype and shape too)."""
+    from dataclasses import fields
+
+    if hasattr(a, "__dataclass_fields__"):
+        assert type(a) is type(b), where
+        for f in fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, where
+        assert np.array_equal(a, b), where
+    elif isinstance(a, list | tuple) and a and hasattr(a[0], "__dataclass_fields__"):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 import pickle
-from dataclasses import fields
 
 import numpy as np
 import pytest
+from conftest import assert_same
 
 import ofdr
 from ofdr.belief.closed_loop import propagate_policy
@@ -86,28 +86,12 @@ def test_plan_figure_written_with_the_run_id(det_result, tmp_path):
         assert im.format == "PNG" and im.text["Description"] == f"ofdr run_id={det_result.run_id}"
 
 
-def _same(a, b, where=""):
-    if hasattr(a, "__dataclass_fields__"):
-        assert type(a) is type(b), where
-        for f in fields(a):
-            _same(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
-    elif isinstance(a, np.ndarray):
-        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, where
-        assert np.array_equal(a, b), where
-    elif isinstance(a, list | tuple) and a and hasattr(a[0], "__dataclass_fields__"):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            _same(x, y, f"{where}[{i}]")
-    else:
-        assert a == b, where
-
-
 def test_pickle_round_trip_equals(paper):
     res = ofdr.plan(paper, mode="dr", risk_allocation="per-obstacle", iterations=600, seed=0)
     again = pickle.loads(pickle.dumps(res))
     for name in ("tree", "path", "model", "root_cov", "root_gain", "stats", "n_goal_nodes", "message",
                  "interrupted", "run_id", "options"):
-        _same(getattr(res, name), getattr(again, name), name)
+        assert_same(getattr(res, name), getattr(again, name), name)
     assert again.scenario.to_dict() == res.scenario.to_dict()
     np.testing.assert_array_equal(again.tree.terminal_cov, res.tree.terminal_cov)
 

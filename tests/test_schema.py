@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import assert_same
 
 import ofdr
 from ofdr.errors import ResultFileError
@@ -245,26 +246,13 @@ def test_versions_and_non_documents(doc):
     _expect(d, "schema_version: missing; not an ofdr result.json")
 
 
-def _same(a: Any, b: Any, where: str = "") -> None:
-    """Field-by-field equality of (nested) dataclasses, arrays included (dtype and shape too)."""
-    if hasattr(a, "__dataclass_fields__"):
-        assert type(a) is type(b), where
-        for f in fields(a):
-            _same(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
-    elif isinstance(a, np.ndarray):
-        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, where
-        assert np.array_equal(a, b), where
-    else:
-        assert a == b, where
-
-
 def test_load_plan_of_result_equals_load_plan_of_file(uncertain, tmp_path):
     write_result(uncertain, tmp_path, figure=False)
     a, b = load_plan(uncertain), load_plan(tmp_path / "result.json")
     assert b.path == tmp_path / "result.json" and a.path is None
     for f in fields(PlanFile):
         if f.name not in ("source", "path", "sha256"):
-            _same(getattr(a, f.name), getattr(b, f.name), f.name)
+            assert_same(getattr(a, f.name), getattr(b, f.name), f.name)
 
 
 @pytest.mark.parametrize("name", ["paper", "paper-uncertain", "crossing", "no-obstacles"])
@@ -272,7 +260,7 @@ def test_state_model_round_trip(name):
     sc = ofdr.scenarios.paper().replace(obstacles=()) if name == "no-obstacles" else ofdr.scenarios.get(name)
     model = StateModel.from_scenario(sc)
     again = StateModel.from_dict(_strict_loads(json.dumps(model.to_dict())))
-    _same(model, again)
+    assert_same(model, again)
     assert again.n_obstacles == len(sc.obstacles)
 
 

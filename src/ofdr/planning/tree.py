@@ -82,14 +82,6 @@ class BeliefTree:
         self.n += 1
         return i
 
-    def terminal(self, ids: np.ndarray | int) -> np.ndarray:
-        """Terminal means of nodes, shape ``(..., nz)``."""
-        return self.means[ids, -1]
-
-    def terminal_keys(self, ids: np.ndarray | int) -> np.ndarray:
-        """Store keys of the nodes' terminal covariances, shape ``(...)``."""
-        return self.keys[ids, -1]
-
     def ancestors(self, i: int) -> set[int]:
         """The node itself and every node on its path to the root."""
         out = set()

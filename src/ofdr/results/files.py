@@ -101,6 +101,16 @@ def _stat(p: Path) -> os.stat_result | None:
         return None
 
 
+def _real_on_disk(p: Path, shown: str, what: str) -> Path:
+    """The resolved path, refused (one line) when it lies in /proc, /sys or another virtual file system."""
+    real = Path(os.path.realpath(p))
+    root = _under_virtual(real)
+    if root is not None:
+        raise OutputError(f"{shown}: is under {root}, a virtual file system of the kernel, not a "
+                          f"place for files; choose {what} on a disk")
+    return real
+
+
 def check_output_dir(path: str | Path, names: Iterable[str] = PLAN_FILES, flag: str = "--out") -> Path:
     """Check that ``path`` can take a set of files, before any work is done.
 
@@ -129,11 +139,7 @@ def check_output_dir(path: str | Path, names: Iterable[str] = PLAN_FILES, flag: 
     if not shown.strip():
         raise OutputError(f"{flag}: empty path; give a directory")
     p = Path(path)
-    real = Path(os.path.realpath(p))
-    root = _under_virtual(real)
-    if root is not None:
-        raise OutputError(f"{shown}: is under {root}, a virtual file system of the kernel, not a "
-                          "place for files; choose a directory on a disk")
+    real = _real_on_disk(p, shown, "a directory")
     st = _stat(real)
     if st is not None:
         if not stat.S_ISDIR(st.st_mode):
@@ -194,11 +200,7 @@ def check_output_file(path: str | Path, suffixes: Sequence[str] = FIGURE_SUFFIXE
     if suffixes and p.suffix.lower() not in suffixes:
         raise OutputError(f"{flag}: {shown!r} must end in {', '.join(suffixes)} (the suffix chooses "
                           "the format)")
-    real = Path(os.path.realpath(p))
-    root = _under_virtual(real)
-    if root is not None:
-        raise OutputError(f"{shown}: is under {root}, a virtual file system of the kernel, not a "
-                          "place for files; choose a file on a disk")
+    real = _real_on_disk(p, shown, "a file")
     st = _stat(real)
     if st is not None and not stat.S_ISREG(st.st_mode):
         what = "a directory" if stat.S_ISDIR(st.st_mode) else _kind(st.st_mode)

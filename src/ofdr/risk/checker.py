@@ -78,10 +78,6 @@ class EdgeCheck:
     between_risk: np.ndarray | None = None
     between_method: np.ndarray | None = None
 
-    def step_values(self) -> np.ndarray:
-        """Each step's total risk, shape (N, T + 1): the union value, or the summed bounds."""
-        return self.step_risk if self.step_risk is not None else self.risk.sum(axis=-1)
-
 
 def _max_over_faces(x: np.ndarray, n_faces: int) -> np.ndarray:
     """Max over the face axis of a face-major array ``(..., F * n_obs)`` -> ``(..., n_obs)``.

@@ -99,6 +99,15 @@ def _kappa(mode: int, a: float) -> float:
 
 
 @njit
+def _outside_workspace(px, py, ws_normals, ws_offsets, ws_tol):
+    """Whether the point ``(px, py)`` violates a workspace half-space by more than ``ws_tol``."""
+    for k in range(ws_offsets.shape[0]):
+        if ws_normals[k, 0] * px + ws_normals[k, 1] * py - ws_offsets[k] > ws_tol:
+            return True
+    return False
+
+
+@njit
 def check_kernel(means, keys, sigma_fm, inv_sigma_fm, problem):
     """The edge check of :meth:`ofdr.risk.checker.RiskChecker.check` (face bound) in loops.
 
@@ -131,11 +140,8 @@ def check_kernel(means, keys, sigma_fm, inv_sigma_fm, problem):
     kap = np.empty((T1, n_obs))
     for n in range(N):
         for t in range(T1):
-            px = means[n, t, pos0]
-            py = means[n, t, pos1]
-            for k in range(ws_offsets.shape[0]):
-                if ws_normals[k, 0] * px + ws_normals[k, 1] * py - ws_offsets[k] > ws_tol:
-                    inside_ws[n] = False
+            if _outside_workspace(means[n, t, pos0], means[n, t, pos1], ws_normals, ws_offsets, ws_tol):
+                inside_ws[n] = False
             for col in range(nF):
                 acc = -offsets[col]
                 for z in range(nz):
@@ -354,11 +360,9 @@ def union_check_kernel(means, keys, relcov, problem, between):
     ws_normals, ws_offsets = problem.ws_normals, problem.ws_offsets
     for n in range(N):
         for t in range(T1):
-            px = means[n, t, problem.pos0]
-            py = means[n, t, problem.pos1]
-            for k in range(ws_offsets.shape[0]):
-                if ws_normals[k, 0] * px + ws_normals[k, 1] * py - ws_offsets[k] > problem.ws_tol:
-                    inside_ws[n] = False
+            if _outside_workspace(means[n, t, problem.pos0], means[n, t, problem.pos1], ws_normals,
+                                  ws_offsets, problem.ws_tol):
+                inside_ws[n] = False
         if not inside_ws[n]:
             continue
         refused = False
