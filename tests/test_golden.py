@@ -7,7 +7,6 @@ restructure (issue 8). Trees must be identical (node count and parent array exac
 
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -54,7 +53,6 @@ def test_fingerprint_detects_a_change():
     case = dict(RECORDS[0]["case"], seed=7)
     got = make_golden.record(case)
     assert got["parent_sha256"] != RECORDS[0]["parent_sha256"] or got["cost_sum"] != RECORDS[0]["cost_sum"]
-    assert hashlib.sha256(b"x").hexdigest() != RECORDS[0]["parent_sha256"]
 
 
 NUMPY_CASES = [r for r in RECORDS if r["case"]["seed"] == 0 and r["case"].get("risk_bound") != "polytope"]
