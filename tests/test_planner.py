@@ -42,7 +42,7 @@ def _check_tree_invariants(pl: Planner) -> None:
     np.testing.assert_allclose(t.cost[: t.n], cost, rtol=1e-9, atol=1e-9)
     # Child lists are exactly the inverse of the parent array.
     for i in range(t.n):
-        assert sorted(t.children[i]) == np.flatnonzero(t.parent[: t.n] == i).tolist()
+        assert sorted(t.children(i)) == np.flatnonzero(t.parent[: t.n] == i).tolist()
     goal = pl.scenario.goal.contains(t.means[: t.n, -1][:, :2])
     np.testing.assert_array_equal(t.in_goal[: t.n], goal)
     assert pl.goal_nodes == set(np.flatnonzero(goal).tolist())
@@ -188,7 +188,7 @@ def test_plan_accepts_none_as_a_value(paper):
 def _tree_state(pl: Planner) -> dict:
     t = pl.tree
     arrays = {name: getattr(t, name)[: t.n].copy() for name in t._ARRAYS}
-    return {"arrays": arrays, "children": [list(c) for c in t.children], "goal": set(pl.goal_nodes),
+    return {"arrays": arrays, "children": [t.children(i) for i in range(t.n)], "goal": set(pl.goal_nodes),
             "best": pl._best, "index": (pl.index.n, pl.index.points[: pl.index.n].copy())}
 
 
@@ -202,7 +202,7 @@ def _assert_same_state(a: dict, b: dict) -> None:
 
 def test_rejected_rewire_leaves_the_tree_bit_identical(paper):
     """Every rejected re-parenting (infeasible subtree or a cost that would rise) changes nothing."""
-    pl = Planner(paper, PlannerOptions(mode="dr", risk_allocation="per-obstacle", seed=3))
+    pl = Planner(paper, PlannerOptions(mode="dr", risk_allocation="per-obstacle", seed=3), loop="python")
     seen = {"rejected": 0, "accepted": 0}
     orig = pl._try_reparent
 
@@ -224,7 +224,7 @@ def test_rejected_rewire_leaves_the_tree_bit_identical(paper):
 def test_neighbour_index_matches_terminal_means_after_a_run(paper):
     """After adds and rewires, the index holds every node at its current terminal mean."""
     for metric in ("lqr", "euclidean"):
-        pl = Planner(paper, PlannerOptions(mode="cc", seed=5, metric=metric))
+        pl = Planner(paper, PlannerOptions(mode="cc", seed=5, metric=metric), loop="python")
         pl.index.brute_max = 40  # exercise the KD-tree + buffer path, not only the scan
         pl.run(termination=IterationLimit(500))
         assert pl.stats.rewires_accepted > 0 and pl.index.rebuilds > 0

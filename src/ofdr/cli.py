@@ -266,11 +266,11 @@ def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "")
         total=options.iterations, disable=not show, desc=label or options.mode,
         unit="it", leave=False, file=sys.stderr,
     ) as bar:
-        def callback(it: int, pl: Planner) -> bool:
-            bar.update(1)
+        def progress(it: int, pl: Planner) -> bool:
+            bar.update(it - bar.n)
             return stopper.stop
 
-        planner.run(callback)
+        planner.run(progress=progress)
     return build_result(planner)
 
 

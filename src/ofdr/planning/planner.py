@@ -79,10 +79,19 @@ class Planner:
     options : PlannerOptions
     propagator : BeliefPropagator, optional
         The belief model (default: :class:`~ofdr.belief.linear.LinearPropagator`).
+    loop : {"auto", "compiled", "python"}
+        Which implementation runs the iterations: the compiled one (:mod:`ofdr.planning.compiled`,
+        the same tree, faster) where it supports the problem, or this module's Python loop (the
+        reference). ``compiled`` refuses a problem it does not support.
+
+    Attributes
+    ----------
+    loop : str
+        The implementation in use, ``"compiled"`` or ``"python"``.
     """
 
     def __init__(self, scenario: Scenario, options: PlannerOptions,
-                 propagator: BeliefPropagator | None = None) -> None:
+                 propagator: BeliefPropagator | None = None, loop: str = "auto") -> None:
         self.scenario, self.options = scenario, options
         prop = propagator if propagator is not None else LinearPropagator(scenario)
         self.propagator = prop
@@ -120,11 +129,28 @@ class Planner:
             0.0, bool(scenario.goal.contains(m0[self.pos])),
         )
         self.index.add(0, self._coords(m0[None])[0])
-        self.goal_nodes: set[int] = {0} if self.tree.in_goal[0] else set()
         self._best: tuple[int, float] | None = (0, 0.0) if self.tree.in_goal[0] else None
         self.stats = PlannerStats()
         self.elapsed = 0.0
         self.interrupted = False
+        self._compiled: Any = None
+        if loop not in ("auto", "compiled", "python"):
+            raise ValueError(f"loop must be 'auto', 'compiled' or 'python', not {loop!r}")
+        if loop != "python":
+            from ofdr.planning import compiled
+
+            why = compiled.supports(self)
+            if why is None:
+                self._compiled = compiled.CompiledLoop(self)
+            elif loop == "compiled":
+                raise ValueError(f"the compiled loop does not support this problem: {why}")
+        self.loop = "python" if self._compiled is None else "compiled"
+
+    @property
+    def goal_nodes(self) -> set[int]:
+        """Ids of the nodes whose terminal mean is in the goal region."""
+        t = self.tree
+        return set(np.flatnonzero(t.in_goal[: t.n]).tolist())
 
     # ----------------------------------------------------------------- helpers
     def _coords(self, means: np.ndarray) -> np.ndarray:
@@ -168,7 +194,15 @@ class Planner:
 
     # ----------------------------------------------------------------- the loop
     def step(self, iteration: int) -> None:
-        """One iteration of Algorithm 1: sample, extend from the best feasible parent, rewire."""
+        """One iteration of Algorithm 1: sample, extend from the best feasible parent, rewire.
+
+        ``iteration`` numbers the best-cost history (the compiled loop numbers it itself, from the
+        iterations done so far, as :meth:`run` does).
+        """
+        if self._compiled is not None:
+            if self._compiled.run_chunk(1)[1]:
+                raise KeyboardInterrupt  # a stop request during an SDP: end the run as Ctrl-C does
+            return
         tree, st, o = self.tree, self.stats, self.options
         st.iterations += 1
         p = self.sample()
@@ -199,7 +233,6 @@ class Planner:
         st.nodes_added += 1
         self.index.add(new, self._coords(edges.means[b, -1][None])[0])
         if in_goal:
-            self.goal_nodes.add(new)
             self._offer_best(new)
         if o.rewire:
             ancestors = tree.ancestors(new)
@@ -264,7 +297,7 @@ class Planner:
         while True:
             kids, slot = [], []
             for s, q in enumerate(frontier):
-                ch = tree.children[int(q)]
+                ch = tree.children(int(q))
                 kids.extend(ch)
                 slot.extend([s] * len(ch))
             if not kids:
@@ -319,6 +352,7 @@ class Planner:
         for level in levels:
             tree.depth[level] = depth
             depth += 1
+        tree.max_depth = max(tree.max_depth, depth - 1)
         in_goal = self.scenario.goal.contains(means[:, -1, self.pos])
         tree.in_goal[ids] = in_goal
         coords = self._coords(means[:, -1])
@@ -327,15 +361,13 @@ class Planner:
             node = int(node)
             self.index.move(node, coords[i])
             if in_goal[i]:
-                self.goal_nodes.add(node)
                 self._offer_best(node)
             else:
-                self.goal_nodes.discard(node)
                 best_left |= self._best is not None and self._best[0] == node
         if best_left:  # the best goal node was moved out of the goal region: search again
             self._best = None
-            for node in self.goal_nodes:
-                self._offer_best(node)
+            for node in np.flatnonzero(tree.in_goal[: tree.n]):
+                self._offer_best(int(node))
         elif self._best is not None:  # its cost may have dropped
             b = self._best[0]
             self._best = (b, float(tree.cost[b]))
@@ -371,28 +403,38 @@ class Planner:
             cond = CallbackCondition(callback) | cond
         return cond
 
-    def run(self, callback: Callback | None = None, termination: Termination | None = None) -> None:
+    def run(self, callback: Callback | None = None, termination: Termination | None = None,
+            progress: Callback | None = None) -> None:
         """Iterate until the termination condition says stop (or Ctrl-C).
 
         Parameters
         ----------
         callback : callable, optional
             Called as ``callback(iteration, planner)`` after every iteration; returning True stops
-            (an interruption).
+            (an interruption, reason ``"callback"``). It makes the compiled loop return to Python
+            after every iteration: for a progress bar use ``progress``.
         termination : Termination, optional
             Replaces the options' rule (iterations, time budget) and ``callback``.
+        progress : callable, optional
+            Called as ``progress(iterations_done, planner)`` every few tens of milliseconds (after
+            every iteration in the Python loop); returning True stops (reason ``"stop-request"``).
         """
         cond = termination if termination is not None else self.termination(callback)
         t0 = time.perf_counter()
         cond.start()
         reason = "root-infeasible"
         try:
-            if self.root_feasible:
+            if self.root_feasible and self._compiled is not None and termination is None and callback is None:
+                o = self.options
+                reason = self._compiled.run(o.iterations, o.time_budget, t0, progress)
+            elif self.root_feasible:
                 it = self.stats.iterations
                 while True:
                     self.step(it)
                     it += 1
                     r = cond.reason(it, self)
+                    if r is None and progress is not None and progress(it, self):
+                        r = "stop-request"
                     if r is not None:
                         reason = r
                         break

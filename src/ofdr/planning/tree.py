@@ -35,18 +35,34 @@ class BeliefTree:
         self.edge_cost = np.zeros(capacity)
         self.cost = np.zeros(capacity)
         self.in_goal = np.zeros(capacity, dtype=bool)
-        self.children: list[list[int]] = []
+        self.first_child = np.full(capacity, -1, dtype=np.intp)
+        self.next_sibling = np.full(capacity, -1, dtype=np.intp)
+        self.last_child = np.full(capacity, -1, dtype=np.intp)
+        self.max_depth = 0
+        """An upper bound of every node's depth (exact unless rewiring made subtrees shallower)."""
 
     _ARRAYS = ("target", "parent", "depth", "means", "keys", "risk", "step_risk", "step_method",
-               "edge_cost", "cost", "in_goal")
+               "edge_cost", "cost", "in_goal", "first_child", "next_sibling", "last_child")
+
+    @property
+    def capacity(self) -> int:
+        """Rows allocated."""
+        return int(self.target.shape[0])
+
+    def reserve(self, rows: int) -> None:
+        """Make room for ``rows`` nodes in total."""
+        while self.capacity < rows:
+            self._grow()
 
     def _grow(self) -> None:
         cap = self.target.shape[0]
         for name in self._ARRAYS:
             old = getattr(self, name)
-            new = np.zeros((2 * cap,) + old.shape[1:], dtype=old.dtype)
+            new = np.full((2 * cap,) + old.shape[1:], -1 if name in self._LINKS else 0, dtype=old.dtype)
             new[:cap] = old
             setattr(self, name, new)
+
+    _LINKS = ("first_child", "next_sibling", "last_child")
 
     def add(
         self,
@@ -76,11 +92,29 @@ class BeliefTree:
         self.edge_cost[i] = edge_cost
         self.cost[i] = edge_cost + (self.cost[parent] if parent >= 0 else 0.0)
         self.in_goal[i] = in_goal
-        self.children.append([])
         if parent >= 0:
-            self.children[parent].append(i)
+            self._attach(i, parent)
+            self.max_depth = max(self.max_depth, int(self.depth[i]))
         self.n += 1
         return i
+
+    def _attach(self, i: int, parent: int) -> None:
+        self.next_sibling[i] = -1
+        last = self.last_child[parent]
+        if last < 0:
+            self.first_child[parent] = i
+        else:
+            self.next_sibling[last] = i
+        self.last_child[parent] = i
+
+    def children(self, i: int) -> list[int]:
+        """Children of node ``i`` in the order they were attached."""
+        out = []
+        c = int(self.first_child[i])
+        while c >= 0:
+            out.append(c)
+            c = int(self.next_sibling[c])
+        return out
 
     def ancestors(self, i: int) -> set[int]:
         """The node itself and every node on its path to the root."""
@@ -101,6 +135,15 @@ class BeliefTree:
     def reparent(self, i: int, new_parent: int) -> None:
         """Move node ``i`` (and so its subtree) under ``new_parent``; depths are the caller's."""
         old = int(self.parent[i])
-        self.children[old].remove(i)
-        self.children[new_parent].append(i)
+        prev, c = -1, int(self.first_child[old])
+        while c != i:
+            prev, c = c, int(self.next_sibling[c])
+        nxt = int(self.next_sibling[i])
+        if prev < 0:
+            self.first_child[old] = nxt
+        else:
+            self.next_sibling[prev] = nxt
+        if self.last_child[old] == i:
+            self.last_child[old] = prev
+        self._attach(i, new_parent)
         self.parent[i] = new_parent

@@ -475,11 +475,43 @@ class RiskChecker:
     def _resolve_exactly(self, chk: EdgeCheck, n: int, means: np.ndarray, keys: np.ndarray,
                          open_steps: np.ndarray, open_between: np.ndarray) -> bool:
         """The beliefs of edge ``n`` that the screen left open: certificates, then SDPs."""
-        from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_SDP
-        from ofdr.risk.union import certified_quadratic, union_sdp
-
         assert chk.step_method is not None and chk.step_risk is not None
         assert chk.between_method is not None and chk.between_risk is not None
+        failed = self.exact_decisions(means, keys, chk.step_risk[n], chk.step_method[n],
+                                      chk.between_risk[n], chk.between_method[n])
+        T1 = means.shape[0]
+        if failed < 0:
+            return True
+        if failed < T1:
+            chk.step_ok[n, failed] = False
+        else:
+            chk.segment_ok[n, failed - T1] = False
+        return False
+
+    def exact_decisions(self, means: np.ndarray, keys: np.ndarray, step_risk: np.ndarray,
+                        step_method: np.ndarray, between_risk: np.ndarray,
+                        between_method: np.ndarray) -> int:
+        """Decide one edge's beliefs that the screen left open (``M_UNDECIDED``): certificates of
+        earlier SDPs first, then a new SDP; steps in order, then the interpolated beliefs.
+
+        Parameters
+        ----------
+        means : numpy.ndarray, shape (T1, nz)
+        keys : numpy.ndarray of int, shape (T1,)
+        step_risk, step_method : numpy.ndarray, shape (T1,)
+            Updated in place for the decided steps.
+        between_risk, between_method : numpy.ndarray, shape (T1 - 1, K)
+            Updated in place likewise.
+
+        Returns
+        -------
+        int
+            -1 if every open belief is within α; else the first failing one: its step ``t``, or
+            ``T1 + t`` for an interpolated belief after step ``t`` (the rest stay undecided).
+        """
+        from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_SDP, M_UNDECIDED
+        from ofdr.risk.union import certified_quadratic, union_sdp
+
         store = self.faces.store
 
         def decide(mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float, int]:
@@ -498,22 +530,21 @@ class RiskChecker:
             self.certificates.add(certified_quadratic(sol, self._union_sdp_obstacles))
             return sol.value <= self.alpha, sol.value, M_SDP
 
-        for t in open_steps:
+        T1 = means.shape[0]
+        for t in np.flatnonzero(step_method == M_UNDECIDED):
             f, v, meth = decide(means[t], store.true_cov(int(keys[t])))
-            chk.step_risk[n, t], chk.step_method[n, t] = v, meth
-            chk.step_ok[n, t] = f
+            step_risk[t], step_method[t] = v, meth
             if not f:
-                return False
+                return int(t)
         K = self.between_steps
-        for t, j in open_between:
+        for t, j in np.argwhere(between_method == M_UNDECIDED):
             s = (j + 1.0) / (K + 1.0)
             cov = (1 - s) * store.true_cov(int(keys[t])) + s * store.true_cov(int(keys[t + 1]))
             f, v, meth = decide((1 - s) * means[t] + s * means[t + 1], cov)
-            chk.between_risk[n, t, j], chk.between_method[n, t, j] = v, meth
+            between_risk[t, j], between_method[t, j] = v, meth
             if not f:
-                chk.segment_ok[n, t] = False
-                return False
-        return True
+                return T1 + int(t)
+        return -1
 
     def resolve_all(self, edges: EdgeBeliefs, chk: EdgeCheck) -> bool:
         """Whether every edge of the batch is feasible (deciding undecided ones exactly, in order,

@@ -108,6 +108,132 @@ def _outside_workspace(px, py, ws_normals, ws_offsets, ws_tol):
 
 
 @njit
+def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segment_ok, s, kap):
+    """The face-bound check of one edge, written into the given rows (see :func:`check_kernel`).
+
+    Parameters
+    ----------
+    means : numpy.ndarray, shape (T1, nz)
+    keys : numpy.ndarray of int64, shape (T1,)
+    sigma_fm, inv_sigma_fm : numpy.ndarray, shape (n_keys, F * n_obs)
+    problem : CheckProblem
+    risk : numpy.ndarray, shape (T1, n_obs)
+        Output: every obstacle's bound at every step.
+    step_ok : numpy.ndarray of bool, shape (T1,)
+        Output.
+    segment_ok : numpy.ndarray of bool, shape (T1 - 1,)
+        Output (all True unless every step passes and the edge stays in the workspace).
+    s, kap : numpy.ndarray, shapes (T1, F * n_obs) and (T1, n_obs)
+        Scratch.
+
+    Returns
+    -------
+    (feasible, inside_ws) : (bool, bool)
+    """
+    rows, offsets = problem.rows, problem.offsets
+    ws_normals, ws_offsets = problem.ws_normals, problem.ws_offsets
+    pos0, pos1, mode, alloc = problem.pos0, problem.pos1, problem.mode, problem.allocation
+    alpha, limit, kappa_limit = problem.alpha, problem.limit, problem.kappa_limit
+    n_obs, n_faces, ws_tol = problem.n_obs, problem.n_faces, problem.ws_tol
+    T1, nz = means.shape
+    nF = n_obs * n_faces
+    inside_ws = True
+    for t in range(T1):
+        if _outside_workspace(means[t, pos0], means[t, pos1], ws_normals, ws_offsets, ws_tol):
+            inside_ws = False
+        for col in range(nF):
+            acc = -offsets[col]
+            for z in range(nz):
+                acc += means[t, z] * rows[z, col]
+            s[t, col] = acc
+    for t in range(T1 - 1):
+        segment_ok[t] = True
+    all_ok = True
+    for t in range(T1):
+        tau = keys[t]
+        total = 0.0
+        worst = 0.0
+        for i in range(n_obs):
+            if mode == 0:
+                smax = -math.inf
+                for f in range(n_faces):
+                    v = s[t, f * n_obs + i]
+                    if v > smax:
+                        smax = v
+                r = 1.0 if smax < 0.0 else 0.0
+            else:
+                dmax = -math.inf
+                for f in range(n_faces):
+                    col = f * n_obs + i
+                    v = s[t, col] * inv_sigma_fm[tau, col]
+                    if v > dmax:
+                        dmax = v
+                if mode == 2:
+                    dp = dmax if dmax > 0.0 else 0.0
+                    r = 1.0 / (1.0 + dp * dp)
+                else:
+                    r = 0.5 * math.erfc(dmax / math.sqrt(2.0))
+            risk[t, i] = r
+            total += r
+            if r > worst:
+                worst = r
+        ok = step_ok_scalar(total, worst, alloc, alpha, limit)
+        step_ok[t] = ok
+        if not ok:
+            all_ok = False
+    if not (all_ok and inside_ws):
+        return False, inside_ws
+    # Margins per step and obstacle from the allocation (see RiskChecker._segment_hits).
+    for t in range(T1):
+        if alloc == 0:
+            total = 0.0
+            for i in range(n_obs):
+                total += risk[t, i]
+            for i in range(n_obs):
+                a = allocated_scalar(risk[t, i], total, n_obs, alloc, alpha, limit)
+                kap[t, i] = _kappa(mode, a)
+        else:
+            for i in range(n_obs):
+                kap[t, i] = kappa_limit
+    seg_all = True
+    for t in range(T1 - 1):
+        hit_any = False
+        for i in range(n_obs):
+            clear = False
+            for f in range(n_faces):
+                col = f * n_obs + i
+                m0 = kap[t, i] * sigma_fm[keys[t], col]
+                m1 = kap[t + 1, i] * sigma_fm[keys[t + 1], col]
+                m = m0 if m0 > m1 else m1
+                if s[t, col] >= m and s[t + 1, col] >= m:
+                    clear = True
+                    break
+            if clear:
+                continue
+            lo, hi, flat_ok = 0.0, 1.0, True
+            for f in range(n_faces):
+                col = f * n_obs + i
+                m0 = kap[t, i] * sigma_fm[keys[t], col]
+                m1 = kap[t + 1, i] * sigma_fm[keys[t + 1], col]
+                m = m0 if m0 > m1 else m1
+                ds = s[t + 1, col] - s[t, col]
+                gap = m - s[t, col]
+                if ds > 0.0:
+                    hi = min(hi, gap / ds)
+                elif ds < 0.0:
+                    lo = max(lo, gap / ds)
+                elif not gap > 0.0:
+                    flat_ok = False
+            if flat_ok and lo < hi:
+                hit_any = True
+                break
+        if hit_any:
+            segment_ok[t] = False
+            seg_all = False
+    return seg_all, inside_ws
+
+
+@njit
 def check_kernel(means, keys, sigma_fm, inv_sigma_fm, problem):
     """The edge check of :meth:`ofdr.risk.checker.RiskChecker.check` (face bound) in loops.
 
@@ -124,112 +250,18 @@ def check_kernel(means, keys, sigma_fm, inv_sigma_fm, problem):
     -------
     ``(feasible (N,), risk (N, T1, n_obs), step_ok (N, T1), segment_ok (N, T1 - 1), inside_ws (N,))``
     """
-    rows, offsets = problem.rows, problem.offsets
-    ws_normals, ws_offsets = problem.ws_normals, problem.ws_offsets
-    pos0, pos1, mode, alloc = problem.pos0, problem.pos1, problem.mode, problem.allocation
-    alpha, limit, kappa_limit = problem.alpha, problem.limit, problem.kappa_limit
-    n_obs, n_faces, ws_tol = problem.n_obs, problem.n_faces, problem.ws_tol
     N, T1, nz = means.shape
-    nF = n_obs * n_faces
+    n_obs = problem.n_obs
     feasible = np.zeros(N, np.bool_)
     risk = np.zeros((N, T1, n_obs))
     step_ok = np.ones((N, T1), np.bool_)
     segment_ok = np.ones((N, T1 - 1), np.bool_)
     inside_ws = np.ones(N, np.bool_)
-    s = np.empty((T1, nF))
+    s = np.empty((T1, n_obs * problem.n_faces))
     kap = np.empty((T1, n_obs))
     for n in range(N):
-        for t in range(T1):
-            if _outside_workspace(means[n, t, pos0], means[n, t, pos1], ws_normals, ws_offsets, ws_tol):
-                inside_ws[n] = False
-            for col in range(nF):
-                acc = -offsets[col]
-                for z in range(nz):
-                    acc += means[n, t, z] * rows[z, col]
-                s[t, col] = acc
-        all_ok = True
-        for t in range(T1):
-            tau = keys[n, t]
-            total = 0.0
-            worst = 0.0
-            for i in range(n_obs):
-                if mode == 0:
-                    smax = -math.inf
-                    for f in range(n_faces):
-                        v = s[t, f * n_obs + i]
-                        if v > smax:
-                            smax = v
-                    r = 1.0 if smax < 0.0 else 0.0
-                else:
-                    dmax = -math.inf
-                    for f in range(n_faces):
-                        col = f * n_obs + i
-                        v = s[t, col] * inv_sigma_fm[tau, col]
-                        if v > dmax:
-                            dmax = v
-                    if mode == 2:
-                        dp = dmax if dmax > 0.0 else 0.0
-                        r = 1.0 / (1.0 + dp * dp)
-                    else:
-                        r = 0.5 * math.erfc(dmax / math.sqrt(2.0))
-                risk[n, t, i] = r
-                total += r
-                if r > worst:
-                    worst = r
-            ok = step_ok_scalar(total, worst, alloc, alpha, limit)
-            step_ok[n, t] = ok
-            if not ok:
-                all_ok = False
-        if not (all_ok and inside_ws[n]):
-            continue
-        # Margins per step and obstacle from the allocation (see RiskChecker._segment_hits).
-        for t in range(T1):
-            if alloc == 0:
-                total = 0.0
-                for i in range(n_obs):
-                    total += risk[n, t, i]
-                for i in range(n_obs):
-                    a = allocated_scalar(risk[n, t, i], total, n_obs, alloc, alpha, limit)
-                    kap[t, i] = _kappa(mode, a)
-            else:
-                for i in range(n_obs):
-                    kap[t, i] = kappa_limit
-        seg_all = True
-        for t in range(T1 - 1):
-            hit_any = False
-            for i in range(n_obs):
-                clear = False
-                for f in range(n_faces):
-                    col = f * n_obs + i
-                    m0 = kap[t, i] * sigma_fm[keys[n, t], col]
-                    m1 = kap[t + 1, i] * sigma_fm[keys[n, t + 1], col]
-                    m = m0 if m0 > m1 else m1
-                    if s[t, col] >= m and s[t + 1, col] >= m:
-                        clear = True
-                        break
-                if clear:
-                    continue
-                lo, hi, flat_ok = 0.0, 1.0, True
-                for f in range(n_faces):
-                    col = f * n_obs + i
-                    m0 = kap[t, i] * sigma_fm[keys[n, t], col]
-                    m1 = kap[t + 1, i] * sigma_fm[keys[n, t + 1], col]
-                    m = m0 if m0 > m1 else m1
-                    ds = s[t + 1, col] - s[t, col]
-                    gap = m - s[t, col]
-                    if ds > 0.0:
-                        hi = min(hi, gap / ds)
-                    elif ds < 0.0:
-                        lo = max(lo, gap / ds)
-                    elif not gap > 0.0:
-                        flat_ok = False
-                if flat_ok and lo < hi:
-                    hit_any = True
-                    break
-            if hit_any:
-                segment_ok[n, t] = False
-                seg_all = False
-        feasible[n] = seg_all
+        feasible[n], inside_ws[n] = check_edge(means[n], keys[n], sigma_fm, inv_sigma_fm, problem,
+                                               risk[n], step_ok[n], segment_ok[n], s, kap)
     return feasible, risk, step_ok, segment_ok, inside_ws
 
 
@@ -324,6 +356,76 @@ def _screen_belief(z, c, problem, q, W):
 
 
 @njit
+def union_screen_steps(means, keys, relcov, problem, risk, step_value, step_method, q, W):
+    """Union screen of one edge's steps, written into the given rows.
+
+    Parameters
+    ----------
+    means : numpy.ndarray, shape (T1, nz)
+    keys : numpy.ndarray of int64, shape (T1,)
+    relcov : numpy.ndarray, shape (n_keys, n_obs, 2, 2)
+    problem : UnionProblem
+    risk : numpy.ndarray, shape (T1, n_obs)
+        Output: per-obstacle (and wall) bounds.
+    step_value, step_method : numpy.ndarray, shape (T1,)
+        Output: the deciding bound and its ``M_*`` code (left as they were outside the workspace).
+    q, W : numpy.ndarray
+        Scratch, shapes (n_obs, 2) and (n_obs, F, 2).
+
+    Returns
+    -------
+    (inside_ws, refused) : (bool, bool)
+        ``refused``: some step is inside an obstacle or has one obstacle's bound above α.
+    """
+    T1 = means.shape[0]
+    n_obs = problem.vertices.shape[0]
+    for t in range(T1):
+        if _outside_workspace(means[t, problem.pos0], means[t, problem.pos1], problem.ws_normals,
+                              problem.ws_offsets, problem.ws_tol):
+            return False, False
+    refused = False
+    for t in range(T1):
+        r, val, meth = _screen_belief(means[t], relcov[keys[t]], problem, q, W)
+        for i in range(n_obs):
+            risk[t, i] = r[i]
+        step_value[t] = val
+        step_method[t] = meth
+        if meth == M_SINGLE or meth == M_INSIDE:
+            refused = True
+    return True, refused
+
+
+@njit
+def union_screen_between(means, keys, relcov, problem, between_value, between_method, q, W, z, c):
+    """Union screen of the ``K`` interpolated beliefs between each pair of one edge's steps.
+
+    ``between_value``, ``between_method`` (shape ``(T1 - 1, K)``) are written; ``z (nz,)`` and
+    ``c (n_obs, 2, 2)`` are scratch. Returns whether some interpolated belief is refused.
+    """
+    T1, nz = means.shape
+    n_obs = problem.vertices.shape[0]
+    K = problem.n_between
+    refused = False
+    for t in range(T1 - 1):
+        c0 = relcov[keys[t]]
+        c1 = relcov[keys[t + 1]]
+        for j in range(K):
+            s = (j + 1.0) / (K + 1.0)
+            for k in range(nz):
+                z[k] = (1.0 - s) * means[t, k] + s * means[t + 1, k]
+            for i in range(n_obs):
+                for a in range(2):
+                    for b in range(2):
+                        c[i, a, b] = (1.0 - s) * c0[i, a, b] + s * c1[i, a, b]
+            r, val, meth = _screen_belief(z, c, problem, q, W)
+            between_value[t, j] = val
+            between_method[t, j] = meth
+            if meth == M_SINGLE or meth == M_INSIDE:
+                refused = True
+    return refused
+
+
+@njit
 def union_check_kernel(means, keys, relcov, problem, between):
     """Union-bound screen of a batch of edges, at every step and (if ``between``) between steps.
 
@@ -357,37 +459,12 @@ def union_check_kernel(means, keys, relcov, problem, between):
     W = np.empty((n_obs, F, 2))
     z = np.empty(nz)
     c = np.empty((n_obs, 2, 2))
-    ws_normals, ws_offsets = problem.ws_normals, problem.ws_offsets
     for n in range(N):
-        for t in range(T1):
-            if _outside_workspace(means[n, t, problem.pos0], means[n, t, problem.pos1], ws_normals,
-                                  ws_offsets, problem.ws_tol):
-                inside_ws[n] = False
-        if not inside_ws[n]:
-            continue
-        refused = False
-        for t in range(T1):
-            r, val, meth = _screen_belief(means[n, t], relcov[keys[n, t]], problem, q, W)
-            for i in range(n_obs):
-                risk[n, t, i] = r[i]
-            step_value[n, t] = val
-            step_method[n, t] = meth
-            if meth == M_SINGLE or meth == M_INSIDE:
-                refused = True
-        if refused or not between:
+        inside, refused = union_screen_steps(means[n], keys[n], relcov, problem, risk[n],
+                                             step_value[n], step_method[n], q, W)
+        inside_ws[n] = inside
+        if not inside or refused or not between:
             continue  # an edge with a refused step needs no between-step checks
-        for t in range(T1 - 1):
-            c0 = relcov[keys[n, t]]
-            c1 = relcov[keys[n, t + 1]]
-            for j in range(K):
-                s = (j + 1.0) / (K + 1.0)
-                for k in range(nz):
-                    z[k] = (1.0 - s) * means[n, t, k] + s * means[n, t + 1, k]
-                for i in range(n_obs):
-                    for a in range(2):
-                        for b in range(2):
-                            c[i, a, b] = (1.0 - s) * c0[i, a, b] + s * c1[i, a, b]
-                r, val, meth = _screen_belief(z, c, problem, q, W)
-                between_value[n, t, j] = val
-                between_method[n, t, j] = meth
+        union_screen_between(means[n], keys[n], relcov, problem, between_value[n], between_method[n],
+                             q, W, z, c)
     return inside_ws, risk, step_value, step_method, between_value, between_method

@@ -1,0 +1,222 @@
+"""The compiled iteration (ofdr.planning.compiled) against the Python loop, the reference.
+
+Same seed, same options: the same tree — node for node (parents, depths, children order), costs
+and means to rounding, the same risk records, counters and best-cost history — for every mode,
+bound, allocation and scenario, and for the options that change the loop's control flow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import ofdr
+from ofdr.options import PlannerOptions
+from ofdr.planning import compiled
+from ofdr.planning.planner import Planner
+from ofdr.planning.termination import IterationLimit
+from ofdr.risk.kernels import HAVE_NUMBA
+
+needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+
+
+def _assert_same_tree(a: Planner, b: Planner) -> None:
+    ta, tb = a.tree, b.tree
+    assert ta.n == tb.n
+    n = ta.n
+    for name in ("parent", "depth", "keys", "in_goal", "step_method"):
+        np.testing.assert_array_equal(getattr(ta, name)[:n], getattr(tb, name)[:n], err_msg=name)
+    for name in ("cost", "edge_cost", "means", "target", "risk"):
+        np.testing.assert_allclose(getattr(ta, name)[:n], getattr(tb, name)[:n], rtol=1e-12, atol=1e-12,
+                                   err_msg=name)
+    # An SDP's value is as accurate as its solver (~1e-8): means equal to rounding give values
+    # equal to that; every other decided value to rounding.
+    from ofdr.risk.kernels import M_CERTIFICATE, M_SDP
+
+    solved = np.isin(ta.step_method[:n], [M_SDP, M_CERTIFICATE])
+    np.testing.assert_allclose(ta.step_risk[:n][solved], tb.step_risk[:n][solved], atol=1e-7)
+    np.testing.assert_allclose(ta.step_risk[:n][~solved], tb.step_risk[:n][~solved], rtol=1e-12, atol=1e-12)
+    assert [ta.children(i) for i in range(n)] == [tb.children(i) for i in range(n)]
+    assert a.goal_nodes == b.goal_nodes and a.best_node() == b.best_node()
+    sa, sb = a.stats.to_dict(), b.stats.to_dict()
+    for key in ("iterations", "nearest_infeasible", "nodes_added", "rewires_tried", "rewires_accepted",
+                "rewires_rejected_infeasible", "rewires_rejected_cost", "stop_reason", "sdp_solves",
+                "certified"):
+        assert sa[key] == sb[key], key
+    ha, hb = sa["best_cost_history"], sb["best_cost_history"]
+    assert [i for i, _ in ha] == [i for i, _ in hb]
+    np.testing.assert_allclose([c for _, c in ha], [c for _, c in hb], rtol=1e-12)
+
+
+def _pair(scenario: str, iterations: int, **kw) -> tuple[Planner, Planner]:
+    sc = ofdr.scenarios.get(scenario)
+    opts = PlannerOptions(iterations=iterations, **kw)
+    ref = Planner(sc, opts, loop="python")
+    fast = Planner(sc, opts, loop="compiled")
+    assert ref.loop == "python" and fast.loop == "compiled"
+    ref.run()
+    fast.run()
+    return ref, fast
+
+
+CASES = [
+    ("paper", 700, dict(mode="det")),
+    ("paper", 700, dict(mode="cc")),
+    ("paper", 700, dict(mode="dr", risk_bound="face", alpha=0.3)),  # summed bounds: stuck at 0.05
+    ("paper", 700, dict(mode="dr", risk_bound="face", risk_allocation="uniform", alpha=0.3)),
+    ("paper", 700, dict(mode="dr", risk_allocation="per-obstacle")),
+    ("paper", 700, dict(mode="cc", risk_allocation="per-obstacle", near="knearest")),
+    ("paper", 700, dict(mode="dr")),  # the union bound, the default
+    ("paper", 500, dict(mode="dr", between_steps=0, metric="euclidean")),
+    ("paper", 400, dict(mode="dr", alpha=0.1, seed=4)),
+    ("paper", 600, dict(mode="det", metric="euclidean", max_step=None, goal_bias=0.3, seed=1)),
+    ("paper", 600, dict(mode="dr", risk_allocation="per-obstacle", rewire=False, seed=2)),
+    ("paper", 600, dict(mode="cc", mu_max=0.5, seed=3)),
+    ("paper-code", 500, dict(mode="det", seed=1)),  # its prior root: cc and dr stay at the root
+    ("crossing", 500, dict(mode="cc", seed=2)),
+    ("crossing", 300, dict(mode="dr", seed=2)),
+    ("paper-uncertain", 400, dict(mode="dr", risk_allocation="per-obstacle", seed=1)),
+    ("paper-uncertain", 400, dict(mode="det", seed=0)),
+    ("paper-uncertain", 60, dict(mode="dr", seed=0)),  # union with estimated obstacles: 12-D SDPs
+]
+
+
+@needs_numba
+@pytest.mark.parametrize("scenario,iterations,kw", CASES,
+                         ids=[f"{c[0]}-{'-'.join(f'{k}={v}' for k, v in c[2].items())}" for c in CASES])
+def test_compiled_loop_grows_the_python_loops_tree(scenario, iterations, kw):
+    ref, fast = _pair(scenario, iterations, **kw)
+    assert ref.tree.n > 1
+    _assert_same_tree(ref, fast)
+
+
+@needs_numba
+def test_same_tree_with_walls_as_risk_and_a_stationary_root():
+    sc = ofdr.scenarios.get("paper").replace(root="stationary")
+    opts = PlannerOptions(iterations=500, seed=1)
+    ref, fast = Planner(sc, opts, loop="python"), Planner(sc, opts, loop="compiled")
+    ref.run()
+    fast.run()
+    assert ref.stats.sdp_solves > 0
+    _assert_same_tree(ref, fast)
+
+
+@needs_numba
+def test_growth_of_tree_store_and_grid_does_not_change_the_tree():
+    """2500 det iterations: tree rows grown twice, the grid rebuilt five times, deep rewires."""
+    ref, fast = _pair("paper", 2500, mode="det", seed=6)
+    assert fast.tree.n > 2048 and fast._compiled.grid.rebuilds >= 5
+    _assert_same_tree(ref, fast)
+
+
+@needs_numba
+def test_per_iteration_callback_and_chunks_give_the_same_tree():
+    sc = ofdr.scenarios.get("paper")
+    opts = PlannerOptions(mode="dr", risk_allocation="per-obstacle", iterations=400, seed=8)
+    a, b = Planner(sc, opts, loop="compiled"), Planner(sc, opts, loop="compiled")
+    calls = []
+    a.run(callback=lambda it, pl: calls.append(it))  # one compiled iteration per call
+    b.run()
+    assert calls == list(range(1, 401))
+    _assert_same_tree(a, b)
+    # Two runs of 200 iterations continue where the first stopped.
+    c = Planner(sc, dataclasses.replace(opts, iterations=200), loop="compiled")
+    c.run()
+    c.run()
+    assert c.tree.n == b.tree.n
+    np.testing.assert_array_equal(c.tree.parent[: c.tree.n], b.tree.parent[: b.tree.n])
+
+
+def _check_tree_invariants(pl: Planner) -> None:
+    t = pl.tree
+    n = t.n
+    for i in range(n):
+        assert sorted(t.children(i)) == np.flatnonzero(t.parent[:n] == i).tolist()
+    for i in range(1, n):
+        p = t.parent[i]
+        assert t.depth[i] == t.depth[p] + 1
+        np.testing.assert_allclose(t.means[i, 0], t.means[p, -1], atol=1e-12)
+        assert t.cost[i] == pytest.approx(t.cost[p] + t.edge_cost[i], rel=1e-12)
+    # The grid holds every node at its current terminal mean.
+    g = pl._compiled.grid
+    assert g.n == n
+    np.testing.assert_allclose(g.arrays.coords[:n], pl._coords(t.means[:n, -1]), atol=1e-12)
+    for i in range(0, n, 5):
+        assert g.nearest(g.arrays.coords[i], t.means[i, -1, pl.pos]) == i
+
+
+@needs_numba
+def test_stop_by_progress_and_by_time_budget_leave_a_valid_tree():
+    sc = ofdr.scenarios.get("paper")
+    pl = Planner(sc, PlannerOptions(mode="cc", iterations=10**6, seed=1), loop="compiled")
+    seen = []
+
+    def progress(it, planner):
+        seen.append(it)
+        return it >= 300
+
+    pl.run(progress=progress)
+    assert pl.stats.stop_reason == "stop-request" and pl.interrupted
+    assert 300 <= pl.stats.iterations < 10**6 and seen == sorted(seen)
+    _check_tree_invariants(pl)
+    tb = Planner(sc, PlannerOptions(mode="cc", iterations=10**7, time_budget=0.3, seed=1), loop="compiled")
+    tb.run()
+    assert tb.stats.stop_reason == "time_budget" and 0 < tb.stats.iterations < 10**7
+    _check_tree_invariants(tb)
+
+
+@needs_numba
+def test_ctrl_c_during_an_sdp_ends_the_run_with_every_edge_decided():
+    sc = ofdr.scenarios.get("paper")
+    pl = Planner(sc, PlannerOptions(iterations=3000, seed=0), loop="compiled")
+    orig = pl.checker.exact_decisions
+    calls = [0]
+
+    def interrupted(*args):
+        calls[0] += 1
+        if calls[0] == 40:
+            raise KeyboardInterrupt
+        return orig(*args)
+
+    pl.checker.exact_decisions = interrupted
+    pl.run()
+    assert pl.stats.stop_reason == "stop-request" and pl.stats.iterations < 3000
+    assert calls[0] == 40  # no exact decision after the request
+    _check_tree_invariants(pl)
+    # Every step stored is decided (no undecided method codes left in the tree).
+    from ofdr.risk.kernels import M_PENDING, M_UNDECIDED
+
+    meth = pl.tree.step_method[1 : pl.tree.n, 1:]
+    assert not np.isin(meth, [M_UNDECIDED, M_PENDING]).any()
+
+
+@needs_numba
+def test_invariants_after_a_long_union_run():
+    pl = Planner(ofdr.scenarios.get("paper"), PlannerOptions(iterations=1500, seed=3), loop="compiled")
+    pl.run()
+    assert pl.stats.rewires_accepted > 0
+    _check_tree_invariants(pl)
+
+
+@pytest.mark.parametrize("kw,why", [
+    (dict(mode="dr", risk_bound="polytope", risk_allocation="per-obstacle"), "polytope"),
+    (dict(mode="det", edge_cost="lqg"), "edge_cost"),
+    (dict(mode="det", kernel="numpy"), "numpy"),
+])
+def test_unsupported_problems_run_the_python_loop(kw, why):
+    sc = ofdr.scenarios.get("paper")
+    pl = Planner(sc, PlannerOptions(iterations=5, **kw))
+    assert pl.loop == "python"
+    reason = compiled.supports(pl)
+    assert reason is not None and (why in reason or not HAVE_NUMBA)
+    with pytest.raises(ValueError, match="compiled loop does not support"):
+        Planner(sc, PlannerOptions(iterations=5, **kw), loop="compiled")
+
+
+def test_default_loop_is_compiled_where_supported():
+    pl = Planner(ofdr.scenarios.get("paper"), PlannerOptions(iterations=5))
+    assert pl.loop == ("compiled" if HAVE_NUMBA else "python")
+    pl.run(termination=IterationLimit(5))
+    assert pl.stats.iterations == 5
