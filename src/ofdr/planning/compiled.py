@@ -689,6 +689,25 @@ def run_iterations(rng, P, S, first_iteration, n_iter, anc):
 
 
 # --------------------------------------------------------------------------- the driver
+def _normalised(t: Any) -> Any:
+    """A copy of a NamedTuple with every array C-contiguous and writable, every number a plain
+    ``int``/``float``/``bool``: one compiled signature for every scenario (a new array layout or a
+    read-only flag would mean a new, long compilation)."""
+    out = []
+    for v in t:
+        if isinstance(v, tuple) and hasattr(v, "_fields"):
+            out.append(_normalised(v))
+        elif isinstance(v, np.ndarray):
+            out.append(np.array(v, order="C", copy=True))
+        elif isinstance(v, bool | np.bool_):
+            out.append(bool(v))
+        elif isinstance(v, int | np.integer):
+            out.append(int(v))
+        else:
+            out.append(float(v))
+    return type(t)(*out)
+
+
 def supports(planner: Planner) -> str | None:
     """Why the compiled loop cannot run this planner (None: it can)."""
     from ofdr.belief.linear import LinearPropagator
@@ -738,7 +757,7 @@ class CompiledLoop:
                 ws_normals=chk._ws_normals, ws_offsets=chk._ws_offsets, pos0=0, pos1=1, alpha=chk.alpha,
                 n_between=0, ws_tol=0.0, jitter=0.0)
         ro = smp._reject_offsets
-        self.problem = LoopProblem(
+        self.problem = _normalised(LoopProblem(
             PhiT=prop.meanmap._PhiT, PsiT=prop.meanmap._PsiT, T=pl.T, nz=m.nz,
             pos0=pl.pos[0], pos1=pl.pos[1], metric=metric, lqr_metric=lqr, goal_bias=float(o.goal_bias),
             goal_lo=glo, goal_span=gspan, goal_normals=gn, goal_offsets=go,
@@ -752,7 +771,7 @@ class CompiledLoop:
             max_step=math.inf if o.max_step is None else float(o.max_step), rewire=bool(o.rewire),
             union=union, n_obs=m.n_obstacles, check=chk._kernel_problem, union_problem=up,
             handle=self.handle,
-        )
+        ))
         self.grid = GridIndex(metric.shape[1] if lqr else 2, sc.workspace.bounds, scale)
         tree = pl.tree
         for i in range(tree.n):  # the root (and any nodes grown before)
@@ -879,3 +898,95 @@ class CompiledLoop:
             if progress is not None and progress(pl.stats.iterations, pl):
                 return "stop-request"
         return "iterations"
+
+
+# --------------------------------------------------------------------------- first use
+# Compiling the loop takes ~40 s (numba caches the result on disk, so once per installation and
+# source version). On first use the planner therefore runs the Python loop — the same tree — and
+# starts the compilation in a background process, which leaves a marker when the cache is written.
+# ``OFDR_COMPILE=foreground`` compiles in the planning process instead (CI, benchmarks);
+# ``python -m ofdr.planning.compiled`` compiles now.
+
+#: Source files whose compiled code the loop uses (a change of any of them means a new compile).
+_SOURCES = ("planning/compiled.py", "planning/grid.py", "risk/kernels.py", "risk/union.py",
+            "risk/bounds.py", "risk/_jit.py")
+#: A background compilation younger than this (s) is not started again.
+_LOCK_SECONDS = 900.0
+
+
+def _marker() -> Any:
+    """Path of the marker that says the loop's compiled code is in numba's cache."""
+    import hashlib
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256(f"{numba.__version__} {sys.version} {root}".encode())
+    for rel in _SOURCES:
+        st = (root / rel).stat()
+        h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
+    return Path(run_iterations._cache.cache_path) / f"ofdr-loop-{h.hexdigest()[:20]}.ok"
+
+
+def compile_mode() -> str:
+    """``OFDR_COMPILE``: ``background`` (default) or ``foreground``."""
+    import os
+
+    mode = os.environ.get("OFDR_COMPILE", "background").strip().lower() or "background"
+    return mode if mode in ("background", "foreground") else "background"
+
+
+def is_compiled() -> bool:
+    """Whether the loop's compiled code is cached (loading it then takes a fraction of a second)."""
+    try:
+        return bool(_marker().exists())
+    except (OSError, AttributeError):
+        return False
+
+
+def compile_now() -> None:
+    """Compile the loop (one signature serves every scenario and option) and write the marker."""
+    import os
+
+    import ofdr
+    from ofdr.options import PlannerOptions
+    from ofdr.planning.planner import Planner
+
+    sc = ofdr.scenarios.get("paper")
+    for kw in (dict(mode="det"), dict(mode="dr")):
+        Planner(sc, PlannerOptions(iterations=3, **kw), loop="compiled").run()
+    marker = _marker()
+    tmp = marker.with_name(marker.name + f".{os.getpid()}.tmp")
+    tmp.write_text("the compiled OFDR-RRT* loop is cached for these sources\n")
+    os.replace(tmp, marker)
+
+
+def start_background_compile() -> bool:
+    """Start :func:`compile_now` in a detached process unless one started recently; returns
+    whether one was started."""
+    import os
+    import subprocess
+    import sys
+    import time as _time
+
+    try:
+        lock = _marker().with_suffix(".lock")
+        if lock.exists() and _time.time() - lock.stat().st_mtime < _LOCK_SECONDS:
+            return False
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        lock.write_text(str(os.getpid()))
+        env = dict(os.environ, OFDR_COMPILE="foreground")
+        subprocess.Popen([sys.executable, "-m", "ofdr.planning.compiled"], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                         start_new_session=True)
+        return True
+    except OSError:  # an unwritable cache, no way to start a process: stay with the Python loop
+        return False
+
+
+if __name__ == "__main__":
+    compile_now()
+    try:
+        _marker().with_suffix(".lock").unlink()
+    except OSError:
+        pass

@@ -82,7 +82,10 @@ class Planner:
     loop : {"auto", "compiled", "python"}
         Which implementation runs the iterations: the compiled one (:mod:`ofdr.planning.compiled`,
         the same tree, faster) where it supports the problem, or this module's Python loop (the
-        reference). ``compiled`` refuses a problem it does not support.
+        reference). ``compiled`` refuses a problem it does not support. ``auto`` uses the compiled
+        loop once its code is cached; before that (the first use after installing) it runs the
+        Python loop and compiles in a background process (``OFDR_COMPILE=foreground``: compile
+        now, in this process).
 
     Attributes
     ----------
@@ -140,10 +143,13 @@ class Planner:
             from ofdr.planning import compiled
 
             why = compiled.supports(self)
-            if why is None:
-                self._compiled = compiled.CompiledLoop(self)
-            elif loop == "compiled":
+            if why is not None and loop == "compiled":
                 raise ValueError(f"the compiled loop does not support this problem: {why}")
+            if why is None and (loop == "compiled" or compiled.compile_mode() == "foreground"
+                                or compiled.is_compiled()):
+                self._compiled = compiled.CompiledLoop(self)
+            elif why is None:  # first use: the same tree from the Python loop, compiled meanwhile
+                compiled.start_background_compile()
         self.loop = "python" if self._compiled is None else "compiled"
 
     @property
