@@ -475,3 +475,33 @@ def test_screen_slab_and_inside():
     none = un.fast_union_screen(np.zeros((0, 2)), np.zeros((0, 3, 2)), np.zeros(0), 0.1)
     r, summed, cheap, exact, code = none
     assert summed == 0.0 and cheap == 0.0 and exact and code == 1
+
+
+def test_prepared_sdp_equals_union_sdp():
+    """The planner's prepared solver does the general solver's computation (to rounding), for
+    random layouts with walls, steps inside an obstacle, singular covariances on the span, extra
+    coordinates no obstacle uses, and degenerate obstacle sets (handed to the general path)."""
+    rng = np.random.default_rng(11)
+    for case in range(12):
+        mean, cov, obstacles, _ = random_layout(rng, 2 + case % 4, walls=case % 3)
+        if case % 4 == 3:  # a third coordinate no obstacle uses
+            mean = np.append(mean, 3.0)
+            c3 = np.zeros((3, 3))
+            c3[:2, :2] = cov
+            c3[2, 2] = 0.5
+            cov = c3
+            obstacles = [(np.hstack([R, np.zeros((len(b), 1))]), b) for R, b in obstacles]
+        prep = un.PreparedUnionSDP(obstacles, mean.size)
+        for j in range(4):
+            m = mean + (0.3 * rng.standard_normal(mean.size) if j else 0.0)
+            c = cov if j != 2 else np.outer(cov[0], cov[0]) / cov[0, 0]  # rank one on the span
+            a, b = un.union_sdp(m, c, obstacles), prep.solve(m, c)
+            assert a.status == b.status and a.dim == b.dim
+            assert b.value == pytest.approx(a.value, abs=1e-12)
+            np.testing.assert_allclose(b.M, a.M, atol=1e-9 * max(1.0, np.abs(a.M).max()))
+            for x, y in zip(a.tau, b.tau, strict=True):
+                np.testing.assert_allclose(y, x, atol=1e-9 * max(1.0, np.abs(x).max()))
+    R, b = obstacles[0]
+    inside = [(R[:, :2] if R.shape[1] > 2 else R, np.full(len(b), 1e3))]
+    assert un.PreparedUnionSDP(inside, 2).solve(np.zeros(2), np.eye(2)).status == "inside"
+    assert un.PreparedUnionSDP([], 2).solve(np.zeros(2), np.eye(2)).value == 0.0

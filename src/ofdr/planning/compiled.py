@@ -285,23 +285,22 @@ class Scratch(NamedTuple):
 
 
 @njit
-def _feasible(P, S, X, means, keys, risk, srisk, smeth):
-    """Check one edge: the face bound, or the union screen then its exact decisions.
-
-    ``risk (T1, n_obs)`` and, for the union bound, ``srisk``/``smeth (T1,)`` are written.
-    """
-    n_obs = P.n_obs
-    if not P.union:
-        ok, _ = check_edge(means, keys, S.sigma_fm, S.inv_sigma_fm, P.check, risk, X.step_ok,
-                           X.segment_ok, X.s, X.kap)
-        return ok
+def _union_screen(P, S, X, means, keys, risk, srisk, smeth):
+    """The union screen of one edge's steps; whether the edge is still open (inside the room,
+    no step refused). Writes ``risk`` (obstacles only) and ``srisk``/``smeth``."""
     inside, refused = union_screen_steps(means, keys, S.relcov, P.union_problem, X.urisk, srisk,
                                          smeth, X.q, X.W)
-    for t in range(means.shape[0]):
-        for i in range(n_obs):
-            risk[t, i] = X.urisk[t, i]
-    if not inside or refused:
+    if not inside:
         return False
+    for t in range(means.shape[0]):
+        for i in range(P.n_obs):
+            risk[t, i] = X.urisk[t, i]
+    return not refused
+
+
+@njit
+def _union_resolve(P, S, X, means, keys, srisk, smeth):
+    """An open edge's between-step screen, then the exact decisions its screens left open."""
     open_ = False
     for t in range(means.shape[0]):
         if smeth[t] == M_UNDECIDED:
@@ -320,6 +319,21 @@ def _feasible(P, S, X, means, keys, risk, srisk, smeth):
     if failed == -2:
         S.counters[C_STOP] = 1
     return failed == -1
+
+
+@njit
+def _feasible(P, S, X, means, keys, risk, srisk, smeth):
+    """Check one edge: the face bound, or the union screen then its exact decisions.
+
+    ``risk (T1, n_obs)`` and, for the union bound, ``srisk``/``smeth (T1,)`` are written.
+    """
+    if not P.union:
+        ok, _ = check_edge(means, keys, S.sigma_fm, S.inv_sigma_fm, P.check, risk, X.step_ok,
+                           X.segment_ok, X.s, X.kap)
+        return ok
+    if not _union_screen(P, S, X, means, keys, risk, srisk, smeth):
+        return False
+    return _union_resolve(P, S, X, means, keys, srisk, smeth)
 
 
 @njit
@@ -425,16 +439,11 @@ def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ec
         # Feasibility of the whole level first (as the Python loop), then its costs.
         if P.union:
             for b in range(begin_level, end):  # the screen of every edge, then exact decisions
-                inside, refused = union_screen_steps(sm[b], sk[b], S.relcov, P.union_problem, X.urisk,
-                                                     ss[b], sh[b], X.q, X.W)
-                for t in range(T1):
-                    for i in range(n_obs):
-                        sr[b, t, i] = X.urisk[t, i]
-                if not inside or refused:
+                if not _union_screen(P, S, X, sm[b], sk[b], sr[b], ss[b], sh[b]):
                     S.counters[C_REJ_INF] += 1
                     return False
             for b in range(begin_level, end):
-                if not _feasible(P, S, X, sm[b], sk[b], sr[b], ss[b], sh[b]):
+                if not _union_resolve(P, S, X, sm[b], sk[b], ss[b], sh[b]):
                     S.counters[C_REJ_INF] += 1
                     return False
         else:

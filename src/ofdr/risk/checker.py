@@ -396,6 +396,9 @@ class RiskChecker:
             F = max(F, 4)
             verts = [np.concatenate([v, np.repeat(v[-1:], F - v.shape[0], axis=0)]) for v in verts]
         self._union_sdp_obstacles = sdp
+        from ofdr.risk.union import PreparedUnionSDP
+
+        self._union_sdp = PreparedUnionSDP(sdp, m.nz)
         self._union_rel = np.array(rel).reshape(len(rel), 2, m.nz)
         self._union_problem = kernels.UnionProblem(
             rel=self._union_rel,
@@ -510,7 +513,7 @@ class RiskChecker:
             ``T1 + t`` for an interpolated belief after step ``t`` (the rest stay undecided).
         """
         from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_SDP, M_UNDECIDED
-        from ofdr.risk.union import certified_quadratic, union_sdp
+        from ofdr.risk.union import certified_quadratic
 
         store = self.faces.store
 
@@ -522,7 +525,7 @@ class RiskChecker:
                 self.certified += 1
                 return True, b, M_CERTIFICATE
             t0 = time.perf_counter()
-            sol = union_sdp(mean, cov, self._union_sdp_obstacles)
+            sol = self._union_sdp.solve(mean, cov)
             self.sdp_seconds += time.perf_counter() - t0
             self.sdp_solves += 1
             if sol.status not in ("Solved", "AlmostSolved"):

@@ -719,6 +719,125 @@ def union_sdp(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[ObstacleLik
     return sol
 
 
+class PreparedUnionSDP:
+    """:func:`union_sdp` for many steps against the same obstacles (the planner's exact decisions).
+
+    What depends only on the obstacles is done once: validation, the basis ``V`` of the rows'
+    span, the unit rows, the SDP's sparsity pattern, cones and settings (the constraint matrix's
+    values are updated in place). :meth:`solve` then does what depends on the step: the
+    whitening, the faces in whitened coordinates, one Clarabel solve and the certificate in the
+    original coordinates — the same computation as :func:`union_sdp`, to rounding.
+
+    Parameters
+    ----------
+    obstacles : sequence of (R, b)
+        As for :func:`union_sdp`; validated here.
+    dim : int
+        Dimension ``n`` of the steps' random vector.
+    tol : float
+        As for :func:`union_sdp`.
+    """
+
+    def __init__(self, obstacles: Sequence[ObstacleLike], dim: int, tol: float = 1e-9) -> None:
+        _, _, obs = _as_problem(np.zeros(dim), np.eye(dim), obstacles)
+        self.n, self.tol = dim, tol
+        self.obstacles = obs
+        self.row_counts = tuple(len(b) for _, b in obs)
+        kept = []
+        for i, (R, b) in enumerate(obs):
+            norms = np.linalg.norm(R, axis=1)
+            zero = norms <= 1e-12 * max(float(norms.max(initial=0.0)), 1e-300)
+            if np.any(zero & (b < 0.0)):
+                continue
+            rows = np.flatnonzero(~zero)
+            kept.append((i, rows, R[rows], b[rows]))
+        self._whole = any(len(rows) == 0 for _, rows, _, _ in kept)
+        self._kept = [item for item in kept if len(item[1])]
+        self._fallback = self._whole or not self._kept
+        if self._fallback:  # degenerate obstacle sets: the general path handles them
+            return
+        allrows = np.vstack([Rk / np.linalg.norm(Rk, axis=1, keepdims=True) for _, _, Rk, _ in self._kept])
+        _, sv, vt = np.linalg.svd(allrows, full_matrices=False)
+        self.k = k = int(np.sum(sv > _RANK_TOL * sv[0]))
+        self.V = vt[:k].T
+        self._RV = [Rk @ self.V for _, _, Rk, _ in self._kept]
+        self._nf = tuple(len(rows) for _, rows, _, _ in self._kept)
+        self._A: Any = None
+
+    def _solver_parts(self) -> tuple:
+        if self._A is None:
+            import clarabel
+            import scipy.sparse as sp
+
+            (indices, indptr, shape, perm, template, g_slots, h_slots, bvec, qvec, N,
+             T) = _sdp_structure(self.k, self._nf)
+            self._A = sp.csc_matrix((template[perm], indices, indptr), shape=shape)
+            self._P = sp.csc_matrix(shape[1:] * 2)
+            self._cones = [clarabel.PSDTriangleConeT(self.k + 1) for _ in range(1 + len(self._nf))]
+            if T:
+                self._cones.append(clarabel.NonnegativeConeT(T))
+            self._settings = _settings(self.tol)
+            self._struct = (perm, template, g_slots, h_slots, bvec, qvec, N)
+        return self._struct
+
+    def solve(self, mean: np.ndarray, cov: np.ndarray) -> UnionSolution:
+        """The exact worst-case probability of the union at one step (see :func:`union_sdp`)."""
+        if self._fallback:
+            return union_sdp(mean, cov, self.obstacles, tol=self.tol)
+        import clarabel
+
+        mean = np.asarray(mean, dtype=float)
+        cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
+        n, k, V = self.n, self.k, self.V
+        for _, _, Rk, bk in self._kept:
+            if np.all(Rk @ mean <= bk):
+                return self._trivial(1.0, "inside")
+        ybar = V.T @ mean
+        cy = V.T @ cov @ V
+        cy = 0.5 * (cy + cy.T)
+        tr = float(np.trace(cy))
+        if tr <= 1e-300 * max(1.0, float(np.trace(cov))) or tr <= 0.0:
+            return self._trivial(0.0, "deterministic")
+        if np.linalg.eigvalsh(cy)[0] < _JITTER * tr:
+            cy = cy + _JITTER * tr * np.eye(k)
+        L = np.linalg.cholesky(cy)
+        perm, template, g_slots, h_slots, bvec, qvec, N = self._solver_parts()
+        vv = template.copy()
+        scales = []
+        for (_, _, Rk, bk), RV, gs, hs in zip(self._kept, self._RV, g_slots, h_slots, strict=True):
+            Gt = RV @ L
+            scale = np.linalg.norm(Gt, axis=1)
+            vv[gs] = (-(Gt / scale[:, None]) / np.sqrt(2.0)).ravel()
+            vv[hs] = (bk - Rk @ mean) / scale
+            scales.append(scale)
+        self._A.data[:] = vv[perm]
+        sol = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings).solve()
+        x = np.asarray(sol.x)
+        m1 = k + 1
+        Mz = _smat(x[:N], m1)
+        tau_full = [np.zeros(c) for c in self.row_counts]
+        t0 = N
+        for (i, rows, _, _), F, scale in zip(self._kept, self._nf, scales, strict=True):
+            tau_full[i][rows] = x[t0:t0 + F] / scale
+            t0 += F
+        Tm = np.zeros((k + 1, n + 1))
+        Linv = np.linalg.inv(L)
+        Tm[:k, :n] = Linv @ V.T
+        Tm[:k, n] = -Linv @ ybar
+        Tm[k, n] = 1.0
+        M = Tm.T @ Mz @ Tm
+        return UnionSolution(value=float(min(max(float(sol.obj_val), 0.0), 1.0)), M=0.5 * (M + M.T),
+                             tau=tuple(tau_full), status=str(sol.status), dim=k,
+                             solve_time=float(sol.solve_time))
+
+    def _trivial(self, value: float, status: str) -> UnionSolution:
+        M = np.zeros((self.n + 1, self.n + 1))
+        if value >= 1.0:
+            M[self.n, self.n] = 1.0
+        return UnionSolution(value=value, M=M, tau=tuple(np.zeros(c) for c in self.row_counts),
+                             status=status, dim=self.k, solve_time=0.0)
+
+
 # --------------------------------------------------------------------------------------------------
 # cheap bounds
 # --------------------------------------------------------------------------------------------------
