@@ -71,6 +71,9 @@ DONE, NEED_ROOM, STOPPED = 0, 1, 2
 
 #: Wall time a chunk aims at (s): short enough for Ctrl-C, a time budget and a progress bar.
 CHUNK_SECONDS = 0.03
+#: Below this many iterations a process that has not loaded the compiled code yet runs the
+#: Python loop (loading costs about as much as this many Python iterations).
+MIN_ITERATIONS = 300
 
 
 class LoopProblem(NamedTuple):
@@ -951,6 +954,11 @@ def is_compiled() -> bool:
         return bool(_marker().exists())
     except (OSError, AttributeError):
         return False
+
+
+def is_loaded() -> bool:
+    """Whether this process has the compiled loop in memory already."""
+    return bool(run_iterations.signatures) if HAVE_NUMBA else False
 
 
 def compile_now() -> None:

@@ -83,7 +83,8 @@ class Planner:
         Which implementation runs the iterations: the compiled one (:mod:`ofdr.planning.compiled`,
         the same tree, faster) where it supports the problem, or this module's Python loop (the
         reference). ``compiled`` refuses a problem it does not support. ``auto`` uses the compiled
-        loop once its code is cached; before that (the first use after installing) it runs the
+        loop for runs of :data:`~ofdr.planning.compiled.MIN_ITERATIONS` iterations or more (or
+        with a time budget, or once the process has loaded it) once its code is cached; before that (the first use after installing) it runs the
         Python loop and compiles in a background process (``OFDR_COMPILE=foreground``: compile
         now, in this process).
 
@@ -145,10 +146,14 @@ class Planner:
             why = compiled.supports(self)
             if why is not None and loop == "compiled":
                 raise ValueError(f"the compiled loop does not support this problem: {why}")
-            if why is None and (loop == "compiled" or compiled.compile_mode() == "foreground"
-                                or compiled.is_compiled()):
+            # Loading the compiled code into a process costs ~0.1 s, ~500 Python iterations: short
+            # runs in a fresh process take the Python loop (the same tree either way).
+            worth = (compiled.is_loaded() or options.time_budget is not None
+                     or options.iterations >= compiled.MIN_ITERATIONS)
+            if why is None and (loop == "compiled" or (worth and (compiled.compile_mode() == "foreground"
+                                                                  or compiled.is_compiled()))):
                 self._compiled = compiled.CompiledLoop(self)
-            elif why is None:  # first use: the same tree from the Python loop, compiled meanwhile
+            elif why is None and worth:  # first use: the same tree from the Python loop, compiled meanwhile
                 compiled.start_background_compile()
         self.loop = "python" if self._compiled is None else "compiled"
 
