@@ -43,6 +43,7 @@ def _assert_same_tree(a: Planner, b: Planner) -> None:
     sa, sb = a.stats.to_dict(), b.stats.to_dict()
     for key in ("iterations", "nearest_infeasible", "nodes_added", "rewires_tried", "rewires_accepted",
                 "rewires_rejected_infeasible", "rewires_rejected_cost", "stop_reason", "sdp_solves",
+                "edges_propagated",
                 "certified"):
         assert sa[key] == sb[key], key
     ha, hb = sa["best_cost_history"], sb["best_cost_history"]
@@ -220,3 +221,13 @@ def test_default_loop_is_compiled_where_supported():
     assert pl.loop == ("compiled" if HAVE_NUMBA else "python")
     pl.run(termination=IterationLimit(5))
     assert pl.stats.iterations == 5
+
+
+@needs_numba
+def test_lazy_checks_check_fewer_edges_for_the_same_tree():
+    """Candidates in cost order until a feasible one, rewires only where the cost would drop:
+    the same propagations and tree, far fewer checks."""
+    ref, fast = _pair("paper", 1200, mode="dr", risk_allocation="per-obstacle", seed=0)
+    _assert_same_tree(ref, fast)
+    assert fast.stats.edges_propagated == ref.stats.edges_propagated == ref.stats.edges_checked
+    assert fast.stats.edges_checked < 0.5 * ref.stats.edges_checked

@@ -63,7 +63,8 @@ if TYPE_CHECKING:
 COST_RTOL = 1e-12
 
 # Counters (``LoopState.counters``), in the order of PlannerStats' fields.
-C_ITER, C_NEAREST_INF, C_ADDED, C_TRIED, C_ACCEPTED, C_REJ_INF, C_REJ_COST, C_HIST, C_STOP = range(9)
+(C_ITER, C_NEAREST_INF, C_ADDED, C_TRIED, C_ACCEPTED, C_REJ_INF, C_REJ_COST, C_HIST, C_STOP, C_PROP,
+ C_CHECK) = range(11)
 # Indices into ``LoopState.meta``.
 M_N, M_MAXDEPTH, M_BEST = range(3)
 # Why a chunk returned.
@@ -242,8 +243,9 @@ def _node_coords(P, z, out):
 
 
 @njit
-def _propagate(P, m0, px, py, out):
+def _propagate(P, S, m0, px, py, out):
     """Per-step means ``out (T + 1, nz)`` of the edge from ``m0`` steering to ``(px, py)``."""
+    S.counters[C_PROP] += 1
     nz = P.nz
     C = P.PhiT.shape[1]
     for c in range(C):
@@ -330,6 +332,7 @@ def _feasible(P, S, X, means, keys, risk, srisk, smeth):
 
     ``risk (T1, n_obs)`` and, for the union bound, ``srisk``/``smeth (T1,)`` are written.
     """
+    S.counters[C_CHECK] += 1
     if not P.union:
         ok, _ = check_edge(means, keys, S.sigma_fm, S.inv_sigma_fm, P.check, risk, X.step_ok,
                            X.segment_ok, X.s, X.kap)
@@ -435,13 +438,14 @@ def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ec
         for b in range(begin_level, end):
             a = slot[b]
             kid = ids[b]
-            _propagate(P, sm[a, T1 - 1], S.target[kid, 0], S.target[kid, 1], sm[b])
+            _propagate(P, S, sm[a, T1 - 1], S.target[kid, 0], S.target[kid, 1], sm[b])
             k0 = sk[a, T1 - 1]
             for t in range(T1):
                 sk[b, t] = k0 + t
         # Feasibility of the whole level first (as the Python loop), then its costs.
         if P.union:
             for b in range(begin_level, end):  # the screen of every edge, then exact decisions
+                S.counters[C_CHECK] += 1
                 if not _union_screen(P, S, X, sm[b], sk[b], sr[b], ss[b], sh[b]):
                     S.counters[C_REJ_INF] += 1
                     return False
@@ -528,7 +532,7 @@ def _rewire(P, S, X, new, others, n_others):
     k0 = S.keys[new, T1 - 1]
     for k in range(n_others):
         j = others[k]
-        _propagate(P, m0, S.target[j, 0], S.target[j, 1], em[k])
+        _propagate(P, S, m0, S.target[j, 0], S.target[j, 1], em[k])
         for t in range(T1):
             ek[k, t] = k0 + t
         ecost[k] = _length(P, em[k])
@@ -596,7 +600,7 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
         c = cand[a]
         if c == nearest:
             k_nearest = a
-        _propagate(P, S.means[c, T1 - 1], p[0], p[1], cm[a])
+        _propagate(P, S, S.means[c, T1 - 1], p[0], p[1], cm[a])
         k0 = S.keys[c, T1 - 1]
         for t in range(T1):
             ck[a, t] = k0 + t
@@ -789,7 +793,7 @@ class CompiledLoop:
         for i in range(tree.n):  # the root (and any nodes grown before)
             z = tree.means[i, -1]
             self.grid.add(i, pl._coords(z[None])[0], z[pl.pos])
-        self.counters = np.zeros(9, dtype=np.int64)
+        self.counters = np.zeros(11, dtype=np.int64)
         self.hist_it = np.zeros(64, dtype=np.int64)
         self.hist_cost = np.zeros(64)
         self.meta = np.zeros(3, dtype=np.int64)
@@ -831,7 +835,8 @@ class CompiledLoop:
         st = pl.stats
         c = self.counters
         c[:] = (st.iterations, st.nearest_infeasible, st.nodes_added, st.rewires_tried,
-                st.rewires_accepted, st.rewires_rejected_infeasible, st.rewires_rejected_cost, 0, 0)
+                st.rewires_accepted, st.rewires_rejected_infeasible, st.rewires_rejected_cost, 0, 0,
+                st.edges_propagated, st.edges_checked)
         h = st.best_cost_history
         c[C_HIST] = len(h)
         if h:
@@ -860,6 +865,7 @@ class CompiledLoop:
         t.max_depth = int(self.meta[M_MAXDEPTH])
         (st.iterations, st.nearest_infeasible, st.nodes_added, st.rewires_tried, st.rewires_accepted,
          st.rewires_rejected_infeasible, st.rewires_rejected_cost) = (int(v) for v in c[:7])
+        st.edges_propagated, st.edges_checked = int(c[C_PROP]), int(c[C_CHECK])
         h = int(c[C_HIST])
         st.best_cost_history = [(int(i), float(v)) for i, v in zip(self.hist_it[:h], self.hist_cost[:h],
                                                                     strict=True)]

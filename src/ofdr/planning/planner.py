@@ -59,6 +59,12 @@ class PlannerStats:
     sdp_seconds: float = 0.0
     certified: int = 0
     """Union bound: beliefs decided by an earlier SDP's quadratic (no new solve)."""
+    edges_propagated: int = 0
+    """Edges whose beliefs were computed (candidate parents, rewire candidates, subtree edges)."""
+    edges_checked: int = 0
+    """Edges risk-checked: all propagated ones in the Python loop, only those whose outcome can
+    matter in the compiled loop (the nearest, then candidates in cost order until a feasible one;
+    rewire candidates that would lower a cost; subtree edges)."""
     best_cost_history: list[tuple[int, float]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -198,6 +204,9 @@ class Planner:
     ) -> tuple[EdgeBeliefs, EdgeCheck]:
         """Propagate a batch of edges and check them (Algorithm 2's steer + risk test)."""
         edges = self.propagator.propagate(start_means, start_keys, targets)
+        n = edges.means.shape[0]
+        self.stats.edges_propagated += n
+        self.stats.edges_checked += n
         return edges, self.checker.check(edges)
 
     def _cost_rises(self, new: np.ndarray, old: np.ndarray) -> np.ndarray:
