@@ -49,7 +49,6 @@ def main() -> None:
     args = ap.parse_args()
     try:
         import bench_ompl
-
         import ompl  # noqa: F401
         from ompl import util as ou
 
@@ -81,12 +80,14 @@ def main() -> None:
         for name in names:
             ts = [t for t, _ in rows[name]]
             vs = f"{med[name] / med['OMPL RRT*']:8.2f}" if have_ompl else "       -"
-            print(f"{name:32s} {med[name] / n_it * 1e6:8.1f} {min(ts) / n_it * 1e6:7.1f}..{max(ts) / n_it * 1e6:7.1f} "
+            lo, hi = min(ts) / n_it * 1e6, max(ts) / n_it * 1e6
+            print(f"{name:32s} {med[name] / n_it * 1e6:8.1f} {lo:7.1f}..{hi:7.1f} "
                   f"{statistics.median(n for _, n in rows[name]):7.0f} {vs}")
         print(f"ratio dr (union) / dr/per-obstacle: {med['dr (union)'] / med['dr/per-obstacle']:.2f}")
         if n_it <= 1200:
             for name in ("det", "dr/per-obstacle"):
-                print(f"speed-up of the compiled loop, {name}: {med[name + ' [python loop]'] / med[name]:.1f}x")
+                ratio = med[name + " [python loop]"] / med[name]
+                print(f"speed-up of the compiled loop, {name}: {ratio:.1f}x")
     if args.long:
         ts = []
         for seed in range(3):

@@ -4,8 +4,9 @@ Run:  python benchmarks/bench_scaling.py [--iterations 1000,10000,100000] [--mod
           [--risk-allocation per-obstacle] [--out benchmarks/scaling.png]
 
 Each size runs in a fresh subprocess (so peak RSS is that run's own). The planner records the
-wall time at checkpoints through its callback, so the per-iteration cost at every tree size is
-visible; the figure plots it (log-log) together with the mean near-set size.
+wall time at checkpoints through its progress hook, so the per-iteration cost at every tree size
+is visible; the figure plots it (log-log) together with the edges propagated and checked per
+iteration (candidate parents, rewire candidates, re-propagated subtrees).
 """
 
 from __future__ import annotations
@@ -23,25 +24,17 @@ import ofdr
 from ofdr.options import PlannerOptions
 from ofdr.planning.planner import Planner
 n, mode, alloc = int(sys.argv[1]), sys.argv[2], sys.argv[3]
-ofdr.plan("paper", mode="det", iterations=20)  # compile / warm caches outside the timing
+ofdr.plan("paper", mode="det", iterations=400)  # load the compiled code outside the timing
 pl = Planner(ofdr.scenarios.paper(), PlannerOptions(mode=mode, risk_allocation=alloc, iterations=n))
 marks, t0 = [], time.perf_counter()
-near_sizes = []
-orig_near = pl._near
-def near(q):
-    r = orig_near(q)
-    near_sizes.append(r.size)
-    return r
-pl._near = near
-checkpoints = set(int(x) for x in np.unique(np.geomspace(100, n, 30).astype(int)))
-def cb(it, p):
-    if it in checkpoints:
-        marks.append((it, time.perf_counter() - t0, p.tree.n, float(np.mean(near_sizes[-100:]))))
-pl.run(cb)
+def progress(it, p):  # every few tens of milliseconds
+    s = p.stats
+    marks.append((it, time.perf_counter() - t0, p.tree.n, s.edges_propagated, s.edges_checked))
+pl.run(progress=progress)
 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 best = pl.best_node()
 print(json.dumps({"iterations": n, "planning_s": pl.elapsed, "nodes": pl.tree.n, "marks": marks,
-                  "peak_rss_mb": rss, "rewires": pl.stats.rewires_accepted,
+                  "peak_rss_mb": rss, "rewires": pl.stats.rewires_accepted, "loop": pl.loop,
                   "cost": None if best is None else float(pl.tree.cost[best])}))
 """
 
@@ -75,15 +68,20 @@ def main() -> None:
 
     big = max(runs, key=lambda r: r["iterations"])
     m = np.array(big["marks"])
-    it, t, nodes, near = m[:, 0], m[:, 1], m[:, 2], m[:, 3]
-    per_it = np.diff(t) / np.diff(it) * 1e6
+    m = m[m[:, 0] >= 100]
+    # Windows of about a tenth of a decade of iterations.
+    keep = np.unique(np.searchsorted(m[:, 0], np.geomspace(m[0, 0], m[-1, 0], 30)))
+    m = m[np.minimum(keep, len(m) - 1)]
+    it, t, nodes, prop, chk = m[:, 0], m[:, 1], m[:, 2], m[:, 3], m[:, 4]
+    d_it = np.diff(it)
+    per_it = np.diff(t) / d_it * 1e6
     fig, ax = plt.subplots(figsize=(6, 4.2))
     ax.loglog(nodes[1:], per_it, "o-", label="time per iteration (µs)")
-    ax.loglog(nodes[1:], near[1:], "s--", label="mean near-set size")
-    ref = per_it[0] * (near[1:] / near[1]) * np.log(nodes[1:]) / np.log(nodes[1])
-    ax.loglog(nodes[1:], ref, "k:", label="∝ near-set size × log n (target bound)")
+    ax.loglog(nodes[1:], np.diff(prop) / d_it, "s--", label="edges propagated per iteration")
+    ax.loglog(nodes[1:], np.diff(chk) / d_it, "^:", label="edges checked per iteration")
     ax.set_xlabel("tree nodes n")
-    ax.set_title(f"{args.mode}/{args.risk_allocation} on paper, {big['iterations']} iterations", fontsize=9)
+    ax.set_title(f"{args.mode}/{args.risk_allocation} on paper, {big['iterations']} iterations "
+                 f"({big['loop']} loop)", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
     fig.savefig(args.out, dpi=130, bbox_inches="tight")

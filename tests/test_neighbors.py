@@ -105,7 +105,8 @@ def test_grid_matches_brute_force_under_adds_moves_and_rebuilds(kind):
             for r in (0.05, 0.4, 2.0, np.inf):
                 np.testing.assert_array_equal(grid.within(q @ M, qpos, r), np.flatnonzero(d <= r))
             for k in (1, 7, 40):
-                np.testing.assert_array_equal(grid.k_nearest(q @ M, qpos, k), np.argsort(d, kind="stable")[:k])
+                want = np.argsort(d, kind="stable")[:k]
+                np.testing.assert_array_equal(grid.k_nearest(q @ M, qpos, k), want)
     assert grid.rebuilds >= 4, "the test must exercise re-sizing"
     assert grid.arrays.head[-1] >= 0, "and points outside the box"
 

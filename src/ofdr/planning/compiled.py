@@ -751,9 +751,13 @@ class CompiledLoop:
     _next_handle = 1
 
     def __init__(self, planner: Planner) -> None:
+        from ofdr.belief.linear import LinearPropagator
+
         self.planner = pl = planner
         o, sc, m = pl.options, pl.scenario, pl.model
         prop = pl.propagator
+        assert isinstance(prop, LinearPropagator)  # supports() said so
+        self._prop = prop
         smp = pl.sample
         chk = pl.checker
         (glo, gspan, gn, go), (wlo, wspan, wn, wo) = smp._goal_box, smp._ws_box
@@ -773,14 +777,14 @@ class CompiledLoop:
                 ws_normals=chk._ws_normals, ws_offsets=chk._ws_offsets, pos0=0, pos1=1, alpha=chk.alpha,
                 n_between=0, ws_tol=0.0, jitter=0.0)
         ro = smp._reject_offsets
+        nf = m.face_normals.shape[1]
         self.problem = _normalised(LoopProblem(
             PhiT=prop.meanmap._PhiT, PsiT=prop.meanmap._PsiT, T=pl.T, nz=m.nz,
             pos0=pl.pos[0], pos1=pl.pos[1], metric=metric, lqr_metric=lqr, goal_bias=float(o.goal_bias),
             goal_lo=glo, goal_span=gspan, goal_normals=gn, goal_offsets=go,
             ws_lo=wlo, ws_span=wspan, ws_normals=wn, ws_offsets=wo,
-            reject_normals=np.ascontiguousarray(smp._reject_normals, dtype=float).reshape(
-                ro.shape[0], m.face_normals.shape[1], 2),
-            reject_offsets=np.ascontiguousarray(ro, dtype=float).reshape(ro.shape[0], m.face_normals.shape[1]),
+            reject_normals=np.asarray(smp._reject_normals, dtype=float).reshape(ro.shape[0], nf, 2),
+            reject_offsets=np.asarray(ro, dtype=float).reshape(ro.shape[0], nf),
             goal_centre=sc.goal.vertices.mean(axis=0), start_pos=np.asarray(sc.start_position, float),
             max_tries=MAX_TRIES, knearest=o.near == "knearest", gamma=float(o.gamma),
             mu_max=math.inf if o.mu_max is None else float(o.mu_max),
@@ -821,7 +825,7 @@ class CompiledLoop:
         need = (2 * tree.max_depth + 2) * T + 1
         store = pl.propagator.store
         if store.size < need + 4 * T:
-            pl.propagator.covariances.ensure(2 * need + 4 * T)
+            self._prop.covariances.ensure(2 * need + 4 * T)
         pl.checker.faces.sync()
         self.grid.prepare(n + 1)
         if self.hist_it.shape[0] < len(pl.stats.best_cost_history) + chunk + 1:
@@ -943,7 +947,9 @@ def _marker() -> Any:
     for rel in _SOURCES:
         st = (root / rel).stat()
         h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
-    return Path(run_iterations._cache.cache_path) / f"ofdr-loop-{h.hexdigest()[:20]}.ok"
+    dispatcher: Any = run_iterations  # a numba dispatcher (its cache knows where it lives)
+    cache = dispatcher._cache
+    return Path(cache.cache_path) / f"ofdr-loop-{h.hexdigest()[:20]}.ok"
 
 
 def compile_mode() -> str:
@@ -964,7 +970,7 @@ def is_compiled() -> bool:
 
 def is_loaded() -> bool:
     """Whether this process has the compiled loop in memory already."""
-    return bool(run_iterations.signatures) if HAVE_NUMBA else False
+    return bool(getattr(run_iterations, "signatures", ())) if HAVE_NUMBA else False
 
 
 def compile_now() -> None:
@@ -976,8 +982,8 @@ def compile_now() -> None:
     from ofdr.planning.planner import Planner
 
     sc = ofdr.scenarios.get("paper")
-    for kw in (dict(mode="det"), dict(mode="dr")):
-        Planner(sc, PlannerOptions(iterations=3, **kw), loop="compiled").run()
+    for mode in ("det", "dr"):
+        Planner(sc, PlannerOptions(mode=mode, iterations=3), loop="compiled").run()
     marker = _marker()
     tmp = marker.with_name(marker.name + f".{os.getpid()}.tmp")
     tmp.write_text("the compiled OFDR-RRT* loop is cached for these sources\n")

@@ -90,9 +90,9 @@ class Planner:
         the same tree, faster) where it supports the problem, or this module's Python loop (the
         reference). ``compiled`` refuses a problem it does not support. ``auto`` uses the compiled
         loop for runs of :data:`~ofdr.planning.compiled.MIN_ITERATIONS` iterations or more (or
-        with a time budget, or once the process has loaded it) once its code is cached; before that (the first use after installing) it runs the
-        Python loop and compiles in a background process (``OFDR_COMPILE=foreground``: compile
-        now, in this process).
+        with a time budget, or once the process has loaded it) once its code is cached; before
+        that (the first use after installing) it runs the Python loop and compiles in a
+        background process (``OFDR_COMPILE=foreground``: compile now, in this process).
 
     Attributes
     ----------
