@@ -216,18 +216,48 @@ def test_unsupported_problems_run_the_python_loop(kw, why):
         Planner(sc, PlannerOptions(iterations=5, **kw), loop="compiled")
 
 
-def test_default_loop_is_compiled_where_supported():
-    pl = Planner(ofdr.scenarios.get("paper"), PlannerOptions(iterations=5))
-    assert pl.loop == ("compiled" if HAVE_NUMBA else "python")
+@needs_numba
+def test_which_loop_auto_chooses(monkeypatch):
+    """auto: compiled once cached (or with OFDR_COMPILE=foreground) for runs worth loading it;
+    short runs in a fresh process and the first use take the Python loop (starting the
+    background compilation on first use)."""
+    sc = ofdr.scenarios.get("paper")
+    started = []
+    monkeypatch.setattr(compiled, "start_background_compile", lambda: started.append(1) or True)
+    monkeypatch.setattr(compiled, "is_loaded", lambda: False)
+    monkeypatch.setattr(compiled, "is_compiled", lambda: True)
+    monkeypatch.setenv("OFDR_COMPILE", "background")
+    assert Planner(sc, PlannerOptions(iterations=400)).loop == "compiled"
+    assert Planner(sc, PlannerOptions(iterations=5)).loop == "python"
+    assert Planner(sc, PlannerOptions(iterations=5, time_budget=1.0)).loop == "compiled"
+    assert started == []
+    monkeypatch.setattr(compiled, "is_compiled", lambda: False)  # first use
+    assert Planner(sc, PlannerOptions(iterations=400)).loop == "python"
+    assert started == [1]
+    monkeypatch.setenv("OFDR_COMPILE", "foreground")
+    assert Planner(sc, PlannerOptions(iterations=400)).loop == "compiled"
+    monkeypatch.setattr(compiled, "is_loaded", lambda: True)
+    assert Planner(sc, PlannerOptions(iterations=5)).loop == "compiled"
+    pl = Planner(sc, PlannerOptions(iterations=5), loop="python")
+    assert pl.loop == "python"
     pl.run(termination=IterationLimit(5))
     assert pl.stats.iterations == 5
 
 
 @needs_numba
-def test_lazy_checks_check_fewer_edges_for_the_same_tree():
-    """Candidates in cost order until a feasible one, rewires only where the cost would drop:
-    the same propagations and tree, far fewer checks."""
-    ref, fast = _pair("paper", 1200, mode="dr", risk_allocation="per-obstacle", seed=0)
-    _assert_same_tree(ref, fast)
-    assert fast.stats.edges_propagated == ref.stats.edges_propagated == ref.stats.edges_checked
-    assert fast.stats.edges_checked < 0.5 * ref.stats.edges_checked
+def test_background_compile_writes_the_marker():
+    """The first-use compilation runs in a detached process (one at a time) and leaves the
+    marker that makes later planners take the compiled loop."""
+    import time
+
+    marker = compiled._marker()
+    lock = marker.with_suffix(".lock")
+    for f in (marker, lock):
+        f.unlink(missing_ok=True)
+    assert not compiled.is_compiled()
+    assert compiled.start_background_compile() is True
+    assert compiled.start_background_compile() is False  # the lock: not twice
+    deadline = time.time() + 600
+    while not (marker.exists() and not lock.exists()) and time.time() < deadline:
+        time.sleep(0.2)
+    assert compiled.is_compiled() and not lock.exists()

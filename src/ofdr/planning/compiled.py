@@ -998,6 +998,8 @@ def start_background_compile() -> bool:
     import sys
     import time as _time
 
+    if not os.path.basename(sys.executable).lower().startswith("python"):
+        return False  # embedded interpreters (no `python -m` to start): compile on explicit request
     try:
         lock = _marker().with_suffix(".lock")
         if lock.exists() and _time.time() - lock.stat().st_mtime < _LOCK_SECONDS:
