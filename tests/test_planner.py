@@ -234,3 +234,13 @@ def test_neighbour_index_matches_terminal_means_after_a_run(paper):
         np.testing.assert_allclose(pl.index.points[:n], coords, atol=1e-12)
         for i in range(0, n, 7):  # the queries find each node where it now is
             assert i in pl.index.within(coords[i], 1e-9)
+
+
+def test_plan_takes_the_root_belief_as_a_keyword(paper):
+    a = ofdr.plan(paper, root="stationary", mode="det", iterations=30)
+    b = ofdr.plan(paper.replace(root="stationary"), mode="det", iterations=30)
+    assert a.scenario.root == "stationary" == b.scenario.root
+    np.testing.assert_array_equal(a.root_cov, b.root_cov)
+    assert not np.array_equal(a.root_cov, ofdr.plan(paper, mode="det", iterations=30).root_cov)
+    with pytest.raises(ofdr.ScenarioError, match="root"):
+        ofdr.plan(paper, root="sideways", iterations=5)

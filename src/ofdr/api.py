@@ -22,6 +22,7 @@ def resolve_options(scenario: Scenario, **options: Any) -> PlannerOptions:
 def plan(
     scenario: Scenario | str | Path = "paper",
     *,
+    root: str | None = None,
     callback: Callback | None = None,
     **options: Any,
 ) -> PlanResult:
@@ -31,6 +32,9 @@ def plan(
     ----------
     scenario : Scenario, str or path
         A scenario, the name of a built-in one (``"paper"``, ``"paper-code"``) or a TOML file.
+    root : {"measured", "prior", "stationary"}, optional
+        The root belief (default: the scenario's), as ``scenario.replace(root=...)`` and the CLI's
+        ``--root``.
     callback : callable, optional
         ``callback(iteration, planner)`` after every iteration; return True to stop early.
     **options
@@ -51,6 +55,8 @@ def plan(
         from ofdr.problem.builtin import get
 
         scenario = get(scenario)
+    if root is not None:
+        scenario = scenario.replace(root=root)
     opts = resolve_options(scenario, **options)
     planner = Planner(scenario, opts)
     planner.run(callback)
