@@ -1,4 +1,4 @@
-"""Command-line interface: ``ofdr plan``, ``ofdr compare``, ``ofdr validate``, ``ofdr scenarios``.
+"""Command-line interface: ``ofdr plan``, ``compare``, ``validate``, ``sweep``, ``scenarios``.
 
 Conventions shared by every command:
 
@@ -502,6 +502,71 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return 130 if report.interrupted else 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from ofdr.sweep.run import run_sweep
+    from ofdr.sweep.spec import SweepError, grid_text, load_spec
+
+    if args.workers is not None and args.scheduler is not None:
+        raise OptionError("--workers: contradicts --scheduler (a running cluster has its own workers); "
+                          "give one of them")
+    if args.workers is not None and args.workers < 0:
+        raise OptionError(f"--workers: must be >= 0 (0: run in this process), got {args.workers}")
+    spec = load_spec(args.spec)  # every check before any work, the output directory's included
+    try:  # Dask and pyarrow are the extra `sweep`: say so before anything starts
+        import distributed  # noqa: F401
+        import pyarrow  # noqa: F401
+    except ImportError as err:
+        raise SweepError(f"sweep: needs {err.name} (pip install 'ofdr[sweep]')") from None
+
+    def opened(spec: Any, state: Any) -> None:
+        if state.dropped:
+            print(f"ofdr: note: --force: dropped {state.dropped} records of runs not in this spec",
+                  file=sys.stderr)
+        if state.previous:
+            print(f"ofdr: resuming {args.out}: {state.previous} of {len(spec.runs)} runs already "
+                  "done, not redone", file=sys.stderr)
+
+    client = None
+    if args.scheduler is not None:
+        from distributed import Client
+
+        try:
+            client = Client(args.scheduler, timeout=args.connect_timeout)
+        except (OSError, TimeoutError, ValueError) as err:
+            why = " ".join(str(err).split())
+            raise OptionError(f"--scheduler: cannot connect to {args.scheduler} ({why}); is `dask scheduler` "
+                              "running there?") from None
+    if not args.quiet:
+        where = (f"the cluster at {args.scheduler}" if client is not None else "this process"
+                 if args.workers == 0 else f"{args.workers or 'one per core:'} local worker process(es)")
+        print(f"{spec.name}: {grid_text(spec.runs)} on {where}", file=sys.stderr)
+    try:
+        res = run_sweep(spec, client, out=args.out, workers=None if client is not None else args.workers,
+                        force=args.force, quiet=args.quiet, figure=not args.no_figure, on_open=opened)
+    finally:
+        if client is not None:
+            client.close()
+    from ofdr.sweep.summary import table_rows
+
+    if res.summary:
+        _print_table(table_rows(res.summary, spec.families))
+    failed = [r for r in res.records if r["status"] != "ok"]
+    for r in failed[:5]:
+        print(f"ofdr: run {r['key']} ({r['scenario']}, {r['planner']}, alpha {r['alpha']:g}, seed "
+              f"{r['seed']}) failed: {r['error']}", file=sys.stderr)
+    if len(failed) > 5:
+        print(f"ofdr: {len(failed) - 5} more runs failed (status = 'error' in runs.parquet)", file=sys.stderr)
+    print(f"{res.ran} runs done now, {res.previous} before, {len(res.records)} of {len(spec.runs)} in "
+          f"{res.out / 'runs.parquet'} ({len(failed)} failed); {res.wall_s:.1f} s")
+    for p in res.files:
+        print(f"wrote {p}")
+    if res.interrupted:
+        print(f"ofdr: interrupted; {len(spec.runs) - len(res.records)} runs not done; the same command "
+              "resumes", file=sys.stderr)
+        return 130
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from ofdr.problem.builtin import BUILTIN, get
 
@@ -531,7 +596,7 @@ def _reword(message: str, prog: str) -> str:
     if message.startswith("the following arguments are required:"):
         names = message.split(":", 1)[1].strip()
         if names == "command":
-            return f"command: missing; give one of plan, compare, validate, scenarios ({help_hint})"
+            return f"command: missing; give one of plan, compare, validate, sweep, scenarios ({help_hint})"
         return f"{names}: missing ({help_hint})"
     if message.startswith("ambiguous option: "):
         option, _, rest = message[len("ambiguous option: "):].partition(" ")
@@ -629,6 +694,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="directory for validate.json and validate.png")
     p.add_argument("--no-figure", action="store_true", help="do not draw the figure")
     p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("sweep", help="a campaign of plans and Monte Carlo checks from a spec file, on Dask")
+    p.add_argument("spec", help="sweep spec (TOML, see README: Campaigns)")
+    p.add_argument("--out", required=True,
+                   help="directory for runs.parquet, summary.csv, summary.png, benchmark.db, sweep.json; "
+                   "finished runs found there are not redone")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local Dask worker processes (default: one per core; 0: run in this process)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="use the running Dask cluster at ADDRESS (tcp://host:8786) instead of local workers")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="seconds to wait for --scheduler (default 10)")
+    p.add_argument("--force", action="store_true",
+                   help="--out holds results of another spec: keep the runs both specs share, drop the rest")
+    p.add_argument("--no-figure", action="store_true", help="do not draw summary.png")
+    quiet(p)
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios")
     p.add_argument("--dump", metavar="NAME", help="print a scenario as TOML (a template to edit)")
