@@ -511,7 +511,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                           "give one of them")
     if args.workers is not None and args.workers < 0:
         raise OptionError(f"--workers: must be >= 0 (0: run in this process), got {args.workers}")
+    from ofdr.results.files import check_output_dir
+    from ofdr.sweep.records import SWEEP_FILES
+
     spec = load_spec(args.spec)  # every check before any work, the output directory's included
+    check_output_dir(args.out, SWEEP_FILES)
     try:  # Dask and pyarrow are the extra `sweep`: say so before anything starts
         import distributed  # noqa: F401
         import pyarrow  # noqa: F401

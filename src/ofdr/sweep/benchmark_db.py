@@ -11,7 +11,8 @@ The schema is the one OMPL's ``ompl_benchmark_statistics.py`` writes from benchm
   its resolved options (α and seed left out: they vary over experiments and runs);
 * ``runs(id, experimentid, plannerid, <property columns>)`` — one row per run, with OMPL's usual
   ``time`` (planning s), ``solved``, ``best_cost``, ``graph_states`` (nodes), ``status`` (an ENUM
-  whose values are in ``enums``) and the risk fields as further properties: ``seed``, ``steps``,
+  whose values are in ``enums``) and the risk fields as further properties: ``seed``, ``run_key``
+  (the record's ``key`` in ``runs.parquet``), ``steps``,
   ``min_clearance``, ``max_step_risk`` and per noise family ``F`` (``-``, ``:`` and ``.`` become
   ``_``: ``worst_case``) ``F_worst_violation``, ``F_ci_low``, ``F_ci_high``, ``F_worst_ratio``,
   ``F_path_collision``, ``F_exceeds_alpha``;
@@ -65,7 +66,7 @@ def properties(families: Sequence[str]) -> list[tuple[str, str, str | None]]:
         ("time", "REAL", "planning_s"), ("solved", "BOOLEAN", "goal_reached"), ("best_cost", "REAL", "cost"),
         ("graph_states", "INTEGER", "nodes"), ("status", "ENUM", None),
         # VARCHAR: a planner seed may exceed SQLite's signed 64-bit INTEGER.
-        ("seed", "VARCHAR(24)", "seed"), ("steps", "INTEGER", "steps"),
+        ("seed", "VARCHAR(24)", "seed"), ("run_key", "VARCHAR(16)", "key"), ("steps", "INTEGER", "steps"),
         ("min_clearance", "REAL", "min_clearance"), ("max_step_risk", "REAL", "max_step_risk"),
     ]
     for fam in families:

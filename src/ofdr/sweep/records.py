@@ -296,6 +296,8 @@ class RecordStore:
         except OSError as err:
             raise OutputError(f"{self.out}: cannot be created ({err.strerror or err})") from None
         self._lock_fd = self._lock()
+        for tmp in (self.out / PARTS).glob(".*.tmp"):  # a part being written when a sweep was killed
+            tmp.unlink(missing_ok=True)
         try:
             self.state = self._open(force)
         except BaseException:
@@ -362,14 +364,15 @@ class RecordStore:
 
     def add(self, record: Mapping[str, Any]) -> None:
         """Write one finished run's record (a part file, atomically) and keep it."""
-        rec = dict(record)
-        rec["index"] = self._index[rec["key"]]
+        key = str(record["key"])
+        rec = {name: record.get(name) for name in self.schema.names}
+        rec["index"] = self._index[key]
         data = parquet_bytes(table([rec], self.families))
         try:
-            atomic_write_bytes(self.out / PARTS / f"{rec['key']}.parquet", data)
+            atomic_write_bytes(self.out / PARTS / f"{key}.parquet", data)
         except OSError as err:
             raise OutputError(f"{self.out / PARTS}: could not write: {err.strerror or err}") from None
-        self.records[rec["key"]] = rec
+        self.records[key] = rec
         if time.monotonic() - self._last_consolidated > CONSOLIDATE_EVERY_S:
             self.consolidate()
 

@@ -39,12 +39,10 @@ from ofdr.sweep.records import (
     base_record,
     error_text,
     plan_fields,
+    read_records,
     validation_fields,
 )
 from ofdr.sweep.spec import RunSpec, SweepError, SweepSpec, load_spec
-
-#: A function that runs one run (a seam for tests: serial sweeps can be given another).
-Executor = Callable[[RunSpec, Scenario], dict[str, Any]]
 
 
 def _now() -> datetime.datetime:
@@ -200,11 +198,10 @@ def _progress(total: int, initial: int, name: str, quiet: bool) -> Any:
                 dynamic_ncols=True, smoothing=0.1)
 
 
-def _serial(todo: list[RunSpec], spec: SweepSpec, store: RecordStore, bar: Any,
-            executor: Executor) -> dict[str, float]:
+def _serial(todo: list[RunSpec], spec: SweepSpec, store: RecordStore, bar: Any) -> dict[str, float]:
     warm = {"local": warm_up(_modes(spec))}
     for run in todo:
-        store.add(executor(run, spec.scenarios[run.scenario]))
+        store.add(execute_run(run, spec.scenarios[run.scenario]))
         bar.update(1)
     return warm
 
@@ -253,7 +250,6 @@ def run_sweep(
     force: bool = False,
     quiet: bool = True,
     figure: bool = True,
-    executor: Executor | None = None,
     on_open: Callable[[SweepSpec, StoreState], None] | None = None,
 ) -> SweepResult:
     """Run a campaign: every run of the spec not yet finished in ``out``; then the summary files.
@@ -276,8 +272,6 @@ def run_sweep(
         No progress bar (it is drawn on stderr when it is a terminal).
     figure : bool
         Write ``summary.png``.
-    executor : callable, optional
-        Serial runs only (``workers=0``): run one run (default :func:`execute_run`).
     on_open : callable, optional
         ``on_open(spec, state)`` once the output directory is open, before any run (the CLI's
         "resuming" note).
@@ -303,8 +297,6 @@ def run_sweep(
     if client is not None and workers is not None:
         raise SweepError("--workers: contradicts --scheduler (a running cluster has its own workers); "
                          "give one")
-    if executor is not None and not (client is None and workers == 0):
-        raise SweepError("executor: only serial sweeps (workers=0) take an executor")
     store = RecordStore(out, spec, force=force)
     try:
         if on_open is not None:
@@ -317,7 +309,7 @@ def run_sweep(
         with _progress(len(spec.runs), len(spec.runs) - len(todo), spec.name, quiet) as bar:
             try:
                 if todo and client is None and workers == 0:
-                    warm = _serial(todo, spec, store, bar, executor or execute_run)
+                    warm = _serial(todo, spec, store, bar)
                 elif todo and client is None:
                     n = workers if workers is not None else (os.cpu_count() or 1)
                     with _local_client(n) as local:
@@ -327,8 +319,8 @@ def run_sweep(
             except KeyboardInterrupt:
                 interrupted = True
         wall = time.perf_counter() - t0
-        store.consolidate()
-        records = store.ordered()
+        # The records as stored (every column, types as read back): what a later reader gets.
+        records = read_records(store.consolidate())
         rows, files = write_outputs(store.out, records, spec.families, figure_too=figure)
         import tomli_w
 

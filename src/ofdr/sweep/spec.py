@@ -62,8 +62,9 @@ DEFAULT_MODES = ("det", "cc", "dr", "dr/per-obstacle")
 DEFAULT_NOISE = ("gaussian", "sparse", "worst-case")
 DEFAULT_SAMPLES = 10000
 
-#: Most runs one spec may expand to (a typo such as ``seeds = 1e6`` should not start a year of work).
-MAX_RUNS = 1_000_000
+#: Most runs one spec may expand to (checking them takes about 0.25 ms each; a typo such as
+#: ``seeds = 1000000`` should not start a year of work).
+MAX_RUNS = 100_000
 
 
 class _Strict(BaseModel):
@@ -224,7 +225,7 @@ def _fail(source: str, key: str, what: str) -> SweepError:
 def _format_pydantic(err: ValidationError, source: str) -> str:
     from ofdr.problem.files import _format_pydantic as fmt
 
-    return fmt(err, source)
+    return fmt(err, source).replace("the README's scenario format", "the README's sweep spec format")
 
 
 def _is_number(v: Any) -> bool:
