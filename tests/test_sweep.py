@@ -152,7 +152,8 @@ def test_planner_arena_database(serial):
                                                                             f"ofdr {ofdr.__version__}", 3)]
     got = con.execute("SELECT r.run_key, e.name, p.name, r.seed, r.solved, r.best_cost, r.graph_states, "
                       "r.status, r.gaussian_worst_violation FROM runs r "
-                      "JOIN experiments e ON r.experimentid = e.id JOIN plannerConfigs p ON r.plannerid = p.id ORDER BY r.id").fetchall()
+                      "JOIN experiments e ON r.experimentid = e.id "
+                      "JOIN plannerConfigs p ON r.plannerid = p.id ORDER BY r.id").fetchall()
     assert len(got) == 12
     by_key = {r["key"]: r for r in res.records}
     for key, *row in got:
@@ -161,7 +162,8 @@ def test_planner_arena_database(serial):
                               int(rec["goal_reached"]), rec["cost"], rec["nodes"],
                               0 if rec["goal_reached"] else 1, rec["gaussian.worst_violation"])
     assert not by_key
-    enums = con.execute("SELECT value, description FROM enums WHERE name = 'status' ORDER BY value").fetchall()
+    enums = con.execute("SELECT value, description FROM enums WHERE name = 'status' "
+                        "ORDER BY value").fetchall()
     assert enums == [(0, "solved"), (1, "no path to the goal"), (2, "error")]
     assert con.execute("SELECT count(*) FROM plannerConfigs").fetchone()[0] == 2
     con.close()
