@@ -146,7 +146,8 @@ class SweepResult:
     interrupted : bool
         Stopped by Ctrl-C before every run was finished.
     wall_s : float
-        Wall time of running (from the first task submitted to the last result).
+        Wall time of the runs: from handing out the first run (after the cluster started and its
+        workers warmed up) to the last record written.
     warm_up_s : dict
         Per worker, the seconds its warm-up took.
     files : list of pathlib.Path
@@ -198,8 +199,10 @@ def _progress(total: int, initial: int, name: str, quiet: bool) -> Any:
                 dynamic_ncols=True, smoothing=0.1)
 
 
-def _serial(todo: list[RunSpec], spec: SweepSpec, store: RecordStore, bar: Any) -> dict[str, float]:
+def _serial(todo: list[RunSpec], spec: SweepSpec, store: RecordStore, bar: Any,
+            clock: list[float]) -> dict[str, float]:
     warm = {"local": warm_up(_modes(spec))}
+    clock.append(time.perf_counter())
     for run in todo:
         store.add(execute_run(run, spec.scenarios[run.scenario]))
         bar.update(1)
@@ -207,7 +210,7 @@ def _serial(todo: list[RunSpec], spec: SweepSpec, store: RecordStore, bar: Any) 
 
 
 def _distributed(todo: list[RunSpec], spec: SweepSpec, store: RecordStore, bar: Any,
-                 client: Any) -> dict[str, float]:
+                 client: Any, clock: list[float]) -> dict[str, float]:
     from distributed import as_completed
 
     client.register_plugin(_warm_plugin(_modes(spec)))
@@ -215,6 +218,7 @@ def _distributed(todo: list[RunSpec], spec: SweepSpec, store: RecordStore, bar: 
     scattered = {name: client.scatter(sc, broadcast=True) for name, sc in spec.scenarios.items()
                  if any(r.scenario == name for r in todo)}
     session = uuid.uuid4().hex[:8]  # task keys are global on a shared scheduler
+    clock.append(time.perf_counter())
     runs: dict[str, RunSpec] = {}
     futures = []
     for run in todo:
@@ -305,20 +309,20 @@ def run_sweep(
         interrupted = False
         warm: dict[str, float] = {}
         ran0 = len(store.records)
-        t0 = time.perf_counter()
+        clock: list[float] = []  # when the first run was handed out (after start-up and warm-up)
         with _progress(len(spec.runs), len(spec.runs) - len(todo), spec.name, quiet) as bar:
             try:
                 if todo and client is None and workers == 0:
-                    warm = _serial(todo, spec, store, bar)
+                    warm = _serial(todo, spec, store, bar, clock)
                 elif todo and client is None:
                     n = workers if workers is not None else (os.cpu_count() or 1)
                     with _local_client(n) as local:
-                        warm = _distributed(todo, spec, store, bar, local)
+                        warm = _distributed(todo, spec, store, bar, local, clock)
                 elif todo:
-                    warm = _distributed(todo, spec, store, bar, client)
+                    warm = _distributed(todo, spec, store, bar, client, clock)
             except KeyboardInterrupt:
                 interrupted = True
-        wall = time.perf_counter() - t0
+        wall = time.perf_counter() - clock[0] if clock else 0.0
         # The records as stored (every column, types as read back): what a later reader gets.
         records = read_records(store.consolidate())
         rows, files = write_outputs(store.out, records, spec.families, figure_too=figure)
