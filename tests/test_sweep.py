@@ -196,6 +196,11 @@ def test_a_failing_run_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch, 
     con = sqlite3.connect(tmp_path / "out" / "benchmark.db")
     assert con.execute("SELECT count(*) FROM runs WHERE status = 2 AND solved IS NULL").fetchone()[0] == 2
     con.close()
+    # a failed run is a finished run, unless asked
+    monkeypatch.setattr(ofdr, "plan", real)
+    assert ofdr.sweep(tmp_path / "spec.toml", out=tmp_path / "out", workers=0).ran == 0
+    again = ofdr.sweep(tmp_path / "spec.toml", out=tmp_path / "out", workers=0, retry_failed=True)
+    assert (again.previous, again.ran, again.failed) == (10, 2, 0)
 
 
 def test_resume_does_not_redo_finished_runs_and_a_changed_spec_needs_force(tmp_path, monkeypatch, capsys):

@@ -546,7 +546,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{spec.name}: {grid_text(spec.runs)} on {where}", file=sys.stderr)
     try:
         res = run_sweep(spec, client, out=args.out, workers=None if client is not None else args.workers,
-                        force=args.force, quiet=args.quiet, figure=not args.no_figure, on_open=opened)
+                        force=args.force, retry_failed=args.retry_failed, quiet=args.quiet,
+                        figure=not args.no_figure, on_open=opened)
     finally:
         if client is not None:
             client.close()
@@ -712,6 +713,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for --scheduler (default 10)")
     p.add_argument("--force", action="store_true",
                    help="--out holds results of another spec: keep the runs both specs share, drop the rest")
+    p.add_argument("--retry-failed", action="store_true",
+                   help="run again the runs recorded as failed (by default a failed run is finished)")
     p.add_argument("--no-figure", action="store_true", help="do not draw summary.png")
     quiet(p)
     p.set_defaults(func=cmd_sweep)

@@ -34,8 +34,8 @@ __all__ = ["sweep", "load_spec", "read_records", "SweepSpec", "RunSpec", "Valida
 
 
 def sweep(spec: str | Path | Mapping[str, Any] | SweepSpec, client: Any = None, *, out: str | Path,
-          workers: int | None = None, force: bool = False, quiet: bool = True, figure: bool = True,
-          **kwargs: Any) -> SweepResult:
+          workers: int | None = None, force: bool = False, retry_failed: bool = False, quiet: bool = True,
+          figure: bool = True, **kwargs: Any) -> SweepResult:
     """Run a campaign (see :func:`ofdr.sweep.run.run_sweep`, which documents every argument).
 
     Parameters
@@ -54,8 +54,8 @@ def sweep(spec: str | Path | Mapping[str, Any] | SweepSpec, client: Any = None, 
     """
     from ofdr.sweep.run import run_sweep
 
-    return run_sweep(spec, client, out=out, workers=workers, force=force, quiet=quiet, figure=figure,
-                     **kwargs)
+    return run_sweep(spec, client, out=out, workers=workers, force=force, retry_failed=retry_failed,
+                     quiet=quiet, figure=figure, **kwargs)
 
 
 def read_records(path: str | Path) -> list[dict[str, Any]]:

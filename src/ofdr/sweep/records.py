@@ -376,6 +376,12 @@ class RecordStore:
         if time.monotonic() - self._last_consolidated > CONSOLIDATE_EVERY_S:
             self.consolidate()
 
+    def forget(self, keys: Iterable[str]) -> None:
+        """Treat these runs as not finished (their records are replaced when they finish again)."""
+        for k in list(keys):
+            self.records.pop(k, None)
+            self.state.previous -= 1
+
     def ordered(self) -> list[dict[str, Any]]:
         """The finished runs' records in grid order."""
         return sorted(self.records.values(), key=lambda r: self._index[r["key"]])

@@ -252,6 +252,7 @@ def run_sweep(
     out: str | Path,
     workers: int | None = None,
     force: bool = False,
+    retry_failed: bool = False,
     quiet: bool = True,
     figure: bool = True,
     on_open: Callable[[SweepSpec, StoreState], None] | None = None,
@@ -272,6 +273,9 @@ def run_sweep(
     force : bool
         Accept an ``out`` holding results of another spec (keep the runs both specs share, drop
         the rest).
+    retry_failed : bool
+        Run again the runs recorded as failed (``status = "error"``); by default a failed run is a
+        finished run.
     quiet : bool
         No progress bar (it is drawn on stderr when it is a terminal).
     figure : bool
@@ -303,6 +307,8 @@ def run_sweep(
                          "give one")
     store = RecordStore(out, spec, force=force)
     try:
+        if retry_failed:
+            store.forget([k for k, r in store.records.items() if r["status"] != "ok"])
         if on_open is not None:
             on_open(spec, store.state)
         todo = [r for r in spec.runs if r.key not in store.done]
@@ -322,6 +328,11 @@ def run_sweep(
                     warm = _distributed(todo, spec, store, bar, client, clock)
             except KeyboardInterrupt:
                 interrupted = True
+            except OSError as err:  # distributed's CommClosedError is one: the cluster went away
+                store.consolidate()
+                raise SweepError(f"sweep: lost the Dask cluster ({' '.join(str(err).split())}); the "
+                                 f"{len(store.records)} finished runs are kept in {store.out}; the same "
+                                 "command resumes") from None
         wall = time.perf_counter() - clock[0] if clock else 0.0
         # The records as stored (every column, types as read back): what a later reader gets.
         records = read_records(store.consolidate())

@@ -136,6 +136,7 @@ def figure(records: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any
            families: Sequence[str]) -> Any:
     """``summary.png``'s :class:`matplotlib.figure.Figure` (see the module docstring)."""
     from matplotlib.figure import Figure
+    from matplotlib.ticker import NullLocator
 
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     planners = list(dict.fromkeys(r["planner"] for r in rows))
@@ -190,6 +191,9 @@ def figure(records: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any
         for row_axes in axes[:, j]:
             if log_x:
                 row_axes.set_xscale("log")
+            # Ticks at the campaign's α values, written as they are in the spec.
+            row_axes.set_xticks(alphas_all, [f"{a:g}" for a in alphas_all])
+            row_axes.xaxis.set_minor_locator(NullLocator())
             row_axes.tick_params(labelsize=7)
         axes[-1, j].set_xlabel("α", fontsize=8)
     return fig
