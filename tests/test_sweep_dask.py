@@ -124,3 +124,28 @@ def test_sigkill_of_the_sweep_then_resume(tmp_path, capsys):
     # and the records are those of one uninterrupted sweep
     whole = ofdr.sweep(spec, out=tmp_path / "whole", workers=0)
     assert strip(after) == strip(whole.records)
+
+
+def test_ctrl_c_of_a_distributed_sweep_writes_what_finished(tmp_path):
+    """SIGINT to the whole process group, as Ctrl-C in a terminal: exit 130, no worker tracebacks."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SPEC.replace('scenarios = ["paper", "open.toml"]', 'scenarios = ["paper"]')
+                    .replace("seeds = 2", "seeds = 8").replace("iterations = 150", "iterations = 300")
+                    .replace('noise = ["worst-case"]', 'noise = ["gaussian"]'))
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "ofdr", "sweep", str(spec), "--out", str(out), "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(argv, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 120
+    while not list((out / "parts").glob("*.parquet")) and proc.poll() is None:
+        assert time.monotonic() < deadline, "the sweep wrote no records in 120 s"
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert "ofdr: interrupted;" in stderr and "the same command resumes" in stderr
+    done = ofdr.sweep.read_records(out / "runs.parquet")
+    assert 1 <= len(done) < 32
+    assert f"{len(done)} of 32 in" in stdout
+    assert (out / "summary.csv").is_file() and (out / "benchmark.db").is_file()

@@ -541,8 +541,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             raise OptionError(f"--scheduler: cannot connect to {args.scheduler} ({why}); is `dask scheduler` "
                               "running there?") from None
     if not args.quiet:
+        import os
+
+        n = args.workers if args.workers is not None else os.cpu_count() or 1
         where = (f"the cluster at {args.scheduler}" if client is not None else "this process"
-                 if args.workers == 0 else f"{args.workers or 'one per core:'} local worker process(es)")
+                 if n == 0 else f"{n} local worker process{'es' if n > 1 else ''}"
+                 + (" (one per core)" if args.workers is None else ""))
         print(f"{spec.name}: {grid_text(spec.runs)} on {where}", file=sys.stderr)
     try:
         res = run_sweep(spec, client, out=args.out, workers=None if client is not None else args.workers,

@@ -22,8 +22,10 @@ from __future__ import annotations
 import datetime
 import logging
 import os
+import signal
 import socket
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping
@@ -172,6 +174,21 @@ class SweepResult:
 
 
 @contextmanager
+def _children_ignore_ctrl_c() -> Iterator[None]:
+    """Start processes with SIGINT ignored (inherited; Python then installs no KeyboardInterrupt
+    handler): Ctrl-C in a terminal reaches the whole process group, and the client, not each
+    worker, should handle it — cancel, close the cluster, write what finished."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+@contextmanager
 def _local_client(workers: int) -> Iterator[Any]:
     import dask
     from distributed import Client, LocalCluster
@@ -179,8 +196,9 @@ def _local_client(workers: int) -> Iterator[Any]:
     # A run whose worker dies is redone once, then recorded as failed (the issue's rule).
     with dask.config.set({"distributed.scheduler.allowed-failures": 1,
                           "distributed.worker.daemon": False}):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+        with _children_ignore_ctrl_c():
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.ERROR)
         try:
             client = Client(cluster)
             try:
