@@ -89,11 +89,18 @@ def execute_run(run: RunSpec, scenario: Scenario) -> dict[str, Any]:
 
 
 def warm_up(modes: list[tuple[str, str, str]]) -> float:
-    """Plan a few iterations in each (mode, bound, allocation): numba compiles (or loads from its
-    disk cache) the kernels these runs use, once per process. Returns the seconds it took."""
+    """Load the compiled planner loop and plan a few iterations in each (mode, bound, allocation):
+    numba compiles (or loads from its disk cache) the code these runs use, once per process.
+    Returns the seconds it took."""
     import ofdr
+    from ofdr.planning import compiled
 
     t0 = time.perf_counter()
+    if compiled.HAVE_NUMBA:
+        try:  # the compiled planner loop: loaded from numba's cache, or compiled (~40 s) once
+            compiled.compile_now()
+        except Exception:  # noqa: BLE001 - best effort, as below: the Python loop grows the same trees
+            pass
     for mode, bound, alloc in modes:
         try:
             ofdr.plan("paper", mode=mode, risk_bound=bound, risk_allocation=alloc, iterations=30)
