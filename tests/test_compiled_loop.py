@@ -59,6 +59,7 @@ def _pair(scenario: str, iterations: int, **kw) -> tuple[Planner, Planner]:
     assert ref.loop == "python" and fast.loop == "compiled"
     ref.run()
     fast.run()
+    assert ref.stats.loop == "python" and fast.stats.loop == "compiled"
     return ref, fast
 
 
@@ -212,7 +213,7 @@ def test_unsupported_problems_run_the_python_loop(kw, why):
     assert pl.loop == "python"
     reason = compiled.supports(pl)
     assert reason is not None and (why in reason or not HAVE_NUMBA)
-    with pytest.raises(ValueError, match="compiled loop does not support"):
+    with pytest.raises(ofdr.OptionError, match="compiled loop does not support"):
         Planner(sc, PlannerOptions(iterations=5, **kw), loop="compiled")
 
 
@@ -244,6 +245,36 @@ def test_which_loop_auto_chooses(monkeypatch):
     assert pl.stats.iterations == 5
 
 
+def test_bad_loop_and_compile_mode_are_clear_errors(monkeypatch):
+    sc = ofdr.scenarios.get("paper")
+    with pytest.raises(ofdr.OptionError, match="loop: must be"):
+        Planner(sc, PlannerOptions(iterations=5), loop="fast")
+    if HAVE_NUMBA:
+        monkeypatch.setenv("OFDR_COMPILE", "fg")
+        with pytest.raises(ofdr.OptionError, match="OFDR_COMPILE: must be background, foreground or off"):
+            Planner(sc, PlannerOptions(iterations=400))
+
+
+@needs_numba
+def test_no_compiled_loop_when_numbas_jit_is_disabled(monkeypatch):
+    import numba
+
+    monkeypatch.setattr(numba.config, "DISABLE_JIT", True)
+    pl = Planner(ofdr.scenarios.get("paper"), PlannerOptions(iterations=400))
+    assert pl.loop == "python" and "JIT" in compiled.supports(pl)
+
+
+@needs_numba
+def test_a_compiled_run_writes_the_marker_and_off_starts_nothing(monkeypatch):
+    marker = compiled._marker()
+    marker.unlink(missing_ok=True)
+    pl = Planner(ofdr.scenarios.get("paper"), PlannerOptions(iterations=20), loop="compiled")
+    pl.run()
+    assert compiled.is_compiled()
+    monkeypatch.setenv("OFDR_COMPILE", "off")
+    assert compiled.start_background_compile() is False
+
+
 @needs_numba
 def test_background_compile_writes_the_marker():
     """The first-use compilation runs in a detached process (one at a time) and leaves the
@@ -251,8 +282,8 @@ def test_background_compile_writes_the_marker():
     import time
 
     marker = compiled._marker()
-    lock = marker.with_suffix(".lock")
-    for f in (marker, lock):
+    lock, log = marker.with_suffix(".lock"), marker.with_suffix(".log")
+    for f in (marker, lock, marker.with_suffix(".failed")):
         f.unlink(missing_ok=True)
     assert not compiled.is_compiled()
     assert compiled.start_background_compile() is True
@@ -261,3 +292,4 @@ def test_background_compile_writes_the_marker():
     while not (marker.exists() and not lock.exists()) and time.time() < deadline:
         time.sleep(0.2)
     assert compiled.is_compiled() and not lock.exists()
+    assert "the compiled planner loop is cached" in log.read_text()

@@ -131,3 +131,21 @@ def test_grid_position_scale_is_a_lower_bound_of_the_metric():
         assert np.sqrt(xs @ P @ xs) == pytest.approx(s, rel=1e-6)
     assert position_scale(np.diag([1.0, 1.0, 0.0, 0.0]), (0, 1)) == pytest.approx(1.0, rel=1e-6)
     assert position_scale(np.diag([0.0, 1.0, 1.0, 1.0]), (0, 1)) == 0.0
+
+
+def test_grid_with_a_tiny_scale_still_finds_every_point():
+    """A scale so small that r / scale overflows an integer: the query covers every cell."""
+    from ofdr.planning.grid import GridIndex, position_scale
+
+    rng = np.random.default_rng(7)
+    for scale in (1e-200, 1e-12):
+        grid = GridIndex(2, (-1.0, 1.0, -1.0, 1.0), scale)
+        pts = rng.uniform(-1, 1, (50, 2))
+        for i, p in enumerate(pts):
+            grid.add(i, p * scale, p)
+        q = np.array([0.1, -0.2])
+        d = np.linalg.norm(pts * scale - q * scale, axis=1)
+        np.testing.assert_array_equal(grid.within(q * scale, q, 1.0), np.flatnonzero(d <= 1.0))
+        assert grid.nearest(q * scale, q) == int(np.argmin(d))
+    # an eigenvalue at rounding level of P is no bound: scan everything
+    assert position_scale(np.diag([1e-20, 1e-20, 1.0, 1.0]), (0, 1)) == 0.0

@@ -62,7 +62,8 @@ if TYPE_CHECKING:
 #: Relative tolerance of cost comparisons; the same as :data:`ofdr.planning.planner.COST_RTOL`.
 COST_RTOL = 1e-12
 
-# Counters (``LoopState.counters``), in the order of PlannerStats' fields.
+# Counters (``LoopState.counters``): PlannerStats' counters, then the best-cost history's length
+# (C_HIST) and the stop-request flag (C_STOP), then two more PlannerStats counters.
 (C_ITER, C_NEAREST_INF, C_ADDED, C_TRIED, C_ACCEPTED, C_REJ_INF, C_REJ_COST, C_HIST, C_STOP, C_PROP,
  C_CHECK) = range(11)
 # Indices into ``LoopState.meta``.
@@ -83,6 +84,7 @@ class LoopProblem(NamedTuple):
     PhiT: np.ndarray
     """``(nz, (T + 1) nz)``: means of an edge ``= m0 @ PhiT + target @ PsiT``."""
     PsiT: np.ndarray
+    """``(2, (T + 1) nz)``."""
     T: int
     nz: int
     pos0: int
@@ -92,18 +94,26 @@ class LoopProblem(NamedTuple):
     lqr_metric: bool
     goal_bias: float
     goal_lo: np.ndarray
+    """``(2,)`` corner of the goal's bounding box (the sampler's box)."""
     goal_span: np.ndarray
+    """``(2,)`` its size."""
     goal_normals: np.ndarray
+    """``(K, 2)`` goal half-spaces: inside ⇔ ``normals @ p <= offsets``."""
     goal_offsets: np.ndarray
+    """``(K,)``."""
     ws_lo: np.ndarray
+    """``(2,)`` the workspace's box, as for the goal."""
     ws_span: np.ndarray
     ws_normals: np.ndarray
     ws_offsets: np.ndarray
     reject_normals: np.ndarray
     """``(k, F, 2)`` static obstacles a sample must avoid."""
     reject_offsets: np.ndarray
+    """``(k, F)``."""
     goal_centre: np.ndarray
+    """``(2,)`` the sampler's fallback in the goal."""
     start_pos: np.ndarray
+    """``(2,)`` its fallback elsewhere."""
     max_tries: int
     knearest: bool
     gamma: float
@@ -121,7 +131,9 @@ class LoopProblem(NamedTuple):
 
 
 class LoopState(NamedTuple):
-    """Everything a run changes (the tree's own arrays, shared with :class:`BeliefTree`)."""
+    """Everything a run changes: the tree's own arrays (shared with
+    :class:`~ofdr.planning.tree.BeliefTree`, shapes as documented there, ``cap`` rows), the
+    bookkeeping arrays below, and read-only views of the covariance statistics."""
 
     target: np.ndarray
     parent: np.ndarray
@@ -142,11 +154,16 @@ class LoopState(NamedTuple):
     best_cost: np.ndarray
     """``(1,)``."""
     counters: np.ndarray
+    """``(11,)`` int64, see the ``C_*`` indices."""
     hist_it: np.ndarray
+    """``(h,)`` best-cost history: iteration numbers."""
     hist_cost: np.ndarray
+    """``(h,)`` and costs."""
     sigma_fm: np.ndarray
+    """``(n_keys, F * n_obs)`` face standard deviations per covariance key (face bound)."""
     inv_sigma_fm: np.ndarray
     relcov: np.ndarray
+    """``(n_keys, n_union, 2, 2)`` relative-position covariances per key (union bound)."""
     n_keys: int
     """Covariance rows available."""
     grid: GridArrays
@@ -257,6 +274,7 @@ def _propagate(P, S, m0, px, py, out):
 
 @njit
 def _length(P, means):
+    """Length of an edge's mean polyline, ``means (T + 1, nz)`` (the ``length`` edge cost)."""
     acc = 0.0
     for t in range(means.shape[0] - 1):
         dx = means[t + 1, P.pos0] - means[t, P.pos0]
@@ -267,6 +285,7 @@ def _length(P, means):
 
 @njit
 def _in_goal(P, z):
+    """Whether a mean ``z (nz,)`` lies in the goal polygon (boundary included)."""
     for k in range(P.goal_offsets.shape[0]):
         if not P.goal_normals[k, 0] * z[P.pos0] + P.goal_normals[k, 1] * z[P.pos1] - P.goal_offsets[k] <= 0.0:
             return False
@@ -274,6 +293,8 @@ def _in_goal(P, z):
 
 
 class Scratch(NamedTuple):
+    """Work arrays of one chunk (allocated once per :func:`run_iterations` call)."""
+
     s: np.ndarray
     kap: np.ndarray
     step_ok: np.ndarray
@@ -344,6 +365,7 @@ def _feasible(P, S, X, means, keys, risk, srisk, smeth):
 
 @njit
 def _offer_best(S, node):
+    """Make ``node`` (in the goal) the best if it is cheaper, or as cheap with a lower id."""
     c = S.cost[node]
     b = S.meta[M_BEST]
     if b < 0 or c < S.best_cost[0] or (c == S.best_cost[0] and node < b):
@@ -353,6 +375,7 @@ def _offer_best(S, node):
 
 @njit
 def _attach(S, i, parent):
+    """Append ``i`` to ``parent``'s children (:meth:`BeliefTree._attach`)."""
     S.next_sibling[i] = -1
     last = S.last_child[parent]
     if last < 0:
@@ -364,6 +387,7 @@ def _attach(S, i, parent):
 
 @njit
 def _detach(S, i):
+    """Remove ``i`` from its parent's children, keeping their order."""
     old = S.parent[i]
     prev = -1
     c = S.first_child[old]
@@ -381,6 +405,7 @@ def _detach(S, i):
 
 @njit
 def _argsort_stable(x, n):
+    """Stable argsort of ``x[:n]`` (ties keep their order, as numpy's stable sort)."""
     return np.argsort(x[:n], kind="mergesort")
 
 
@@ -554,7 +579,11 @@ def _rewire(P, S, X, new, others, n_others):
 
 @njit
 def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
-    """One iteration of Algorithm 1 (:meth:`Planner.step`)."""
+    """One iteration of Algorithm 1 (:meth:`Planner.step`).
+
+    ``near_buf (cap,)`` int64 and ``dbuf (cap,)`` are scratch for the neighbour queries;
+    ``anc (cap,)`` int64 marks the new node's ancestors with the iteration number.
+    """
     T1, nz, n_obs = P.T + 1, P.nz, P.n_obs
     S.counters[C_ITER] += 1
     p = _sample(rng, P)
@@ -693,6 +722,9 @@ def run_iterations(rng, P, S, first_iteration, n_iter, anc):
     done = 0
     while done < n_iter:
         n = S.meta[M_N]
+        # Keys of a node at depth d end at d·T (the root's key is 0). In one iteration the new node
+        # is at most max_depth + 1 deep, and a rewired subtree (moved under it) at most
+        # 2·max_depth + 1, so its edges need keys up to (2·max_depth + 1)·T; one T more as margin.
         need_keys = (2 * S.meta[M_MAXDEPTH] + 2) * P.T + 1
         if (n + 1 > cap or need_keys > S.n_keys or n + 1 > S.grid_limit
                 or S.counters[C_HIST] + 1 > S.hist_it.shape[0] or n + 1 > S.grid.nxt.shape[0]):
@@ -730,6 +762,8 @@ def supports(planner: Planner) -> str | None:
 
     if not HAVE_NUMBA:
         return "numba is not installed"
+    if numba.config.DISABLE_JIT:
+        return "numba's JIT is disabled (NUMBA_DISABLE_JIT)"
     if planner.options.kernel == "numpy":
         return "kernel = 'numpy'"
     if type(planner.propagator) is not LinearPropagator:
@@ -804,6 +838,7 @@ class CompiledLoop:
         self.best_cost = np.zeros(1)
         self._anc = np.full(tree.capacity, -1, dtype=np.int64)
         self.stop_requested = False
+        self._marked = False
 
     def _decide(self, *args: Any) -> int:
         if self.stop_requested:
@@ -891,6 +926,9 @@ class CompiledLoop:
                 finally:
                     # Also when Ctrl-C arrives as the call returns: the arrays are consistent.
                     self._sync_back()
+                if not self._marked:  # the code is compiled and cached now
+                    _write_marker()
+                    self._marked = True
                 if why == STOPPED or self.stop_requested:
                     return pl.stats.iterations - start, True
         finally:
@@ -953,19 +991,39 @@ def _marker() -> Any:
 
 
 def compile_mode() -> str:
-    """``OFDR_COMPILE``: ``background`` (default) or ``foreground``."""
+    """``OFDR_COMPILE``: ``background`` (default), ``foreground`` or ``off`` (never start a
+    compilation: the Python loop until the code is cached by other means)."""
     import os
 
-    mode = os.environ.get("OFDR_COMPILE", "background").strip().lower() or "background"
-    return mode if mode in ("background", "foreground") else "background"
+    from ofdr.errors import OptionError
+
+    mode = os.environ.get("OFDR_COMPILE", "").strip().lower() or "background"
+    if mode not in ("background", "foreground", "off"):
+        raise OptionError(f"OFDR_COMPILE: must be background, foreground or off, got {mode!r} "
+                          "(unset it for the default, background)")
+    return mode
 
 
 def is_compiled() -> bool:
     """Whether the loop's compiled code is cached (loading it then takes a fraction of a second)."""
     try:
         return bool(_marker().exists())
-    except (OSError, AttributeError):
+    except Exception:  # noqa: BLE001 - no cache to ask (JIT disabled, an unusual numba): not cached
         return False
+
+
+def _write_marker() -> None:
+    """Record that the compiled code is in numba's cache (after a successful compilation)."""
+    import os
+
+    try:
+        marker = _marker()
+        if not marker.exists():
+            tmp = marker.with_name(marker.name + f".{os.getpid()}.tmp")
+            tmp.write_text("the compiled OFDR-RRT* loop is cached for these sources\n")
+            os.replace(tmp, marker)
+    except OSError:  # an unwritable cache directory: numba could not cache either
+        pass
 
 
 def is_loaded() -> bool:
@@ -975,8 +1033,6 @@ def is_loaded() -> bool:
 
 def compile_now() -> None:
     """Compile the loop (one signature serves every scenario and option) and write the marker."""
-    import os
-
     import ofdr
     from ofdr.options import PlannerOptions
     from ofdr.planning.planner import Planner
@@ -984,40 +1040,73 @@ def compile_now() -> None:
     sc = ofdr.scenarios.get("paper")
     for mode in ("det", "dr"):
         Planner(sc, PlannerOptions(mode=mode, iterations=3), loop="compiled").run()
-    marker = _marker()
-    tmp = marker.with_name(marker.name + f".{os.getpid()}.tmp")
-    tmp.write_text("the compiled OFDR-RRT* loop is cached for these sources\n")
-    os.replace(tmp, marker)
+    _write_marker()
 
 
 def start_background_compile() -> bool:
-    """Start :func:`compile_now` in a detached process unless one started recently; returns
-    whether one was started."""
+    """Start :func:`compile_now` in a detached process unless one is running or failed for these
+    sources; returns whether one was started. Its output goes to ``ofdr-loop-*.log`` beside the
+    marker; a failure leaves ``ofdr-loop-*.failed`` (then no new attempt for these sources)."""
     import os
     import subprocess
     import sys
     import time as _time
 
+    if compile_mode() == "off":
+        return False
     if not os.path.basename(sys.executable).lower().startswith("python"):
         return False  # embedded interpreters (no `python -m` to start): compile on explicit request
     try:
-        lock = _marker().with_suffix(".lock")
-        if lock.exists() and _time.time() - lock.stat().st_mtime < _LOCK_SECONDS:
+        marker = _marker()
+        lock, failed = marker.with_suffix(".lock"), marker.with_suffix(".failed")
+        if failed.exists():
             return False
+        if lock.exists() and _time.time() - lock.stat().st_mtime >= _LOCK_SECONDS:
+            lock.unlink(missing_ok=True)  # a stale lock (its process died)
         lock.parent.mkdir(parents=True, exist_ok=True)
-        lock.write_text(str(os.getpid()))
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)  # one at a time, atomically
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        log = open(marker.with_suffix(".log"), "w")  # noqa: SIM115 - handed to the child
         env = dict(os.environ, OFDR_COMPILE="foreground")
-        subprocess.Popen([sys.executable, "-m", "ofdr.planning.compiled"], stdin=subprocess.DEVNULL,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+        subprocess.Popen([sys.executable, "-m", "ofdr.planning.compiled", "--background"],
+                         stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
                          start_new_session=True)
+        log.close()
         return True
-    except OSError:  # an unwritable cache, no way to start a process: stay with the Python loop
+    except Exception:  # noqa: BLE001 - no cache, no process: stay with the Python loop (same trees)
         return False
 
 
-if __name__ == "__main__":
-    compile_now()
+def _main(argv: list[str]) -> int:
+    """``python -m ofdr.planning.compiled``: compile now and say where the code is cached."""
+    import time as _time
+    import traceback
+
+    background = "--background" in argv
+    t0 = _time.perf_counter()
     try:
-        _marker().with_suffix(".lock").unlink()
-    except OSError:
-        pass
+        compile_now()
+    except Exception:  # noqa: BLE001 - reported (and, in the background, remembered)
+        text = traceback.format_exc()
+        print(text)
+        if background:
+            try:
+                _marker().with_suffix(".failed").write_text(text)
+            except OSError:
+                pass
+        return 1
+    finally:
+        if background:
+            try:
+                _marker().with_suffix(".lock").unlink(missing_ok=True)
+            except OSError:
+                pass
+    print(f"ofdr: the compiled planner loop is cached ({_time.perf_counter() - t0:.1f} s): {_marker()}")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(_main(sys.argv[1:]))

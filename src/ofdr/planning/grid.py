@@ -39,7 +39,9 @@ class GridArrays(NamedTuple):
     head: np.ndarray
     """``(n_cells + 1,)`` first point of each cell's list (-1: empty); the last one is the outliers'."""
     nxt: np.ndarray
+    """``(cap,)`` next point in the same cell's list (-1: last)."""
     prv: np.ndarray
+    """``(cap,)`` previous point in the same cell's list (-1: first)."""
     cell: np.ndarray
     """``(cap,)`` the cell of each point."""
     fparams: np.ndarray
@@ -162,7 +164,7 @@ def grid_nearest(G, qm, qx, qy):
                         if d < bd or (d == bd and j < best):
                             best, bd = j, d
                         j = G.nxt[j]
-                ix += step if step > 0 else 1
+                ix += step
     return best
 
 
@@ -188,10 +190,11 @@ def grid_within(G, qm, qx, qy, r, out):
             k += 1
         i = G.nxt[i]
     rp = r / scale
-    ix0 = max(int(math.floor((qx - rp - x0) / h)), 0)
-    ix1 = min(int(math.floor((qx + rp - x0) / h)), nx - 1)
-    iy0 = max(int(math.floor((qy - rp - y0) / h)), 0)
-    iy1 = min(int(math.floor((qy + rp - y0) / h)), ny - 1)
+    # Cell ranges clamped in floating point first: a huge rp must not overflow the int conversion.
+    ix0 = int(math.floor(min(max((qx - rp - x0) / h, 0.0), nx - 1.0)))
+    ix1 = int(math.floor(min(max((qx + rp - x0) / h, 0.0), nx - 1.0)))
+    iy0 = int(math.floor(min(max((qy - rp - y0) / h, 0.0), ny - 1.0)))
+    iy1 = int(math.floor(min(max((qy + rp - y0) / h, 0.0), ny - 1.0)))
     for iy in range(iy0, iy1 + 1):
         for ix in range(ix0, ix1 + 1):
             j = G.head[iy * nx + ix]
@@ -209,11 +212,10 @@ def _offer(kbest, kd, m, k, j, d):
     """Insert ``(d, j)`` into the sorted lists ``kd``/``kbest`` of length ``m`` (at most ``k``)."""
     if m == k and not (d < kd[m - 1] or (d == kd[m - 1] and j < kbest[m - 1])):
         return m
-    pos = m if m < k else k - 1
+    pos = m if m < k else k - 1  # a full list drops its last entry
     while pos > 0 and (kd[pos - 1] > d or (kd[pos - 1] == d and kbest[pos - 1] > j)):
-        if pos < k:
-            kd[pos] = kd[pos - 1]
-            kbest[pos] = kbest[pos - 1]
+        kd[pos] = kd[pos - 1]
+        kbest[pos] = kbest[pos - 1]
         pos -= 1
     kd[pos] = d
     kbest[pos] = j
@@ -253,7 +255,7 @@ def grid_knearest(G, qm, qx, qy, k, out, dbuf):
                     while j >= 0:
                         m = _offer(out, dbuf, m, k, j, _d2(G, j, qm))
                         j = G.nxt[j]
-                ix += step if step > 0 else 1
+                ix += step
     return m
 
 
@@ -277,6 +279,7 @@ class GridIndex:
     scale : float
         Lower bound of metric distance per unit of position distance (0: unknown, scan all).
     capacity : int
+        Points allocated at first (grown by doubling).
     """
 
     def __init__(self, dim: int, bounds: tuple[float, float, float, float], scale: float,
@@ -370,5 +373,8 @@ def position_scale(P: np.ndarray, position_index: tuple[int, ...] | list[int]) -
     if rest:
         S = S - P[np.ix_(pos, rest)] @ np.linalg.pinv(P[np.ix_(rest, rest)]) @ P[np.ix_(rest, pos)]
     lam = float(np.linalg.eigvalsh(0.5 * (S + S.T)).min())
+    # A value at rounding level of P is no bound at all: scan everything instead of pruning wrongly.
+    if not lam > 1e-12 * max(float(np.abs(P).max()), 1e-300):
+        return 0.0
     # A little below the computed value: the bound must hold despite rounding.
-    return math.sqrt(lam) * (1.0 - 1e-9) if lam > 0 else 0.0
+    return math.sqrt(lam) * (1.0 - 1e-9)

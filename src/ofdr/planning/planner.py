@@ -59,6 +59,8 @@ class PlannerStats:
     sdp_seconds: float = 0.0
     certified: int = 0
     """Union bound: beliefs decided by an earlier SDP's quadratic (no new solve)."""
+    loop: str = ""
+    """The implementation that ran the iterations: ``compiled`` or ``python``."""
     edges_propagated: int = 0
     """Edges whose beliefs were computed (candidate parents, rewire candidates, subtree edges)."""
     edges_checked: int = 0
@@ -145,13 +147,17 @@ class Planner:
         self.interrupted = False
         self._compiled: Any = None
         if loop not in ("auto", "compiled", "python"):
-            raise ValueError(f"loop must be 'auto', 'compiled' or 'python', not {loop!r}")
+            from ofdr.errors import OptionError
+
+            raise OptionError(f"loop: must be 'auto', 'compiled' or 'python', got {loop!r}")
         if loop != "python":
             from ofdr.planning import compiled
 
             why = compiled.supports(self)
             if why is not None and loop == "compiled":
-                raise ValueError(f"the compiled loop does not support this problem: {why}")
+                from ofdr.errors import OptionError
+
+                raise OptionError(f"loop: the compiled loop does not support this problem: {why}")
             # Loading the compiled code into a process costs ~0.1 s, ~500 Python iterations: short
             # runs in a fresh process take the Python loop (the same tree either way).
             worth = (compiled.is_loaded() or options.time_budget is not None
@@ -464,6 +470,7 @@ class Planner:
         self.interrupted = reason in INTERRUPTING
         st = self.stats
         st.stop_reason = reason
+        st.loop = self.loop
         st.sdp_solves, st.sdp_seconds = self.checker.sdp_solves, self.checker.sdp_seconds
         st.certified = getattr(self.checker, "certified", 0)
         self.elapsed += time.perf_counter() - t0

@@ -25,7 +25,14 @@ except ImportError:  # pragma: no cover
 
 
 def njit(f: F) -> F:
-    """Compile ``f`` with numba (cached on disk) when available; plain Python otherwise."""
+    """Compile ``f`` with numba (cached on disk) when available; plain Python otherwise.
+
+    Without a writable cache location (a read-only install and no writable home) numba refuses
+    ``cache=True``; the function is then compiled per process instead.
+    """
     if HAVE_NUMBA:
-        return numba.njit(cache=True, fastmath=False)(f)
+        try:
+            return numba.njit(cache=True, fastmath=False)(f)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            return numba.njit(cache=False, fastmath=False)(f)
     return f
