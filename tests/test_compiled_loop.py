@@ -28,16 +28,10 @@ def _assert_same_tree(a: Planner, b: Planner) -> None:
     n = ta.n
     for name in ("parent", "depth", "keys", "in_goal", "step_method"):
         np.testing.assert_array_equal(getattr(ta, name)[:n], getattr(tb, name)[:n], err_msg=name)
-    for name in ("cost", "edge_cost", "means", "target", "risk"):
-        np.testing.assert_allclose(getattr(ta, name)[:n], getattr(tb, name)[:n], rtol=1e-12, atol=1e-12,
-                                   err_msg=name)
-    # An SDP's value is as accurate as its solver (~1e-8): means equal to rounding give values
-    # equal to that; every other decided value to rounding.
-    from ofdr.risk.kernels import M_CERTIFICATE, M_SDP
-
-    solved = np.isin(ta.step_method[:n], [M_SDP, M_CERTIFICATE])
-    np.testing.assert_allclose(ta.step_risk[:n][solved], tb.step_risk[:n][solved], atol=1e-7)
-    np.testing.assert_allclose(ta.step_risk[:n][~solved], tb.step_risk[:n][~solved], rtol=1e-12, atol=1e-12)
+    # Both loops run the same compiled arithmetic (means, lengths, checks, the same SDP inputs):
+    # every number is bit-identical, not only the decisions.
+    for name in ("cost", "edge_cost", "means", "target", "risk", "step_risk"):
+        np.testing.assert_array_equal(getattr(ta, name)[:n], getattr(tb, name)[:n], err_msg=name)
     assert [ta.children(i) for i in range(n)] == [tb.children(i) for i in range(n)]
     assert a.goal_nodes == b.goal_nodes and a.best_node() == b.best_node()
     sa, sb = a.stats.to_dict(), b.stats.to_dict()
@@ -48,7 +42,7 @@ def _assert_same_tree(a: Planner, b: Planner) -> None:
         assert sa[key] == sb[key], key
     ha, hb = sa["best_cost_history"], sb["best_cost_history"]
     assert [i for i, _ in ha] == [i for i, _ in hb]
-    np.testing.assert_allclose([c for _, c in ha], [c for _, c in hb], rtol=1e-12)
+    assert [c for _, c in ha] == [c for _, c in hb]
 
 
 def _pair(scenario: str, iterations: int, **kw) -> tuple[Planner, Planner]:
@@ -250,6 +244,7 @@ def test_bad_loop_and_compile_mode_are_clear_errors(monkeypatch):
     with pytest.raises(ofdr.OptionError, match="loop: must be"):
         Planner(sc, PlannerOptions(iterations=5), loop="fast")
     if HAVE_NUMBA:
+        monkeypatch.setattr(compiled, "is_loaded", lambda: False)  # a fresh process
         monkeypatch.setenv("OFDR_COMPILE", "fg")
         with pytest.raises(ofdr.OptionError, match="OFDR_COMPILE: must be background, foreground or off"):
             Planner(sc, PlannerOptions(iterations=400))

@@ -20,6 +20,7 @@ from ofdr.belief.lqr import LQRGains, lqr_tracking
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.problem.model import StateModel
 from ofdr.problem.scenario import RobotModel, Scenario
+from ofdr.risk._jit import HAVE_NUMBA, njit
 
 
 def embed_gains(env: StateModel, gains: LQRGains) -> tuple[np.ndarray, np.ndarray]:
@@ -37,6 +38,35 @@ def embed_gains(env: StateModel, gains: LQRGains) -> tuple[np.ndarray, np.ndarra
     Kz[:, :, :n] = gains.K
     Fp = gains.F[:, :, list(env.position_index)]
     return Kz, Fp
+
+
+@njit
+def affine_means(m0, px, py, PhiT, PsiT, out):
+    """One edge's per-step means ``out (T + 1, nz) = m0 @ PhiT + (px, py) @ PsiT`` in plain loops.
+
+    The one implementation of the sum's order for the compiled paths (the batch kernel below and
+    the compiled planner loop), so that both loops compute bit-identical means.
+    """
+    nz = m0.shape[0]
+    for c in range(PhiT.shape[1]):
+        acc = 0.0
+        for k in range(nz):
+            acc += m0[k] * PhiT[k, c]
+        out[c // nz, c % nz] = acc + (px * PsiT[0, c] + py * PsiT[1, c])
+
+
+@njit
+def affine_means_batch(m0, targets, PhiT, PsiT):
+    """:func:`affine_means` of a batch: ``m0 (N or 1, nz)``, ``targets (N or 1, 2)`` ->
+    ``(N, T + 1, nz)`` (a single row is shared by every edge)."""
+    nz = PhiT.shape[0]
+    N = max(m0.shape[0], targets.shape[0])
+    out = np.empty((N, PhiT.shape[1] // nz, nz))
+    for n in range(N):
+        a = m0[n] if m0.shape[0] > 1 else m0[0]
+        p = targets[n] if targets.shape[0] > 1 else targets[0]
+        affine_means(a, p[0], p[1], PhiT, PsiT, out[n])
+    return out
 
 
 class MeanMap:
@@ -83,6 +113,10 @@ class MeanMap:
         numpy.ndarray, shape (N, T + 1, nz)
             Index 0 is ``m0`` itself.
         """
+        if HAVE_NUMBA:  # the compiled loop's arithmetic, to the last bit
+            return affine_means_batch(np.ascontiguousarray(m0, dtype=float),
+                                      np.ascontiguousarray(np.atleast_2d(target), dtype=float),
+                                      self._PhiT, self._PsiT)
         out = m0 @ self._PhiT + target @ self._PsiT
         return out.reshape(out.shape[0], self.horizon + 1, -1)
 

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from ofdr.belief.linear import affine_means
 from ofdr.planning.grid import (
     GridArrays,
     GridIndex,
@@ -263,13 +264,7 @@ def _node_coords(P, z, out):
 def _propagate(P, S, m0, px, py, out):
     """Per-step means ``out (T + 1, nz)`` of the edge from ``m0`` steering to ``(px, py)``."""
     S.counters[C_PROP] += 1
-    nz = P.nz
-    C = P.PhiT.shape[1]
-    for c in range(C):
-        acc = 0.0
-        for k in range(nz):
-            acc += m0[k] * P.PhiT[k, c]
-        out[c // nz, c % nz] = acc + (px * P.PsiT[0, c] + py * P.PsiT[1, c])
+    affine_means(m0, px, py, P.PhiT, P.PsiT, out)
 
 
 @njit

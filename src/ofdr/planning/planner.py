@@ -162,8 +162,9 @@ class Planner:
             # runs in a fresh process take the Python loop (the same tree either way).
             worth = (compiled.is_loaded() or options.time_budget is not None
                      or options.iterations >= compiled.MIN_ITERATIONS)
-            if why is None and (loop == "compiled" or (worth and (compiled.compile_mode() == "foreground"
-                                                                  or compiled.is_compiled()))):
+            if why is None and (loop == "compiled" or compiled.is_loaded()
+                                or (worth and (compiled.compile_mode() == "foreground"
+                                               or compiled.is_compiled()))):
                 self._compiled = compiled.CompiledLoop(self)
             elif why is None and worth:  # first use: the same tree from the Python loop, compiled meanwhile
                 compiled.start_background_compile()
