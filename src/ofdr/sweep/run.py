@@ -210,10 +210,21 @@ def _local_client(workers: int) -> Iterator[Any]:
             client = Client(cluster)
             try:
                 yield client
+            except KeyboardInterrupt:
+                _quiet_teardown()
+                raise
             finally:
                 client.close()
         finally:
             cluster.close()
+
+
+def _quiet_teardown() -> None:
+    """After Ctrl-C, closing the cluster cancels what was in flight; tornado and distributed then
+    log the cancelled callbacks' tracebacks (at ERROR level, which ``silence_logs`` keeps). They
+    are noise to a user who asked to stop: the sweep itself says what it kept."""
+    for name in ("tornado.application", "tornado.general", "asyncio", "distributed"):
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
 
 
 def _progress(total: int, initial: int, name: str, quiet: bool) -> Any:
