@@ -47,6 +47,7 @@ from ofdr.planning.grid import (
     position_scale,
 )
 from ofdr.planning.sampling import MAX_TRIES
+from ofdr.planning.tree import attach_child, detach_child
 from ofdr.risk._jit import HAVE_NUMBA, njit, numba
 from ofdr.risk.kernels import (
     M_UNDECIDED,
@@ -370,32 +371,34 @@ def _offer_best(S, node):
 
 @njit
 def _attach(S, i, parent):
-    """Append ``i`` to ``parent``'s children (:meth:`BeliefTree._attach`)."""
-    S.next_sibling[i] = -1
-    last = S.last_child[parent]
-    if last < 0:
-        S.first_child[parent] = i
-    else:
-        S.next_sibling[last] = i
-    S.last_child[parent] = i
+    """Append ``i`` to ``parent``'s children (:func:`ofdr.planning.tree.attach_child`)."""
+    attach_child(S.first_child, S.next_sibling, S.last_child, i, parent)
 
 
 @njit
 def _detach(S, i):
     """Remove ``i`` from its parent's children, keeping their order."""
-    old = S.parent[i]
-    prev = -1
-    c = S.first_child[old]
-    while c != i:
-        prev = c
-        c = S.next_sibling[c]
-    nxt = S.next_sibling[i]
-    if prev < 0:
-        S.first_child[old] = nxt
-    else:
-        S.next_sibling[prev] = nxt
-    if S.last_child[old] == i:
-        S.last_child[old] = prev
+    detach_child(S.first_child, S.next_sibling, S.last_child, S.parent, i)
+
+
+@njit
+def _write_edge(P, S, node, means, keys, risk, srisk, smeth):
+    """Store an edge's beliefs and risk records as node ``node``'s (the union's step records only
+    under the union bound, as :meth:`BeliefTree.add`)."""
+    S.means[node] = means
+    S.keys[node] = keys
+    S.risk[node] = risk
+    if P.union:
+        S.step_risk[node] = srisk
+        S.step_method[node] = smeth
+
+
+@njit
+def _edge_rows(n, T1, nz, n_obs):
+    """Rows for ``n`` edges: means ``(n, T1, nz)``, keys ``(n, T1)``, per-obstacle risk
+    ``(n, T1, n_obs)``, union step values ``(n, T1)`` and methods ``(n, T1)`` int8."""
+    return (np.empty((n, T1, nz)), np.empty((n, T1), np.int64), np.zeros((n, T1, n_obs)),
+            np.zeros((n, T1)), np.zeros((n, T1), np.int8))
 
 
 @njit
@@ -423,11 +426,7 @@ def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ec
     ids = np.empty(m, np.int64)
     slot = np.empty(m, np.int64)
     lvl = np.empty(m + 1, np.int64)
-    sm = np.empty((m, T1, nz))
-    sk = np.empty((m, T1), np.int64)
-    sr = np.empty((m, T1, n_obs))
-    ss = np.zeros((m, T1))
-    sh = np.zeros((m, T1), np.int8)
+    sm, sk, sr, ss, sh = _edge_rows(m, T1, nz, n_obs)
     se = np.empty(m)
     sc = np.empty(m)
     ids[0] = j
@@ -496,12 +495,7 @@ def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ec
     S.parent[j] = new
     for b in range(m):
         node = ids[b]
-        S.means[node] = sm[b]
-        S.keys[node] = sk[b]
-        S.risk[node] = sr[b]
-        if P.union:
-            S.step_risk[node] = ss[b]
-            S.step_method[node] = sh[b]
+        _write_edge(P, S, node, sm[b], sk[b], sr[b], ss[b], sh[b])
         S.edge_cost[node] = se[b]
         S.cost[node] = sc[b]
     depth = S.depth[new] + 1
@@ -539,11 +533,7 @@ def _rewire(P, S, X, new, others, n_others):
     """:meth:`Planner._rewire`: offer ``new`` as parent to ``others``, best gain first, checking
     an edge only when the cost would drop."""
     T1, nz, n_obs = P.T + 1, P.nz, P.n_obs
-    em = np.empty((n_others, T1, nz))
-    ek = np.empty((n_others, T1), np.int64)
-    er = np.zeros((n_others, T1, n_obs))
-    es = np.zeros((n_others, T1))
-    eh = np.zeros((n_others, T1), np.int8)
+    em, ek, er, es, eh = _edge_rows(n_others, T1, nz, n_obs)
     ecost = np.empty(n_others)
     new_cost = np.empty(n_others)
     neg_gain = np.empty(n_others)
@@ -613,11 +603,7 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
     if not has:
         cand[n_near] = nearest
     cand.sort()
-    cm = np.empty((n_cand, T1, nz))
-    ck = np.empty((n_cand, T1), np.int64)
-    cr = np.zeros((n_cand, T1, n_obs))
-    cs = np.zeros((n_cand, T1))
-    ch = np.zeros((n_cand, T1), np.int8)
+    cm, ck, cr, cs, ch = _edge_rows(n_cand, T1, nz, n_obs)
     costs = np.empty(n_cand)
     k_nearest = 0
     for a in range(n_cand):
@@ -649,12 +635,7 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
     S.depth[new] = S.depth[parent] + 1
     if S.depth[new] > S.meta[M_MAXDEPTH]:
         S.meta[M_MAXDEPTH] = S.depth[new]
-    S.means[new] = cm[b]
-    S.keys[new] = ck[b]
-    S.risk[new] = cr[b]
-    if P.union:
-        S.step_risk[new] = cs[b]
-        S.step_method[new] = ch[b]
+    _write_edge(P, S, new, cm[b], ck[b], cr[b], cs[b], ch[b])
     ec = costs[b] - S.cost[parent]
     S.edge_cost[new] = ec
     S.cost[new] = ec + S.cost[parent]
@@ -963,8 +944,8 @@ class CompiledLoop:
 # ``python -m ofdr.planning.compiled`` compiles now.
 
 #: Source files whose compiled code the loop uses (a change of any of them means a new compile).
-_SOURCES = ("planning/compiled.py", "planning/grid.py", "risk/kernels.py", "risk/union.py",
-            "risk/bounds.py", "risk/_jit.py")
+_SOURCES = ("planning/compiled.py", "planning/grid.py", "planning/tree.py", "belief/linear.py",
+            "risk/kernels.py", "risk/union.py", "risk/bounds.py", "risk/_jit.py")
 #: A background compilation younger than this (s) is not started again.
 _LOCK_SECONDS = 900.0
 

@@ -130,42 +130,12 @@ def _query_cell(qx, qy, fparams, iparams):
 
 @njit
 def grid_nearest(G, qm, qx, qy):
-    """Id of the point nearest to metric query ``qm`` (position ``(qx, qy)``); lowest id on ties."""
-    n = G.iparams[2]
-    nx, ny = G.iparams[0], G.iparams[1]
-    h, scale = G.fparams[2], G.fparams[3]
-    best, bd = -1, math.inf
-    if scale <= 0.0:  # the metric does not bound position: scan everything
-        for i in range(n):
-            d = _d2(G, i, qm)
-            if d < bd:
-                best, bd = i, d
-        return best
-    i = G.head[nx * ny]
-    while i >= 0:
-        d = _d2(G, i, qm)
-        if d < bd or (d == bd and i < best):
-            best, bd = i, d
-        i = G.nxt[i]
-    cx, cy, off = _query_cell(qx, qy, G.fparams, G.iparams)
-    for ring in range(max(nx, ny) + 1):
-        lb = (ring - 1) * h - off
-        if lb > 0.0 and scale * scale * lb * lb > bd:
-            break
-        for iy in range(max(cy - ring, 0), min(cy + ring, ny - 1) + 1):
-            edge_row = iy == cy - ring or iy == cy + ring
-            step = 1 if edge_row else 2 * ring
-            ix = cx - ring
-            while ix <= cx + ring:
-                if 0 <= ix < nx:
-                    j = G.head[iy * nx + ix]
-                    while j >= 0:
-                        d = _d2(G, j, qm)
-                        if d < bd or (d == bd and j < best):
-                            best, bd = j, d
-                        j = G.nxt[j]
-                ix += step
-    return best
+    """Id of the point nearest to metric query ``qm`` (position ``(qx, qy)``); lowest id on ties
+    (:func:`grid_knearest` with ``k = 1``); -1 when there are no points."""
+    out = np.full(1, -1, np.int64)
+    d = np.empty(1)
+    grid_knearest(G, qm, qx, qy, 1, out, d)
+    return out[0]
 
 
 @njit

@@ -4,6 +4,38 @@ from __future__ import annotations
 
 import numpy as np
 
+from ofdr.risk._jit import njit
+
+
+@njit
+def attach_child(first_child, next_sibling, last_child, i, parent):
+    """Append node ``i`` to ``parent``'s children (the link arrays of :class:`BeliefTree`)."""
+    next_sibling[i] = -1
+    last = last_child[parent]
+    if last < 0:
+        first_child[parent] = i
+    else:
+        next_sibling[last] = i
+    last_child[parent] = i
+
+
+@njit
+def detach_child(first_child, next_sibling, last_child, parent, i):
+    """Remove node ``i`` from the children of ``parent[i]``, keeping the others' order."""
+    old = parent[i]
+    prev = -1
+    c = first_child[old]
+    while c != i:
+        prev = c
+        c = next_sibling[c]
+    nxt = next_sibling[i]
+    if prev < 0:
+        first_child[old] = nxt
+    else:
+        next_sibling[prev] = nxt
+    if last_child[old] == i:
+        last_child[old] = prev
+
 
 class BeliefTree:
     """Nodes of the OFDR-RRT* tree.
@@ -99,13 +131,7 @@ class BeliefTree:
         return i
 
     def _attach(self, i: int, parent: int) -> None:
-        self.next_sibling[i] = -1
-        last = self.last_child[parent]
-        if last < 0:
-            self.first_child[parent] = i
-        else:
-            self.next_sibling[last] = i
-        self.last_child[parent] = i
+        attach_child(self.first_child, self.next_sibling, self.last_child, i, parent)
 
     def children(self, i: int) -> list[int]:
         """Children of node ``i`` in the order they were attached."""
@@ -134,16 +160,6 @@ class BeliefTree:
 
     def reparent(self, i: int, new_parent: int) -> None:
         """Move node ``i`` (and so its subtree) under ``new_parent``; depths are the caller's."""
-        old = int(self.parent[i])
-        prev, c = -1, int(self.first_child[old])
-        while c != i:
-            prev, c = c, int(self.next_sibling[c])
-        nxt = int(self.next_sibling[i])
-        if prev < 0:
-            self.first_child[old] = nxt
-        else:
-            self.next_sibling[prev] = nxt
-        if self.last_child[old] == i:
-            self.last_child[old] = prev
+        detach_child(self.first_child, self.next_sibling, self.last_child, self.parent, i)
         self._attach(i, new_parent)
         self.parent[i] = new_parent
