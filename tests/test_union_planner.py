@@ -75,7 +75,9 @@ def test_certificates_do_not_change_decisions(paper):
     """Reusing earlier SDPs' quadratics only saves solves: the same tree as solving every time."""
     a = Planner(paper, PlannerOptions(seed=2))
     b = Planner(paper, PlannerOptions(seed=2))
-    b.checker.certificates.bound = lambda mean, cov: np.inf  # never reuse
+    from ofdr.risk.union import CertificatePool
+
+    b.checker.certificates = CertificatePool(b.model.nz, capacity=0)  # never reuse
     a.run(termination=IterationLimit(400))
     b.run(termination=IterationLimit(400))
     assert a.checker.certified > 0 and b.checker.certified == 0

@@ -50,6 +50,7 @@ from ofdr.planning.sampling import MAX_TRIES
 from ofdr.planning.tree import attach_child, detach_child
 from ofdr.risk._jit import HAVE_NUMBA, njit, numba
 from ofdr.risk.kernels import (
+    M_CERTIFICATE,
     M_UNDECIDED,
     CheckProblem,
     UnionProblem,
@@ -57,6 +58,7 @@ from ofdr.risk.kernels import (
     union_screen_between,
     union_screen_steps,
 )
+from ofdr.risk.union import certificate_bound
 
 if TYPE_CHECKING:
     from ofdr.planning.planner import Planner
@@ -65,9 +67,10 @@ if TYPE_CHECKING:
 COST_RTOL = 1e-12
 
 # Counters (``LoopState.counters``): PlannerStats' counters, then the best-cost history's length
-# (C_HIST) and the stop-request flag (C_STOP), then two more PlannerStats counters.
+# (C_HIST) and the stop-request flag (C_STOP), then two more PlannerStats counters and the beliefs
+# certified by the pool in compiled code (C_CERT, added to the checker's count).
 (C_ITER, C_NEAREST_INF, C_ADDED, C_TRIED, C_ACCEPTED, C_REJ_INF, C_REJ_COST, C_HIST, C_STOP, C_PROP,
- C_CHECK) = range(11)
+ C_CHECK, C_CERT) = range(12)
 # Indices into ``LoopState.meta``.
 M_N, M_MAXDEPTH, M_BEST = range(3)
 # Why a chunk returned.
@@ -156,7 +159,7 @@ class LoopState(NamedTuple):
     best_cost: np.ndarray
     """``(1,)``."""
     counters: np.ndarray
-    """``(11,)`` int64, see the ``C_*`` indices."""
+    """``(12,)`` int64, see the ``C_*`` indices."""
     hist_it: np.ndarray
     """``(h,)`` best-cost history: iteration numbers."""
     hist_cost: np.ndarray
@@ -166,6 +169,12 @@ class LoopState(NamedTuple):
     inv_sigma_fm: np.ndarray
     relcov: np.ndarray
     """``(n_keys, n_union, 2, 2)`` relative-position covariances per key (union bound)."""
+    Pi: np.ndarray
+    """``(rows, 2 nz, 2 nz)`` the store's joint covariances (``[:nz, :nz]`` the true state's)."""
+    cert_M: np.ndarray
+    """The union checker's certificate pool (:class:`~ofdr.risk.union.CertificatePool`), shared."""
+    cert_state: np.ndarray
+    """Its ``[size, next]``, shared (SDPs in Python add to the pool between compiled tests)."""
     n_keys: int
     """Covariance rows available."""
     grid: GridArrays
@@ -304,6 +313,7 @@ class Scratch(NamedTuple):
     urisk: np.ndarray
     qm: np.ndarray
     cm: np.ndarray
+    cov: np.ndarray
 
 
 @njit
@@ -337,10 +347,55 @@ def _union_resolve(P, S, X, means, keys, srisk, smeth):
                     open_ = True
     if not open_:
         return True
+    # The pool of earlier SDPs' quadratics, in the order the exact decisions take the beliefs
+    # (steps, then interpolated ones row by row), up to the first it cannot certify: from there on
+    # Python decides (the pool again, then an SDP), so the sequence of SDPs is the Python loop's.
+    if _certify_in_order(P, S, means, keys, srisk, smeth, X.bval, X.bmeth, X.z, X.cov):
+        return True
     failed = _exact_decisions(P.handle, means, keys, srisk, smeth, X.bval, X.bmeth)
     if failed == -2:
         S.counters[C_STOP] = 1
     return failed == -1
+
+
+@njit
+def _certify_in_order(P, S, means, keys, srisk, smeth, bval, bmeth, z, cov):
+    """Certify open beliefs with the pool until one fails; whether every open belief passed.
+
+    ``z (nz,)`` and ``cov (nz, nz)`` are scratch for the interpolated beliefs.
+    """
+    nz = P.nz
+    alpha = P.union_problem.alpha
+    size = S.cert_state[0]
+    if size == 0:
+        return False
+    for t in range(means.shape[0]):
+        if smeth[t] == M_UNDECIDED:
+            Pt = S.Pi[keys[t]]
+            b = certificate_bound(S.cert_M, size, means[t], Pt[:nz, :nz])
+            if not b <= alpha:
+                return False
+            srisk[t] = b
+            smeth[t] = M_CERTIFICATE
+            S.counters[C_CERT] += 1
+    K = bmeth.shape[1]
+    for t in range(bmeth.shape[0]):
+        for j in range(K):
+            if bmeth[t, j] != M_UNDECIDED:
+                continue
+            s = (j + 1.0) / (K + 1.0)
+            P0, P1 = S.Pi[keys[t]], S.Pi[keys[t + 1]]
+            for a in range(nz):
+                z[a] = (1 - s) * means[t, a] + s * means[t + 1, a]
+                for c in range(nz):
+                    cov[a, c] = (1 - s) * P0[a, c] + s * P1[a, c]
+            b = certificate_bound(S.cert_M, size, z, cov)
+            if not b <= alpha:
+                return False
+            bval[t, j] = b
+            bmeth[t, j] = M_CERTIFICATE
+            S.counters[C_CERT] += 1
+    return True
 
 
 @njit
@@ -690,7 +745,7 @@ def run_iterations(rng, P, S, first_iteration, n_iter, anc):
         step_ok=np.empty(T1, np.bool_), segment_ok=np.empty(max(T1 - 1, 0), np.bool_),
         q=np.empty((n_u, 2)), W=np.empty((n_u, F, 2)), z=np.empty(nz), c=np.empty((n_u, 2, 2)),
         bval=np.zeros((max(T1 - 1, 0), K)), bmeth=np.zeros((max(T1 - 1, 0), K), np.int8),
-        urisk=np.zeros((T1, n_u)), qm=np.empty(dim), cm=np.empty(dim),
+        urisk=np.zeros((T1, n_u)), qm=np.empty(dim), cm=np.empty(dim), cov=np.empty((nz, nz)),
     )
     cap = S.target.shape[0]
     near_buf = np.empty(cap, np.int64)
@@ -807,7 +862,7 @@ class CompiledLoop:
         for i in range(tree.n):  # the root (and any nodes grown before)
             z = tree.means[i, -1]
             self.grid.add(i, pl._coords(z[None])[0], z[pl.pos])
-        self.counters = np.zeros(11, dtype=np.int64)
+        self.counters = np.zeros(12, dtype=np.int64)
         self.hist_it = np.zeros(64, dtype=np.int64)
         self.hist_cost = np.zeros(64)
         self.meta = np.zeros(3, dtype=np.int64)
@@ -851,7 +906,7 @@ class CompiledLoop:
         c = self.counters
         c[:] = (st.iterations, st.nearest_infeasible, st.nodes_added, st.rewires_tried,
                 st.rewires_accepted, st.rewires_rejected_infeasible, st.rewires_rejected_cost, 0, 0,
-                st.edges_propagated, st.edges_checked)
+                st.edges_propagated, st.edges_checked, 0)
         h = st.best_cost_history
         c[C_HIST] = len(h)
         if h:
@@ -861,6 +916,10 @@ class CompiledLoop:
         self.meta[:] = (t.n, t.max_depth, -1 if best is None else best)
         self.best_cost[0] = 0.0 if best is None else float(t.cost[best])
         relcov = chk._relcov() if chk.bound == "union" else np.zeros((1, 1, 2, 2))
+        nz = pl.model.nz
+        pool = getattr(chk, "certificates", None)
+        cert_M = pool.M if pool is not None else np.zeros((1, nz + 1, nz + 1))
+        cert_state = pool.state if pool is not None else np.zeros(2, dtype=np.int64)
         faces = chk.faces
         n_keys = faces._n if chk.bound != "union" else min(faces._n, relcov.shape[0])
         return LoopState(
@@ -869,7 +928,8 @@ class CompiledLoop:
             in_goal=t.in_goal, first_child=t.first_child, next_sibling=t.next_sibling,
             last_child=t.last_child, meta=self.meta, best_cost=self.best_cost, counters=c,
             hist_it=self.hist_it, hist_cost=self.hist_cost, sigma_fm=faces.sigma_fm,
-            inv_sigma_fm=faces.inv_sigma_fm, relcov=relcov, n_keys=int(n_keys),
+            inv_sigma_fm=faces.inv_sigma_fm, relcov=relcov, Pi=pl.propagator.store.Pi, cert_M=cert_M,
+            cert_state=cert_state, n_keys=int(n_keys),
             grid=self.grid.arrays, grid_limit=int(4 * self.grid.n_built),
         )
 
@@ -881,6 +941,8 @@ class CompiledLoop:
         (st.iterations, st.nearest_infeasible, st.nodes_added, st.rewires_tried, st.rewires_accepted,
          st.rewires_rejected_infeasible, st.rewires_rejected_cost) = (int(v) for v in c[:7])
         st.edges_propagated, st.edges_checked = int(c[C_PROP]), int(c[C_CHECK])
+        pl.checker.certified += int(c[C_CERT])
+        c[C_CERT] = 0  # counted once (a chunk may sync more than once)
         h = int(c[C_HIST])
         st.best_cost_history = [(int(i), float(v)) for i, v in zip(self.hist_it[:h], self.hist_cost[:h],
                                                                     strict=True)]

@@ -1498,6 +1498,26 @@ def certified_quadratic(solution: UnionSolution, obstacles: Sequence[ObstacleLik
     return M + (deficit * (1.0 + 1e-9) + 1e-15) * np.eye(n1)
 
 
+@njit
+def certificate_bound(M, size, mean, cov):
+    """``min_k tr(M_k Omega)`` over the first ``size`` quadratics ``M (cap, n + 1, n + 1)`` with
+    ``Omega = E[[xi; 1][xi; 1]^T]`` of a step with ``mean (n,)`` and ``cov (n, n)``; ``inf`` if none.
+
+    The one implementation of the pool's test for both planner loops (so that they agree to the bit).
+    """
+    n = mean.shape[0]
+    best = math.inf
+    for k in range(size):
+        acc = M[k, n, n]
+        for i in range(n):
+            acc += (M[k, i, n] + M[k, n, i]) * mean[i]
+            for j in range(n):
+                acc += M[k, i, j] * (cov[i, j] + mean[i] * mean[j])
+        if acc < best:
+            best = acc
+    return best
+
+
 class CertificatePool:
     """Quadratics from earlier SDPs, each a valid upper bound on the union at any step.
 
@@ -1510,26 +1530,34 @@ class CertificatePool:
     dim : int
         Dimension ``n`` of the steps' random vector.
     capacity : int
-        Quadratics kept (the oldest is replaced first).
+        Quadratics kept (the oldest is replaced first); 0 keeps none (every open step is solved).
+
+    Attributes
+    ----------
+    M : numpy.ndarray, shape (capacity, n + 1, n + 1)
+    state : numpy.ndarray of int64, shape (2,)
+        ``[size, next slot]``, an array so that the compiled planner loop sees additions at once.
     """
 
     def __init__(self, dim: int, capacity: int = 512) -> None:
-        self.M = np.zeros((capacity, dim + 1, dim + 1))
-        self.size = 0
-        self._next = 0
+        self.M = np.zeros((max(capacity, 1), dim + 1, dim + 1))
+        self.capacity = capacity
+        self.state = np.zeros(2, dtype=np.int64)
+
+    @property
+    def size(self) -> int:
+        """Quadratics held."""
+        return int(self.state[0])
 
     def add(self, M: np.ndarray) -> None:
-        self.M[self._next] = M
-        self._next = (self._next + 1) % self.M.shape[0]
-        self.size = min(self.size + 1, self.M.shape[0])
+        if self.capacity == 0:
+            return
+        nxt = int(self.state[1])
+        self.M[nxt] = M
+        self.state[1] = (nxt + 1) % self.capacity
+        self.state[0] = min(self.size + 1, self.capacity)
 
     def bound(self, mean: np.ndarray, cov: np.ndarray) -> float:
         """The smallest ``tr(M Omega)`` over the pool (``inf`` when empty)."""
-        if self.size == 0:
-            return math.inf
-        n = mean.shape[0]
-        Om = np.empty((n + 1, n + 1))
-        Om[:n, :n] = cov + np.outer(mean, mean)
-        Om[:n, n] = Om[n, :n] = mean
-        Om[n, n] = 1.0
-        return float(np.einsum("kij,ij->k", self.M[: self.size], Om).min())
+        return float(certificate_bound(self.M, self.size, np.ascontiguousarray(mean, dtype=float),
+                                       np.ascontiguousarray(cov, dtype=float)))
