@@ -35,9 +35,14 @@ CONFIGS = [
 ]
 
 
+CHECKED: dict[str, list[float]] = {}  # per config: share of propagated edges that were checked
+
+
 def plan_time(scenario: ofdr.Scenario, iterations: int, seed: int, kw: dict, loop: str) -> tuple[float, int]:
     pl = Planner(scenario, resolve_options(scenario, iterations=iterations, seed=seed, **kw), loop=loop)
     pl.run()
+    st = pl.stats
+    CHECKED.setdefault(f"{kw} {loop} {iterations}", []).append(st.edges_checked / max(st.edges_propagated, 1))
     return pl.elapsed, pl.tree.n
 
 
@@ -84,6 +89,10 @@ def main() -> None:
             print(f"{name:32s} {med[name] / n_it * 1e6:8.1f} {lo:7.1f}..{hi:7.1f} "
                   f"{statistics.median(n for _, n in rows[name]):7.0f} {vs}")
         print(f"ratio dr (union) / dr/per-obstacle: {med['dr (union)'] / med['dr/per-obstacle']:.2f}")
+        for name, kw, loop in CONFIGS:
+            share = CHECKED.get(f"{kw} {loop} {n_it}")
+            if share and loop == "compiled":
+                print(f"{name}: edges checked / propagated {statistics.median(share):.2f}")
         if n_it <= 1200:
             for name in ("det", "dr/per-obstacle"):
                 ratio = med[name + " [python loop]"] / med[name]

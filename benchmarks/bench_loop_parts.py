@@ -4,7 +4,8 @@ Run:  python benchmarks/bench_loop_parts.py [--iterations 100000]
 
 Grows a ``dr --risk-allocation per-obstacle`` tree on the paper map with the compiled loop, then
 times, in numba-compiled loops (no interpreter in between): a nearest plus a near-radius query on
-the grid at the tree's current radius, and an edge's mean propagation plus its length cost.
+the grid at the tree's current radius, and an edge's mean propagation plus its length cost; then the
+union bound's compiled screen per edge and per belief on a 1500-iteration union tree.
 """
 
 from __future__ import annotations
@@ -66,6 +67,29 @@ def main() -> None:
     t = time.perf_counter()
     _propagations(S, P, 1_000_000)
     print(f"edge propagation + length cost {(time.perf_counter() - t) / 1e6 * 1e6:.3f} us")
+    union_screen()
+
+
+def union_screen() -> None:
+    """The union bound's compiled screen on the edges of a grown union tree (steps, then steps
+    and the interpolated beliefs between them)."""
+    from ofdr.risk import kernels
+
+    pl = Planner(ofdr.scenarios.get("paper"), PlannerOptions(iterations=1500), loop="compiled")
+    pl.run()
+    chk, t = pl.checker, pl.tree
+    means = np.ascontiguousarray(t.means[1 : t.n])
+    keys = np.ascontiguousarray(t.keys[1 : t.n], dtype=np.int64)
+    relcov = chk._relcov()
+    for between in (False, True):
+        kernels.union_check_kernel(means[:5], keys[:5], relcov, chk._union_problem, between)
+        t0 = time.perf_counter()
+        for _ in range(5):
+            kernels.union_check_kernel(means, keys, relcov, chk._union_problem, between)
+        dt = (time.perf_counter() - t0) / 5 / means.shape[0]
+        beliefs = means.shape[1] + (chk.between_steps * (means.shape[1] - 1) if between else 0)
+        print(f"union screen{' with between-step beliefs' if between else ''}: {dt * 1e6:.1f} us per "
+              f"edge, {dt / beliefs * 1e6:.2f} us per belief")
 
 
 if __name__ == "__main__":

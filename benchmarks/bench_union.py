@@ -43,6 +43,31 @@ def main() -> None:
               f"{'yes' if u.goal_reached else 'no':>5s} {u.path.cost if u.path else float('nan'):7.3f}")
     print(f"median: union {statistics.median(tu):.2f} s, per-obstacle {statistics.median(tp):.2f} s, "
           f"ratio of medians {statistics.median(tu) / statistics.median(tp):.2f}")
+    sdp_values(sc, args.iterations)
+
+
+def sdp_values(sc: ofdr.Scenario, iterations: int) -> None:
+    """Where the beliefs that needed an SDP lie: their exact union value over alpha (seed 0)."""
+    import numpy as np
+
+    from ofdr.options import PlannerOptions
+    from ofdr.planning.planner import Planner
+
+    pl = Planner(sc, PlannerOptions(iterations=iterations, seed=0))
+    solver, values = pl.checker._union_sdp, []
+    solve = solver.solve
+
+    def recording(mean, cov):
+        sol = solve(mean, cov)
+        values.append(sol.value)
+        return sol
+
+    solver.solve = recording
+    pl.run()
+    v = np.array(values) / pl.options.alpha
+    q = np.percentile(v, [0, 50, 100])
+    print(f"SDP values / alpha, seed 0 ({v.size} SDPs): min {q[0]:.2f}, median {q[1]:.2f}, "
+          f"max {q[2]:.2f}; {np.mean(v > 1):.0%} above alpha")
 
 
 if __name__ == "__main__":
