@@ -57,7 +57,7 @@ class PerEdgeLinearPropagator:
         self.edges_propagated += N
         return EdgeBeliefs(means, keys)
 
-    def policy(self, start_keys, targets):
+    def policy(self, start_means, start_keys, targets):
         targets = np.atleast_2d(targets)
         N = max(len(start_keys), targets.shape[0])
         return (np.broadcast_to(self.Kz, (N,) + self.Kz.shape),

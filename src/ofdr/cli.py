@@ -79,6 +79,8 @@ OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--no-rewire", dict(action="store_true", help="skip the RRT* rewiring step")),
     ("--kernel", dict(choices=["auto", "numba", "numpy"],
                       help="edge-check implementation (default auto: numba when installed)")),
+    ("--estimator", dict(choices=["ekf", "ukf"],
+                         help="nonlinear robots: the filter the beliefs are planned for (default ekf)")),
     ("--walls", dict(choices=list(WALLS),
                      help="mean: only the mean stays in the room (paper); risk: the outside of each "
                      "workspace edge is an obstacle of the union bound (default mean)")),

@@ -17,6 +17,7 @@ METRICS = ("lqr", "euclidean")
 NEAR_RULES = ("radius", "knearest")
 EDGE_COSTS = ("length", "lqg")
 KERNELS = ("auto", "numba", "numpy")
+ESTIMATORS = ("ekf", "ukf")
 
 #: Most interpolated beliefs per segment under the union bound (each costs a screen per edge).
 MAX_BETWEEN_STEPS = 64
@@ -130,6 +131,10 @@ class PlannerOptions:
     kernel : {"auto", "numba", "numpy"}
         Implementation of the edge check: the compiled numba kernel (``auto`` uses it when numba
         is installed and the bound is ``face``) or the numpy reference. Results are the same.
+    estimator : {"ekf", "ukf"}
+        Nonlinear robots: the filter whose planning-time covariances the beliefs are (EKF
+        Jacobians, or the UKF's unscented transform; :mod:`ofdr.belief.nonlinear`). A linear
+        robot's Kalman filter is exact and either value gives it.
 
     Types are strict: numpy scalars are accepted as the numbers they hold, booleans and strings
     are refused for numbers (and numbers for ``rewire``). ``time_budget``, ``max_step`` and
@@ -155,6 +160,7 @@ class PlannerOptions:
     walls: str = "mean"
     between_steps: int = 3
     kernel: str = "auto"
+    estimator: str = "ekf"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -174,6 +180,7 @@ class PlannerOptions:
         choice("near", NEAR_RULES)
         choice("edge_cost", EDGE_COSTS)
         choice("kernel", KERNELS)
+        choice("estimator", ESTIMATORS)
         if self.kernel == "numba":
             from ofdr.risk.kernels import HAVE_NUMBA
 

@@ -206,6 +206,15 @@ def draw_plan(ax: Axes, result: PlanResult, title: str | None = None,
     if result.path is not None:
         p = result.path.mean[:, pos]
         ax.plot(p[:, 0], p[:, 1], color="tab:orange", lw=2.2, label="best path", gid="path")
+        robot = result.model.robot
+        if robot is not None:  # a nonlinear robot: its heading along the path, every edge end
+            T = max(result.horizon, 1)
+            idx = np.arange(0, result.path.steps + 1, T)
+            th = result.path.mean[idx, robot.heading_index]
+            size = 0.025 * float(np.ptp(ws.vertices, axis=0).max())
+            ax.quiver(p[idx, 0], p[idx, 1], np.cos(th), np.sin(th), angles="xy", scale_units="xy",
+                      scale=1.0 / size, width=0.004, color="k", zorder=4, gid="heading",
+                      label="heading")
     s = sc.start_position
     ax.plot(s[0], s[1], "o", color="k", ms=6, label="start", gid="start")
     _axes_in_metres(ax, ws.bounds)

@@ -18,6 +18,7 @@ from ofdr.belief.closed_loop import closed_loop
 from ofdr.belief.kalman import kalman_predict, kalman_update
 from ofdr.belief.lqr import LQRGains, lqr_tracking
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
+from ofdr.errors import ScenarioError
 from ofdr.problem.model import StateModel
 from ofdr.problem.scenario import RobotModel, Scenario
 from ofdr.risk._jit import HAVE_NUMBA, njit
@@ -209,10 +210,13 @@ class LinearPropagator:
     def __init__(self, scenario: Scenario, model: StateModel | None = None) -> None:
         self.model = model = model if model is not None else StateModel.from_scenario(scenario)
         c, r = scenario.controller, scenario.robot
+        if not isinstance(r, RobotModel):
+            raise ScenarioError(f"robot: a {r.model} is not linear; its beliefs are "
+                                "ofdr.belief.nonlinear.NonlinearPropagator's")
         self.horizon = T = c.horizon
         self.gains = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, T)
         self.Kz, self.Fp = embed_gains(model, self.gains)
-        self.root_cov, self.root_gain = root_belief(model, model.prior_cov, scenario.root, scenario.robot)
+        self.root_cov, self.root_gain = root_belief(model, model.prior_cov, scenario.root, r)
         self.covariances = DepthCovariances(model, self.Kz, self.root_cov, self.root_gain)
         self.covariances.ensure(4 * T)
         self.store = self.covariances.store
@@ -237,7 +241,8 @@ class LinearPropagator:
             self.covariances.ensure(top)
         return EdgeBeliefs(means, keys)
 
-    def policy(self, start_keys: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def policy(self, start_means: np.ndarray, start_keys: np.ndarray,
+               targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``K (N, T, m, nz)`` (the same on every edge) and ``k (N, T, m)`` linear in the target."""
         targets = np.atleast_2d(targets)
         N = max(len(start_keys), targets.shape[0])

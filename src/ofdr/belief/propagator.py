@@ -151,8 +151,12 @@ class BeliefPropagator(Protocol):
         """
         ...
 
-    def policy(self, start_keys: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The controller along a batch of edges: ``u_t = K_t ẑ_t + k_t``.
+    def policy(self, start_means: np.ndarray, start_keys: np.ndarray,
+               targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The controller along a batch of edges: ``u_t = K_t ẑ_t + k_t`` (saturated at the input
+        limits of a nonlinear robot).
+
+        Parameters are those of :meth:`propagate`.
 
         Returns
         -------

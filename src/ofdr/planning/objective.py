@@ -52,7 +52,7 @@ class EdgeCost:
         xs[:, self._pos] = targets
         e = means[:, :, :nr] - xs[:, None]
         stage = np.einsum("ntj,jk,ntk->n", e[:, :T], c.Q, e[:, :T])
-        K, k = self.propagator.policy(edges.keys[:, 0], targets)
+        K, k = self.propagator.policy(means[:, 0], edges.keys[:, 0], targets)
         u = np.einsum("ntmz,ntz->ntm", K, means[:, :T]) + k
         effort = np.einsum("ntm,mk,ntk->n", u, c.R, u)
         term = np.einsum("nj,jk,nk->n", e[:, T], c.QT, e[:, T])

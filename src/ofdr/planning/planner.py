@@ -78,6 +78,22 @@ class PlannerStats:
 Callback = Callable[[int, "Planner"], bool | None]
 
 
+def default_propagator(scenario: Scenario, options: PlannerOptions) -> BeliefPropagator:
+    """The scenario's belief model: linear (Kalman filter + LQR), or for a unicycle / bicycle the
+    EKF/UKF about iLQR nominals (:mod:`ofdr.belief.nonlinear`)."""
+    from ofdr.problem.robots import NonlinearRobot
+
+    if isinstance(scenario.robot, NonlinearRobot):
+        from ofdr.belief.nonlinear import NonlinearPropagator
+        from ofdr.errors import OptionError
+
+        if options.edge_cost == "lqg":
+            raise OptionError("edge_cost: 'lqg' is for linear robots (its covariance part is cached per "
+                              "depth); use edge_cost 'length' with a nonlinear robot")
+        return NonlinearPropagator(scenario, estimator=options.estimator)
+    return LinearPropagator(scenario)
+
+
 class Planner:
     """One OFDR-RRT* planning problem: scenario, options and the growing tree.
 
@@ -105,7 +121,7 @@ class Planner:
     def __init__(self, scenario: Scenario, options: PlannerOptions,
                  propagator: BeliefPropagator | None = None, loop: str = "auto") -> None:
         self.scenario, self.options = scenario, options
-        prop = propagator if propagator is not None else LinearPropagator(scenario)
+        prop = propagator if propagator is not None else default_propagator(scenario, options)
         self.propagator = prop
         self.model = model = prop.model
         self.T = prop.horizon
@@ -230,6 +246,25 @@ class Planner:
             if self._compiled.run_chunk(1)[1]:
                 raise KeyboardInterrupt  # a stop request during an SDP: end the run as Ctrl-C does
             return
+        compact = getattr(self.propagator, "compact", None)
+        if compact is None:
+            self._step(iteration)
+            return
+        # Per-edge covariances (a nonlinear robot): rows of edges not kept are dropped.
+        mark = self.propagator.store.size
+        try:
+            self._step(iteration)
+        finally:
+            tree = self.tree
+            keys = tree.keys[: tree.n]
+            rows = np.flatnonzero(keys.max(axis=1) >= mark)
+            if rows.size:
+                keys[rows] = compact(mark, keys[rows])
+            else:
+                compact(mark, keys[:0])
+            self.checker.forget(mark)
+
+    def _step(self, iteration: int) -> None:
         tree, st, o = self.tree, self.stats, self.options
         st.iterations += 1
         p = self.sample()

@@ -1,4 +1,5 @@
-"""Built-in scenarios: the paper's experiment and the authors' published-code reading of it."""
+"""Built-in scenarios: the paper's experiment, the authors' published-code reading of it, moving
+and uncertain obstacles, and nonlinear robots (unicycle, car, the authors' follow-up map)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 
 from ofdr.errors import ScenarioError
 from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.robots import NonlinearRobot
 from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
 
 #: The paper's obstacles, ``(x_left, y_bottom, width, height)`` (docs/design.md §6).
@@ -74,6 +76,7 @@ def paper_code() -> Scenario:
     """
     base = paper()
     r = base.robot
+    assert isinstance(r, RobotModel)
     W4 = np.zeros((4, 4))
     W4[2:, 2:] = 0.1 * np.array([[2.0, 1.0], [1.0, 2.0]])
     robot = RobotModel(A=r.A, B=r.B, G=np.eye(4), C=r.C, H=r.H, W=W4, V=r.V, dt=r.dt)
@@ -135,9 +138,113 @@ def crossing() -> Scenario:
     )
 
 
+def unicycle() -> Scenario:
+    """The paper's map with a unicycle ``(px, py, θ)``, inputs ``(v, ω)``, sensing its position.
+
+    ``|v| <= 0.6`` m/s, ``|ω| <= 2`` rad/s, ``dt = 0.1`` s, 6 steps per edge; process noise
+    ``G = I``, ``W = diag(0.003², 0.003², 0.01²)`` per step; position sensor noise ``1e-3 I`` (the
+    paper's); prior ``diag(0.1, 0.1, 0.01)`` at heading 0, conditioned on the first measurement.
+    """
+    base = paper()
+    robot = NonlinearRobot(
+        model="unicycle", dt=0.1, v_max=0.6, omega_max=2.0, G=np.eye(3),
+        W=np.diag([0.003**2, 0.003**2, 0.01**2]), V=1e-3 * np.eye(2), position=True,
+    )
+    Q = np.diag([40.0, 40.0, 0.0])
+    return base.replace(
+        name="unicycle",
+        description="The paper's map with a unicycle (v <= 0.6 m/s, omega <= 2 rad/s) sensing its position",
+        robot=robot, controller=Controller(6, Q, np.diag([0.05, 0.01]), Q),
+        start_mean=np.zeros(3), start_cov=np.diag([0.1, 0.1, 0.01]),
+        planner={"metric": "euclidean", "gamma": 1.5},
+    )
+
+
+#: Landmarks of the ``car`` scenario (range and bearing are measured to each).
+CAR_LANDMARKS = ((2.0, 0.1), (3.9, 1.5), (1.2, 2.9))
+
+
+def car() -> Scenario:
+    """A kinematic car that must make a U-turn around a wall, localising by three landmarks.
+
+    Bicycle model ``(px, py, θ, v)``, inputs ``(a, δ)``, wheelbase 0.3 m, ``|a| <= 1`` m/s²,
+    ``|δ| <= 0.6`` rad (turning radius 0.44 m), ``dt = 0.1`` s, 8 steps per edge. It measures range
+    (std 5 cm) and bearing (std 0.03 rad) to the three landmarks of :data:`CAR_LANDMARKS`, no
+    position. The room is 4 m x 3 m; a wall from the left edge to x = 3 m separates the start
+    (lower left, heading east) from the goal (upper left).
+    """
+    robot = NonlinearRobot(
+        model="bicycle", dt=0.1, wheelbase=0.3, a_max=1.0, delta_max=0.6, G=np.eye(4),
+        W=np.diag([0.002**2, 0.002**2, 0.005**2, 0.02**2]),
+        V=np.diag([0.05**2, 0.03**2] * len(CAR_LANDMARKS)), position=False,
+        landmarks=np.array(CAR_LANDMARKS),
+    )
+    Q = np.diag([20.0, 20.0, 0.0, 0.0])
+    return Scenario(
+        name="car",
+        description="A kinematic car makes a U-turn around a wall, localising by range and bearing "
+        "to three landmarks",
+        robot=robot, controller=Controller(8, Q, np.diag([0.05, 0.05]), np.diag([40.0, 40.0, 0.0, 1.0])),
+        start_mean=np.array([0.4, 0.5, 0.0, 0.0]), start_cov=np.diag([0.01, 0.01, 0.005, 0.001]),
+        workspace=ConvexPolygon.box(0.0, 4.0, 0.0, 3.0, "workspace"),
+        goal=ConvexPolygon.box(0.2, 0.9, 2.2, 2.8, "goal"),
+        obstacles=(Obstacle(ConvexPolygon.rect(0.0, 1.3, 3.0, 0.3, name="wall"), "wall"),
+                   Obstacle(ConvexPolygon.rect(1.6, 0.0, 0.3, 0.5, name="post"), "post")),
+        planner={"metric": "euclidean", "gamma": 3.0, "max_step": 0.4},
+    )
+
+
+#: The "fly trap with gap" map (ENVNUM = 3) of the authors' nonlinear follow-up, obstacles as
+#: ``(x_left, y_bottom, width, height)`` before inflation by the robot radius.
+FLYTRAP_OBSTACLES = (
+    (1.5, 1.0, 0.5, 3.2),
+    (-3.0, 1.0, 5.0, 0.5),
+    (-3.0, -1.0, 5.0, 0.5),
+    (1.5, -3.5, 0.5, 1.5),
+    (-4.3, -3.5, 6.3, 0.5),
+)
+FLYTRAP_ROBOT_RADIUS = 0.255
+
+
+def flytrap() -> Scenario:
+    """The unicycle map of Renganathan, Safaoui, Kothari, Gravell, Shames & Summers, "Risk bounded
+    nonlinear robot motion planning with integrated perception & control" (Artificial
+    Intelligence, 2023), rebuilt from their published code (TSummersLab/
+    Risk_Bounded_Nonlinear_Robot_Motion_Planning, ``Unicycle Simulation/config.py``, ENVNUM 3).
+
+    Their numbers: workspace [-5, 5]², five obstacles inflated by the robot radius 0.255 m, start
+    (4, 4) heading 0, goal x in [-1, 1], y in [-2.5, -1.5], ``dt = 0.2`` s, 30 steps per edge,
+    ``|v| <= 0.5`` m/s, ``|ω| <= π`` rad/s, prior ``0.1 I``, full-state measurement (position and
+    heading). Ours: process and sensor noise ``1e-3 I`` (the middle of their Monte Carlo levels
+    1e-7 .. 1e-2), our risk checks and LQR weights (theirs steer by an NLP), ``max_step`` 1 m
+    (their ``SATLIM``).
+    """
+    r = FLYTRAP_ROBOT_RADIUS
+    robot = NonlinearRobot(
+        model="unicycle", dt=0.2, v_max=0.5, omega_max=np.pi, G=np.eye(3), W=1e-3 * np.eye(3),
+        V=1e-3 * np.eye(3), position=True, heading=True,
+    )
+    Q = np.diag([10.0, 10.0, 0.0])
+    obstacles = tuple(
+        Obstacle(ConvexPolygon.rect(x - r, y - r, w + 2 * r, h + 2 * r, name=f"O{i + 1}"), f"O{i + 1}")
+        for i, (x, y, w, h) in enumerate(FLYTRAP_OBSTACLES)
+    )
+    return Scenario(
+        name="flytrap",
+        description="The 'fly trap with gap' unicycle map of the authors' nonlinear follow-up (their code's "
+        "numbers)",
+        robot=robot, controller=Controller(30, Q, np.diag([1.0, 0.1]), 4.0 * Q),
+        start_mean=np.array([4.0, 4.0, 0.0]), start_cov=0.1 * np.eye(3),
+        workspace=ConvexPolygon.box(-5.0 + r, 5.0 - r, -5.0 + r, 5.0 - r, "workspace"),
+        goal=ConvexPolygon.box(-1.0, 1.0, -2.5, -1.5, "goal"),
+        obstacles=obstacles,
+        planner={"metric": "euclidean", "gamma": 10.0, "max_step": 1.0},
+    )
+
+
 BUILTIN: dict[str, Callable[[], Scenario]] = {
     "paper": paper, "paper-code": paper_code, "paper-uncertain": paper_uncertain,
-    "crossing": crossing,
+    "crossing": crossing, "unicycle": unicycle, "car": car, "flytrap": flytrap,
 }
 
 

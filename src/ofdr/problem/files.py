@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 from ofdr.errors import ScenarioError
 from ofdr.problem.checks import check_coordinates, read_text_file
 from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.robots import NonlinearRobot, nonlinear_robot_from_dict
 from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
 
 Matrix = list[list[float]]
@@ -30,16 +31,32 @@ class _Strict(BaseModel):
 
 
 class _Robot(_Strict):
+    """``model = "linear"`` (A, B given) or a nonlinear model (:mod:`ofdr.problem.robots`)."""
+
+    model: Literal["linear", "unicycle", "bicycle"] = "linear"
     dt: float = 0.1
-    position_index: list[int] = [0, 1]
-    A: Matrix
-    B: Matrix
+    position_index: list[int] | None = None
+    A: Matrix | None = None
+    B: Matrix | None = None
     G: Matrix
+    wheelbase: float | None = None
+    v_max: float | Literal["inf"] | None = None
+    omega_max: float | Literal["inf"] | None = None
+    a_max: float | Literal["inf"] | None = None
+    delta_max: float | None = None
+
+
+class _Landmark(_Strict):
+    x: float
+    y: float
 
 
 class _Sensor(_Strict):
-    C: Matrix
-    H: Matrix
+    C: Matrix | None = None
+    H: Matrix | None = None
+    position: bool | None = None
+    heading: bool | None = None
+    landmarks: list[_Landmark] | None = None
 
 
 class _Noise(_Strict):
@@ -199,6 +216,41 @@ def _position_index(value: list[int]) -> tuple[int, int]:
     return value[0], value[1]
 
 
+_LINEAR_ONLY = (("robot", "A"), ("robot", "B"), ("robot", "position_index"), ("sensor", "C"))
+_NONLINEAR_ONLY = (("robot", "wheelbase"), ("robot", "v_max"), ("robot", "omega_max"), ("robot", "a_max"),
+                   ("robot", "delta_max"), ("sensor", "position"), ("sensor", "heading"),
+                   ("sensor", "landmarks"))
+
+
+def _robot(s: _Scenario) -> RobotModel | NonlinearRobot:
+    """The robot of a schema-checked scenario: linear (A, B, C, H) or a nonlinear model."""
+    tables = {"robot": s.robot, "sensor": s.sensor}
+    if s.robot.model == "linear":
+        for t, k in _NONLINEAR_ONLY:
+            if getattr(tables[t], k) is not None:
+                raise ScenarioError(f"{t}.{k}: only for a nonlinear robot; set robot.model = \"unicycle\" "
+                                    "or \"bicycle\" (or remove the key)")
+        for t, k in (("robot", "A"), ("robot", "B"), ("sensor", "C"), ("sensor", "H")):
+            if getattr(tables[t], k) is None:
+                raise ScenarioError(f"{t}.{k}: required key is missing (a linear robot needs robot.A, "
+                                    "robot.B, sensor.C and sensor.H; or set robot.model)")
+        return RobotModel(
+            A=_array("robot.A", s.robot.A or []), B=_array("robot.B", s.robot.B or []),
+            G=_array("robot.G", s.robot.G), C=_array("sensor.C", s.sensor.C or []),
+            H=_array("sensor.H", s.sensor.H or []), W=_array("noise.W", s.noise.W),
+            V=_array("noise.V", s.noise.V), dt=s.robot.dt,
+            position_index=_position_index(s.robot.position_index or [0, 1]),
+        )
+    for t, k in _LINEAR_ONLY:
+        if getattr(tables[t], k) is not None:
+            raise ScenarioError(f"{t}.{k}: a {s.robot.model} robot has no {k} (its model gives the dynamics "
+                                "and sensors; see the README's nonlinear robots)")
+    robot = {k: v for k, v in s.robot.model_dump().items() if v is not None and k != "position_index"}
+    sensor = {k: v for k, v in s.sensor.model_dump().items() if v is not None}
+    return nonlinear_robot_from_dict({"robot": robot, "sensor": sensor,
+                                      "noise": {"W": s.noise.W, "V": s.noise.V}})
+
+
 def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
     """Build and validate a :class:`Scenario` from the plain form of :meth:`Scenario.to_dict`.
 
@@ -212,12 +264,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
     except ValidationError as err:
         raise ScenarioError(_format_pydantic(err, source)) from None
     try:
-        robot = RobotModel(
-            A=_array("robot.A", s.robot.A), B=_array("robot.B", s.robot.B), G=_array("robot.G", s.robot.G),
-            C=_array("sensor.C", s.sensor.C), H=_array("sensor.H", s.sensor.H),
-            W=_array("noise.W", s.noise.W), V=_array("noise.V", s.noise.V), dt=s.robot.dt,
-            position_index=_position_index(s.robot.position_index),
-        )
+        robot = _robot(s)
         Q = _array("controller.Q", s.controller.Q)
         ctrl = Controller(
             s.controller.horizon, Q, _array("controller.R", s.controller.R),

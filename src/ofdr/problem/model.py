@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from ofdr.problem.geometry import ConvexPolygon, pad_polygons
+from ofdr.problem.robots import NonlinearRobot, nonlinear_robot_from_dict
 from ofdr.problem.scenario import Scenario
 
 
@@ -63,6 +64,15 @@ class StateModel:
     prior_cov: np.ndarray
     obstacle_z_index: tuple[tuple[int, int] | None, ...]
     """For each obstacle, the two indices of ``Z`` holding its position (None if known)."""
+    robot: NonlinearRobot | None = None
+    """The nonlinear robot model, or None for a linear robot. For a nonlinear robot the robot
+    blocks of ``A, B, C`` are its Jacobians at the prior mean and zero input (a reference
+    linearisation; planning and Monte Carlo use the model itself)."""
+
+    @property
+    def kind(self) -> str:
+        """``"linear"``, ``"unicycle"`` or ``"bicycle"``."""
+        return "linear" if self.robot is None else self.robot.model
 
     @property
     def nz(self) -> int:
@@ -85,7 +95,14 @@ class StateModel:
         """Stack the robot and every estimated obstacle into ``Z`` (robot first)."""
         r = scenario.robot
         dt = r.dt
-        blocks_A, blocks_G, blocks_W = [r.A], [r.G], [r.W]
+        nonlinear = r if isinstance(r, NonlinearRobot) else None
+        if isinstance(r, NonlinearRobot):
+            rA, rB = r.jacobians(scenario.start_mean, np.zeros(r.m))
+            rC = r.measure_jacobian(scenario.start_mean)
+        else:
+            rA, rB, rC = r.A, r.B, r.C
+        assert r.H is not None
+        blocks_A, blocks_G, blocks_W = [rA], [r.G], [r.W]
         means, covs = [scenario.start_mean], [scenario.start_cov]
         z_index: list[tuple[int, int] | None] = []
         sensors: list[tuple[str, int, np.ndarray]] = []
@@ -121,10 +138,10 @@ class StateModel:
         G = _blockdiag(blocks_G)
         W = _blockdiag(blocks_W)
         B = np.zeros((nz, r.m))
-        B[: r.n] = r.B
+        B[: r.n] = rB
         P = np.zeros((2, nz))
         P[0, r.position_index[0]] = P[1, r.position_index[1]] = 1.0
-        C_rows = [np.hstack([r.C, np.zeros((r.C.shape[0], nz - r.n))])]
+        C_rows = [np.hstack([rC, np.zeros((rC.shape[0], nz - r.n))])]
         H_blocks, V_blocks = [r.H], [r.V]
         for kind, i0, Vo in sensors:
             row = np.zeros((2, nz))
@@ -143,7 +160,7 @@ class StateModel:
             n_robot=r.n, position_index=r.position_index, **faces,
             obstacle_names=tuple(ob.name for ob in scenario.obstacles),
             prior_mean=np.concatenate(means), prior_cov=_blockdiag(covs),
-            obstacle_z_index=tuple(z_index),
+            obstacle_z_index=tuple(z_index), robot=nonlinear,
         )
 
     def obstacle_means(self, steps: int) -> np.ndarray:
@@ -165,6 +182,7 @@ class StateModel:
         """Plain, JSON-serialisable form that :meth:`from_dict` reads back into an equal model.
 
         Keys: ``n_robot``, ``position_index``, the matrices ``A, B, G, C, H, W, V``, ``prior_mean``,
+        ``robot`` (a nonlinear robot's ``robot``/``sensor``/``noise`` tables; absent when linear),
         ``prior_cov`` and ``obstacles``: for each, ``name``, ``vertices`` (its polygon, counter-
         clockwise, relative to its reference point when estimated) and ``z_index`` (the two indices
         of ``Z`` holding its position, or None when known). The face matrices are not stored; they
@@ -182,6 +200,7 @@ class StateModel:
                  "z_index": None if zi is None else list(zi)}
                 for i, (name, zi) in enumerate(zip(self.obstacle_names, self.obstacle_z_index, strict=True))
             ],
+            **({} if self.robot is None else {"robot": self.robot.to_dict()}),
         }
 
     @classmethod
@@ -209,6 +228,7 @@ class StateModel:
             **obstacle_faces(polys, z_index, (pos[0], pos[1]), nz),
             obstacle_names=names, prior_mean=mat("prior_mean"), prior_cov=mat("prior_cov"),
             obstacle_z_index=z_index,
+            robot=None if data.get("robot") is None else nonlinear_robot_from_dict(data["robot"]),
         )
 
 

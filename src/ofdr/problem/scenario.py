@@ -39,6 +39,7 @@ from ofdr.problem.checks import (
     unobservable_position,
 )
 from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.robots import NonlinearRobot
 
 ROOT_BELIEFS = ("measured", "prior", "stationary")
 
@@ -138,7 +139,7 @@ class Controller:
     R: np.ndarray
     QT: np.ndarray
 
-    def check(self, robot: RobotModel) -> Controller:
+    def check(self, robot: RobotModel | NonlinearRobot) -> Controller:
         horizon = as_int("controller.horizon", self.horizon)
         if horizon < 1:
             raise ScenarioError(f"controller.horizon: must be an integer >= 1, got {self.horizon}")
@@ -303,7 +304,8 @@ class Scenario:
     Attributes
     ----------
     name : str
-    robot : RobotModel
+    robot : RobotModel or NonlinearRobot
+        A linear robot, or a unicycle / kinematic bicycle (:mod:`ofdr.problem.robots`).
     controller : Controller
     start_mean : numpy.ndarray, shape (n,)
         Mean of the robot's initial state (prior).
@@ -326,7 +328,7 @@ class Scenario:
     """
 
     name: str
-    robot: RobotModel
+    robot: RobotModel | NonlinearRobot
     controller: Controller
     start_mean: np.ndarray
     start_cov: np.ndarray
@@ -343,8 +345,10 @@ class Scenario:
                                 f"got {self.name!r}")
         if not isinstance(self.description, str):
             raise ScenarioError(f"description: expected a string, got {self.description!r}")
-        for key, cls in (("robot", RobotModel), ("controller", Controller),
-                         ("workspace", ConvexPolygon), ("goal", ConvexPolygon)):
+        if not isinstance(self.robot, RobotModel | NonlinearRobot):
+            raise ScenarioError(f"robot: expected a RobotModel or a NonlinearRobot, "
+                                f"got {type(self.robot).__name__}")
+        for key, cls in (("controller", Controller), ("workspace", ConvexPolygon), ("goal", ConvexPolygon)):
             if not isinstance(getattr(self, key), cls):
                 got = type(getattr(self, key)).__name__
                 raise ScenarioError(f"{key}: expected a {cls.__name__}, got {got}")
@@ -446,6 +450,13 @@ class Scenario:
         if any(ob.kind == "estimated" and ob.sensor == "relative" for ob in self.obstacles):
             return
         r = self.robot
+        if isinstance(r, NonlinearRobot):
+            if not r.position and r.landmarks.shape[0] < 2:
+                warnings.warn(
+                    "sensor: the robot measures neither its position nor two or more landmarks, so its "
+                    "position uncertainty only grows and cc/dr plans will stall after a few edges; set "
+                    "sensor.position = true or give landmarks", ScenarioWarning, stacklevel=4)
+            return
         missing = unobservable_position(r.A, r.C, r.position_index)
         if missing:
             what = "the robot has no sensor rows" if r.C.shape[0] == 0 else (
@@ -459,7 +470,8 @@ class Scenario:
 
     def _check_memory(self) -> None:
         nz = self.robot.n + sum(ob.state_dim for ob in self.obstacles)
-        p = self.robot.C.shape[0] + sum(2 for ob in self.obstacles
+        p_robot = self.robot.p if isinstance(self.robot, NonlinearRobot) else self.robot.C.shape[0]
+        p = p_robot + sum(2 for ob in self.obstacles
                                         if ob.kind == "estimated" and ob.sensor != "none")
         faces = max((ob.shape.n_faces for ob in self.obstacles), default=0)
         T = self.controller.horizon
@@ -477,6 +489,12 @@ class Scenario:
         from ofdr.belief.lqr import lqr_tracking
 
         r, c = self.robot, self.controller
+        if isinstance(r, NonlinearRobot):
+            if self.root == "stationary" and r.model == "bicycle" and self.start_mean[3] != 0.0:
+                raise ScenarioError("root: 'stationary' means the robot waited at rest, but start.mean "
+                                    f"has speed {self.start_mean[3]:g}; start at rest or use "
+                                    "root = \"measured\"")
+            return
         try:
             with np.errstate(all="ignore"):
                 g = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, c.horizon)
@@ -531,19 +549,20 @@ class Scenario:
     def to_dict(self) -> dict[str, Any]:
         """Plain, JSON/TOML-serialisable form (the format :func:`scenario_from_dict` reads)."""
         r, c = self.robot, self.controller
+        if isinstance(r, NonlinearRobot):
+            robot_tables = r.to_dict()
+        else:
+            robot_tables = {
+                "robot": {"dt": r.dt, "position_index": list(r.position_index), "A": r.A.tolist(),
+                          "B": r.B.tolist(), "G": r.G.tolist()},
+                "sensor": {"C": r.C.tolist(), "H": r.H.tolist()},
+                "noise": {"W": r.W.tolist(), "V": r.V.tolist()},
+            }
         return {
             "name": self.name,
             "description": self.description,
             "root": self.root,
-            "robot": {
-                "dt": r.dt,
-                "position_index": list(r.position_index),
-                "A": r.A.tolist(),
-                "B": r.B.tolist(),
-                "G": r.G.tolist(),
-            },
-            "sensor": {"C": r.C.tolist(), "H": r.H.tolist()},
-            "noise": {"W": r.W.tolist(), "V": r.V.tolist()},
+            **robot_tables,
             "start": {"mean": self.start_mean.tolist(), "cov": self.start_cov.tolist()},
             "controller": {
                 "horizon": c.horizon,

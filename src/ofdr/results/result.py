@@ -57,6 +57,10 @@ class PathData:
         Kalman gain applied with measurement ``y_{t+1}``.
     min_clearance : float
         Smallest Euclidean distance from the mean path (segments) to any obstacle, m.
+    u_nominal : numpy.ndarray, shape (N, m), or None
+        Nonlinear robots: the nominal inputs ``ū_t`` about which the policy is linearised
+        (``u_t = sat(ū_t + K_t (ẑ_t − z̄_t))`` with ``z̄ = mean``, which is ``sat(K_t ẑ_t + k_t)``);
+        None for a linear robot.
     """
 
     nodes: list[int]
@@ -72,6 +76,7 @@ class PathData:
     L: np.ndarray
     min_clearance: float
     risk_method: tuple[str, ...] | None = None
+    u_nominal: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -294,7 +299,7 @@ def extract_path(planner: Planner, node: int) -> PathData:
     nz = planner.model.nz
     if edges:
         ids = np.array(edges)
-        K, k = prop.policy(tree.keys[ids, 0], tree.target[ids])
+        K, k = prop.policy(tree.means[ids, 0], tree.keys[ids, 0], tree.target[ids])
         K_a = K.reshape(-1, m, nz)
         k_a = k.reshape(-1, m)
     else:
@@ -313,7 +318,21 @@ def extract_path(planner: Planner, node: int) -> PathData:
         k=k_a,
         L=store.gain(keys[1:]).copy(),
         min_clearance=min_clearance(mean, planner.model),
+        u_nominal=_nominal_inputs(planner, edges),
     )
+
+
+def _nominal_inputs(planner: Planner, edges: list[int]) -> np.ndarray | None:
+    """The path's nominal inputs ``(N, m)`` for a propagator that linearises (else None)."""
+    prop, tree = planner.propagator, planner.tree
+    nominal = getattr(prop, "nominal_inputs", None)
+    if nominal is None:
+        return None
+    m = planner.model.B.shape[1]
+    if not edges:
+        return np.zeros((0, m))
+    ids = np.array(edges)
+    return np.asarray(nominal(tree.means[ids, 0], tree.keys[ids, 0], tree.target[ids])).reshape(-1, m)
 
 
 def tree_data(planner: Planner) -> TreeData:

@@ -168,6 +168,9 @@ def result_document(res: PlanResult) -> dict[str, Any]:
             "risk_method": None if p.risk_method is None else list(p.risk_method),
         }
         doc["policy"] = {"K": _arr(p.K), "k": _arr(p.k), "L": _arr(p.L)}
+        if p.u_nominal is not None:
+            # A nonlinear robot: u_t = sat(u_nominal_t + K_t (ẑ_t − z_nominal_t)), limits in model.robot.
+            doc["policy"].update(u_nominal=_arr(p.u_nominal), z_nominal=_arr(p.mean))
     return json_ready(doc)
 
 
@@ -188,6 +191,9 @@ class PlanFile:
     root_gain : numpy.ndarray, shape (nz, p)
     K, k, L : numpy.ndarray
         Policy, shapes (N, m, nz), (N, m), (N, nz, p).
+    u_nominal : numpy.ndarray, shape (N, m), or None
+        A nonlinear robot's nominal inputs (``model.robot`` says which robot; ``mean`` is the
+        nominal state): ``u_t = sat(ū_t + K_t (ẑ_t − z̄_t)) = sat(K_t ẑ_t + k_t)``.
     mean, cov, estimate_cov, filter_cov : numpy.ndarray
         Planned moments, (N + 1, nz) and (N + 1, nz, nz).
     risk : numpy.ndarray, shape (N + 1,)
@@ -249,6 +255,7 @@ class PlanFile:
     path: Path | None
     sha256: str
     doc: dict
+    u_nominal: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -690,8 +697,24 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
     k = r.array("policy.k", (N, n_m), "(N, m)")
     L = r.array("policy.L", (N, nz, n_p), "(N, nz, p)")
 
-    pm, pc = propagate_policy(model.A, model.B, model.G, model.C, model.H, model.W, model.V,
-                              root_mean, root_cov, K, k, L)
+    u_nominal = None
+    if model.robot is None:
+        pm, pc = propagate_policy(model.A, model.B, model.G, model.C, model.H, model.W, model.V,
+                                  root_mean, root_cov, K, k, L)
+    else:
+        from ofdr.belief.nonlinear import propagate_nominal_policy
+
+        u_nominal = r.array("policy.u_nominal", (N, n_m), "(N, m)")
+        zn = r.array("policy.z_nominal", (N + 1, nz), "(N+1, nz)")
+        if not np.array_equal(zn, mean):
+            r.fail("policy.z_nominal", "differs from path.mean (the nominal state is the planned mean)")
+        scale_u = max(1.0, float(np.abs(u_nominal).max(initial=0.0)))
+        k_err = np.abs(np.einsum("tmz,tz->tm", K, mean[:-1]) + k - u_nominal).max(initial=0.0)
+        if k_err > CONSISTENCY_RTOL * scale_u:
+            r.fail("policy.k", "inconsistent with policy.u_nominal: expected k = u_nominal - K z_nominal")
+        pm, pc = propagate_nominal_policy(model, root_mean, root_cov, u_nominal, K, L)
+        if options.get("estimator") == "ukf":
+            pc = covs["cov"]  # the UKF's statistical linearisation is not re-derived here; means are
     scale_m = max(1.0, float(np.abs(mean).max()))
     scale_c = max(1e-12, float(np.abs(covs["cov"]).max()))
     if (np.abs(pm - mean).max() > CONSISTENCY_RTOL * scale_m
@@ -700,7 +723,7 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
                "not reproduce path.mean/path.cov (the file was edited or is corrupt)")
     return PlanFile(
         model=model, root_mean=root_mean, root_cov=root_cov, root_gain=root_gain,
-        K=K, k=k, L=L, mean=mean, cov=covs["cov"], estimate_cov=covs["estimate_cov"],
+        K=K, k=k, L=L, u_nominal=u_nominal, mean=mean, cov=covs["cov"], estimate_cov=covs["estimate_cov"],
         filter_cov=covs["filter_cov"], risk=risk, risk_per_obstacle=rpo, risk_method=risk_method,
         walls=walls, cost=cost,
         min_clearance=clearance, workspace=workspace, goal=goal, options=options, mode=mode,

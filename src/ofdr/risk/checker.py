@@ -145,6 +145,12 @@ class FaceStatistics:
         self._n = n_new
         self._whitened = None
 
+    def truncate(self, n: int) -> None:
+        """Forget the statistics of store rows ``n`` and above (the store dropped or moved them)."""
+        if n < self._n:
+            self._n = n
+            self._whitened = None
+
     def whitened(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Obstacles in the whitened frame of ``Cov(p − c)`` at every key.
 
@@ -407,7 +413,8 @@ class RiskChecker:
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
             n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
         )
-        self._union_relcov = np.zeros((0, len(rel), 2, 2))
+        self._union_relcov_buf = np.zeros((64, len(rel), 2, 2))
+        self._union_relcov_n = 0
         self._union_kernel = kernels.union_check_kernel
         from ofdr.risk.union import CertificatePool
 
@@ -416,12 +423,23 @@ class RiskChecker:
     def _relcov(self) -> np.ndarray:
         """Covariance of every obstacle's relative position at every key, (n_keys, n_obs, 2, 2)."""
         n = self.faces.store.size
-        have = self._union_relcov.shape[0]
+        have = self._union_relcov_n
         if have < n:
+            buf = self._union_relcov_buf
+            if n > buf.shape[0]:  # grown by doubling: rows are added every iteration for per-edge beliefs
+                grown = np.zeros((max(2 * buf.shape[0], n),) + buf.shape[1:])
+                grown[:have] = buf[:have]
+                self._union_relcov_buf = buf = grown
             cov = self.faces.store.true_cov(np.arange(have, n))
-            new = np.einsum("iaz,kzy,iby->kiab", self._union_rel, cov, self._union_rel)
-            self._union_relcov = np.concatenate([self._union_relcov, new])
-        return self._union_relcov
+            buf[have:n] = np.einsum("iaz,kzy,iby->kiab", self._union_rel, cov, self._union_rel)
+            self._union_relcov_n = n
+        return self._union_relcov_buf[:n]
+
+    def forget(self, mark: int) -> None:
+        """Store rows ``mark`` and above were dropped or replaced: forget what was derived from them."""
+        self.faces.truncate(mark)
+        if self.bound == "union":
+            self._union_relcov_n = min(self._union_relcov_n, mark)
 
     def _check_union(self, edges: EdgeBeliefs) -> EdgeCheck:
         from ofdr.risk import kernels

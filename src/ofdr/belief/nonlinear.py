@@ -1,0 +1,1073 @@
+"""Beliefs of a nonlinear robot: iLQR steering, time-varying LQR about it, EKF or UKF covariances.
+
+An edge from a parent's terminal mean ``z̄₀`` to a target position ``p_s`` is planned in three
+steps, all in compiled kernels (numba, when installed) over one edge at a time:
+
+1. **Nominal**: iterative LQR (Gauss–Newton DDP, Li & Todorov 2004) on the scenario's LQR cost
+   ``Σ_{t<T} e_tᵀQe_t + u_tᵀRu_t + e_TᵀQ_T e_T`` with ``e = x − x_s`` (``x_s``: the target
+   position, zero speed, heading toward the target; heading errors wrapped), from a rollout of a
+   turn-toward-the-target law, with line search and Levenberg–Marquardt regularisation. Input
+   limits are honoured by clamping in the forward pass; an input that sits on its limit and that
+   the step would push further is taken out of the step and gets no feedback (the clamped
+   directions of Tassa, Mansard & Todorov's control-limited DDP, 2014). The same cost as the
+   linear planner, solved by the method that is exact for it in one step when the robot is linear
+   (then the nominal is the linear planner's mean path).
+2. **Policy**: the LQR gains ``K_t`` of the final backward pass (unregularised) — the
+   time-varying LQR about the nominal: ``u_t = sat(ū_t + K_t (ẑ_t − z̄_t))``.
+3. **Beliefs**: the closed loop of true state and estimate linearised about the nominal, with the
+   EKF's Jacobians (``estimator = "ekf"``) or the UKF's statistical linearisation
+   (``estimator = "ukf"``: predicted and filtered covariances and gain by the unscented transform
+   as filterpy computes them,
+   the joint covariance of true state and estimate with the regression matrices of the same
+   sigma points). Means are the nominal (to first order the closed loop's mean).
+
+Covariances now depend on the edge, so every edge appends its ``T`` rows to the store; rows of
+edges that were not kept are dropped at the end of each iteration (:meth:`compact`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ofdr.belief.kalman import kalman_update
+from ofdr.belief.linear import stationary_filter
+from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
+from ofdr.errors import ScenarioError
+from ofdr.problem.model import StateModel
+from ofdr.problem.robots import (
+    LINEAR,
+    NonlinearRobot,
+    robot_jacobians,
+    robot_measure,
+    robot_measure_jacobian,
+    robot_step,
+    wrap_angle,
+)
+from ofdr.problem.scenario import RobotModel, Scenario
+from ofdr.risk._jit import njit
+
+ESTIMATORS = ("ekf", "ukf")
+#: iLQR iterations per edge at most, and the relative cost decrease at which it stops.
+ILQR_MAX_ITER = 12
+ILQR_RTOL = 1e-3
+#: Merwe scaled sigma points of the UKF (filterpy's ``MerweScaledSigmaPoints``): alpha, beta, kappa.
+UKF_ALPHA, UKF_BETA, UKF_KAPPA = 1.0, 2.0, 0.0
+
+
+# ---------------------------------------------------------------- Z-space model (robot + obstacles)
+@njit
+def env_step(code, fp, A, B, n, z, u, out):
+    """``out = F(z, u)``: the robot by its model, the obstacle block linearly (``A[n:, n:]``)."""
+    nz = z.shape[0]
+    if code == LINEAR:
+        robot_step(code, fp, A, B, z, u, out)
+        return
+    robot_step(code, fp, A, B, z[:n], u, out[:n])
+    for i in range(n, nz):
+        acc = 0.0
+        for j in range(n, nz):
+            acc += A[i, j] * z[j]
+        out[i] = acc
+
+
+@njit
+def env_jacobians(code, fp, A, B, n, z, u, Az, Bz):
+    """``Az = ∂F/∂z`` (nz, nz), ``Bz = ∂F/∂u`` (nz, m)."""
+    Az[:, :] = A
+    Bz[:, :] = B
+    if code != LINEAR:
+        robot_jacobians(code, fp, A, B, z[:n], u, Az[:n, :n], Bz[:n, :])
+
+
+@njit
+def env_measure(code, ip, C, landmarks, n, pr, z, out):
+    """``out = h(z)``: the robot's ``pr`` sensor rows by its model, obstacle rows ``C[pr:] z``."""
+    if code == LINEAR:
+        robot_measure(code, ip, C, landmarks, z, out)
+        return
+    robot_measure(code, ip, C, landmarks, z[:n], out[:pr])
+    for i in range(pr, C.shape[0]):
+        acc = 0.0
+        for j in range(z.shape[0]):
+            acc += C[i, j] * z[j]
+        out[i] = acc
+
+
+@njit
+def env_measure_jacobian(code, ip, C, landmarks, n, pr, z, out):
+    """``out = ∂h/∂z`` (p, nz)."""
+    out[:, :] = C
+    if code != LINEAR:
+        out[:pr, :] = 0.0
+        robot_measure_jacobian(code, ip, C, landmarks, z[:n], out[:pr, :n])
+
+
+# ---------------------------------------------------------------- steering: iLQR + TV-LQR
+@njit
+def _clip(a, lo, hi):
+    return lo if a < lo else (hi if a > hi else a)
+
+
+@njit
+def mm(A, B):
+    """``A @ B`` in plain loops: for the few-by-few matrices here a BLAS call costs more than the
+    arithmetic."""
+    n, k = A.shape
+    m = B.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for l in range(k):
+            a = A[i, l]
+            if a != 0.0:
+                for j in range(m):
+                    out[i, j] += a * B[l, j]
+    return out
+
+
+@njit
+def mmt(A, B):
+    """``A @ B.T`` in plain loops."""
+    n, k = A.shape
+    m = B.shape[0]
+    out = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for l in range(k):
+                acc += A[i, l] * B[j, l]
+            out[i, j] = acc
+    return out
+
+
+@njit
+def tmm(A, B):
+    """``A.T @ B`` in plain loops."""
+    k, n = A.shape
+    m = B.shape[1]
+    out = np.zeros((n, m))
+    for l in range(k):
+        for i in range(n):
+            a = A[l, i]
+            if a != 0.0:
+                for j in range(m):
+                    out[i, j] += a * B[l, j]
+    return out
+
+
+@njit
+def mv(A, x):
+    """``A @ x`` in plain loops."""
+    out = np.zeros(A.shape[0])
+    for i in range(A.shape[0]):
+        acc = 0.0
+        for j in range(A.shape[1]):
+            acc += A[i, j] * x[j]
+        out[i] = acc
+    return out
+
+
+@njit
+def tmv(A, x):
+    """``A.T @ x`` in plain loops."""
+    out = np.zeros(A.shape[1])
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            out[j] += A[i, j] * x[i]
+    return out
+
+
+@njit
+def chol_solve(M, Rhs):
+    """``M⁻¹ Rhs`` by Cholesky in plain loops; ``(ok, X)`` with ``ok`` False unless ``M`` is
+    positive definite."""
+    n = M.shape[0]
+    Lc = np.zeros((n, n))
+    X = Rhs.copy()
+    for j in range(n):
+        d = M[j, j]
+        for k in range(j):
+            d -= Lc[j, k] * Lc[j, k]
+        if not d > 0.0:
+            return False, X
+        Lc[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            acc = M[i, j]
+            for k in range(j):
+                acc -= Lc[i, k] * Lc[j, k]
+            Lc[i, j] = acc / Lc[j, j]
+    for c in range(X.shape[1]):
+        for i in range(n):
+            acc = X[i, c]
+            for k in range(i):
+                acc -= Lc[i, k] * X[k, c]
+            X[i, c] = acc / Lc[i, i]
+        for i in range(n - 1, -1, -1):
+            acc = X[i, c]
+            for k in range(i + 1, n):
+                acc -= Lc[k, i] * X[k, c]
+            X[i, c] = acc / Lc[i, i]
+    return True, X
+
+
+@njit
+def _quad_err(x, xs, M, ang):
+    """``eᵀ M e`` with ``e = x − xs`` (the heading difference wrapped)."""
+    n = x.shape[0]
+    c = 0.0
+    for i in range(n):
+        ei = x[i] - xs[i]
+        if i == ang:
+            ei = wrap_angle(ei)
+        for j in range(n):
+            ej = x[j] - xs[j]
+            if j == ang:
+                ej = wrap_angle(ej)
+            c += ei * M[i, j] * ej
+    return c
+
+
+@njit
+def _rollout(code, fp, A, B, x0, Xref, Uref, kff, Kfb, alpha, ulo, uhi, ang, X, U):
+    """Forward pass: ``u_t = clip(ū_t + α k_t + K_t (x_t − x̄_t))``; returns nothing (X, U written)."""
+    T, m = U.shape
+    n = x0.shape[0]
+    X[0] = x0
+    for t in range(T):
+        for i in range(m):
+            v = Uref[t, i] + alpha * kff[t, i]
+            for j in range(n):
+                d = X[t, j] - Xref[t, j]
+                if j == ang:
+                    d = wrap_angle(d)
+                v += Kfb[t, i, j] * d
+            U[t, i] = _clip(v, ulo[i], uhi[i])
+        robot_step(code, fp, A, B, X[t], U[t], X[t + 1])
+
+
+@njit
+def _total_cost(X, U, xs, Q, R, QT, ang):
+    T, m = U.shape
+    c = 0.0
+    for t in range(T):
+        c += _quad_err(X[t], xs, Q, ang)
+        for i in range(m):
+            for j in range(m):
+                c += U[t, i] * R[i, j] * U[t, j]
+    return c + _quad_err(X[T], xs, QT, ang)
+
+
+@njit
+def _chol_inplace(M, Lc):
+    """Cholesky factor of ``M`` into ``Lc`` (lower); False unless ``M`` is positive definite."""
+    n = M.shape[0]
+    for j in range(n):
+        d = M[j, j]
+        for k in range(j):
+            d -= Lc[j, k] * Lc[j, k]
+        if not d > 0.0:
+            return False
+        Lc[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            acc = M[i, j]
+            for k in range(j):
+                acc -= Lc[i, k] * Lc[j, k]
+            Lc[i, j] = acc / Lc[j, j]
+    return True
+
+
+@njit
+def _chol_apply(Lc, x):
+    """``x ← (Lc Lcᵀ)⁻¹ x`` in place (one right-hand side)."""
+    n = Lc.shape[0]
+    for i in range(n):
+        acc = x[i]
+        for k in range(i):
+            acc -= Lc[i, k] * x[k]
+        x[i] = acc / Lc[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = x[i]
+        for k in range(i + 1, n):
+            acc -= Lc[k, i] * x[k]
+        x[i] = acc / Lc[i, i]
+
+
+@njit
+def _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb):
+    """Gauss–Newton backward pass with clamped inputs; False if ``Q_uu`` is not positive definite.
+
+    All in plain loops over preallocated scratch (the matrices are 2-4 wide: allocation and BLAS
+    calls would cost more than the arithmetic).
+    """
+    T, m = U.shape
+    n = X.shape[1]
+    Ax = np.empty((n, n))
+    Bu = np.empty((n, m))
+    e = np.empty(n)
+    Vx = np.empty(n)
+    Vxx = np.empty((n, n))
+    Qx = np.empty(n)
+    Qu = np.empty(m)
+    VA = np.empty((n, n))
+    VB = np.empty((n, m))
+    Qxx = np.empty((n, n))
+    Qux = np.empty((m, n))
+    Quu = np.empty((m, m))
+    Lc = np.zeros((m, m))
+    kf = np.empty(m)
+    idx = np.empty(m, dtype=np.int64)
+    Qf = np.empty((m, m))
+    Lf = np.zeros((m, m))
+    col = np.empty(m)
+    for i in range(n):
+        e[i] = X[T, i] - xs[i]
+    if ang >= 0:
+        e[ang] = wrap_angle(e[ang])
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += QT[i, j] * e[j]
+            Vxx[i, j] = QT[i, j]
+        Vx[i] = acc
+    for t in range(T - 1, -1, -1):
+        robot_jacobians(code, fp, A, B, X[t], U[t], Ax, Bu)
+        for i in range(n):
+            e[i] = X[t, i] - xs[i]
+        if ang >= 0:
+            e[ang] = wrap_angle(e[ang])
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += Q[i, j] * e[j] + Ax[j, i] * Vx[j]
+            Qx[i] = acc
+        for a in range(m):
+            acc = 0.0
+            for b in range(m):
+                acc += R[a, b] * U[t, b]
+            for j in range(n):
+                acc += Bu[j, a] * Vx[j]
+            Qu[a] = acc
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += Vxx[i, k] * Ax[k, j]
+                VA[i, j] = acc
+            for a in range(m):
+                acc = 0.0
+                for k in range(n):
+                    acc += Vxx[i, k] * Bu[k, a]
+                VB[i, a] = acc
+        for i in range(n):
+            for j in range(n):
+                acc = Q[i, j]
+                for k in range(n):
+                    acc += Ax[k, i] * VA[k, j]
+                Qxx[i, j] = acc
+        for a in range(m):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += Bu[k, a] * VA[k, j]
+                Qux[a, j] = acc
+            for b in range(m):
+                acc = R[a, b]
+                for k in range(n):
+                    acc += Bu[k, a] * VB[k, b]
+                Quu[a, b] = acc
+            Quu[a, a] += mu
+        if not _chol_inplace(Quu, Lc):
+            return False
+        for a in range(m):
+            kf[a] = -Qu[a]
+        _chol_apply(Lc, kf)
+        # Free inputs: not on a limit that the unconstrained step would push further.
+        nf = 0
+        for a in range(m):
+            if not ((U[t, a] >= uhi[a] and kf[a] > 0) or (U[t, a] <= ulo[a] and kf[a] < 0)):
+                idx[nf] = a
+                nf += 1
+        for a in range(m):
+            kff[t, a] = 0.0
+            for j in range(n):
+                Kfb[t, a, j] = 0.0
+        if nf:
+            Qs = Qf[:nf, :nf]
+            Ls = Lf[:nf, :nf]
+            for a in range(nf):
+                for b in range(nf):
+                    Qs[a, b] = Quu[idx[a], idx[b]]
+            _chol_inplace(Qs, Ls)
+            cs = col[:nf]
+            for c in range(n + 1):
+                for a in range(nf):
+                    cs[a] = -(Qu[idx[a]] if c == 0 else Qux[idx[a], c - 1])
+                _chol_apply(Ls, cs)
+                for a in range(nf):
+                    if c == 0:
+                        kff[t, idx[a]] = cs[a]
+                    else:
+                        Kfb[t, idx[a], c - 1] = cs[a]
+        k, K = kff[t], Kfb[t]
+        # Vx = Qx + Kᵀ Quu k + Kᵀ Qu + Quxᵀ k;  Vxx = Qxx + Kᵀ Quu K + Kᵀ Qux + Quxᵀ K.
+        for a in range(m):
+            acc = Qu[a]
+            for b in range(m):
+                acc += Quu[a, b] * k[b]
+            kf[a] = acc  # Quu k + Qu
+        for i in range(n):
+            acc = Qx[i]
+            for a in range(m):
+                acc += K[a, i] * kf[a] + Qux[a, i] * k[a]
+            Vx[i] = acc
+        for i in range(n):
+            for j in range(i, n):
+                acc = Qxx[i, j]
+                for a in range(m):
+                    acc += K[a, i] * Qux[a, j] + Qux[a, i] * K[a, j]
+                    for b in range(m):
+                        acc += K[a, i] * Quu[a, b] * K[b, j]
+                Vxx[i, j] = acc
+                Vxx[j, i] = acc
+    return True
+
+
+@njit
+def _initial_controls(code, fp, A, B, x0, ps, ulo, uhi, U):
+    """A first guess: turn toward the target and drive at the speed that reaches it in time."""
+    T = U.shape[0]
+    U[:, :] = 0.0
+    if code == LINEAR:
+        return
+    x = x0.copy()
+    nxt = np.empty_like(x)
+    dt = fp[0]
+    for t in range(T):
+        dx, dy = ps[0] - x[0], ps[1] - x[1]
+        err = wrap_angle(math.atan2(dy, dx) - x[2])
+        dist = math.sqrt(dx * dx + dy * dy)
+        left = max(T - t, 1) * dt
+        if code == 1:  # unicycle (v, ω)
+            U[t, 1] = _clip(err / max(dt * max(T / 3.0, 1.0), dt), ulo[1], uhi[1])
+            U[t, 0] = _clip(dist * math.cos(err) / left, ulo[0], uhi[0])
+        else:  # bicycle (a, δ)
+            vdes = dist * math.cos(err) / left
+            U[t, 0] = _clip((vdes - x[3]) / dt, ulo[0], uhi[0])
+            w = err / max(dt * max(T / 3.0, 1.0), dt)
+            v = x[3] if abs(x[3]) > 1e-3 else 1e-3
+            U[t, 1] = _clip(math.atan(w * fp[1] / v), ulo[1], uhi[1])
+        robot_step(code, fp, A, B, x, U[t], nxt)
+        x[:] = nxt
+
+
+@njit
+def steer_edge(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb):
+    """Nominal ``X (T+1, n)``, ``U (T, m)`` and TV-LQR gains ``Kfb (T, m, n)`` of one edge.
+
+    Returns the number of iLQR iterations taken.
+    """
+    T, m = U.shape
+    n = x0.shape[0]
+    xs = np.zeros(n)
+    xs[0], xs[1] = ps[0], ps[1]
+    if ang >= 0:
+        xs[ang] = math.atan2(ps[1] - x0[1], ps[0] - x0[0])
+    kff = np.zeros((T, m))
+    Xn = np.empty((T + 1, n))
+    Un = np.empty((T, m))
+    _initial_controls(code, fp, A, B, x0, ps, ulo, uhi, U)
+    Kfb[:] = 0.0
+    _rollout(code, fp, A, B, x0, X, U, kff, Kfb, 0.0, ulo, uhi, ang, X, U)
+    J = _total_cost(X, U, xs, Q, R, QT, ang)
+    mu = 0.0
+    it = 0
+    for _ in range(ILQR_MAX_ITER):
+        it += 1
+        if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb):
+            mu = max(1e-6, 10.0 * mu)
+            continue
+        accepted = False
+        alpha = 1.0
+        for _ in range(8):
+            _rollout(code, fp, A, B, x0, X, U, kff, Kfb, alpha, ulo, uhi, ang, Xn, Un)
+            Jn = _total_cost(Xn, Un, xs, Q, R, QT, ang)
+            if Jn < J:
+                accepted = True
+                break
+            alpha *= 0.3
+        if not accepted:
+            if mu >= 1e6:
+                break
+            mu = max(1e-6, 10.0 * mu)
+            continue
+        X[:] = Xn
+        U[:] = Un
+        done = J - Jn <= ILQR_RTOL * max(J, 1e-300)
+        J = Jn
+        mu = mu * 0.1 if mu > 1e-6 else 0.0
+        if done:
+            break
+    # The policy: the unregularised LQR gains about the final nominal.
+    if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, 0.0, ulo, uhi, ang, kff, Kfb):
+        _backward(code, fp, A, B, X, U, xs, Q, R, QT, max(mu, 1e-6), ulo, uhi, ang, kff, Kfb)
+    return it
+
+
+# ---------------------------------------------------------------- beliefs: EKF / UKF about the nominal
+@njit
+def _closed_loop_cov(Az, Bz, Cz, Kz, L, Gz, Hz, noise, Pi):
+    """``Ā Π Āᵀ + Ḡ N Ḡᵀ`` of the linearised closed loop (as :func:`ofdr.belief.closed_loop.closed_loop`)."""
+    nz = Az.shape[0]
+    LC = mm(L, Cz)
+    LCA = mm(LC, Az)
+    BK = mm(Bz, Kz)
+    Ab = np.zeros((2 * nz, 2 * nz))
+    Ab[:nz, :nz] = Az
+    Ab[:nz, nz:] = BK
+    Ab[nz:, :nz] = LCA
+    Ab[nz:, nz:] = Az - LCA + BK
+    q, r = Gz.shape[1], Hz.shape[1]
+    Gb = np.zeros((2 * nz, q + r))
+    Gb[:nz, :q] = Gz
+    Gb[nz:, :q] = mm(LC, Gz)
+    Gb[nz:, q:] = mm(L, Hz)
+    out = mmt(mm(Ab, Pi), Ab) + mmt(mm(Gb, noise), Gb)
+    return 0.5 * (out + out.T)
+
+
+@njit
+def ekf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z, U, Kz, Pi0, S0,
+             Pi_out, S_out, L_out):
+    """Per-step ``Π, S, L`` of one edge under the EKF linearised about the nominal ``Z, U``."""
+    T = U.shape[0]
+    nz = Z.shape[1]
+    p = C.shape[0]
+    Az = np.empty((nz, nz))
+    Bz = np.empty((nz, U.shape[1]))
+    Cz = np.empty((p, nz))
+    Pi, S = Pi0, S0
+    I = np.eye(nz)
+    for t in range(T):
+        env_jacobians(code, fp, A, B, n, Z[t], U[t], Az, Bz)
+        env_measure_jacobian(code, ip, C, landmarks, n, pr, Z[t + 1], Cz)
+        Sp = mmt(mm(Az, S), Az) + GWG
+        Sp = 0.5 * (Sp + Sp.T)
+        CS = mm(Cz, Sp)
+        innov = mmt(CS, Cz) + HVH
+        ok, X = chol_solve(innov, CS)
+        L = X.T.copy()
+        IKC = I - mm(L, Cz)
+        S = mmt(mm(IKC, Sp), IKC) + mmt(mm(L, HVH), L)
+        S = 0.5 * (S + S.T)
+        Pi = _closed_loop_cov(Az, Bz, Cz, Kz[t], L, Gz, Hz, noise, Pi)
+        Pi_out[t] = Pi
+        S_out[t] = S
+        L_out[t] = L
+
+
+@njit
+def ukf_weights(nz):
+    """Merwe scaled sigma-point weights ``(λ, Wm (2nz+1,), Wc (2nz+1,))``."""
+    lam = UKF_ALPHA * UKF_ALPHA * (nz + UKF_KAPPA) - nz
+    Wm = np.full(2 * nz + 1, 0.5 / (nz + lam))
+    Wc = Wm.copy()
+    Wm[0] = lam / (nz + lam)
+    Wc[0] = lam / (nz + lam) + (1.0 - UKF_ALPHA * UKF_ALPHA + UKF_BETA)
+    return lam, Wm, Wc
+
+
+@njit
+def _sigma_points(x, P, lam):
+    """``2 nz + 1`` sigma points (rows): ``x``, ``x ± columns of chol((nz + λ) P)``."""
+    nz = x.shape[0]
+    M = (nz + lam) * P
+    # A jitter keeps the factor defined for a singular P (a state known exactly).
+    Lc = np.linalg.cholesky(M + 1e-15 * (np.trace(M) / nz + 1e-300) * np.eye(nz))
+    X = np.empty((2 * nz + 1, nz))
+    X[0] = x
+    for k in range(nz):
+        X[k + 1] = x + Lc[:, k]
+        X[nz + k + 1] = x - Lc[:, k]
+    return X
+
+
+@njit
+def _ut_mean(Y, Wm, ang_mask):
+    """Weighted mean of rows, angles averaged as wrapped differences from the first row."""
+    d = Y.shape[1]
+    out = np.zeros(d)
+    for j in range(d):
+        if ang_mask[j]:
+            acc = 0.0
+            for i in range(Y.shape[0]):
+                acc += Wm[i] * wrap_angle(Y[i, j] - Y[0, j])
+            out[j] = Y[0, j] + acc
+        else:
+            acc = 0.0
+            for i in range(Y.shape[0]):
+                acc += Wm[i] * Y[i, j]
+            out[j] = acc
+    return out
+
+
+@njit
+def _residuals(Y, mean, ang_mask):
+    D = Y - mean
+    for j in range(Y.shape[1]):
+        if ang_mask[j]:
+            for i in range(Y.shape[0]):
+                D[i, j] = wrap_angle(D[i, j])
+    return D
+
+
+@njit
+def ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, ang_y, lam, Wm, Wc):
+    """One UKF predict + update covariance step about ``x`` (filterpy's: the update draws sigma
+    points afresh from the predicted mean and covariance). Returns ``S⁺, L, Ã, C̃, x⁻, ŷ``: the
+    filtered covariance, the gain,
+    the regression (statistical linearisation) matrices of the dynamics and the sensor, and the
+    predicted state and measurement means."""
+    p = C.shape[0]
+    Xs = _sigma_points(x, S, lam)
+    Fs = np.empty_like(Xs)
+    for i in range(Xs.shape[0]):
+        env_step(code, fp, A, B, n, Xs[i], u, Fs[i])
+    fbar = _ut_mean(Fs, Wm, ang_z)
+    Df = _residuals(Fs, fbar, ang_z)
+    Dx = _residuals(Xs, x, ang_z)
+    Sp = (Df.T * Wc) @ Df + GWG
+    Sp = 0.5 * (Sp + Sp.T)
+    # The update draws sigma points afresh from the prediction (as filterpy does: the cross
+    # covariance then includes the process noise).
+    Xp = _sigma_points(fbar, Sp, lam)
+    Ys = np.empty((Xs.shape[0], p))
+    for i in range(Xs.shape[0]):
+        env_measure(code, ip, C, landmarks, n, pr, Xp[i], Ys[i])
+    ybar = _ut_mean(Ys, Wm, ang_y)
+    Dy = _residuals(Ys, ybar, ang_y)
+    Dp = _residuals(Xp, fbar, ang_z)
+    Pyy = (Dy.T * Wc) @ Dy + HVH
+    Pxy = (Dp.T * Wc) @ Dy
+    L = np.linalg.solve(Pyy.T, Pxy.T).T
+    Snew = Sp - L @ Pyy @ L.T
+    Snew = 0.5 * (Snew + Snew.T)
+    Pxf = (Dx.T * Wc) @ Df
+    At = (np.linalg.pinv(S) @ Pxf).T
+    Ct = (np.linalg.pinv(Sp) @ Pxy).T
+    return Snew, L, At, Ct, fbar, ybar
+
+
+@njit
+def ukf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z, U, Kz, Pi0, S0,
+             ang_z, ang_y, Pi_out, S_out, L_out):
+    """Per-step ``Π, S, L`` of one edge with the UKF about the nominal (see :func:`ukf_step`)."""
+    T = U.shape[0]
+    nz = Z.shape[1]
+    lam, Wm, Wc = ukf_weights(nz)
+    Az = np.empty((nz, nz))
+    Bz = np.empty((nz, U.shape[1]))
+    Pi, S = Pi0, S0
+    for t in range(T):
+        env_jacobians(code, fp, A, B, n, Z[t], U[t], Az, Bz)
+        S, L, At, Ct, _, _ = ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, Z[t], S, U[t],
+                                ang_z, ang_y, lam, Wm, Wc)
+        Pi = _closed_loop_cov(At, Bz, Ct, Kz[t], L, Gz, Hz, noise, Pi)
+        Pi_out[t] = Pi
+        S_out[t] = S
+        L_out[t] = L
+
+
+@njit
+def propagate_edges(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Q, R, QT,
+                    ulo, uhi, ang, ang_z, ang_y, ukf, start_means, start_Pi, start_S, targets,
+                    T, means, U_out, K_out, Pi_out, S_out, L_out):
+    """A batch of edges: nominal means ``(N, T+1, nz)``, inputs, Z-space gains and covariances."""
+    N = means.shape[0]
+    nz = means.shape[2]
+    m = B.shape[1]
+    X = np.empty((T + 1, n))
+    Kr = np.empty((T, m, n))
+    for e in range(N):
+        z0 = start_means[e if start_means.shape[0] > 1 else 0]
+        ps = targets[e if targets.shape[0] > 1 else 0]
+        steer_edge(code, fp, A[:n, :n].copy(), B[:n].copy(), z0[:n].copy(), ps, Q, R, QT, ulo, uhi,
+                   ang, X, U_out[e], Kr)
+        means[e, :, :n] = X
+        means[e, 0] = z0
+        for t in range(T):
+            nxt = np.empty(nz)
+            env_step(code, fp, A, B, n, means[e, t], U_out[e, t], nxt)
+            means[e, t + 1, n:] = nxt[n:]
+        K_out[e] = 0.0
+        K_out[e, :, :, :n] = Kr
+        k = e if start_Pi.shape[0] > 1 else 0
+        if ukf:
+            ukf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, means[e],
+                     U_out[e], K_out[e], start_Pi[k], start_S[k], ang_z, ang_y,
+                     Pi_out[e], S_out[e], L_out[e])
+        else:
+            ekf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, means[e],
+                     U_out[e], K_out[e], start_Pi[k], start_S[k], Pi_out[e], S_out[e], L_out[e])
+
+
+# ---------------------------------------------------------------- flying it: the online filters
+@njit
+def fly_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang, ang_z, ang_y, ukf,
+             zbar, ubar, K, Z, Zh, S, w, v):
+    """One step of ``R`` rollouts of the nonlinear closed loop, in place.
+
+    The policy ``u = sat(ū + K (ẑ − z̄))`` (heading difference wrapped), the true state
+    ``z⁺ = F(z, u) + w`` and measurement ``y = h(z⁺) + v``, and the online filter: the EKF with
+    Jacobians at the estimate (``ukf`` False) or the UKF (the same transform as planning used).
+
+    Parameters
+    ----------
+    zbar : numpy.ndarray, shape (nz,)
+    ubar : numpy.ndarray, shape (m,)
+    K : numpy.ndarray, shape (m, nz)
+    Z, Zh : numpy.ndarray, shape (R, nz)
+        True states and estimates (updated).
+    S : numpy.ndarray, shape (R, nz, nz)
+        Each rollout's filter covariance (updated).
+    w : numpy.ndarray, shape (R, nz)
+        Process noise as it enters the state, ``G w``.
+    v : numpy.ndarray, shape (R, p)
+        Measurement noise as it enters, ``H v``.
+    """
+    R, nz = Z.shape
+    m = ubar.shape[0]
+    p = C.shape[0]
+    u = np.empty(m)
+    nxt = np.empty(nz)
+    y = np.empty(p)
+    yp = np.empty(p)
+    Az = np.empty((nz, nz))
+    Bz = np.empty((nz, m))
+    Cz = np.empty((p, nz))
+    I = np.eye(nz)
+    lam, Wm, Wc = ukf_weights(nz)
+    for r in range(R):
+        for i in range(m):
+            acc = ubar[i]
+            for j in range(nz):
+                d = Zh[r, j] - zbar[j]
+                if ang_z[j]:
+                    d = wrap_angle(d)
+                acc += K[i, j] * d
+            u[i] = _clip(acc, ulo[i], uhi[i])
+        env_step(code, fp, A, B, n, Z[r], u, nxt)
+        for j in range(nz):
+            Z[r, j] = nxt[j] + w[r, j]
+        env_measure(code, ip, C, landmarks, n, pr, Z[r], y)
+        for i in range(p):
+            y[i] += v[r, i]
+        if ukf:
+            Snew, L, _, _, xp, yhat = ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH,
+                                               Zh[r].copy(), S[r].copy(), u, ang_z, ang_y, lam, Wm, Wc)
+            for i in range(p):
+                yp[i] = yhat[i]
+        else:
+            env_jacobians(code, fp, A, B, n, Zh[r], u, Az, Bz)
+            xp = np.empty(nz)
+            env_step(code, fp, A, B, n, Zh[r], u, xp)
+            Sp = mmt(mm(Az, S[r]), Az) + GWG
+            Sp = 0.5 * (Sp + Sp.T)
+            env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
+            env_measure(code, ip, C, landmarks, n, pr, xp, yp)
+            CS = mm(Cz, Sp)
+            ok, X = chol_solve(mmt(CS, Cz) + HVH, CS)
+            L = X.T.copy()
+            IKC = I - mm(L, Cz)
+            Snew = mmt(mm(IKC, Sp), IKC) + mmt(mm(L, HVH), L)
+            Snew = 0.5 * (Snew + Snew.T)
+        for i in range(p):
+            d = y[i] - yp[i]
+            y[i] = wrap_angle(d) if ang_y[i] else d
+        for j in range(nz):
+            acc = xp[j]
+            for i in range(p):
+                acc += L[j, i] * y[i]
+            Zh[r, j] = acc
+        S[r] = Snew
+
+
+@dataclass(frozen=True, eq=False)
+class KernelModel:
+    """A :class:`StateModel` packed as the kernels take it (one home for the packing).
+
+    ``code`` is the robot's kernel code (:data:`~ofdr.problem.robots.LINEAR` for a linear robot
+    run through this path); ``A, B, C`` the Z-space matrices (their robot blocks unused unless
+    linear); ``pr`` the robot's sensor rows; ``ang`` the heading index (-1: none); ``ang_z``,
+    ``ang_y`` the angle components of ``Z`` and of the measurement.
+    """
+
+    code: int
+    fp: np.ndarray
+    ip: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    landmarks: np.ndarray
+    n: int
+    pr: int
+    G: np.ndarray
+    H: np.ndarray
+    GWG: np.ndarray
+    HVH: np.ndarray
+    noise: np.ndarray
+    ulo: np.ndarray
+    uhi: np.ndarray
+    ang: int
+    ang_z: np.ndarray
+    ang_y: np.ndarray
+
+    @classmethod
+    def of(cls, model: StateModel, dt: float = 0.1) -> KernelModel:
+        robot = model.robot
+        nz, n, p = model.nz, model.n_robot, model.C.shape[0]
+        m = model.B.shape[1]
+        ang_z = np.zeros(nz, dtype=bool)
+        ang_y = np.zeros(p, dtype=bool)
+        if robot is not None:
+            code, fp, ip, lm, pr = robot.code, robot.fp, robot.ip, robot.landmarks, robot.p
+            ulo, uhi, ang = robot.input_low, robot.input_high, robot.heading_index
+            ang_z[ang] = True
+            ang_y[:pr] = robot.angle_rows
+        else:
+            code, fp, ip, pr = LINEAR, np.array([dt, 1.0]), np.zeros(2, dtype=np.int64), p
+            lm = np.zeros((0, 2))
+            ulo, uhi, ang = np.full(m, -np.inf), np.full(m, np.inf), -1
+        q = model.G.shape[1]
+        noise = np.zeros((q + model.H.shape[1],) * 2)
+        noise[:q, :q] = model.W
+        noise[q:, q:] = model.V
+        c = np.ascontiguousarray
+        return cls(code=code, fp=c(fp, dtype=float), ip=c(ip, dtype=np.int64), A=c(model.A), B=c(model.B),
+                   C=c(model.C), landmarks=c(lm, dtype=float), n=n, pr=pr, G=c(model.G), H=c(model.H),
+                   GWG=model.G @ model.W @ model.G.T, HVH=model.H @ model.V @ model.H.T, noise=noise,
+                   ulo=c(ulo, dtype=float), uhi=c(uhi, dtype=float), ang=ang, ang_z=ang_z, ang_y=ang_y)
+
+    def fly(self, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, Z: np.ndarray,
+            Zh: np.ndarray, S: np.ndarray, w: np.ndarray, v: np.ndarray) -> None:
+        """One step of the online closed loop of ``R`` rollouts (:func:`fly_step`), in place."""
+        fly_step(self.code, self.fp, self.ip, self.A, self.B, self.C, self.landmarks, self.n, self.pr,
+                 self.GWG, self.HVH, self.ulo, self.uhi, self.ang, self.ang_z, self.ang_y, ukf,
+                 np.ascontiguousarray(zbar), np.ascontiguousarray(ubar), np.ascontiguousarray(K),
+                 Z, Zh, S, np.ascontiguousarray(w), np.ascontiguousarray(v))
+
+
+class NonlinearPropagator:
+    """The :class:`~ofdr.belief.propagator.BeliefPropagator` of a nonlinear robot (see the module).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its robot a :class:`~ofdr.problem.robots.NonlinearRobot`, or a linear
+        :class:`~ofdr.problem.scenario.RobotModel` run through this path (the check that the path
+        reduces to the linear planner).
+    model : StateModel, optional
+    estimator : {"ekf", "ukf"}
+    """
+
+    def __init__(self, scenario: Scenario, model: StateModel | None = None, estimator: str = "ekf") -> None:
+        if estimator not in ESTIMATORS:
+            raise ScenarioError(f"estimator: must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+        self.estimator = estimator
+        self.model = model = model if model is not None else StateModel.from_scenario(scenario)
+        c = scenario.controller
+        self.horizon = T = c.horizon
+        self.kernel_model = km = KernelModel.of(model, scenario.robot.dt)
+        nz, n = model.nz, model.n_robot
+        self._Q, self._R, self._QT = (np.ascontiguousarray(a, dtype=float) for a in (c.Q, c.R, c.QT))
+        self.store = BeliefStore(nz, model.C.shape[0], capacity=64 * (T + 1))
+        S0, L0 = nonlinear_root_belief(model, model.prior_cov, scenario.root, scenario.robot)
+        Pi0 = np.zeros((2 * nz, 2 * nz))
+        Pi0[:nz, :nz] = S0
+        self.root_cov, self.root_gain = S0, L0
+        self.root_key = self.store.append(Pi0, S0, L0)
+        self.root_mean = model.prior_mean.copy()
+        # The nearest-node metric: the position block of the terminal weight (heading and speed
+        # are not sampled, so they do not enter the distance to a sample).
+        metric = np.zeros((n, n))
+        pos = list(model.position_index)
+        metric[np.ix_(pos, pos)] = c.QT[np.ix_(pos, pos)]
+        if km.code == LINEAR:  # the linear planner's LQR cost-to-go metric
+            from ofdr.belief.lqr import lqr_tracking
+
+            r = scenario.robot
+            assert isinstance(r, RobotModel)
+            metric = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, T).P[0]
+        self.metric = metric
+
+    # The policy along edges is recomputed by the same kernel (deterministic) when asked for.
+    def _edges(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        start_means = np.ascontiguousarray(np.atleast_2d(start_means), dtype=float)
+        targets = np.ascontiguousarray(np.atleast_2d(targets), dtype=float)
+        start_keys = np.asarray(start_keys, dtype=np.intp)
+        N = max(start_means.shape[0], targets.shape[0], start_keys.shape[0])
+        T, nz = self.horizon, self.model.nz
+        k = self.kernel_model
+        m, p = k.B.shape[1], k.C.shape[0]
+        means = np.empty((N, T + 1, nz))
+        U = np.empty((N, T, m))
+        K = np.empty((N, T, m, nz))
+        Pi = np.empty((N, T, 2 * nz, 2 * nz))
+        S = np.empty((N, T, nz, nz))
+        L = np.empty((N, T, nz, p))
+        st = self.store
+        propagate_edges(k.code, k.fp, k.ip, k.A, k.B, k.C, k.landmarks, k.n, k.pr, k.G, k.H, k.GWG,
+                        k.HVH, k.noise, self._Q, self._R, self._QT, k.ulo, k.uhi, k.ang, k.ang_z,
+                        k.ang_y, self.estimator == "ukf", start_means,
+                        np.ascontiguousarray(st.Pi[start_keys]), np.ascontiguousarray(st.S[start_keys]),
+                        targets, T, means, U, K, Pi, S, L)
+        return means, U, K, Pi, S, L
+
+    def propagate(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray) -> EdgeBeliefs:
+        """Beliefs along a batch of edges (see :meth:`BeliefPropagator.propagate`); appends
+        ``N · T`` rows to the store."""
+        start_keys = np.asarray(start_keys, dtype=np.intp)
+        means, _, _, Pi, S, L = self._edges(start_means, start_keys, targets)
+        N, T = means.shape[0], self.horizon
+        st = self.store
+        base = st.size
+        st.reserve(base + N * T)
+        st.Pi[base : base + N * T] = Pi.reshape(N * T, *Pi.shape[2:])
+        st.S[base : base + N * T] = S.reshape(N * T, *S.shape[2:])
+        st.L[base : base + N * T] = L.reshape(N * T, *L.shape[2:])
+        st._n = base + N * T
+        keys = np.empty((N, T + 1), dtype=np.intp)
+        keys[:, 0] = np.broadcast_to(start_keys, (N,))
+        keys[:, 1:] = base + np.arange(N * T, dtype=np.intp).reshape(N, T)
+        return EdgeBeliefs(means, keys)
+
+    def policy(self, start_means: np.ndarray, start_keys: np.ndarray,
+               targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``K (N, T, m, nz)`` and ``k (N, T, m)`` with ``u_t = sat(K_t ẑ_t + k_t)``, i.e.
+        ``k_t = ū_t − K_t z̄_t`` (see :meth:`nominal_inputs` for ``ū``)."""
+        means, U, K, _, _, _ = self._edges(start_means, start_keys, targets)
+        k = U - np.einsum("ntmz,ntz->ntm", K, means[:, :-1])
+        return K, k
+
+    def nominal_inputs(self, start_means: np.ndarray, start_keys: np.ndarray,
+                       targets: np.ndarray) -> np.ndarray:
+        """The nominal inputs ``ū`` of a batch of edges, shape (N, T, m)."""
+        return self._edges(start_means, start_keys, targets)[1]
+
+    @property
+    def input_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` input limits, each shape (m,)."""
+        return self.kernel_model.ulo, self.kernel_model.uhi
+
+    def compact(self, mark: int, keys: np.ndarray) -> np.ndarray:
+        """Drop the store rows at or above ``mark`` that ``keys`` does not use; the kept rows move
+        down (in order) and the remapped ``keys`` are returned.
+
+        Parameters
+        ----------
+        mark : int
+            Rows below it are kept as they are (the store's size when the iteration began).
+        keys : numpy.ndarray of int, shape (k, T + 1)
+            The keys of the nodes the iteration committed.
+        """
+        st = self.store
+        live = np.unique(keys[keys >= mark])
+        new = mark + np.arange(live.size)
+        if live.size:
+            st.Pi[new] = st.Pi[live]
+            st.S[new] = st.S[live]
+            st.L[new] = st.L[live]
+        st._n = mark + live.size
+        out = keys.copy()
+        hi = keys >= mark
+        out[hi] = mark + np.searchsorted(live, keys[hi])
+        return out
+
+
+def nonlinear_root_belief(model: StateModel, prior_cov: np.ndarray, root: str,
+                          robot: NonlinearRobot | RobotModel) -> tuple[np.ndarray, np.ndarray]:
+    """Root covariance and gain: the prior (``prior``), or conditioned on the first measurement with
+    the sensor Jacobian at the prior mean (``measured``), or the filter's steady state at rest
+    (``stationary``; refused when the filter at rest has none, e.g. a heading that no sensor sees).
+    """
+    prior_cov = np.asarray(prior_cov, dtype=float)
+    if root == "prior":
+        return prior_cov.copy(), np.zeros((model.nz, model.C.shape[0]))
+    L0, S0 = kalman_update(prior_cov, model.C, model.H @ model.V @ model.H.T)
+    if root == "stationary":
+        if isinstance(robot, RobotModel):
+            from ofdr.belief.linear import root_belief
+
+            return root_belief(model, prior_cov, root, robot)
+        n, pr = model.n_robot, robot.p
+        try:
+            assert robot.H is not None
+            Sr, _ = stationary_filter(model.A[:n, :n], robot.G, robot.W, model.C[:pr, :n], robot.H,
+                                      robot.V, prior_cov[:n, :n])
+        except ValueError:
+            raise ScenarioError(
+                "root: 'stationary' needs the filter of the robot at rest to settle, and with these "
+                "sensors it does not (a state no sensor sees grows without bound, e.g. the heading "
+                "with position sensing only); use root = \"measured\"") from None
+        S0 = S0.copy()
+        S0[:n, :] = 0.0
+        S0[:, :n] = 0.0
+        S0[:n, :n] = Sr
+        L0 = np.zeros_like(L0)
+    return S0, L0
+
+
+def propagate_nominal_policy(model: StateModel, root_mean: np.ndarray, root_cov: np.ndarray,
+                             u_nominal: np.ndarray, K: np.ndarray, L: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of the true state of an exported nonlinear plan, step by step.
+
+    The check that a result's policy reproduces its path, independent of the planner's kernels
+    but for the model functions: the nominal inputs rolled through the model give the means; the
+    closed loop linearised at them (EKF Jacobians) with the exported ``K, L`` gives the
+    covariances (:func:`ofdr.belief.closed_loop.closed_loop`).
+
+    Parameters
+    ----------
+    model : StateModel
+        With ``model.robot`` the nonlinear robot.
+    root_mean : numpy.ndarray, shape (nz,)
+    root_cov : numpy.ndarray, shape (nz, nz)
+    u_nominal : numpy.ndarray, shape (N, m)
+    K : numpy.ndarray, shape (N, m, nz)
+    L : numpy.ndarray, shape (N, nz, p)
+
+    Returns
+    -------
+    mean : numpy.ndarray, shape (N + 1, nz)
+    cov : numpy.ndarray, shape (N + 1, nz, nz)
+    """
+    from ofdr.belief.closed_loop import closed_loop
+
+    robot = model.robot
+    assert robot is not None
+    nz, n, pr = model.nz, model.n_robot, robot.p
+    q = model.G.shape[1]
+    noise = np.zeros((q + model.H.shape[1],) * 2)
+    noise[:q, :q], noise[q:, q:] = model.W, model.V
+    z = np.array(root_mean, dtype=float)
+    Pi = np.zeros((2 * nz, 2 * nz))
+    Pi[:nz, :nz] = root_cov
+    means, covs = [z.copy()], [np.array(root_cov, dtype=float)]
+    for t in range(u_nominal.shape[0]):
+        A, B = model.A.copy(), model.B.copy()
+        A[:n, :n], B[:n] = robot.jacobians(z[:n], u_nominal[t])
+        nxt = model.A @ z
+        nxt[:n] = robot.f(z[:n], u_nominal[t])
+        C = model.C.copy()
+        C[:pr] = 0.0
+        C[:pr, :n] = robot.measure_jacobian(nxt[:n])
+        Abar, Gbar = closed_loop(A, B, C, model.G, model.H, K[t], L[t])
+        Pi = Abar @ Pi @ Abar.T + Gbar @ noise @ Gbar.T
+        Pi = 0.5 * (Pi + Pi.T)
+        z = nxt
+        means.append(z.copy())
+        covs.append(Pi[:nz, :nz].copy())
+    return np.array(means), np.array(covs)

@@ -1,0 +1,419 @@
+"""Nonlinear robots: models, Jacobians, the EKF/UKF beliefs against filterpy, iLQR steering, the
+planner on per-edge beliefs, exported plans and the nonlinear closed loop."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import ofdr
+from ofdr.belief import nonlinear as nl
+from ofdr.belief.linear import LinearPropagator
+from ofdr.errors import OptionError, ResultFileError, ScenarioError
+from ofdr.options import PlannerOptions
+from ofdr.planning.planner import Planner
+from ofdr.problem import builtin
+from ofdr.problem.files import dump_scenario_toml, load_scenario_file, scenario_from_dict
+from ofdr.problem.robots import NonlinearRobot, wrap_angle
+from ofdr.results.schema import dumps_strict, plan_from_document
+
+filterpy = pytest.importorskip("filterpy.kalman")
+
+
+def _fd_jacobian(f, x, eps=1e-6):
+    x = np.asarray(x, float)
+    f0 = f(x)
+    J = np.zeros((f0.size, x.size))
+    for j in range(x.size):
+        d = np.zeros_like(x)
+        d[j] = eps
+        J[:, j] = (f(x + d) - f(x - d)) / (2 * eps)
+    return J
+
+
+@pytest.fixture(scope="module")
+def unicycle():
+    return builtin.unicycle()
+
+
+@pytest.fixture(scope="module")
+def car():
+    return builtin.car()
+
+
+@pytest.fixture(scope="module")
+def uni_plan():
+    return ofdr.plan("unicycle", iterations=900, seed=1)
+
+
+# ----------------------------------------------------------------------------- models
+@pytest.mark.parametrize("name", ["unicycle", "car", "flytrap"])
+def test_jacobians_match_finite_differences(name):
+    r = builtin.get(name).robot
+    assert isinstance(r, NonlinearRobot)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x = rng.normal(size=r.n) + np.array([0.5, 0.7] + [0.0] * (r.n - 2))
+        if r.model == "bicycle":
+            x[3] = 0.4 + rng.random()
+        u = rng.uniform(-0.5, 0.5, r.m)
+        Ax, Bu = r.jacobians(x, u)
+        np.testing.assert_allclose(Ax, _fd_jacobian(lambda z, u=u: r.f(z, u), x), atol=1e-8)
+        np.testing.assert_allclose(Bu, _fd_jacobian(lambda w, x=x: r.f(x, w), u), atol=1e-8)
+        Hx = r.measure_jacobian(x)
+        # Bearings are wrapped: differentiate away from the cut (the test points are).
+        np.testing.assert_allclose(Hx, _fd_jacobian(r.h, x), atol=1e-7)
+
+
+def test_models_are_the_stated_equations():
+    r = builtin.unicycle().robot
+    x, u = np.array([0.3, -0.2, 0.7]), np.array([0.5, -1.0])
+    dt = r.dt
+    np.testing.assert_allclose(r.f(x, u), [0.3 + dt * 0.5 * np.cos(0.7), -0.2 + dt * 0.5 * np.sin(0.7),
+                                           0.7 - dt], rtol=0, atol=1e-15)
+    c = builtin.car().robot
+    x, u = np.array([1.0, 2.0, 0.3, 0.8]), np.array([0.2, 0.25])
+    L = c.wheelbase
+    np.testing.assert_allclose(c.f(x, u), [1.0 + c.dt * 0.8 * np.cos(0.3), 2.0 + c.dt * 0.8 * np.sin(0.3),
+                                           0.3 + c.dt * 0.8 * np.tan(0.25) / L, 0.8 + c.dt * 0.2], atol=1e-15)
+    # Range and bearing to each landmark, the bearing wrapped.
+    x = np.array([0.5, 0.5, 3.0, 0.0])
+    y = c.h(x)
+    for i, (lx, ly) in enumerate(c.landmarks):
+        assert y[2 * i] == pytest.approx(np.hypot(lx - 0.5, ly - 0.5))
+        assert y[2 * i + 1] == pytest.approx(wrap_angle(np.arctan2(ly - 0.5, lx - 0.5) - 3.0))
+        assert -np.pi <= y[2 * i + 1] < np.pi
+
+
+# ----------------------------------------------------------------------------- filters vs filterpy
+def _edge(scn, target, estimator="ekf"):
+    prop = nl.NonlinearPropagator(scn, estimator=estimator)
+    e = prop.propagate(prop.root_mean[None], np.array([prop.root_key]), np.asarray(target, float))
+    U = prop.nominal_inputs(prop.root_mean[None], np.array([prop.root_key]), np.asarray(target, float))[0]
+    return prop, e, U
+
+
+@pytest.mark.parametrize("name", ["unicycle", "car"])
+def test_planning_ekf_equals_filterpy_extended_kalman_filter(name):
+    scn = builtin.get(name)
+    prop, e, U = _edge(scn, scn.start_position + np.array([0.25, 0.15]))
+    r, model = scn.robot, prop.model
+    st = prop.store
+    Z = e.means[0]
+    ekf = filterpy.ExtendedKalmanFilter(dim_x=model.nz, dim_z=model.C.shape[0])
+    ekf.Q = model.G @ model.W @ model.G.T
+    ekf.R = model.H @ model.V @ model.H.T
+    P = st.S[e.keys[0, 0]].copy()
+    for t in range(prop.horizon):
+        ekf.x, ekf.P = Z[t].copy(), P
+        ekf.F = r.jacobians(Z[t], U[t])[0]
+        ekf.predict()  # P = F P Fᵀ + Q (the state prediction is replaced next)
+        ekf.x = r.f(Z[t], U[t])
+        np.testing.assert_allclose(ekf.x, Z[t + 1], atol=1e-12)
+        ekf.update(r.h(ekf.x), HJacobian=r.measure_jacobian, Hx=r.h)
+        k = e.keys[0, t + 1]
+        np.testing.assert_allclose(st.S[k], ekf.P, rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(st.L[k], ekf.K, rtol=1e-9, atol=1e-12)
+        P = ekf.P.copy()
+
+
+def _ut_mean_fn(ang):
+    def mean(sigmas, Wm):
+        out = Wm @ sigmas
+        for j in ang:
+            out[j] = sigmas[0, j] + Wm @ np.array([wrap_angle(a - sigmas[0, j]) for a in sigmas[:, j]])
+        return out
+    return mean
+
+
+def _residual_fn(ang):
+    def res(a, b):
+        d = np.asarray(a, float) - b
+        for j in ang:
+            d[j] = wrap_angle(d[j])
+        return d
+    return res
+
+
+@pytest.mark.parametrize("name", ["unicycle", "car"])
+def test_planning_ukf_equals_filterpy_unscented_kalman_filter(name):
+    scn = builtin.get(name)
+    prop, e, U = _edge(scn, scn.start_position + np.array([0.25, 0.15]), "ukf")
+    r, model = scn.robot, prop.model
+    nz, p = model.nz, model.C.shape[0]
+    angy = list(np.flatnonzero(r.angle_rows))
+    pts = filterpy.MerweScaledSigmaPoints(nz, alpha=nl.UKF_ALPHA, beta=nl.UKF_BETA, kappa=nl.UKF_KAPPA,
+                                          subtract=_residual_fn([2]))
+    ukf = filterpy.UnscentedKalmanFilter(
+        dim_x=nz, dim_z=p, dt=r.dt, hx=lambda x: r.h(x), fx=lambda x, dt, u: r.f(x, u), points=pts,
+        x_mean_fn=_ut_mean_fn([2]), z_mean_fn=_ut_mean_fn(angy), residual_x=_residual_fn([2]),
+        residual_z=_residual_fn(angy))
+    ukf.Q = model.G @ model.W @ model.G.T
+    ukf.R = model.H @ model.V @ model.H.T
+    st = prop.store
+    P = st.S[e.keys[0, 0]].copy()
+    for t in range(prop.horizon):
+        ukf.x, ukf.P = e.means[0, t].copy(), P
+        ukf.predict(u=U[t])
+        ukf.update(r.h(e.means[0, t + 1]))
+        k = e.keys[0, t + 1]
+        np.testing.assert_allclose(st.S[k], ukf.P, rtol=1e-7, atol=1e-13)
+        np.testing.assert_allclose(st.L[k], ukf.K, rtol=1e-7, atol=1e-11)
+        P = st.S[k].copy()
+
+
+def test_online_filter_equals_filterpy_on_a_noisy_rollout(uni_plan):
+    """The Monte Carlo's EKF (Jacobians at the estimate, angle-wrapped innovations) step by step."""
+    res = uni_plan
+    model, p = res.model, res.path
+    r = model.robot
+    km = nl.KernelModel.of(model)
+    rng = np.random.default_rng(5)
+    Z = (p.mean[0] + rng.normal(scale=0.05, size=3))[None].copy()
+    Zh = p.mean[0][None].copy()
+    S = res.root_cov[None].copy()
+    ekf = filterpy.ExtendedKalmanFilter(dim_x=3, dim_z=2)
+    ekf.Q, ekf.R = model.G @ model.W @ model.G.T, model.H @ model.V @ model.H.T
+    lo, hi = r.input_low, r.input_high
+    for t in range(12):
+        w = rng.normal(scale=0.01, size=(1, 3))
+        v = rng.normal(scale=0.03, size=(1, 2))
+        dz = Zh[0] - p.mean[t]
+        dz[2] = wrap_angle(dz[2])
+        u = np.clip(p.u_nominal[t] + p.K[t] @ dz, lo, hi)
+        z_true = r.f(Z[0], u) + w[0]
+        y = r.h(z_true) + v[0]
+        ekf.x, ekf.P = Zh[0].copy(), S[0].copy()
+        ekf.F = r.jacobians(Zh[0], u)[0]
+        ekf.predict()
+        ekf.x = r.f(Zh[0], u)
+        ekf.update(y, HJacobian=r.measure_jacobian, Hx=r.h, residual=_residual_fn([]))
+        km.fly(False, p.mean[t], p.u_nominal[t], p.K[t], Z, Zh, S, w, v)
+        np.testing.assert_allclose(Z[0], z_true, atol=1e-13)
+        np.testing.assert_allclose(Zh[0], ekf.x, atol=1e-10)
+        np.testing.assert_allclose(S[0], ekf.P, rtol=1e-9, atol=1e-14)
+
+
+# ----------------------------------------------------------------------------- steering
+def test_saturation_is_respected_by_every_nominal(uni_plan, car):
+    r = uni_plan.model.robot
+    assert np.all(np.abs(uni_plan.path.u_nominal) <= r.input_high + 1e-12)
+    assert np.any(np.isclose(np.abs(uni_plan.path.u_nominal), r.input_high))  # the limits bind somewhere
+    prop = nl.NonlinearPropagator(car)
+    targets = car.start_position + np.random.default_rng(0).uniform(-0.6, 0.6, (40, 2))
+    U = prop.nominal_inputs(prop.root_mean[None], np.array([0]), targets)
+    assert np.all(np.abs(U) <= car.robot.input_high + 1e-12)
+
+
+def test_ilqr_reaches_a_reachable_target_and_lowers_the_cost(unicycle):
+    prop = nl.NonlinearPropagator(unicycle)
+    ahead = np.array([0.2, 0.02])
+    e = prop.propagate(prop.root_mean[None], np.array([0]), ahead)
+    assert np.hypot(*(e.means[0, -1, :2] - ahead)) < 0.02
+    tg = np.array([0.15, 0.1])
+    e = prop.propagate(prop.root_mean[None], np.array([0]), tg)
+    # The iLQR cost is below that of its first guess (a turn-toward-the-target rollout).
+    k = prop.kernel_model
+    n = 3
+    X0, U0 = np.empty((prop.horizon + 1, n)), np.empty((prop.horizon, 2))
+    nl._initial_controls(k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), tg,
+                         k.ulo, k.uhi, U0)
+    zero = np.zeros((prop.horizon, 2, n))
+    nl._rollout(k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), X0, U0,
+                np.zeros((prop.horizon, 2)), zero, 0.0, k.ulo, k.uhi, 2, X0, U0)
+    xs = np.array([tg[0], tg[1], np.arctan2(tg[1], tg[0])])
+    U = prop.nominal_inputs(prop.root_mean[None], np.array([0]), tg)[0]
+    J0 = nl._total_cost(X0, U0, xs, prop._Q, prop._R, prop._QT, 2)
+    J = nl._total_cost(e.means[0, :, :3].copy(), U, xs, prop._Q, prop._R, prop._QT, 2)
+    assert J < J0
+    # ... and within 1 % of the cost iLQR converges to with a tolerance of 1e-12 (the planner
+    # stops at a relative decrease of 1e-3 per iteration).
+    X, Uc, Kc = np.empty_like(X0), np.empty_like(U0), np.empty((prop.horizon, 2, n))
+    old = nl.ILQR_MAX_ITER, nl.ILQR_RTOL
+    try:
+        nl.ILQR_MAX_ITER, nl.ILQR_RTOL = 200, 1e-12
+        nl.steer_edge.py_func(k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), tg,
+                              prop._Q, prop._R, prop._QT, k.ulo, k.uhi, 2, X, Uc, Kc)
+    finally:
+        nl.ILQR_MAX_ITER, nl.ILQR_RTOL = old
+    Jc = nl._total_cost(X, Uc, xs, prop._Q, prop._R, prop._QT, 2)
+    assert Jc <= J <= 1.01 * Jc
+
+
+def test_linear_robot_through_the_nonlinear_path_gives_the_linear_tree(one_obstacle):
+    """iLQR is exact in one step on a linear-quadratic problem, the EKF is the Kalman filter:
+    the per-edge path must grow the linear planner's tree."""
+    o = PlannerOptions(iterations=150, seed=4, mode="dr", risk_bound="face")
+    lin = Planner(one_obstacle, o, loop="python")
+    lin.run()
+    nlp = Planner(one_obstacle, o, propagator=nl.NonlinearPropagator(one_obstacle), loop="python")
+    nlp.run()
+    n = lin.tree.n
+    assert nlp.tree.n == n and n > 20
+    np.testing.assert_array_equal(nlp.tree.parent[:n], lin.tree.parent[:n])
+    np.testing.assert_allclose(nlp.tree.means[:n], lin.tree.means[:n], atol=1e-9)
+    np.testing.assert_allclose(nlp.tree.cost[:n], lin.tree.cost[:n], rtol=1e-9)
+    # The covariances of every node agree too (per edge there, per depth here).
+    cn = nlp.propagator.store.true_cov(nlp.tree.keys[:n])
+    cl = lin.propagator.store.true_cov(lin.tree.keys[:n])
+    np.testing.assert_allclose(cn, cl, rtol=1e-8, atol=1e-14)
+    assert isinstance(lin.propagator, LinearPropagator)
+
+
+def test_store_compaction_keeps_every_node_belief(unicycle):
+    """Rows of edges that were not kept are dropped each iteration; every node must still address
+    the beliefs of its own edge: re-propagate each node from its parent and compare."""
+    pl = Planner(unicycle, PlannerOptions.from_mapping(dict(unicycle.planner, iterations=300, seed=2)))
+    pl.run()
+    t, prop = pl.tree, pl.propagator
+    n = t.n
+    live = np.unique(t.keys[:n])
+    assert live.size == 1 + (n - 1) * prop.horizon  # each node owns its edge's rows
+    # Only kept rows remain (and rows of subtrees a rewire replaced), far fewer than propagated.
+    assert prop.store.size < 0.3 * pl.stats.edges_propagated * prop.horizon
+    ids = np.arange(1, n)
+    par = t.parent[ids]
+    e = prop.propagate(t.means[par, -1], t.keys[par, -1], t.target[ids])
+    np.testing.assert_array_equal(e.means, t.means[ids])
+    np.testing.assert_array_equal(prop.store.Pi[e.keys[:, 1:]], prop.store.Pi[t.keys[ids, 1:]])
+    np.testing.assert_array_equal(t.keys[ids, 0], t.keys[par, -1])
+
+
+def test_ukf_and_ekf_plans_agree_to_first_order(unicycle):
+    tg = np.array([0.2, 0.1])
+    pe = nl.NonlinearPropagator(unicycle, estimator="ekf")
+    pu = nl.NonlinearPropagator(unicycle, estimator="ukf")
+    ee = pe.propagate(pe.root_mean[None], np.array([0]), tg)
+    eu = pu.propagate(pu.root_mean[None], np.array([0]), tg)
+    np.testing.assert_array_equal(ee.means, eu.means)  # the same nominal
+    ce, cu = pe.store.true_cov(ee.keys[0]), pu.store.true_cov(eu.keys[0])
+    assert np.abs(ce - cu).max() <= 0.05 * np.abs(ce).max()
+    assert not np.allclose(ce[1:], cu[1:], rtol=1e-9, atol=0)  # ... and they are different filters
+
+
+# ----------------------------------------------------------------------------- plans, files, checks
+def test_plan_exports_a_flyable_policy_and_the_reader_checks_it(uni_plan):
+    res = uni_plan
+    assert res.goal_reached and res.stats["loop"] == "python"
+    p = res.path
+    np.testing.assert_allclose(np.einsum("tmz,tz->tm", p.K, p.mean[:-1]) + p.k, p.u_nominal, atol=1e-12)
+    doc = json.loads(dumps_strict(res.to_dict()))
+    assert doc["model"]["robot"]["robot"]["model"] == "unicycle"
+    assert len(doc["policy"]["u_nominal"]) == p.steps
+    pf = plan_from_document(doc)
+    np.testing.assert_array_equal(pf.u_nominal, p.u_nominal)
+    assert pf.model.kind == "unicycle"
+    bad = json.loads(dumps_strict(res.to_dict()))
+    bad["policy"]["u_nominal"][3][0] += 0.05
+    with pytest.raises(ResultFileError, match="policy"):
+        plan_from_document(bad)
+
+
+def test_risk_bound_holds_along_the_path(uni_plan):
+    assert uni_plan.path.risk.max() <= uni_plan.options.alpha * (1 + 1e-9)
+
+
+def test_zero_noise_rollout_follows_the_nominal_exactly(uni_plan):
+    p, model = uni_plan.path, uni_plan.model
+    km = nl.KernelModel.of(model)
+    R = 3
+    Z = np.repeat(p.mean[:1], R, axis=0)
+    Zh = Z.copy()
+    S = np.repeat(uni_plan.root_cov[None], R, axis=0)
+    zw, zv = np.zeros((R, 3)), np.zeros((R, 2))
+    for t in range(p.steps):
+        km.fly(False, p.mean[t], p.u_nominal[t], p.K[t], Z, Zh, S, zw, zv)
+        np.testing.assert_array_equal(Z, np.repeat(p.mean[t + 1][None], R, axis=0))
+        np.testing.assert_array_equal(Zh, Z)
+
+
+def test_small_noise_monte_carlo_converges_to_the_planned_moments(uni_plan):
+    """Scaling W, V and the root covariance by ε² scales the linearised covariances by ε² and leaves
+    the gains alone: the nonlinear closed loop's moments / ε² must approach the plan as ε → 0."""
+    res = uni_plan
+    p, model = res.path, res.model
+    km = nl.KernelModel.of(model)
+    N = min(p.steps, 60)
+    R = 6000
+
+    def empirical(eps, seed):
+        rng = np.random.default_rng(seed)
+        F0 = np.linalg.cholesky(res.root_cov + 1e-300 * np.eye(3))
+        Z = p.mean[0] + eps * rng.standard_normal((R, 3)) @ F0.T
+        Zh = np.repeat(p.mean[:1], R, axis=0)
+        S = np.repeat((eps**2 * res.root_cov)[None], R, axis=0)
+        km_eps = nl.KernelModel(**{**km.__dict__, "GWG": eps**2 * km.GWG, "HVH": eps**2 * km.HVH})
+        Fw, Fv = np.linalg.cholesky(model.W), np.linalg.cholesky(model.V)
+        for t in range(N):
+            w = eps * rng.standard_normal((R, 3)) @ (model.G @ Fw).T
+            v = eps * rng.standard_normal((R, 2)) @ (model.H @ Fv).T
+            km_eps.fly(False, p.mean[t], p.u_nominal[t], p.K[t], Z, Zh, S, w, v)
+        d = Z - p.mean[N]
+        d[:, 2] = np.vectorize(wrap_angle)(d[:, 2])
+        return d.mean(axis=0) / eps, (d.T @ d / R) / eps**2
+
+    planned = p.cov[N]
+    sd = np.sqrt(np.diag(planned))
+    m_small, c_small = empirical(0.02, 1)
+    corr = c_small / np.outer(sd, sd)
+    # Sampling error of a covariance entry over R draws is about sqrt(2/R) ≈ 0.018 in correlation units.
+    assert np.abs(corr - planned / np.outer(sd, sd)).max() < 0.08
+    assert np.all(np.abs(m_small) < 5 * sd / np.sqrt(R) + 0.02 * sd)
+    # Heavy noise: the linearisation error is visible (larger than at small noise).
+    _, c_big = empirical(3.0, 1)
+    err_small = np.abs(c_small - planned).max() / np.abs(planned).max()
+    err_big = np.abs(c_big - planned).max() / np.abs(planned).max()
+    assert err_big > err_small
+
+
+# ----------------------------------------------------------------------------- scenario files and errors
+@pytest.mark.parametrize("name", ["unicycle", "car", "flytrap"])
+def test_nonlinear_scenarios_round_trip_through_toml(tmp_path, name):
+    scn = builtin.get(name)
+    f = tmp_path / f"{name}.toml"
+    f.write_text(dump_scenario_toml(scn))
+    back = load_scenario_file(f)
+    assert isinstance(back.robot, NonlinearRobot)
+    assert back.to_dict() == scn.to_dict()
+
+
+def _toml_dict(name="unicycle"):
+    return builtin.get(name).to_dict()
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda d: d["robot"].update(model="tricycle"), "robot.model"),
+    (lambda d: d["robot"].update(A=[[1.0]]), "robot.A"),
+    (lambda d: d["sensor"].update(C=[[1.0, 0, 0]]), "sensor.C"),
+    (lambda d: d["robot"].update(v_max=-1.0), "robot.v_max"),
+    (lambda d: d["robot"].update(v_max="fast"), "robot.v_max"),
+    (lambda d: d["noise"].update(V=[[1e-3]]), "noise.V"),
+    (lambda d: d["robot"].update(G=[[1.0, 0.0], [0.0, 1.0]]), "robot.G"),
+    (lambda d: d["sensor"].update(position=False), "sensor"),
+    (lambda d: d["start"].update(mean=[0.0, 0.0]), "start.mean"),
+    (lambda d: d["sensor"].update(landmarks=[{"x": 1.0}]), "sensor.landmarks"),
+])
+def test_bad_nonlinear_scenarios_name_the_field(edit, match):
+    d = _toml_dict()
+    edit(d)
+    with pytest.raises(ScenarioError, match=match.replace(".", r"\.")):
+        scenario_from_dict(d, "test")
+
+
+def test_bicycle_steering_limit_and_stationary_root_are_checked():
+    d = _toml_dict("car")
+    d["robot"]["delta_max"] = 1.5
+    with pytest.raises(ScenarioError, match="delta_max"):
+        scenario_from_dict(d)
+    scn = builtin.unicycle()
+    with pytest.raises(ScenarioError, match="stationary"):
+        Planner(scn.replace(root="stationary"), PlannerOptions(iterations=5))
+
+
+def test_lqg_cost_is_refused_for_a_nonlinear_robot(unicycle):
+    with pytest.raises(OptionError, match="edge_cost"):
+        ofdr.plan(unicycle, iterations=5, edge_cost="lqg")
+    with pytest.raises(OptionError, match="estimator"):
+        ofdr.plan(unicycle, iterations=5, estimator="pf")
