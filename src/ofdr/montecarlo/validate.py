@@ -59,6 +59,7 @@ from ofdr.montecarlo.attack import (
     union_values,
     walls_are_risk,
 )
+from ofdr.montecarlo.flight import AffinePolicy, Flight, LinearDynamics, ScheduledGainFilter
 from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
 from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons
 from ofdr.problem.model import StateModel
@@ -360,7 +361,8 @@ class ClosedLoop:
     The model (A, B, G, C, H, W, V), the relative-position maps ``rel``, the obstacle faces
     (``face_rows``, ``face_offsets``) and polygons (``vertices``, ``n_faces``) are ``plan.model``'s;
     nothing is rebuilt here. The rollouts are flown
-    step by step as the robot would (predict, measure, correct) — an implementation independent
+    step by step as the robot would (predict, measure, correct) by :class:`~ofdr.montecarlo.flight.Flight`
+    (the one implementation of the true dynamics and the filter, shared with ``ofdr run``) — independent
     of :func:`ofdr.belief.closed_loop.closed_loop`, whose matrices give the noise sensitivity that
     the ``worst-case`` attack needs (tests check that the two agree).
 
@@ -382,8 +384,6 @@ class ClosedLoop:
         self.nz, self.q, self.r = nz, geo.G.shape[1], geo.H.shape[1]
         self.N = plan.steps
         self.F0 = sqrt_factor(plan.root_cov)
-        self.Fw = sqrt_factor(geo.W)
-        self.Fv = sqrt_factor(geo.V)
         self.D = nz + self.N * (self.q + self.r)
         # Obstacles, face-major flat: row f * n_obs + i is face f of obstacle i.
         n_obs, F = geo.face_offsets.shape if geo.face_offsets.shape[0] else (0, 1)
@@ -394,11 +394,26 @@ class ClosedLoop:
         # a few broadcast multiply-adds beat a matrix product with a tiny inner dimension.
         self._face_cols = [(j, M[:, j : j + 1].copy()) for j in range(M.shape[1]) if np.any(M[:, j])]
         self._pos = list(plan.position_index)
-        # Noise as it enters: w_t -> G Fw η, v -> H Fv η.
-        self._GFw = geo.G @ self.Fw
-        self._HFv = geo.H @ self.Fv
+        # The true dynamics, sensors and filter: the one implementation ofdr run flies too.
+        self.dynamics = LinearDynamics(geo)
         # With walls = "risk" leaving the room is inside the union (a violation).
         self.walls_risk = walls_are_risk(plan)
+
+    @property
+    def Fw(self) -> np.ndarray:
+        """Factor of the process noise covariance, ``Fw Fwᵀ = W``, shape (q, q)."""
+        return self.dynamics.Fw
+
+    @property
+    def Fv(self) -> np.ndarray:
+        """Factor of the measurement noise covariance, ``Fv Fvᵀ = V``, shape (r, r)."""
+        return self.dynamics.Fv
+
+    def flight(self) -> Flight:
+        """The plan flown as exported: true dynamics, its policy ``u = K_t ẑ + k_t`` and the
+        filter with its gains ``L_t`` (:mod:`ofdr.montecarlo.flight`)."""
+        p = self.plan
+        return Flight(self.dynamics, ScheduledGainFilter(self.dynamics, p.L), AffinePolicy(p.K, p.k))
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
         """Positions in the stacked noise η of the initial state, each ``w_t`` and each ``v_{t+1}``."""
@@ -532,12 +547,11 @@ class ClosedLoop:
             rollouts; with ``estimate`` also ``est_sum``, ``est_outer`` (the estimate's deviation
             from the planned mean) and ``err_sum``, ``err_outer`` (true state minus estimate).
         """
-        p, g = self.plan, self.model
+        p = self.plan
         R = eta.shape[1]
         N, nz, n_obs, F = self.N, self.nz, self.n_obs, self.F
         init, ws, vs = self.slices()
-        A, B, C = g.A, g.B, g.C
-        GFw, HFv = self._GFw, self._HFv
+        flight = self.flight()
         oo = self._oo[:, None]  # (F n_obs, 1)
         wn, wo = p.workspace_normals, p.workspace_offsets[:, None]
         z = p.root_mean[:, None] + self.F0 @ eta[init]
@@ -559,11 +573,7 @@ class ClosedLoop:
         for t in range(N + 1):
             if t > 0:
                 j = t - 1
-                Bu = B @ (p.K[j] @ zh + p.k[j][:, None])
-                pred = A @ zh + Bu
-                z = A @ z + Bu + GFw @ eta[ws[j]]
-                y = C @ z + HFv @ eta[vs[j]]
-                zh = pred + p.L[j] @ (y - C @ pred)
+                z, zh, _ = flight.step(z, zh, j, eta[ws[j]], eta[vs[j]])
             pos = z[pos_idx]
             outside = (wn @ pos > wo).any(axis=0)
             exit_counts[t] = np.count_nonzero(outside)
