@@ -1,4 +1,4 @@
-"""Command-line interface: ``ofdr plan``, ``compare``, ``validate``, ``sweep``, ``scenarios``.
+"""Command-line interface: ``ofdr plan``, ``compare``, ``validate``, ``run``, ``sweep``, ``scenarios``.
 
 Conventions shared by every command:
 
@@ -7,9 +7,9 @@ Conventions shared by every command:
   ``--time-budget`` and ``--mu-max`` take ``none`` (no limit), ``--no-max-step`` is
   ``--max-step none``;
 * ``--quiet`` is accepted by every command that runs (no progress bar);
-* ``--seed`` is the planner's seed in ``plan`` and ``compare`` and the Monte Carlo seed in
-  ``validate``; the Monte Carlo seed is ``--validate-seed`` in ``compare`` (and an alias in
-  ``validate``);
+* ``--seed`` is the planner's seed in ``plan`` and ``compare``, the Monte Carlo seed in
+  ``validate`` and the episodes' seed in ``run`` (whose initial plan's seed is ``--plan-seed``);
+  the Monte Carlo seed is ``--validate-seed`` in ``compare`` (and an alias in ``validate``);
 * ``--modes`` items are ``mode[/bound][/allocation]`` (``dr/polytope/per-obstacle``); a row's
   label is its effective mode, bound and allocation with the defaults left out (the bound the
   default ``risk_bound`` gives that mode, and ``optimal``), so ``dr/per-obstacle`` reads the same
@@ -502,6 +502,114 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return 130 if report.interrupted else 0
 
 
+def _dropout(text: str) -> tuple[float, float] | str:
+    """``T0:T1`` seconds, or ``none``."""
+    if text.strip().lower() == "none":
+        return "none"
+    a, sep, b = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return float(a), float(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected T0:T1 in seconds (e.g. 1.0:2.5) or none, got {text!r}") from None
+
+
+_dropout.__name__ = "dropout window"
+
+#: ``ofdr run`` flags that are run settings (destination = RunSettings field).
+RUN_SETTING_FLAGS = ("episodes", "replan", "replan_budget", "replan_iterations", "noise", "seed",
+                     "obstacle_velocity_error", "dropout", "max_steps")
+
+
+def _run_row(res: Any) -> dict[str, Any]:
+    s = res.summary()
+    if not s["episodes"]:
+        return {"episodes": 0}
+
+    def rate(key: str) -> str:
+        lo, hi = s[f"{key}_ci"]
+        return f"{s[f'{key}_rate']:.3f} [{lo:.3f}, {hi:.3f}]"
+
+    med = s["planning_s_per_replan_median"]
+    ttg = s["time_to_goal_mean"]
+    return {
+        "replan": res.settings.replan, "noise": res.settings.noise, "episodes": s["episodes"],
+        "success": rate("success"), "collision": rate("collision"),
+        "worst_step": rate("worst_step"), "alpha": s["alpha"],
+        "path_m": round(s["path_length_mean"], 3),
+        "time_to_goal_s": None if ttg is None else round(ttg, 2),
+        "replans/ep": round(s["replans_per_episode"], 1),
+        "kept_old": s["replans_kept_old"],
+        "s/replan": None if med is None else round(med, 3),
+    }
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from ofdr.run.core import RunError, fly, load_run_scenario
+    from ofdr.run.files import RUN_FILES, write_run
+    from ofdr.run.settings import RunSettings
+
+    scenario, table = load_run_scenario(args.scenario)
+    scenario = _with_root(scenario, args.root)
+    given = {k: getattr(args, k) for k in RUN_SETTING_FLAGS if getattr(args, k) is not None}
+    if "dropout" in given and given["dropout"] == "none":
+        given["dropout"] = None
+    for k in ("replan_budget",):
+        if given.get(k) == "none":
+            given[k] = None
+    base = RunSettings.from_mapping(table, where=f"{_scenario_where(args.scenario)}: run") if table else None
+    try:
+        settings = RunSettings.from_mapping(given, base)
+    except OptionError as err:
+        key = str(err).split(":", 1)[0]
+        if key.split("[")[0] in given:  # name the flag the value came from
+            raise OptionError(f"--{key.replace('_', '-')}:{str(err).split(':', 1)[1]}") from None
+        raise
+    opts = _option_values(args)
+    if args.mode is not None:
+        opts["mode"] = args.mode
+    if args.plan_seed is not None:
+        opts["seed"] = args.plan_seed
+    _resolve(scenario, opts, _scenario_where(args.scenario))
+    trace = None if args.no_figure else args.animate_episode
+    if trace is not None and not 0 <= trace < settings.episodes:
+        raise OptionError(f"--animate-episode: must be in [0, {settings.episodes - 1}] (an episode of this "
+                          f"run), got {trace}")
+    if args.gif_stride is not None and args.gif_stride < 1:
+        raise OptionError(f"--gif-stride: must be >= 1 step, got {args.gif_stride}")
+    if args.out:
+        from ofdr.results.files import check_output_dir
+
+        check_output_dir(args.out, RUN_FILES)
+    initial = _run_plan(scenario, opts, args.quiet, "initial plan")
+    if initial.interrupted:
+        print("ofdr: interrupted during the initial plan; no episode flown", file=sys.stderr)
+        return 130
+    if initial.path is None:
+        raise RunError(f"initial plan: no path to the goal ({' '.join(initial.message.split())}); "
+                       "nothing to fly: plan longer (--iterations) or change the scenario")
+    from tqdm import tqdm
+
+    show = not args.quiet and sys.stderr.isatty()
+    with _Stopper() as stopper, tqdm(total=settings.episodes, disable=not show, desc="episodes",
+                                     unit="ep", leave=False, file=sys.stderr) as bar:
+        def progress(done: int, total: int) -> bool:
+            bar.update(done - bar.n)
+            return stopper.stop
+
+        res = fly(scenario, initial.options, initial, settings, trace=trace, progress=progress)
+    _print_table([_run_row(res)])
+    if res.interrupted:
+        print(f"ofdr: interrupted; {len(res.episodes)} of {settings.episodes} episodes finished"
+              + ("; writing them" if args.out else " (nothing is written without --out)"), file=sys.stderr)
+    if args.out:
+        for p in write_run(res, Path(args.out), figure=not args.no_figure, stride=args.gif_stride):
+            print(f"wrote {p}")
+    return 130 if res.interrupted else 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from ofdr.sweep.run import run_sweep
     from ofdr.sweep.spec import SweepError, grid_text, load_spec
@@ -605,7 +713,8 @@ def _reword(message: str, prog: str) -> str:
     if message.startswith("the following arguments are required:"):
         names = message.split(":", 1)[1].strip()
         if names == "command":
-            return f"command: missing; give one of plan, compare, validate, sweep, scenarios ({help_hint})"
+            return (f"command: missing; give one of plan, compare, validate, run, sweep, scenarios "
+                    f"({help_hint})")
         return f"{names}: missing ({help_hint})"
     if message.startswith("ambiguous option: "):
         option, _, rest = message[len("ambiguous option: "):].partition(" ")
@@ -703,6 +812,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="directory for validate.json and validate.png")
     p.add_argument("--no-figure", action="store_true", help="do not draw the figure")
     p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("run", help="fly the plan in closed loop many times, replanning from the "
+                       "current belief")
+    p.add_argument("--scenario", default="crossing",
+                   help="built-in name or TOML file; a file's [run] table gives defaults for the run "
+                   "settings below (default crossing)")
+    p.add_argument("--root", choices=list(ROOT_BELIEFS), default=None,
+                   help="root belief of the initial plan (default: the scenario's)")
+    p.add_argument("--mode", default=None, choices=["dr", "cc", "det"], help="risk check (default dr)")
+    for flag, kw in OPTION_FLAGS:
+        if flag != "--seed":
+            p.add_argument(flag, **kw)
+    p.add_argument("--plan-seed", type=int, default=None,
+                   help="seed of the initial plan's sampling (the planner's seed; default 0)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes to fly (default 100)")
+    p.add_argument("--replan", default=None, metavar="never|edge|every:K",
+                   help="never: fly the initial plan; edge: replan from the current belief at every "
+                   "node of the plan (every T steps); every:K: every K steps (default never)")
+    p.add_argument("--replan-budget", type=_number_or_none, default=None, metavar="S",
+                   help="seconds of planning per replan, or none (default none: only "
+                   "--replan-iterations; a time budget makes runs machine-dependent)")
+    p.add_argument("--replan-iterations", type=int, default=None, metavar="N",
+                   help="iterations per replan (default: --iterations)")
+    p.add_argument("--noise", default=None,
+                   help="noise family of the true world with the modelled moments: gaussian, uniform, "
+                   "laplace, student-t[:nu], sparse[:p], worst-case[:union|obstacle] (the initial "
+                   "plan's attack), or none (default gaussian)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the episodes' worlds and of the replans, not the initial plan's "
+                   "planner seed (--plan-seed) (default 0)")
+    p.add_argument("--obstacle-velocity-error", type=float, default=None, metavar="E",
+                   help="moving obstacles' true velocity is off by E times their prior mean velocity "
+                   "(0.3: 30%% faster; default 0)")
+    p.add_argument("--dropout", type=_dropout, default=None, metavar="T0:T1",
+                   help="no measurement reaches the filter between T0 and T1 seconds (default none)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="stop an episode after this many steps (default 4 x the plan's + 10 T)")
+    p.add_argument("--animate-episode", type=int, default=0, metavar="I",
+                   help="episode drawn in episode.gif (default 0)")
+    p.add_argument("--gif-stride", type=int, default=None, metavar="K",
+                   help="draw every K-th step in episode.gif (default: at most 150 frames)")
+    quiet(p)
+    p.add_argument("--no-figure", action="store_true", help="no run.png and no episode.gif")
+    p.add_argument("--out", help="directory for run.json, run.png and episode.gif")
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="a campaign of plans and Monte Carlo checks from a spec file, on Dask")
     p.add_argument("spec", help="sweep spec (TOML, see README: Campaigns)")

@@ -17,12 +17,33 @@ from __future__ import annotations
 
 import sys
 import types
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ofdr.run.core import RunError, RunResult, fly, load_run_scenario, run
-from ofdr.run.settings import RunSettings
+if TYPE_CHECKING:
+    from ofdr.run.core import RunError, RunResult, fly, load_run_scenario
+    from ofdr.run.settings import RunSettings
+
+#: Names imported on first use, so that ``import ofdr`` stays as fast as before.
+_LAZY = {"RunResult": "core", "RunError": "core", "fly": "core", "load_run_scenario": "core",
+         "RunSettings": "settings"}
 
 __all__ = ["run", "fly", "RunResult", "RunSettings", "RunError", "load_run_scenario"]
+
+
+def run(*args: Any, **kwargs: Any) -> RunResult:
+    """Plan once and fly episodes in closed loop (see :func:`ofdr.run.core.run`, which documents
+    every argument)."""
+    from ofdr.run.core import run as _run
+
+    return _run(*args, **kwargs)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"ofdr.run.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class _CallablePackage(types.ModuleType):
