@@ -198,13 +198,26 @@ def test_online_filter_equals_filterpy_on_a_noisy_rollout(uni_plan):
 
 # ----------------------------------------------------------------------------- steering
 def test_saturation_is_respected_by_every_nominal(uni_plan, car):
+    """The nominal keeps within NOMINAL_LIMIT_SHARE of the limits (room for the feedback), the
+    flown policy within the limits themselves."""
     r = uni_plan.model.robot
-    assert np.all(np.abs(uni_plan.path.u_nominal) <= r.input_high + 1e-12)
-    assert np.any(np.isclose(np.abs(uni_plan.path.u_nominal), r.input_high))  # the limits bind somewhere
+    lim = nl.NOMINAL_LIMIT_SHARE * r.input_high
+    assert np.all(np.abs(uni_plan.path.u_nominal) <= lim + 1e-12)
+    assert np.any(np.isclose(np.abs(uni_plan.path.u_nominal), lim))  # the limits bind somewhere
     prop = nl.NonlinearPropagator(car)
     targets = car.start_position + np.random.default_rng(0).uniform(-0.6, 0.6, (40, 2))
     U = prop.nominal_inputs(prop.root_mean[None], np.array([0]), targets)
-    assert np.all(np.abs(U) <= car.robot.input_high + 1e-12)
+    assert np.all(np.abs(U) <= nl.NOMINAL_LIMIT_SHARE * car.robot.input_high + 1e-12)
+    # The flown policy: far-off estimates ask for more than the limits and get the limits.
+    from ofdr.montecarlo.flight import NonlinearDynamics, SaturatedPolicy
+
+    d = NonlinearDynamics(uni_plan.model)
+    p = uni_plan.path
+    pol = SaturatedPolicy(p.K, p.u_nominal, p.mean, d)
+    zh = p.mean[5][:, None] + np.random.default_rng(1).normal(scale=1.0, size=(3, 200))
+    u = pol(zh, 5)
+    assert np.all(np.abs(u) <= r.input_high[:, None] + 1e-15)
+    assert np.any(np.isclose(np.abs(u), r.input_high[:, None]))
 
 
 def test_ilqr_reaches_a_reachable_target_and_lowers_the_cost(unicycle):
@@ -216,13 +229,14 @@ def test_ilqr_reaches_a_reachable_target_and_lowers_the_cost(unicycle):
     e = prop.propagate(prop.root_mean[None], np.array([0]), tg)
     # The iLQR cost is below that of its first guess (a turn-toward-the-target rollout).
     k = prop.kernel_model
+    lo, hi = nl.NOMINAL_LIMIT_SHARE * k.ulo, nl.NOMINAL_LIMIT_SHARE * k.uhi  # the nominal's limits
     n = 3
     X0, U0 = np.empty((prop.horizon + 1, n)), np.empty((prop.horizon, 2))
     nl._initial_controls(k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), tg,
-                         k.ulo, k.uhi, U0)
+                         lo, hi, U0)
     zero = np.zeros((prop.horizon, 2, n))
     nl._rollout(k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), X0, U0,
-                np.zeros((prop.horizon, 2)), zero, 0.0, k.ulo, k.uhi, 2, X0, U0)
+                np.zeros((prop.horizon, 2)), zero, 0.0, lo, hi, 2, X0, U0)
     xs = np.array([tg[0], tg[1], np.arctan2(tg[1], tg[0])])
     U = prop.nominal_inputs(prop.root_mean[None], np.array([0]), tg)[0]
     J0 = nl._total_cost(X0, U0, xs, prop._Q, prop._R, prop._QT, 2)
@@ -234,8 +248,9 @@ def test_ilqr_reaches_a_reachable_target_and_lowers_the_cost(unicycle):
     old = nl.ILQR_MAX_ITER, nl.ILQR_RTOL
     try:
         nl.ILQR_MAX_ITER, nl.ILQR_RTOL = 200, 1e-12
-        nl.steer_edge.py_func(k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), tg,
-                              prop._Q, prop._R, prop._QT, k.ulo, k.uhi, 2, X, Uc, Kc)
+        steer = getattr(nl.steer_edge, "py_func", nl.steer_edge)  # the module constants read live
+        steer(k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), tg,
+              prop._Q, prop._R, prop._QT, lo, hi, 2, X, Uc, Kc)
     finally:
         nl.ILQR_MAX_ITER, nl.ILQR_RTOL = old
     Jc = nl._total_cost(X, Uc, xs, prop._Q, prop._R, prop._QT, 2)
@@ -417,3 +432,54 @@ def test_lqg_cost_is_refused_for_a_nonlinear_robot(unicycle):
         ofdr.plan(unicycle, iterations=5, edge_cost="lqg")
     with pytest.raises(OptionError, match="estimator"):
         ofdr.plan(unicycle, iterations=5, estimator="pf")
+
+
+# ----------------------------------------------------------------------------- validate and run
+def test_validate_flies_the_nonlinear_truth_with_the_online_filter(uni_plan):
+    """``validate``'s rollouts (the flight pieces: NonlinearDynamics, OnlineNonlinearFilter,
+    SaturatedPolicy) equal the combined kernel fed the same noise, and the report carries the
+    linearisation's moment error."""
+    from ofdr.montecarlo.flight import OnlineNonlinearFilter
+    from ofdr.montecarlo.noise import parse_families, sqrt_factor
+    from ofdr.montecarlo.validate import ClosedLoop, validate
+    from ofdr.results.schema import load_plan
+
+    plan = load_plan(uni_plan)
+    loop = ClosedLoop(plan)
+    assert isinstance(loop.flight().estimator, OnlineNonlinearFilter)
+    R = 50
+    eta = loop.draw(parse_families("gaussian")[0], np.random.default_rng(2), R, None)
+    out = loop.simulate(eta, keep=R)
+    model, p = plan.model, uni_plan.path
+    km = nl.KernelModel.of(model)
+    init, ws, vs = loop.slices()
+    Z = (plan.root_mean[:, None] + sqrt_factor(plan.root_cov) @ eta[init]).T.copy()
+    Zh = np.repeat(plan.root_mean[None], R, axis=0)
+    S = np.repeat(plan.root_cov[None], R, axis=0)
+    GF, HF = model.G @ sqrt_factor(model.W), model.H @ sqrt_factor(model.V)
+    for t in range(plan.steps):
+        km.fly(False, p.mean[t], p.u_nominal[t], p.K[t], Z, Zh, S, (GF @ eta[ws[t]]).T, (HF @ eta[vs[t]]).T)
+    np.testing.assert_allclose(out["xy"][:, -1], Z[:, :2], rtol=0, atol=1e-9)
+    rep = validate(plan, parse_families("gaussian,worst-case"), samples=300, seed=0)
+    for fr in rep.families.values():
+        assert np.all(np.isfinite(fr.mean_error)) and np.all(np.isfinite(fr.cov_error))
+        assert fr.mean_error[0] < 0.5  # the root: exact up to sampling error
+    assert "moment_error" in rep.to_dict()["families"]["gaussian"]
+
+
+def test_run_flies_a_nonlinear_robot_and_replans_from_its_belief():
+    res = ofdr.run("unicycle", episodes=2, replan="edge", replan_iterations=150, noise="gaussian",
+                   iterations=600, seed=3, trace=0)
+    assert len(res.episodes) == 2
+    ep = res.episodes[0]
+    assert ep.replans and all(r["belief"]["mean"] for r in ep.replans)
+    assert ep.trace is not None and ep.trace.S.shape[1:] == (3, 3)
+    again = ofdr.run("unicycle", episodes=1, replan="edge", replan_iterations=150, noise="gaussian",
+                     iterations=600, seed=3, trace=None)
+    np.testing.assert_array_equal(again.episodes[0].positions, ep.positions)  # reproducible
+
+
+def test_run_with_zero_noise_follows_the_nonlinear_plan():
+    res = ofdr.run("unicycle", episodes=1, replan="never", noise="none", iterations=600, seed=1, trace=0)
+    ep, path = res.episodes[0], res.initial.path
+    np.testing.assert_allclose(ep.trace.z, path.mean[: ep.trace.z.shape[0]], atol=1e-12)

@@ -6,20 +6,23 @@ steps, all in compiled kernels (numba, when installed) over one edge at a time:
 1. **Nominal**: iterative LQR (Gauss–Newton DDP, Li & Todorov 2004) on the scenario's LQR cost
    ``Σ_{t<T} e_tᵀQe_t + u_tᵀRu_t + e_TᵀQ_T e_T`` with ``e = x − x_s`` (``x_s``: the target
    position, zero speed, heading toward the target; heading errors wrapped), from a rollout of a
-   turn-toward-the-target law, with line search and Levenberg–Marquardt regularisation. Input
-   limits are honoured by clamping in the forward pass; an input that sits on its limit and that
-   the step would push further is taken out of the step and gets no feedback (the clamped
-   directions of Tassa, Mansard & Todorov's control-limited DDP, 2014). The same cost as the
-   linear planner, solved by the method that is exact for it in one step when the robot is linear
-   (then the nominal is the linear planner's mean path).
-2. **Policy**: the LQR gains ``K_t`` of the final backward pass (unregularised) — the
-   time-varying LQR about the nominal: ``u_t = sat(ū_t + K_t (ẑ_t − z̄_t))``.
+   turn-toward-the-target law, with line search and Levenberg–Marquardt regularisation. The
+   nominal keeps within :data:`NOMINAL_LIMIT_SHARE` of the input limits (the rest is room for
+   the feedback), honoured by clamping in the forward pass; an input that sits on that limit and
+   that the step would push further is taken out of the step (the clamped directions of Tassa,
+   Mansard & Todorov's control-limited DDP, 2014). It stops at a relative cost decrease below
+   :data:`ILQR_RTOL` (within ~1 % of the converged cost, tested). The same cost as the linear
+   planner, solved by the method that is exact for it in one step when the robot is linear (then
+   the nominal is the linear planner's mean path).
+2. **Policy**: the LQR gains ``K_t`` about the final nominal (unregularised, every input) — the
+   time-varying LQR: ``u_t = sat(ū_t + K_t (ẑ_t − z̄_t))``, saturated at the full limits.
 3. **Beliefs**: the closed loop of true state and estimate linearised about the nominal, with the
    EKF's Jacobians (``estimator = "ekf"``) or the UKF's statistical linearisation
    (``estimator = "ukf"``: predicted and filtered covariances and gain by the unscented transform
-   as filterpy computes them,
-   the joint covariance of true state and estimate with the regression matrices of the same
-   sigma points). Means are the nominal (to first order the closed loop's mean).
+   as filterpy computes them, the joint covariance of true state and estimate with the regression
+   matrices of the same sigma points). Means are the nominal (to first order the closed loop's
+   mean). Saturation of the feedback is outside the linearisation: the Monte Carlo reports the
+   moment error it causes.
 
 Covariances now depend on the edge, so every edge appends its ``T`` rows to the store; rows of
 edges that were not kept are dropped at the end of each iteration (:meth:`compact`).
@@ -50,6 +53,9 @@ from ofdr.problem.scenario import RobotModel, Scenario
 from ofdr.risk._jit import njit
 
 ESTIMATORS = ("ekf", "ukf")
+#: The nominal inputs stay within this share of the input limits: the rest is the feedback's
+#: room, so that the policy rarely saturates about the nominal and the linearised beliefs hold.
+NOMINAL_LIMIT_SHARE = 0.6
 #: iLQR iterations per edge at most, and the relative cost decrease at which it stops.
 ILQR_MAX_ITER = 12
 ILQR_RTOL = 1e-3
@@ -509,9 +515,12 @@ def steer_edge(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb):
         mu = mu * 0.1 if mu > 1e-6 else 0.0
         if done:
             break
-    # The policy: the unregularised LQR gains about the final nominal.
-    if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, 0.0, ulo, uhi, ang, kff, Kfb):
-        _backward(code, fp, A, B, X, U, xs, Q, R, QT, max(mu, 1e-6), ulo, uhi, ang, kff, Kfb)
+    # The policy: the unregularised LQR gains about the final nominal, on every input (the
+    # nominal keeps a margin from the limits, so the feedback has room).
+    free_lo = np.full(m, -np.inf)
+    free_hi = np.full(m, np.inf)
+    if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, 0.0, free_lo, free_hi, ang, kff, Kfb):
+        _backward(code, fp, A, B, X, U, xs, Q, R, QT, max(mu, 1e-6), free_lo, free_hi, ang, kff, Kfb)
     return it
 
 
@@ -714,13 +723,120 @@ def propagate_edges(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, n
 
 # ---------------------------------------------------------------- flying it: the online filters
 @njit
+def env_step_batch(code, fp, A, B, n, Z, U, out):
+    """``out[r] = F(Z[r], U[r])`` for every rollout ``r`` (rows)."""
+    for r in range(Z.shape[0]):
+        env_step(code, fp, A, B, n, Z[r], U[r], out[r])
+
+
+@njit
+def env_measure_batch(code, ip, C, landmarks, n, pr, Z, out):
+    """``out[r] = h(Z[r])`` for every rollout ``r`` (rows)."""
+    for r in range(Z.shape[0]):
+        env_measure(code, ip, C, landmarks, n, pr, Z[r], out[r])
+
+
+@njit
+def policy_batch(zbar, ubar, K, ulo, uhi, ang_z, Zh, out):
+    """``out[r] = sat(ū + K (Ẑ[r] − z̄))``, the heading difference wrapped."""
+    m, nz = K.shape
+    for r in range(Zh.shape[0]):
+        for i in range(m):
+            acc = ubar[i]
+            for j in range(nz):
+                d = Zh[r, j] - zbar[j]
+                if ang_z[j]:
+                    d = wrap_angle(d)
+                acc += K[i, j] * d
+            out[r, i] = _clip(acc, ulo[i], uhi[i])
+
+
+@njit
+def filter_batch(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y, ukf, Zh, S, U, Y,
+                 measured, L_out):
+    """The online filter of every rollout, in place: the EKF with Jacobians at the estimate
+    (``ukf`` False) or the UKF (the transform planning used); angle innovations wrapped.
+
+    Parameters
+    ----------
+    Zh : numpy.ndarray, shape (R, nz)
+        Estimates (updated).
+    S : numpy.ndarray, shape (R, nz, nz)
+        Filter covariances (updated).
+    U : numpy.ndarray, shape (R, m)
+        The inputs applied.
+    Y : numpy.ndarray, shape (R, p)
+        The measurements taken after the step (ignored unless ``measured``).
+    measured : bool
+        False: a dropout, the filter only predicts.
+    L_out : numpy.ndarray, shape (R, nz, p)
+        The gains applied (zeros after a prediction only).
+    """
+    R, nz = Zh.shape
+    p = C.shape[0]
+    m = U.shape[1]
+    Az = np.empty((nz, nz))
+    Bz = np.empty((nz, m))
+    Cz = np.empty((p, nz))
+    xp = np.empty(nz)
+    yp = np.empty(p)
+    innov = np.empty(p)
+    I = np.eye(nz)
+    lam, Wm, Wc = ukf_weights(nz)
+    for r in range(R):
+        if ukf and measured:
+            Snew, L, _, _, fb, yb = ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH,
+                                             Zh[r].copy(), S[r].copy(), U[r], ang_z, ang_y, lam, Wm, Wc)
+            xp[:] = fb
+            yp[:] = yb
+        elif ukf:  # a prediction only: the unscented transform of the dynamics
+            Xs = _sigma_points(Zh[r].copy(), S[r].copy(), lam)
+            Fs = np.empty_like(Xs)
+            for i in range(Xs.shape[0]):
+                env_step(code, fp, A, B, n, Xs[i], U[r], Fs[i])
+            xp[:] = _ut_mean(Fs, Wm, ang_z)
+            Df = _residuals(Fs, xp, ang_z)
+            Snew = (Df.T * Wc) @ Df + GWG
+            Snew = 0.5 * (Snew + Snew.T)
+            L = np.zeros((nz, p))
+        else:
+            env_jacobians(code, fp, A, B, n, Zh[r], U[r], Az, Bz)
+            env_step(code, fp, A, B, n, Zh[r], U[r], xp)
+            Sp = mmt(mm(Az, S[r]), Az) + GWG
+            Sp = 0.5 * (Sp + Sp.T)
+            if measured:
+                env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
+                env_measure(code, ip, C, landmarks, n, pr, xp, yp)
+                CS = mm(Cz, Sp)
+                _, X = chol_solve(mmt(CS, Cz) + HVH, CS)
+                L = X.T.copy()
+                IKC = I - mm(L, Cz)
+                Snew = mmt(mm(IKC, Sp), IKC) + mmt(mm(L, HVH), L)
+                Snew = 0.5 * (Snew + Snew.T)
+            else:
+                Snew = Sp
+                L = np.zeros((nz, p))
+        if measured:
+            for i in range(p):
+                d = Y[r, i] - yp[i]
+                innov[i] = wrap_angle(d) if ang_y[i] else d
+            for j in range(nz):
+                acc = xp[j]
+                for i in range(p):
+                    acc += L[j, i] * innov[i]
+                Zh[r, j] = acc
+        else:
+            Zh[r] = xp
+        S[r] = Snew
+        L_out[r] = L
+
+
+@njit
 def fly_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang, ang_z, ang_y, ukf,
              zbar, ubar, K, Z, Zh, S, w, v):
-    """One step of ``R`` rollouts of the nonlinear closed loop, in place.
-
-    The policy ``u = sat(ū + K (ẑ − z̄))`` (heading difference wrapped), the true state
-    ``z⁺ = F(z, u) + w`` and measurement ``y = h(z⁺) + v``, and the online filter: the EKF with
-    Jacobians at the estimate (``ukf`` False) or the UKF (the same transform as planning used).
+    """One step of ``R`` rollouts of the nonlinear closed loop, in place: the policy
+    :func:`policy_batch`, the truth ``z⁺ = F(z, u) + w``, the measurement ``y = h(z⁺) + v`` and
+    the online filter :func:`filter_batch`.
 
     Parameters
     ----------
@@ -737,60 +853,16 @@ def fly_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang, a
         Measurement noise as it enters, ``H v``.
     """
     R, nz = Z.shape
-    m = ubar.shape[0]
-    p = C.shape[0]
-    u = np.empty(m)
-    nxt = np.empty(nz)
-    y = np.empty(p)
-    yp = np.empty(p)
-    Az = np.empty((nz, nz))
-    Bz = np.empty((nz, m))
-    Cz = np.empty((p, nz))
-    I = np.eye(nz)
-    lam, Wm, Wc = ukf_weights(nz)
-    for r in range(R):
-        for i in range(m):
-            acc = ubar[i]
-            for j in range(nz):
-                d = Zh[r, j] - zbar[j]
-                if ang_z[j]:
-                    d = wrap_angle(d)
-                acc += K[i, j] * d
-            u[i] = _clip(acc, ulo[i], uhi[i])
-        env_step(code, fp, A, B, n, Z[r], u, nxt)
-        for j in range(nz):
-            Z[r, j] = nxt[j] + w[r, j]
-        env_measure(code, ip, C, landmarks, n, pr, Z[r], y)
-        for i in range(p):
-            y[i] += v[r, i]
-        if ukf:
-            Snew, L, _, _, xp, yhat = ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH,
-                                               Zh[r].copy(), S[r].copy(), u, ang_z, ang_y, lam, Wm, Wc)
-            for i in range(p):
-                yp[i] = yhat[i]
-        else:
-            env_jacobians(code, fp, A, B, n, Zh[r], u, Az, Bz)
-            xp = np.empty(nz)
-            env_step(code, fp, A, B, n, Zh[r], u, xp)
-            Sp = mmt(mm(Az, S[r]), Az) + GWG
-            Sp = 0.5 * (Sp + Sp.T)
-            env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
-            env_measure(code, ip, C, landmarks, n, pr, xp, yp)
-            CS = mm(Cz, Sp)
-            ok, X = chol_solve(mmt(CS, Cz) + HVH, CS)
-            L = X.T.copy()
-            IKC = I - mm(L, Cz)
-            Snew = mmt(mm(IKC, Sp), IKC) + mmt(mm(L, HVH), L)
-            Snew = 0.5 * (Snew + Snew.T)
-        for i in range(p):
-            d = y[i] - yp[i]
-            y[i] = wrap_angle(d) if ang_y[i] else d
-        for j in range(nz):
-            acc = xp[j]
-            for i in range(p):
-                acc += L[j, i] * y[i]
-            Zh[r, j] = acc
-        S[r] = Snew
+    U = np.empty((R, ubar.shape[0]))
+    policy_batch(zbar, ubar, K, ulo, uhi, ang_z, Zh, U)
+    nxt = np.empty_like(Z)
+    env_step_batch(code, fp, A, B, n, Z, U, nxt)
+    Z[:, :] = nxt + w
+    Y = np.empty((R, C.shape[0]))
+    env_measure_batch(code, ip, C, landmarks, n, pr, Z, Y)
+    Y += v
+    filter_batch(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y, ukf, Zh, S, U, Y, True,
+                 np.empty((R, nz, C.shape[0])))
 
 
 @dataclass(frozen=True, eq=False)
@@ -919,7 +991,8 @@ class NonlinearPropagator:
         L = np.empty((N, T, nz, p))
         st = self.store
         propagate_edges(k.code, k.fp, k.ip, k.A, k.B, k.C, k.landmarks, k.n, k.pr, k.G, k.H, k.GWG,
-                        k.HVH, k.noise, self._Q, self._R, self._QT, k.ulo, k.uhi, k.ang, k.ang_z,
+                        k.HVH, k.noise, self._Q, self._R, self._QT, NOMINAL_LIMIT_SHARE * k.ulo,
+                        NOMINAL_LIMIT_SHARE * k.uhi, k.ang, k.ang_z,
                         k.ang_y, self.estimator == "ukf", start_means,
                         np.ascontiguousarray(st.Pi[start_keys]), np.ascontiguousarray(st.S[start_keys]),
                         targets, T, means, U, K, Pi, S, L)

@@ -20,8 +20,10 @@ A flight is made of four pluggable pieces (the :class:`Flight` protocol):
   measurements (dropouts) handled by skipping the correction; what ``run`` flies — with every
   measurement present it reproduces the exported gains, tested).
 
-A nonlinear robot (a unicycle ``f(z, u)``, an EKF linearised at the estimate, the policy
-``u = sat(ū_t + K_t (ẑ − z̄_t))``) is a second implementation of the same four pieces.
+A nonlinear robot is a second implementation of the same four pieces: :class:`NonlinearDynamics`
+(``F(z, u)`` and ``h(z)`` of the unicycle or bicycle, the planner's kernels),
+:class:`SaturatedPolicy` (``u = sat(ū_t + K_t (ẑ − z̄_t))``) and :class:`OnlineNonlinearFilter`
+(the EKF with Jacobians at the estimate, or the UKF, one covariance per rollout).
 
 The order of floating-point operations of :meth:`Flight.step` with the linear pieces is exactly
 that of ``validate``'s loop before this module existed (bit-identical reports).
@@ -193,13 +195,14 @@ class Flight:
 
     Parameters
     ----------
-    dynamics : LinearDynamics
-    estimator : ScheduledGainFilter or OnlineKalmanFilter
-    policy : AffinePolicy
+    dynamics : LinearDynamics or NonlinearDynamics
+    estimator : ScheduledGainFilter, OnlineKalmanFilter or OnlineNonlinearFilter
+    policy : AffinePolicy or SaturatedPolicy
     """
 
-    def __init__(self, dynamics: LinearDynamics, estimator: ScheduledGainFilter | OnlineKalmanFilter,
-                 policy: AffinePolicy) -> None:
+    def __init__(self, dynamics: LinearDynamics | NonlinearDynamics,
+                 estimator: ScheduledGainFilter | OnlineKalmanFilter | OnlineNonlinearFilter,
+                 policy: AffinePolicy | SaturatedPolicy) -> None:
         self.dynamics = dynamics
         self.estimator = estimator
         self.policy = policy
@@ -232,3 +235,139 @@ class Flight:
         y = None if v is None else d.measure(z, v)
         zh = self.estimator.filter_step(zh, u, y, t, Bu)
         return z, zh, u
+
+
+# ----------------------------------------------------------------------------- nonlinear robots
+class NonlinearDynamics:
+    """A nonlinear robot's truth and sensors: ``z⁺ = F(z, u) + G F_w w``, ``y = h(z) + H F_v v``.
+
+    ``F`` and ``h`` are the model's (:mod:`ofdr.problem.robots`, the robot part; estimated
+    obstacles stay linear), evaluated by the same compiled kernels the planner uses.
+
+    Parameters
+    ----------
+    model : StateModel
+        With ``model.robot`` a :class:`~ofdr.problem.robots.NonlinearRobot`.
+    """
+
+    def __init__(self, model: StateModel) -> None:
+        from ofdr.belief.nonlinear import KernelModel
+
+        if model.robot is None:
+            raise ValueError("NonlinearDynamics needs a model with a nonlinear robot")
+        self.model = model
+        self.kernel = KernelModel.of(model)
+        self.nz = int(model.A.shape[0])
+        self.q = int(model.G.shape[1])
+        self.r = int(model.H.shape[1])
+        self.Fw = sqrt_factor(model.W)
+        self.Fv = sqrt_factor(model.V)
+        self.GFw = model.G @ self.Fw
+        self.HFv = model.H @ self.Fv
+
+    def input_effect(self, u: np.ndarray) -> None:
+        """No linear input effect to share between truth and filter."""
+        return None
+
+    def true_step(self, z: np.ndarray, u: np.ndarray, w: np.ndarray,
+                  Bu: np.ndarray | None = None) -> np.ndarray:
+        """Next true state, shape (nz, R)."""
+        from ofdr.belief.nonlinear import env_step_batch
+
+        k = self.kernel
+        out = np.empty((z.shape[1], self.nz))
+        env_step_batch(k.code, k.fp, k.A, k.B, k.n, np.ascontiguousarray(z.T),
+                       np.ascontiguousarray(u.T), out)
+        return out.T + self.GFw @ w
+
+    def measure(self, z: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Measurement, shape (p, R) (bearings in ``[−π, π)`` before the noise)."""
+        from ofdr.belief.nonlinear import env_measure_batch
+
+        k = self.kernel
+        out = np.empty((z.shape[1], k.C.shape[0]))
+        env_measure_batch(k.code, k.ip, k.C, k.landmarks, k.n, k.pr, np.ascontiguousarray(z.T), out)
+        return out.T + self.HFv @ v
+
+
+@dataclass(frozen=True, eq=False)
+class SaturatedPolicy:
+    """``u_t = sat(ū_t + K_t (ẑ_t − z̄_t))``, the policy a nonlinear plan exports (heading
+    differences wrapped, inputs clipped to the robot's limits).
+
+    Attributes
+    ----------
+    K : numpy.ndarray, shape (N, m, nz)
+    u_nominal : numpy.ndarray, shape (N, m)
+    z_nominal : numpy.ndarray, shape (N + 1, nz)
+    dynamics : NonlinearDynamics
+    """
+
+    K: np.ndarray
+    u_nominal: np.ndarray
+    z_nominal: np.ndarray
+    dynamics: NonlinearDynamics
+
+    @property
+    def steps(self) -> int:
+        return int(self.K.shape[0])
+
+    def __call__(self, zh: np.ndarray, t: int) -> np.ndarray:
+        from ofdr.belief.nonlinear import policy_batch
+
+        k = self.dynamics.kernel
+        out = np.empty((zh.shape[1], self.K.shape[1]))
+        policy_batch(np.ascontiguousarray(self.z_nominal[t]), np.ascontiguousarray(self.u_nominal[t]),
+                     np.ascontiguousarray(self.K[t]), k.ulo, k.uhi, k.ang_z, np.ascontiguousarray(zh.T), out)
+        return out.T
+
+
+class OnlineNonlinearFilter:
+    """The EKF (Jacobians at the estimate) or UKF run online, one covariance per rollout.
+
+    ``filter_step`` with ``y = None`` (a dropout) only predicts. :attr:`covariances` holds the
+    rollouts' error covariances, shape (R, nz, nz), after the last step, :attr:`gains` their
+    gains (R, nz, p); :attr:`S` and :attr:`last_gain` are those of the first rollout (the one an
+    episode flies), as :class:`OnlineKalmanFilter` has them.
+
+    Parameters
+    ----------
+    dynamics : NonlinearDynamics
+    S0 : numpy.ndarray, shape (nz, nz)
+        Error covariance of the initial estimate (every rollout's).
+    ukf : bool
+    """
+
+    def __init__(self, dynamics: NonlinearDynamics, S0: np.ndarray, ukf: bool = False) -> None:
+        self.dyn = dynamics
+        self.S0 = np.array(S0, dtype=float)
+        self.ukf = ukf
+        self.covariances = self.S0[None].copy()
+        p = dynamics.model.C.shape[0]
+        self.gains = np.zeros((1, dynamics.nz, p))
+
+    @property
+    def S(self) -> np.ndarray:
+        """The first rollout's error covariance, shape (nz, nz)."""
+        return self.covariances[0]
+
+    @property
+    def last_gain(self) -> np.ndarray:
+        """The first rollout's last gain, shape (nz, p)."""
+        return self.gains[0]
+
+    def filter_step(self, zh: np.ndarray, u: np.ndarray, y: np.ndarray | None, t: int,
+                    Bu: np.ndarray | None = None) -> np.ndarray:
+        from ofdr.belief.nonlinear import filter_batch
+
+        R = zh.shape[1]
+        if self.covariances.shape[0] != R:
+            self.covariances = np.repeat(self.covariances[:1], R, axis=0)
+            self.gains = np.zeros((R,) + self.gains.shape[1:])
+        k = self.dyn.kernel
+        Zh = np.ascontiguousarray(zh.T)
+        Y = np.zeros((R, k.C.shape[0])) if y is None else np.ascontiguousarray(y.T)
+        filter_batch(k.code, k.fp, k.ip, k.A, k.B, k.C, k.landmarks, k.n, k.pr, k.GWG, k.HVH, k.ang_z,
+                     k.ang_y, self.ukf, Zh, self.covariances, np.ascontiguousarray(u.T), Y, y is not None,
+                     self.gains)
+        return Zh.T

@@ -59,7 +59,15 @@ from ofdr.montecarlo.attack import (
     union_values,
     walls_are_risk,
 )
-from ofdr.montecarlo.flight import AffinePolicy, Flight, LinearDynamics, ScheduledGainFilter
+from ofdr.montecarlo.flight import (
+    AffinePolicy,
+    Flight,
+    LinearDynamics,
+    NonlinearDynamics,
+    OnlineNonlinearFilter,
+    SaturatedPolicy,
+    ScheduledGainFilter,
+)
 from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
 from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons
 from ofdr.problem.model import StateModel
@@ -395,7 +403,8 @@ class ClosedLoop:
         self._face_cols = [(j, M[:, j : j + 1].copy()) for j in range(M.shape[1]) if np.any(M[:, j])]
         self._pos = list(plan.position_index)
         # The true dynamics, sensors and filter: the one implementation ofdr run flies too.
-        self.dynamics = LinearDynamics(geo)
+        self.dynamics: LinearDynamics | NonlinearDynamics = (
+            LinearDynamics(geo) if geo.robot is None else NonlinearDynamics(geo))
         # With walls = "risk" leaving the room is inside the union (a violation).
         self.walls_risk = walls_are_risk(plan)
 
@@ -413,7 +422,29 @@ class ClosedLoop:
         """The plan flown as exported: true dynamics, its policy ``u = K_t ẑ + k_t`` and the
         filter with its gains ``L_t`` (:mod:`ofdr.montecarlo.flight`)."""
         p = self.plan
-        return Flight(self.dynamics, ScheduledGainFilter(self.dynamics, p.L), AffinePolicy(p.K, p.k))
+        d = self.dynamics
+        if isinstance(d, NonlinearDynamics):
+            # The nonlinear truth, flown with the filter run online (Jacobians at the estimate, or
+            # the UKF) and the saturated policy about the nominal.
+            assert p.u_nominal is not None
+            ukf = p.options.get("estimator") == "ukf"
+            return Flight(d, OnlineNonlinearFilter(d, p.root_cov, ukf),
+                          SaturatedPolicy(p.K, p.u_nominal, p.mean, d))
+        return Flight(d, ScheduledGainFilter(d, p.L), AffinePolicy(p.K, p.k))
+
+    def step_matrices(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, C)`` of step ``j`` of the (linearised) closed loop: the model's for a linear
+        robot; a nonlinear one's Jacobians at the nominal ``(z̄_j, ū_j)`` (``C`` at ``z̄_{j+1}``)."""
+        g, p = self.model, self.plan
+        if g.robot is None:
+            return g.A, g.B, g.C
+        assert p.u_nominal is not None
+        n, pr = g.n_robot, g.robot.p
+        A, B, C = g.A.copy(), g.B.copy(), g.C.copy()
+        A[:n, :n], B[:n] = g.robot.jacobians(p.mean[j, :n], p.u_nominal[j])
+        C[:pr] = 0.0
+        C[:pr, :n] = g.robot.measure_jacobian(p.mean[j + 1, :n])
+        return A, B, C
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
         """Positions in the stacked noise η of the initial state, each ``w_t`` and each ``v_{t+1}``."""
@@ -431,7 +462,8 @@ class ClosedLoop:
         S = np.zeros((2 * nz, self.D))
         S[:nz, init] = self.F0
         for j in range(t):
-            Abar, Gbar = closed_loop(g.A, g.B, g.C, g.G, g.H, p.K[j], p.L[j])
+            Aj, Bj, Cj = self.step_matrices(j)
+            Abar, Gbar = closed_loop(Aj, Bj, Cj, g.G, g.H, p.K[j], p.L[j])
             S = Abar @ S
             S[:, ws[j]] += Gbar[:, : self.q] @ self.Fw
             S[:, vs[j]] += Gbar[:, self.q :] @ self.Fv

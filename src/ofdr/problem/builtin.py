@@ -143,7 +143,8 @@ def unicycle() -> Scenario:
 
     ``|v| <= 0.6`` m/s, ``|ω| <= 2`` rad/s, ``dt = 0.1`` s, 6 steps per edge; process noise
     ``G = I``, ``W = diag(0.003², 0.003², 0.01²)`` per step; position sensor noise ``1e-3 I`` (the
-    paper's); prior ``diag(0.1, 0.1, 0.01)`` at heading 0, conditioned on the first measurement.
+    paper's); prior ``diag(0.1, 0.1, 0.01)`` at heading 0, conditioned on the first measurement;
+    ``Q = Q_T = diag(40, 40, 0)``, ``R = diag(0.2, 0.05)``.
     """
     base = paper()
     robot = NonlinearRobot(
@@ -154,7 +155,7 @@ def unicycle() -> Scenario:
     return base.replace(
         name="unicycle",
         description="The paper's map with a unicycle (v <= 0.6 m/s, omega <= 2 rad/s) sensing its position",
-        robot=robot, controller=Controller(6, Q, np.diag([0.05, 0.01]), Q),
+        robot=robot, controller=Controller(6, Q, np.diag([0.2, 0.05]), Q),
         start_mean=np.zeros(3), start_cov=np.diag([0.1, 0.1, 0.01]),
         planner={"metric": "euclidean", "gamma": 1.5},
     )
@@ -213,11 +214,12 @@ def flytrap() -> Scenario:
     Risk_Bounded_Nonlinear_Robot_Motion_Planning, ``Unicycle Simulation/config.py``, ENVNUM 3).
 
     Their numbers: workspace [-5, 5]², five obstacles inflated by the robot radius 0.255 m, start
-    (4, 4) heading 0, goal x in [-1, 1], y in [-2.5, -1.5], ``dt = 0.2`` s, 30 steps per edge,
+    (4, 4) heading 0, goal x in [-1, 1], y in [-2.5, -1.5], ``dt = 0.2`` s, 30 steps per edge (6 s),
     ``|v| <= 0.5`` m/s, ``|ω| <= π`` rad/s, prior ``0.1 I``, full-state measurement (position and
     heading). Ours: process and sensor noise ``1e-3 I`` (the middle of their Monte Carlo levels
     1e-7 .. 1e-2), our risk checks and LQR weights (theirs steer by an NLP), ``max_step`` 1 m
-    (their ``SATLIM``).
+    (their ``SATLIM``), 15 steps per edge (their 30 gave 6 s edges that did not enter the trap's
+    0.49 m gap within 6000 iterations; 15 finds a path in 3000, the scenario's default).
     """
     r = FLYTRAP_ROBOT_RADIUS
     robot = NonlinearRobot(
@@ -233,12 +235,12 @@ def flytrap() -> Scenario:
         name="flytrap",
         description="The 'fly trap with gap' unicycle map of the authors' nonlinear follow-up (their code's "
         "numbers)",
-        robot=robot, controller=Controller(30, Q, np.diag([1.0, 0.1]), 4.0 * Q),
+        robot=robot, controller=Controller(15, Q, np.diag([1.0, 0.1]), 4.0 * Q),
         start_mean=np.array([4.0, 4.0, 0.0]), start_cov=0.1 * np.eye(3),
         workspace=ConvexPolygon.box(-5.0 + r, 5.0 - r, -5.0 + r, 5.0 - r, "workspace"),
         goal=ConvexPolygon.box(-1.0, 1.0, -2.5, -1.5, "goal"),
         obstacles=obstacles,
-        planner={"metric": "euclidean", "gamma": 10.0, "max_step": 1.0},
+        planner={"metric": "euclidean", "gamma": 10.0, "max_step": 1.0, "iterations": 3000},
     )
 
 

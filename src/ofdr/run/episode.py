@@ -31,7 +31,15 @@ from typing import Any
 
 import numpy as np
 
-from ofdr.montecarlo.flight import AffinePolicy, Flight, LinearDynamics, OnlineKalmanFilter
+from ofdr.montecarlo.flight import (
+    AffinePolicy,
+    Flight,
+    LinearDynamics,
+    NonlinearDynamics,
+    OnlineKalmanFilter,
+    OnlineNonlinearFilter,
+    SaturatedPolicy,
+)
 from ofdr.montecarlo.noise import NoiseFamily
 from ofdr.options import PlannerOptions
 from ofdr.problem.model import StateModel
@@ -137,7 +145,8 @@ class RunContext:
         assert initial.path is not None
         self.scenario, self.options, self.initial, self.settings = scenario, options, initial, settings
         self.model: StateModel = initial.model
-        self.dynamics = LinearDynamics(self.model)
+        self.dynamics: LinearDynamics | NonlinearDynamics = (
+            LinearDynamics(self.model) if self.model.robot is None else NonlinearDynamics(self.model))
         self.T = initial.horizon
         self.dt = scenario.robot.dt
         self.path0: PathData = initial.path
@@ -231,9 +240,12 @@ class RunContext:
         if self.velocity_index.size and st.obstacle_velocity_error:
             z[self.velocity_index, 0] += st.obstacle_velocity_error * self.root_mean[self.velocity_index]
         zh = self.root_mean[:, None].copy()
-        kf = OnlineKalmanFilter(self.dynamics, self.root_cov)
+        d = self.dynamics
+        kf: OnlineKalmanFilter | OnlineNonlinearFilter = (
+            OnlineKalmanFilter(d, self.root_cov) if isinstance(d, LinearDynamics)
+            else OnlineNonlinearFilter(d, self.root_cov, self.options.estimator == "ukf"))
         path = self.path0
-        flight = Flight(self.dynamics, kf, AffinePolicy(path.K, path.k))
+        flight = Flight(d, kf, self.policy(path))
         goal, ws = self.scenario.goal, self.scenario.workspace
         nz = self.dynamics.nz
         zs, zhs, Ss = [z[:, 0].copy()], [zh[:, 0].copy()], [kf.S.copy()]
@@ -271,7 +283,7 @@ class RunContext:
                 if rp.found:
                     assert rp.path is not None
                     path, j = rp.path, 0
-                    flight.policy = AffinePolicy(path.K, path.k)
+                    flight.policy = self.policy(path)
                     plan_no += 1
                     plan_start.append(t)
                     plan_means.append(path.mean)
@@ -311,6 +323,14 @@ class RunContext:
             inside_steps=inside_steps, left_workspace=left, min_clearance=clearance,
             path_length=length, replans=replans, positions=pos, end_reason=end, trace=trace,
         )
+
+    def policy(self, path: PathData) -> AffinePolicy | SaturatedPolicy:
+        """The policy a path exports: affine (linear robot) or saturated about the nominal."""
+        d = self.dynamics
+        if isinstance(d, NonlinearDynamics):
+            assert path.u_nominal is not None
+            return SaturatedPolicy(path.K, path.u_nominal, path.mean, d)
+        return AffinePolicy(path.K, path.k)
 
     def _replan(self, zh: np.ndarray, S: np.ndarray, t: int, rng: np.random.Generator) -> Replan:
         seed = int(rng.integers(0, 2**63))

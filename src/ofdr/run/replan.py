@@ -32,9 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ofdr.belief.linear import DepthCovariances, LinearPropagator
+from ofdr.belief.nonlinear import NonlinearPropagator
 from ofdr.errors import OfdrError, ScenarioWarning
 from ofdr.options import PlannerOptions
 from ofdr.problem.model import StateModel
+from ofdr.problem.robots import NonlinearRobot
 from ofdr.problem.scenario import Scenario
 from ofdr.results.result import PathData
 
@@ -74,17 +76,30 @@ def belief_scenario(scenario: Scenario, model: StateModel, zh: np.ndarray, S: np
                                 obstacles=tuple(obstacles), root="prior")
 
 
-def belief_propagator(scenario: Scenario, S: np.ndarray) -> LinearPropagator:
+def belief_propagator(scenario: Scenario, S: np.ndarray,
+                      estimator: str = "ekf") -> LinearPropagator | NonlinearPropagator:
     """The linear belief propagator of ``scenario`` (from :func:`belief_scenario`) rooted at the
     whole covariance ``S`` (cross-covariances included), with no root update.
 
     A plain :class:`~ofdr.belief.linear.LinearPropagator` (so the planner runs its compiled loop)
     whose covariance store is rebuilt from ``Π₀ = diag(S, 0)`` when ``S`` is not block-diagonal.
     """
+    S = 0.5 * (S + S.T)
+    if isinstance(scenario.robot, NonlinearRobot):
+        # Per-edge beliefs: only the root row of the store is the belief.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ScenarioWarning)
+            nprop = NonlinearPropagator(scenario, estimator=estimator)
+        nz = S.shape[0]
+        Pi0 = np.zeros((2 * nz, 2 * nz))
+        Pi0[:nz, :nz] = S
+        k = nprop.root_key
+        nprop.store.Pi[k], nprop.store.S[k], nprop.store.L[k] = Pi0, S, 0.0
+        nprop.root_cov, nprop.root_gain = S.copy(), np.zeros_like(nprop.root_gain)
+        return nprop
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioWarning)
         prop = LinearPropagator(scenario)
-    S = 0.5 * (S + S.T)
     if not np.array_equal(prop.root_cov, S):
         gain = np.zeros_like(prop.root_gain)
         prop.root_cov, prop.root_gain = S.copy(), gain
@@ -158,7 +173,7 @@ def replan(scenario: Scenario, model: StateModel, options: PlannerOptions, zh: n
     try:
         scen = belief_scenario(scenario, model, zh, S)
         opts = dataclasses.replace(options, seed=int(seed), iterations=int(iterations), time_budget=budget)
-        planner = Planner(scen, opts, propagator=belief_propagator(scen, S))
+        planner = Planner(scen, opts, propagator=belief_propagator(scen, S, options.estimator))
         planner.run()
     except OfdrError as err:
         return Replan(step, False, None, time.perf_counter() - t0, message=" ".join(str(err).split()))
