@@ -447,6 +447,11 @@ def test_validate_flies_the_nonlinear_truth_with_the_online_filter(uni_plan):
     plan = load_plan(uni_plan)
     loop = ClosedLoop(plan)
     assert isinstance(loop.flight().estimator, OnlineNonlinearFilter)
+    # The worst-case attacks' noise sensitivity is the closed loop linearised along the nominal:
+    # it reproduces the planned covariances.
+    for t in (1, plan.steps // 2, plan.steps):
+        Sens = loop._sensitivity(t)[: plan.model.nz]
+        np.testing.assert_allclose(Sens @ Sens.T, plan.cov[t], rtol=1e-9, atol=1e-15)
     R = 50
     eta = loop.draw(parse_families("gaussian")[0], np.random.default_rng(2), R, None)
     out = loop.simulate(eta, keep=R)

@@ -895,11 +895,12 @@ def _one_line_warning(message: Warning | str, category: type[Warning], filename:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (2 for every input error, one line on stderr)."""
-    from ofdr.errors import ScenarioWarning
+    from ofdr.errors import CompileNotice, ScenarioWarning
 
     ap = build_parser()
     with warnings.catch_warnings():
         warnings.simplefilter("always", ScenarioWarning)
+        warnings.simplefilter("always", CompileNotice)
         warnings.showwarning = _one_line_warning
         try:
             args, extra = ap.parse_known_args(argv)

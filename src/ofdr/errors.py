@@ -29,3 +29,8 @@ class OutputError(OfdrError):
 
 class ScenarioWarning(UserWarning):
     """A scenario is valid but probably not what was meant (the CLI prints ``ofdr: warning: ...``)."""
+
+
+class CompileNotice(UserWarning):
+    """Compiled code is being built on first use (it is cached on disk afterwards); the CLI prints
+    ``ofdr: warning: ...``."""

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -50,7 +51,7 @@ from ofdr.problem.robots import (
     wrap_angle,
 )
 from ofdr.problem.scenario import RobotModel, Scenario
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import HAVE_NUMBA, njit
 
 ESTIMATORS = ("ekf", "ukf")
 #: The nominal inputs stay within this share of the input limits: the rest is the feedback's
@@ -972,6 +973,22 @@ class NonlinearPropagator:
             assert isinstance(r, RobotModel)
             metric = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, T).P[0]
         self.metric = metric
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load (or, on first use, compile: about a minute, said by a CompileNotice) the kernels
+        now, so that a plan's time is planning time."""
+        if not HAVE_NUMBA or kernels_loaded():
+            return
+        if not kernels_cached():
+            import warnings
+
+            from ofdr.errors import CompileNotice
+
+            warnings.warn("compiling the nonlinear robots' kernels on first use (about a minute; cached "
+                          "on disk afterwards)", CompileNotice, stacklevel=3)
+        pos = list(self.model.position_index)
+        self._edges(self.root_mean[None], np.array([self.root_key]), self.root_mean[pos] + 0.01)
 
     # The policy along edges is recomputed by the same kernel (deterministic) when asked for.
     def _edges(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray
@@ -990,12 +1007,15 @@ class NonlinearPropagator:
         S = np.empty((N, T, nz, nz))
         L = np.empty((N, T, nz, p))
         st = self.store
+        first = HAVE_NUMBA and not kernels_loaded()
         propagate_edges(k.code, k.fp, k.ip, k.A, k.B, k.C, k.landmarks, k.n, k.pr, k.G, k.H, k.GWG,
                         k.HVH, k.noise, self._Q, self._R, self._QT, NOMINAL_LIMIT_SHARE * k.ulo,
                         NOMINAL_LIMIT_SHARE * k.uhi, k.ang, k.ang_z,
                         k.ang_y, self.estimator == "ukf", start_means,
                         np.ascontiguousarray(st.Pi[start_keys]), np.ascontiguousarray(st.S[start_keys]),
                         targets, T, means, U, K, Pi, S, L)
+        if first:
+            _mark_cached()
         return means, U, K, Pi, S, L
 
     def propagate(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray) -> EdgeBeliefs:
@@ -1144,3 +1164,38 @@ def propagate_nominal_policy(model: StateModel, root_mean: np.ndarray, root_cov:
         means.append(z.copy())
         covs.append(Pi[:nz, :nz].copy())
     return np.array(means), np.array(covs)
+
+
+def _marker() -> Any:
+    """The file that says the kernels of this install are in numba's cache."""
+    import hashlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for rel in ("belief/nonlinear.py", "problem/robots.py", "risk/_jit.py"):
+        st = (root / rel).stat()
+        h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
+    dispatcher: Any = propagate_edges
+    return Path(dispatcher._cache.cache_path) / f"ofdr-nonlinear-{h.hexdigest()[:20]}.ok"
+
+
+def kernels_loaded() -> bool:
+    """Whether this process has compiled (or loaded) the planning kernels already."""
+    dispatcher: Any = propagate_edges
+    return bool(getattr(dispatcher, "signatures", ()))
+
+
+def kernels_cached() -> bool:
+    """Whether the nonlinear kernels were compiled and cached by an earlier process."""
+    try:
+        return bool(_marker().exists())
+    except Exception:  # noqa: BLE001 - no cache to ask (JIT disabled, no cache locator): say nothing
+        return True
+
+
+def _mark_cached() -> None:
+    try:
+        _marker().touch()
+    except Exception:  # noqa: BLE001 - a read-only cache: the notice shows again, nothing else
+        pass
