@@ -488,3 +488,69 @@ def test_run_with_zero_noise_follows_the_nonlinear_plan():
     res = ofdr.run("unicycle", episodes=1, replan="never", noise="none", iterations=600, seed=1, trace=0)
     ep, path = res.episodes[0], res.initial.path
     np.testing.assert_allclose(ep.trace.z, path.mean[: ep.trace.z.shape[0]], atol=1e-12)
+
+
+def test_parameters_of_the_other_model_are_refused():
+    d = _toml_dict("car")
+    d["robot"]["v_max"] = 0.5
+    with pytest.raises(ScenarioError, match=r"robot\.v_max: not a parameter of a bicycle"):
+        scenario_from_dict(d)
+    with pytest.raises(ScenarioError, match=r"robot\.wheelbase: not a parameter of a unicycle"):
+        NonlinearRobot(model="unicycle", G=np.eye(3), W=np.eye(3), V=np.eye(2), wheelbase=0.5)
+    d = _toml_dict("unicycle")
+    d["robot"]["v_max"] = "none"  # no limit, as "inf"
+    assert np.isinf(scenario_from_dict(d).robot.v_max)
+    d["sensor"]["landmarks"] = [[2.0, 0.1]]
+    with pytest.raises(ScenarioError, match=r"\[\[sensor\.landmarks\]\]"):
+        scenario_from_dict(d)
+
+
+def _double_W(table):
+    table["W"] = (2 * np.array(table["W"])).tolist()
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda d: d["model"]["robot"]["robot"].update(v_max=0.3), "scenario.robot"),
+    (lambda d: (d["model"]["robot"]["robot"].update(v_max=0.3), d["scenario"]["robot"].update(v_max=0.3)),
+     "policy.u_nominal"),
+    (lambda d: d["model"].pop("robot"), "model.robot: missing"),
+    (lambda d: _double_W(d["model"]["robot"]["noise"]), "scenario.noise"),
+    (lambda d: (_double_W(d["model"]["robot"]["noise"]), _double_W(d["scenario"]["noise"])),
+     "model.robot.noise.W"),
+    (lambda d: d["options"].update(estimator="ukf"), "policy.L"),
+])
+def test_edited_nonlinear_plans_are_refused(uni_plan, edit, match):
+    doc = json.loads(dumps_strict(uni_plan.to_dict()))
+    edit(doc)
+    with pytest.raises(ResultFileError, match=match.replace(".", r"\.")):
+        plan_from_document(doc)
+
+
+def test_ukf_plan_is_re_derived_by_the_reader():
+    res = ofdr.plan("unicycle", iterations=300, seed=1, estimator="ukf")
+    doc = json.loads(dumps_strict(res.to_dict()))
+    pf = plan_from_document(doc)
+    cov, L = nl.ukf_path_beliefs(pf.model, pf.root_cov, pf.mean, pf.u_nominal, pf.K)
+    np.testing.assert_allclose(cov, pf.cov, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(L, pf.L, rtol=0, atol=1e-15)
+
+
+def test_figure_draws_headings_and_landmarks():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from ofdr.plotting import plan_figure
+
+    res = ofdr.plan("car", iterations=60, seed=0)
+    fig = plan_figure(res)
+    gids = {a.get_gid() for ax in fig.axes for a in ax.get_children()}
+    assert "landmarks" in gids
+    res = ofdr.plan("unicycle", iterations=300, seed=1)
+    assert res.path is not None
+    gids = {a.get_gid() for ax in plan_figure(res).axes for a in ax.get_children()}
+    assert "heading" in gids
+
+
+def test_compiled_loop_refuses_a_nonlinear_robot_with_the_reason(unicycle):
+    with pytest.raises(OptionError, match="nonlinear robots run the Python loop"):
+        Planner(unicycle, PlannerOptions(iterations=5), loop="compiled")

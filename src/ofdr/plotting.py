@@ -203,6 +203,10 @@ def draw_plan(ax: Axes, result: PlanResult, title: str | None = None,
                 offset_transform=ax.transData, facecolors="none", edgecolors="tab:red",
                 linewidths=0.4, alpha=0.6,
             ))
+    lm = result.model.robot.landmarks if result.model.robot is not None else np.zeros((0, 2))
+    if lm.shape[0]:  # range-bearing landmarks of a nonlinear robot
+        ax.plot(lm[:, 0], lm[:, 1], "*", color="tab:purple", ms=11, mec="k", mew=0.5, zorder=5,
+                label="landmark", gid="landmarks")
     if result.path is not None:
         p = result.path.mean[:, pos]
         ax.plot(p[:, 0], p[:, 1], color="tab:orange", lw=2.2, label="best path", gid="path")

@@ -1166,6 +1166,39 @@ def propagate_nominal_policy(model: StateModel, root_mean: np.ndarray, root_cov:
     return np.array(means), np.array(covs)
 
 
+def ukf_path_beliefs(model: StateModel, root_cov: np.ndarray, mean: np.ndarray, u_nominal: np.ndarray,
+                     K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Covariances of the true state and the gains of a UKF plan along its path, re-derived from
+    the nominal ``mean (N+1, nz)``, ``u_nominal (N, m)`` and ``K (N, m, nz)``: what the reader of
+    a UKF plan's ``result.json`` checks its ``path.cov`` and ``policy.L`` against.
+
+    Returns
+    -------
+    cov : numpy.ndarray, shape (N + 1, nz, nz)
+    L : numpy.ndarray, shape (N, nz, p)
+    """
+    k = KernelModel.of(model)
+    nz = model.nz
+    lam, Wm, Wc = ukf_weights(nz)
+    Pi = np.zeros((2 * nz, 2 * nz))
+    Pi[:nz, :nz] = root_cov
+    S = np.array(root_cov, dtype=float)
+    Bz = np.empty((nz, k.B.shape[1]))
+    Az = np.empty((nz, nz))
+    covs, gains = [S.copy()], []
+    for t in range(u_nominal.shape[0]):
+        z = np.ascontiguousarray(mean[t])
+        u = np.ascontiguousarray(u_nominal[t])
+        env_jacobians(k.code, k.fp, k.A, k.B, k.n, z, u, Az, Bz)
+        S, Lt, At, Ct, _, _ = ukf_step(k.code, k.fp, k.ip, k.A, k.B, k.C, k.landmarks, k.n, k.pr, k.GWG,
+                                       k.HVH, z.copy(), S, u, k.ang_z, k.ang_y, lam, Wm, Wc)
+        Pi = _closed_loop_cov(At, Bz, Ct, np.ascontiguousarray(K[t]), Lt, k.G, k.H, k.noise, Pi)
+        covs.append(Pi[:nz, :nz].copy())
+        gains.append(Lt)
+    p = model.C.shape[0]
+    return np.array(covs), (np.array(gains) if gains else np.zeros((0, nz, p)))
+
+
 def _marker() -> Any:
     """The file that says the kernels of this install are in numba's cache."""
     import hashlib

@@ -797,6 +797,8 @@ def supports(planner: Planner) -> str | None:
         return "numba's JIT is disabled (NUMBA_DISABLE_JIT)"
     if planner.options.kernel == "numpy":
         return "kernel = 'numpy'"
+    if planner.model.robot is not None:
+        return f"a {planner.model.robot.model} (nonlinear robots run the Python loop)"
     if type(planner.propagator) is not LinearPropagator:
         return "the belief propagator is not the linear one"
     if planner.options.edge_cost != "length":

@@ -39,24 +39,20 @@ class _Robot(_Strict):
     A: Matrix | None = None
     B: Matrix | None = None
     G: Matrix
-    wheelbase: float | None = None
-    v_max: float | Literal["inf"] | None = None
-    omega_max: float | Literal["inf"] | None = None
-    a_max: float | Literal["inf"] | None = None
-    delta_max: float | None = None
-
-
-class _Landmark(_Strict):
-    x: float
-    y: float
+    # Nonlinear robots' parameters: checked (with their own messages) by ofdr.problem.robots.
+    wheelbase: Any = None
+    v_max: Any = None
+    omega_max: Any = None
+    a_max: Any = None
+    delta_max: Any = None
 
 
 class _Sensor(_Strict):
     C: Matrix | None = None
     H: Matrix | None = None
-    position: bool | None = None
-    heading: bool | None = None
-    landmarks: list[_Landmark] | None = None
+    position: Any = None
+    heading: Any = None
+    landmarks: Any = None
 
 
 class _Noise(_Strict):

@@ -25,7 +25,7 @@ the check share one implementation of the dynamics and the sensors.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -178,10 +178,17 @@ def robot_measure_jacobian(code, ip, C, landmarks, x, out):
 
 
 def _limit(name: str, value: object) -> float:
-    v = as_real(f"robot.{name}", value)
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.floating | np.integer):
+        raise ScenarioError(f"robot.{name}: expected a positive number, or \"inf\" for no limit, "
+                            f"got {value!r}")
+    v = float(value)
     if not v > 0:
-        raise ScenarioError(f"robot.{name}: must be a positive number (inf for no limit), got {value!r}")
+        raise ScenarioError(f"robot.{name}: must be a positive number (\"inf\" for no limit), got {value!r}")
     return v
+
+
+#: Parameters of one model only (given to the other, they would be silently meaningless).
+MODEL_PARAMETERS = {"unicycle": ("v_max", "omega_max"), "bicycle": ("wheelbase", "a_max", "delta_max")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,8 +237,20 @@ class NonlinearRobot:
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
-            raise ScenarioError(f"robot.model: must be one of linear, {', '.join(MODELS)}, "
-                                f"got {self.model!r}")
+            hint = (" (a linear robot is a RobotModel: give robot.A and robot.B instead of a model)"
+                    if self.model == "linear" else "")
+            raise ScenarioError(f"robot.model: a nonlinear robot is one of {', '.join(MODELS)}, "
+                                f"got {self.model!r}{hint}")
+        defaults = {f.name: f.default for f in fields(self)}
+        for other, names in MODEL_PARAMETERS.items():
+            if other == self.model:
+                continue
+            for name in names:
+                v = getattr(self, name)
+                if not (v is defaults[name] or (isinstance(v, float) and v == defaults[name])):
+                    mine = ", ".join(MODEL_PARAMETERS[self.model])
+                    raise ScenarioError(f"robot.{name}: not a parameter of a {self.model} (a {other}'s); "
+                                        f"the {self.model}'s are {mine}")
         n = self.n
         G = as_matrix("robot.G", self.G, (n, None))
         W = check_covariance("noise.W", self.W, G.shape[1])
@@ -388,7 +407,8 @@ def _limit_value(name: str, value: object) -> object:
     if isinstance(value, str):
         if value.strip().lower() in ("inf", "none"):
             return math.inf
-        raise ScenarioError(f"robot.{name}: expected a number or \"inf\" (no limit), got {value!r}")
+        raise ScenarioError(f"robot.{name}: expected a positive number, or \"inf\" for no limit, "
+                            f"got {value!r}")
     return value
 
 
@@ -407,6 +427,7 @@ def nonlinear_robot_from_dict(data: Any) -> NonlinearRobot:
     if not isinstance(data, dict):
         raise ScenarioError(f"robot: expected a table, got {data!r}")
     robot, sensor, noise = (data.get(k, {}) for k in ("robot", "sensor", "noise"))
+    model = robot.get("model", "") if isinstance(robot, dict) else ""
     for table, keys, label in ((robot, NONLINEAR_ROBOT_KEYS, "robot"),
                                (sensor, NONLINEAR_SENSOR_KEYS, "sensor"),
                                (noise, ("W", "V"), "noise")):
@@ -424,24 +445,43 @@ def nonlinear_robot_from_dict(data: Any) -> NonlinearRobot:
         table = robot if label.startswith("robot") else noise
         if key not in table:
             raise ScenarioError(f"{label}: required key is missing")
+    if model in MODEL_PARAMETERS:
+        for other, names in MODEL_PARAMETERS.items():
+            for name in names:
+                if other != model and name in robot:
+                    mine = ", ".join(MODEL_PARAMETERS[model])
+                    raise ScenarioError(f"robot.{name}: not a parameter of a {model} (a {other}'s); "
+                                        f"the {model}'s are {mine}")
     landmarks = sensor.get("landmarks", [])
+    how = "write each as a [[sensor.landmarks]] table with x = ... and y = ..."
     if not isinstance(landmarks, list):
-        raise ScenarioError("sensor.landmarks: expected a list of {x, y} tables ([[sensor.landmarks]])")
+        raise ScenarioError(f"sensor.landmarks: expected a list of tables; {how}")
+    for flag in ("position", "heading"):
+        if flag in sensor and not isinstance(sensor[flag], bool):
+            raise ScenarioError(f"sensor.{flag}: expected true or false, got {sensor[flag]!r}")
     pts = []
     for i, lm in enumerate(landmarks):
         if not (isinstance(lm, dict) and set(lm) == {"x", "y"}):
-            raise ScenarioError(f"sensor.landmarks[{i}]: expected a table with x and y, got {lm!r}")
+            raise ScenarioError(f"sensor.landmarks[{i}]: expected a table with x and y, got {lm!r}; {how}")
         pts.append([as_real(f"sensor.landmarks[{i}].{c}", lm[c]) for c in ("x", "y")])
     kw: dict[str, Any] = {k: _limit_value(k, robot[k]) for k in ("v_max", "omega_max", "a_max", "delta_max")
                           if k in robot}
     for k in ("dt", "wheelbase"):
         if k in robot:
             kw[k] = robot[k]
-    try:
-        G, W, V = (np.asarray(t[k], dtype=float) for t, k in ((robot, "G"), (noise, "W"), (noise, "V")))
-        H = None if sensor.get("H") is None else np.asarray(sensor["H"], dtype=float)
-    except (TypeError, ValueError):
-        raise ScenarioError("robot.G / noise.W / noise.V / sensor.H: expected numeric matrices") from None
+    mats: dict[str, np.ndarray | None] = {}
+    for label, table, key in (("robot.G", robot, "G"), ("noise.W", noise, "W"), ("noise.V", noise, "V"),
+                              ("sensor.H", sensor, "H")):
+        if table.get(key) is None:
+            mats[key] = None
+            continue
+        try:
+            mats[key] = np.asarray(table[key], dtype=float)
+        except (TypeError, ValueError):
+            raise ScenarioError(f"{label}: expected a numeric matrix (a list of equally long rows of "
+                                "numbers)") from None
+    G, W, V, H = mats["G"], mats["W"], mats["V"], mats["H"]
+    assert G is not None and W is not None and V is not None  # required keys, checked above
     return NonlinearRobot(
         model=robot.get("model", ""), G=G, W=W, V=V, H=H,
         position=sensor.get("position", True), heading=sensor.get("heading", False),

@@ -698,6 +698,9 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
     L = r.array("policy.L", (N, nz, n_p), "(N, nz, p)")
 
     u_nominal = None
+    if model.robot is None and r.get("policy.u_nominal") is not None:
+        r.fail("model.robot", "missing, but the policy has u_nominal (a nonlinear robot's plan: its "
+               "model name and parameters are needed to fly it)")
     if model.robot is None:
         pm, pc = propagate_policy(model.A, model.B, model.G, model.C, model.H, model.W, model.V,
                                   root_mean, root_cov, K, k, L)
@@ -712,9 +715,15 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
         k_err = np.abs(np.einsum("tmz,tz->tm", K, mean[:-1]) + k - u_nominal).max(initial=0.0)
         if k_err > CONSISTENCY_RTOL * scale_u:
             r.fail("policy.k", "inconsistent with policy.u_nominal: expected k = u_nominal - K z_nominal")
+        _check_nonlinear_robot(r, doc, model, u_nominal)
         pm, pc = propagate_nominal_policy(model, root_mean, root_cov, u_nominal, K, L)
-        if options.get("estimator") == "ukf":
-            pc = covs["cov"]  # the UKF's statistical linearisation is not re-derived here; means are
+        if options.get("estimator") == "ukf":  # the UKF's own gains and statistical linearisation
+            from ofdr.belief.nonlinear import ukf_path_beliefs
+
+            pc, L_ukf = ukf_path_beliefs(model, root_cov, mean, u_nominal, K)
+            if N and np.abs(L_ukf - L).max() > CONSISTENCY_RTOL * max(1.0, float(np.abs(L).max())):
+                r.fail("policy.L", "inconsistent with the UKF along the nominal (options.estimator "
+                       "is \"ukf\"; the file was edited or is corrupt)")
     scale_m = max(1.0, float(np.abs(mean).max()))
     scale_c = max(1e-12, float(np.abs(covs["cov"]).max()))
     if (np.abs(pm - mean).max() > CONSISTENCY_RTOL * scale_m
@@ -730,6 +739,31 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
         risk_allocation=allocation, risk_bound=risk_bound, alpha=alpha, seed=seed, run_id=run_id,
         dt=dt, horizon=horizon, source=source, path=path, sha256=sha256, doc=doc,
     )
+
+
+def _check_nonlinear_robot(r: _Reader, doc: dict, model: StateModel, u_nominal: np.ndarray) -> None:
+    """A nonlinear plan's robot: one description (model, scenario), its noise the model's, its
+    nominal inputs within the share of the limits the planner keeps them in."""
+    from ofdr.belief.nonlinear import NOMINAL_LIMIT_SHARE
+
+    robot = model.robot
+    assert robot is not None
+    tables = robot.to_dict()
+    scen = doc["scenario"]
+    for key in ("robot", "sensor", "noise"):
+        if json_ready(scen.get(key)) != json_ready(tables[key]):
+            r.fail(f"scenario.{key}", f"differs from model.robot.{key} (one robot, written twice; the "
+                   "file was edited or is corrupt)")
+    for name, a, b in (("G", robot.G, model.G[: model.n_robot, : robot.G.shape[1]]),
+                       ("W", robot.W, model.W[: robot.W.shape[0], : robot.W.shape[0]]),
+                       ("V", robot.V, model.V[: robot.V.shape[0], : robot.V.shape[0]])):
+        if a.shape != b.shape or not np.array_equal(a, b):
+            r.fail(f"model.robot.{'robot' if name == 'G' else 'noise'}.{name}",
+                   f"differs from model.{name} (the file was edited or is corrupt)")
+    hi = NOMINAL_LIMIT_SHARE * robot.input_high
+    if u_nominal.size and np.any(np.abs(u_nominal) > hi * (1 + 1e-9) + 1e-12):
+        r.fail("policy.u_nominal", f"beyond {NOMINAL_LIMIT_SHARE:g} of model.robot's input limits "
+               f"{robot.input_high.tolist()}, where the planner keeps the nominal (the file was edited)")
 
 
 def _risk_method(r: _Reader, N: int, risk_bound: str) -> tuple[str, ...] | None:

@@ -109,6 +109,19 @@ def warm_up(modes: list[tuple[str, str, str]]) -> float:
     return time.perf_counter() - t0
 
 
+def _load_nonlinear_kernels(spec: SweepSpec) -> None:
+    """Nonlinear robots' kernels compile (about a minute, with a notice) or load here, once, before
+    the workers start: they then find them in numba's disk cache instead of all compiling at once."""
+    from ofdr.problem.robots import NonlinearRobot
+
+    for scenario in spec.scenarios.values():
+        if isinstance(scenario.robot, NonlinearRobot):
+            from ofdr.belief.nonlinear import NonlinearPropagator
+
+            NonlinearPropagator(scenario)
+            return
+
+
 def _modes(spec: SweepSpec) -> list[tuple[str, str, str]]:
     return sorted({(r.options.mode, r.options.resolved_risk_bound, r.options.risk_allocation)
                    for r in spec.runs})
@@ -348,6 +361,8 @@ def run_sweep(
         if on_open is not None:
             on_open(spec, store.state)
         todo = [r for r in spec.runs if r.key not in store.done]
+        if todo:
+            _load_nonlinear_kernels(spec)
         interrupted = False
         warm: dict[str, float] = {}
         ran0 = len(store.records)
