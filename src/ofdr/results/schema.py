@@ -698,7 +698,7 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
     L = r.array("policy.L", (N, nz, n_p), "(N, nz, p)")
 
     u_nominal = None
-    if model.robot is None and r.get("policy.u_nominal") is not None:
+    if model.robot is None and "u_nominal" in doc["policy"]:
         r.fail("model.robot", "missing, but the policy has u_nominal (a nonlinear robot's plan: its "
                "model name and parameters are needed to fly it)")
     if model.robot is None:
