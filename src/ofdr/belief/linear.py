@@ -315,12 +315,22 @@ def root_belief(
     if root == "stationary":
         if robot is None:
             raise ValueError("root 'stationary' needs the robot model")
-        n = robot.n
-        Sr, _ = stationary_filter(robot.A, robot.G, robot.W, robot.C, robot.H, robot.V, prior_cov[:n, :n])
-        S0 = S0.copy()
-        S0[:n, :] = 0.0
-        S0[:, :n] = 0.0
-        S0[:n, :n] = Sr
-        # The root's estimate is given, not computed by an update from the prior: no root gain.
-        L0 = np.zeros_like(L0)
+        return stationary_root(S0, L0, prior_cov, robot.A, robot.G, robot.W, robot.C, robot.H, robot.V)
     return S0, L0
+
+
+def stationary_root(S0: np.ndarray, L0: np.ndarray, prior_cov: np.ndarray, A: np.ndarray,
+                    G: np.ndarray, W: np.ndarray, C: np.ndarray, H: np.ndarray,
+                    V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The measured root ``(S0, L0)`` with the robot's block (its ``n = A.shape[0]`` states) replaced
+    by the steady state of the robot's filter ``(A, G, W, C, H, V)`` (:func:`stationary_filter`,
+    which raises ValueError when there is none); no root gain.
+    """
+    n = A.shape[0]
+    Sr, _ = stationary_filter(A, G, W, C, H, V, prior_cov[:n, :n])
+    S0 = S0.copy()
+    S0[:n, :] = 0.0
+    S0[:, :n] = 0.0
+    S0[:n, :n] = Sr
+    # The root's estimate is given, not computed by an update from the prior: no root gain.
+    return S0, np.zeros_like(L0)

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from ofdr.belief.kalman import kalman_update
-from ofdr.belief.linear import stationary_filter
+from ofdr.belief.linear import stationary_root
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.errors import ScenarioError
 from ofdr.problem.model import StateModel
@@ -150,40 +150,38 @@ def mmt(A, B):
 
 
 @njit
-def tmm(A, B):
-    """``A.T @ B`` in plain loops."""
-    k, n = A.shape
-    m = B.shape[1]
-    out = np.zeros((n, m))
-    for l in range(k):
-        for i in range(n):
-            a = A[l, i]
-            if a != 0.0:
-                for j in range(m):
-                    out[i, j] += a * B[l, j]
-    return out
+def _chol_inplace(M, Lc):
+    """Cholesky factor of ``M`` into ``Lc`` (lower); False unless ``M`` is positive definite."""
+    n = M.shape[0]
+    for j in range(n):
+        d = M[j, j]
+        for k in range(j):
+            d -= Lc[j, k] * Lc[j, k]
+        if not d > 0.0:
+            return False
+        Lc[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            acc = M[i, j]
+            for k in range(j):
+                acc -= Lc[i, k] * Lc[j, k]
+            Lc[i, j] = acc / Lc[j, j]
+    return True
 
 
 @njit
-def mv(A, x):
-    """``A @ x`` in plain loops."""
-    out = np.zeros(A.shape[0])
-    for i in range(A.shape[0]):
-        acc = 0.0
-        for j in range(A.shape[1]):
-            acc += A[i, j] * x[j]
-        out[i] = acc
-    return out
-
-
-@njit
-def tmv(A, x):
-    """``A.T @ x`` in plain loops."""
-    out = np.zeros(A.shape[1])
-    for i in range(A.shape[0]):
-        for j in range(A.shape[1]):
-            out[j] += A[i, j] * x[i]
-    return out
+def _chol_apply(Lc, x):
+    """``x ← (Lc Lcᵀ)⁻¹ x`` in place (one right-hand side)."""
+    n = Lc.shape[0]
+    for i in range(n):
+        acc = x[i]
+        for k in range(i):
+            acc -= Lc[i, k] * x[k]
+        x[i] = acc / Lc[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = x[i]
+        for k in range(i + 1, n):
+            acc -= Lc[k, i] * x[k]
+        x[i] = acc / Lc[i, i]
 
 
 @njit
@@ -193,29 +191,15 @@ def chol_solve(M, Rhs):
     n = M.shape[0]
     Lc = np.zeros((n, n))
     X = Rhs.copy()
-    for j in range(n):
-        d = M[j, j]
-        for k in range(j):
-            d -= Lc[j, k] * Lc[j, k]
-        if not d > 0.0:
-            return False, X
-        Lc[j, j] = math.sqrt(d)
-        for i in range(j + 1, n):
-            acc = M[i, j]
-            for k in range(j):
-                acc -= Lc[i, k] * Lc[j, k]
-            Lc[i, j] = acc / Lc[j, j]
+    if not _chol_inplace(M, Lc):
+        return False, X
+    col = np.empty(n)
     for c in range(X.shape[1]):
         for i in range(n):
-            acc = X[i, c]
-            for k in range(i):
-                acc -= Lc[i, k] * X[k, c]
-            X[i, c] = acc / Lc[i, i]
-        for i in range(n - 1, -1, -1):
-            acc = X[i, c]
-            for k in range(i + 1, n):
-                acc -= Lc[k, i] * X[k, c]
-            X[i, c] = acc / Lc[i, i]
+            col[i] = X[i, c]
+        _chol_apply(Lc, col)
+        for i in range(n):
+            X[i, c] = col[i]
     return True, X
 
 
@@ -264,41 +248,6 @@ def _total_cost(X, U, xs, Q, R, QT, ang):
             for j in range(m):
                 c += U[t, i] * R[i, j] * U[t, j]
     return c + _quad_err(X[T], xs, QT, ang)
-
-
-@njit
-def _chol_inplace(M, Lc):
-    """Cholesky factor of ``M`` into ``Lc`` (lower); False unless ``M`` is positive definite."""
-    n = M.shape[0]
-    for j in range(n):
-        d = M[j, j]
-        for k in range(j):
-            d -= Lc[j, k] * Lc[j, k]
-        if not d > 0.0:
-            return False
-        Lc[j, j] = math.sqrt(d)
-        for i in range(j + 1, n):
-            acc = M[i, j]
-            for k in range(j):
-                acc -= Lc[i, k] * Lc[j, k]
-            Lc[i, j] = acc / Lc[j, j]
-    return True
-
-
-@njit
-def _chol_apply(Lc, x):
-    """``x ← (Lc Lcᵀ)⁻¹ x`` in place (one right-hand side)."""
-    n = Lc.shape[0]
-    for i in range(n):
-        acc = x[i]
-        for k in range(i):
-            acc -= Lc[i, k] * x[k]
-        x[i] = acc / Lc[i, i]
-    for i in range(n - 1, -1, -1):
-        acc = x[i]
-        for k in range(i + 1, n):
-            acc -= Lc[k, i] * x[k]
-        x[i] = acc / Lc[i, i]
 
 
 @njit
@@ -548,6 +497,20 @@ def _closed_loop_cov(Az, Bz, Cz, Kz, L, Gz, Hz, noise, Pi):
 
 
 @njit
+def ekf_predict_update(Az, S, GWG, Cz, HVH):
+    """EKF covariance step: ``S⁻ = A S Aᵀ + GWGᵀ``, then the gain and the Joseph-form update with
+    the sensor Jacobian ``Cz`` (as :func:`ofdr.belief.kalman.kalman_update`). Returns ``(L, S⁺)``."""
+    Sp = mmt(mm(Az, S), Az) + GWG
+    Sp = 0.5 * (Sp + Sp.T)
+    CS = mm(Cz, Sp)
+    _, X = chol_solve(mmt(CS, Cz) + HVH, CS)
+    L = X.T.copy()
+    IKC = np.eye(Az.shape[0]) - mm(L, Cz)
+    Snew = mmt(mm(IKC, Sp), IKC) + mmt(mm(L, HVH), L)
+    return L, 0.5 * (Snew + Snew.T)
+
+
+@njit
 def ekf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z, U, Kz, Pi0, S0,
              Pi_out, S_out, L_out):
     """Per-step ``Π, S, L`` of one edge under the EKF linearised about the nominal ``Z, U``."""
@@ -558,19 +521,10 @@ def ekf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z
     Bz = np.empty((nz, U.shape[1]))
     Cz = np.empty((p, nz))
     Pi, S = Pi0, S0
-    I = np.eye(nz)
     for t in range(T):
         env_jacobians(code, fp, A, B, n, Z[t], U[t], Az, Bz)
         env_measure_jacobian(code, ip, C, landmarks, n, pr, Z[t + 1], Cz)
-        Sp = mmt(mm(Az, S), Az) + GWG
-        Sp = 0.5 * (Sp + Sp.T)
-        CS = mm(Cz, Sp)
-        innov = mmt(CS, Cz) + HVH
-        ok, X = chol_solve(innov, CS)
-        L = X.T.copy()
-        IKC = I - mm(L, Cz)
-        S = mmt(mm(IKC, Sp), IKC) + mmt(mm(L, HVH), L)
-        S = 0.5 * (S + S.T)
+        L, S = ekf_predict_update(Az, S, GWG, Cz, HVH)
         Pi = _closed_loop_cov(Az, Bz, Cz, Kz[t], L, Gz, Hz, noise, Pi)
         Pi_out[t] = Pi
         S_out[t] = S
@@ -633,6 +587,20 @@ def _residuals(Y, mean, ang_mask):
 
 
 @njit
+def ukf_predict(code, fp, A, B, n, GWG, x, S, u, ang_z, lam, Wm, Wc):
+    """The UKF's prediction about ``x``: sigma points ``Xs``, their images ``Fs``, the predicted
+    mean ``x⁻``, residuals ``Df = Fs − x⁻`` and covariance ``S⁻`` (process noise included)."""
+    Xs = _sigma_points(x, S, lam)
+    Fs = np.empty_like(Xs)
+    for i in range(Xs.shape[0]):
+        env_step(code, fp, A, B, n, Xs[i], u, Fs[i])
+    fbar = _ut_mean(Fs, Wm, ang_z)
+    Df = _residuals(Fs, fbar, ang_z)
+    Sp = (Df.T * Wc) @ Df + GWG
+    return Xs, fbar, Df, 0.5 * (Sp + Sp.T)
+
+
+@njit
 def ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, ang_y, lam, Wm, Wc):
     """One UKF predict + update covariance step about ``x`` (filterpy's: the update draws sigma
     points afresh from the predicted mean and covariance). Returns ``S⁺, L, Ã, C̃, x⁻, ŷ``: the
@@ -640,15 +608,8 @@ def ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, 
     the regression (statistical linearisation) matrices of the dynamics and the sensor, and the
     predicted state and measurement means."""
     p = C.shape[0]
-    Xs = _sigma_points(x, S, lam)
-    Fs = np.empty_like(Xs)
-    for i in range(Xs.shape[0]):
-        env_step(code, fp, A, B, n, Xs[i], u, Fs[i])
-    fbar = _ut_mean(Fs, Wm, ang_z)
-    Df = _residuals(Fs, fbar, ang_z)
+    Xs, fbar, Df, Sp = ukf_predict(code, fp, A, B, n, GWG, x, S, u, ang_z, lam, Wm, Wc)
     Dx = _residuals(Xs, x, ang_z)
-    Sp = (Df.T * Wc) @ Df + GWG
-    Sp = 0.5 * (Sp + Sp.T)
     # The update draws sigma points afresh from the prediction (as filterpy does: the cross
     # covariance then includes the process noise).
     Xp = _sigma_points(fbar, Sp, lam)
@@ -782,7 +743,6 @@ def filter_batch(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y
     xp = np.empty(nz)
     yp = np.empty(p)
     innov = np.empty(p)
-    I = np.eye(nz)
     lam, Wm, Wc = ukf_weights(nz)
     for r in range(R):
         if ukf and measured:
@@ -790,32 +750,21 @@ def filter_batch(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y
                                              Zh[r].copy(), S[r].copy(), U[r], ang_z, ang_y, lam, Wm, Wc)
             xp[:] = fb
             yp[:] = yb
-        elif ukf:  # a prediction only: the unscented transform of the dynamics
-            Xs = _sigma_points(Zh[r].copy(), S[r].copy(), lam)
-            Fs = np.empty_like(Xs)
-            for i in range(Xs.shape[0]):
-                env_step(code, fp, A, B, n, Xs[i], U[r], Fs[i])
-            xp[:] = _ut_mean(Fs, Wm, ang_z)
-            Df = _residuals(Fs, xp, ang_z)
-            Snew = (Df.T * Wc) @ Df + GWG
-            Snew = 0.5 * (Snew + Snew.T)
+        elif ukf:  # a prediction only
+            _, fb, _, Snew = ukf_predict(code, fp, A, B, n, GWG, Zh[r].copy(), S[r].copy(), U[r], ang_z,
+                                         lam, Wm, Wc)
+            xp[:] = fb
             L = np.zeros((nz, p))
         else:
             env_jacobians(code, fp, A, B, n, Zh[r], U[r], Az, Bz)
             env_step(code, fp, A, B, n, Zh[r], U[r], xp)
-            Sp = mmt(mm(Az, S[r]), Az) + GWG
-            Sp = 0.5 * (Sp + Sp.T)
             if measured:
                 env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
                 env_measure(code, ip, C, landmarks, n, pr, xp, yp)
-                CS = mm(Cz, Sp)
-                _, X = chol_solve(mmt(CS, Cz) + HVH, CS)
-                L = X.T.copy()
-                IKC = I - mm(L, Cz)
-                Snew = mmt(mm(IKC, Sp), IKC) + mmt(mm(L, HVH), L)
-                Snew = 0.5 * (Snew + Snew.T)
+                L, Snew = ekf_predict_update(Az, S[r], GWG, Cz, HVH)
             else:
-                Snew = Sp
+                Snew = mmt(mm(Az, S[r]), Az) + GWG
+                Snew = 0.5 * (Snew + Snew.T)
                 L = np.zeros((nz, p))
         if measured:
             for i in range(p):
@@ -1095,20 +1044,15 @@ def nonlinear_root_belief(model: StateModel, prior_cov: np.ndarray, root: str,
 
             return root_belief(model, prior_cov, root, robot)
         n, pr = model.n_robot, robot.p
-        try:
-            assert robot.H is not None
-            Sr, _ = stationary_filter(model.A[:n, :n], robot.G, robot.W, model.C[:pr, :n], robot.H,
-                                      robot.V, prior_cov[:n, :n])
+        assert robot.H is not None
+        try:  # the robot at rest: its Jacobians at the prior mean and zero input
+            return stationary_root(S0, L0, prior_cov, model.A[:n, :n], robot.G, robot.W,
+                                   model.C[:pr, :n], robot.H, robot.V)
         except ValueError:
             raise ScenarioError(
                 "root: 'stationary' needs the filter of the robot at rest to settle, and with these "
                 "sensors it does not (a state no sensor sees grows without bound, e.g. the heading "
                 "with position sensing only); use root = \"measured\"") from None
-        S0 = S0.copy()
-        S0[:n, :] = 0.0
-        S0[:, :n] = 0.0
-        S0[:n, :n] = Sr
-        L0 = np.zeros_like(L0)
     return S0, L0
 
 

@@ -93,7 +93,22 @@ class AffinePolicy:
         return self.K[t] @ zh + self.k[t][:, None]
 
 
-class LinearDynamics:
+class _NoiseEntry:
+    """What both dynamics share: the model, dimensions, noise factors and how the standardised
+    noise enters (``w -> G F_w w``, ``v -> H F_v v``: one product each per step)."""
+
+    def __init__(self, model: StateModel) -> None:
+        self.model = model
+        self.nz = int(model.A.shape[0])
+        self.q = int(model.G.shape[1])
+        self.r = int(model.H.shape[1])
+        self.Fw = sqrt_factor(model.W)
+        self.Fv = sqrt_factor(model.V)
+        self.GFw = model.G @ self.Fw
+        self.HFv = model.H @ self.Fv
+
+
+class LinearDynamics(_NoiseEntry):
     """``z⁺ = A z + B u + G F_w w``, ``y = C z + H F_v v`` (``F F ᵀ`` the noise covariances).
 
     Parameters
@@ -103,16 +118,8 @@ class LinearDynamics:
     """
 
     def __init__(self, model: StateModel) -> None:
-        self.model = model
+        super().__init__(model)
         self.A, self.B, self.C = model.A, model.B, model.C
-        self.nz = int(model.A.shape[0])
-        self.q = int(model.G.shape[1])
-        self.r = int(model.H.shape[1])
-        self.Fw = sqrt_factor(model.W)
-        self.Fv = sqrt_factor(model.V)
-        # Noise as it enters: w -> G Fw w, v -> H Fv v (one product each per step).
-        self.GFw = model.G @ self.Fw
-        self.HFv = model.H @ self.Fv
 
     def input_effect(self, u: np.ndarray) -> np.ndarray:
         """``B u``, shape (nz, R)."""
@@ -238,7 +245,7 @@ class Flight:
 
 
 # ----------------------------------------------------------------------------- nonlinear robots
-class NonlinearDynamics:
+class NonlinearDynamics(_NoiseEntry):
     """A nonlinear robot's truth and sensors: ``z⁺ = F(z, u) + G F_w w``, ``y = h(z) + H F_v v``.
 
     ``F`` and ``h`` are the model's (:mod:`ofdr.problem.robots`, the robot part; estimated
@@ -255,15 +262,8 @@ class NonlinearDynamics:
 
         if model.robot is None:
             raise ValueError("NonlinearDynamics needs a model with a nonlinear robot")
-        self.model = model
+        super().__init__(model)
         self.kernel = KernelModel.of(model)
-        self.nz = int(model.A.shape[0])
-        self.q = int(model.G.shape[1])
-        self.r = int(model.H.shape[1])
-        self.Fw = sqrt_factor(model.W)
-        self.Fv = sqrt_factor(model.V)
-        self.GFw = model.G @ self.Fw
-        self.HFv = model.H @ self.Fv
 
     def input_effect(self, u: np.ndarray) -> None:
         """No linear input effect to share between truth and filter."""

@@ -257,7 +257,7 @@ class Planner:
         finally:
             tree = self.tree
             keys = tree.keys[: tree.n]
-            rows = np.flatnonzero(keys.max(axis=1) >= mark)
+            rows = np.flatnonzero(keys[:, -1] >= mark)  # an edge's keys grow along it
             if rows.size:
                 keys[rows] = compact(mark, keys[rows])
             else:
