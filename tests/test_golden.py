@@ -17,8 +17,12 @@ import pytest
 GOLDEN = Path(__file__).parent / "golden"
 sys.path.insert(0, str(GOLDEN))
 import make_golden  # noqa: E402
+import make_golden_nonlinear  # noqa: E402
 
 RECORDS = json.loads((GOLDEN / "plans.json").read_text())
+#: Nonlinear robots (unicycle, car, flytrap; EKF and UKF), recorded on 989679d before the loop
+#: redesign of issue 19, when only the Python loop planned them.
+NONLINEAR = json.loads((GOLDEN / "plans_nonlinear.json").read_text())
 
 
 def _id(rec: dict) -> str:
@@ -29,6 +33,21 @@ def _id(rec: dict) -> str:
 def test_golden_covers_the_judged_cases():
     assert len(RECORDS) == len(make_golden.cases()) == 36
     assert [r["case"] for r in RECORDS] == make_golden.cases()
+
+
+def test_nonlinear_golden_covers_its_cases():
+    assert [r["case"] for r in NONLINEAR] == make_golden_nonlinear.cases()
+    assert {r["case"]["scenario"] for r in NONLINEAR} == {"unicycle", "car", "flytrap"}
+
+
+def _nl_id(rec: dict) -> str:
+    c = rec["case"]
+    return f"{c['scenario']}-{c['estimator']}-{c['seed']}"
+
+
+@pytest.mark.parametrize("rec", NONLINEAR, ids=_nl_id)
+def test_nonlinear_same_tree_and_path(rec):
+    test_same_tree_and_path(rec)
 
 
 @pytest.mark.parametrize("rec", RECORDS, ids=_id)
