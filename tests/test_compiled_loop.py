@@ -218,20 +218,20 @@ def test_which_loop_auto_chooses(monkeypatch):
     background compilation on first use)."""
     sc = ofdr.scenarios.get("paper")
     started = []
-    monkeypatch.setattr(compiled, "start_background_compile", lambda: started.append(1) or True)
-    monkeypatch.setattr(compiled, "is_loaded", lambda: False)
-    monkeypatch.setattr(compiled, "is_compiled", lambda: True)
+    monkeypatch.setattr(compiled, "start_background_compile", lambda *a: started.append(1) or True)
+    monkeypatch.setattr(compiled, "is_loaded", lambda *a: False)
+    monkeypatch.setattr(compiled, "is_compiled", lambda *a: True)
     monkeypatch.setenv("OFDR_COMPILE", "background")
     assert Planner(sc, PlannerOptions(iterations=400)).loop == "compiled"
     assert Planner(sc, PlannerOptions(iterations=5)).loop == "python"
     assert Planner(sc, PlannerOptions(iterations=5, time_budget=1.0)).loop == "compiled"
     assert started == []
-    monkeypatch.setattr(compiled, "is_compiled", lambda: False)  # first use
+    monkeypatch.setattr(compiled, "is_compiled", lambda *a: False)  # first use
     assert Planner(sc, PlannerOptions(iterations=400)).loop == "python"
     assert started == [1]
     monkeypatch.setenv("OFDR_COMPILE", "foreground")
     assert Planner(sc, PlannerOptions(iterations=400)).loop == "compiled"
-    monkeypatch.setattr(compiled, "is_loaded", lambda: True)
+    monkeypatch.setattr(compiled, "is_loaded", lambda *a: True)
     assert Planner(sc, PlannerOptions(iterations=5)).loop == "compiled"
     pl = Planner(sc, PlannerOptions(iterations=5), loop="python")
     assert pl.loop == "python"
@@ -244,7 +244,7 @@ def test_bad_loop_and_compile_mode_are_clear_errors(monkeypatch):
     with pytest.raises(ofdr.OptionError, match="loop: must be"):
         Planner(sc, PlannerOptions(iterations=5), loop="fast")
     if HAVE_NUMBA:
-        monkeypatch.setattr(compiled, "is_loaded", lambda: False)  # a fresh process
+        monkeypatch.setattr(compiled, "is_loaded", lambda *a: False)  # a fresh process
         monkeypatch.setenv("OFDR_COMPILE", "fg")
         with pytest.raises(ofdr.OptionError, match="OFDR_COMPILE: must be background, foreground or off"):
             Planner(sc, PlannerOptions(iterations=400))

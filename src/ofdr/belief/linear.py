@@ -12,9 +12,12 @@ Two facts make this cheap (DESIGN §3):
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ofdr.belief.closed_loop import closed_loop
+from ofdr.belief.edge_kernels import register as register_edge_kernel
 from ofdr.belief.kalman import kalman_predict, kalman_update
 from ofdr.belief.lqr import LQRGains, lqr_tracking
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
@@ -70,6 +73,39 @@ def affine_means_batch(m0, targets, PhiT, PsiT):
     return out
 
 
+class LinearEdges(NamedTuple):
+    """The linear propagator's edge kernel: means ``= m0 @ PhiT + target @ PsiT`` (flattened
+    ``(T + 1) nz`` columns), covariances by depth (key ``k0 + t``)."""
+
+    PhiT: np.ndarray
+    """``(nz, (T + 1) nz)``."""
+    PsiT: np.ndarray
+    """``(2, (T + 1) nz)``."""
+
+
+
+@njit
+def _linear_nominal(kern, m0, k0, px, py, means, keys, U, K):
+    affine_means(m0, px, py, kern.PhiT, kern.PsiT, means)
+    for t in range(keys.shape[0]):
+        keys[t] = k0 + t
+    return 0
+
+
+@njit
+def _no_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
+    return 0
+
+
+@njit
+def _linear_rows_needed(kern, T, max_depth, rows):
+    # See LinearPropagator.reserve_rows.
+    return (2 * max_depth + 2) * T + 1
+
+
+register_edge_kernel(LinearEdges, _linear_nominal, _no_beliefs, _linear_rows_needed, False)
+
+
 class MeanMap:
     """Affine map from (start mean, target position) to the edge's per-step means.
 
@@ -96,8 +132,8 @@ class MeanMap:
         self.Phi = Phi
         self.Psi = Psi
         # Stacked so that one matrix product serves a whole batch of edges.
-        self._PhiT = Phi.reshape((T + 1) * nz, nz).T.copy()
-        self._PsiT = Psi.reshape((T + 1) * nz, 2).T.copy()
+        self.PhiT = Phi.reshape((T + 1) * nz, nz).T.copy()
+        self.PsiT = Psi.reshape((T + 1) * nz, 2).T.copy()
 
     def propagate(self, m0: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Per-step means of a batch of edges.
@@ -117,8 +153,8 @@ class MeanMap:
         if HAVE_NUMBA:  # the compiled loop's arithmetic, to the last bit
             return affine_means_batch(np.ascontiguousarray(m0, dtype=float),
                                       np.ascontiguousarray(np.atleast_2d(target), dtype=float),
-                                      self._PhiT, self._PsiT)
-        out = m0 @ self._PhiT + target @ self._PsiT
+                                      self.PhiT, self.PsiT)
+        out = m0 @ self.PhiT + target @ self.PsiT
         return out.reshape(out.shape[0], self.horizon + 1, -1)
 
 
@@ -225,6 +261,24 @@ class LinearPropagator:
         self.root_key = 0
         self.metric = self.gains.P[0]
         self._steps = np.arange(T + 1, dtype=np.intp)
+
+    def edge_kernel(self) -> LinearEdges:
+        """The compiled form of :meth:`propagate` for the compiled loop (:mod:`ofdr.belief.edge_kernels`)."""
+        return LinearEdges(PhiT=self.meanmap.PhiT, PsiT=self.meanmap.PsiT)
+
+    def reserve_rows(self, new_nodes: int, max_depth: int) -> int:
+        """Make the store hold every key a compiled iteration may address in a tree of depth
+        ``max_depth`` (``new_nodes`` does not matter: keys are per depth); returns the keys available.
+
+        Keys of a node at depth d end at d·T (the root's key is 0). In one iteration the new node is
+        at most ``max_depth + 1`` deep, and a rewired subtree (moved under it) at most
+        ``2 max_depth + 1``, so its edges need keys up to ``(2 max_depth + 1) T``; one T more as margin.
+        """
+        T = self.horizon
+        need = (2 * max_depth + 2) * T + 1
+        if self.store.size < need + 4 * T:
+            self.covariances.ensure(2 * need + 4 * T)
+        return self.store.size
 
     def propagate(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray) -> EdgeBeliefs:
         """Beliefs along a batch of edges (see :meth:`BeliefPropagator.propagate`)."""

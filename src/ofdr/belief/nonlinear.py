@@ -32,12 +32,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from ofdr.belief.kalman import kalman_update
 from ofdr.belief.linear import stationary_root
+from ofdr.belief.edge_kernels import register as register_edge_kernel
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.errors import ScenarioError
 from ofdr.problem.model import StateModel
@@ -650,37 +651,125 @@ def ukf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z
         L_out[t] = L
 
 
+class EdgeKernel(NamedTuple):
+    """Everything the one-edge kernels need, packed once per planner (:meth:`KernelModel.edge_kernel`).
+
+    The Z-space model of :class:`KernelModel`, the robot blocks ``Ar (n, n)``, ``Br (n, m)``, the
+    LQR weights, the nominal's input limits (:data:`NOMINAL_LIMIT_SHARE` of the full ones), the
+    estimator (``ukf``) and the horizon ``T``. It is also the type by which the compiled planner
+    loop picks this propagator's kernels (:mod:`ofdr.planning.compiled`).
+    """
+
+    code: int
+    fp: np.ndarray
+    ip: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    landmarks: np.ndarray
+    n: int
+    pr: int
+    Gz: np.ndarray
+    Hz: np.ndarray
+    GWG: np.ndarray
+    HVH: np.ndarray
+    noise: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    QT: np.ndarray
+    ulo: np.ndarray
+    uhi: np.ndarray
+    ang: int
+    ang_z: np.ndarray
+    ang_y: np.ndarray
+    ukf: bool
+    T: int
+    Ar: np.ndarray
+    Br: np.ndarray
+
+
 @njit
-def propagate_edges(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Q, R, QT,
-                    ulo, uhi, ang, ang_z, ang_y, ukf, start_means, start_Pi, start_S, targets,
-                    T, means, U_out, K_out, Pi_out, S_out, L_out):
-    """A batch of edges: nominal means ``(N, T+1, nz)``, inputs, Z-space gains and covariances."""
-    N = means.shape[0]
-    nz = means.shape[2]
-    m = B.shape[1]
+def nominal_edge(E, z0, ps, means, U, K):
+    """The nominal of one edge from ``z0 (nz,)`` to the target position ``ps (2,)``: means
+    ``(T + 1, nz)`` (the obstacle block by its linear model), inputs ``U (T, m)`` and the Z-space
+    TV-LQR gains ``K (T, m, nz)`` (zero on the obstacle block). Returns the iLQR iterations."""
+    T = E.T
+    n = E.n
+    nz = z0.shape[0]
     X = np.empty((T + 1, n))
-    Kr = np.empty((T, m, n))
+    Kr = np.empty((T, U.shape[1], n))
+    it = steer_edge(E.code, E.fp, E.Ar, E.Br, z0[:n].copy(), ps, E.Q, E.R, E.QT, E.ulo, E.uhi, E.ang,
+                    X, U, Kr)
+    means[:, :n] = X
+    means[0] = z0
+    nxt = np.empty(nz)
+    for t in range(T):
+        env_step(E.code, E.fp, E.A, E.B, n, means[t], U[t], nxt)
+        for i in range(n, nz):
+            means[t + 1, i] = nxt[i]
+    K[:] = 0.0
+    K[:, :, :n] = Kr
+    return it
+
+
+@njit
+def edge_beliefs(E, means, U, K, Pi0, S0, Pi_out, S_out, L_out):
+    """Per-step ``Π (T, 2nz, 2nz)``, ``S (T, nz, nz)`` and ``L (T, nz, p)`` of one edge about its
+    nominal (:func:`nominal_edge`), from the parent's terminal ``Π0``, ``S0``: EKF or UKF."""
+    if E.ukf:
+        ukf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+                 E.noise, means, U, K, Pi0, S0, E.ang_z, E.ang_y, Pi_out, S_out, L_out)
+    else:
+        ekf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+                 E.noise, means, U, K, Pi0, S0, Pi_out, S_out, L_out)
+
+
+@njit
+def propagate_edges(E, start_means, start_Pi, start_S, targets, means, U_out, K_out, Pi_out, S_out,
+                    L_out):
+    """A batch of edges: nominal means ``(N, T+1, nz)``, inputs, Z-space gains and covariances
+    (:func:`nominal_edge`, then :func:`edge_beliefs`, per edge)."""
+    N = means.shape[0]
     for e in range(N):
         z0 = start_means[e if start_means.shape[0] > 1 else 0]
         ps = targets[e if targets.shape[0] > 1 else 0]
-        steer_edge(code, fp, A[:n, :n].copy(), B[:n].copy(), z0[:n].copy(), ps, Q, R, QT, ulo, uhi,
-                   ang, X, U_out[e], Kr)
-        means[e, :, :n] = X
-        means[e, 0] = z0
-        for t in range(T):
-            nxt = np.empty(nz)
-            env_step(code, fp, A, B, n, means[e, t], U_out[e, t], nxt)
-            means[e, t + 1, n:] = nxt[n:]
-        K_out[e] = 0.0
-        K_out[e, :, :, :n] = Kr
+        nominal_edge(E, z0, ps, means[e], U_out[e], K_out[e])
         k = e if start_Pi.shape[0] > 1 else 0
-        if ukf:
-            ukf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, means[e],
-                     U_out[e], K_out[e], start_Pi[k], start_S[k], ang_z, ang_y,
-                     Pi_out[e], S_out[e], L_out[e])
-        else:
-            ekf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, means[e],
-                     U_out[e], K_out[e], start_Pi[k], start_S[k], Pi_out[e], S_out[e], L_out[e])
+        edge_beliefs(E, means[e], U_out[e], K_out[e], start_Pi[k], start_S[k], Pi_out[e], S_out[e],
+                     L_out[e])
+
+
+@njit
+def _loop_nominal(kern, m0, k0, px, py, means, keys, U, K):
+    """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_nominal`: the edge's own rows
+    ``0..T`` (row 0 the parent's terminal belief, see :func:`_loop_beliefs`)."""
+    ps = np.empty(2)
+    ps[0] = px
+    ps[1] = py
+    nominal_edge(kern, m0, ps, means, U, K)
+    for t in range(keys.shape[0]):
+        keys[t] = t
+    return 0
+
+
+@njit
+def _loop_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
+    """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_beliefs` (the parent's belief in
+    row 0, the edge's steps in rows ``1..T``)."""
+    Pi[0] = Pi0
+    Sf[0] = S0
+    Lg[0] = 0.0
+    edge_beliefs(kern, means, U, K, Pi0, S0, Pi[1:], Sf[1:], Lg[1:])
+    return 0
+
+
+@njit
+def _loop_rows_needed(kern, T, max_depth, rows):
+    # A new node's edge takes T rows; a rewire overwrites the rows its nodes own.
+    return rows + T
+
+
+register_edge_kernel(EdgeKernel, _loop_nominal, _loop_beliefs, _loop_rows_needed, True)
 
 
 # ---------------------------------------------------------------- flying it: the online filters
@@ -871,6 +960,19 @@ class KernelModel:
                    GWG=model.G @ model.W @ model.G.T, HVH=model.H @ model.V @ model.H.T, noise=noise,
                    ulo=c(ulo, dtype=float), uhi=c(uhi, dtype=float), ang=ang, ang_z=ang_z, ang_y=ang_y)
 
+    def edge_kernel(self, Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ukf: bool, T: int) -> EdgeKernel:
+        """This model packed for the one-edge kernels (:class:`EdgeKernel`) with the steering
+        weights, the estimator and the horizon."""
+        n = self.n
+        c = np.ascontiguousarray
+        return EdgeKernel(
+            code=int(self.code), fp=self.fp, ip=self.ip, A=self.A, B=self.B, C=self.C,
+            landmarks=self.landmarks, n=int(n), pr=int(self.pr), Gz=c(self.G), Hz=c(self.H),
+            GWG=c(self.GWG), HVH=c(self.HVH), noise=c(self.noise), Q=c(Q, dtype=float),
+            R=c(R, dtype=float), QT=c(QT, dtype=float), ulo=c(NOMINAL_LIMIT_SHARE * self.ulo),
+            uhi=c(NOMINAL_LIMIT_SHARE * self.uhi), ang=int(self.ang), ang_z=c(self.ang_z),
+            ang_y=c(self.ang_y), ukf=bool(ukf), T=int(T), Ar=c(self.A[:n, :n]), Br=c(self.B[:n]))
+
     def fly(self, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, Z: np.ndarray,
             Zh: np.ndarray, S: np.ndarray, w: np.ndarray, v: np.ndarray) -> None:
         """One step of the online closed loop of ``R`` rollouts (:func:`fly_step`), in place."""
@@ -903,6 +1005,7 @@ class NonlinearPropagator:
         self.kernel_model = km = KernelModel.of(model, scenario.robot.dt)
         nz, n = model.nz, model.n_robot
         self._Q, self._R, self._QT = (np.ascontiguousarray(a, dtype=float) for a in (c.Q, c.R, c.QT))
+        self._edge_kernel = km.edge_kernel(self._Q, self._R, self._QT, estimator == "ukf", T)
         self.store = BeliefStore(nz, model.C.shape[0], capacity=64 * (T + 1))
         S0, L0 = nonlinear_root_belief(model, model.prior_cov, scenario.root, scenario.robot)
         Pi0 = np.zeros((2 * nz, 2 * nz))
@@ -957,15 +1060,22 @@ class NonlinearPropagator:
         L = np.empty((N, T, nz, p))
         st = self.store
         first = HAVE_NUMBA and not kernels_loaded()
-        propagate_edges(k.code, k.fp, k.ip, k.A, k.B, k.C, k.landmarks, k.n, k.pr, k.G, k.H, k.GWG,
-                        k.HVH, k.noise, self._Q, self._R, self._QT, NOMINAL_LIMIT_SHARE * k.ulo,
-                        NOMINAL_LIMIT_SHARE * k.uhi, k.ang, k.ang_z,
-                        k.ang_y, self.estimator == "ukf", start_means,
-                        np.ascontiguousarray(st.Pi[start_keys]), np.ascontiguousarray(st.S[start_keys]),
-                        targets, T, means, U, K, Pi, S, L)
+        propagate_edges(self._edge_kernel, start_means, np.ascontiguousarray(st.Pi[start_keys]),
+                        np.ascontiguousarray(st.S[start_keys]), targets, means, U, K, Pi, S, L)
         if first:
             _mark_cached()
         return means, U, K, Pi, S, L
+
+    def edge_kernel(self) -> EdgeKernel:
+        """The compiled form of :meth:`propagate` for the compiled loop (:mod:`ofdr.belief.edge_kernels`)."""
+        return self._edge_kernel
+
+    def reserve_rows(self, new_nodes: int, max_depth: int) -> int:
+        """Make room in the store for ``new_nodes`` more edges (``T`` rows each: in the compiled loop
+        a node owns its edge's rows and a rewire overwrites them); returns the rows available."""
+        st = self.store
+        st.reserve(st.size + self.horizon * new_nodes)
+        return int(st.Pi.shape[0])
 
     def propagate(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray) -> EdgeBeliefs:
         """Beliefs along a batch of edges (see :meth:`BeliefPropagator.propagate`); appends

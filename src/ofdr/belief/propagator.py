@@ -85,6 +85,12 @@ class BeliefStore:
             grown[: self._n] = old[: self._n]
             setattr(self, name, grown)
 
+    def set_size(self, n: int) -> None:
+        """Say that rows ``0..n-1`` are filled (after a compiled loop wrote rows in place)."""
+        if not 0 <= n <= self.Pi.shape[0]:
+            raise ValueError(f"store size {n} outside 0..{self.Pi.shape[0]}")
+        self._n = n
+
     def append(self, Pi: np.ndarray, S: np.ndarray, L: np.ndarray) -> int:
         """Store one row and return its key."""
         self.reserve(self._n + 1)

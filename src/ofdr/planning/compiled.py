@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from ofdr.belief.linear import affine_means
+from ofdr.belief.edge_kernels import edge_beliefs, edge_nominal, per_edge, rows_needed
 from ofdr.planning.grid import (
     GridArrays,
     GridIndex,
@@ -58,6 +58,7 @@ from ofdr.risk.kernels import (
     union_screen_between,
     union_screen_steps,
 )
+from ofdr.risk.checker import MIN_SIGMA
 from ofdr.risk.union import certificate_bound
 
 if TYPE_CHECKING:
@@ -72,7 +73,7 @@ COST_RTOL = 1e-12
 (C_ITER, C_NEAREST_INF, C_ADDED, C_TRIED, C_ACCEPTED, C_REJ_INF, C_REJ_COST, C_HIST, C_STOP, C_PROP,
  C_CHECK, C_CERT) = range(12)
 # Indices into ``LoopState.meta``.
-M_N, M_MAXDEPTH, M_BEST = range(3)
+M_N, M_MAXDEPTH, M_BEST, M_ROWS = range(4)
 # Why a chunk returned.
 DONE, NEED_ROOM, STOPPED = 0, 1, 2
 
@@ -86,12 +87,14 @@ MIN_ITERATIONS = 300
 class LoopProblem(NamedTuple):
     """Everything fixed during a run."""
 
-    PhiT: np.ndarray
-    """``(nz, (T + 1) nz)``: means of an edge ``= m0 @ PhiT + target @ PsiT``."""
-    PsiT: np.ndarray
-    """``(2, (T + 1) nz)``."""
+    edges: Any
+    """The propagator's edge kernel (:mod:`ofdr.belief.edge_kernels`); its type picks the kernels."""
     T: int
     nz: int
+    n_in: int
+    """Inputs ``m``."""
+    n_meas: int
+    """Measurements ``p``."""
     pos0: int
     pos1: int
     metric: np.ndarray
@@ -155,7 +158,7 @@ class LoopState(NamedTuple):
     next_sibling: np.ndarray
     last_child: np.ndarray
     meta: np.ndarray
-    """``[n, max_depth, best node (-1: none)]``."""
+    """``[n, max_depth, best node (-1: none), store rows in use]``."""
     best_cost: np.ndarray
     """``(1,)``."""
     counters: np.ndarray
@@ -171,12 +174,16 @@ class LoopState(NamedTuple):
     """``(n_keys, n_union, 2, 2)`` relative-position covariances per key (union bound)."""
     Pi: np.ndarray
     """``(rows, 2 nz, 2 nz)`` the store's joint covariances (``[:nz, :nz]`` the true state's)."""
+    Sf: np.ndarray
+    """``(rows, nz, nz)`` the store's filter covariances."""
+    Lg: np.ndarray
+    """``(rows, nz, p)`` the store's Kalman gains."""
     cert_M: np.ndarray
     """The union checker's certificate pool (:class:`~ofdr.risk.union.CertificatePool`), shared."""
     cert_state: np.ndarray
     """Its ``[size, next]``, shared (SDPs in Python add to the pool between compiled tests)."""
     n_keys: int
-    """Covariance rows available."""
+    """Covariance rows (keys) available."""
     grid: GridArrays
     grid_limit: int
     """Points the grid's cells are sized for (a chunk stops before exceeding it)."""
@@ -186,17 +193,17 @@ class LoopState(NamedTuple):
 _DECIDERS: dict[int, Callable[..., int]] = {}
 
 
-def _exact(handle: int, means: np.ndarray, keys: np.ndarray, step_risk: np.ndarray,
+def _exact(handle: int, means: np.ndarray, covs: np.ndarray, step_risk: np.ndarray,
            step_method: np.ndarray, between_risk: np.ndarray, between_method: np.ndarray) -> int:
     """Object-mode entry: the registered checker's exact decisions; -2 after a stop request."""
-    return _DECIDERS[handle](means, keys, step_risk, step_method, between_risk, between_method)
+    return _DECIDERS[handle](means, covs, step_risk, step_method, between_risk, between_method)
 
 
 if HAVE_NUMBA:
     @numba.njit(cache=True)
-    def _exact_decisions(handle, means, keys, step_risk, step_method, between_risk, between_method):
+    def _exact_decisions(handle, means, covs, step_risk, step_method, between_risk, between_method):
         with numba.objmode(failed="int64"):
-            failed = _exact(handle, means, keys, step_risk, step_method, between_risk, between_method)
+            failed = _exact(handle, means, covs, step_risk, step_method, between_risk, between_method)
         return failed
 else:  # pragma: no cover - the compiled loop is not used without numba
     _exact_decisions = _exact
@@ -270,11 +277,138 @@ def _node_coords(P, z, out):
         out[1] = z[P.pos1]
 
 
+class EdgeBatch(NamedTuple):
+    """Work arrays of a batch of ``n`` edges (candidate parents, rewire candidates, a subtree).
+
+    ``means (n, T1, nz)``, ``keys (n, T1)``, per-obstacle ``risk (n, T1, n_obs)``, the union's
+    step values ``srisk (n, T1)`` and methods ``smeth (n, T1)``; for a propagator with per-edge
+    covariances (:func:`~ofdr.belief.edge_kernels.per_edge`) also each edge's own belief rows
+    ``0..T`` (row 0 the parent's): nominal inputs ``U (n, T, m)``, gains ``K (n, T, m, nz)``,
+    ``Pi (n, T1, 2nz, 2nz)``, ``Sf (n, T1, nz, nz)``, ``Lg (n, T1, nz, p)``, what the risk check
+    derives from them (``rel (n, T1, n_u, 2, 2)`` relative covariances, ``fm``/``ifm (n, T1, F n_obs)``
+    face deviations and their inverses) and ``ready (n,)`` (beliefs computed). Depth-cached
+    propagators get one-row placeholders there.
+    """
+
+    means: np.ndarray
+    keys: np.ndarray
+    risk: np.ndarray
+    srisk: np.ndarray
+    smeth: np.ndarray
+    U: np.ndarray
+    K: np.ndarray
+    Pi: np.ndarray
+    Sf: np.ndarray
+    Lg: np.ndarray
+    rel: np.ndarray
+    fm: np.ndarray
+    ifm: np.ndarray
+    ready: np.ndarray
+
+
 @njit
-def _propagate(P, S, m0, px, py, out):
-    """Per-step means ``out (T + 1, nz)`` of the edge from ``m0`` steering to ``(px, py)``."""
+def _batch(P, n):
+    """An :class:`EdgeBatch` for ``n`` edges."""
+    T1, nz = P.T + 1, P.nz
+    own = per_edge(P.edges)
+    b = n if own else 1
+    R = T1 if own else 1
+    Tm = P.T if own else 1
+    n_u = P.union_problem.rel.shape[0]
+    nf = P.check.rows.shape[1]
+    return EdgeBatch(
+        np.empty((n, T1, nz)), np.empty((n, T1), np.int64), np.zeros((n, T1, P.n_obs)),
+        np.zeros((n, T1)), np.zeros((n, T1), np.int8), np.empty((b, Tm, P.n_in)),
+        np.empty((b, Tm, P.n_in, nz)), np.empty((b, R, 2 * nz, 2 * nz)), np.empty((b, R, nz, nz)),
+        np.empty((b, R, nz, P.n_meas)), np.empty((b, R, n_u, 2, 2)), np.empty((b, R, nf)),
+        np.empty((b, R, nf)), np.zeros(b, np.bool_))
+
+
+@njit
+def _propagate(P, S, B, a, m0, k0, px, py):
+    """Edge ``a`` of batch ``B`` from a parent's terminal mean ``m0 (nz,)`` (key ``k0``) to
+    ``(px, py)``: its means and keys (and, per-edge, the nominal its beliefs need later)."""
     S.counters[C_PROP] += 1
-    affine_means(m0, px, py, P.PhiT, P.PsiT, out)
+    if per_edge(P.edges):
+        edge_nominal(P.edges, m0, k0, px, py, B.means[a], B.keys[a], B.U[a], B.K[a])
+        B.ready[a] = False
+    else:
+        edge_nominal(P.edges, m0, k0, px, py, B.means[a], B.keys[a], B.U[0], B.K[0])
+
+
+@njit
+def _start_from_store(P, S, B, a, k0):
+    """Per-edge beliefs: edge ``a`` starts from the store's row ``k0`` (a tree node's end)."""
+    if per_edge(P.edges):
+        B.Pi[a, 0] = S.Pi[k0]
+        B.Sf[a, 0] = S.Sf[k0]
+
+
+@njit
+def _start_from_edge(P, B, a, C, c):
+    """Per-edge beliefs: edge ``a`` of ``B`` starts where edge ``c`` of batch ``C`` ends."""
+    if per_edge(P.edges):
+        T = P.T
+        B.Pi[a, 0] = C.Pi[c, T]
+        B.Sf[a, 0] = C.Sf[c, T]
+
+
+@njit
+def _derive(P, B, a):
+    """What the risk check reads of edge ``a``'s own rows: relative-position covariances of every
+    union obstacle and the deviations of every face (as :class:`ofdr.risk.checker.RiskChecker`)."""
+    nz = P.nz
+    rel = P.union_problem.rel
+    rows = P.check.rows
+    for t in range(P.T + 1):
+        Pt = B.Pi[a, t]
+        if P.union:
+            for i in range(rel.shape[0]):
+                for r in range(2):
+                    for c in range(2):
+                        acc = 0.0
+                        for z in range(nz):
+                            tz = 0.0
+                            for y in range(nz):
+                                tz += Pt[z, y] * rel[i, c, y]
+                            acc += rel[i, r, z] * tz
+                        B.rel[a, t, i, r, c] = acc
+        else:
+            for f in range(rows.shape[1]):
+                acc = 0.0
+                for z in range(nz):
+                    tz = 0.0
+                    for y in range(nz):
+                        tz += Pt[z, y] * rows[y, f]
+                    acc += rows[z, f] * tz
+                sd = math.sqrt(acc) if acc > 0.0 else 0.0
+                B.fm[a, t, f] = sd
+                B.ifm[a, t, f] = 1.0 / max(sd, MIN_SIGMA)
+
+
+@njit
+def _ensure(P, B, a):
+    """Per-edge beliefs: compute edge ``a``'s rows (EKF/UKF about its nominal) unless done."""
+    if per_edge(P.edges) and not B.ready[a]:
+        edge_beliefs(P.edges, B.Pi[a, 0], B.Sf[a, 0], B.means[a], B.U[a], B.K[a], B.Pi[a], B.Sf[a],
+                     B.Lg[a])
+        _derive(P, B, a)
+        B.ready[a] = True
+
+
+@njit
+def _rel_source(P, S, B, a):
+    """The relative covariances the keys of edge ``a`` address: its own rows or the store's."""
+    if per_edge(P.edges):
+        return B.rel[a]
+    return S.relcov
+
+
+@njit
+def _pi_source(P, S, B, a):
+    if per_edge(P.edges):
+        return B.Pi[a]
+    return S.Pi
 
 
 @njit
@@ -314,14 +448,17 @@ class Scratch(NamedTuple):
     qm: np.ndarray
     cm: np.ndarray
     cov: np.ndarray
+    covs: np.ndarray
 
 
 @njit
-def _union_screen(P, S, X, means, keys, risk, srisk, smeth):
-    """The union screen of one edge's steps; whether the edge is still open (inside the room,
-    no step refused). Writes ``risk`` (obstacles only) and ``srisk``/``smeth``."""
-    inside, refused = union_screen_steps(means, keys, S.relcov, P.union_problem, X.urisk, srisk,
-                                         smeth, X.q, X.W)
+def _union_screen(P, S, X, B, a):
+    """The union screen of edge ``a``'s steps; whether the edge is still open (inside the room,
+    no step refused). Writes its ``risk`` (obstacles only) and ``srisk``/``smeth``."""
+    _ensure(P, B, a)
+    means, risk = B.means[a], B.risk[a]
+    inside, refused = union_screen_steps(means, B.keys[a], _rel_source(P, S, B, a), P.union_problem,
+                                         X.urisk, B.srisk[a], B.smeth[a], X.q, X.W)
     if not inside:
         return False
     for t in range(means.shape[0]):
@@ -331,15 +468,16 @@ def _union_screen(P, S, X, means, keys, risk, srisk, smeth):
 
 
 @njit
-def _union_resolve(P, S, X, means, keys, srisk, smeth):
+def _union_resolve(P, S, X, B, a):
     """An open edge's between-step screen, then the exact decisions its screens left open."""
+    means, keys, srisk, smeth = B.means[a], B.keys[a], B.srisk[a], B.smeth[a]
     open_ = False
     for t in range(means.shape[0]):
         if smeth[t] == M_UNDECIDED:
             open_ = True
     if P.union_problem.n_between > 0:
-        if union_screen_between(means, keys, S.relcov, P.union_problem, X.bval, X.bmeth, X.q, X.W,
-                                X.z, X.c):
+        if union_screen_between(means, keys, _rel_source(P, S, B, a), P.union_problem, X.bval, X.bmeth,
+                                X.q, X.W, X.z, X.c):
             return False
         for t in range(X.bmeth.shape[0]):
             for j in range(X.bmeth.shape[1]):
@@ -350,19 +488,24 @@ def _union_resolve(P, S, X, means, keys, srisk, smeth):
     # The pool of earlier SDPs' quadratics, in the order the exact decisions take the beliefs
     # (steps, then interpolated ones row by row), up to the first it cannot certify: from there on
     # Python decides (the pool again, then an SDP), so the sequence of SDPs is the Python loop's.
-    if _certify_in_order(P, S, means, keys, srisk, smeth, X.bval, X.bmeth, X.z, X.cov):
+    Pi = _pi_source(P, S, B, a)
+    if _certify_in_order(P, S, means, keys, Pi, srisk, smeth, X.bval, X.bmeth, X.z, X.cov):
         return True
-    failed = _exact_decisions(P.handle, means, keys, srisk, smeth, X.bval, X.bmeth)
+    nz = P.nz
+    for t in range(means.shape[0]):
+        X.covs[t] = Pi[keys[t], :nz, :nz]
+    failed = _exact_decisions(P.handle, means, X.covs, srisk, smeth, X.bval, X.bmeth)
     if failed == -2:
         S.counters[C_STOP] = 1
     return failed == -1
 
 
 @njit
-def _certify_in_order(P, S, means, keys, srisk, smeth, bval, bmeth, z, cov):
+def _certify_in_order(P, S, means, keys, Pi, srisk, smeth, bval, bmeth, z, cov):
     """Certify open beliefs with the pool until one fails; whether every open belief passed.
 
-    ``z (nz,)`` and ``cov (nz, nz)`` are scratch for the interpolated beliefs.
+    ``Pi`` holds the covariances ``keys`` address; ``z (nz,)`` and ``cov (nz, nz)`` are scratch
+    for the interpolated beliefs.
     """
     nz = P.nz
     alpha = P.union_problem.alpha
@@ -371,7 +514,7 @@ def _certify_in_order(P, S, means, keys, srisk, smeth, bval, bmeth, z, cov):
         return False
     for t in range(means.shape[0]):
         if smeth[t] == M_UNDECIDED:
-            Pt = S.Pi[keys[t]]
+            Pt = Pi[keys[t]]
             b = certificate_bound(S.cert_M, size, means[t], Pt[:nz, :nz])
             if not b <= alpha:
                 return False
@@ -384,7 +527,7 @@ def _certify_in_order(P, S, means, keys, srisk, smeth, bval, bmeth, z, cov):
             if bmeth[t, j] != M_UNDECIDED:
                 continue
             s = (j + 1.0) / (K + 1.0)
-            P0, P1 = S.Pi[keys[t]], S.Pi[keys[t + 1]]
+            P0, P1 = Pi[keys[t]], Pi[keys[t + 1]]
             for a in range(nz):
                 z[a] = (1 - s) * means[t, a] + s * means[t + 1, a]
                 for c in range(nz):
@@ -399,19 +542,22 @@ def _certify_in_order(P, S, means, keys, srisk, smeth, bval, bmeth, z, cov):
 
 
 @njit
-def _feasible(P, S, X, means, keys, risk, srisk, smeth):
-    """Check one edge: the face bound, or the union screen then its exact decisions.
-
-    ``risk (T1, n_obs)`` and, for the union bound, ``srisk``/``smeth (T1,)`` are written.
-    """
+def _feasible(P, S, X, B, a):
+    """Check edge ``a`` of batch ``B``: the face bound, or the union screen then its exact
+    decisions (its ``risk`` and, for the union bound, ``srisk``/``smeth`` are written)."""
     S.counters[C_CHECK] += 1
     if not P.union:
-        ok, _ = check_edge(means, keys, S.sigma_fm, S.inv_sigma_fm, P.check, risk, X.step_ok,
+        _ensure(P, B, a)
+        if per_edge(P.edges):
+            fm, ifm = B.fm[a], B.ifm[a]
+        else:
+            fm, ifm = S.sigma_fm, S.inv_sigma_fm
+        ok, _ = check_edge(B.means[a], B.keys[a], fm, ifm, P.check, B.risk[a], X.step_ok,
                            X.segment_ok, X.s, X.kap)
         return ok
-    if not _union_screen(P, S, X, means, keys, risk, srisk, smeth):
+    if not _union_screen(P, S, X, B, a):
         return False
-    return _union_resolve(P, S, X, means, keys, srisk, smeth)
+    return _union_resolve(P, S, X, B, a)
 
 
 @njit
@@ -437,23 +583,34 @@ def _detach(S, i):
 
 
 @njit
-def _write_edge(P, S, node, means, keys, risk, srisk, smeth):
-    """Store an edge's beliefs and risk records as node ``node``'s (the union's step records only
-    under the union bound, as :meth:`BeliefTree.add`)."""
-    S.means[node] = means
-    S.keys[node] = keys
-    S.risk[node] = risk
+def _write_edge(P, S, node, B, a, new):
+    """Store edge ``a`` of ``B`` as node ``node``'s (the union's step records only under the union
+    bound, as :meth:`BeliefTree.add`); ``S.parent[node]`` must be set.
+
+    Per-edge beliefs: a node owns ``T`` rows of the store — taken from its end for a ``new``
+    node, its own again when a rewire re-propagates it — and its keys are its parent's last row,
+    then its own rows.
+    """
+    S.means[node] = B.means[a]
+    S.risk[node] = B.risk[a]
     if P.union:
-        S.step_risk[node] = srisk
-        S.step_method[node] = smeth
-
-
-@njit
-def _edge_rows(n, T1, nz, n_obs):
-    """Rows for ``n`` edges: means ``(n, T1, nz)``, keys ``(n, T1)``, per-obstacle risk
-    ``(n, T1, n_obs)``, union step values ``(n, T1)`` and methods ``(n, T1)`` int8."""
-    return (np.empty((n, T1, nz)), np.empty((n, T1), np.int64), np.zeros((n, T1, n_obs)),
-            np.zeros((n, T1)), np.zeros((n, T1), np.int8))
+        S.step_risk[node] = B.srisk[a]
+        S.step_method[node] = B.smeth[a]
+    if not per_edge(P.edges):
+        S.keys[node] = B.keys[a]
+        return
+    T = P.T
+    if new:
+        base = S.meta[M_ROWS]
+        S.meta[M_ROWS] = base + T
+    else:
+        base = S.keys[node, 1]
+    S.keys[node, 0] = S.keys[S.parent[node], T]
+    for t in range(T):
+        S.keys[node, t + 1] = base + t
+        S.Pi[base + t] = B.Pi[a, t + 1]
+        S.Sf[base + t] = B.Sf[a, t + 1]
+        S.Lg[base + t] = B.Lg[a, t + 1]
 
 
 @njit
@@ -464,10 +621,10 @@ def _argsort_stable(x, n):
 
 # --------------------------------------------------------------------------- the iteration
 @njit
-def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ecost_j):
-    """:meth:`Planner._try_reparent`: re-propagate ``j``'s subtree under ``new``; commit only if
-    every node stays feasible and no cost rises."""
-    T1, nz, n_obs = P.T + 1, P.nz, P.n_obs
+def _try_reparent(P, S, X, j, new, E, k, ecost_j):
+    """:meth:`Planner._try_reparent`: re-propagate ``j``'s subtree under ``new`` (its first edge
+    is edge ``k`` of batch ``E``); commit only if every node stays feasible and no cost rises."""
+    T1 = P.T + 1
     # Subtree size, then breadth-first order with the same child order as the Python loop.
     m = 0
     stack = [j]
@@ -481,17 +638,25 @@ def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ec
     ids = np.empty(m, np.int64)
     slot = np.empty(m, np.int64)
     lvl = np.empty(m + 1, np.int64)
-    sm, sk, sr, ss, sh = _edge_rows(m, T1, nz, n_obs)
+    B = _batch(P, m)
     se = np.empty(m)
     sc = np.empty(m)
     ids[0] = j
     slot[0] = -1
-    sm[0] = means_j
-    sk[0] = keys_j
-    sr[0] = risk_j
+    B.means[0] = E.means[k]
+    B.keys[0] = E.keys[k]
+    B.risk[0] = E.risk[k]
     if P.union:
-        ss[0] = srisk_j
-        sh[0] = smeth_j
+        B.srisk[0] = E.srisk[k]
+        B.smeth[0] = E.smeth[k]
+    if per_edge(P.edges):
+        B.Pi[0] = E.Pi[k]
+        B.Sf[0] = E.Sf[k]
+        B.Lg[0] = E.Lg[k]
+        B.rel[0] = E.rel[k]
+        B.fm[0] = E.fm[k]
+        B.ifm[0] = E.ifm[k]
+        B.ready[0] = True
     se[0] = ecost_j
     sc[0] = S.cost[new] + ecost_j
     n_lvl = 1
@@ -512,29 +677,28 @@ def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ec
         for b in range(begin_level, end):
             a = slot[b]
             kid = ids[b]
-            _propagate(P, S, sm[a, T1 - 1], S.target[kid, 0], S.target[kid, 1], sm[b])
-            k0 = sk[a, T1 - 1]
-            for t in range(T1):
-                sk[b, t] = k0 + t
+            _propagate(P, S, B, b, B.means[a, T1 - 1], B.keys[a, T1 - 1], S.target[kid, 0],
+                       S.target[kid, 1])
+            _start_from_edge(P, B, b, B, a)
         # Feasibility of the whole level first (as the Python loop), then its costs.
         if P.union:
             for b in range(begin_level, end):  # the screen of every edge, then exact decisions
                 S.counters[C_CHECK] += 1
-                if not _union_screen(P, S, X, sm[b], sk[b], sr[b], ss[b], sh[b]):
+                if not _union_screen(P, S, X, B, b):
                     S.counters[C_REJ_INF] += 1
                     return False
             for b in range(begin_level, end):
-                if not _union_resolve(P, S, X, sm[b], sk[b], ss[b], sh[b]):
+                if not _union_resolve(P, S, X, B, b):
                     S.counters[C_REJ_INF] += 1
                     return False
         else:
             for b in range(begin_level, end):
-                if not _feasible(P, S, X, sm[b], sk[b], sr[b], ss[b], sh[b]):
+                if not _feasible(P, S, X, B, b):
                     S.counters[C_REJ_INF] += 1
                     return False
         rises = False
         for b in range(begin_level, end):
-            se[b] = _length(P, sm[b])
+            se[b] = _length(P, B.means[b])
             sc[b] = sc[slot[b]] + se[b]
             old = S.cost[ids[b]]
             if sc[b] > old + COST_RTOL * max(1.0, abs(old)):
@@ -544,13 +708,13 @@ def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ec
             return False
         n_lvl += 1
         lvl[n_lvl] = end
-    # Commit (Planner._commit_subtree).
+    # Commit (Planner._commit_subtree): parents are written before their children.
     _detach(S, j)
     _attach(S, j, new)
     S.parent[j] = new
     for b in range(m):
         node = ids[b]
-        _write_edge(P, S, node, sm[b], sk[b], sr[b], ss[b], sh[b])
+        _write_edge(P, S, node, B, b, False)
         S.edge_cost[node] = se[b]
         S.cost[node] = sc[b]
     depth = S.depth[new] + 1
@@ -587,8 +751,8 @@ def _try_reparent(P, S, X, j, new, means_j, keys_j, risk_j, srisk_j, smeth_j, ec
 def _rewire(P, S, X, new, others, n_others):
     """:meth:`Planner._rewire`: offer ``new`` as parent to ``others``, best gain first, checking
     an edge only when the cost would drop."""
-    T1, nz, n_obs = P.T + 1, P.nz, P.n_obs
-    em, ek, er, es, eh = _edge_rows(n_others, T1, nz, n_obs)
+    T1 = P.T + 1
+    E = _batch(P, n_others)
     ecost = np.empty(n_others)
     new_cost = np.empty(n_others)
     neg_gain = np.empty(n_others)
@@ -597,10 +761,9 @@ def _rewire(P, S, X, new, others, n_others):
     k0 = S.keys[new, T1 - 1]
     for k in range(n_others):
         j = others[k]
-        _propagate(P, S, m0, S.target[j, 0], S.target[j, 1], em[k])
-        for t in range(T1):
-            ek[k, t] = k0 + t
-        ecost[k] = _length(P, em[k])
+        _propagate(P, S, E, k, m0, k0, S.target[j, 0], S.target[j, 1])
+        _start_from_store(P, S, E, k, k0)
+        ecost[k] = _length(P, E.means[k])
         new_cost[k] = S.cost[new] + ecost[k]
         neg_gain[k] = -(S.cost[j] - new_cost[k])
         tol0[k] = COST_RTOL * max(1.0, abs(S.cost[j]))
@@ -611,10 +774,10 @@ def _rewire(P, S, X, new, others, n_others):
         # Earlier rewires in this loop may have lowered cost[j] already.
         if not new_cost[k] < S.cost[j] - COST_RTOL * max(1.0, abs(S.cost[j])):
             continue
-        if not _feasible(P, S, X, em[k], ek[k], er[k], es[k], eh[k]):
+        if not _feasible(P, S, X, E, k):
             continue
         S.counters[C_TRIED] += 1
-        _try_reparent(P, S, X, j, new, em[k], ek[k], er[k], es[k], eh[k], ecost[k])
+        _try_reparent(P, S, X, j, new, E, k, ecost[k])
 
 
 @njit
@@ -624,7 +787,7 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
     ``near_buf (cap,)`` int64 and ``dbuf (cap,)`` are scratch for the neighbour queries;
     ``anc (cap,)`` int64 marks the new node's ancestors with the iteration number.
     """
-    T1, nz, n_obs = P.T + 1, P.nz, P.n_obs
+    T1 = P.T + 1
     S.counters[C_ITER] += 1
     p = _sample(rng, P)
     _query_coords(P, p[0], p[1], X.qm)
@@ -658,19 +821,18 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
     if not has:
         cand[n_near] = nearest
     cand.sort()
-    cm, ck, cr, cs, ch = _edge_rows(n_cand, T1, nz, n_obs)
+    C = _batch(P, n_cand)
     costs = np.empty(n_cand)
     k_nearest = 0
     for a in range(n_cand):
         c = cand[a]
         if c == nearest:
             k_nearest = a
-        _propagate(P, S, S.means[c, T1 - 1], p[0], p[1], cm[a])
         k0 = S.keys[c, T1 - 1]
-        for t in range(T1):
-            ck[a, t] = k0 + t
-        costs[a] = S.cost[c] + _length(P, cm[a])
-    if not _feasible(P, S, X, cm[k_nearest], ck[k_nearest], cr[k_nearest], cs[k_nearest], ch[k_nearest]):
+        _propagate(P, S, C, a, S.means[c, T1 - 1], k0, p[0], p[1])
+        _start_from_store(P, S, C, a, k0)
+        costs[a] = S.cost[c] + _length(P, C.means[a])
+    if not _feasible(P, S, X, C, k_nearest):
         S.counters[C_NEAREST_INF] += 1
         return
     b = k_nearest
@@ -678,7 +840,7 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
         if a == k_nearest:
             b = a
             break
-        if _feasible(P, S, X, cm[a], ck[a], cr[a], cs[a], ch[a]):
+        if _feasible(P, S, X, C, a):
             b = a
             break
     parent = cand[b]
@@ -690,11 +852,11 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
     S.depth[new] = S.depth[parent] + 1
     if S.depth[new] > S.meta[M_MAXDEPTH]:
         S.meta[M_MAXDEPTH] = S.depth[new]
-    _write_edge(P, S, new, cm[b], ck[b], cr[b], cs[b], ch[b])
+    _write_edge(P, S, new, C, b, True)
     ec = costs[b] - S.cost[parent]
     S.edge_cost[new] = ec
     S.cost[new] = ec + S.cost[parent]
-    z = cm[b, T1 - 1]
+    z = C.means[b, T1 - 1]
     g = _in_goal(P, z)
     S.in_goal[new] = g
     S.first_child[new] = -1
@@ -746,6 +908,7 @@ def run_iterations(rng, P, S, first_iteration, n_iter, anc):
         q=np.empty((n_u, 2)), W=np.empty((n_u, F, 2)), z=np.empty(nz), c=np.empty((n_u, 2, 2)),
         bval=np.zeros((max(T1 - 1, 0), K)), bmeth=np.zeros((max(T1 - 1, 0), K), np.int8),
         urisk=np.zeros((T1, n_u)), qm=np.empty(dim), cm=np.empty(dim), cov=np.empty((nz, nz)),
+        covs=np.empty((T1, nz, nz)),
     )
     cap = S.target.shape[0]
     near_buf = np.empty(cap, np.int64)
@@ -753,10 +916,7 @@ def run_iterations(rng, P, S, first_iteration, n_iter, anc):
     done = 0
     while done < n_iter:
         n = S.meta[M_N]
-        # Keys of a node at depth d end at d·T (the root's key is 0). In one iteration the new node
-        # is at most max_depth + 1 deep, and a rewired subtree (moved under it) at most
-        # 2·max_depth + 1, so its edges need keys up to (2·max_depth + 1)·T; one T more as margin.
-        need_keys = (2 * S.meta[M_MAXDEPTH] + 2) * P.T + 1
+        need_keys = rows_needed(P.edges, P.T, S.meta[M_MAXDEPTH], S.meta[M_ROWS])
         if (n + 1 > cap or need_keys > S.n_keys or n + 1 > S.grid_limit
                 or S.counters[C_HIST] + 1 > S.hist_it.shape[0] or n + 1 > S.grid.nxt.shape[0]):
             return done, NEED_ROOM
@@ -789,18 +949,14 @@ def _normalised(t: Any) -> Any:
 
 def supports(planner: Planner) -> str | None:
     """Why the compiled loop cannot run this planner (None: it can)."""
-    from ofdr.belief.linear import LinearPropagator
-
     if not HAVE_NUMBA:
         return "numba is not installed"
     if numba.config.DISABLE_JIT:
         return "numba's JIT is disabled (NUMBA_DISABLE_JIT)"
     if planner.options.kernel == "numpy":
         return "kernel = 'numpy'"
-    if planner.model.robot is not None:
-        return f"a {planner.model.robot.model} (nonlinear robots run the Python loop)"
-    if type(planner.propagator) is not LinearPropagator:
-        return "the belief propagator is not the linear one"
+    if not callable(getattr(planner.propagator, "edge_kernel", None)):
+        return "the belief propagator has no compiled form (edge_kernel)"
     if planner.options.edge_cost != "length":
         return "edge_cost is not 'length'"
     if planner.model.n_obstacles == 0:
@@ -818,13 +974,14 @@ class CompiledLoop:
     _next_handle = 1
 
     def __init__(self, planner: Planner) -> None:
-        from ofdr.belief.linear import LinearPropagator
-
         self.planner = pl = planner
         o, sc, m = pl.options, pl.scenario, pl.model
         prop = pl.propagator
-        assert isinstance(prop, LinearPropagator)  # supports() said so
         self._prop = prop
+        edges = prop.edge_kernel()  # type: ignore[attr-defined]  # supports() said so
+        self._per_edge = bool(per_edge(edges))
+        self._kind = type(edges).__name__
+        self._n_keys = 0
         smp = pl.sample
         chk = pl.checker
         (glo, gspan, gn, go), (wlo, wspan, wn, wo) = smp._goal_box, smp._ws_box
@@ -846,7 +1003,7 @@ class CompiledLoop:
         ro = smp._reject_offsets
         nf = m.face_normals.shape[1]
         self.problem = _normalised(LoopProblem(
-            PhiT=prop.meanmap._PhiT, PsiT=prop.meanmap._PsiT, T=pl.T, nz=m.nz,
+            edges=edges, T=pl.T, nz=m.nz, n_in=m.B.shape[1], n_meas=m.C.shape[0],
             pos0=pl.pos[0], pos1=pl.pos[1], metric=metric, lqr_metric=lqr, goal_bias=float(o.goal_bias),
             goal_lo=glo, goal_span=gspan, goal_normals=gn, goal_offsets=go,
             ws_lo=wlo, ws_span=wspan, ws_normals=wn, ws_offsets=wo,
@@ -867,17 +1024,17 @@ class CompiledLoop:
         self.counters = np.zeros(12, dtype=np.int64)
         self.hist_it = np.zeros(64, dtype=np.int64)
         self.hist_cost = np.zeros(64)
-        self.meta = np.zeros(3, dtype=np.int64)
+        self.meta = np.zeros(4, dtype=np.int64)
         self.best_cost = np.zeros(1)
         self._anc = np.full(tree.capacity, -1, dtype=np.int64)
         self.stop_requested = False
         self._marked = False
 
-    def _decide(self, *args: Any) -> int:
+    def _decide(self, means: np.ndarray, covs: np.ndarray, *records: np.ndarray) -> int:
         if self.stop_requested:
             return -2
         try:
-            return self.planner.checker.exact_decisions(*args)
+            return self.planner.checker.exact_decisions(means, None, *records, covs=covs)
         except KeyboardInterrupt:
             self.stop_requested = True
             return -2
@@ -890,11 +1047,9 @@ class CompiledLoop:
         tree.reserve(n + 2)
         if self._anc.shape[0] < tree.capacity:
             self._anc = np.concatenate([self._anc, np.full(tree.capacity - self._anc.shape[0], -1, np.int64)])
-        need = (2 * tree.max_depth + 2) * T + 1
-        store = pl.propagator.store
-        if store.size < need + 4 * T:
-            self._prop.covariances.ensure(2 * need + 4 * T)
-        pl.checker.faces.sync()
+        self._n_keys = self._prop.reserve_rows(chunk + 1, tree.max_depth)  # type: ignore[attr-defined]
+        if not self._per_edge:  # the checker's statistics of every depth's rows, read by key
+            pl.checker.faces.sync()
         self.grid.prepare(n + 1)
         if self.hist_it.shape[0] < len(pl.stats.best_cost_history) + chunk + 1:
             size = 2 * (len(pl.stats.best_cost_history) + chunk + 1)
@@ -915,22 +1070,29 @@ class CompiledLoop:
             self.hist_it[: len(h)] = [i for i, _ in h]
             self.hist_cost[: len(h)] = [v for _, v in h]
         best = pl.best_node()
-        self.meta[:] = (t.n, t.max_depth, -1 if best is None else best)
+        store = pl.propagator.store
+        self.meta[:] = (t.n, t.max_depth, -1 if best is None else best, store.size)
         self.best_cost[0] = 0.0 if best is None else float(t.cost[best])
-        relcov = chk._relcov() if chk.bound == "union" else np.zeros((1, 1, 2, 2))
+        per = self._per_edge  # per-edge beliefs carry their own statistics (EdgeBatch)
+        relcov = chk._relcov() if chk.bound == "union" and not per else np.zeros((1, 1, 2, 2))
         nz = pl.model.nz
         pool = getattr(chk, "certificates", None)
         cert_M = pool.M if pool is not None else np.zeros((1, nz + 1, nz + 1))
         cert_state = pool.state if pool is not None else np.zeros(2, dtype=np.int64)
         faces = chk.faces
-        n_keys = faces._n if chk.bound != "union" else min(faces._n, relcov.shape[0])
+        if per:
+            n_keys = self._n_keys
+            sigma_fm = inv_sigma_fm = np.zeros((1, faces.sigma_fm.shape[1]))
+        else:
+            n_keys = faces._n if chk.bound != "union" else min(faces._n, relcov.shape[0])
+            sigma_fm, inv_sigma_fm = faces.sigma_fm, faces.inv_sigma_fm
         return LoopState(
             target=t.target, parent=t.parent, depth=t.depth, means=t.means, keys=t.keys, risk=t.risk,
             step_risk=t.step_risk, step_method=t.step_method, edge_cost=t.edge_cost, cost=t.cost,
             in_goal=t.in_goal, first_child=t.first_child, next_sibling=t.next_sibling,
             last_child=t.last_child, meta=self.meta, best_cost=self.best_cost, counters=c,
-            hist_it=self.hist_it, hist_cost=self.hist_cost, sigma_fm=faces.sigma_fm,
-            inv_sigma_fm=faces.inv_sigma_fm, relcov=relcov, Pi=pl.propagator.store.Pi, cert_M=cert_M,
+            hist_it=self.hist_it, hist_cost=self.hist_cost, sigma_fm=sigma_fm,
+            inv_sigma_fm=inv_sigma_fm, relcov=relcov, Pi=store.Pi, Sf=store.S, Lg=store.L, cert_M=cert_M,
             cert_state=cert_state, n_keys=int(n_keys),
             grid=self.grid.arrays, grid_limit=int(4 * self.grid.n_built),
         )
@@ -950,6 +1112,11 @@ class CompiledLoop:
                                                                     strict=True)]
         b = int(self.meta[M_BEST])
         pl._best = None if b < 0 else (b, float(t.cost[b]))
+        if self._per_edge:
+            # The loop wrote rows in place (a rewired node's own rows): what the checker derived
+            # from the store is stale.
+            pl.propagator.store.set_size(int(self.meta[M_ROWS]))
+            pl.checker.forget(0)
 
     def run_chunk(self, n_iter: int) -> tuple[int, bool]:
         """Run ``n_iter`` iterations (fewer only after a stop request); returns ``(done, stopped)``."""
@@ -967,7 +1134,7 @@ class CompiledLoop:
                     # Also when Ctrl-C arrives as the call returns: the arrays are consistent.
                     self._sync_back()
                 if not self._marked:  # the code is compiled and cached now
-                    _write_marker()
+                    _write_marker(self._kind)
                     self._marked = True
                 if why == STOPPED or self.stop_requested:
                     return pl.stats.iterations - start, True
@@ -1009,13 +1176,23 @@ class CompiledLoop:
 
 #: Source files whose compiled code the loop uses (a change of any of them means a new compile).
 _SOURCES = ("planning/compiled.py", "planning/grid.py", "planning/tree.py", "belief/linear.py",
+            "belief/edge_kernels.py", "belief/nonlinear.py", "problem/robots.py",
             "risk/kernels.py", "risk/union.py", "risk/bounds.py", "risk/_jit.py")
+#: The kinds of propagator the loop is compiled for (one compiled loop each), by the name of
+#: their edge kernel's type, with the scenario :func:`compile_now` plans to compile each.
+KINDS = {"LinearEdges": "paper", "EdgeKernel": "unicycle"}
+_LOADED: set[str] = set()
+
+
+def kind_of(propagator: Any) -> str:
+    """The compiled loop's kind for a propagator (the name of its edge kernel's type)."""
+    return type(propagator.edge_kernel()).__name__
 #: A background compilation younger than this (s) is not started again.
 _LOCK_SECONDS = 900.0
 
 
-def _marker() -> Any:
-    """Path of the marker that says the loop's compiled code is in numba's cache."""
+def _marker(kind: str = "LinearEdges") -> Any:
+    """Path of the marker that says the loop's compiled code for ``kind`` is in numba's cache."""
     import hashlib
     import sys
     from pathlib import Path
@@ -1027,7 +1204,7 @@ def _marker() -> Any:
         h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
     dispatcher: Any = run_iterations  # a numba dispatcher (its cache knows where it lives)
     cache = dispatcher._cache
-    return Path(cache.cache_path) / f"ofdr-loop-{h.hexdigest()[:20]}.ok"
+    return Path(cache.cache_path) / f"ofdr-loop-{kind}-{h.hexdigest()[:20]}.ok"
 
 
 def compile_mode() -> str:
@@ -1044,20 +1221,22 @@ def compile_mode() -> str:
     return mode
 
 
-def is_compiled() -> bool:
-    """Whether the loop's compiled code is cached (loading it then takes a fraction of a second)."""
+def is_compiled(kind: str = "LinearEdges") -> bool:
+    """Whether the loop's compiled code for ``kind`` is cached (loading it then takes a fraction
+    of a second)."""
     try:
-        return bool(_marker().exists())
+        return bool(_marker(kind).exists())
     except Exception:  # noqa: BLE001 - no cache to ask (JIT disabled, an unusual numba): not cached
         return False
 
 
-def _write_marker() -> None:
-    """Record that the compiled code is in numba's cache (after a successful compilation)."""
+def _write_marker(kind: str = "LinearEdges") -> None:
+    """Record that the compiled code for ``kind`` is in numba's cache (after a successful compilation)."""
     import os
 
+    _LOADED.add(kind)
     try:
-        marker = _marker()
+        marker = _marker(kind)
         if not marker.exists():
             tmp = marker.with_name(marker.name + f".{os.getpid()}.tmp")
             tmp.write_text("the compiled OFDR-RRT* loop is cached for these sources\n")
@@ -1066,24 +1245,28 @@ def _write_marker() -> None:
         pass
 
 
-def is_loaded() -> bool:
-    """Whether this process has the compiled loop in memory already."""
-    return bool(getattr(run_iterations, "signatures", ())) if HAVE_NUMBA else False
+def is_loaded(kind: str = "LinearEdges") -> bool:
+    """Whether this process has the compiled loop for ``kind`` in memory already."""
+    return kind in _LOADED
 
 
-def compile_now() -> None:
-    """Compile the loop (one signature serves every scenario and option) and write the marker."""
+def compile_now(kinds: tuple[str, ...] | None = None) -> None:
+    """Compile the loop for each kind (one signature serves every scenario and option of a kind)
+    and write each kind's marker as it is done (an interrupted compilation keeps what finished)."""
     import ofdr
-    from ofdr.options import PlannerOptions
+    from ofdr.api import resolve_options
     from ofdr.planning.planner import Planner
 
-    sc = ofdr.scenarios.get("paper")
-    for mode in ("det", "dr"):
-        Planner(sc, PlannerOptions(mode=mode, iterations=3), loop="compiled").run()
-    _write_marker()
+    for kind in kinds if kinds is not None else tuple(KINDS):
+        if is_loaded(kind):
+            continue
+        sc = ofdr.scenarios.get(KINDS[kind])
+        for mode in ("det", "dr"):
+            Planner(sc, resolve_options(sc, mode=mode, iterations=3), loop="compiled").run()
+        _write_marker(kind)
 
 
-def start_background_compile() -> bool:
+def start_background_compile(kind: str = "LinearEdges") -> bool:
     """Start :func:`compile_now` in a detached process unless one is running or failed for these
     sources; returns whether one was started. Its output goes to ``ofdr-loop-*.log`` beside the
     marker; a failure leaves ``ofdr-loop-*.failed`` (then no new attempt for these sources)."""
@@ -1097,7 +1280,7 @@ def start_background_compile() -> bool:
     if not os.path.basename(sys.executable).lower().startswith("python"):
         return False  # embedded interpreters (no `python -m` to start): compile on explicit request
     try:
-        marker = _marker()
+        marker = _marker(kind)
         lock, failed = marker.with_suffix(".lock"), marker.with_suffix(".failed")
         if failed.exists():
             return False
@@ -1109,7 +1292,7 @@ def start_background_compile() -> bool:
         os.close(fd)
         log = open(marker.with_suffix(".log"), "w")  # noqa: SIM115 - handed to the child
         env = dict(os.environ, OFDR_COMPILE="foreground")
-        subprocess.Popen([sys.executable, "-m", "ofdr.planning.compiled", "--background"],
+        subprocess.Popen([sys.executable, "-m", "ofdr.planning.compiled", "--background", kind],
                          stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
                          start_new_session=True)
         log.close()
@@ -1124,25 +1307,28 @@ def _main(argv: list[str]) -> int:
     import traceback
 
     background = "--background" in argv
+    kinds = tuple(a for a in argv if a in KINDS) or tuple(KINDS)
+    kind = kinds[0] if background else "all"
     t0 = _time.perf_counter()
     try:
-        compile_now()
+        compile_now(kinds)
     except Exception:  # noqa: BLE001 - reported (and, in the background, remembered)
         text = traceback.format_exc()
         print(text)
         if background:
             try:
-                _marker().with_suffix(".failed").write_text(text)
+                _marker(kind).with_suffix(".failed").write_text(text)
             except OSError:
                 pass
         return 1
     finally:
         if background:
             try:
-                _marker().with_suffix(".lock").unlink(missing_ok=True)
+                _marker(kind).with_suffix(".lock").unlink(missing_ok=True)
             except OSError:
                 pass
-    print(f"ofdr: the compiled planner loop is cached ({_time.perf_counter() - t0:.1f} s): {_marker()}")
+    print(f"ofdr: the compiled planner loop is cached ({_time.perf_counter() - t0:.1f} s): "
+          f"{_marker().parent}")
     return 0
 
 

@@ -176,14 +176,15 @@ class Planner:
                 raise OptionError(f"loop: the compiled loop does not support this problem: {why}")
             # Loading the compiled code into a process costs ~0.1 s, ~500 Python iterations: short
             # runs in a fresh process take the Python loop (the same tree either way).
-            worth = (compiled.is_loaded() or options.time_budget is not None
+            kind = compiled.kind_of(prop) if why is None else ""
+            worth = (compiled.is_loaded(kind) or options.time_budget is not None
                      or options.iterations >= compiled.MIN_ITERATIONS)
-            if why is None and (loop == "compiled" or compiled.is_loaded()
+            if why is None and (loop == "compiled" or compiled.is_loaded(kind)
                                 or (worth and (compiled.compile_mode() == "foreground"
-                                               or compiled.is_compiled()))):
+                                               or compiled.is_compiled(kind)))):
                 self._compiled = compiled.CompiledLoop(self)
             elif why is None and worth:  # first use: the same tree from the Python loop, compiled meanwhile
-                compiled.start_background_compile()
+                compiled.start_background_compile(kind)
         self.loop = "python" if self._compiled is None else "compiled"
 
     @property

@@ -509,20 +509,24 @@ class RiskChecker:
             chk.segment_ok[n, failed - T1] = False
         return False
 
-    def exact_decisions(self, means: np.ndarray, keys: np.ndarray, step_risk: np.ndarray,
+    def exact_decisions(self, means: np.ndarray, keys: np.ndarray | None, step_risk: np.ndarray,
                         step_method: np.ndarray, between_risk: np.ndarray,
-                        between_method: np.ndarray) -> int:
+                        between_method: np.ndarray, covs: np.ndarray | None = None) -> int:
         """Decide one edge's beliefs that the screen left open (``M_UNDECIDED``): certificates of
         earlier SDPs first, then a new SDP; steps in order, then the interpolated beliefs.
 
         Parameters
         ----------
         means : numpy.ndarray, shape (T1, nz)
-        keys : numpy.ndarray of int, shape (T1,)
+        keys : numpy.ndarray of int, shape (T1,), or None
+            The steps' store keys (None: ``covs`` given).
         step_risk, step_method : numpy.ndarray, shape (T1,)
             Updated in place for the decided steps.
         between_risk, between_method : numpy.ndarray, shape (T1 - 1, K)
             Updated in place likewise.
+        covs : numpy.ndarray, shape (T1, nz, nz), optional
+            The steps' true-state covariances, in place of the store's rows (the compiled loop
+            passes those of edges whose beliefs are not in the store yet).
 
         Returns
         -------
@@ -551,16 +555,19 @@ class RiskChecker:
             self.certificates.add(certified_quadratic(sol, self._union_sdp_obstacles))
             return sol.value <= self.alpha, sol.value, M_SDP
 
+        if covs is None:
+            assert keys is not None
+            covs = store.true_cov(np.asarray(keys, dtype=np.intp))
         T1 = means.shape[0]
         for t in np.flatnonzero(step_method == M_UNDECIDED):
-            f, v, meth = decide(means[t], store.true_cov(int(keys[t])))
+            f, v, meth = decide(means[t], covs[t])
             step_risk[t], step_method[t] = v, meth
             if not f:
                 return int(t)
         K = self.between_steps
         for t, j in np.argwhere(between_method == M_UNDECIDED):
             s = (j + 1.0) / (K + 1.0)
-            cov = (1 - s) * store.true_cov(int(keys[t])) + s * store.true_cov(int(keys[t + 1]))
+            cov = (1 - s) * covs[t] + s * covs[t + 1]
             f, v, meth = decide((1 - s) * means[t] + s * means[t + 1], cov)
             between_risk[t, j], between_method[t, j] = v, meth
             if not f:
