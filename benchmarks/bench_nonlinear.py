@@ -1,24 +1,29 @@
-"""Iterations per second for nonlinear robots (unicycle, car, flytrap), EKF and UKF beliefs.
+"""Iterations per second for nonlinear robots (unicycle, car, flytrap), EKF and UKF beliefs, in the
+compiled loop and in the Python loop, measured side by side.
 
 Run:  pip install -e '.[test]' && python benchmarks/bench_nonlinear.py [--repeats 5] [--iterations 1200]
 
 For each scenario and estimator and seed ``0..repeats-1`` (interleaved, so that machine load hits
 all alike) one plan of ``--iterations`` iterations with the scenario's own planner defaults
-(``dr``, the union bound); planning time only (``PlanResult.planning_s``), after a warm-up plan
-that loads the compiled kernels. Printed: median iterations/s, spread, nodes, share of the time
-in the belief propagation (iLQR + TV-LQR + EKF/UKF), its µs per edge and how many seconds the
-authors' steering NLP (0.7-1.5 s per sample, their logs) would take for the same number of samples.
+(``dr``, the union bound) in each loop; planning time only (``Planner.elapsed``), after a warm-up
+plan that loads (or compiles) the compiled code. Printed per row: median iterations/s of the
+compiled loop and of the Python loop, their ratio (median of the per-seed ratios, each measured
+in the same run), nodes, edges whose nominal was computed and edges whose beliefs were computed
+and checked per iteration in the compiled loop, whether both loops grew the same tree (parent
+array), and how many seeds found a path.
 
-Also the linear paper scenario in the same run for a ratio measured alongside (the same Python
-loop; the compiled loop of the linear planner is much faster still).
+Also the linear paper scenario in the same run (the linear compiled loop for comparison).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import os
 import platform
 import statistics
-import time
+
+import numpy as np
 
 import ofdr
 from ofdr.api import resolve_options
@@ -30,53 +35,60 @@ CONFIGS = [
 ]
 
 
-def one(name: str, estimator: str, iterations: int, seed: int) -> tuple[float, int, float, bool, float]:
+def one(name: str, estimator: str, iterations: int, seed: int, loop: str) -> dict[str, object]:
     scn = ofdr.scenarios.get(name)
     opts = resolve_options(scn, iterations=iterations, seed=seed, estimator=estimator)
-    pl = Planner(scn, opts, loop="python")
-    prop = pl.propagator
-    spent = [0.0]
-    inner = prop.propagate
-
-    def timed(*a, **k):  # the belief propagation's share of the time
-        t = time.perf_counter()
-        out = inner(*a, **k)
-        spent[0] += time.perf_counter() - t
-        return out
-
-    prop.propagate = timed  # type: ignore[method-assign]
+    pl = Planner(scn, opts, loop=loop)
+    assert pl.loop == loop, (name, loop)
     pl.run()
-    per_edge = spent[0] / max(pl.stats.edges_propagated, 1)
-    return pl.elapsed, pl.tree.n, spent[0] / max(pl.elapsed, 1e-12), pl.best_node() is not None, per_edge
+    n = pl.tree.n
+    st = pl.stats
+    return {"rate": iterations / max(pl.elapsed, 1e-12), "nodes": n,
+            "parents": hashlib.sha256(np.asarray(pl.tree.parent[:n], np.int64).tobytes()).hexdigest(),
+            "found": pl.best_node() is not None, "edges": st.edges_propagated / max(st.iterations, 1),
+            "checked": st.edges_checked / max(st.iterations, 1)}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--iterations", type=int, default=1200)
+    ap.add_argument("--no-python", action="store_true", help="skip the Python loop (it is slow)")
     args = ap.parse_args()
+    os.environ.setdefault("OFDR_COMPILE", "foreground")
     print(f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
-          f"{args.iterations} iterations, {args.repeats} seeds, Python loop")
-    for name, est in CONFIGS:  # warm-up: load (or compile) the kernels
-        one(name, est, 20, 0)
-    rows: dict[tuple[str, str], list[tuple[float, int, float, bool, float]]] = {c: [] for c in CONFIGS}
+          f"{args.iterations} iterations, {args.repeats} seeds, load average {os.getloadavg()[0]:.1f}")
+    loops = ("compiled",) if args.no_python else ("compiled", "python")
+    for name, est in CONFIGS:  # warm-up: load (or compile) the kernels and the compiled loop
+        for loop in loops:
+            one(name, est, 20, 0, loop)
+    rows: dict[tuple[str, str, str], list[dict[str, object]]] = {}
     for seed in range(args.repeats):
-        for c in CONFIGS:
-            rows[c].append(one(*c, args.iterations, seed))
-    base = statistics.median(args.iterations / r[0] for r in rows[("paper", "ekf")])
-    print(f"{'scenario':10} {'filter':6} {'it/s median':>11} {'min..max':>15} {'nodes':>6} "
-          f"{'beliefs %':>9} {'us/edge':>7} {'found':>5} {'vs paper':>8} {'NLP 0.7-1.5 s/sample':>21}")
-    for (name, est), rs in rows.items():
-        rate = [args.iterations / r[0] for r in rs]
+        for name, est in CONFIGS:
+            for loop in loops:
+                rows.setdefault((name, est, loop), []).append(one(name, est, args.iterations, seed, loop))
+    print(f"{'scenario':10} {'filter':6} {'compiled it/s':>13} {'min..max':>13} {'python it/s':>11} "
+          f"{'ratio':>6} {'nodes':>6} {'edges/it':>8} {'checked/it':>10} {'same tree':>9} {'found':>5}")
+    for name, est in CONFIGS:
+        fast = rows[(name, est, "compiled")]
+        rate = [float(r["rate"]) for r in fast]  # type: ignore[arg-type]
         med = statistics.median(rate)
-        nodes = int(statistics.median(r[1] for r in rs))
-        share = statistics.median(r[2] for r in rs)
-        found = sum(r[3] for r in rs)
-        edge_us = 1e6 * statistics.median(r[4] for r in rs)
+        slow = rows.get((name, est, "python"))
+        if slow:
+            py = statistics.median(float(r["rate"]) for r in slow)  # type: ignore[arg-type]
+            ratio = statistics.median(float(f["rate"]) / float(s["rate"])  # type: ignore[arg-type]
+                                      for f, s in zip(fast, slow, strict=True))
+            same = all(f["parents"] == s["parents"] for f, s in zip(fast, slow, strict=True))
+            py_s, ratio_s, same_s = f"{py:11.0f}", f"{ratio:6.1f}", "yes" if same else "NO"
+        else:
+            py_s, ratio_s, same_s = f"{'-':>11}", f"{'-':>6}", "-"
+        nodes = int(statistics.median(int(r["nodes"]) for r in fast))  # type: ignore[call-overload]
+        edges = statistics.median(float(r["edges"]) for r in fast)  # type: ignore[arg-type]
+        checked = statistics.median(float(r["checked"]) for r in fast)  # type: ignore[arg-type]
+        found = sum(bool(r["found"]) for r in fast)
         label = est if name != "paper" else "kf"
-        print(f"{name:10} {label:6} {med:11.0f} {min(rate):7.0f}..{max(rate):<7.0f} {nodes:6d} "
-              f"{100 * share:8.0f}% {edge_us:7.0f} {found:3d}/{len(rs)} {med / base:8.2f} "
-              f"{0.7 * args.iterations:8.0f}-{1.5 * args.iterations:.0f} s")
+        print(f"{name:10} {label:6} {med:13.0f} {min(rate):6.0f}..{max(rate):<6.0f} {py_s} {ratio_s} "
+              f"{nodes:6d} {edges:8.1f} {checked:10.1f} {same_s:>9} {found:3d}/{len(fast)}")
 
 
 if __name__ == "__main__":

@@ -22,11 +22,19 @@ from ofdr.risk.kernels import HAVE_NUMBA
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
 
 
-def _assert_same_tree(a: Planner, b: Planner) -> None:
+def _assert_same_tree(a: Planner, b: Planner, same_keys: bool = True) -> None:
+    """``a`` the Python loop's planner, ``b`` the compiled one's. Per-edge covariances (nonlinear
+    robots) live at other rows of the store in the two loops: their values are compared instead."""
     ta, tb = a.tree, b.tree
     assert ta.n == tb.n
     n = ta.n
-    for name in ("parent", "depth", "keys", "in_goal", "step_method"):
+    if not same_keys:
+        sa, sb = a.propagator.store, b.propagator.store
+        for name in ("Pi", "S", "L"):
+            np.testing.assert_array_equal(getattr(sa, name)[ta.keys[:n]], getattr(sb, name)[tb.keys[:n]],
+                                          err_msg=name)
+    names = ("parent", "depth", "keys", "in_goal", "step_method")
+    for name in names if same_keys else tuple(x for x in names if x != "keys"):
         np.testing.assert_array_equal(getattr(ta, name)[:n], getattr(tb, name)[:n], err_msg=name)
     # Both loops run the same compiled arithmetic (means, lengths, checks, the same SDP inputs):
     # every number is bit-identical, not only the decisions.
@@ -37,9 +45,11 @@ def _assert_same_tree(a: Planner, b: Planner) -> None:
     sa, sb = a.stats.to_dict(), b.stats.to_dict()
     for key in ("iterations", "nearest_infeasible", "nodes_added", "rewires_tried", "rewires_accepted",
                 "rewires_rejected_infeasible", "rewires_rejected_cost", "stop_reason", "sdp_solves",
-                "edges_propagated",
                 "certified"):
         assert sa[key] == sb[key], key
+    # The compiled loop leaves out edges that cannot matter (see its module doc).
+    assert 0 < sb["edges_propagated"] <= sa["edges_propagated"]
+    assert sb["edges_checked"] <= sa["edges_checked"]
     ha, hb = sa["best_cost_history"], sb["best_cost_history"]
     assert [i for i, _ in ha] == [i for i, _ in hb]
     assert [c for _, c in ha] == [c for _, c in hb]
@@ -86,6 +96,56 @@ def test_compiled_loop_grows_the_python_loops_tree(scenario, iterations, kw):
     ref, fast = _pair(scenario, iterations, **kw)
     assert ref.tree.n > 1
     _assert_same_tree(ref, fast)
+
+
+NONLINEAR_CASES = [
+    ("unicycle", 200, dict()),  # the scenario's own planner: dr, the union bound, EKF
+    ("unicycle", 200, dict(estimator="ukf", seed=1)),
+    ("unicycle", 200, dict(mode="dr", risk_bound="face", risk_allocation="per-obstacle", seed=2)),
+    ("unicycle", 200, dict(mode="cc", near="knearest", seed=3)),
+    ("unicycle", 200, dict(mode="det", metric="euclidean", rewire=False, seed=4)),
+    ("car", 150, dict(seed=1)),
+    ("car", 100, dict(estimator="ukf", walls="risk", seed=2)),
+    ("flytrap", 120, dict(mode="dr", risk_bound="face", alpha=0.2)),
+]
+
+
+@needs_numba
+@pytest.mark.parametrize("scenario,iterations,kw", NONLINEAR_CASES,
+                         ids=[f"{c[0]}-{'-'.join(f'{k}={v}' for k, v in c[2].items())}" for c in NONLINEAR_CASES])
+def test_compiled_loop_grows_the_python_loops_tree_for_nonlinear_robots(scenario, iterations, kw):
+    """Per-edge EKF/UKF beliefs in the compiled loop: the same tree, the same covariances."""
+    from ofdr.api import resolve_options
+
+    sc = ofdr.scenarios.get(scenario)
+    opts = resolve_options(sc, iterations=iterations, **kw)
+    ref, fast = Planner(sc, opts, loop="python"), Planner(sc, opts, loop="compiled")
+    ref.run()
+    fast.run()
+    assert ref.tree.n > 10 and fast.stats.loop == "compiled"
+    _assert_same_tree(ref, fast, same_keys=False)
+
+
+@needs_numba
+def test_nonlinear_rows_in_the_store_are_each_nodes_edge_re_propagated():
+    """Every node owns its edge's rows in the compiled loop (a rewire writes them again): each
+    node's rows equal its edge propagated afresh from its parent's end, by the Python API."""
+    from ofdr.api import resolve_options
+
+    sc = ofdr.scenarios.get("unicycle")
+    pl = Planner(sc, resolve_options(sc, iterations=300, seed=1), loop="compiled")
+    pl.run()
+    t, st = pl.tree, pl.propagator.store
+    n = t.n
+    assert pl.stats.rewires_accepted > 0  # rows were written again in place
+    own = t.keys[1:n, 1:].ravel()
+    assert np.unique(own).size == own.size and own.max() < st.size  # disjoint, within the store
+    for i in range(1, n):
+        p = int(t.parent[i])
+        assert t.keys[i, 0] == t.keys[p, -1]
+        e = pl.propagator.propagate(t.means[p, -1][None], t.keys[p, -1:], t.target[i])
+        np.testing.assert_array_equal(e.means[0], t.means[i])
+        np.testing.assert_allclose(st.Pi[e.keys[0, 1:]], st.Pi[t.keys[i, 1:]], rtol=0, atol=0)
 
 
 @needs_numba

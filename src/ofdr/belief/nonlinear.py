@@ -209,14 +209,12 @@ def _quad_err(x, xs, M, ang):
     """``eᵀ M e`` with ``e = x − xs`` (the heading difference wrapped)."""
     n = x.shape[0]
     c = 0.0
+    # The heading difference is wrapped once (the same numbers as wrapping it at every use).
+    ea = wrap_angle(x[ang] - xs[ang]) if ang >= 0 else 0.0
     for i in range(n):
-        ei = x[i] - xs[i]
-        if i == ang:
-            ei = wrap_angle(ei)
+        ei = ea if i == ang else x[i] - xs[i]
         for j in range(n):
-            ej = x[j] - xs[j]
-            if j == ang:
-                ej = wrap_angle(ej)
+            ej = ea if j == ang else x[j] - xs[j]
             c += ei * M[i, j] * ej
     return c
 
@@ -228,12 +226,12 @@ def _rollout(code, fp, A, B, x0, Xref, Uref, kff, Kfb, alpha, ulo, uhi, ang, X, 
     n = x0.shape[0]
     X[0] = x0
     for t in range(T):
+        # The heading difference wrapped once per step (the same numbers as per input).
+        da = wrap_angle(X[t, ang] - Xref[t, ang]) if ang >= 0 else 0.0
         for i in range(m):
             v = Uref[t, i] + alpha * kff[t, i]
             for j in range(n):
-                d = X[t, j] - Xref[t, j]
-                if j == ang:
-                    d = wrap_angle(d)
+                d = da if j == ang else X[t, j] - Xref[t, j]
                 v += Kfb[t, i, j] * d
             U[t, i] = _clip(v, ulo[i], uhi[i])
         robot_step(code, fp, A, B, X[t], U[t], X[t + 1])
@@ -251,33 +249,49 @@ def _total_cost(X, U, xs, Q, R, QT, ang):
     return c + _quad_err(X[T], xs, QT, ang)
 
 
+class BackwardWork(NamedTuple):
+    """Scratch of :func:`_backward` (allocated once per edge: the pass runs up to 14 times)."""
+
+    Ax: np.ndarray
+    Bu: np.ndarray
+    e: np.ndarray
+    Vx: np.ndarray
+    Vxx: np.ndarray
+    Qx: np.ndarray
+    Qu: np.ndarray
+    VA: np.ndarray
+    VB: np.ndarray
+    Qxx: np.ndarray
+    Qux: np.ndarray
+    Quu: np.ndarray
+    Lc: np.ndarray
+    kf: np.ndarray
+    idx: np.ndarray
+    Qf: np.ndarray
+    Lf: np.ndarray
+    col: np.ndarray
+
+
 @njit
-def _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb):
+def backward_work(n, m):
+    """A :class:`BackwardWork` for ``n`` states and ``m`` inputs."""
+    return BackwardWork(np.empty((n, n)), np.empty((n, m)), np.empty(n), np.empty(n), np.empty((n, n)),
+                        np.empty(n), np.empty(m), np.empty((n, n)), np.empty((n, m)), np.empty((n, n)),
+                        np.empty((m, n)), np.empty((m, m)), np.zeros((m, m)), np.empty(m),
+                        np.empty(m, dtype=np.int64), np.empty((m, m)), np.zeros((m, m)), np.empty(m))
+
+
+@njit
+def _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W):
     """Gauss–Newton backward pass with clamped inputs; False if ``Q_uu`` is not positive definite.
 
-    All in plain loops over preallocated scratch (the matrices are 2-4 wide: allocation and BLAS
-    calls would cost more than the arithmetic).
+    All in plain loops over preallocated scratch ``W`` (:class:`BackwardWork`; the matrices are
+    2-4 wide: allocation and BLAS calls would cost more than the arithmetic).
     """
     T, m = U.shape
     n = X.shape[1]
-    Ax = np.empty((n, n))
-    Bu = np.empty((n, m))
-    e = np.empty(n)
-    Vx = np.empty(n)
-    Vxx = np.empty((n, n))
-    Qx = np.empty(n)
-    Qu = np.empty(m)
-    VA = np.empty((n, n))
-    VB = np.empty((n, m))
-    Qxx = np.empty((n, n))
-    Qux = np.empty((m, n))
-    Quu = np.empty((m, m))
-    Lc = np.zeros((m, m))
-    kf = np.empty(m)
-    idx = np.empty(m, dtype=np.int64)
-    Qf = np.empty((m, m))
-    Lf = np.zeros((m, m))
-    col = np.empty(m)
+    Ax, Bu, e, Vx, Vxx, Qx, Qu, VA, VB = W.Ax, W.Bu, W.e, W.Vx, W.Vxx, W.Qx, W.Qu, W.VA, W.VB
+    Qxx, Qux, Quu, Lc, kf, idx, Qf, Lf, col = W.Qxx, W.Qux, W.Quu, W.Lc, W.kf, W.idx, W.Qf, W.Lf, W.col
     for i in range(n):
         e[i] = X[T, i] - xs[i]
     if ang >= 0:
@@ -434,6 +448,7 @@ def steer_edge(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb):
     kff = np.zeros((T, m))
     Xn = np.empty((T + 1, n))
     Un = np.empty((T, m))
+    W = backward_work(n, m)
     _initial_controls(code, fp, A, B, x0, ps, ulo, uhi, U)
     Kfb[:] = 0.0
     _rollout(code, fp, A, B, x0, X, U, kff, Kfb, 0.0, ulo, uhi, ang, X, U)
@@ -442,7 +457,7 @@ def steer_edge(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb):
     it = 0
     for _ in range(ILQR_MAX_ITER):
         it += 1
-        if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb):
+        if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W):
             mu = max(1e-6, 10.0 * mu)
             continue
         accepted = False
@@ -470,8 +485,8 @@ def steer_edge(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb):
     # nominal keeps a margin from the limits, so the feedback has room).
     free_lo = np.full(m, -np.inf)
     free_hi = np.full(m, np.inf)
-    if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, 0.0, free_lo, free_hi, ang, kff, Kfb):
-        _backward(code, fp, A, B, X, U, xs, Q, R, QT, max(mu, 1e-6), free_lo, free_hi, ang, kff, Kfb)
+    if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, 0.0, free_lo, free_hi, ang, kff, Kfb, W):
+        _backward(code, fp, A, B, X, U, xs, Q, R, QT, max(mu, 1e-6), free_lo, free_hi, ang, kff, Kfb, W)
     return it
 
 

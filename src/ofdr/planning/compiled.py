@@ -3,20 +3,29 @@ choose parent, insert, rewire and subtree re-propagation over the tree's arrays.
 
 The Python loop in :mod:`ofdr.planning.planner` is the reference (and the path without numba);
 this one grows **the same tree** from the same seed (``tests/test_compiled_loop.py`` checks every
-mode, bound, allocation and scenario). It is used for the linear belief model
-(:class:`~ofdr.belief.linear.LinearPropagator`) with the ``length`` edge cost and the ``face`` or
-``union`` bound; anything else runs the Python loop.
+mode, bound, allocation and scenario, linear and nonlinear robots). It runs any belief propagator
+that offers a compiled form (``edge_kernel()``, :mod:`ofdr.belief.edge_kernels`): the linear
+model (covariances per depth, keys ``k0 + t``) and the nonlinear robots (iLQR nominal, EKF/UKF
+covariances per edge), with the ``length`` edge cost and the ``face`` or ``union`` bound;
+anything else runs the Python loop. The propagator's kind is the type of its edge kernel, so
+numba compiles one loop per kind, with no branch on a kind code inside.
 
 What differs is *how much* is computed, not what is decided:
 
-* candidate parents are checked lazily, the nearest first (the algorithm drops the sample if it
-  is infeasible), then in order of cost until the first feasible one;
-* a rewire candidate is checked only if the cost would drop;
+* the nearest candidate's edge is computed and checked first (the algorithm drops the sample if
+  it is infeasible); then only candidates whose cost-to-come does not exceed the nearest's cost
+  through it (the others come after the nearest, a feasible edge, in cost order); candidates are
+  checked lazily, in order of cost until the first feasible one;
+* a rewire candidate's edge is computed only if its cost-to-come exceeds the new node's (an edge
+  has a length >= 0), and checked only if the cost would drop;
+* per-edge covariances (EKF/UKF) are computed only for the edges that are checked; an edge is
+  checked against its own belief rows, and a node owns ``T`` rows of the store, which a rewire
+  writes again in place (so nothing needs compacting);
 * neighbours come from a grid (:mod:`ofdr.planning.grid`), not a KD-tree.
 
 The union bound's exact decisions (earlier SDPs' certificates, then an SDP) stay in Python: the
 compiled code calls :meth:`ofdr.risk.checker.RiskChecker.exact_decisions` through numba's object
-mode for the few beliefs that its screen leaves open.
+mode, with the covariances, for the few beliefs that its screen leaves open.
 
 The Python driver (:class:`CompiledLoop`) runs the compiled iterations in chunks and, between
 them, grows what a chunk may need (tree rows, covariance rows, grid cells), checks the time
@@ -761,12 +770,18 @@ def _rewire(P, S, X, new, others, n_others):
     k0 = S.keys[new, T1 - 1]
     for k in range(n_others):
         j = others[k]
+        tol0[k] = COST_RTOL * max(1.0, abs(S.cost[j]))
+        if not S.cost[j] - S.cost[new] > tol0[k]:
+            # No edge (length >= 0) from new can lower cost[j] enough: never tried, not computed.
+            ecost[k] = math.inf
+            new_cost[k] = math.inf
+            neg_gain[k] = math.inf
+            continue
         _propagate(P, S, E, k, m0, k0, S.target[j, 0], S.target[j, 1])
         _start_from_store(P, S, E, k, k0)
         ecost[k] = _length(P, E.means[k])
         new_cost[k] = S.cost[new] + ecost[k]
         neg_gain[k] = -(S.cost[j] - new_cost[k])
-        tol0[k] = COST_RTOL * max(1.0, abs(S.cost[j]))
     for k in _argsort_stable(neg_gain, n_others):
         if not -neg_gain[k] > tol0[k]:
             continue
@@ -825,16 +840,30 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
     costs = np.empty(n_cand)
     k_nearest = 0
     for a in range(n_cand):
-        c = cand[a]
-        if c == nearest:
+        if cand[a] == nearest:
             k_nearest = a
+    # The nearest first: if it is infeasible the sample is dropped and no other edge matters.
+    k0 = S.keys[nearest, T1 - 1]
+    _propagate(P, S, C, k_nearest, S.means[nearest, T1 - 1], k0, p[0], p[1])
+    _start_from_store(P, S, C, k_nearest, k0)
+    costs[k_nearest] = S.cost[nearest] + _length(P, C.means[k_nearest])
+    if not _feasible(P, S, X, C, k_nearest):
+        S.counters[C_NEAREST_INF] += 1
+        return
+    # A candidate whose cost-to-come alone exceeds the nearest's cost through it comes after the
+    # nearest (a feasible edge) in cost order, so it is never looked at: its edge is not computed.
+    bound = costs[k_nearest]
+    for a in range(n_cand):
+        if a == k_nearest:
+            continue
+        c = cand[a]
+        if S.cost[c] > bound:
+            costs[a] = math.inf
+            continue
         k0 = S.keys[c, T1 - 1]
         _propagate(P, S, C, a, S.means[c, T1 - 1], k0, p[0], p[1])
         _start_from_store(P, S, C, a, k0)
         costs[a] = S.cost[c] + _length(P, C.means[a])
-    if not _feasible(P, S, X, C, k_nearest):
-        S.counters[C_NEAREST_INF] += 1
-        return
     b = k_nearest
     for a in _argsort_stable(costs, n_cand):
         if a == k_nearest:

@@ -324,7 +324,8 @@ class Planner:
         gain = tree.cost[others] - new_cost
         open_ = chk.feasible if chk.undecided is None else chk.feasible | chk.undecided
         ok = open_ & (gain > COST_RTOL * np.maximum(1.0, np.abs(tree.cost[others])))
-        for k in np.argsort(-gain):
+        # Stable: equal gains (common for nonlinear robots) in candidate order, as the compiled loop.
+        for k in np.argsort(-gain, kind="stable"):
             if not ok[k]:
                 continue
             j = int(others[k])
