@@ -112,7 +112,8 @@ NONLINEAR_CASES = [
 
 @needs_numba
 @pytest.mark.parametrize("scenario,iterations,kw", NONLINEAR_CASES,
-                         ids=[f"{c[0]}-{'-'.join(f'{k}={v}' for k, v in c[2].items())}" for c in NONLINEAR_CASES])
+                         ids=[f"{c[0]}-{'-'.join(f'{k}={v}' for k, v in c[2].items())}"
+                              for c in NONLINEAR_CASES])
 def test_compiled_loop_grows_the_python_loops_tree_for_nonlinear_robots(scenario, iterations, kw):
     """Per-edge EKF/UKF beliefs in the compiled loop: the same tree, the same covariances."""
     from ofdr.api import resolve_options
@@ -230,11 +231,11 @@ def test_ctrl_c_during_an_sdp_ends_the_run_with_every_edge_decided():
     orig = pl.checker.exact_decisions
     calls = [0]
 
-    def interrupted(*args):
+    def interrupted(*args, **kw):
         calls[0] += 1
         if calls[0] == 40:
             raise KeyboardInterrupt
-        return orig(*args)
+        return orig(*args, **kw)
 
     pl.checker.exact_decisions = interrupted
     pl.run()

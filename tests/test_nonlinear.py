@@ -311,7 +311,7 @@ def test_ukf_and_ekf_plans_agree_to_first_order(unicycle):
 # ----------------------------------------------------------------------------- plans, files, checks
 def test_plan_exports_a_flyable_policy_and_the_reader_checks_it(uni_plan):
     res = uni_plan
-    assert res.goal_reached and res.stats["loop"] == "python"
+    assert res.goal_reached and res.stats["loop"] in ("compiled", "python")  # the same tree either way
     p = res.path
     np.testing.assert_allclose(np.einsum("tmz,tz->tm", p.K, p.mean[:-1]) + p.k, p.u_nominal, atol=1e-12)
     doc = json.loads(dumps_strict(res.to_dict()))
@@ -551,6 +551,14 @@ def test_figure_draws_headings_and_landmarks():
     assert "heading" in gids
 
 
-def test_compiled_loop_refuses_a_nonlinear_robot_with_the_reason(unicycle):
-    with pytest.raises(OptionError, match="nonlinear robots run the Python loop"):
-        Planner(unicycle, PlannerOptions(iterations=5), loop="compiled")
+def test_compiled_loop_takes_nonlinear_robots_and_refuses_a_propagator_without_a_compiled_form(unicycle):
+    from ofdr.risk._jit import HAVE_NUMBA
+
+    if HAVE_NUMBA:
+        assert Planner(unicycle, PlannerOptions(iterations=5), loop="compiled").loop == "compiled"
+
+    class NoCompiledForm(nl.NonlinearPropagator):
+        edge_kernel = None  # type: ignore[assignment]
+
+    with pytest.raises(OptionError, match="compiled loop does not support"):
+        Planner(unicycle, PlannerOptions(iterations=5), propagator=NoCompiledForm(unicycle), loop="compiled")

@@ -33,7 +33,6 @@ from typing import Any
 
 from ofdr.risk._jit import HAVE_NUMBA
 
-
 _KINDS: dict[type, tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any], bool]] = {}
 
 
@@ -43,27 +42,36 @@ def register(kind: type, nominal: Callable[..., Any], beliefs: Callable[..., Any
     _KINDS[kind] = (nominal, beliefs, rows_needed, per_edge_rows)
 
 
-def edge_nominal(kern, m0, k0, px, py, means, keys, U, K):  # type: ignore[no-untyped-def]
+def edge_nominal(kern, m0, k0, px, py, means, keys, U, K):
     """See the module doc (Python dispatch; numba specialises by the kernel's type)."""
     return _KINDS[type(kern)][0](kern, m0, k0, px, py, means, keys, U, K)
 
 
-def edge_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):  # type: ignore[no-untyped-def]
+def edge_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
     """See the module doc."""
     return _KINDS[type(kern)][1](kern, Pi0, S0, means, U, K, Pi, Sf, Lg)
 
 
-def rows_needed(kern, T, max_depth, rows):  # type: ignore[no-untyped-def]
+def rows_needed(kern, T, max_depth, rows):
     """See the module doc."""
     return _KINDS[type(kern)][2](kern, T, max_depth, rows)
 
 
-def per_edge(kern):  # type: ignore[no-untyped-def]
+def per_edge(kern):
     """See the module doc."""
     return _KINDS[type(kern)][3]
 
 
-if HAVE_NUMBA:
+_installed = False
+
+
+def install() -> None:
+    """Teach numba the seam (its ``@overload``s); called by the compiled loop's module, so that
+    importing a propagator does not import numba."""
+    global _installed
+    if _installed or not HAVE_NUMBA:
+        return
+    _installed = True
     from numba.core import types
     from numba.extending import overload
 
@@ -77,25 +85,25 @@ if HAVE_NUMBA:
                 getattr(needed, "py_func", needed), rows)
 
     @overload(edge_nominal)
-    def _ov_nominal(kern, m0, k0, px, py, means, keys, U, K):  # type: ignore[no-untyped-def]
+    def _ov_nominal(kern, m0, k0, px, py, means, keys, U, K):
         if isinstance(kern, types.BaseNamedTuple):
             return _kind_of(kern)[0]
         return None
 
     @overload(edge_beliefs)
-    def _ov_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):  # type: ignore[no-untyped-def]
+    def _ov_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
         if isinstance(kern, types.BaseNamedTuple):
             return _kind_of(kern)[1]
         return None
 
     @overload(rows_needed)
-    def _ov_rows_needed(kern, T, max_depth, rows):  # type: ignore[no-untyped-def]
+    def _ov_rows_needed(kern, T, max_depth, rows):
         if isinstance(kern, types.BaseNamedTuple):
             return _kind_of(kern)[2]
         return None
 
     @overload(per_edge)
-    def _ov_per_edge(kern):  # type: ignore[no-untyped-def]
+    def _ov_per_edge(kern):
         if isinstance(kern, types.BaseNamedTuple):
             if _kind_of(kern)[3]:
                 return lambda kern: True

@@ -36,9 +36,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ofdr.belief.edge_kernels import register as register_edge_kernel
 from ofdr.belief.kalman import kalman_update
 from ofdr.belief.linear import stationary_root
-from ofdr.belief.edge_kernels import register as register_edge_kernel
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.errors import ScenarioError
 from ofdr.problem.model import StateModel

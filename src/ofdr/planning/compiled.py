@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from ofdr.belief.edge_kernels import edge_beliefs, edge_nominal, per_edge, rows_needed
+from ofdr.belief.edge_kernels import edge_beliefs, edge_nominal, install, per_edge, rows_needed
 from ofdr.planning.grid import (
     GridArrays,
     GridIndex,
@@ -58,6 +58,7 @@ from ofdr.planning.grid import (
 from ofdr.planning.sampling import MAX_TRIES
 from ofdr.planning.tree import attach_child, detach_child
 from ofdr.risk._jit import HAVE_NUMBA, njit, numba
+from ofdr.risk.checker import MIN_SIGMA
 from ofdr.risk.kernels import (
     M_CERTIFICATE,
     M_UNDECIDED,
@@ -67,11 +68,12 @@ from ofdr.risk.kernels import (
     union_screen_between,
     union_screen_steps,
 )
-from ofdr.risk.checker import MIN_SIGMA
 from ofdr.risk.union import certificate_bound
 
 if TYPE_CHECKING:
     from ofdr.planning.planner import Planner
+
+install()  # the belief seam's overloads, before numba compiles the loop
 
 #: Relative tolerance of cost comparisons; the same as :data:`ofdr.planning.planner.COST_RTOL`.
 COST_RTOL = 1e-12
@@ -1059,11 +1061,13 @@ class CompiledLoop:
         self.stop_requested = False
         self._marked = False
 
-    def _decide(self, means: np.ndarray, covs: np.ndarray, *records: np.ndarray) -> int:
+    def _decide(self, means: np.ndarray, covs: np.ndarray, step_risk: np.ndarray, step_method: np.ndarray,
+                between_risk: np.ndarray, between_method: np.ndarray) -> int:
         if self.stop_requested:
             return -2
         try:
-            return self.planner.checker.exact_decisions(means, None, *records, covs=covs)
+            return self.planner.checker.exact_decisions(means, None, step_risk, step_method, between_risk,
+                                                        between_method, covs=covs)
         except KeyboardInterrupt:
             self.stop_requested = True
             return -2
@@ -1071,7 +1075,7 @@ class CompiledLoop:
     def _room(self, chunk: int) -> None:
         """Grow what the next iterations may need (deterministic values: never changes a result)."""
         pl = self.planner
-        tree, T = pl.tree, pl.T
+        tree = pl.tree
         n = tree.n
         tree.reserve(n + 2)
         if self._anc.shape[0] < tree.capacity:
