@@ -1,6 +1,12 @@
-"""Shared fixtures: small scenarios that plan quickly."""
+"""Shared fixtures: small scenarios that plan quickly; interrupting an ``ofdr`` subprocess."""
 
 from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,6 +14,13 @@ import pytest
 import ofdr
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.scenario import Obstacle
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist (``-n``), the tests marked slow go first (stable order otherwise): the
+    longest of them then runs beside the short ones instead of ending the run alone."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture(scope="session")
@@ -48,3 +61,34 @@ def assert_same(a, b, where: str = "") -> None:
             assert_same(x, y, f"{where}[{i}]")
     else:
         assert a == b, where
+
+
+#: How long a subprocess may take to reach its loop, or to finish after Ctrl-C (s). Generous: on a
+#: loaded machine start-up (imports, loading or compiling numba's code) can take minutes.
+DEADLINE_S = 600.0
+
+
+def interrupt_when_ready(argv: list[str], where: Path) -> tuple[int, str, str]:
+    """Run ``argv`` (an ``ofdr`` command) with ``OFDR_READY_FILE`` set, wait for the file (the loop
+    has begun), send SIGINT, and return the exit status, stdout and stderr. No fixed sleep: the
+    signal goes once the program says it is ready, however loaded the machine is."""
+    where.mkdir(parents=True, exist_ok=True)
+    ready, out, err = where / "ready", where / "stdout", where / "stderr"
+    env = {**os.environ, "OFDR_READY_FILE": str(ready)}
+    with open(out, "w") as fo, open(err, "w") as fe:  # files, not pipes: nothing can block on output
+        proc = subprocess.Popen(argv, stdout=fo, stderr=fe, text=True, env=env)
+        try:
+            deadline = time.monotonic() + DEADLINE_S
+            while not ready.exists():
+                if proc.poll() is not None:
+                    pytest.fail(f"exited with {proc.returncode} before it was ready: {err.read_text()}")
+                if time.monotonic() > deadline:
+                    pytest.fail(f"not ready after {DEADLINE_S:.0f} s: {err.read_text()}")
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGINT)
+            code = proc.wait(timeout=DEADLINE_S)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return code, out.read_text(), err.read_text()

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+from conftest import interrupt_when_ready
 
 import ofdr
 from ofdr.cli import main
@@ -70,20 +71,11 @@ def test_console_script_runs():
 
 
 def test_ctrl_c_stops_and_writes_what_was_found(tmp_path):
-    import signal
-    import time
-
     out = tmp_path / "run"
-    proc = subprocess.Popen(
+    code, _, stderr = interrupt_when_ready(
         [sys.executable, "-m", "ofdr.cli", "plan", "--mode", "det", "--iterations", "100000000",
-         "--quiet", "--no-figure", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    # Wait until planning runs (imports done), then interrupt.
-    time.sleep(4.0)
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 0, stderr
+         "--quiet", "--no-figure", "--out", str(out)], tmp_path / "proc")
+    assert code == 0, stderr
     doc = json.loads((out / "result.json").read_text())
     assert doc["interrupted"] is True and doc["iterations"] > 0
     assert "interrupted" in stderr

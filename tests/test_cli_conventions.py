@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import re
-import signal
 import subprocess
 import sys
-import time
 import types
 from pathlib import Path
 
 import pytest
+from conftest import interrupt_when_ready
 
 import ofdr.cli as cli
 from ofdr.cli import build_parser, main
@@ -202,15 +201,25 @@ def test_row_labels_show_bound_and_allocation(capsys):
     assert "planned once" in cap.err
 
 
-def test_ctrl_c_without_out_does_not_claim_to_write():
-    proc = subprocess.Popen(
+def test_ctrl_c_without_out_does_not_claim_to_write(tmp_path):
+    code, _, stderr = interrupt_when_ready(
         [sys.executable, "-m", "ofdr", "plan", "--mode", "det", "--iterations", "100000000",
-         "--quiet", "--no-figure"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    time.sleep(4.0)
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 0, stderr
+         "--quiet", "--no-figure"], tmp_path / "proc")
+    assert code == 0, stderr
     assert "interrupted" in stderr and "writing" not in stderr
     assert "nothing is written without --out" in stderr
+
+
+def test_the_ready_file_is_written_once_a_loop_runs(monkeypatch, tmp_path, capsys):
+    """``OFDR_READY_FILE``: the sign the Ctrl-C tests wait for; not written before the loop begins."""
+    import os
+
+    ready = tmp_path / "ready"
+    monkeypatch.setenv("OFDR_READY_FILE", str(ready))
+    monkeypatch.setattr(cli, "_ready", False)
+    assert main(["plan", "--iterations", "0", "--quiet", "--no-figure"]) == 2
+    assert not ready.exists()
+    # (progress is reported between chunks of iterations: a run of a few iterations may end first)
+    assert main(["plan", "--mode", "det", "--iterations", "300", "--quiet", "--no-figure"]) == 0
+    assert ready.read_text() == f"{os.getpid()}\n"
+    capsys.readouterr()

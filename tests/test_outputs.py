@@ -9,12 +9,12 @@ import os
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import DEADLINE_S
 
 import ofdr
 from ofdr import cli
@@ -232,6 +232,7 @@ def test_validate_json_names_the_plan_it_validated(small, tmp_path, capsys):
     capsys.readouterr()
 
 
+@pytest.mark.slow
 def test_concurrent_plans_into_one_directory_leave_one_run(tmp_path):
     out = tmp_path / "same"
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -249,27 +250,44 @@ def test_concurrent_plans_into_one_directory_leave_one_run(tmp_path):
 
 
 def test_overlapping_writes_are_serialised(paper, small, tmp_path, monkeypatch):
-    """Force the overlap: A's last rename waits (up to 1 s) for B to finish. With the lock B cannot
-    start its renames before A is done, so the directory ends with all of B; without it, B's set
-    would be completed and then A's result.json renamed over it."""
+    """Force the overlap: A's last rename waits until B has reached the directory's lock (which A
+    holds) or finished. With the lock B cannot start its renames before A is done, so the
+    directory ends with all of B; without it, B's set would be completed and then A's result.json
+    renamed over it. Events, not sleeps: the same interleaving however loaded the machine is."""
     other = ofdr.plan(paper, mode="det", iterations=200, seed=1)
-    b_done = threading.Event()
-    real = atomic._publish
+    a_waits, b_blocked_or_done = threading.Event(), threading.Event()
+    real_publish, real_locked = atomic._publish, atomic.locked
 
     def publish(src: Path, dst: Path) -> None:
         if dst.name == "result.json" and threading.current_thread().name == "A":
-            b_done.wait(1.0)
-        real(src, dst)
+            a_waits.set()
+            assert b_blocked_or_done.wait(DEADLINE_S)
+        real_publish(src, dst)
+
+    def locked(directory: Path) -> Any:
+        if threading.current_thread().name != "A":
+            b_blocked_or_done.set()  # B is at the lock A holds: it cannot pass it before A is done
+        return real_locked(directory)
 
     monkeypatch.setattr(atomic, "_publish", publish)
-    a = threading.Thread(target=write_result, args=(small, tmp_path, False), name="A")
+    monkeypatch.setattr(atomic, "locked", locked)
+    failed: list[BaseException] = []
+
+    def write_a() -> None:
+        try:
+            write_result(small, tmp_path, False)
+        except BaseException as err:  # reported below, in the test's thread
+            failed.append(err)
+
+    a = threading.Thread(target=write_a, name="A")
     a.start()
-    time.sleep(0.3)  # A holds the lock, waiting in its last rename
+    assert a_waits.wait(DEADLINE_S)  # A holds the lock, waiting in its last rename
     write_result(other, tmp_path, figure=False)
-    b_done.set()
-    a.join()
+    b_blocked_or_done.set()
+    a.join(DEADLINE_S)
+    assert not a.is_alive() and not failed, failed
     ids = _run_ids(tmp_path)
-    assert len(ids) == 1
+    assert ids == {other.run_id}
 
 
 # --------------------------------------------------------------------------- strict JSON everywhere

@@ -11,6 +11,7 @@ import threading
 import time
 
 import pytest
+from conftest import DEADLINE_S
 
 import ofdr
 from ofdr.cli import main
@@ -18,6 +19,7 @@ from ofdr.problem.files import dump_scenario_toml
 from ofdr.sweep.records import NONDETERMINISTIC
 
 pytest.importorskip("distributed")
+pytestmark = pytest.mark.slow  # a Dask cluster per module, sweeps in subprocesses
 
 SPEC = """
 [sweep]
@@ -80,13 +82,16 @@ def test_a_killed_worker_loses_no_run(client, spec_dir, tmp_path):
     box: dict = {}
     worker = threading.Thread(target=lambda: box.update(res=ofdr.sweep(spec, client, out=out)))
     worker.start()
-    deadline = time.monotonic() + 120
-    while not list((out / "parts").glob("*.parquet")) and time.monotonic() < deadline:
+    deadline = time.monotonic() + DEADLINE_S
+    while not list((out / "parts").glob("*.parquet")):
+        assert worker.is_alive(), "the sweep ended before it wrote a record"
+        assert time.monotonic() < deadline, f"the sweep wrote no records in {DEADLINE_S:.0f} s"
         time.sleep(0.02)
     pids = client.run(os.getpid)
     victim = sorted(pids.values())[0]
     os.kill(victim, signal.SIGKILL)
-    worker.join(timeout=180)
+    worker.join(timeout=DEADLINE_S)
+    assert not worker.is_alive(), f"the sweep did not finish in {DEADLINE_S:.0f} s after the kill"
     res = box["res"]
     assert res.complete and res.failed == 0 and len(res.records) == 24
     assert strip(res.records) == strip(ofdr.sweep(spec, out=tmp_path / "serial", workers=0).records)
@@ -102,10 +107,10 @@ def test_sigkill_of_the_sweep_then_resume(tmp_path, capsys):
     # A new session: the SIGKILL goes to the sweep and its worker processes, as when a machine dies.
     argv = [sys.executable, "-m", "ofdr", "sweep", str(spec), "--out", str(out), "--workers", "2", "--quiet"]
     proc = subprocess.Popen(argv, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + DEADLINE_S
     try:
         while len(list((out / "parts").glob("*.parquet"))) < 2 and proc.poll() is None:
-            assert time.monotonic() < deadline, "the sweep wrote no records in 120 s"
+            assert time.monotonic() < deadline, f"the sweep wrote no records in {DEADLINE_S:.0f} s"
             time.sleep(0.01)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
@@ -136,12 +141,12 @@ def test_ctrl_c_of_a_distributed_sweep_writes_what_finished(tmp_path):
     argv = [sys.executable, "-m", "ofdr", "sweep", str(spec), "--out", str(out), "--workers", "2", "--quiet"]
     proc = subprocess.Popen(argv, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + DEADLINE_S
     while not list((out / "parts").glob("*.parquet")) and proc.poll() is None:
-        assert time.monotonic() < deadline, "the sweep wrote no records in 120 s"
+        assert time.monotonic() < deadline, f"the sweep wrote no records in {DEADLINE_S:.0f} s"
         time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=120)
+    stdout, stderr = proc.communicate(timeout=DEADLINE_S)
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr
     assert "ofdr: interrupted;" in stderr and "the same command resumes" in stderr

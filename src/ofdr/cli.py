@@ -254,6 +254,25 @@ class _Stopper:
         signal.signal(signal.SIGINT, self._old)
 
 
+_ready = False
+
+
+def _mark_ready() -> None:
+    """Create the file ``$OFDR_READY_FILE`` names (if set), once per process, at the first progress
+    report of a loop: set-up is over and Ctrl-C now stops cleanly. Tests wait for it (no sleeps)."""
+    global _ready
+    import os
+
+    path = os.environ.get("OFDR_READY_FILE")
+    if _ready or not path:
+        return
+    _ready = True
+    try:
+        Path(path).write_text(f"{os.getpid()}\n")
+    except OSError as err:
+        print(f"ofdr: warning: OFDR_READY_FILE: cannot write {path!r} ({err.strerror})", file=sys.stderr)
+
+
 def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "") -> Any:
     from tqdm import tqdm
 
@@ -270,6 +289,7 @@ def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "")
     ) as bar:
         def progress(it: int, pl: Planner) -> bool:
             bar.update(it - bar.n)
+            _mark_ready()
             return stopper.stop
 
         planner.run(progress=progress)
@@ -470,7 +490,8 @@ def _validate_one(source: Any, families: list[Any], samples: int, seed: int, qui
     from ofdr.results.schema import load_plan
 
     plan = load_plan(source)
-    report = validate(plan, families, samples=samples, seed=seed, quiet=quiet, force=force)
+    report = validate(plan, families, samples=samples, seed=seed, quiet=quiet, force=force,
+                      progress=lambda *_: _mark_ready())
     for note in report.notes:
         print(f"ofdr: note: {note}", file=sys.stderr)
     if report.interrupted:
@@ -599,6 +620,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                                      unit="ep", leave=False, file=sys.stderr) as bar:
         def progress(done: int, total: int) -> bool:
             bar.update(done - bar.n)
+            _mark_ready()
             return stopper.stop
 
         res = fly(scenario, initial.options, initial, settings, trace=trace, progress=progress)
