@@ -260,6 +260,7 @@ def test_no_compiled_loop_when_numbas_jit_is_disabled(monkeypatch):
 
 
 @needs_numba
+@pytest.mark.xdist_group("compile-marker")  # both delete the marker: one worker
 def test_a_compiled_run_writes_the_marker_and_off_starts_nothing(monkeypatch):
     marker = compiled._marker()
     marker.unlink(missing_ok=True)
@@ -271,6 +272,7 @@ def test_a_compiled_run_writes_the_marker_and_off_starts_nothing(monkeypatch):
 
 
 @needs_numba
+@pytest.mark.xdist_group("compile-marker")  # both delete the marker: one worker
 def test_background_compile_writes_the_marker():
     """The first-use compilation runs in a detached process (one at a time) and leaves the
     marker that makes later planners take the compiled loop."""

@@ -31,7 +31,10 @@ def test_golden_covers_the_judged_cases():
     assert [r["case"] for r in RECORDS] == make_golden.cases()
 
 
-@pytest.mark.parametrize("rec", RECORDS, ids=_id)
+# The polytope bound runs the Python loop (no compiled polytope check): seconds per case.
+@pytest.mark.parametrize("rec", [pytest.param(r, id=_id(r), marks=pytest.mark.slow)
+                                 if r["case"].get("risk_bound") == "polytope" else pytest.param(r, id=_id(r))
+                                 for r in RECORDS])
 def test_same_tree_and_path(rec):
     got = make_golden.record(rec["case"])
     assert got["n_nodes"] == rec["n_nodes"]

@@ -164,6 +164,7 @@ def test_planning_ukf_equals_filterpy_unscented_kalman_filter(name):
         P = st.S[k].copy()
 
 
+@pytest.mark.slow
 def test_online_filter_equals_filterpy_on_a_noisy_rollout(uni_plan):
     """The Monte Carlo's EKF (Jacobians at the estimate, angle-wrapped innovations) step by step."""
     res = uni_plan
@@ -417,6 +418,7 @@ def test_bad_nonlinear_scenarios_name_the_field(edit, match):
         scenario_from_dict(d, "test")
 
 
+@pytest.mark.slow
 def test_bicycle_steering_limit_and_stationary_root_are_checked():
     d = _toml_dict("car")
     d["robot"]["delta_max"] = 1.5
@@ -435,6 +437,7 @@ def test_lqg_cost_is_refused_for_a_nonlinear_robot(unicycle):
 
 
 # ----------------------------------------------------------------------------- validate and run
+@pytest.mark.slow
 def test_validate_flies_the_nonlinear_truth_with_the_online_filter(uni_plan):
     """``validate``'s rollouts (the flight pieces: NonlinearDynamics, OnlineNonlinearFilter,
     SaturatedPolicy) equal the combined kernel fed the same noise, and the report carries the
@@ -472,6 +475,7 @@ def test_validate_flies_the_nonlinear_truth_with_the_online_filter(uni_plan):
     assert "moment_error" in rep.to_dict()["families"]["gaussian"]
 
 
+@pytest.mark.slow
 def test_run_flies_a_nonlinear_robot_and_replans_from_its_belief():
     res = ofdr.run("unicycle", episodes=2, replan="edge", replan_iterations=150, noise="gaussian",
                    iterations=600, seed=3, trace=0)
@@ -484,6 +488,7 @@ def test_run_flies_a_nonlinear_robot_and_replans_from_its_belief():
     np.testing.assert_array_equal(again.episodes[0].positions, ep.positions)  # reproducible
 
 
+@pytest.mark.slow
 def test_run_with_zero_noise_follows_the_nonlinear_plan():
     res = ofdr.run("unicycle", episodes=1, replan="never", noise="none", iterations=600, seed=1, trace=0)
     ep, path = res.episodes[0], res.initial.path
@@ -526,6 +531,7 @@ def test_edited_nonlinear_plans_are_refused(uni_plan, edit, match):
         plan_from_document(doc)
 
 
+@pytest.mark.slow
 def test_ukf_plan_is_re_derived_by_the_reader():
     res = ofdr.plan("unicycle", iterations=300, seed=1, estimator="ukf")
     doc = json.loads(dumps_strict(res.to_dict()))
@@ -535,6 +541,7 @@ def test_ukf_plan_is_re_derived_by_the_reader():
     np.testing.assert_allclose(L, pf.L, rtol=0, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_figure_draws_headings_and_landmarks():
     import matplotlib
 

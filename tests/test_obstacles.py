@@ -99,6 +99,7 @@ def test_unmeasured_random_walk_uncertainty_grows_linearly_and_planner_keeps_awa
     assert feas[0] and not feas[-1], feas
 
 
+@pytest.mark.slow
 def test_crossing_plan_within_bound_under_every_family():
     sc = ofdr.scenarios.crossing()
     res = ofdr.plan(sc, mode="dr", iterations=1200, seed=0)

@@ -43,6 +43,7 @@ def uncertain():
     return res
 
 
+@pytest.mark.slow
 def test_importing_and_drawing_leave_the_users_backend_alone(tmp_path):
     code = textwrap.dedent(f"""
         import sys, matplotlib

@@ -64,6 +64,7 @@ class PerEdgeLinearPropagator:
                 np.einsum("tmk,nk->ntm", self.Fp, np.broadcast_to(targets, (N, 2))))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario,mode,kw", [
     ("paper", "cc", {}),
     ("paper", "dr", {"risk_allocation": "per-obstacle", "edge_cost": "lqg"}),

@@ -86,6 +86,7 @@ def test_segment_test_against_dense_sampling():
     assert checked > 300
 
 
+@pytest.mark.slow
 def test_segment_polygon_distance_against_dense_sampling():
     rng = np.random.default_rng(8)
     poly = ConvexPolygon.from_vertices([[0, 0], [1, 0], [1.3, 0.8], [0.2, 1.0]])

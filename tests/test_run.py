@@ -168,6 +168,7 @@ def test_old_plan_kept_when_no_replan_is_found(crossing_plan):
     assert same >= 1
 
 
+@pytest.mark.slow
 def test_files_summary_and_gif_frames(crossing_plan, tmp_path):
     from PIL import Image
 

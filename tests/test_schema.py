@@ -133,6 +133,7 @@ def _leaf_path(v: Any, key: str) -> str:
     return key
 
 
+@pytest.mark.slow
 def test_every_wrong_type_is_named(doc):
     n = 0
     for key, v in _keys(doc):

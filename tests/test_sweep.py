@@ -169,6 +169,7 @@ def test_planner_arena_database(serial):
     con.close()
 
 
+@pytest.mark.slow
 def test_a_failing_run_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch, capsys):
     real = ofdr.plan
 
@@ -203,6 +204,7 @@ def test_a_failing_run_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch, 
     assert (again.previous, again.ran, again.failed) == (10, 2, 0)
 
 
+@pytest.mark.slow
 def test_resume_does_not_redo_finished_runs_and_a_changed_spec_needs_force(tmp_path, monkeypatch, capsys):
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC.replace("seeds = 3", "seeds = 2").replace("alpha = [0.05, 0.1]", "alpha = 0.05"))

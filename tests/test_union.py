@@ -256,6 +256,7 @@ def _close_layout(rng, n_obs):
             return mean, cov, obstacles, U
 
 
+@pytest.mark.slow
 def test_primal_lp_reaches_sdp_from_below():
     rng = np.random.default_rng(6)
     gaps = []
@@ -357,6 +358,7 @@ def test_cheap_bounds_are_valid_and_slab_is_exact():
     assert np.median(ratios) < 1.2
 
 
+@pytest.mark.slow
 def test_decide_union_agrees_with_sdp():
     rng = np.random.default_rng(10)
     methods = {}
@@ -420,6 +422,7 @@ def _reference_code(cb, alpha):
     return -1
 
 
+@pytest.mark.slow
 def test_screen_matches_numpy_reference():
     rng = np.random.default_rng(13)
     seen = set()

@@ -40,6 +40,7 @@ def test_union_is_the_default_of_dr_and_reaches_the_goal(union_plan):
     assert pl.checker.sdp_solves > 0 and pl.checker.certified > 0
 
 
+@pytest.mark.slow
 def test_every_path_step_is_within_alpha_by_an_independent_sdp(union_plan):
     """Re-check every exported step with a cvxpy formulation of the SDP in position coordinates."""
     pl, res = union_plan
@@ -56,6 +57,7 @@ def test_every_path_step_is_within_alpha_by_an_independent_sdp(union_plan):
     assert worst > 0.5 * ALPHA, "the path must come near its budget for this test to mean anything"
 
 
+@pytest.mark.slow
 def test_between_steps_against_dense_sampling(union_plan):
     """The rule (3 interpolated beliefs per segment) against 15 per segment, exact SDP values."""
     pl, res = union_plan
