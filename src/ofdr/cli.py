@@ -1,5 +1,8 @@
 """Command-line interface: ``ofdr plan``, ``compare``, ``validate``, ``run``, ``sweep``, ``scenarios``.
 
+Heavy modules (the planner, numba, scipy, matplotlib) are imported by the commands that use them,
+so that ``ofdr --help`` and ``ofdr scenarios`` start quickly.
+
 Conventions shared by every command:
 
 * every planner option (every field of :class:`~ofdr.options.PlannerOptions`) is a flag of
@@ -254,9 +257,31 @@ class _Stopper:
         signal.signal(signal.SIGINT, self._old)
 
 
-def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "") -> Any:
+class _NoBar:
+    """What the commands use of a tqdm bar, doing nothing (tqdm is not imported when not shown)."""
+
+    n = 0
+
+    def __enter__(self) -> _NoBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def update(self, k: int) -> None:
+        self.n += k
+
+
+def _bar(show: bool, **kwargs: Any) -> Any:
+    """A tqdm progress bar on stderr, or (not shown) a :class:`_NoBar`."""
+    if not show:
+        return _NoBar()
     from tqdm import tqdm
 
+    return tqdm(leave=False, file=sys.stderr, **kwargs)
+
+
+def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "") -> Any:
     from ofdr.api import resolve_options
     from ofdr.planning.planner import Planner
     from ofdr.results.result import build_result
@@ -264,10 +289,8 @@ def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "")
     options = resolve_options(scenario, **opts)
     planner = Planner(scenario, options)
     show = not quiet and sys.stderr.isatty()
-    with _Stopper() as stopper, tqdm(
-        total=options.iterations, disable=not show, desc=label or options.mode,
-        unit="it", leave=False, file=sys.stderr,
-    ) as bar:
+    with _Stopper() as stopper, _bar(show, total=options.iterations, desc=label or options.mode,
+                                     unit="it") as bar:
         def progress(it: int, pl: Planner) -> bool:
             bar.update(it - bar.n)
             return stopper.stop
@@ -592,11 +615,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if initial.path is None:
         raise RunError(f"initial plan: no path to the goal ({' '.join(initial.message.split())}); "
                        "nothing to fly: plan longer (--iterations) or change the scenario")
-    from tqdm import tqdm
-
     show = not args.quiet and sys.stderr.isatty()
-    with _Stopper() as stopper, tqdm(total=settings.episodes, disable=not show, desc="episodes",
-                                     unit="ep", leave=False, file=sys.stderr) as bar:
+    with _Stopper() as stopper, _bar(show, total=settings.episodes, desc="episodes", unit="ep") as bar:
         def progress(done: int, total: int) -> bool:
             bar.update(done - bar.n)
             return stopper.stop

@@ -2,37 +2,131 @@
 
 Setting the environment variable ``OFDR_DISABLE_NUMBA=1`` makes ofdr behave as if numba were not
 installed (the numpy reference everywhere); CI runs the test suite both ways.
+
+numba is imported on first use, not here: importing it costs 0.5-1 s (several seconds on a busy
+machine), so ``import ofdr``, ``ofdr --help`` and ``ofdr scenarios`` must not. :func:`njit`
+therefore returns a :class:`LazyDispatcher`, which builds numba's dispatcher (importing numba) the
+first time the function is called, compiled into a caller, or asked for a dispatcher attribute
+(``signatures``, ``_cache``, ...). ``numba`` (this module's attribute, as ``from ofdr.risk._jit
+import numba``) imports numba when it is asked for. ``HAVE_NUMBA`` says whether numba is installed
+(found, not imported): an installed numba that fails to import now fails at the first compiled call
+instead of being ignored.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import threading
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-numba: Any
-try:  # pragma: no cover - exercised where numba is installed
+
+def _numba_wanted() -> bool:
     if os.environ.get("OFDR_DISABLE_NUMBA", "") not in ("", "0"):
-        raise ImportError("disabled by OFDR_DISABLE_NUMBA")
+        return False  # disabled by OFDR_DISABLE_NUMBA
+    try:
+        return importlib.util.find_spec("numba") is not None  # found, not imported
+    except (ImportError, ValueError):  # pragma: no cover - a broken install
+        return False
+
+
+HAVE_NUMBA = _numba_wanted()
+_LOCK = threading.Lock()  # one dispatcher per function, also when threads race to the first call
+
+
+def _numba() -> Any:
+    """The numba module (imported now if it was not yet)."""
     import numba
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    numba = None
-    HAVE_NUMBA = False
+    return numba
 
 
-def njit(f: F) -> F:
-    """Compile ``f`` with numba (cached on disk) when available; plain Python otherwise.
+def _dispatcher(f: Callable[..., Any]) -> Any:
+    """numba's dispatcher of ``f`` (compiled lazily by numba, cached on disk).
 
     Without a writable cache location (a read-only install and no writable home) numba refuses
     ``cache=True``; the function is then compiled per process instead.
     """
+    numba = _numba()
+    try:
+        return numba.njit(cache=True, fastmath=False)(f)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return numba.njit(cache=False, fastmath=False)(f)
+
+
+class LazyDispatcher:
+    """A numba-compiled function whose dispatcher (and numba) is created on first use.
+
+    Called, it calls the dispatcher; any other attribute (``signatures``, ``_cache``,
+    ``_numba_type_``, by which numba types it as a global of a function being compiled) is the
+    dispatcher's. ``py_func`` is the Python function (without importing numba).
+    """
+
+    __slots__ = ("py_func", "_disp", "__dict__", "__weakref__")
+
+    def __init__(self, f: Callable[..., Any]) -> None:
+        self.py_func = f
+        self._disp: Any = None
+        for name in ("__module__", "__name__", "__qualname__", "__doc__"):
+            setattr(self, name, getattr(f, name, None))
+        self.__wrapped__ = f
+
+    def dispatcher(self) -> Any:
+        """numba's dispatcher (created, and numba imported, on the first request)."""
+        d = self._disp
+        if d is None:
+            with _LOCK:
+                if self._disp is None:
+                    self._disp = _dispatcher(self.py_func)
+                d = self._disp
+        return d
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        d = self._disp
+        if d is None:
+            d = self.dispatcher()
+        return d(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") and name.endswith("__"):  # copy, pickle and friends: not a dispatcher's
+            raise AttributeError(name)
+        return getattr(self.dispatcher(), name)
+
+    def __reduce__(self) -> tuple[Any, tuple[str, str]]:
+        return _by_name, (self.py_func.__module__, self.py_func.__qualname__)
+
+    def __repr__(self) -> str:
+        state = "not loaded" if self._disp is None else "loaded"
+        return f"<ofdr lazy numba function {self.py_func.__module__}.{self.py_func.__qualname__} ({state})>"
+
+
+def _by_name(module: str, qualname: str) -> Any:
+    """Unpickle a :class:`LazyDispatcher`: the module's attribute of that name."""
+    obj: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def njit(f: F) -> F:
+    """Compile ``f`` with numba (cached on disk, on first use) when available; plain Python otherwise."""
     if HAVE_NUMBA:
-        try:
-            return numba.njit(cache=True, fastmath=False)(f)
-        except RuntimeError:  # "cannot cache function ...: no locator available"
-            return numba.njit(cache=False, fastmath=False)(f)
+        return cast(F, LazyDispatcher(f))
     return f
+
+
+def loaded() -> bool:
+    """Whether numba has been imported into this process."""
+    import sys
+
+    return "numba" in sys.modules
+
+
+def __getattr__(name: str) -> Any:
+    """``numba``: the module, imported on first request (None without numba)."""
+    if name == "numba":
+        return _numba() if HAVE_NUMBA else None
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
