@@ -19,6 +19,8 @@ sys.path.insert(0, str(GOLDEN))
 import make_golden  # noqa: E402
 import make_golden_nonlinear  # noqa: E402
 
+from ofdr.risk._jit import HAVE_NUMBA  # noqa: E402
+
 RECORDS = json.loads((GOLDEN / "plans.json").read_text())
 #: Nonlinear robots (unicycle, car, flytrap; EKF and UKF), recorded on 989679d before the loop
 #: redesign of issue 19, when only the Python loop planned them.
@@ -45,6 +47,7 @@ def _nl_id(rec: dict) -> str:
     return f"{c['scenario']}-{c['estimator']}-{c['seed']}"
 
 
+@pytest.mark.skipif(not HAVE_NUMBA, reason="nonlinear kernels as plain Python: minutes per case")
 @pytest.mark.parametrize("rec", NONLINEAR, ids=_nl_id)
 def test_nonlinear_same_tree_and_path(rec):
     test_same_tree_and_path(rec)
