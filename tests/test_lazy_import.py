@@ -85,3 +85,50 @@ def test_compiled_functions_are_lazy_until_used():
         assert "numba" in sys.modules and f.signatures  # compiled (or loaded from the cache) on use
         assert pickle.loads(pickle.dumps(f)) is f
         assert "path_length_kernel" in repr(f) and "loaded" in repr(f)
+
+
+def _readme_names() -> tuple[list[str], list[str]]:
+    """The dotted ``ofdr.…`` names the README mentions, and the error classes its Library section
+    lists as importable from ``ofdr`` (written there without the prefix)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    dotted = sorted(set(re.findall(r"\bofdr(?:\.[A-Za-z_]\w*)+", text)))
+    m = re.search(r"Errors are `ofdr\.OfdrError`[^:]*subclasses: ([^.]*)\.", text)
+    assert m, "the README's list of error classes moved; update this test"
+    errors = re.findall(r"`(\w+)`", m.group(1))
+    return dotted, errors
+
+
+def test_every_name_the_readme_imports_from_ofdr_resolves():
+    """Every ``ofdr.X[.Y…]`` of the README resolves (attributes, or submodules imported on the way),
+    every error class it lists is an attribute of ``ofdr`` and an ``OfdrError``; and none of the
+    top-level ones loads numba (checked in a fresh process)."""
+    import importlib
+
+    import ofdr
+
+    dotted, errors = _readme_names()
+    assert "ofdr.OfdrError" in dotted and "OutputError" in errors  # the parse found what it should
+    for name in dotted:
+        parts = name.split(".")
+        obj: object = ofdr
+        for i, part in enumerate(parts[1:], start=2):
+            try:
+                obj = getattr(obj, part)
+            except AttributeError:
+                obj = importlib.import_module(".".join(parts[:i]))
+        assert obj is not None, name
+    for name in errors:
+        cls = getattr(ofdr, name)
+        assert isinstance(cls, type) and issubclass(cls, ofdr.OfdrError), name
+        assert name in ofdr.__all__, name
+    # The README's top-level names that are not subpackages are public (in __all__); the error
+    # classes import without numba (a script that only catches them stays light).
+    top = {n.split(".")[1] for n in dotted} | set(errors)
+    subpackages = {"belief", "montecarlo", "planning", "plotting", "results"}
+    assert top - subpackages <= set(ofdr.__all__), top - subpackages - set(ofdr.__all__)
+    code = (f"import sys\nfrom ofdr import {', '.join(errors)}\n"
+            "print(' '.join(m for m in ('numba', 'llvmlite', 'scipy') if m in sys.modules))")
+    assert _loaded(code) == []

@@ -14,7 +14,7 @@ __version__ = "0.1.0"
 if TYPE_CHECKING:
     from ofdr import run, sweep  # packages; callable: ofdr.run(...), ofdr.sweep(spec, out=...)
     from ofdr.api import plan
-    from ofdr.errors import OfdrError, OptionError, ResultFileError, ScenarioError
+    from ofdr.errors import OfdrError, OptionError, OutputError, ResultFileError, ScenarioError
     from ofdr.options import PlannerOptions
     from ofdr.problem import builtin as scenarios
     from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
@@ -35,6 +35,7 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "OptionError": ("ofdr.errors", "OptionError"),
     "ScenarioError": ("ofdr.errors", "ScenarioError"),
     "ResultFileError": ("ofdr.errors", "ResultFileError"),
+    "OutputError": ("ofdr.errors", "OutputError"),
     "sweep": ("ofdr.sweep", None),
     "run": ("ofdr.run", None),
 }
@@ -42,7 +43,7 @@ _LAZY: dict[str, tuple[str, str | None]] = {
 __all__ = [
     "__version__", "plan", "PlannerOptions", "PlanResult", "PathData", "Scenario", "RobotModel",
     "Controller", "Obstacle", "scenarios", "OfdrError", "OptionError", "ScenarioError",
-    "ResultFileError", "sweep", "run",
+    "ResultFileError", "OutputError", "sweep", "run",
 ]
 
 
