@@ -23,6 +23,13 @@ PAPER_OBSTACLES = (
 )
 
 
+def _decimal(x: object) -> np.ndarray:
+    """Computed entries as the decimals they stand for (``0.1**2 / 2`` is 0.005000000000000001 in
+    binary; the scenario means 0.005): 12 significant digits, so that ``ofdr scenarios --dump``
+    writes what the scenario defines and the file reads back to the same numbers."""
+    return np.vectorize(lambda v: float(f"{v:.12g}"), otypes=[float])(np.asarray(x, dtype=float))
+
+
 def double_integrator(dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Planar double integrator, state ``[px, py, vx, vy]``, input 2-D force (unit mass).
 
@@ -33,7 +40,7 @@ def double_integrator(dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """
     A = np.eye(4)
     A[0, 2] = A[1, 3] = dt
-    B = np.array([[dt**2 / 2, 0], [0, dt**2 / 2], [dt, 0], [0, dt]])
+    B = _decimal([[dt**2 / 2, 0], [0, dt**2 / 2], [dt, 0], [0, dt]])
     return A, B
 
 
@@ -105,8 +112,8 @@ def paper_uncertain(position_std: float = 0.03, sensor_std: float = 0.02) -> Sce
         shape = ConvexPolygon.rect(-w / 2, -h / 2, w, h, name=f"O{i + 1}")
         obstacles.append(Obstacle(
             shape, f"O{i + 1}", kind="estimated", motion="static",
-            mean=np.array([x + w / 2, y + h / 2]), cov=position_std**2 * np.eye(2),
-            sensor="relative", sensor_cov=sensor_std**2 * np.eye(2),
+            mean=_decimal([x + w / 2, y + h / 2]), cov=_decimal(position_std**2 * np.eye(2)),
+            sensor="relative", sensor_cov=_decimal(sensor_std**2 * np.eye(2)),
         ))
     return base.replace(
         name="paper-uncertain",
@@ -126,7 +133,8 @@ def crossing() -> Scenario:
     cart = Obstacle(
         ConvexPolygon.rect(-0.2, -0.2, 0.4, 0.4, name="cart"), "cart", kind="estimated",
         motion="constant-velocity", mean=np.array([-1.3, 1.0, 0.35, 0.0]),
-        cov=np.diag([0.02**2, 0.02**2, 0.01**2, 0.01**2]), process_cov=0.05**2 * np.eye(2),
+        cov=_decimal(np.diag([0.02**2, 0.02**2, 0.01**2, 0.01**2])),
+        process_cov=_decimal(0.05**2 * np.eye(2)),
         sensor="none",
     )
     return base.replace(

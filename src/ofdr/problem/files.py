@@ -305,11 +305,118 @@ def load_scenario_file(path: str | Path) -> Scenario:
     return scenario_from_dict(data, source=f"scenario file {p}")
 
 
-def dump_scenario_toml(scenario: Scenario) -> str:
-    """The scenario as TOML text that :func:`load_scenario_file` reads back."""
+def _float_text(x: float) -> str:
+    """The shortest decimal that reads back as ``x`` (Python's ``repr``), in TOML's spelling."""
+    if x != x:
+        return "nan"
+    if x in (float("inf"), float("-inf")):
+        return "inf" if x > 0 else "-inf"
+    return repr(float(x))
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _inline(v: Any) -> str:
+    """A TOML value on one line (numbers shortest round-trip, strings and the rest as tomli-w writes them)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return _float_text(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_inline(x) for x in v) + "]"
     import tomli_w
 
+    return tomli_w.dumps({"v": v})[len("v = "):].rstrip("\n")
+
+
+def _value(v: Any) -> str:
+    """A TOML value: a matrix (a list of several lists of numbers) one row per line, else inline."""
+    if (isinstance(v, list) and len(v) > 1
+            and all(isinstance(r, list) and all(_is_number(x) for x in r) for r in v)):
+        return "[\n" + "".join(f"    {_inline(r)},\n" for r in v) + "]"
+    return _inline(v)
+
+
+def _is_table_list(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def _key(k: str) -> str:
+    import re
+
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _inline(k)
+
+
+def _table_text(d: dict[str, Any], path: tuple[str, ...]) -> list[str]:
+    """Lines of a table's plain keys, then its sub-tables and arrays of tables."""
+    lines = [f"{_key(k)} = {_value(v)}" for k, v in d.items()
+             if not isinstance(v, dict) and not _is_table_list(v)]
+    for k, v in d.items():
+        sub = (*path, _key(k))
+        if isinstance(v, dict):
+            lines += ["", f"[{'.'.join(sub)}]", *_table_text(v, sub)]
+        elif _is_table_list(v):
+            for item in v:
+                lines += ["", f"[[{'.'.join(sub)}]]", *_table_text(item, sub)]
+    return lines
+
+
+def _shortest_sum_term(base: float, end: float) -> float:
+    """The shortest decimal ``t`` with ``base + t == end`` exactly (``end - base`` if none is shorter)."""
+    diff = end - base
+    for digits in range(1, 18):
+        t = float(f"{diff:.{digits}g}")
+        if base + t == end:
+            return t
+    return diff
+
+
+def _region_form(vertices: list[list[float]], form: str) -> dict[str, list[float]] | None:
+    """An axis-aligned rectangle as ``box = [xmin, xmax, ymin, ymax]`` or ``rect = [x, y, w, h]``,
+    the numbers chosen so that the loader rebuilds exactly these vertices; None if it cannot."""
+    v = np.asarray(vertices, dtype=float)
+    if v.shape != (4, 2):
+        return None
+    (x0, y0), (x1, _), (_, y1) = v[0], v[1], v[2]
+    if not np.array_equal(v, np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])):
+        return None
+    try:
+        if form == "box":
+            numbers = [float(x0), float(x1), float(y0), float(y1)]
+            poly = ConvexPolygon.box(*numbers)
+        else:
+            numbers = [float(x0), float(y0), _shortest_sum_term(x0, x1), _shortest_sum_term(y0, y1)]
+            poly = ConvexPolygon.rect(*numbers)
+    except ScenarioError:
+        return None
+    return {form: numbers} if np.array_equal(poly.vertices, v) else None
+
+
+def _with_region_form(d: dict[str, Any], form: str) -> dict[str, Any]:
+    """``d`` with its ``vertices`` written as a box or rect in the same place, where that is exact."""
+    short = _region_form(d["vertices"], form) if "vertices" in d else None
+    if short is None:
+        return d
+    return {**{(form if k == "vertices" else k): (short[form] if k == "vertices" else v)
+               for k, v in d.items()}}
+
+
+def dump_scenario_toml(scenario: Scenario) -> str:
+    """The scenario as TOML text that :func:`load_scenario_file` reads back to the same scenario.
+
+    Written for editing: a matrix one row per line, every number the shortest decimal that reads
+    back as the same float (Python's ``repr``), an axis-aligned workspace or goal as ``box`` and an
+    axis-aligned obstacle as ``rect`` (with the shortest width and height that rebuild the same
+    vertices exactly), other polygons by their vertices.
+    """
     d = scenario.to_dict()
     # TOML has no null: an option set to None (no limit) is written as the string "none".
     d["planner"] = {k: ("none" if v is None else v) for k, v in d["planner"].items()}
-    return tomli_w.dumps(d)
+    for region in ("workspace", "goal"):
+        d[region] = _with_region_form(d[region], "box")
+    d["obstacles"] = [_with_region_form(ob, "rect") for ob in d["obstacles"]]
+    return "\n".join(_table_text(d, ())).lstrip("\n") + "\n"
