@@ -387,10 +387,10 @@ def _region_form(vertices: list[list[float]], form: str) -> dict[str, list[float
     try:
         if form == "box":
             numbers = [float(x0), float(x1), float(y0), float(y1)]
-            poly = ConvexPolygon.box(*numbers)
+            poly = ConvexPolygon.box(numbers[0], numbers[1], numbers[2], numbers[3])
         else:
             numbers = [float(x0), float(y0), _shortest_sum_term(x0, x1), _shortest_sum_term(y0, y1)]
-            poly = ConvexPolygon.rect(*numbers)
+            poly = ConvexPolygon.rect(numbers[0], numbers[1], numbers[2], numbers[3])
     except ScenarioError:
         return None
     return {form: numbers} if np.array_equal(poly.vertices, v) else None
