@@ -168,6 +168,46 @@ def test_old_plan_kept_when_no_replan_is_found(crossing_plan):
     assert same >= 1
 
 
+def test_replans_that_keep_the_old_plan_say_why(crossing_plan):
+    """Each replan outcome carries the reason the code knows; the summary counts them per reason
+    and the note names them (the old plan kept without a word was issue 22, item 12)."""
+    from ofdr.run.core import kept_old_note
+    from ofdr.run.replan import KEPT_OLD_REASONS, replan
+
+    sc, model, opts = crossing_plan.scenario, crossing_plan.model, crossing_plan.options
+    root_mean, root_cov = crossing_plan.path.mean[0], crossing_plan.root_cov
+    kw = {"seed": 0, "budget": None}
+    ok = replan(sc, model, opts, root_mean, root_cov, 0, iterations=ITER, **kw)
+    assert ok.found and ok.reason == ""
+    one = replan(sc, model, opts, root_mean, root_cov, 0, iterations=1, **kw)
+    assert not one.found and one.reason in ("no-edge-from-root", "goal-not-reached")
+    inside = root_mean.copy()
+    inside[list(model.position_index)] = [10.0, 10.0]  # the estimate outside the workspace
+    bad = replan(sc, model, opts, inside, root_cov, 3, iterations=10, **kw)
+    assert not bad.found and bad.reason == "invalid-belief" and bad.message
+    wide = root_cov.copy()
+    pos = list(model.position_index)
+    wide[np.ix_(pos, pos)] += 0.25 * np.eye(2)  # 0.5 m position std near the cart's lane
+    risky = replan(sc, model, opts, root_mean, wide, 3, iterations=10, **kw)
+    assert not risky.found and risky.reason == "root-infeasible", risky.message
+    assert {one.reason, bad.reason, risky.reason} <= set(KEPT_OLD_REASONS)
+
+    res = _fly(crossing_plan, episodes=2, seed=2, replan="every:3", replan_iterations=1, trace=None)
+    rp = [r for e in res.episodes for r in e.replans]
+    s = res.summary()
+    assert s["replans_kept_old"] == sum(not r["found"] for r in rp) > 0
+    by = s["replans_kept_old_by_reason"]
+    assert sum(by.values()) == s["replans_kept_old"]
+    for reason in by:
+        assert by[reason] == sum(not r["found"] and r["reason"] == reason for r in rp)
+    note = res.kept_old_note()
+    total = len(rp)
+    assert note.startswith(f"{s['replans_kept_old']} of {total} replans (")
+    for reason, n in by.items():
+        assert f"{n} {reason} ({KEPT_OLD_REASONS[reason]})" in note
+    assert kept_old_note({"replans_kept_old": 0, "replans_found": 5}) == ""
+
+
 @pytest.mark.slow
 def test_files_summary_and_gif_frames(crossing_plan, tmp_path):
     from PIL import Image

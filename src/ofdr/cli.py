@@ -645,6 +645,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         res = fly(scenario, initial.options, initial, settings, trace=trace, progress=progress)
     _print_table([_run_row(res)])
+    if res.kept_old_note():
+        print(res.kept_old_note())
     if res.interrupted:
         print(f"ofdr: interrupted; {len(res.episodes)} of {settings.episodes} episodes finished"
               + ("; writing them" if args.out else " (nothing is written without --out)"), file=sys.stderr)

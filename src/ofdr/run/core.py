@@ -23,6 +23,36 @@ from ofdr.run.settings import RunSettings
 RUN_TABLE = "run"
 
 
+def kept_old_by_reason(replans: list[dict[str, Any]]) -> dict[str, int]:
+    """How many replans kept the old plan, per reason (:data:`~ofdr.run.replan.KEPT_OLD_REASONS`
+    order; reasons that did not occur left out; ``unknown`` for records without one)."""
+    from ofdr.run.replan import KEPT_OLD_REASONS
+
+    counts: dict[str, int] = {}
+    for r in replans:
+        if not r["found"]:
+            key = r.get("reason") or "unknown"
+            counts[key] = counts.get(key, 0) + 1
+    order = [*KEPT_OLD_REASONS, "unknown"]
+    return {k: counts[k] for k in sorted(counts, key=lambda k: order.index(k) if k in order else len(order))}
+
+
+def kept_old_note(summary: Mapping[str, Any]) -> str:
+    """One line for the terminal: how many replans kept the old plan and why ("" if none did).
+
+    ``"12 of 40 replans (30 %) kept the old plan: 10 goal-not-reached (…), 2 invalid-belief (…)"``.
+    """
+    from ofdr.run.replan import KEPT_OLD_REASONS
+
+    kept = int(summary.get("replans_kept_old") or 0)
+    if not kept:
+        return ""
+    total = kept + int(summary.get("replans_found") or 0)
+    why = ", ".join(f"{n} {k} ({KEPT_OLD_REASONS.get(k, 'reason not recorded')})"
+                    for k, n in summary.get("replans_kept_old_by_reason", {}).items())
+    return f"{kept} of {total} replans ({kept / total:.0%}) kept the old plan: {why}"
+
+
 class RunError(OptionError):
     """A run cannot start (e.g. the initial plan reaches no goal: there is nothing to fly)."""
 
@@ -142,12 +172,17 @@ class RunResult:
             "replans_per_episode": len(rp) / n,
             "replans_found": sum(r["found"] for r in rp),
             "replans_kept_old": sum(not r["found"] for r in rp),
+            "replans_kept_old_by_reason": kept_old_by_reason(rp),
             "planning_s_per_replan_mean": float(ps.mean()) if ps.size else None,
             "planning_s_per_replan_median": float(np.median(ps)) if ps.size else None,
             "planning_s_per_replan_p95": float(np.quantile(ps, 0.95)) if ps.size else None,
             "planning_s_per_replan_max": float(ps.max()) if ps.size else None,
         })
         return out
+
+    def kept_old_note(self) -> str:
+        """:func:`kept_old_note` of this run's summary."""
+        return kept_old_note(self.summary())
 
     def to_dict(self) -> dict[str, Any]:
         """The ``run.json`` document."""

@@ -343,7 +343,7 @@ class RunContext:
             "step": t, "time": t * self.dt, "found": rp.found, "planning_s": rp.planning_s,
             "nodes": rp.nodes, "iterations": rp.iterations,
             "cost": None if p is None else p.cost, "plan_steps": None if p is None else p.steps,
-            "message": rp.message,
+            "message": rp.message, "reason": rp.reason,
             "belief": {"mean": zh.tolist(), "cov": (0.5 * (S + S.T)).tolist()},
         }
 

@@ -126,6 +126,8 @@ class Replan:
     iterations : int
     message : str
         Why no path was found, or why the belief was no valid start.
+    reason : str
+        Why the old plan was kept (one of :data:`KEPT_OLD_REASONS`), ``""`` when a path was found.
     """
 
     step: int
@@ -135,6 +137,17 @@ class Replan:
     nodes: int = 0
     iterations: int = 0
     message: str = ""
+    reason: str = ""
+
+
+#: Why a replan kept the old plan, with the words the run summary uses for each.
+KEPT_OLD_REASONS: dict[str, str] = {
+    "invalid-belief": "the current belief is no valid start (e.g. the estimate too near an obstacle "
+                      "or outside the workspace)",
+    "root-infeasible": "the current belief itself is riskier than alpha",
+    "no-edge-from-root": "no edge from the current belief was feasible",
+    "goal-not-reached": "the tree grew but reached no goal within the replan's iterations/budget",
+}
 
 
 def replan(scenario: Scenario, model: StateModel, options: PlannerOptions, zh: np.ndarray,
@@ -176,11 +189,14 @@ def replan(scenario: Scenario, model: StateModel, options: PlannerOptions, zh: n
         planner = Planner(scen, opts, propagator=belief_propagator(scen, S, options.estimator))
         planner.run()
     except OfdrError as err:
-        return Replan(step, False, None, time.perf_counter() - t0, message=" ".join(str(err).split()))
+        return Replan(step, False, None, time.perf_counter() - t0, message=" ".join(str(err).split()),
+                      reason="invalid-belief")
     if planner.interrupted:  # Ctrl-C during the replan: the episode is not finished
         raise KeyboardInterrupt
     best = planner.best_node()
     path = extract_path(planner, best) if best is not None else None
     msg = "" if path is not None else (planner.explain() or "no path to the goal within the budget")
+    reason = ("" if path is not None else "root-infeasible" if not planner.root_feasible
+              else "no-edge-from-root" if planner.tree.n == 1 else "goal-not-reached")
     return Replan(step, path is not None, path, time.perf_counter() - t0, planner.tree.n,
-                  int(planner.stats.iterations), msg)
+                  int(planner.stats.iterations), msg, reason)
