@@ -221,3 +221,63 @@ def test_validate_figure_draws_the_planned_union_risk_for_union_plans(one_obstac
         np.testing.assert_allclose(ln.get_ydata(), plan.risk)
         assert ln.get_label() == "planned union risk"
     assert max(np.max(ln.get_ydata()) for ln in lines) <= plan.alpha + 1e-12
+
+
+def _legend_labels(legend) -> list[str]:
+    return [t.get_text() for t in legend.get_texts()]
+
+
+PLAN_KEYS = {"tree (mean trajectories)", "1-σ position ellipse at node ends", "best path", "goal", "start",
+             "obstacle"}
+
+
+def test_plan_figure_has_a_legend_for_every_kind_of_line(det_plan):
+    """Tree, 1-σ ellipses, best path, goal, start and obstacles are named in a legend, whose proxy
+    lines have the colours the drawn artists have."""
+    from matplotlib.colors import to_rgba
+
+    from ofdr.plotting import plan_figure
+
+    fig = plan_figure(det_plan)
+    leg = _one(fig, "legend")
+    labels = _legend_labels(leg)
+    assert PLAN_KEYS <= set(labels), labels
+    handles = dict(zip(labels, leg.legend_handles, strict=True))
+    tree = _one(fig, "tree")
+    assert to_rgba(handles["tree (mean trajectories)"].get_color())[:3] == tuple(tree.get_colors()[0][:3])
+    path = _one(fig, "path")
+    assert handles["best path"].get_color() == path.get_color()
+    # drawn below the axes, not over the map
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig).draw()
+    ax_box = fig.axes[0].get_window_extent()
+    assert leg.get_window_extent().y1 <= ax_box.y0 + 1
+
+
+def test_a_plan_without_path_has_no_best_path_entry(paper):
+    from ofdr.plotting import plan_figure
+
+    res = ofdr.plan(paper, mode="dr", iterations=5)
+    labels = set(_legend_labels(_one(plan_figure(res), "legend")))
+    assert "best path" not in labels and {"goal", "start", "obstacle"} <= labels
+
+
+def test_estimated_obstacles_named_in_the_legend(uncertain):
+    from ofdr.plotting import plan_figure
+
+    labels = _legend_labels(_one(plan_figure(uncertain), "legend"))
+    assert any(lab.startswith("estimated obstacle at its mean") for lab in labels)
+    assert "obstacle" not in labels  # paper-uncertain has no known obstacle
+
+
+def test_compare_figure_has_one_legend_for_all_panels(det_plan, paper):
+    from ofdr.plotting import compare_figure
+
+    stuck = ofdr.plan(paper, mode="dr", iterations=5)
+    fig = compare_figure([("det", det_plan), ("dr", stuck)])
+    legends = _by_gid(fig, "legend")
+    assert len(legends) == 1 and legends[0] in fig.legends
+    labels = _legend_labels(legends[0])
+    assert PLAN_KEYS <= set(labels) and len(labels) == len(set(labels))
+    assert all(ax.get_legend() is None for ax in fig.axes)

@@ -172,13 +172,55 @@ def _draw_estimated(ax: Axes, result: PlanResult, times: Sequence[float] | None)
                         fontsize=6)
 
 
+def plan_legend_handles(result: PlanResult, ellipses: bool = True) -> list[Any]:
+    """Legend entries (proxy artists) for what :func:`draw_plan` draws of ``result``: obstacles,
+    goal, tree, 1-σ ellipses, best path, start, and landmarks, headings and estimated obstacles
+    where there are any."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    sc = result.scenario
+    h: list[Any] = []
+    if any(ob.kind == "known" for ob in sc.obstacles):
+        h.append(Patch(fc=OBSTACLE_COLOR, ec="k", label="obstacle"))
+    if any(ob.kind == "estimated" for ob in sc.obstacles):
+        h.append(Patch(fc=OBSTACLE_COLOR, ec="k", alpha=0.55, label="estimated obstacle at its mean "
+                       "(ring: 1-σ of its position)"))
+    h.append(Patch(fc="tab:green", alpha=0.35, ec="g", label="goal"))
+    if result.tree.n_nodes > 1:
+        h.append(Line2D([], [], color="tab:blue", lw=0.8, alpha=0.7, label="tree (mean trajectories)"))
+        if ellipses:
+            h.append(Line2D([], [], marker="o", ms=9, mfc="none", mec="tab:red", ls="none", alpha=0.8,
+                            label="1-σ position ellipse at node ends"))
+    if result.path is not None:
+        h.append(Line2D([], [], color="tab:orange", lw=2.2, label="best path"))
+        if result.model.robot is not None:
+            h.append(Line2D([], [], marker=r"$\rightarrow$", ms=9, color="k", ls="none", label="heading"))
+    lm = result.model.robot.landmarks if result.model.robot is not None else np.zeros((0, 2))
+    if lm.shape[0]:
+        h.append(Line2D([], [], marker="*", color="tab:purple", ms=11, mec="k", mew=0.5, ls="none",
+                        label="landmark"))
+    h.append(Line2D([], [], marker="o", color="k", ms=6, ls="none", label="start"))
+    return h
+
+
+def _merged_handles(groups: Sequence[Sequence[Any]]) -> list[Any]:
+    """Legend handles of several panels, each label once, in first-seen order."""
+    seen: dict[str, Any] = {}
+    for hs in groups:
+        for h in hs:
+            seen.setdefault(h.get_label(), h)
+    return list(seen.values())
+
+
 def draw_plan(ax: Axes, result: PlanResult, title: str | None = None,
-              ellipses: bool = True, times: Sequence[float] | None = None) -> None:
+              ellipses: bool = True, times: Sequence[float] | None = None, legend: bool = True) -> None:
     """Draw a result's tree, ellipses at node ends, obstacles, start, goal and best path.
 
     Estimated obstacles are drawn at their mean position with the 1-σ ellipse of their position
     at ``times`` (seconds; default every second along the best path for moving obstacles, the
-    start for static ones).
+    start for static ones). ``legend``: a legend below the axes naming each kind of line
+    (:func:`plan_legend_handles`; its ``gid`` is ``"legend"``).
     """
     sc, t = result.scenario, result.tree
     n = t.n_nodes
@@ -223,6 +265,10 @@ def draw_plan(ax: Axes, result: PlanResult, title: str | None = None,
     ax.plot(s[0], s[1], "o", color="k", ms=6, label="start", gid="start")
     _axes_in_metres(ax, ws.bounds)
     ax.set_title(title or plan_title(result), fontsize=9)
+    if legend:
+        leg = ax.legend(handles=plan_legend_handles(result, ellipses), fontsize=7, loc="upper center",
+                        bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
+        leg.set_gid("legend")
 
 
 def plan_figure(result: PlanResult, title: str | None = None) -> Figure:
@@ -238,7 +284,12 @@ def compare_figure(results: Sequence[tuple[str, PlanResult]]) -> Figure:
     fig = Figure(figsize=(4.6 * k, 4.8))
     axes = fig.subplots(1, k, squeeze=False)[0]
     for ax, (label, res) in zip(axes, results, strict=True):
-        draw_plan(ax, res, title=plan_title(res, label))
+        draw_plan(ax, res, title=plan_title(res, label), legend=False)
+    # One legend for all panels (they draw the same kinds of lines), below them.
+    handles = _merged_handles([plan_legend_handles(res) for _, res in results])
+    leg = fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), fontsize=8,
+                     frameon=False, bbox_to_anchor=(0.5, -0.02))
+    leg.set_gid("legend")
     return fig
 
 
