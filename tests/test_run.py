@@ -232,6 +232,85 @@ def test_files_summary_and_gif_frames(crossing_plan, tmp_path):
     assert (tmp_path / "run.png").stat().st_size > 0
 
 
+@pytest.fixture(scope="module")
+def collided_run(crossing_plan):
+    """The cart twice as fast as believed: some episodes touch it (with the episode traced)."""
+    res = _fly(crossing_plan, episodes=12, seed=3, obstacle_velocity_error=1.0, trace=0)
+    assert any(e.collided for e in res.episodes)
+    return res
+
+
+def _gid(fig, gid):
+    return [a for a in fig.findobj() if a.get_gid() == gid]
+
+
+def test_run_figure_marks_where_and_when_each_collision_happened(collided_run):
+    """A cross at the true robot's position at each first contact, the moving obstacle's outline
+    where it truly was then (the robot's contact point inside it), times written, and a legend."""
+    from ofdr.run.figures import run_figure
+
+    res = collided_run
+    m = res.initial.model
+    hit = [e for e in res.episodes if e.collided]
+    fig = run_figure(res)
+    (marks,) = _gid(fig, "collisions")
+    np.testing.assert_allclose(marks.get_xydata(), [e.positions[e.collision["step"]] for e in hit])
+    cart = next(i for i, zi in enumerate(m.obstacle_z_index) if zi is not None)
+    verts = m.vertices[cart, : m.n_faces[cart]]
+    for e in hit:
+        col = e.collision
+        assert col["obstacle"] == m.obstacle_names[cart] and col["time"] == col["step"] * res.dt
+        (outline,) = _gid(fig, f"collision-obstacle:{e.index}")
+        xy = outline.get_xy()[:-1]
+        np.testing.assert_allclose(xy, verts + np.asarray(col["obstacle_position"]))
+        # the contact point lies in the outline drawn (the obstacle where it was at that time)
+        from matplotlib.path import Path as MplPath
+
+        assert MplPath(xy).contains_point(col["position"], radius=1e-9) or \
+            np.min(np.abs(xy - np.asarray(col["position"]))) < 1e-9
+    times = [t for t in fig.findobj() if str(t.get_gid()).startswith("collision-time:")]
+    assert times and all(t.get_text().endswith(" s") for t in times)
+    assert {t.get_text() for t in times} <= {f"{e.collision['time']:.1f} s" for e in hit}
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert any(lab.startswith(f"first contact ({len(hit)} episodes") for lab in labels)
+    assert "obstacle where it was at the contact" in labels and "initial plan (mean)" in labels
+    assert "true path that touched an obstacle" in labels
+    doc = res.to_dict()["episodes"]
+    assert all(d["collision"]["position"] == e.collision["position"] for d, e in zip(
+        [d for d in doc if d["collided"]], hit, strict=True))
+
+
+def test_episode_gif_is_wide_with_a_key(collided_run, tmp_path):
+    """At least 800 px wide; the key names true state and estimate."""
+    from PIL import Image
+
+    from ofdr.run.figures import episode_animation
+
+    n = episode_animation(collided_run, tmp_path / "e.gif", stride=10)
+    with Image.open(tmp_path / "e.gif") as im:
+        assert im.size[0] >= 800 and im.n_frames == n
+
+    # the key, read from the figure the animation draws
+    import matplotlib.animation as manim
+
+    seen = {}
+
+    class Grab(manim.PillowWriter):
+        def finish(self):
+            seen["fig"] = self.fig
+            super().finish()
+
+    orig = manim.PillowWriter
+    manim.PillowWriter = Grab
+    try:
+        episode_animation(collided_run, tmp_path / "f.gif", stride=50)
+    finally:
+        manim.PillowWriter = orig
+    labels = [t.get_text() for t in seen["fig"].legends[0].get_texts()]
+    assert "true robot (red: inside an obstacle)" in labels and "estimate (Kalman filter)" in labels
+    assert "estimate's 1-σ position ellipse" in labels
+
+
 def test_interrupted_run_keeps_finished_episodes(crossing_plan, tmp_path):
     from ofdr.run.files import write_run
 

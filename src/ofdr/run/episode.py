@@ -92,7 +92,9 @@ class EpisodeRecord:
     goal_step: int | None
     collided: bool
     collision: dict[str, Any] | None
-    """First contact: ``obstacle`` (name), ``step``, ``time`` (s)."""
+    """First contact: ``obstacle`` (name), ``step``, ``time`` (s), the true robot ``position``
+    ``[x, y]`` then and, for an estimated obstacle, its true reference point ``obstacle_position``
+    ``[cx, cy]`` (its polygon is relative to it; None for a known obstacle)."""
     inside_steps: list[int]
     """Steps at which the true robot was inside any obstacle."""
     left_workspace: bool
@@ -268,8 +270,13 @@ class RunContext:
             if ins.any():
                 inside_steps.append(t)
                 if collision is None:
-                    collision = {"obstacle": self._names[int(np.argmax(ins))], "step": t,
-                                 "time": t * self.dt}
+                    i = int(np.argmax(ins))
+                    zi = self.model.obstacle_z_index[i]
+                    collision = {"obstacle": self._names[i], "step": t, "time": t * self.dt,
+                                 "position": [float(x) for x in p],
+                                 # an estimated obstacle's true reference point then (None: known)
+                                 "obstacle_position": None if zi is None
+                                 else [float(zc[zi[0]]), float(zc[zi[1]])]}
             if goal_step is None and goal.contains(p):
                 goal_step = t
             if not ws.contains(p):

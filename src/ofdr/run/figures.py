@@ -19,13 +19,16 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
 from matplotlib.patches import Polygon as MplPolygon
 
-from ofdr.plotting import _axes_in_metres, _obstacle, _polygon, ellipse_params
+from ofdr.plotting import OBSTACLE_COLOR, _axes_in_metres, _obstacle, _polygon, ellipse_params
 
 if TYPE_CHECKING:
     from ofdr.run.core import RunResult
 
 #: Longest animation drawn by default (frames); longer episodes are drawn every k-th step.
 MAX_FRAMES = 150
+#: ``episode.gif``'s width in pixels and the resolution it is drawn at.
+GIF_WIDTH_PX = 840
+GIF_DPI = 100
 
 
 def _map(ax: Any, res: RunResult) -> None:
@@ -45,10 +48,20 @@ def _estimated(res: RunResult) -> list[tuple[int, str, np.ndarray, tuple[int, in
             for i, zi in enumerate(m.obstacle_z_index) if zi is not None]
 
 
+#: Collisions whose time is written next to their marker in ``run.png`` (more would clutter).
+MAX_COLLISION_LABELS = 8
+
+
 def run_figure(res: RunResult) -> Figure:
     """All episodes' true robot paths over the map (red: touched an obstacle), the initial plan's
-    mean path, and each estimated obstacle's prior mean path (dashed)."""
-    fig = Figure(figsize=(6, 5.6))
+    mean path, each estimated obstacle's prior mean path (dashed) and, for every episode that
+    touched an obstacle, where and when: a cross at the true robot's position at the first contact
+    (the first few labelled with the time) and, for an estimated obstacle, its outline at its true
+    position then. A legend names every kind of line."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    fig = Figure(figsize=(6.4, 6.4))
     ax = fig.add_subplot()
     _map(ax, res)
     m = res.initial.model
@@ -56,29 +69,73 @@ def run_figure(res: RunResult) -> Figure:
     assert path is not None
     steps = max([e.steps for e in res.episodes], default=path.steps)
     obs_mean = m.obstacle_means(max(steps, path.steps))
-    for i, name, verts, _ in _estimated(res):
+    handles: list[Any] = [Patch(fc="tab:green", alpha=0.35, ec="g", label="goal")]
+    if any(ob.kind == "known" for ob in res.scenario.obstacles):
+        handles.insert(0, Patch(fc=OBSTACLE_COLOR, ec="k", label="obstacle"))
+    est = _estimated(res)
+    for i, name, verts, _ in est:
         c = obs_mean[:, i]
-        ax.plot(c[:, 0], c[:, 1], "--", color="0.5", lw=0.8)
+        ax.plot(c[:, 0], c[:, 1], "--", color="0.5", lw=0.8, gid=f"prior-path:{name}")
         _polygon(ax, verts + c[0], f"obstacle:{name}", fc="0.6", ec="k", lw=0.6, alpha=0.5)
+    if est:
+        handles += [Patch(fc="0.6", ec="k", alpha=0.5, label="estimated obstacle at its prior mean, t = 0"),
+                    Line2D([], [], ls="--", color="0.5", lw=0.8, label="its prior mean path")]
     ok = [e.positions for e in res.episodes if not e.collided]
-    hit = [e.positions for e in res.episodes if e.collided]
+    hit = [e for e in res.episodes if e.collided]
     if ok:
         lc = LineCollection(ok, colors="tab:blue", lw=0.5, alpha=0.35)
         lc.set_gid("episodes")
         ax.add_collection(lc)
+        handles.append(Line2D([], [], color="tab:blue", lw=1, alpha=0.6,
+                              label="true path, no contact"))
     if hit:
-        lc = LineCollection(hit, colors="tab:red", lw=0.9, alpha=0.9)
+        lc = LineCollection([e.positions for e in hit], colors="tab:red", lw=0.9, alpha=0.6)
         lc.set_gid("episodes-hit")
         ax.add_collection(lc)
+        handles.append(Line2D([], [], color="tab:red", lw=1, label="true path that touched an obstacle"))
     p = path.mean[:, list(m.position_index)]
     ax.plot(p[:, 0], p[:, 1], color="tab:orange", lw=2, gid="initial-plan", label="initial plan")
+    handles.append(Line2D([], [], color="tab:orange", lw=2, label="initial plan (mean)"))
+    shapes = {name: verts for _i, name, verts, _zi in est}
+    if hit:
+        where = np.array([e.collision["position"] for e in hit if e.collision is not None])
+        ax.plot(where[:, 0], where[:, 1], "X", color="tab:red", mec="k", mew=0.6, ms=8, ls="none",
+                zorder=7, gid="collisions")
+        times = [e.collision["time"] for e in hit if e.collision is not None]
+        span = f"{min(times):.1f} s" if max(times) - min(times) < 0.05 else \
+            f"{min(times):.1f}–{max(times):.1f} s"
+        handles.append(Line2D([], [], marker="X", color="tab:red", mec="k", mew=0.6, ms=8, ls="none",
+                              label=f"first contact ({len(hit)} episodes, t = {span})"))
+        outlined = False
+        labelled: list[np.ndarray] = []
+        bounds = res.scenario.workspace.bounds
+        near = 0.06 * max(bounds[1] - bounds[0], bounds[3] - bounds[2])
+        for e in hit:
+            col = e.collision
+            assert col is not None
+            oc = col.get("obstacle_position")
+            if oc is not None and col["obstacle"] in shapes:
+                _polygon(ax, shapes[col["obstacle"]] + np.asarray(oc), f"collision-obstacle:{e.index}",
+                         fill=False, ec="tab:red", lw=0.9, ls="-", alpha=0.8, zorder=6)
+                outlined = True
+            xy = np.asarray(col["position"], dtype=float)
+            if len(labelled) < MAX_COLLISION_LABELS and all(np.linalg.norm(xy - q) > near for q in labelled):
+                labelled.append(xy)
+                t = ax.annotate(f"{col['time']:.1f} s", col["position"], xytext=(5, 4),
+                                textcoords="offset points", fontsize=6, color="tab:red", zorder=8)
+                t.set_gid(f"collision-time:{e.index}")
+        if outlined:
+            handles.append(Patch(fill=False, ec="tab:red", label="obstacle where it was at the contact"))
     s = res.summary()
     n = s["episodes"]
     title = (f"{res.scenario.name}: {n} episodes, replan {res.settings.replan}, noise {res.settings.noise}")
     if n:
         title += (f"\nsuccess {s['success_rate']:.0%}, collision {s['collision_rate']:.1%} "
-                  f"(red), goal {s['goal_rate']:.0%}")
+                  f"({len(hit)} episodes), goal {s['goal_rate']:.0%}")
     ax.set_title(title, fontsize=9)
+    leg = ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1),
+                    ncol=2, frameon=False)
+    leg.set_gid("legend")
     return fig
 
 
@@ -111,9 +168,9 @@ def episode_animation(res: RunResult, path: str | os.PathLike[str], stride: int 
     m = res.initial.model
     pos = list(m.position_index)
     frames = episode_frames(ep.steps, stride)
-    fig = Figure(figsize=(5, 4.8))
+    fig = Figure(figsize=(GIF_WIDTH_PX / GIF_DPI, GIF_WIDTH_PX / GIF_DPI * 0.92))
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
+    ax = fig.add_axes((0.1, 0.2, 0.85, 0.74))
     _map(ax, res)
     est = _estimated(res)
     polys, ells = [], []
@@ -133,7 +190,23 @@ def episode_animation(res: RunResult, path: str | os.PathLike[str], stride: int 
     est_el = Ellipse((0, 0), 0, 0, fill=False, ec="tab:blue", lw=1)
     est_el.set_gid("estimate-ellipse")
     ax.add_patch(est_el)
-    title = ax.set_title("", fontsize=8)
+    title = ax.set_title("", fontsize=10)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    key: list[Any] = [
+        Line2D([], [], marker="o", color="k", ms=6, ls="none", label="true robot (red: inside an obstacle)"),
+        Line2D([], [], color="k", lw=0.8, alpha=0.6, label="true path so far"),
+        Line2D([], [], marker="o", color="tab:blue", ms=5, ls="none", label="estimate (Kalman filter)"),
+        Patch(fill=False, ec="tab:blue", label="estimate's 1-σ position ellipse"),
+        Line2D([], [], color="tab:orange", lw=1.8, label="plan being flown (red: just replanned)"),
+        Patch(fc="tab:green", alpha=0.35, ec="g", label="goal"),
+    ]
+    if est:
+        key += [Patch(fc="0.35", ec="k", label="estimated obstacle, true position"),
+                Patch(fill=False, ec="tab:purple", label="its estimate's 1-σ ellipse")]
+    leg = fig.legend(handles=key, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    leg.set_gid("legend")
     replan_steps = {r["step"]: r["found"] for r in ep.replans}
     inside = set(ep.inside_steps)
 
@@ -169,7 +242,7 @@ def episode_animation(res: RunResult, path: str | os.PathLike[str], stride: int 
         return [plan_line, trail, true_pt, est_pt, est_el, title, *polys, *ells]
 
     anim = FuncAnimation(fig, draw, frames=frames, blit=False, repeat=False)
-    anim.save(os.fspath(path), writer=PillowWriter(fps=fps), dpi=80)
+    anim.save(os.fspath(path), writer=PillowWriter(fps=fps), dpi=GIF_DPI)
     return len(frames)
 
 
