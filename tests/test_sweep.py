@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 import sqlite3
 import statistics
 from pathlib import Path
@@ -117,6 +118,75 @@ def test_summary_numbers_recomputed_from_the_records(serial):
     assert (d / "out" / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_worst_ratio_interval_in_records_and_summary(serial):
+    """Every validated record carries the interval of its worst ratio (which contains the observed
+    worst ratio); the summary row's interval is that of the plan with the largest ratio, and the
+    printed table shows it, with the method and level in the names."""
+    from ofdr.sweep.summary import table_rows
+
+    d, res = serial
+    rows = pq.read_table(d / "out" / "runs.parquet").to_pylist()
+    with open(d / "out" / "summary.csv", newline="") as f:
+        summary = list(csv.DictReader(f))
+    checked = 0
+    for fam in FAMILIES:
+        lo_c, hi_c = f"{fam}.worst_ratio_bonf_wilson95_low", f"{fam}.worst_ratio_bonf_wilson95_high"
+        for r in rows:
+            if r[f"{fam}.worst_ratio"] is None:
+                assert r[lo_c] is None and r[hi_c] is None
+                continue
+            assert r[lo_c] <= r[f"{fam}.worst_ratio"] <= r[hi_c]
+            assert r[hi_c] > r[lo_c] >= 0
+            checked += 1
+        for s in summary:
+            mine = [r for r in rows if r["planner"] == s["planner"] and r["alpha"] == float(s["alpha"])
+                    and r[f"{fam}.worst_ratio"] is not None]
+            if not mine:
+                assert s[f"{fam}.worst_ratio_max_bonf_wilson95_low"] == ""
+                continue
+            top = max(mine, key=lambda r: r[f"{fam}.worst_ratio"])
+            assert float(s[f"{fam}.worst_ratio_max_bonf_wilson95_low"]) == top[lo_c]
+            assert float(s[f"{fam}.worst_ratio_max_bonf_wilson95_high"]) == top[hi_c]
+    assert checked >= 4
+    table = table_rows(res.summary, FAMILIES)
+    key = "worst-case worst ratio med/max [95% Bonferroni-Wilson]"
+    assert all(key in t for t in table)
+    assert any(re.search(r"/[\d.e+]+ \[[\d.e+]+, [\d.e+]+\]$", t[key]) for t in table)
+
+
+def test_worst_ratio_interval_covers_the_true_maximum():
+    """The largest of many noisy step ratios is biased upwards (issue 22: 1.18-1.22 at 2 000
+    rollouts, 0.96 at 100 000). The simultaneous (Bonferroni-Wilson) interval covers the true
+    maximum in at least 95 % of simulated validations; an interval at the empirical worst step
+    alone would not. Independent Wilson formula, seeded simulation."""
+    from statistics import NormalDist
+    from types import SimpleNamespace
+
+    from ofdr.montecarlo.validate import FamilyReport
+
+    rng = np.random.default_rng(7)
+    steps, n, true_max = 60, 2000, 0.96
+    allow = np.full(steps, 0.05)
+    p = allow * true_max
+    z1 = NormalDist().inv_cdf(0.975)
+    covered = naive = 0
+    reps = 300
+    for _ in range(reps):
+        k = rng.binomial(n, p)
+        fr = SimpleNamespace(samples=n, step_allowance=allow, step_total=k / n)
+        lo, hi = FamilyReport.worst_ratio_interval(fr, 0.95)  # type: ignore[arg-type]
+        zb = NormalDist().inv_cdf(1 - 0.05 / (2 * steps))
+        want = [[x / 0.05 for x in wilson(int(kk), n, zb)] for kk in k]
+        assert lo == pytest.approx(max(w[0] for w in want), rel=1e-12)
+        assert hi == pytest.approx(max(w[1] for w in want), rel=1e-12)
+        covered += lo <= true_max <= hi
+        t = int(np.argmax(k))
+        nlo, nhi = (x / 0.05 for x in wilson(int(k[t]), n, z1))
+        naive += nlo <= true_max <= nhi
+    assert covered / reps >= 0.95
+    assert naive / reps < 0.8  # the per-step interval at the worst step misses the truth
+
+
 def test_summary_figure_draws_a_line_per_planner_and_alpha(serial):
     from ofdr.sweep.summary import figure
 
@@ -128,6 +198,66 @@ def test_summary_figure_draws_a_line_per_planner_and_alpha(serial):
     assert {"success:det", "success:dr/per-obstacle", "violation:gaussian:det", "alpha"} <= gids
     alpha_line = next(line for line in axes[1].get_lines() if line.get_gid() == "alpha")
     assert list(alpha_line.get_ydata()) == [0.05, 0.1]
+
+
+def _synthetic_records():
+    """Two scenarios, three planners of which two have identical numbers; only the first scenario
+    validated (the second's family panel has nothing to draw)."""
+    recs, idx = [], 0
+    for scen in ("paper", "crossing"):
+        for p in ("det", "dr", "dr/per-obstacle"):
+            for a in (0.02, 0.05, 0.1):
+                for seed in range(3):
+                    r = {"index": idx, "scenario": scen, "planner": p, "alpha": a, "status": "ok",
+                         "goal_reached": p != "det" or seed != 1, "cost": 4.5, "planning_s": 0.1,
+                         "nodes": 100}
+                    if scen == "paper":
+                        r.update({"gaussian.worst_violation": 0.1 if p == "det" else 0.0,
+                                  "gaussian.worst_ratio": 0.0, "gaussian.exceeds_alpha": False})
+                    recs.append(r)
+                    idx += 1
+    return recs
+
+
+def test_summary_figure_keeps_coinciding_lines_apart_and_says_no_data():
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from ofdr.sweep.summary import figure, summarize
+
+    recs = _synthetic_records()
+    rows = summarize(recs, ["gaussian"])
+    fig = figure(recs, rows, ["gaussian"])
+    FigureCanvasAgg(fig).draw()
+    for gid_head in ("success", "violation:gaussian"):
+        ax = fig.axes[0 if gid_head == "success" else 2]
+        lines = {p: next(a for a in ax.get_lines() if a.get_gid() == f"{gid_head}:{p}")
+                 for p in ("det", "dr", "dr/per-obstacle")}
+        xs = {p: np.asarray(ln.get_xdata(), dtype=float) for p, ln in lines.items()}
+        ys = {p: np.asarray(ln.get_ydata(), dtype=float) for p, ln in lines.items()}
+        # dr and dr/per-obstacle have the same numbers: drawn side by side, not on top of each other
+        np.testing.assert_array_equal(ys["dr"], ys["dr/per-obstacle"])
+        assert np.all(np.abs(xs["dr"] - xs["dr/per-obstacle"]) > 0)
+        for p in xs:  # within 10 % of the true alpha, whose ticks stay
+            np.testing.assert_allclose(xs[p], [0.02, 0.05, 0.1], rtol=0.1)
+        assert len({ln.get_marker() for ln in lines.values()}) == 3
+    assert list(fig.axes[0].get_xticks()) == pytest.approx([0.02, 0.05, 0.1])
+    # the crossing column's family panel (no validation) says so; the others have no such text
+    texts = {i: [a.get_text() for a in ax.texts if a.get_gid() == "no-data"] for i, ax in enumerate(fig.axes)}
+    crossing_family = 3  # axes: row-major [paper success, crossing success, paper family, crossing family]
+    assert fig.axes[1].get_title() == "crossing"
+    assert texts[crossing_family] and texts[crossing_family][0].startswith("no data")
+    assert not any(texts[i] for i in texts if i != crossing_family)
+
+
+def test_summary_figure_success_panel_without_data():
+    from ofdr.sweep.summary import figure, summarize
+
+    recs = [{"index": i, "scenario": "paper", "planner": "det", "alpha": 0.05, "status": "error",
+             "goal_reached": None, "cost": None, "planning_s": None, "nodes": None} for i in range(2)]
+    rows = summarize(recs, [])
+    fig = figure(recs, rows, [])
+    assert [a.get_text() for a in fig.axes[0].texts if a.get_gid() == "no-data"] == [
+        "no data\n(every run failed)"]
 
 
 def test_planner_arena_database(serial):

@@ -187,6 +187,39 @@ class FamilyReport:
     union_method: tuple[str, ...] | None = None
 
     @property
+    def step_allowance(self) -> np.ndarray:
+        """Per step, what ``worst_ratio`` divides by: the planned union value for a union plan,
+        else the obstacles' allocations summed."""
+        return self.union_planned if self.union_planned is not None else self.allocated.sum(axis=1)
+
+    def worst_ratio_interval(self, level: float = 0.95) -> tuple[float, float]:
+        """A ``level`` confidence interval for ``max_t p_t / a_t`` (``worst_ratio``'s target).
+
+        ``p_t`` is step ``t``'s probability of being inside any obstacle, estimated by ``k_t`` of
+        ``samples`` rollouts; ``a_t`` is the step's allowance (:attr:`step_allowance`, fixed by the
+        plan). Wilson score intervals for every step at level ``1 − (1 − level)/m``, ``m`` the
+        number of steps (Bonferroni), hold together with probability ≥ ``level``; the true maximum
+        then lies in ``[max_t lo_t / a_t, max_t hi_t / a_t]``. Taking the step of the empirical
+        maximum alone (a per-step interval there) would not cover it: the largest of many noisy
+        ratios is biased upwards. Steps with ``a_t = 0`` count with ratio 0 where ``k_t = 0`` and
+        ``inf`` otherwise (as ``worst_ratio``).
+        """
+        from scipy.special import ndtri
+
+        n = self.samples
+        allow = np.asarray(self.step_allowance, dtype=float)
+        k = np.rint(np.asarray(self.step_total, dtype=float) * n)
+        if n <= 0 or k.size == 0:
+            return 0.0, float("inf")
+        z = float(ndtri(1.0 - (1.0 - level) / (2.0 * k.size)))
+        lo, hi = wilson_interval(k, n, z)
+        pos = allow > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo_r = np.where(pos, lo / np.where(pos, allow, 1.0), np.where(k > 0, np.inf, 0.0))
+            hi_r = np.where(pos, hi / np.where(pos, allow, 1.0), np.where(k > 0, np.inf, 0.0))
+        return float(lo_r.max()), float(hi_r.max())
+
+    @property
     def union_ratio(self) -> np.ndarray | None:
         """Union plans: per step, empirical union probability over the planned union value (NaN
         where the planned value is 0 and the empirical one is not; 0 where both are 0)."""

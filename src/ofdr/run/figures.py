@@ -121,8 +121,9 @@ def run_figure(res: RunResult) -> Figure:
             xy = np.asarray(col["position"], dtype=float)
             if len(labelled) < MAX_COLLISION_LABELS and all(np.linalg.norm(xy - q) > near for q in labelled):
                 labelled.append(xy)
-                t = ax.annotate(f"{col['time']:.1f} s", col["position"], xytext=(5, 4),
-                                textcoords="offset points", fontsize=6, color="tab:red", zorder=8)
+                t = ax.annotate(f"{col['time']:.1f} s", col["position"], xytext=(8, 7),
+                                textcoords="offset points", fontsize=7, color="tab:red", zorder=9,
+                                bbox={"boxstyle": "round,pad=0.15", "fc": "w", "ec": "none", "alpha": 0.85})
                 t.set_gid(f"collision-time:{e.index}")
         if outlined:
             handles.append(Patch(fill=False, ec="tab:red", label="obstacle where it was at the contact"))

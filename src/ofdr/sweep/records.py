@@ -58,6 +58,11 @@ FAMILY_FIELDS: dict[str, str] = {
     "ci_high": "upper end",
     "worst_step": "the step of worst_violation",
     "worst_ratio": "largest step total over the step's allowance (union plans: the planned union value)",
+    "worst_ratio_step": "the step of worst_ratio",
+    "worst_ratio_bonf_wilson95_low": "95 % confidence interval of the largest true ratio, lower end: "
+                                     "Wilson score intervals of every step's count at the Bonferroni "
+                                     "level 1 - 0.05/steps, divided by the allowance, maxima over steps",
+    "worst_ratio_bonf_wilson95_high": "upper end",
     "path_collision": "P(a rollout touches an obstacle at some step)",
     "exceeds_alpha": "ci_low > alpha at the worst step",
     "samples": "rollouts run",
@@ -86,7 +91,7 @@ def schema(families: Sequence[str]) -> Any:
         ("validate_seed", pa.uint64()), ("validate_spawn_key", pa.uint64()), ("validate_samples", i64),
         ("validate_note", s), ("validate_s", f64),
     ]
-    types = {"worst_step": i64, "exceeds_alpha": b, "samples": i64}
+    types = {"worst_step": i64, "worst_ratio_step": i64, "exceeds_alpha": b, "samples": i64}
     for fam in families:
         cols += [(f"{fam}.{name}", types.get(name, f64)) for name in FAMILY_FIELDS]
     cols += [("command", s), ("validate_command", s), ("record_id", s), ("worker", s),
@@ -186,6 +191,10 @@ def validation_fields(report: Any, families: Sequence[str]) -> dict[str, Any]:
             f"{fam}.path_collision": float(fr.path_collision), f"{fam}.exceeds_alpha": bool(lo > alpha),
             f"{fam}.samples": int(fr.samples),
         })
+        rlo, rhi = fr.worst_ratio_interval(0.95)
+        out.update({f"{fam}.worst_ratio_step": int(fr.worst_step),
+                    f"{fam}.worst_ratio_bonf_wilson95_low": rlo,
+                    f"{fam}.worst_ratio_bonf_wilson95_high": rhi})
     return out
 
 

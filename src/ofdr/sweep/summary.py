@@ -10,12 +10,19 @@ One row per scenario × planner × α (a planner is a ``modes`` item with its va
   linear percentiles), ``planning_s_median`` and ``nodes_median`` over the runs that did not raise;
 * per noise family ``F``: ``F.validated`` (plans checked), ``F.worst_violation_median`` / ``_max``
   (over plans, of each plan's worst per-step P(inside any obstacle)), ``F.worst_ratio_median`` /
-  ``_max``, ``F.exceeds_alpha`` (plans whose worst step's interval lies above α).
+  ``_max``, ``F.worst_ratio_max_bonf_wilson95_low`` / ``_high`` (the 95 % interval of the plan with
+  the largest ratio: Wilson score intervals of every step's collision count at the Bonferroni level
+  ``1 − 0.05/steps``, divided by the step's allowance, maxima over steps — see
+  :meth:`ofdr.montecarlo.validate.FamilyReport.worst_ratio_interval`), ``F.exceeds_alpha`` (plans
+  whose worst step's interval lies above α).
 
 ``summary.png``: one column of panels per scenario; the first row the success rate against α (one
 line per planner, Wilson intervals as error bars), then one row per noise family with the median
 worst-step violation against α (bars from the smallest to the largest plan) and α itself as the
-dashed line to stay under. Matplotlib's object API (``Figure`` + Agg), never pyplot.
+dashed line to stay under. Each planner has its own colour and marker, and its points are shifted
+a few percent of α sideways (the ticks are at the true α), so planners with equal numbers stay
+distinguishable; a panel with nothing to draw says "no data" and why. Matplotlib's object API
+(``Figure`` + Agg), never pyplot.
 """
 
 from __future__ import annotations
@@ -82,13 +89,21 @@ def summarize(records: Sequence[Mapping[str, Any]], families: Sequence[str]) -> 
         })
         for fam in families:
             viol = [r[f"{fam}.worst_violation"] for r in ok if _finite(r.get(f"{fam}.worst_violation"))]
-            ratio = [r[f"{fam}.worst_ratio"] for r in ok if _finite(r.get(f"{fam}.worst_ratio"))]
+            rated = [r for r in ok if _finite(r.get(f"{fam}.worst_ratio"))]
+            ratio = [r[f"{fam}.worst_ratio"] for r in rated]
+            top = max(rated, key=lambda r: r[f"{fam}.worst_ratio"]) if rated else None
             row.update({
                 f"{fam}.validated": len(viol),
                 f"{fam}.worst_violation_median": _median(viol),
                 f"{fam}.worst_violation_max": max(viol) if viol else None,
                 f"{fam}.worst_ratio_median": _median(ratio),
                 f"{fam}.worst_ratio_max": max(ratio) if ratio else None,
+                # The interval of the plan that has the largest ratio (records of an older ofdr
+                # have none: None).
+                f"{fam}.worst_ratio_max_bonf_wilson95_low":
+                    None if top is None else top.get(f"{fam}.worst_ratio_bonf_wilson95_low"),
+                f"{fam}.worst_ratio_max_bonf_wilson95_high":
+                    None if top is None else top.get(f"{fam}.worst_ratio_bonf_wilson95_high"),
                 f"{fam}.exceeds_alpha": sum(bool(r.get(f"{fam}.exceeds_alpha")) for r in ok),
             })
         rows.append(row)
@@ -125,11 +140,33 @@ def table_rows(rows: Sequence[Mapping[str, Any]], families: Sequence[str]) -> li
             "plan s": _fmt(r["planning_s_median"], ".2f"),
         }
         for fam in families:
-            d[f"{fam} worst ratio med/max"] = (
+            lo, hi = (r.get(f"{fam}.worst_ratio_max_bonf_wilson95_{e}") for e in ("low", "high"))
+            interval = "" if lo is None or hi is None else f" [{lo:.3g}, {hi:.3g}]"
+            d[f"{fam} worst ratio med/max [95% Bonferroni-Wilson]"] = (
                 "-" if r[f"{fam}.worst_ratio_median"] is None
-                else f"{r[f'{fam}.worst_ratio_median']:.3g}/{r[f'{fam}.worst_ratio_max']:.3g}")
+                else f"{r[f'{fam}.worst_ratio_median']:.3g}/{r[f'{fam}.worst_ratio_max']:.3g}{interval}")
         out.append(d)
     return out
+
+
+#: One marker per planner in ``summary.png`` (colour alone does not tell coinciding lines apart).
+MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">")
+
+
+def planner_offset(i: int, n: int, alphas: Sequence[float], log_x: bool) -> Any:
+    """The sideways shift of planner ``i`` of ``n`` in ``summary.png``: its points sit a few percent
+    of α beside the true α (ticks stay at the true values), so that planners with the same numbers
+    stay visible side by side instead of hiding each other."""
+    k = i - (n - 1) / 2
+    if n <= 1:
+        return lambda x: np.asarray(x, dtype=float)
+    if log_x:
+        factor = 1.0 + 0.04 * k
+        return lambda x: np.asarray(x, dtype=float) * factor
+    a = sorted(alphas)
+    gap = min((b - c for b, c in zip(a[1:], a[:-1], strict=False)), default=a[0] if a else 1.0)
+    step = 0.05 * (gap if gap > 0 else (a[0] or 1.0))
+    return lambda x: np.asarray(x, dtype=float) + step * k
 
 
 def figure(records: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any]],
@@ -144,29 +181,42 @@ def figure(records: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any
     fig = Figure(figsize=(4.2 * len(scenarios), 2.9 * n_rows), layout="constrained")
     axes = fig.subplots(n_rows, len(scenarios), squeeze=False)
     colors = {p: f"C{i % 10}" for i, p in enumerate(planners)}
+    markers = {p: MARKERS[i % len(MARKERS)] for i, p in enumerate(planners)}
     alphas_all = sorted({r["alpha"] for r in rows})
     log_x = len(alphas_all) > 1 and alphas_all[-1] / alphas_all[0] >= 5
+    shift = {p: planner_offset(i, len(planners), alphas_all, log_x) for i, p in enumerate(planners)}
+
+    def no_data(ax: Any, why: str) -> None:
+        t = ax.text(0.5, 0.5, f"no data\n({why})", transform=ax.transAxes, ha="center", va="center",
+                    fontsize=8, color="0.4")
+        t.set_gid("no-data")
     for j, scen in enumerate(scenarios):
         mine = [r for r in rows if r["scenario"] == scen]
         ax = axes[0, j]
+        drawn = 0
         for p in planners:
             pr = sorted((r for r in mine if r["planner"] == p and r["success_rate"] is not None),
                         key=lambda r: r["alpha"])
             if not pr:
                 continue
-            x = np.array([r["alpha"] for r in pr])
+            drawn += 1
+            x = shift[p](np.array([r["alpha"] for r in pr]))
             y = np.array([r["success_rate"] for r in pr])
             err = np.array([[r["success_rate"] - r["success_ci_low"] for r in pr],
                             [r["success_ci_high"] - r["success_rate"] for r in pr]])
-            ax.errorbar(x, y, yerr=err, marker="o", ms=3, capsize=2, color=colors[p], label=p,
-                        gid=f"success:{p}")
+            ax.errorbar(x, y, yerr=err, marker=markers[p], ms=4, capsize=2, color=colors[p], label=p,
+                        gid=f"success:{p}", mfc="none" if len(planners) > 1 else colors[p])
+        if not drawn:
+            no_data(ax, "every run failed")
         ax.set_ylim(-0.03, 1.03)
         ax.set_title(scen, fontsize=9)
         if j == 0:
             ax.set_ylabel("success rate (95 % Wilson)", fontsize=8)
-            ax.legend(fontsize=6, loc="best")
+            if drawn:
+                ax.legend(fontsize=6, loc="best")
         for i, fam in enumerate(families, start=1):
             bx = axes[i, j]
+            drawn = 0
             for p in planners:
                 xs, med, lo, hi = [], [], [], []
                 for a in alphas_all:
@@ -179,12 +229,16 @@ def figure(records: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any
                         lo.append(min(v))
                         hi.append(max(v))
                 if xs:
+                    drawn += 1
                     m = np.array(med)
-                    bx.errorbar(xs, m, yerr=[m - np.array(lo), np.array(hi) - m], marker="o", ms=3, capsize=2,
-                                color=colors[p], label=p, gid=f"violation:{fam}:{p}")
+                    bx.errorbar(shift[p](np.array(xs)), m, yerr=[m - np.array(lo), np.array(hi) - m],
+                                marker=markers[p], ms=4, capsize=2, color=colors[p], label=p,
+                                gid=f"violation:{fam}:{p}", mfc="none" if len(planners) > 1 else colors[p])
+            if not drawn:
+                no_data(bx, f"no plan validated with {fam}")
             bx.plot(alphas_all, alphas_all, "k--", lw=1, label="α (stay under)", gid="alpha")
             bx.set_yscale("symlog", linthresh=1e-3)
-            bx.set_ylim(bottom=0)
+            bx.set_ylim(bottom=-2e-4)  # room for the markers of plans with no violation
             if j == 0:
                 bx.set_ylabel(f"{fam}: worst-step P(inside)", fontsize=8)
                 bx.legend(fontsize=6, loc="best")
@@ -195,7 +249,8 @@ def figure(records: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any
             row_axes.set_xticks(alphas_all, [f"{a:g}" for a in alphas_all])
             row_axes.xaxis.set_minor_locator(NullLocator())
             row_axes.tick_params(labelsize=7)
-        axes[-1, j].set_xlabel("α", fontsize=8)
+        axes[-1, j].set_xlabel("α" + (" (planners' points side by side around each α)" if len(planners) > 1
+                                      else ""), fontsize=8)
     return fig
 
 
