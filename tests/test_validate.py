@@ -161,6 +161,8 @@ def test_cli_validate(plans, tmp_path, capsys):
         for key in ("violation", "ci_low", "ci_high", "allocated"):
             assert np.array(f[key]).shape == (steps + 1, 1)
         assert "worst_ratio" in f and "path_collision" in f and "moment_error" in f
+        lo, hi = f["worst_ratio_bonf_wilson95"]
+        assert 0 <= lo <= f["worst_ratio"] <= hi
     assert (tmp_path / "v" / "validate.png").stat().st_size > 10000
     capsys.readouterr()
     for argv, msg in [(["validate", str(tmp_path / "run"), "--samples", "0"], "samples"),

@@ -293,6 +293,7 @@ class FamilyReport:
             "step_total_ci_low": self.step_total_ci[0].tolist(),
             "step_total_ci_high": self.step_total_ci[1].tolist(),
             "worst_ratio": self.worst_ratio,
+            "worst_ratio_bonf_wilson95": list(self.worst_ratio_interval(0.95)),
             "worst_step": self.worst_step,
             "path_collision": self.path_collision,
             "path_collision_ci": list(self.path_collision_ci),
