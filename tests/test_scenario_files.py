@@ -130,3 +130,12 @@ def test_the_readme_reads_runs_parquet_with_what_the_install_provides():
     for m in re.finditer(r"read_parquet", text):
         before = text[max(0, m.start() - 120): m.start()]
         assert "pip install pandas" in before, before
+
+
+def test_a_scenario_without_obstacles_round_trips(tmp_path):
+    free = ofdr.scenarios.paper().replace(name="free", obstacles=())
+    text = dump_scenario_toml(free)
+    assert "obstacles = []" in text.split("[robot]")[0]  # a plain key, before the first table
+    f = tmp_path / "free.toml"
+    f.write_text(text)
+    assert load_scenario_file(f).to_dict() == free.to_dict()
