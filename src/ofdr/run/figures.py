@@ -107,6 +107,7 @@ def run_figure(res: RunResult) -> Figure:
         handles.append(Line2D([], [], marker="X", color="tab:red", mec="k", mew=0.6, ms=8, ls="none",
                               label=f"first contact ({len(hit)} episodes, t = {span})"))
         outlined = False
+        outline_alpha = 0.8 if len(hit) <= 8 else max(0.2, 6.0 / len(hit))  # many contacts: lighter
         labelled: list[np.ndarray] = []
         bounds = res.scenario.workspace.bounds
         near = 0.06 * max(bounds[1] - bounds[0], bounds[3] - bounds[2])
@@ -116,7 +117,7 @@ def run_figure(res: RunResult) -> Figure:
             oc = col.get("obstacle_position")
             if oc is not None and col["obstacle"] in shapes:
                 _polygon(ax, shapes[col["obstacle"]] + np.asarray(oc), f"collision-obstacle:{e.index}",
-                         fill=False, ec="tab:red", lw=0.9, ls="-", alpha=0.8, zorder=6)
+                         fill=False, ec="tab:red", lw=0.9, ls="-", alpha=outline_alpha, zorder=6)
                 outlined = True
             xy = np.asarray(col["position"], dtype=float)
             if len(labelled) < MAX_COLLISION_LABELS and all(np.linalg.norm(xy - q) > near for q in labelled):
@@ -173,6 +174,9 @@ def episode_animation(res: RunResult, path: str | os.PathLike[str], stride: int 
     FigureCanvasAgg(fig)
     ax = fig.add_axes((0.1, 0.2, 0.85, 0.74))
     _map(ax, res)
+    ax.tick_params(labelsize=9)  # readable at the GIF's size
+    ax.xaxis.label.set_size(10)
+    ax.yaxis.label.set_size(10)
     est = _estimated(res)
     polys, ells = [], []
     for _i, name, verts, _zi in est:
