@@ -9,7 +9,8 @@ slow to import).
 Artists that tests and users may want to find carry a ``gid``: ``"workspace"``, ``"goal"``,
 ``"obstacle:NAME"`` (polygons), ``"label:NAME"`` (obstacle names), ``"path"``, ``"start"``,
 ``"tree"``, ``"planned-mean"``, ``"rollouts"``, ``"rollouts-hit"``, ``"band:FAMILY"``,
-``"violation:FAMILY"``, ``"allocated"``.
+``"violation:FAMILY"``, ``"allocated"``, ``"legend"`` (plan and compare figures: the key of every
+kind of line, see :func:`plan_legend_handles`).
 """
 
 from __future__ import annotations

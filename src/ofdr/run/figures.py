@@ -4,7 +4,9 @@ through ``pyplot``; the animation is written by matplotlib's ``PillowWriter``.
 
 Artists carry a ``gid`` for tests: ``"episodes"``, ``"episodes-hit"``, ``"initial-plan"``,
 ``"true-robot"``, ``"estimate"``, ``"estimate-ellipse"``, ``"current-plan"``, ``"obstacle:NAME"``,
-``"obstacle-ellipse:NAME"``.
+``"obstacle-ellipse:NAME"``; in ``run.png`` also ``"collisions"`` (the first-contact crosses),
+``"collision-obstacle:EPISODE"`` (a moving obstacle's outline at that contact),
+``"collision-time:EPISODE"`` (its time label) and ``"legend"`` (both figures).
 """
 
 from __future__ import annotations
