@@ -281,3 +281,15 @@ def test_compare_figure_has_one_legend_for_all_panels(det_plan, paper):
     labels = _legend_labels(legends[0])
     assert PLAN_KEYS <= set(labels) and len(labels) == len(set(labels))
     assert all(ax.get_legend() is None for ax in fig.axes)
+
+
+@pytest.mark.slow  # the nonlinear kernels compile on first use
+def test_nonlinear_plan_legend_names_the_heading_arrows():
+    from ofdr.plotting import plan_figure
+
+    res = ofdr.plan("unicycle", iterations=300, seed=1)  # the figure viewed for issue 22
+    assert res.goal_reached
+    fig = plan_figure(res)
+    labels = _legend_labels(_one(fig, "legend"))
+    assert "heading" in labels and _by_gid(fig, "heading")
+    assert {"tree (mean trajectories)", "best path", "start", "goal"} <= set(labels)
