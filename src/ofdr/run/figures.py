@@ -177,8 +177,8 @@ def episode_animation(res: RunResult, path: str | os.PathLike[str], stride: int 
     ax = fig.add_axes((0.1, 0.2, 0.85, 0.74))
     _map(ax, res)
     ax.tick_params(labelsize=9)  # readable at the GIF's size
-    ax.xaxis.label.set_size(10)
-    ax.yaxis.label.set_size(10)
+    ax.xaxis.label.set_fontsize(10)
+    ax.yaxis.label.set_fontsize(10)
     est = _estimated(res)
     polys, ells = [], []
     for _i, name, verts, _zi in est:
