@@ -76,7 +76,7 @@ def test_dump_loads_back_to_the_same_scenario(name, tmp_path, capsys):
 def test_the_built_ins_define_decimals(capsys):
     """Values the built-ins compute (dt²/2, a centre x + w/2, a variance 0.05²) are the decimals
     they stand for, so the file shows 0.005, not 0.005000000000000001."""
-    for name in ("paper", "paper-code", "paper-uncertain", "crossing", "unicycle", "flytrap"):
+    for name in BUILTIN:
         text = dump_scenario_toml(ofdr.scenarios.get(name))
         long = [t for t in NUMBER.findall(text) if len(t.lstrip("-").replace(".", "")) > 13]
         assert long in ([], ["3.141592653589793"]), (name, long)  # flytrap's omega_max is pi

@@ -184,8 +184,8 @@ def car() -> Scenario:
     """
     robot = NonlinearRobot(
         model="bicycle", dt=0.1, wheelbase=0.3, a_max=1.0, delta_max=0.6, G=np.eye(4),
-        W=np.diag([0.002**2, 0.002**2, 0.005**2, 0.02**2]),
-        V=np.diag([0.05**2, 0.03**2] * len(CAR_LANDMARKS)), position=False,
+        W=_decimal(np.diag([0.002**2, 0.002**2, 0.005**2, 0.02**2])),
+        V=_decimal(np.diag([0.05**2, 0.03**2] * len(CAR_LANDMARKS))), position=False,
         landmarks=np.array(CAR_LANDMARKS),
     )
     Q = np.diag([20.0, 20.0, 0.0, 0.0])
