@@ -345,9 +345,10 @@ def test_background_compile_writes_the_marker():
         f.unlink(missing_ok=True)
     assert not compiled.is_compiled()
     assert compiled.start_background_compile() is True
+    assert compiled.is_compiling()  # the lock names the live compiling process
     assert compiled.start_background_compile() is False  # the lock: not twice
     deadline = time.time() + 600
     while not (marker.exists() and not lock.exists()) and time.time() < deadline:
         time.sleep(0.2)
-    assert compiled.is_compiled() and not lock.exists()
+    assert compiled.is_compiled() and not lock.exists() and not compiled.is_compiling()
     assert "the compiled planner loop is cached" in log.read_text()

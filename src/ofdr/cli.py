@@ -1,4 +1,5 @@
-"""Command-line interface: ``ofdr plan``, ``compare``, ``validate``, ``run``, ``sweep``, ``scenarios``.
+"""Command-line interface: ``ofdr plan``, ``compare``, ``validate``, ``run``, ``sweep``, ``scenarios``,
+``compile``.
 
 Heavy modules (the planner, numba, scipy, matplotlib) are imported by the commands that use them,
 so that ``ofdr --help`` and ``ofdr scenarios`` start quickly.
@@ -29,7 +30,8 @@ import difflib
 import signal
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -300,16 +302,68 @@ def _bar(show: bool, **kwargs: Any) -> Any:
     return tqdm(leave=False, file=sys.stderr, **kwargs)
 
 
+#: A step still running after this many seconds says so on stderr (one line), and again when it is
+#: done; ``OFDR_SLOW_STEP_S`` in the environment overrides it (0: every step says so at once).
+SLOW_STEP_S = 3.0
+
+
+@contextmanager
+def _step(what: str, quiet: bool) -> Iterator[None]:
+    """Say ``ofdr: <what> ...`` on stderr if the step is still running after :data:`SLOW_STEP_S`
+    (where no progress bar shows it: set-up of a big scenario, planning into a log, drawing
+    figures), and ``ofdr: <what>: done in X s`` at its end once it has said so."""
+    if quiet:
+        yield
+        return
+    import os
+    import threading
+    import time
+
+    text = os.environ.get("OFDR_SLOW_STEP_S", "").strip()
+    try:
+        delay = float(text) if text else SLOW_STEP_S
+        if delay != delay:  # NaN
+            raise ValueError
+    except ValueError:
+        raise OptionError(f"OFDR_SLOW_STEP_S: must be a number of seconds, got {text!r} (unset it for "
+                          f"the default, {SLOW_STEP_S:g})") from None
+    lock, said = threading.Lock(), []
+    t0 = time.perf_counter()
+
+    def say() -> None:
+        with lock:
+            said.append(True)
+            print(f"ofdr: {what} ...", file=sys.stderr, flush=True)
+
+    timer = None
+    if delay <= 0:
+        say()
+    else:
+        timer = threading.Timer(delay, say)
+        timer.daemon = True
+        timer.start()
+    try:
+        yield
+    finally:
+        if timer is not None:
+            timer.cancel()
+        with lock:  # a line being printed now is finished first
+            if said:
+                print(f"ofdr: {what}: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+
+
 def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "") -> Any:
     from ofdr.api import resolve_options
     from ofdr.planning.planner import Planner
     from ofdr.results.result import build_result
 
     options = resolve_options(scenario, **opts)
-    planner = Planner(scenario, options)
+    name = f"{scenario.name}{f', {label}' if label else ''}"
+    with _step(f"setting up {name} ({len(scenario.obstacles)} obstacles)", quiet):
+        planner = Planner(scenario, options)
     show = not quiet and sys.stderr.isatty()
-    with _Stopper() as stopper, _bar(show, total=options.iterations, desc=label or options.mode,
-                                     unit="it") as bar:
+    with _step(f"planning {name}: {options.iterations} iterations", quiet or show), _Stopper() as stopper, \
+            _bar(show, total=options.iterations, desc=label or options.mode, unit="it") as bar:
         def progress(it: int, pl: Planner) -> bool:
             bar.update(it - bar.n)
             _mark_ready()
@@ -381,7 +435,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.out:
         from ofdr.results.files import write_result
 
-        for p in write_result(res, Path(args.out), figure=not args.no_figure):
+        with _step(f"writing {args.out}{'' if args.no_figure else ' (drawing the figure)'}", args.quiet):
+            written = write_result(res, Path(args.out), figure=not args.no_figure)
+        for p in written:
             print(f"wrote {p}")
     return 0
 
@@ -471,17 +527,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if out is not None:
         from ofdr.results.files import write_compare
 
-        write_compare(out, results, figure=figure, summary={
-            "scenario": scenario.name,
-            "seed": results[0][1].options.seed, "rows": rows,
-            "validation": vrows or None,
-            "validation_samples": settings[1] if args.validate else None,
-            "validation_seed": settings[2] if args.validate else None,
-        })
+        with _step(f"writing {out}", args.quiet):
+            write_compare(out, results, figure=figure, summary={
+                "scenario": scenario.name,
+                "seed": results[0][1].options.seed, "rows": rows,
+                "validation": vrows or None,
+                "validation_samples": settings[1] if args.validate else None,
+                "validation_seed": settings[2] if args.validate else None,
+            })
     if figure is not None:
         from ofdr.plotting import save_compare_figure
 
-        save_compare_figure(results, figure)
+        with _step(f"drawing {figure}", args.quiet):
+            save_compare_figure(results, figure)
         print(f"wrote {figure}")
     return 0
 
@@ -513,8 +571,10 @@ def _validate_one(source: Any, families: list[Any], samples: int, seed: int, qui
     from ofdr.results.schema import load_plan
 
     plan = load_plan(source)
-    report = validate(plan, families, samples=samples, seed=seed, quiet=quiet, force=force,
-                      progress=lambda *_: _mark_ready())
+    with _step(f"Monte Carlo: {samples} rollouts x {len(families)} noise famil"
+               f"{'y' if len(families) == 1 else 'ies'}", quiet or sys.stderr.isatty()):
+        report = validate(plan, families, samples=samples, seed=seed, quiet=quiet, force=force,
+                          progress=lambda *_: _mark_ready())
     for note in report.notes:
         print(f"ofdr: note: {note}", file=sys.stderr)
     if report.interrupted:
@@ -543,7 +603,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"{report.samples} rollouts per family{' asked, interrupted' if report.interrupted else ''}, "
           f"{report.rollout_steps_per_s / 1e6:.1f} M rollout-steps/s")
     if args.out:
-        for p in write_validation(report, Path(args.out), figure=not args.no_figure):
+        with _step(f"writing {args.out}{'' if args.no_figure else ' (drawing the figure)'}", args.quiet):
+            written = write_validation(report, Path(args.out), figure=not args.no_figure)
+        for p in written:
             print(f"wrote {p}")
     return 130 if report.interrupted else 0
 
@@ -637,7 +699,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise RunError(f"initial plan: no path to the goal ({' '.join(initial.message.split())}); "
                        "nothing to fly: plan longer (--iterations) or change the scenario")
     show = not args.quiet and sys.stderr.isatty()
-    with _Stopper() as stopper, _bar(show, total=settings.episodes, desc="episodes", unit="ep") as bar:
+    with _step(f"flying {settings.episodes} episodes", args.quiet or show), _Stopper() as stopper, \
+            _bar(show, total=settings.episodes, desc="episodes", unit="ep") as bar:
         def progress(done: int, total: int) -> bool:
             bar.update(done - bar.n)
             _mark_ready()
@@ -649,7 +712,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"ofdr: interrupted; {len(res.episodes)} of {settings.episodes} episodes finished"
               + ("; writing them" if args.out else " (nothing is written without --out)"), file=sys.stderr)
     if args.out:
-        for p in write_run(res, Path(args.out), figure=not args.no_figure, stride=args.gif_stride):
+        with _step(f"writing {args.out}{'' if args.no_figure else ' (drawing run.png and episode.gif)'}",
+                   args.quiet):
+            written = write_run(res, Path(args.out), figure=not args.no_figure, stride=args.gif_stride)
+        for p in written:
             print(f"wrote {p}")
     return 130 if res.interrupted else 0
 
@@ -741,6 +807,64 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compile(args: argparse.Namespace) -> int:
+    from ofdr.compile import PartResult, cache_dir, compile_parts, measured_text, select, unavailable
+
+    parts = select(args.parts)
+    why = unavailable()
+    if args.list:
+        _print_table([{"part": p.key, "kernels": p.title,
+                       "state": "-" if why else ("cached" if p.cached() else "not built"),
+                       "first build": measured_text([p.key]).split(": ", 1)[1],
+                       "used by": p.used_by} for p in parts])
+        if why:
+            print(f"ofdr: note: {why}: nothing to compile", file=sys.stderr)
+        return 0
+    if why is not None:
+        raise OptionError(f"compile: {why}; ofdr runs without compiled code (the same results, slower)")
+    current: list[PartResult] = []
+    done: list[PartResult] = []
+
+    def progress(i: int, n: int, res: PartResult) -> None:
+        p = res.part
+        if res.status == "running":
+            current[:] = [res]
+            _mark_ready()  # Ctrl-C now interrupts a build (tests wait for this)
+            if not args.quiet:
+                print(f"ofdr compile: [{i}/{n}] {p.title}: compiling ({measured_text([p.key])})",
+                      file=sys.stderr, flush=True)
+            return
+        done.append(res)
+        current.clear()
+        if not args.quiet:
+            state = "cached already" if res.status == "cached" else f"done in {res.seconds:.1f} s"
+            print(f"ofdr compile: [{i}/{n}] {p.title}: {state}", file=sys.stderr, flush=True)
+
+    if not args.quiet:
+        where = cache_dir()
+        print(f"ofdr compile: {len(parts)} part{'s' if len(parts) > 1 else ''}, each kept in numba's "
+              f"cache as it finishes{f' ({where})' if where else ''}", file=sys.stderr, flush=True)
+    try:
+        results = compile_parts([p.key for p in parts], progress=progress)
+    except KeyboardInterrupt:
+        where = f"while compiling the {current[0].part.title}" if current else "between parts"
+        print(f"ofdr compile: interrupted {where}; kept: {len(done)} finished part"
+              f"{'' if len(done) == 1 else 's'} and what of the next one was compiled; "
+              "`ofdr compile` again resumes", file=sys.stderr)
+        return 130
+    except RuntimeError as err:  # a part failed to build: its output, then one line
+        first, _, rest = str(err).partition("\n")
+        if rest:
+            print(rest, file=sys.stderr)
+        print(f"ofdr: error: compile: {first}", file=sys.stderr)
+        return 1
+    built = [r for r in results if r.status == "compiled"]
+    print(f"ofdr compile: {len(built)} part{'' if len(built) == 1 else 's'} compiled"
+          + (f" in {sum(r.seconds for r in built):.1f} s" if built else "")
+          + f", {len(results) - len(built)} cached already")
+    return 0
+
+
 class _UsageError(Exception):
     """A command-line mistake found by argparse, already worded as ``<field>: <problem>``."""
 
@@ -757,8 +881,8 @@ def _reword(message: str, prog: str) -> str:
     if message.startswith("the following arguments are required:"):
         names = message.split(":", 1)[1].strip()
         if names == "command":
-            return (f"command: missing; give one of plan, compare, validate, run, sweep, scenarios "
-                    f"({help_hint})")
+            return (f"command: missing; give one of plan, compare, validate, run, sweep, scenarios, "
+                    f"compile ({help_hint})")
         return f"{names}: missing ({help_hint})"
     if message.startswith("ambiguous option: "):
         option, _, rest = message[len("ambiguous option: "):].partition(" ")
@@ -925,6 +1049,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dump", metavar="NAME", help="print a scenario as TOML (a template to edit)")
     quiet(p)
     p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser("compile", help="build the compiled (numba) kernels now, with progress, "
+                       "instead of on first use",
+                       description="Build numba's compiled kernels part by part, each kept in numba's "
+                       "on-disk cache as it finishes: an interrupted build resumes where it stopped; a "
+                       "part already cached is skipped.")
+    p.add_argument("parts", nargs="*", metavar="PART",
+                   help="checks, linear, nonlinear, nonlinear-loop, montecarlo, or all, paper (the "
+                   "linear robot's parts), unicycle (the nonlinear robots' parts); the parts they "
+                   "need are added (default: all)")
+    p.add_argument("--list", action="store_true",
+                   help="list the parts, whether each is cached and its measured build time; build nothing")
+    p.add_argument("--quiet", action="store_true", help="only the final line")
+    p.set_defaults(func=cmd_compile)
     ap.subparsers = sub  # type: ignore[attr-defined]
     return ap
 

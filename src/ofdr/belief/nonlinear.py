@@ -1043,17 +1043,14 @@ class NonlinearPropagator:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Load (or, on first use, compile: about a minute, said by a CompileNotice) the kernels
-        now, so that a plan's time is planning time."""
+        """Load (or, on first use, compile, said by a CompileNotice with the measured time) the
+        kernels now, so that a plan's time is planning time."""
         if not HAVE_NUMBA or kernels_loaded():
             return
         if not kernels_cached():
-            import warnings
+            from ofdr.compile import notify_first_use
 
-            from ofdr.errors import CompileNotice
-
-            warnings.warn("compiling the nonlinear robots' kernels on first use (about a minute; cached "
-                          "on disk afterwards)", CompileNotice, stacklevel=3)
+            notify_first_use("nonlinear", stacklevel=4)
         pos = list(self.model.position_index)
         self._edges(self.root_mean[None], np.array([self.root_key]), self.root_mean[pos] + 0.01)
 

@@ -1220,8 +1220,10 @@ _LOADED: set[str] = set()
 def kind_of(propagator: Any) -> str:
     """The compiled loop's kind for a propagator (the name of its edge kernel's type)."""
     return type(propagator.edge_kernel()).__name__
-#: A background compilation younger than this (s) is not started again.
-_LOCK_SECONDS = 900.0
+#: A background compilation's lock names its process; a lock whose process is gone is stale, and so
+#: is one older than this (s; a process id reused by the system) — the nonlinear loop alone takes
+#: over 15 min on a loaded 2-core machine, so age alone cannot tell.
+_LOCK_SECONDS = 3 * 3600.0
 
 
 def _marker(kind: str = "LinearEdges") -> Any:
@@ -1299,6 +1301,35 @@ def compile_now(kinds: tuple[str, ...] | None = None) -> None:
         _write_marker(kind)
 
 
+def _lock_alive(lock: Any) -> bool:
+    """Whether the background compilation that holds ``lock`` is still running."""
+    import os
+    import time as _time
+
+    try:
+        age = _time.time() - lock.stat().st_mtime
+        pid = int(lock.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return False
+    if age >= _LOCK_SECONDS:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process: alive
+        return True
+    return True
+
+
+def is_compiling(kind: str = "LinearEdges") -> bool:
+    """Whether a background process is compiling the loop for ``kind`` now."""
+    try:
+        return _lock_alive(_marker(kind).with_suffix(".lock"))
+    except Exception:  # noqa: BLE001 - no cache to ask: nothing is compiling
+        return False
+
+
 def start_background_compile(kind: str = "LinearEdges") -> bool:
     """Start :func:`compile_now` in a detached process unless one is running or failed for these
     sources; returns whether one was started. Its output goes to ``ofdr-loop-*.log`` beside the
@@ -1306,7 +1337,6 @@ def start_background_compile(kind: str = "LinearEdges") -> bool:
     import os
     import subprocess
     import sys
-    import time as _time
 
     if compile_mode() == "off":
         return False
@@ -1317,7 +1347,7 @@ def start_background_compile(kind: str = "LinearEdges") -> bool:
         lock, failed = marker.with_suffix(".lock"), marker.with_suffix(".failed")
         if failed.exists():
             return False
-        if lock.exists() and _time.time() - lock.stat().st_mtime >= _LOCK_SECONDS:
+        if lock.exists() and not _lock_alive(lock):
             lock.unlink(missing_ok=True)  # a stale lock (its process died)
         lock.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)  # one at a time, atomically
@@ -1325,10 +1355,13 @@ def start_background_compile(kind: str = "LinearEdges") -> bool:
         os.close(fd)
         log = open(marker.with_suffix(".log"), "w")  # noqa: SIM115 - handed to the child
         env = dict(os.environ, OFDR_COMPILE="foreground")
-        subprocess.Popen([sys.executable, "-m", "ofdr.planning.compiled", "--background", kind],
-                         stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
-                         start_new_session=True)
+        child = subprocess.Popen([sys.executable, "-m", "ofdr.planning.compiled", "--background", kind],
+                                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                 start_new_session=True)
         log.close()
+        tmp = lock.with_name(lock.name + f".{os.getpid()}.tmp")
+        tmp.write_text(f"{child.pid}\n")  # the lock names the compiling process from now on
+        os.replace(tmp, lock)
         return True
     except Exception:  # noqa: BLE001 - no cache, no process: stay with the Python loop (same trees)
         return False

@@ -179,12 +179,17 @@ class Planner:
             kind = compiled.kind_of(prop) if why is None else ""
             worth = (compiled.is_loaded(kind) or options.time_budget is not None
                      or options.iterations >= compiled.MIN_ITERATIONS)
+            from ofdr.compile import LOOP_PARTS, notify_first_use
+
             if why is None and (loop == "compiled" or compiled.is_loaded(kind)
                                 or (worth and (compiled.compile_mode() == "foreground"
                                                or compiled.is_compiled(kind)))):
+                if not (compiled.is_loaded(kind) or compiled.is_compiled(kind)):
+                    notify_first_use(LOOP_PARTS[kind], stacklevel=3)
                 self._compiled = compiled.CompiledLoop(self)
             elif why is None and worth:  # first use: the same tree from the Python loop, compiled meanwhile
-                compiled.start_background_compile(kind)
+                if compiled.start_background_compile(kind) or compiled.is_compiling(kind):
+                    notify_first_use(LOOP_PARTS[kind], background=True, stacklevel=3)
         self.loop = "python" if self._compiled is None else "compiled"
 
     @property

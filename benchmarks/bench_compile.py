@@ -1,0 +1,57 @@
+"""First use: how long each part of ``ofdr compile`` takes from an empty numba cache.
+
+Run:  python benchmarks/bench_compile.py [PART ...] [--repeats 1]
+
+Each repeat builds the parts (all by default; the parts they need are added) into a new, empty
+``NUMBA_CACHE_DIR`` — exactly what a first ``ofdr compile`` does after installing — one part at a
+time, each in its own process, and prints the seconds of each part with the load average before and
+after it (the machine is shared: say what else was running when you quote a figure). These are the
+figures of ``ofdr.compile.MEASURED`` (quiet: load average below 0.5 before the run; loaded: both
+cores busy with other work). A cold build takes minutes; nothing else of ofdr's is timed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+from ofdr import compile as compile_mod
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("parts", nargs="*", help="parts to build (default: all)")
+    ap.add_argument("--repeats", type=int, default=1, help="cold builds to time (default 1)")
+    args = ap.parse_args(argv)
+    why = compile_mod.unavailable()
+    if why is not None:
+        print(f"bench_compile: {why}; nothing to time", file=sys.stderr)
+        return 2
+    parts = compile_mod.select(args.parts)
+    times: dict[str, list[float]] = {p.key: [] for p in parts}
+    for r in range(args.repeats):
+        with tempfile.TemporaryDirectory(prefix="ofdr-cold-cache-") as cache:
+            os.environ["NUMBA_CACHE_DIR"] = cache  # the child processes inherit it
+            for p in parts:
+                load0 = os.getloadavg()[0]
+                t0 = time.perf_counter()
+                compile_mod.compile_parts([p.key])  # its needs are cached already: only this part
+                dt = time.perf_counter() - t0
+                times[p.key].append(dt)
+                print(f"repeat {r + 1}: {p.key:<15} {dt:7.1f} s   load average {load0:.2f} -> "
+                      f"{os.getloadavg()[0]:.2f}", flush=True)
+    print(f"\nmedians of {args.repeats} cold build(s), seconds (ofdr.compile.MEASURED has quiet, loaded):")
+    for key, ts in times.items():
+        quiet, loaded = compile_mod.MEASURED[key]
+        print(f"  {key:<15} {statistics.median(ts):7.1f}   "
+              f"(recorded: {quiet:.0f} quiet, {loaded:.0f} loaded)")
+    print(f"  {'total':<15} {sum(statistics.median(ts) for ts in times.values()):7.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

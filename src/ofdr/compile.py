@@ -1,0 +1,424 @@
+"""Build the compiled kernels ahead of use: ``ofdr compile`` and :func:`compile_parts`.
+
+numba compiles a kernel the first time it runs and keeps it in its on-disk cache (beside the
+sources, or under ``NUMBA_CACHE_DIR``); a later process loads it in a fraction of a second. So the
+first use of each part of ofdr pays a compilation — minutes on a busy machine. This module builds
+the kernels in **parts**, one at a time, each by running the code that uses them on a small problem
+(so that exactly the signatures a real run needs are compiled):
+
+================ ================================================ ===================================
+key              kernels                                          used by
+================ ================================================ ===================================
+checks           edge checks and union screen                     every plan
+linear           planner loop for linear robots                   ``paper`` and other linear robots
+nonlinear        iLQR steering, EKF and UKF edge beliefs          unicycle and car plans, their reader
+nonlinear-loop   planner loop for nonlinear robots                unicycle and car plans (300+ it)
+montecarlo       nonlinear flight (online EKF/UKF)                ``validate`` / ``run`` of those plans
+================ ================================================ ===================================
+
+A part that finishes is in numba's cache at once (numba writes every function as it compiles
+it) and a marker says so; an interrupted ``ofdr compile`` resumes with the part it was building
+(whose functions compiled before the interruption load from the cache), and a part already
+cached is skipped. Asking for one part builds the parts it needs first and nothing else: a user of
+the linear robot builds ``checks`` and ``linear`` only.
+
+The times of :data:`MEASURED` are the notices' and ``ofdr compile``'s estimates; they come from
+``python benchmarks/bench_compile.py`` (an empty numba cache, the parts in order) on the
+development machine.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ofdr.errors import CompileNotice, OptionError
+from ofdr.risk._jit import HAVE_NUMBA
+
+#: Seconds each part took to build from an empty numba cache, after the parts before it, on the
+#: 2-core development machine: (quiet, loaded). "Loaded": both cores busy with other work.
+#: ``python benchmarks/bench_compile.py`` measures them again.
+MEASURED: dict[str, tuple[float, float]] = {
+    "checks": (12.0, 39.0),
+    "linear": (40.0, 555.0),
+    "nonlinear": (75.0, 485.0),
+    "nonlinear-loop": (300.0, 1396.0),
+    "montecarlo": (30.0, 33.0),
+}
+
+
+def duration_text(seconds: float) -> str:
+    """``"40 s"`` or ``"8.2 min"``."""
+    return f"{seconds:.0f} s" if seconds < 100 else f"{seconds / 60:.1f} min"
+
+
+def measured_text(keys: Sequence[str]) -> str:
+    """How long the parts ``keys`` took together from an empty cache, quiet and loaded."""
+    quiet = sum(MEASURED[k][0] for k in keys)
+    loaded = sum(MEASURED[k][1] for k in keys)
+    return (f"measured on a 2-core machine: {duration_text(quiet)} quiet, "
+            f"{duration_text(loaded)} with both cores busy")
+
+
+# ----------------------------------------------------------------------------- the parts
+def _near_goal(name: str) -> Any:
+    """A built-in scenario with its goal next to the start, so that a few iterations find a path."""
+    import ofdr
+    from ofdr.problem.geometry import ConvexPolygon
+
+    sc = ofdr.scenarios.get(name)
+    x, y = (float(v) for v in sc.start_position)
+    goal = ConvexPolygon.box(x - 0.15, x + 0.15, y + 0.05, y + 0.35, "goal")
+    return sc.replace(name=f"{name}-compile", goal=goal)
+
+
+def _python_plan(scenario: Any, **options: Any) -> Any:
+    """A plan by the Python loop (which never starts a background compilation of the loop)."""
+    from ofdr.api import resolve_options
+    from ofdr.planning.planner import Planner
+    from ofdr.results.result import build_result
+
+    planner = Planner(scenario, resolve_options(scenario, **options), loop="python")
+    planner.run()
+    return build_result(planner)
+
+
+def _path_plan(name: str, **options: Any) -> Any:
+    res = _python_plan(_near_goal(name), iterations=40, goal_bias=0.5, **options)
+    if res.path is None:  # pragma: no cover - the goal is next to the start
+        raise RuntimeError(f"no path in the small {name} problem that compiles the kernels")
+    return res
+
+
+def _build_checks() -> None:
+    import ofdr
+
+    sc = ofdr.scenarios.get("paper")
+    for mode in ("det", "dr", "cc"):
+        _python_plan(sc, mode=mode, iterations=3)
+
+
+def _build_loop(kind: str) -> Callable[[], None]:
+    def build() -> None:
+        from ofdr.planning import compiled
+
+        compiled.compile_now((kind,))
+
+    return build
+
+
+def _build_nonlinear() -> None:
+    from ofdr.results.schema import load_plan
+
+    for estimator in ("ekf", "ukf"):  # one compiled function serves both (the estimator is data)
+        load_plan(_path_plan("unicycle", estimator=estimator))  # plan, then re-derive as a reader
+
+
+def _build_montecarlo() -> None:
+    from ofdr.montecarlo.noise import parse_families
+    from ofdr.montecarlo.validate import validate
+    from ofdr.results.schema import load_plan
+
+    # The flight kernels take the estimator as data: an EKF plan's flight builds them all.
+    validate(load_plan(_path_plan("unicycle")), parse_families("gaussian"), samples=16, quiet=True)
+
+
+def _loop_cached(kind: str) -> Callable[[], bool]:
+    def cached() -> bool:
+        from ofdr.planning import compiled
+
+        return compiled.is_compiled(kind)
+
+    return cached
+
+
+def _nonlinear_cached() -> bool:
+    from ofdr.belief import nonlinear
+
+    return nonlinear.kernels_cached()
+
+
+@dataclass(frozen=True)
+class Part:
+    """One part of the compiled kernels (see the module doc)."""
+
+    key: str
+    title: str
+    used_by: str
+    needs: tuple[str, ...]
+    build: Callable[[], None]
+    owner_cached: Callable[[], bool] | None = None
+    """The owning module's own "cached" test (its marker), if it keeps one."""
+
+    def cached(self) -> bool:
+        """Whether the part's kernels are in numba's cache (loading them is then quick)."""
+        try:
+            if self.owner_cached is not None:
+                return self.owner_cached()
+            return _marker(self.key).exists()
+        except Exception:  # noqa: BLE001 - no cache to ask (JIT disabled, no locator): not cached
+            return False
+
+
+PARTS: tuple[Part, ...] = (
+    Part("checks", "edge checks and union screen", "every plan", (), _build_checks),
+    Part("linear", "planner loop, linear robots", "paper and the other linear robots", ("checks",),
+         _build_loop("LinearEdges"), _loop_cached("LinearEdges")),
+    Part("nonlinear", "nonlinear robots' edge kernels (iLQR, EKF, UKF)",
+         "unicycle and car plans, reading their result.json", ("checks",), _build_nonlinear,
+         _nonlinear_cached),
+    Part("nonlinear-loop", "planner loop, nonlinear robots", "unicycle and car plans of 300+ iterations",
+         ("checks", "nonlinear"), _build_loop("EdgeKernel"), _loop_cached("EdgeKernel")),
+    Part("montecarlo", "nonlinear flight (Monte Carlo)", "validate and run of unicycle and car plans",
+         ("nonlinear",), _build_montecarlo),
+)
+_BY_KEY = {p.key: p for p in PARTS}
+#: The part that holds the compiled planner loop of each kind (:data:`ofdr.planning.compiled.KINDS`).
+LOOP_PARTS = {"LinearEdges": "linear", "EdgeKernel": "nonlinear-loop"}
+#: Names :func:`select` accepts besides the keys.
+ALIASES: dict[str, tuple[str, ...]] = {
+    "all": tuple(_BY_KEY),
+    "paper": ("linear",),
+    "unicycle": ("nonlinear-loop", "montecarlo"),
+}
+
+
+def _fingerprint() -> str:
+    """numba, Python and every source file of this installation (path, mtime, size)."""
+    import hashlib
+
+    import numba
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256(f"{numba.__version__} {sys.version} {root}".encode())
+    for p in sorted(root.rglob("*.py")):
+        st = p.stat()
+        h.update(f"{p.relative_to(root)} {st.st_mtime_ns} {st.st_size}".encode())
+    return h.hexdigest()[:20]
+
+
+def _marker(key: str) -> Path:
+    """This module's marker of a part (beside the edge-check kernels in numba's cache)."""
+    from ofdr.risk import kernels
+
+    dispatcher: Any = kernels.union_screen_steps
+    return Path(dispatcher._cache.cache_path) / f"ofdr-compile-{key}-{_fingerprint()}.ok"
+
+
+def _write_marker(key: str) -> None:
+    if _BY_KEY[key].owner_cached is not None:
+        return  # the owning module wrote its own marker
+    try:
+        marker = _marker(key)
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        tmp = marker.with_name(marker.name + f".{os.getpid()}.tmp")
+        tmp.write_text(f"ofdr's {_BY_KEY[key].title} kernels are in numba's cache for these sources\n")
+        os.replace(tmp, marker)
+    except Exception:  # noqa: BLE001 - an unwritable cache: numba could not cache either
+        pass
+
+
+def cache_dir() -> str | None:
+    """Where numba keeps the compiled kernels (None when nothing is compiled here)."""
+    if unavailable() is not None:
+        return None
+    try:
+        from ofdr.risk import kernels
+
+        dispatcher: Any = kernels.union_screen_steps
+        return str(dispatcher._cache.cache_path)
+    except Exception:  # noqa: BLE001 - an unusual numba: say nothing
+        return None
+
+
+def unavailable() -> str | None:
+    """Why nothing can be compiled here (None: numba is installed and its JIT enabled)."""
+    if not HAVE_NUMBA:
+        return "numba is not installed (pip install 'ofdr[fast]') or OFDR_DISABLE_NUMBA is set"
+    import numba
+
+    if getattr(numba.config, "DISABLE_JIT", False):
+        return "numba's JIT is disabled (NUMBA_DISABLE_JIT)"
+    return None
+
+
+def select(names: Sequence[str] | None = None) -> list[Part]:
+    """The parts ``names`` asks for (keys or aliases) and the parts they need, in build order;
+    every part for None or an empty list."""
+    if not names:
+        return list(PARTS)
+    want: set[str] = set()
+    for name in names:
+        name = name.strip()
+        if name in _BY_KEY:
+            want.add(name)
+        elif name in ALIASES:
+            want.update(ALIASES[name])
+        else:
+            known = ", ".join([*_BY_KEY, *ALIASES])
+            what = f"unknown part {name!r}" if name else "an empty part name"
+            raise OptionError(f"compile: {what}; give one or more of {known} (or none: all)")
+    todo = list(want)
+    while todo:
+        for need in _BY_KEY[todo.pop()].needs:
+            if need not in want:
+                want.add(need)
+                todo.append(need)
+    return [p for p in PARTS if p.key in want]
+
+
+@dataclass
+class PartResult:
+    """What :func:`compile_parts` did with one part."""
+
+    part: Part
+    status: str
+    """``"running"`` (reported before the build starts), ``"compiled"`` or ``"cached"``."""
+    seconds: float = 0.0
+
+
+def _build_here(key: str) -> None:
+    """Build one part in this process and write its marker."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CompileNotice)  # the caller says what is compiling
+        _BY_KEY[key].build()
+    _write_marker(key)
+
+
+def _can_spawn() -> bool:
+    """Whether ``sys.executable`` is a Python that runs ``-m`` (not an embedding application)."""
+    return os.path.basename(sys.executable).lower().startswith("python")
+
+
+def _build_in_child(part: Part) -> None:
+    """Build one part in a child process (``python -m ofdr.compile KEY``) and wait for it.
+
+    Why a child: numba compiles mostly inside LLVM, and a Ctrl-C that arrives there is raised in
+    the next Python code to run — often a ctypes callback of llvmlite, which swallows it (the build
+    would go on). Here the parent only waits, so it sees the Ctrl-C, stops the child and re-raises
+    it; what the child compiled so far is in numba's cache already.
+    """
+    import subprocess
+
+    env = dict(os.environ, OFDR_COMPILE="foreground")
+    proc = subprocess.Popen([sys.executable, "-m", "ofdr.compile", part.key], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        out, _ = proc.communicate()
+    except BaseException:  # Ctrl-C (or anything else): stop the build, keep what it wrote
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # pragma: no cover - a child that ignores SIGTERM
+            proc.kill()
+            proc.wait()
+        raise
+    if proc.returncode != 0:
+        tail = "\n".join(out.strip().splitlines()[-15:])
+        raise RuntimeError(f"building the {part.title} failed (exit status {proc.returncode}):\n{tail}")
+
+
+def compile_parts(names: Sequence[str] | None = None, *,
+                  progress: Callable[[int, int, PartResult], None] | None = None,
+                  in_process: bool = False) -> list[PartResult]:
+    """Build the compiled kernels of the parts ``names`` asks for (all by default; see
+    :func:`select`), one part at a time, each kept in numba's cache as soon as it is built.
+
+    Parameters
+    ----------
+    names : sequence of str, optional
+        Part keys (``checks``, ``linear``, ``nonlinear``, ``nonlinear-loop``, ``montecarlo``) or
+        aliases (``all``, ``paper``, ``unicycle``); the parts they need are added.
+    progress : callable, optional
+        ``progress(i, n, result)`` before a part is built (``result.status == "running"``) and after
+        it is done (``"compiled"`` or ``"cached"``); ``i`` counts from 1.
+    in_process : bool
+        Build in this process. By default each part is built in a child process that this one
+        waits for, so that a Ctrl-C stops the build at once (see :func:`_build_in_child`).
+
+    Returns
+    -------
+    list of PartResult
+        One per part, in build order. A KeyboardInterrupt during a build propagates (what was built
+        is kept: calling again resumes).
+
+    Raises
+    ------
+    OptionError
+        For an unknown part, or when nothing can be compiled here (:func:`unavailable`).
+    RuntimeError
+        When a part fails to build (with the end of its output).
+    """
+    parts = select(names)
+    why = unavailable()
+    if why is not None:
+        raise OptionError(f"compile: {why}; ofdr runs without compiled code (the same results, slower)")
+    out = []
+    for i, p in enumerate(parts, 1):
+        t0 = time.perf_counter()
+        if p.cached():
+            res = PartResult(p, "cached")
+        else:
+            if progress is not None:
+                progress(i, len(parts), PartResult(p, "running"))
+            if in_process or not _can_spawn():
+                _build_here(p.key)
+            else:
+                _build_in_child(p)
+            res = PartResult(p, "compiled", time.perf_counter() - t0)
+        out.append(res)
+        if progress is not None:
+            progress(i, len(parts), res)
+    return out
+
+
+# ----------------------------------------------------------------------------- first-use notices
+_NOTIFIED: set[str] = set()
+
+
+def first_use_notice(key: str, background: bool = False) -> str:
+    """The notice for a part compiled on first use, with its measured time.
+
+    ``background``: the planner loop compiles in a background process while this run takes the
+    Python loop (the same tree, slower)."""
+    part = _BY_KEY[key]
+    if background:
+        return (f"the compiled {part.title} is not built yet: this run takes the Python loop (the same "
+                f"tree, about 5x slower) while it compiles in a background process "
+                f"({measured_text([key])}); `ofdr compile` builds every part now, with progress")
+    return (f"compiling the {part.title} on first use ({measured_text([key])}; cached on disk "
+            f"afterwards; `ofdr compile` builds every part ahead, with progress)")
+
+
+def notify_first_use(key: str, background: bool = False, stacklevel: int = 2) -> None:
+    """Warn (a :class:`~ofdr.errors.CompileNotice`, once per process and part) that ``key``
+    compiles now, or in the background (see :func:`first_use_notice`)."""
+    if key in _NOTIFIED:
+        return
+    _NOTIFIED.add(key)
+    warnings.warn(first_use_notice(key, background), CompileNotice, stacklevel=stacklevel + 1)
+
+
+def _main(argv: list[str]) -> int:
+    """``python -m ofdr.compile KEY``: build one part here (what :func:`compile_parts` runs)."""
+    import traceback
+
+    if len(argv) != 1 or argv[0] not in _BY_KEY:
+        print(f"usage: python -m ofdr.compile {{{','.join(_BY_KEY)}}} (or `ofdr compile`)")
+        return 2
+    try:
+        _build_here(argv[0])
+    except Exception:  # noqa: BLE001 - reported to the parent
+        traceback.print_exc(file=sys.stdout)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))
