@@ -118,7 +118,7 @@ def test_one_naming_of_the_monte_carlo_seed():
     (["plan", "--mode", "gauss"], "--mode: invalid choice"),
     (["validate"], "result: missing"),
     (["compare", "stray"], "stray: unexpected argument"),
-    (["plan", "--m", "0.3"], "--m: ambiguous abbreviation"),
+    (["plan", "--m", "0.3"], "--m: unknown option of `ofdr plan`"),
 ])
 def test_argparse_errors_are_one_line(capsys, argv, field):
     assert _cli_error(capsys, argv).startswith(f"ofdr: error: {field}")

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import re
 import signal
 import sys
 import warnings
@@ -59,16 +60,43 @@ def _number_or_none(text: str) -> float | str:
 
 _number_or_none.__name__ = "number (or none)"
 
+
+def _integer(text: str) -> int:
+    """An integer flag's value: ``100``, ``1e2``, ``1_000`` or ``1.0e3`` (a whole number however it is
+    written, as ``--samples`` takes it); ``1.5`` and ``abc`` are refused naming the flag."""
+    from decimal import Decimal, InvalidOperation
+
+    try:
+        value = Decimal(text.strip().replace("_", ""))
+    except InvalidOperation:
+        value = None
+    if value is None or not value.is_finite() or value != value.to_integral_value():
+        raise argparse.ArgumentTypeError(f"expected a whole number (e.g. 100 or 1e2), got {text!r}")
+    if value.adjusted() > 40:  # beyond every range below (seeds stop at 2**64 - 1, about 1.8e19)
+        raise argparse.ArgumentTypeError(f"{text!r} is far beyond any accepted value; give a smaller number")
+    return int(value)
+
+
+def _seconds(text: str) -> float:
+    """A positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds (e.g. 10), got {text!r}")
+    return value
+
 OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--alpha", dict(type=float, help="total risk per step, in (0, 0.5] (default 0.05)")),
     ("--risk-allocation", dict(choices=list(ALLOCATIONS),
                                help="split of alpha over obstacles (default optimal)")),
     ("--risk-bound", dict(choices=list(BOUNDS),
                           help=f"obstacle risk bound (default {PlannerOptions().risk_bound}; see README)")),
-    ("--iterations", dict(type=int, help="iterations to run (default 1200)")),
+    ("--iterations", dict(type=_integer, help="iterations to run (default 1200)")),
     ("--time-budget", dict(type=_number_or_none, metavar="S",
                            help="stop after this many seconds of planning, or none (default none)")),
-    ("--seed", dict(type=int, help="seed of the planner's sampling, in [0, 2**64 - 1] (default 0)")),
+    ("--seed", dict(type=_integer, help="seed of the planner's sampling, in [0, 2**64 - 1] (default 0)")),
     ("--goal-bias", dict(type=float, help="probability of sampling the goal (default 0.05)")),
     ("--max-step", dict(type=_number_or_none, metavar="M",
                         help="truncate samples to this distance in m, or none (default 0.2)")),
@@ -87,7 +115,7 @@ OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--walls", dict(choices=list(WALLS),
                      help="mean: only the mean stays in the room (paper); risk: the outside of each "
                      "workspace edge is an obstacle of the union bound (default mean)")),
-    ("--between-steps", dict(type=int, metavar="K",
+    ("--between-steps", dict(type=_integer, metavar="K",
                              help="union bound: interpolated beliefs checked between consecutive "
                              "steps (default 3)")),
 ]
@@ -113,7 +141,7 @@ def _generated_flags() -> None:
             OPTION_FLAGS.append((flag, dict(type=_number_or_none, help=f"{f.name}, or none "
                                             f"(default {f.default})")))
         else:
-            conv = {"int": int, "float": float}.get(kind, str)
+            conv = {"int": _integer, "float": float}.get(kind, str)
             OPTION_FLAGS.append((flag, dict(type=conv, help=f"{f.name} (default {f.default})")))
 
 
@@ -746,7 +774,16 @@ class _UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors: ``<field>: <what is wrong>`` and where to find help."""
+    """argparse with one-line errors: ``<field>: <what is wrong>`` and where to find help.
+
+    Options are never abbreviated (``--mode`` is not ``--modes``), and a value that starts with a
+    minus and a digit (``-1``, ``-1:2``, ``-.5``) is a value, not an option (no flag looks like one).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs["allow_abbrev"] = False
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-\.?\d")
 
     def error(self, message: str) -> None:  # type: ignore[override]
         raise _UsageError(_reword(message, self.prog))
@@ -760,9 +797,6 @@ def _reword(message: str, prog: str) -> str:
             return (f"command: missing; give one of plan, compare, validate, run, sweep, scenarios "
                     f"({help_hint})")
         return f"{names}: missing ({help_hint})"
-    if message.startswith("ambiguous option: "):
-        option, _, rest = message[len("ambiguous option: "):].partition(" ")
-        return f"{option}: ambiguous abbreviation, {rest}; spell the option out ({help_hint})"
     if message.startswith("argument "):
         field, _, rest = message[len("argument "):].partition(": ")
         field = field.split("/")[-1]
@@ -810,7 +844,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="comma-separated families: gaussian, uniform, laplace, student-t[:nu], "
                        "sparse[:p], worst-case[:union|obstacle] (worst-case: the union attack on a "
                        f"union plan, the single-obstacle attack otherwise) (default {DEFAULT_FAMILIES})")
-        p.add_argument(*seed_flags, dest="validate_seed", type=int, default=None,
+        p.add_argument(*seed_flags, dest="validate_seed", type=_integer, default=None,
                        help="seed of the Monte Carlo draws (noise and initial states), not the "
                        "planner's seed (default 0)")
 
@@ -868,22 +902,22 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, kw in OPTION_FLAGS:
         if flag != "--seed":
             p.add_argument(flag, **kw)
-    p.add_argument("--plan-seed", type=int, default=None,
+    p.add_argument("--plan-seed", type=_integer, default=None,
                    help="seed of the initial plan's sampling (the planner's seed; default 0)")
-    p.add_argument("--episodes", type=int, default=None, help="episodes to fly (default 100)")
+    p.add_argument("--episodes", type=_integer, default=None, help="episodes to fly (default 100)")
     p.add_argument("--replan", default=None, metavar="never|edge|every:K",
                    help="never: fly the initial plan; edge: replan from the current belief at every "
                    "node of the plan (every T steps); every:K: every K steps (default never)")
     p.add_argument("--replan-budget", type=_number_or_none, default=None, metavar="S",
                    help="seconds of planning per replan, or none (default none: only "
                    "--replan-iterations; a time budget makes runs machine-dependent)")
-    p.add_argument("--replan-iterations", type=int, default=None, metavar="N",
+    p.add_argument("--replan-iterations", type=_integer, default=None, metavar="N",
                    help="iterations per replan (default: --iterations)")
     p.add_argument("--noise", default=None,
                    help="noise family of the true world with the modelled moments: gaussian, uniform, "
                    "laplace, student-t[:nu], sparse[:p], worst-case[:union|obstacle] (the initial "
                    "plan's attack), or none (default gaussian)")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--seed", type=_integer, default=None,
                    help="seed of the episodes' worlds and of the replans, not the initial plan's "
                    "planner seed (--plan-seed) (default 0)")
     p.add_argument("--obstacle-velocity-error", type=float, default=None, metavar="E",
@@ -891,11 +925,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "(0.3: 30%% faster; default 0)")
     p.add_argument("--dropout", type=_dropout, default=None, metavar="T0:T1",
                    help="no measurement reaches the filter between T0 and T1 seconds (default none)")
-    p.add_argument("--max-steps", type=int, default=None,
+    p.add_argument("--max-steps", type=_integer, default=None,
                    help="stop an episode after this many steps (default 4 x the plan's + 10 T)")
-    p.add_argument("--animate-episode", type=int, default=0, metavar="I",
+    p.add_argument("--animate-episode", type=_integer, default=0, metavar="I",
                    help="episode drawn in episode.gif (default 0)")
-    p.add_argument("--gif-stride", type=int, default=None, metavar="K",
+    p.add_argument("--gif-stride", type=_integer, default=None, metavar="K",
                    help="draw every K-th step in episode.gif (default: at most 150 frames)")
     quiet(p)
     p.add_argument("--no-figure", action="store_true", help="no run.png and no episode.gif")
@@ -907,11 +941,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True,
                    help="directory for runs.parquet, summary.csv, summary.png, benchmark.db, sweep.json; "
                    "finished runs found there are not redone")
-    p.add_argument("--workers", type=int, default=None,
+    p.add_argument("--workers", type=_integer, default=None,
                    help="local Dask worker processes (default: one per core; 0: run in this process)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="use the running Dask cluster at ADDRESS (tcp://host:8786) instead of local workers")
-    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+    p.add_argument("--connect-timeout", type=_seconds, default=10.0, metavar="S",
                    help="seconds to wait for --scheduler (default 10)")
     p.add_argument("--force", action="store_true",
                    help="--out holds results of another spec: keep the runs both specs share, drop the rest")
