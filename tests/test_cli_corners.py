@@ -84,3 +84,68 @@ def test_integer_flags_accept_integral_floats():
 def test_huge_integer_is_one_short_line(capsys, no_planning):
     msg = cli_error(capsys, ["run", "--episodes", "1e400"], "--episodes")
     assert len(msg) < 200
+
+
+# -- item 5: empty and odd paths ---------------------------------------------------------------
+
+LONG = "a" * 300
+
+
+@pytest.mark.parametrize("argv, needles", [
+    (["plan", "--out", ""], ("--out: empty path", "give a directory")),
+    (["plan", "--out", "  "], ("--out: empty path",)),
+    (["compare", "--out", ""], ("--out: empty path",)),
+    (["compare", "--figure", ""], ("--figure: empty path",)),
+    (["validate", "r.json", "--out", ""], ("--out: empty path",)),
+    (["run", "--out", ""], ("--out: empty path",)),
+    (["sweep", "s.toml", "--out", ""], ("--out: empty path",)),
+    (["plan", "--scenario", ""], ("--scenario: empty path", "built-in name")),
+    (["compare", "--scenario", ""], ("--scenario: empty path",)),
+    (["run", "--scenario", ""], ("--scenario: empty path",)),
+    (["validate", ""], ("RESULT: empty path",)),
+    (["sweep", "", "--out", "o"], ("SPEC: empty path",)),
+])
+def test_empty_paths_are_refused(capsys, no_planning, tmp_path, monkeypatch, argv, needles):
+    monkeypatch.chdir(tmp_path)
+    cli_error(capsys, argv, *needles)
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+@pytest.mark.parametrize("argv", [
+    ["plan", "--scenario", LONG], ["plan", "--scenario", LONG + ".toml"],
+    ["run", "--scenario", LONG], ["run", "--scenario", LONG + ".toml"],
+    ["compare", "--scenario", LONG + ".toml"],
+    ["plan", "--out", LONG], ["plan", "--out", f"{LONG}/sub"], ["run", "--out", LONG],
+    ["compare", "--out", LONG], ["compare", "--figure", LONG + ".png"],
+    ["validate", LONG], ["validate", LONG + ".json"], ["validate", "r.json", "--out", LONG],
+    ["sweep", LONG + ".toml", "--out", "o"],
+])
+def test_over_long_names_are_one_line(capsys, no_planning, tmp_path, monkeypatch, argv):
+    monkeypatch.chdir(tmp_path)
+    if argv[0] == "validate" and argv[1] == "r.json":
+        pytest.skip("needs a result file: covered by the plan/run --out cases")
+    msg = cli_error(capsys, argv, "file name too long", "shorter path", "aaaa")
+    assert len(msg) < 400
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_directory_as_scenario_or_spec(capsys, no_planning, tmp_path):
+    cli_error(capsys, ["plan", "--scenario", str(tmp_path)], str(tmp_path), "is a directory")
+    d = tmp_path / "d.toml"
+    d.mkdir()
+    cli_error(capsys, ["plan", "--scenario", str(d)], str(d), "is a directory")
+    cli_error(capsys, ["sweep", str(d), "--out", str(tmp_path / "o")], str(d), "is a directory")
+    assert not (tmp_path / "o").exists()
+
+
+def test_os_error_net_names_the_path(capsys, monkeypatch):
+    import errno
+
+    def boom(args):
+        raise OSError(errno.EACCES, "Permission denied", "/some/where")
+
+    ap = cli.build_parser()
+    args = ap.parse_args(["scenarios"])
+    args.func = boom
+    monkeypatch.setattr(cli.argparse.ArgumentParser, "parse_known_args", lambda self, argv=None: (args, []))
+    cli_error(capsys, ["scenarios"], "/some/where: permission denied", "permissions")

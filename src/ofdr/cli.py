@@ -40,6 +40,7 @@ import numpy as np
 from ofdr import __version__
 from ofdr.errors import OfdrError, OptionError
 from ofdr.options import PlannerOptions
+from ofdr.problem.checks import os_error_text
 from ofdr.problem.scenario import ROOT_BELIEFS
 from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, WALLS
 
@@ -963,6 +964,21 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+#: Path arguments: destination -> how the message names it.
+_PATH_ARGS = {"scenario": "--scenario", "result": "RESULT", "spec": "SPEC", "out": "--out",
+              "figure": "--figure"}
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """An empty path (an unset shell variable) is refused before any work, naming its argument."""
+    for dest, name in _PATH_ARGS.items():
+        value = getattr(args, dest, None)
+        if value is not None and not str(value).strip():
+            what = ("a built-in name or a .toml file" if dest == "scenario" else
+                    "a directory" if dest == "out" else "a file name" if dest == "figure" else "a path")
+            raise OptionError(f"{name}: empty path (an unset variable?); give {what}")
+
+
 def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
                       file: Any = None, line: str | None = None) -> None:
     text = " ".join(str(message).split())
@@ -987,6 +1003,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"ofdr: error: {err}", file=sys.stderr)
             return 2
         try:
+            _check_paths(args)
             return int(args.func(args))
         except OfdrError as err:
             print(f"ofdr: error: {' '.join(str(err).split())}", file=sys.stderr)
@@ -999,6 +1016,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as err:
             print(f"ofdr: error: numerics: {type(err).__name__} ({err}); the scenario's numbers are "
                   "out of range for float64 arithmetic: rescale its units", file=sys.stderr)
+            return 2
+        except OSError as err:  # every check names its path; this is the net under them
+            print(f"ofdr: error: {os_error_text(err)}", file=sys.stderr)
             return 2
         except MemoryError:
             print("ofdr: error: memory: the run does not fit in memory; use fewer --iterations or a "

@@ -238,11 +238,44 @@ def planner_reserve_bytes(horizon: int, nz: int, n_obs: int, n_faces: int, p: in
     return 8 * (cache + tree)
 
 
+def shown_path(path: object, limit: int = 100) -> str:
+    """A path as messages show it: whole, or its start and end around ``…`` when very long."""
+    text = str(path)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit // 2]}…{text[-(limit // 2):]} ({len(text)} characters)"
+
+
+def os_error_text(err: OSError, path: object = None) -> str:
+    """One line for an OS error: the path it concerns, what is wrong and the fix when there is one."""
+    import errno
+
+    where = path if path is not None else err.filename
+    why = err.strerror or str(err)
+    fix = {errno.ENAMETOOLONG: "; a file name may have at most 255 bytes: give a shorter path",
+           errno.EACCES: "; check the permissions or choose another path",
+           errno.EROFS: "; choose a path on a writable file system",
+           errno.ENOSPC: "; free some space or choose another disk",
+           errno.EISDIR: "; give a file, not a directory",
+           errno.ENOTDIR: "; a part of the path is a file, not a directory: fix the path",
+           errno.ELOOP: "; a symbolic link on the path loops: fix the link"}.get(err.errno or 0, "")
+    return f"{shown_path(where)}: {why.lower() if why[:1].isupper() else why}{fix}" if where is not None \
+        else f"{why}{fix}"
+
+
 def read_text_file(path: Path, label: str, error: type[Exception], hint: str = "") -> str:
-    """A file's UTF-8 text, or ``error`` saying it is missing or unreadable (``label`` names it)."""
+    """A file's UTF-8 text, or ``error`` saying it is missing or unreadable (``label`` names it).
+
+    A UTF-8 byte-order mark (which some Windows editors write) is dropped.
+    """
     try:
-        return Path(path).read_bytes().decode("utf-8")
+        data = Path(path).read_bytes()
     except FileNotFoundError:
-        raise error(f"{label} {path}: not found{hint}") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise error(f"{label} {path}: cannot be read ({err})") from None
+        raise error(f"{label} {shown_path(path)}: not found{hint}") from None
+    except OSError as err:
+        raise error(f"{label} {os_error_text(err, path)}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise error(f"{label} {shown_path(path)}: not UTF-8 text (byte {err.start}); save it as "
+                    "UTF-8") from None

@@ -99,6 +99,10 @@ def _stat(p: Path) -> os.stat_result | None:
         return p.stat()
     except (FileNotFoundError, NotADirectoryError):
         return None
+    except OSError as err:  # a name too long, a symlink loop, ...: one line naming the path
+        from ofdr.problem.checks import os_error_text
+
+        raise OutputError(os_error_text(err, p)) from None
 
 
 def _real_on_disk(p: Path, shown: str, what: str) -> Path:
