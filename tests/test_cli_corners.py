@@ -149,3 +149,76 @@ def test_os_error_net_names_the_path(capsys, monkeypatch):
     args.func = boom
     monkeypatch.setattr(cli.argparse.ArgumentParser, "parse_known_args", lambda self, argv=None: (args, []))
     cli_error(capsys, ["scenarios"], "/some/where: permission denied", "permissions")
+
+
+# -- item 3: one scenario file for every command -----------------------------------------------
+
+def _with_run_table(tmp_path, extra: str = "") -> str:
+    from ofdr.problem.builtin import get
+    from ofdr.problem.files import dump_scenario_toml
+
+    path = tmp_path / "room.toml"
+    table = "\n[run]\nepisodes = 3\nreplan = \"edge\"\n"
+    path.write_text(dump_scenario_toml(get("crossing")) + table + extra)
+    return str(path)
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("command", ["plan", "compare"])
+def test_run_table_is_accepted_with_a_note(capsys, monkeypatch, tmp_path, command):
+    def stop(*args, **kwargs):
+        raise _Stop
+
+    monkeypatch.setattr(cli, "_run_plan", stop)
+    path = _with_run_table(tmp_path)
+    with pytest.raises(_Stop):  # the scenario loaded: planning was about to start
+        main([command, "--scenario", path, "--quiet"])
+    err = capsys.readouterr().err
+    assert f"ofdr: note: scenario file {path}: its [run] table is for `ofdr run`; `ofdr {command}` " \
+        "ignores it" in err
+    assert "error" not in err
+
+
+def test_run_table_is_accepted_by_a_sweep(tmp_path):
+    from ofdr.sweep.spec import load_spec
+
+    _with_run_table(tmp_path)
+    spec = tmp_path / "s.toml"
+    spec.write_text('[sweep]\nname = "t"\nscenarios = ["room.toml", "paper"]\nmodes = ["dr"]\n')
+    loaded = load_spec(spec)
+    assert len(loaded.runs) == 2
+    assert loaded.notes == ("sweep.scenarios[0] (room.toml): its [run] table is for `ofdr run`; "
+                            "`ofdr sweep` ignores it",)
+
+
+def test_run_table_does_not_change_the_scenario(tmp_path):
+    from ofdr.problem.builtin import get
+    from ofdr.run.core import load_run_scenario
+
+    scenario, table = load_run_scenario(_with_run_table(tmp_path))
+    assert table == {"episodes": 3, "replan": "edge"}
+    assert scenario.to_dict() == get(tmp_path / "room.toml").to_dict() == get("crossing").to_dict()
+
+
+@pytest.mark.parametrize("command", ["plan", "compare", "run", "sweep"])
+@pytest.mark.parametrize("extra, needles", [
+    ("episdes = 3\n", ("run.episdes: not a run setting", "did you mean episodes")),
+    ("episodes = 0\n", ("episodes",)),
+])
+def test_bad_run_table_is_refused_everywhere(capsys, no_planning, tmp_path, command, extra, needles):
+    from ofdr.problem.builtin import get
+    from ofdr.problem.files import dump_scenario_toml
+
+    path = tmp_path / "room.toml"
+    path.write_text(dump_scenario_toml(get("crossing")) + "\n[run]\n" + extra)
+    if command == "sweep":
+        spec = tmp_path / "s.toml"
+        spec.write_text('[sweep]\nname = "t"\nscenarios = ["room.toml"]\nmodes = ["dr"]\n')
+        argv = ["sweep", str(spec), "--out", str(tmp_path / "o")]
+    else:
+        argv = [command, "--scenario", str(path)]
+    cli_error(capsys, argv, str(path), *needles)
+    assert not (tmp_path / "o").exists()

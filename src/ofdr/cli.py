@@ -389,10 +389,19 @@ def _interrupted_note(what: str, out: str | None) -> str:
     return f"ofdr: interrupted{what}; showing what was found (nothing is written without --out)"
 
 
-def cmd_plan(args: argparse.Namespace) -> int:
-    from ofdr.problem.builtin import get
+def _load_scenario(args: argparse.Namespace) -> Any:
+    """``--scenario`` with ``--root``; a file's ``[run]`` table is checked and ignored with a note."""
+    from ofdr.problem.files import run_table_note
+    from ofdr.run.core import load_run_scenario
 
-    scenario = _with_root(get(args.scenario), args.root)
+    scenario, table = load_run_scenario(args.scenario)
+    if table:
+        print(f"ofdr: note: {run_table_note(_scenario_where(args.scenario), args.command)}", file=sys.stderr)
+    return _with_root(scenario, args.root)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    scenario = _load_scenario(args)
     opts = _option_values(args)
     if args.mode is not None:
         opts["mode"] = args.mode
@@ -436,9 +445,7 @@ def _validation_settings(args: argparse.Namespace, command: str) -> tuple[list[A
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from ofdr.problem.builtin import get
-
-    scenario = _with_root(get(args.scenario), args.root)
+    scenario = _load_scenario(args)
     where = _scenario_where(args.scenario)
     base = _option_values(args)
     settings = _validation_settings(args, "compare")
@@ -696,6 +703,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from ofdr.sweep.records import SWEEP_FILES
 
     spec = load_spec(args.spec)  # every check before any work, the output directory's included
+    for note in spec.notes:
+        print(f"ofdr: note: {note}", file=sys.stderr)
     check_output_dir(args.out, SWEEP_FILES)
     try:  # Dask and pyarrow are the extra `sweep`: say so before anything starts
         import distributed  # noqa: F401

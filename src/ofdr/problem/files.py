@@ -287,13 +287,23 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
         raise ScenarioError(f"{source}: {err}") from None
 
 
-def load_scenario_file(path: str | Path) -> Scenario:
-    """Load a scenario from a TOML file.
+#: The table of ``ofdr run`` settings a scenario file may hold (read by ``ofdr run``, checked and
+#: ignored by every other reader).
+RUN_TABLE = "run"
+
+
+def read_scenario_file(path: str | Path) -> tuple[Scenario, dict[str, Any]]:
+    """A scenario file's scenario and its ``[run]`` table (empty without one).
+
+    The ``[run]`` table is checked as ``ofdr run`` checks it (the same file is valid for every
+    command) and returned as written.
 
     Raises
     ------
     ScenarioError
         If the file is missing, is not valid TOML, or holds an invalid scenario.
+    OptionError
+        A bad ``[run]`` table (``scenario file F: run.<key>: ...``).
     """
     p = Path(path)
     text = read_text_file(p, "scenario file", ScenarioError,
@@ -302,7 +312,31 @@ def load_scenario_file(path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"scenario file {p}: not valid TOML ({err})") from None
-    return scenario_from_dict(data, source=f"scenario file {p}")
+    table = data.pop(RUN_TABLE, {})
+    if not isinstance(table, dict):
+        raise ScenarioError(f"scenario file {p}: run: expected a table of run settings ([run] with keys "
+                            f"such as episodes = 100), got {_toml_repr(table)}")
+    if table:
+        from ofdr.run.settings import RunSettings
+
+        RunSettings.from_mapping(table, where=f"scenario file {p}: run")
+    return scenario_from_dict(data, source=f"scenario file {p}"), table
+
+
+def load_scenario_file(path: str | Path) -> Scenario:
+    """Load a scenario from a TOML file (its ``[run]`` table, for ``ofdr run``, is checked and left out).
+
+    Raises
+    ------
+    ScenarioError
+        If the file is missing, is not valid TOML, or holds an invalid scenario.
+    """
+    return read_scenario_file(path)[0]
+
+
+def run_table_note(source: object, command: str) -> str:
+    """The note a command that does not fly episodes gives for a file's ``[run]`` table."""
+    return f"{source}: its [run] table is for `ofdr run`; `ofdr {command}` ignores it"
 
 
 def dump_scenario_toml(scenario: Scenario) -> str:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-import tomllib
 import uuid
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -12,15 +11,13 @@ from typing import Any
 
 import numpy as np
 
-from ofdr.errors import OptionError, ScenarioError
+from ofdr.errors import OptionError
 from ofdr.options import PlannerOptions
+from ofdr.problem.files import RUN_TABLE  # noqa: F401  (re-exported: where the [run] table is read from)
 from ofdr.problem.scenario import Scenario
 from ofdr.results.result import PlanResult
 from ofdr.run.episode import EpisodeRecord, RunContext, wilson
 from ofdr.run.settings import RunSettings
-
-#: Where the ``[run]`` table of a scenario file is read from.
-RUN_TABLE = "run"
 
 
 class RunError(OptionError):
@@ -47,18 +44,9 @@ def load_run_scenario(source: str | Path | Scenario) -> tuple[Scenario, dict[str
     p = Path(source)
     if p.suffix.lower() != ".toml" or not p.is_file():
         return get(source), {}  # the error message of ofdr plan
-    from ofdr.problem.checks import read_text_file
-    from ofdr.problem.files import scenario_from_dict
+    from ofdr.problem.files import read_scenario_file
 
-    text = read_text_file(p, "scenario file", ScenarioError, "")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"scenario file {p}: not valid TOML ({err})") from None
-    table = data.pop(RUN_TABLE, {})
-    if not isinstance(table, dict):
-        raise ScenarioError(f"scenario file {p}: run: expected a table of run settings, got {table!r}")
-    return scenario_from_dict(data, source=f"scenario file {p}"), table
+    return read_scenario_file(p)
 
 
 @dataclass(eq=False)

@@ -193,6 +193,8 @@ class SweepSpec:
     runs: tuple[RunSpec, ...]
     validate: ValidateSpec | None
     document: dict[str, Any] = field(hash=False)
+    #: Notes for the user (a scenario file's ``[run]` table, which a sweep ignores).
+    notes: tuple[str, ...] = field(default=(), hash=False, compare=False)
 
     @property
     def families(self) -> tuple[str, ...]:
@@ -318,9 +320,10 @@ def _variant_text(values: Mapping[str, Any], axes: Mapping[str, list[Any]]) -> s
     return " ".join(parts)
 
 
-def _load_scenarios(source: str, names: list[str],
-                    base: Path | None) -> dict[str, tuple[Scenario, str | None]]:
+def _load_scenarios(source: str, names: list[str], base: Path | None,
+                    notes: list[str] | None = None) -> dict[str, tuple[Scenario, str | None]]:
     from ofdr.problem.builtin import BUILTIN, get
+    from ofdr.problem.files import read_scenario_file, run_table_note
 
     if not names:
         raise _fail(source, "sweep.scenarios", "is an empty list; give built-in names (see `ofdr "
@@ -340,8 +343,11 @@ def _load_scenarios(source: str, names: list[str],
             if path.suffix.lower() != ".toml":
                 raise ScenarioError(f"{name!r} is neither a built-in scenario ({', '.join(BUILTIN)}) nor "
                                     "a .toml file")
-            out[name] = (get(path), str(path.resolve()))
-        except ScenarioError as err:
+            scenario, table = read_scenario_file(path)
+            out[name] = (scenario, str(path.resolve()))
+            if table and notes is not None:
+                notes.append(run_table_note(f"{key} ({name})", "sweep"))
+        except (ScenarioError, OptionError) as err:
             raise _fail(source, key, str(err).removeprefix("scenario: ")) from None
     return out
 
@@ -441,7 +447,8 @@ def build_spec(document: Mapping[str, Any], source: str = "spec", base: Path | N
         axes_all = dict(axes)
     modes = _modes(source, s.modes)
     validate = _validate_spec(source, s.validate_)
-    scenarios = _load_scenarios(source, s.scenarios, base)
+    notes: list[str] = []
+    scenarios = _load_scenarios(source, s.scenarios, base, notes)
     n_runs = (len(scenarios) * len(modes) * len(alphas) * len(seeds) * len(iterations)
               * math.prod(len(v) for v in axes.values()))
     if n_runs > MAX_RUNS:
@@ -497,7 +504,7 @@ def build_spec(document: Mapping[str, Any], source: str = "spec", base: Path | N
         raise _fail(source, "sweep", "two entries give the same run (e.g. a scenario file that is a copy of "
                     "another); list each once")
     return SweepSpec(name=s.name, source=source, scenarios={k: v[0] for k, v in scenarios.items()},
-                     runs=tuple(runs), validate=validate, document=dict(document))
+                     runs=tuple(runs), validate=validate, document=dict(document), notes=tuple(notes))
 
 
 def load_spec(spec: str | Path | Mapping[str, Any] | SweepSpec) -> SweepSpec:
