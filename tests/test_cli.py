@@ -74,8 +74,8 @@ def test_ctrl_c_stops_and_writes_what_was_found(tmp_path):
     out = tmp_path / "run"
     code, _, stderr = interrupt_when_ready(
         [sys.executable, "-m", "ofdr.cli", "plan", "--mode", "det", "--iterations", "100000000",
-         "--quiet", "--no-figure", "--out", str(out)], tmp_path / "proc")
-    assert code == 0, stderr
+         "--force", "--quiet", "--no-figure", "--out", str(out)], tmp_path / "proc")
+    assert code == 130, stderr  # the Unix convention: 128 + SIGINT, what finished written and marked
     doc = json.loads((out / "result.json").read_text())
     assert doc["interrupted"] is True and doc["iterations"] > 0
     assert "interrupted" in stderr

@@ -204,8 +204,8 @@ def test_row_labels_show_bound_and_allocation(capsys):
 def test_ctrl_c_without_out_does_not_claim_to_write(tmp_path):
     code, _, stderr = interrupt_when_ready(
         [sys.executable, "-m", "ofdr", "plan", "--mode", "det", "--iterations", "100000000",
-         "--quiet", "--no-figure"], tmp_path / "proc")
-    assert code == 0, stderr
+         "--force", "--quiet", "--no-figure"], tmp_path / "proc")
+    assert code == 130, stderr
     assert "interrupted" in stderr and "writing" not in stderr
     assert "nothing is written without --out" in stderr
 

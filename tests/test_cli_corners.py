@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 import ofdr.cli as cli
@@ -222,3 +224,97 @@ def test_bad_run_table_is_refused_everywhere(capsys, no_planning, tmp_path, comm
         argv = [command, "--scenario", str(path)]
     cli_error(capsys, argv, str(path), *needles)
     assert not (tmp_path / "o").exists()
+
+
+# -- item 4: limits with estimates, everywhere -------------------------------------------------
+
+@pytest.fixture
+def tiny_plan_limit(monkeypatch):
+    """Every plan longer than a microsecond is over the limit, estimated from its first reports."""
+    monkeypatch.setattr(cli, "PLAN_TIME_LIMIT_S", 1e-6)
+    monkeypatch.setattr(cli, "PLAN_PROBE_S", 0.0)
+
+
+@pytest.mark.parametrize("command", [["plan", "--mode", "det"], ["compare", "--modes", "det,cc"],
+                                     ["run", "--mode", "det"]])
+def test_iterations_over_the_limit_are_refused_with_an_estimate(capsys, tiny_plan_limit, tmp_path, command):
+    out = tmp_path / "out"
+    cli_error(capsys, [*command, "--iterations", "1e5", "--quiet", "--no-figure", "--out", str(out)],
+              "--iterations: 100,000 iterations would take at least about", "iterations/s",
+              "over the limit of", "--time-budget", "--force")
+    assert not out.exists()  # nothing partial
+
+
+def test_force_or_a_time_budget_lifts_the_plan_limit(capsys, tiny_plan_limit, monkeypatch):
+    assert main(["plan", "--mode", "det", "--iterations", "30", "--quiet", "--no-figure", "--force"]) == 0
+    monkeypatch.setattr(cli, "PLAN_TIME_LIMIT_S", 10.0)
+    assert main(["plan", "--mode", "det", "--iterations", "1e9", "--time-budget", "0.5", "--quiet",
+                 "--no-figure"]) == 0
+    capsys.readouterr()
+
+
+def _spec(tmp_path, text: str) -> str:
+    path = tmp_path / "s.toml"
+    path.write_text('[sweep]\nname = "t"\nscenarios = ["paper"]\n' + text)
+    return str(path)
+
+
+@pytest.mark.parametrize("text, needles", [
+    ('modes = ["det"]\niterations = 20\n[sweep.validate]\nsamples = 1000000000000\nnoise = ["gaussian"]\n',
+     ("[sweep.validate] samples: the 1 run would take at least about", "rollout-steps/s", "--force")),
+    ('modes = ["det", "cc"]\nseeds = 100\niterations = 100000000\n',
+     ("sweep.iterations: the 200 runs would take at least about", "iterations/s", "--force")),
+])
+def test_sweep_over_a_day_is_refused_with_an_estimate(capsys, tmp_path, text, needles):
+    out = tmp_path / "out"
+    cli_error(capsys, ["sweep", _spec(tmp_path, text), "--out", str(out), "--workers", "0"], *needles)
+    assert not out.exists()
+
+
+def test_too_many_workers_are_refused_with_an_estimate(capsys, tmp_path):
+    import os
+
+    out = tmp_path / "out"
+    n = 4 * (os.cpu_count() or 1) + 1
+    cli_error(capsys, ["sweep", _spec(tmp_path, 'modes = ["det"]\niterations = 20\n'), "--out", str(out),
+                       "--workers", str(n)], f"--workers: {n:,} local processes", "GiB of memory",
+              "per core", "--force")
+    assert not out.exists()
+
+
+def test_sweep_estimate_is_a_lower_bound_per_run(tmp_path):
+    from ofdr.sweep.spec import ITERATIONS_PER_S, ROLLOUT_STEPS_PER_S, estimate_seconds, load_spec
+
+    spec = load_spec(_spec(tmp_path, 'modes = ["det"]\nseeds = 3\niterations = 3000\n'
+                                     '[sweep.validate]\nsamples = 1000\nnoise = ["gaussian", "sparse"]\n'))
+    horizon = spec.scenarios["paper"].controller.horizon
+    plans = 3 * 3000 / ITERATIONS_PER_S
+    checks = 3 * 1000 * 2 * (horizon + 1) / ROLLOUT_STEPS_PER_S
+    assert estimate_seconds(spec) == pytest.approx(plans + checks)
+    assert estimate_seconds(spec, validation=False) == pytest.approx(plans)
+
+
+# -- item 8: one Ctrl-C convention -------------------------------------------------------------
+
+def test_compare_ctrl_c_exits_130_with_what_finished_marked(tmp_path):
+    import json
+    import sys
+
+    from conftest import interrupt_when_ready
+
+    out = tmp_path / "cmp"
+    code, _, stderr = interrupt_when_ready(
+        [sys.executable, "-m", "ofdr", "compare", "--modes", "det,cc", "--iterations", "1e8", "--force",
+         "--quiet", "--no-figure", "--out", str(out)], tmp_path / "proc")
+    assert code == 130, stderr
+    doc = json.loads((out / "compare.json").read_text())
+    assert doc["interrupted"] is True
+    assert json.loads((out / "det" / "result.json").read_text())["interrupted"] is True
+    assert "interrupted during det" in stderr and "Traceback" not in stderr
+
+
+def test_readme_states_the_ctrl_c_convention():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    import re
+
+    assert re.search(r"stopped by Ctrl-C ends with exit\s+status 130", readme)

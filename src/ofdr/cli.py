@@ -51,6 +51,13 @@ DEFAULT_MODES = "det,cc,dr,dr/per-obstacle"
 DEFAULT_FAMILIES = "gaussian,uniform,laplace,student-t,sparse,worst-case"
 DEFAULT_SAMPLES = 10000
 
+#: Exit status of every command stopped by Ctrl-C (128 + SIGINT, the shell's convention), whether
+#: it wrote what finished (marked ``"interrupted": true``) or was aborted by a second Ctrl-C.
+EXIT_INTERRUPTED = 130
+
+FORCE_PLAN_HELP = ("plan however long it is estimated to take (without it, iterations estimated over an "
+                   "hour from the first second's rate are refused)")
+
 
 def _number_or_none(text: str) -> float | str:
     """A float, or the string ``"none"`` (no limit) that :class:`PlannerOptions` understands."""
@@ -329,7 +336,19 @@ def _bar(show: bool, **kwargs: Any) -> Any:
     return tqdm(leave=False, file=sys.stderr, **kwargs)
 
 
-def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "") -> Any:
+#: Longest a plan may be estimated to take (from its measured rate) before ``--force`` is needed.
+PLAN_TIME_LIMIT_S = 3600.0
+
+#: Seconds of planning the rate is measured over before the estimate is made.
+PLAN_PROBE_S = 1.0
+
+
+def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "", force: bool = False) -> Any:
+    """Plan; a plan estimated (from its rate over the first second) to take longer than
+    :data:`PLAN_TIME_LIMIT_S` stops with an :class:`OptionError` naming ``--iterations``, unless
+    ``force`` or a ``time_budget`` within the limit bounds it."""
+    import time
+
     from ofdr.api import resolve_options
     from ofdr.planning.planner import Planner
     from ofdr.results.result import build_result
@@ -337,15 +356,37 @@ def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "")
     options = resolve_options(scenario, **opts)
     planner = Planner(scenario, options)
     show = not quiet and sys.stderr.isatty()
+    bounded = options.time_budget is not None and options.time_budget <= PLAN_TIME_LIMIT_S
+    probe: list[float] = []  # (time, iterations) at the first report; emptied once estimated
     with _Stopper() as stopper, _bar(show, total=options.iterations, desc=label or options.mode,
                                      unit="it") as bar:
         def progress(it: int, pl: Planner) -> bool:
             bar.update(it - bar.n)
             _mark_ready()
+            if not (force or bounded):
+                now = time.perf_counter()
+                if not probe:  # from the first report on: compilation and set-up are over
+                    probe.extend((now, float(it)))
+                elif len(probe) == 2 and now - probe[0] >= PLAN_PROBE_S and it > probe[1]:
+                    probe.append(0.0)
+                    rate = (it - probe[1]) / (now - probe[0])
+                    _check_plan_estimate(options.iterations, it, rate)
             return stopper.stop
 
         planner.run(progress=progress)
     return build_result(planner)
+
+
+def _check_plan_estimate(iterations: int, done: int, rate: float) -> None:
+    from ofdr.montecarlo.validate import _duration
+
+    est = (iterations - done) / rate
+    if est > PLAN_TIME_LIMIT_S:
+        raise OptionError(
+            f"--iterations: {iterations:,} iterations would take at least about {_duration(est)} at the "
+            f"measured {rate:,.0f} iterations/s (the tree grows slower as it grows), over the limit of "
+            f"{_duration(PLAN_TIME_LIMIT_S)}; lower --iterations, bound it with --time-budget, or pass "
+            "--force")
 
 
 def _summary_row(label: str, res: Any) -> dict[str, Any]:
@@ -410,7 +451,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         from ofdr.results.files import check_output_dir
 
         check_output_dir(args.out)
-    res = _run_plan(scenario, opts, args.quiet)
+    res = _run_plan(scenario, opts, args.quiet, force=args.force)
     _print_table([_summary_row(_options_label(res.options), res)])
     if res.interrupted:
         print(_interrupted_note("", args.out), file=sys.stderr)
@@ -421,7 +462,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
         for p in write_result(res, Path(args.out), figure=not args.no_figure):
             print(f"wrote {p}")
-    return 0
+    return EXIT_INTERRUPTED if res.interrupted else 0
 
 
 def _validation_settings(args: argparse.Namespace, command: str) -> tuple[list[Any], int, int]:
@@ -478,7 +519,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         check_output_file(figure)
     results = []
     for label, opts in runs:
-        res = _run_plan(scenario, opts, args.quiet, label)
+        res = _run_plan(scenario, opts, args.quiet, label, force=args.force)
         results.append((label, res))
         if res.interrupted:
             left = len(runs) - len(results)
@@ -486,6 +527,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                     args.out), file=sys.stderr)
             break
     rows = [_summary_row(label, res) for label, res in results]
+    interrupted = any(res.interrupted for _, res in results)
     _print_table(rows)
     for label, res in results:
         if not res.goal_reached:
@@ -498,6 +540,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 report = _validate_one(res, families, samples, seed, args.quiet, args.force)
                 vrows.extend(_validate_rows(label, report))
                 if report.interrupted:
+                    interrupted = True
                     break
         print()
         if vrows:
@@ -509,6 +552,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
         write_compare(out, results, figure=figure, summary={
             "scenario": scenario.name,
+            "interrupted": interrupted,
             "seed": results[0][1].options.seed, "rows": rows,
             "validation": vrows or None,
             "validation_samples": settings[1] if args.validate else None,
@@ -519,7 +563,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
         save_compare_figure(results, figure)
         print(f"wrote {figure}")
-    return 0
+    return EXIT_INTERRUPTED if interrupted else 0
 
 
 def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
@@ -581,7 +625,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     if args.out:
         for p in write_validation(report, Path(args.out), figure=not args.no_figure):
             print(f"wrote {p}")
-    return 130 if report.interrupted else 0
+    return EXIT_INTERRUPTED if report.interrupted else 0
 
 
 def _dropout(text: str) -> tuple[float, float] | str:
@@ -665,10 +709,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         from ofdr.results.files import check_output_dir
 
         check_output_dir(args.out, RUN_FILES)
-    initial = _run_plan(scenario, opts, args.quiet, "initial plan")
+    initial = _run_plan(scenario, opts, args.quiet, "initial plan", force=args.force)
     if initial.interrupted:
         print("ofdr: interrupted during the initial plan; no episode flown", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     if initial.path is None:
         raise RunError(f"initial plan: no path to the goal ({' '.join(initial.message.split())}); "
                        "nothing to fly: plan longer (--iterations) or change the scenario")
@@ -687,7 +731,47 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.out:
         for p in write_run(res, Path(args.out), figure=not args.no_figure, stride=args.gif_stride):
             print(f"wrote {p}")
-    return 130 if res.interrupted else 0
+    return EXIT_INTERRUPTED if res.interrupted else 0
+
+
+#: Local worker processes per core a sweep may start without ``--force``.
+MAX_WORKERS_PER_CORE = 4
+
+#: Memory of one local worker process, roughly (its peak RSS on a 100 000-node tree is 240 MB).
+WORKER_BYTES = 250 * 2**20
+
+#: Longest a campaign may be estimated to take before ``--force`` is needed.
+SWEEP_TIME_LIMIT_S = 86400.0
+
+
+def _check_sweep_limits(spec: Any, workers: int | None, cluster: bool) -> None:
+    """Refuse too many local workers and a campaign estimated over a day (``--force`` lifts both)."""
+    import os
+
+    from ofdr.montecarlo.validate import _duration
+    from ofdr.sweep.spec import ITERATIONS_PER_S, ROLLOUT_STEPS_PER_S, estimate_seconds
+
+    cores = os.cpu_count() or 1
+    if workers is not None and workers > MAX_WORKERS_PER_CORE * cores:
+        raise OptionError(
+            f"--workers: {workers:,} local processes on {cores} core{'s' if cores > 1 else ''} would need "
+            f"about {workers * WORKER_BYTES / 2**30:,.1f} GiB of memory (about {WORKER_BYTES // 2**20} MiB "
+            f"each) and wait for the cores, over the limit of {MAX_WORKERS_PER_CORE} per core "
+            f"({MAX_WORKERS_PER_CORE * cores}); lower --workers (default: one per core) or pass --force")
+    parallel = 1 if cluster or workers == 0 else (workers or cores)
+    parallel = max(1, min(parallel, len(spec.runs)))
+    est = estimate_seconds(spec) / parallel
+    if est > SWEEP_TIME_LIMIT_S:
+        what = ("[sweep.validate] samples" if spec.validate is not None
+                and estimate_seconds(spec, plans=False) > estimate_seconds(spec, validation=False)
+                else "sweep.iterations")
+        where = "the cluster" if cluster else f"{parallel} process{'es' if parallel > 1 else ''}"
+        runs = f"{len(spec.runs):,} run{'s' if len(spec.runs) > 1 else ''}"
+        raise OptionError(
+            f"{spec.source}: {what}: the {runs} would take at least about {_duration(est)} "
+            f"on {where} (at the fastest measured {ITERATIONS_PER_S:,} iterations/s and "
+            f"{ROLLOUT_STEPS_PER_S / 1e6:g} M rollout-steps/s), over the limit of "
+            f"{_duration(SWEEP_TIME_LIMIT_S)}; lower it, split the campaign, or pass --force")
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -705,6 +789,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)  # every check before any work, the output directory's included
     for note in spec.notes:
         print(f"ofdr: note: {note}", file=sys.stderr)
+    if not args.force:
+        _check_sweep_limits(spec, args.workers, args.scheduler is not None)
     check_output_dir(args.out, SWEEP_FILES)
     try:  # Dask and pyarrow are the extra `sweep`: say so before anything starts
         import distributed  # noqa: F401
@@ -762,7 +848,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if res.interrupted:
         print(f"ofdr: interrupted; {len(spec.runs) - len(res.records)} runs not done; the same command "
               "resumes", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     return 0
 
 
@@ -849,7 +935,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"rollouts per noise family, e.g. 20000 or 2e4 (default {DEFAULT_SAMPLES}); "
                        "a run estimated over an hour is refused without --force")
         p.add_argument("--force", action="store_true",
-                       help="run the Monte Carlo check however long it is estimated to take")
+                       help="run however long it is estimated to take (without it, a Monte Carlo check, "
+                       "or a plan, estimated over an hour is refused)")
         p.add_argument("--noise", default=None,
                        help="comma-separated families: gaussian, uniform, laplace, student-t[:nu], "
                        "sparse[:p], worst-case[:union|obstacle] (worst-case: the union attack on a "
@@ -875,6 +962,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", default=None, choices=["dr", "cc", "det"],
                    help="risk check: distributionally robust, Gaussian, deterministic (default dr)")
     p.add_argument("--out", help="directory for result.json, tree.npz and plan.png")
+    p.add_argument("--force", action="store_true", help=FORCE_PLAN_HELP)
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("compare", help="plan det, cc, dr (and dr/per-obstacle) with the same seed")
@@ -944,6 +1032,7 @@ def build_parser() -> argparse.ArgumentParser:
     quiet(p)
     p.add_argument("--no-figure", action="store_true", help="no run.png and no episode.gif")
     p.add_argument("--out", help="directory for run.json, run.png and episode.gif")
+    p.add_argument("--force", action="store_true", help=FORCE_PLAN_HELP)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="a campaign of plans and Monte Carlo checks from a spec file, on Dask")
@@ -958,7 +1047,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect-timeout", type=_seconds, default=10.0, metavar="S",
                    help="seconds to wait for --scheduler (default 10)")
     p.add_argument("--force", action="store_true",
-                   help="--out holds results of another spec: keep the runs both specs share, drop the rest")
+                   help="--out holds results of another spec: keep the runs both specs share, drop the "
+                   "rest; also: run a campaign estimated over a day, or more workers than 4 per core")
     p.add_argument("--retry-failed", action="store_true",
                    help="run again the runs recorded as failed (by default a failed run is finished)")
     p.add_argument("--no-figure", action="store_true", help="do not draw summary.png")
@@ -1019,7 +1109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         except KeyboardInterrupt:
             print("ofdr: aborted", file=sys.stderr)
-            return 130
+            return EXIT_INTERRUPTED
         except BrokenPipeError:
             return 0
         except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as err:

@@ -530,6 +530,31 @@ def load_spec(spec: str | Path | Mapping[str, Any] | SweepSpec) -> SweepSpec:
     return build_spec(document, f"spec file {path}", base=path.resolve().parent)
 
 
+#: Fastest planning rate measured (``det`` on ``paper``, compiled loop): estimates are lower bounds.
+ITERATIONS_PER_S = 30_000
+
+#: Fastest Monte Carlo rate assumed (rollout-steps per second and process; measured: 0.5-5 M).
+ROLLOUT_STEPS_PER_S = 20e6
+
+
+def estimate_seconds(spec: SweepSpec, plans: bool = True, validation: bool = True) -> float:
+    """A lower bound on a campaign's compute in one process, in seconds.
+
+    Each run plans its ``iterations`` (or its ``time_budget``, if shorter) at
+    :data:`ITERATIONS_PER_S`; with ``[sweep.validate]`` each run checks ``samples`` rollouts per
+    family of at least one edge (``controller.horizon + 1`` steps) at :data:`ROLLOUT_STEPS_PER_S`.
+    """
+    total = 0.0
+    for r in spec.runs:
+        if plans:
+            t = r.options.iterations / ITERATIONS_PER_S
+            total += t if r.options.time_budget is None else min(t, r.options.time_budget)
+        if validation and r.validate is not None:
+            steps = spec.scenarios[r.scenario].controller.horizon + 1
+            total += r.validate.samples * len(r.validate.noise) * steps / ROLLOUT_STEPS_PER_S
+    return total
+
+
 def spec_summary(spec: SweepSpec) -> dict[str, Any]:
     """The spec's manifest entry: name, digest, run count, the document as read."""
     return {"name": spec.name, "digest": spec.digest, "runs": len(spec.runs), "ofdr_version": __version__,
