@@ -162,7 +162,7 @@ def test_contradictions_and_mistakes_are_refused_before_planning(capsys, no_plan
 def test_none_flags_reach_the_options(monkeypatch, capsys):
     seen = []
 
-    def fake_run(scenario, opts, quiet, label=""):
+    def fake_run(scenario, opts, quiet, label="", force=False):
         seen.append(dict(opts))
         raise KeyboardInterrupt  # stop right there (exit 130)
 
