@@ -318,3 +318,194 @@ def test_readme_states_the_ctrl_c_convention():
     import re
 
     assert re.search(r"stopped by Ctrl-C ends with exit\s+status 130", readme)
+
+
+# -- item 6: messages that name the wrong field ------------------------------------------------
+
+def _scenario_file(tmp_path, edit, name: str = "paper") -> str:
+    """A scenario file: the built-in ``name`` with ``edit(dict)`` applied."""
+    import tomli_w
+
+    from ofdr.problem.builtin import get
+
+    d = get(name).to_dict()
+    d["planner"] = {k: ("none" if v is None else v) for k, v in d["planner"].items()}
+    edit(d)
+    path = tmp_path / "s.toml"
+    path.write_text(tomli_w.dumps(d))
+    return str(path)
+
+
+def _set(section: str, key: str, value):
+    def edit(d):
+        d[section][key] = value
+    return edit
+
+
+def _drop_last(section: str, key: str, rows: bool = True, cols: bool = True):
+    def edit(d):
+        m = d[section][key]
+        m = m[:-1] if rows else m
+        d[section][key] = [row[:-1] for row in m] if cols else m
+    return edit
+
+
+def _add_col(section: str, key: str):
+    def edit(d):
+        d[section][key] = [[*row, 0.0] for row in d[section][key]]
+    return edit
+
+
+# paper: A 4x4, B 4x2, G 4x2, C 2x4, H 2x2, W 2x2, V 2x2
+@pytest.mark.parametrize("edit, field", [
+    (_drop_last("robot", "A"), "robot.A"),
+    (_set("robot", "A", []), "robot.A"),
+    (_add_col("robot", "A"), "robot.A"),
+    (_set("robot", "A", [[1.0]]), "robot.A"),
+    (_drop_last("robot", "B", cols=False), "robot.B"),
+    (_drop_last("robot", "G", cols=False), "robot.G"),
+    (_add_col("robot", "G"), "robot.G"),
+    (_drop_last("sensor", "C", rows=False), "sensor.C"),
+    (_add_col("sensor", "C"), "sensor.C"),
+    (_add_col("sensor", "H"), "sensor.H"),
+    (_drop_last("sensor", "H", rows=True, cols=False), "sensor.H"),
+    (_drop_last("sensor", "H"), "sensor.H"),
+    (_set("sensor", "H", []), "sensor.H"),
+    (_drop_last("noise", "W"), "noise.W"),
+    (_add_col("noise", "W"), "noise.W"),
+    (_set("noise", "W", []), "noise.W"),
+    (_drop_last("noise", "V"), "noise.V"),
+    (_add_col("noise", "V"), "noise.V"),
+    (_set("noise", "V", []), "noise.V"),
+    (_drop_last("controller", "Q"), "controller.Q"),
+    (_drop_last("controller", "QT"), "controller.QT"),
+    (_add_col("controller", "R"), "controller.R"),
+    (_drop_last("start", "cov"), "start.cov"),
+])
+def test_every_matrix_shape_message_names_its_field(capsys, no_planning, tmp_path, edit, field):
+    path = _scenario_file(tmp_path, edit)
+    msg = cli_error(capsys, ["plan", "--scenario", path])
+    head = msg.removeprefix(f"ofdr: error: scenario file {path}: ").split(":", 1)[0]
+    assert head == field, msg
+    assert "any x any" not in msg and f"fix {field}" in msg, msg
+
+
+@pytest.mark.parametrize("where", ["obstacles", "workspace", "goal"])
+@pytest.mark.parametrize("vertices, needles", [
+    ([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], ("vertices: each vertex is an [x, y] pair",
+                                                         "got 3 numbers per vertex")),
+    ([[0.0, 0.0], [1.0, 0.0]], ("needs at least 3 vertices", "got 2")),
+])
+def test_vertices_messages(capsys, no_planning, tmp_path, where, vertices, needles):
+    def edit(d):
+        target = d["obstacles"][0] if where == "obstacles" else d[where]
+        target.clear()
+        target["vertices"] = vertices
+    cli_error(capsys, ["plan", "--scenario", _scenario_file(tmp_path, edit)], *needles)
+
+
+def test_byte_order_mark_is_read(capsys, tmp_path, monkeypatch):
+    from ofdr.problem.builtin import get
+    from ofdr.problem.files import dump_scenario_toml, load_scenario_file
+
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + dump_scenario_toml(get("paper")).encode())
+    assert load_scenario_file(path).to_dict() == get("paper").to_dict()
+    spec = tmp_path / "spec.toml"
+    spec.write_bytes(b"\xef\xbb\xbf" + b'[sweep]\nname = "t"\nscenarios = ["bom.toml"]\nmodes = ["dr"]\n')
+    from ofdr.sweep.spec import load_spec
+
+    assert len(load_spec(spec).runs) == 1
+
+
+def test_not_utf8_is_one_line(capsys, no_planning, tmp_path):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes('name = "caf\xe9"\n'.encode("latin-1"))
+    cli_error(capsys, ["plan", "--scenario", str(path)], str(path), "not UTF-8 text", "save it as UTF-8")
+
+
+@pytest.fixture(scope="module")
+def result_doc(tmp_path_factory):
+    import json
+
+    import ofdr
+    from ofdr.results.files import write_result
+
+    out = tmp_path_factory.mktemp("res")
+    write_result(ofdr.plan("paper", mode="det", iterations=300, seed=1), out, figure=False)
+    return json.loads((out / "result.json").read_text())
+
+
+@pytest.mark.parametrize("key", ["alpha", "mode", "seed", "risk_allocation"])
+@pytest.mark.parametrize("where", ["top", "options"])
+def test_tampered_run_settings_name_both_places(capsys, tmp_path, result_doc, key, where):
+    import copy
+    import json
+
+    doc = copy.deepcopy(result_doc)
+    new = {"alpha": 0.1, "mode": "cc", "seed": 7, "risk_allocation": "uniform"}[key]
+    (doc if where == "top" else doc["options"])[key] = new
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(doc))
+    cli_error(capsys, ["validate", str(path), "--samples", "100", "--out", str(tmp_path / "v")],
+              f"{key} / options.{key}: ", "restore the edited one, or plan again")
+    assert not (tmp_path / "v").exists()
+
+
+# -- item 7: nonsense accepted silently --------------------------------------------------------
+
+@pytest.mark.parametrize("edit", ["drop", "rename"])
+def test_result_whose_scenario_and_model_disagree(capsys, tmp_path, result_doc, edit):
+    import copy
+    import json
+
+    doc = copy.deepcopy(result_doc)
+    if edit == "drop":
+        doc["scenario"]["obstacles"].pop()
+        needles = ("scenario.obstacles: has", "but model.obstacles has", "plan again")
+    else:
+        doc["scenario"]["obstacles"][0]["name"] = "other"
+        needles = ("scenario.obstacles[0].name: 'other' differs from model.obstacles[0].name",)
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(doc))
+    cli_error(capsys, ["validate", str(path), "--samples", "100"], *needles)
+
+
+def _shrink(factor: float):
+    """Every length of the map (workspace, goal, obstacles, start position) times ``factor``; the
+    noise left as it is."""
+    def edit(d):
+        for region in [d["workspace"], d["goal"], *d["obstacles"]]:
+            region["vertices"] = [[x * factor, y * factor] for x, y in region["vertices"]]
+        d["start"]["mean"] = [v * factor if i < 2 else v for i, v in enumerate(d["start"]["mean"])]
+    return edit
+
+
+@pytest.mark.parametrize("factor", [1e-9, 1e-4])
+def test_a_room_smaller_than_the_noise_is_refused(capsys, no_planning, tmp_path, factor):
+    cli_error(capsys, ["plan", "--scenario", _scenario_file(tmp_path, _shrink(factor))],
+              "workspace: ", "m across at its narrowest, less than the position's standard deviation",
+              "check the units")
+
+
+def test_a_room_that_fits_the_noise_is_accepted(tmp_path):
+    from ofdr.problem.files import load_scenario_file
+
+    load_scenario_file(_scenario_file(tmp_path, _shrink(0.5)))
+
+
+@pytest.mark.parametrize("dt", [1e-300, 1e-9, 5e-7])
+@pytest.mark.parametrize("name", ["paper", "unicycle"])
+def test_a_time_step_below_a_microsecond_is_refused(capsys, no_planning, tmp_path, dt, name):
+    path = _scenario_file(tmp_path, _set("robot", "dt", dt), name)
+    cli_error(capsys, ["plan", "--scenario", path], "robot.dt: ", "below 1e-06 s", "give dt in seconds")
+
+
+def test_a_landmark_at_the_start_is_refused(capsys, no_planning, tmp_path):
+    def edit(d):
+        x, y = d["start"]["mean"][:2]
+        d["sensor"]["landmarks"] = [{"x": x + 1.0, "y": y}, {"x": x, "y": y}]
+        p = 2 + 2 * 2  # position, then range and bearing per landmark
+        d["noise"]["V"] = [[1e-3 if i == j else 0.0 for j in range(p)] for i in range(p)]
+    cli_error(capsys, ["plan", "--scenario", _scenario_file(tmp_path, edit, "unicycle")],
+              "sensor.landmarks[1]: at the start position", "bearing is undefined", "move the landmark")

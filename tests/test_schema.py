@@ -206,7 +206,7 @@ def test_non_finite_values_are_refused(doc):
 def test_inconsistencies_are_named(doc):
     d = copy.deepcopy(doc)
     d["mode"] = "dr"
-    _expect(d, "options.mode: expected 'dr' (as the run's mode), got 'det'")
+    _expect(d, "mode / options.mode: mode is 'dr' but options.mode is 'det'")
     d = copy.deepcopy(doc)
     d["path"]["steps"] -= 1
     _expect(d, "path.steps: expected (len(path.nodes) - 1) * model.horizon")

@@ -18,6 +18,9 @@ COV_RTOL = 1e-8
 #: unit mistake (rescale: metres and seconds keep the paper's numbers between 1e-4 and 1e2).
 MAX_MAGNITUDE = 1e12
 
+#: Shortest time step accepted (s): below a microsecond a step is a unit mistake (dt is in seconds).
+MIN_DT = 1e-6
+
 #: Memory the planner may reserve up front for the covariance cache and the tree's first block of
 #: nodes (see :func:`planner_reserve_bytes`). A scenario that needs more is refused before any
 #: work: such a horizon would take minutes per edge and fail allocating.
@@ -56,11 +59,36 @@ def _reject_bool_or_str(name: str, value: object, what: str, error: type[Excepti
             _reject_bool_or_str(name, v, what, error)
 
 
+def shape_text(value: object) -> str:
+    """How a message shows what was given in place of a matrix: ``2 x 3``, ``an empty list``, ..."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return "ragged rows"
+    if arr.size == 0:
+        return "an empty list" if arr.ndim == 1 else f"an empty {' x '.join(map(str, arr.shape))} matrix"
+    if arr.ndim == 0:
+        return "a scalar"
+    if arr.ndim == 1:
+        return f"a list of {arr.shape[0]} numbers (write a matrix as a list of rows)"
+    return " x ".join(map(str, arr.shape))
+
+
+def shape2(value: object) -> tuple[int, int] | None:
+    """The (rows, columns) of a non-empty 2-D numeric value, None for anything else."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    return (int(arr.shape[0]), int(arr.shape[1])) if arr.ndim == 2 and arr.size else None
+
+
 def as_matrix(
     name: str,
     value: object,
     shape: tuple[int | None, int | None],
     error: type[Exception] = ScenarioError,
+    why: str = "",
 ) -> np.ndarray:
     """Convert ``value`` to a finite float matrix of the given shape.
 
@@ -72,6 +100,8 @@ def as_matrix(
         The candidate matrix (booleans and strings are refused, not converted).
     shape : tuple of (int or None)
         Required shape; ``None`` accepts any size along that axis.
+    why : str
+        Where the required sizes come from, for the message (``4 rows: robot.A is 4 x 4``).
 
     Returns
     -------
@@ -85,10 +115,12 @@ def as_matrix(
         raise error(f"{name}: expected a numeric matrix, got {value!r}") from None
     if arr.ndim == 1 and shape[0] == 1:
         arr = arr[None, :]
-    if arr.ndim != 2 or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
-        want = " x ".join("any" if s is None else str(s) for s in shape)
-        got = " x ".join(map(str, arr.shape)) if arr.ndim else "a scalar"
-        raise error(f"{name}: expected shape {want}, got {got}; fix the matrix dimensions")
+    if arr.ndim != 2 or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)) or (
+            arr.size == 0 and shape[0] is None and shape[1] is None):
+        want = ("a non-empty matrix" if shape == (None, None) else
+                "shape " + " x ".join("any" if s is None else str(s) for s in shape))
+        reason = f" ({why})" if why else ""
+        raise error(f"{name}: expected {want}{reason}, got {shape_text(value)}; fix {name}")
     _check_magnitude(name, arr, error)
     arr.setflags(write=False)
     return arr
@@ -137,13 +169,13 @@ def as_int(name: str, value: object, error: type[Exception] = ScenarioError) -> 
 
 
 def check_covariance(
-    name: str, value: object, n: int, error: type[Exception] = ScenarioError
+    name: str, value: object, n: int, error: type[Exception] = ScenarioError, why: str = ""
 ) -> np.ndarray:
     """Validate a covariance matrix: shape ``(n, n)``, symmetric and PSD up to a relative tolerance.
 
     Returns the matrix, exactly symmetrised, as a read-only array.
     """
-    arr = np.array(as_matrix(name, value, (n, n), error))
+    arr = np.array(as_matrix(name, value, (n, n), error, why))
     if n == 0:
         arr.setflags(write=False)
         return arr

@@ -45,8 +45,13 @@ class ConvexPolygon:
             v = np.array(vertices, dtype=float)
         except (TypeError, ValueError):
             raise ScenarioError(f"{name}: vertices must be a list of [x, y] pairs") from None
+        if v.ndim == 2 and v.shape[0] and v.shape[1] != 2:
+            raise ScenarioError(f"{name}.vertices: each vertex is an [x, y] pair (the plane), got "
+                                f"{v.shape[1]} number{'s' if v.shape[1] != 1 else ''} per vertex; give "
+                                "2 coordinates per vertex")
         if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 3:
-            raise ScenarioError(f"{name}: needs at least 3 vertices given as [x, y] pairs")
+            got = f"got {v.shape[0]}" if v.ndim == 2 else "got none"
+            raise ScenarioError(f"{name}: needs at least 3 vertices given as [x, y] pairs ({got})")
         if not np.all(np.isfinite(v)):
             raise ScenarioError(f"{name}: vertices contain NaN or infinite values")
         edges = np.roll(v, -1, axis=0) - v

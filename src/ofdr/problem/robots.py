@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from ofdr.errors import ScenarioError
-from ofdr.problem.checks import MAX_MAGNITUDE, as_matrix, as_real, check_covariance
+from ofdr.problem.checks import MAX_MAGNITUDE, MIN_DT, as_matrix, as_real, check_covariance
 from ofdr.risk._jit import njit
 
 #: Kernel codes of the models (``LINEAR`` runs a linear robot through the nonlinear path).
@@ -275,6 +275,9 @@ class NonlinearRobot:
         dt = as_real("robot.dt", self.dt)
         if not (np.isfinite(dt) and 0 < dt <= MAX_MAGNITUDE):
             raise ScenarioError(f"robot.dt: must be a positive number of seconds, got {self.dt}")
+        if dt < MIN_DT:
+            raise ScenarioError(f"robot.dt: {self.dt:g} s is below {MIN_DT:g} s (a microsecond), not a "
+                                "time step a robot is controlled at; give dt in seconds (e.g. 0.1)")
         for name in ("v_max", "omega_max", "a_max"):
             object.__setattr__(self, name, _limit(name, getattr(self, name)))
         d = _limit("delta_max", self.delta_max)

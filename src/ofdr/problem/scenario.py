@@ -28,6 +28,7 @@ from ofdr.errors import OfdrError, ScenarioError, ScenarioWarning
 from ofdr.problem.checks import (
     MAX_MAGNITUDE,
     MEMORY_LIMIT_BYTES,
+    MIN_DT,
     as_int,
     as_matrix,
     as_real,
@@ -35,6 +36,8 @@ from ofdr.problem.checks import (
     check_covariance,
     check_index,
     planner_reserve_bytes,
+    shape2,
+    shape_text,
     uncontrollable_position,
     unobservable_position,
 )
@@ -42,6 +45,46 @@ from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.robots import NonlinearRobot
 
 ROOT_BELIEFS = ("measured", "prior", "stationary")
+
+
+def _blame_dimensions(robot: Any) -> None:
+    """Name the matrix whose size disagrees with the others (not the next one checked).
+
+    The state dimension is voted by ``robot.B``, ``robot.G`` (rows) and ``sensor.C`` (columns):
+    when they agree and ``robot.A`` does not, ``robot.A`` is wrong. A noise covariance that is
+    square gives the column count of its matrix (``noise.W`` of ``robot.G``, ``noise.V`` of
+    ``sensor.H``): when that matrix has another one, that matrix is blamed.
+    """
+    sA, sB, sG, sC, sH, sW, sV = (shape2(getattr(robot, k)) for k in "ABGCHWV")
+    votes = {"robot.B": None if sB is None else sB[0], "robot.G": None if sG is None else sG[0],
+             "sensor.C": None if sC is None else sC[1]}
+    given = {k: v for k, v in votes.items() if v is not None}
+    agreed = set(given.values())
+    if len(given) >= 2 and len(agreed) == 1:
+        j = agreed.pop()
+        if sA != (j, j):
+            names = ", ".join(given)
+            raise ScenarioError(
+                f"robot.A: expected shape {j} x {j} ({names} describe {j} states), got "
+                f"{shape_text(robot.A)}; fix robot.A (one row and column per state)")
+    # The usual forms: noise entering through the inputs (G has B's columns), one noise per output
+    # (H square). A matrix of its usual form is taken as right and its covariance blamed.
+    usual = {"robot.G": sB is not None and sG is not None and sG[1] == sB[1],
+             "sensor.H": sH is not None and sH[0] == sH[1]}
+    for mat, cov, name, label in ((sG, sW, "robot.G", "noise.W"), (sH, sV, "sensor.H", "noise.V")):
+        if mat is None or cov is None or (cov[0] == cov[1] == mat[1]):
+            continue
+        rows = sA[0] if name == "robot.G" and sA is not None else sC[0] if name == "sensor.H" and sC else None
+        if rows is not None and mat[0] != rows:
+            continue  # its rows are wrong too: the checks below name it
+        what = "process" if label == "noise.W" else "measurement"
+        if usual[name] or cov[0] != cov[1]:
+            raise ScenarioError(
+                f"{label}: expected shape {mat[1]} x {mat[1]} (one row and column per {what} noise: {name} "
+                f"is {mat[0]} x {mat[1]}), got {cov[0]} x {cov[1]}; fix {label} (or {name})")
+        raise ScenarioError(
+            f"{name}: expected {cov[0]} column{'s' if cov[0] > 1 else ''} (one per {what} noise: {label} "
+            f"is {cov[0]} x {cov[1]}), got {mat[0]} x {mat[1]}; fix {name} (or {label})")
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,16 +119,22 @@ class RobotModel:
     position_index: tuple[int, int] = (0, 1)
 
     def __post_init__(self) -> None:
+        _blame_dimensions(self)
         A = as_matrix("robot.A", self.A, (None, None))
         n = A.shape[0]
         if A.shape[1] != n:
-            raise ScenarioError(f"robot.A: must be square, got {A.shape[0]} x {A.shape[1]}")
-        B = as_matrix("robot.B", self.B, (n, None))
-        G = as_matrix("robot.G", self.G, (n, None))
-        C = as_matrix("sensor.C", self.C, (None, n))
-        H = as_matrix("sensor.H", self.H, (C.shape[0], None))
-        W = check_covariance("noise.W", self.W, G.shape[1])
-        V = check_covariance("noise.V", self.V, H.shape[1])
+            raise ScenarioError(f"robot.A: must be square (n x n, n the number of states), got "
+                                f"{A.shape[0]} x {A.shape[1]}; fix robot.A")
+        a_is = f"robot.A is {n} x {n}"
+        B = as_matrix("robot.B", self.B, (n, None), why=f"one row per state: {a_is}")
+        G = as_matrix("robot.G", self.G, (n, None), why=f"one row per state: {a_is}")
+        C = as_matrix("sensor.C", self.C, (None, n), why=f"one column per state: {a_is}")
+        p = C.shape[0]
+        H = as_matrix("sensor.H", self.H, (p, None), why=f"one row per output: sensor.C has {p} rows")
+        W = check_covariance("noise.W", self.W, G.shape[1],
+                             why=f"one row and column per column of robot.G, which is {n} x {G.shape[1]}")
+        V = check_covariance("noise.V", self.V, H.shape[1],
+                             why=f"one row and column per column of sensor.H, which is {p} x {H.shape[1]}")
         HVH = H @ V @ H.T
         if C.shape[0] and np.min(np.linalg.eigvalsh(HVH)) <= 1e-12 * max(np.abs(HVH).max(), 1e-300):
             raise ScenarioError(
@@ -95,6 +144,9 @@ class RobotModel:
         dt = as_real("robot.dt", self.dt)
         if not (np.isfinite(dt) and 0 < dt <= MAX_MAGNITUDE):
             raise ScenarioError(f"robot.dt: must be a positive number of seconds, got {self.dt}")
+        if dt < MIN_DT:
+            raise ScenarioError(f"robot.dt: {self.dt:g} s is below {MIN_DT:g} s (a microsecond), not a "
+                                "time step a robot is controlled at; give dt in seconds (e.g. 0.1)")
         pos = check_index("robot.position_index", self.position_index, n)
         if len(pos) != 2:
             raise ScenarioError("robot.position_index: must name exactly two state indices (x, y)")
@@ -394,6 +446,7 @@ class Scenario:
                         f"obstacle {label}.mean: its prior (within 3 standard deviations) overlaps "
                         f"the start ({p[0]:g}, {p[1]:g}); move the obstacle or the start"
                     )
+        self._check_scale(p)
         if not self.workspace.contains_polygon(self.goal):
             raise ScenarioError("goal: the goal region must lie inside the workspace")
         free = [ob for ob in self.obstacles
@@ -404,6 +457,34 @@ class Scenario:
         self._check_memory()
         self._check_gains()
         self._warn_outside()
+
+    def _check_scale(self, p: np.ndarray) -> None:
+        """Refuse a workspace narrower than one standard deviation of the robot's position (of the
+        start, or of one step's process noise): no plan in such a room means anything, and it is
+        a unit mistake. Refuse a landmark at the start position (its bearing is undefined there)."""
+        ws = self.workspace
+        width = min(float(np.ptp(ws.vertices @ nrm)) for nrm in ws.normals)
+        pos = list(self.robot.position_index)
+        r = self.robot
+        spreads = {"start.cov": self.start_cov[np.ix_(pos, pos)]}
+        GWG = np.asarray(r.G) @ np.asarray(r.W) @ np.asarray(r.G).T
+        if GWG.shape[0] > max(pos):
+            spreads["noise.W"] = GWG[np.ix_(pos, pos)]
+        for key, S in spreads.items():
+            sd = float(np.sqrt(max(float(np.linalg.eigvalsh(S).max()), 0.0)))
+            if sd > width:
+                what = "the start" if key == "start.cov" else "one step's process noise (robot.G noise.W)"
+                raise ScenarioError(
+                    f"workspace: {width:.3g} m across at its narrowest, less than the position's standard "
+                    f"deviation {sd:.3g} m from {what}: the uncertainty dwarfs the room and no plan in it "
+                    f"means anything; check the units (metres) of the workspace and of {key}")
+        landmarks = np.asarray(getattr(r, "landmarks", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
+        scale = max(float(np.ptp(ws.vertices, axis=0).max()), 1e-300)
+        for i, lm in enumerate(landmarks):
+            if float(np.hypot(*(lm - p[:2]))) <= 1e-9 * scale:
+                raise ScenarioError(
+                    f"sensor.landmarks[{i}]: at the start position ({p[0]:g}, {p[1]:g}), where its bearing "
+                    "is undefined (and its range has no gradient); move the landmark or the start")
 
     def _named_obstacles(self) -> tuple[Obstacle, ...]:
         """The obstacles, unnamed ones called ``O<i+1>``; names must be unique."""

@@ -576,8 +576,13 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
         got = r.get(f"options.{key}")
         if key == "risk_bound" and got == "auto":
             continue  # the run's risk_bound is the bound "auto" stood for
-        if got != value or isinstance(got, bool) or type(got) is not type(value):
+        if isinstance(got, bool) or type(got) is not type(value):
             r.fail(f"options.{key}", f"expected {value!r} (as the run's {key}), got {got!r}")
+        if got != value:
+            # Both are read back and neither is derived from the other: name both.
+            r.fail(f"{key} / options.{key}", f"{key} is {value!r} but options.{key} is {got!r} (the file "
+                   f"states the run's {key} twice; they must agree): the file was edited or damaged; "
+                   "restore the edited one, or plan again")
 
     # The map. (``scenario`` is a scenario file's content, checked when loaded as one.)
     r.obj("scenario")
@@ -629,6 +634,18 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
         model = StateModel.from_dict(m)
     except OfdrError as err:
         raise ResultFileError(f"{source}: model: {err}") from None
+
+    # The scenario the run planned in must be the model's map (the same obstacles, in order).
+    scen_obs = r.get("scenario").get("obstacles", [])
+    if not isinstance(scen_obs, list) or len(scen_obs) != n_obs:
+        got = len(scen_obs) if isinstance(scen_obs, list) else _type_name(scen_obs)
+        r.fail("scenario.obstacles", f"has {got} obstacles but model.obstacles has {n_obs}: the scenario "
+               "and the model describe different maps; the file was edited or damaged: plan again")
+    for i, o in enumerate(scen_obs):
+        name = (o.get("name") if isinstance(o, dict) else None) or f"O{i + 1}"
+        if name != model.obstacle_names[i]:
+            r.fail(f"scenario.obstacles[{i}].name", f"{name!r} differs from model.obstacles[{i}].name "
+                   f"{model.obstacle_names[i]!r}: the file was edited or damaged: plan again")
 
     # The obstacles as written for other readers: they must describe the same obstacles.
     if len(r.lst("obstacles")) != n_obs:
