@@ -509,3 +509,14 @@ def test_a_landmark_at_the_start_is_refused(capsys, no_planning, tmp_path):
         d["noise"]["V"] = [[1e-3 if i == j else 0.0 for j in range(p)] for i in range(p)]
     cli_error(capsys, ["plan", "--scenario", _scenario_file(tmp_path, edit, "unicycle")],
               "sensor.landmarks[1]: at the start position", "bearing is undefined", "move the landmark")
+
+
+def test_episodes_over_the_limit_are_refused_with_an_estimate(capsys, monkeypatch, tmp_path):
+    monkeypatch.setattr(cli, "PLAN_TIME_LIMIT_S", 1e-6)
+    monkeypatch.setattr(cli, "PLAN_PROBE_S", 0.0)
+    monkeypatch.setattr(cli, "_check_plan_estimate", lambda *a: None)  # the initial plan goes through
+    out = tmp_path / "out"
+    cli_error(capsys, ["run", "--episodes", "50", "--iterations", "400", "--quiet", "--no-figure",
+                       "--out", str(out)],
+              "--episodes: 50 episodes would take about", "episodes/s", "--force")
+    assert not out.exists()

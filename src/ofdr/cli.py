@@ -55,8 +55,8 @@ DEFAULT_SAMPLES = 10000
 #: it wrote what finished (marked ``"interrupted": true``) or was aborted by a second Ctrl-C.
 EXIT_INTERRUPTED = 130
 
-FORCE_PLAN_HELP = ("plan however long it is estimated to take (without it, iterations estimated over an "
-                   "hour from the first second's rate are refused)")
+FORCE_PLAN_HELP = ("plan (and fly) however long it is estimated to take (without it, iterations or "
+                   "episodes estimated over an hour from the first second's rate are refused)")
 
 
 def _number_or_none(text: str) -> float | str:
@@ -375,6 +375,17 @@ def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "",
 
         planner.run(progress=progress)
     return build_result(planner)
+
+
+def _check_episodes_estimate(episodes: int, done: int, rate: float) -> None:
+    from ofdr.montecarlo.validate import _duration
+
+    est = (episodes - done) / rate
+    if est > PLAN_TIME_LIMIT_S:
+        raise OptionError(
+            f"--episodes: {episodes:,} episodes would take about {_duration(est)} at the measured "
+            f"{rate:.3g} episodes/s (the first {done}), over the limit of {_duration(PLAN_TIME_LIMIT_S)}; "
+            "fly fewer --episodes, replan less (--replan, --replan-iterations), or pass --force")
 
 
 def _check_plan_estimate(iterations: int, done: int, rate: float) -> None:
@@ -717,10 +728,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise RunError(f"initial plan: no path to the goal ({' '.join(initial.message.split())}); "
                        "nothing to fly: plan longer (--iterations) or change the scenario")
     show = not args.quiet and sys.stderr.isatty()
+    import time
+
+    t0, checked = time.perf_counter(), [args.force]
     with _Stopper() as stopper, _bar(show, total=settings.episodes, desc="episodes", unit="ep") as bar:
         def progress(done: int, total: int) -> bool:
             bar.update(done - bar.n)
             _mark_ready()
+            elapsed = time.perf_counter() - t0
+            if not checked[0] and done and elapsed >= PLAN_PROBE_S:
+                checked[0] = True
+                _check_episodes_estimate(total, done, done / elapsed)
             return stopper.stop
 
         res = fly(scenario, initial.options, initial, settings, trace=trace, progress=progress)
