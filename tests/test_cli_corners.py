@@ -520,3 +520,20 @@ def test_episodes_over_the_limit_are_refused_with_an_estimate(capsys, monkeypatc
                        "--out", str(out)],
               "--episodes: 50 episodes would take about", "episodes/s", "--force")
     assert not out.exists()
+
+
+@pytest.mark.parametrize("text, key", [
+    ('iterations = 1e2\n', "sweep.iterations"),
+    ('seeds = [0, 1]\n[sweep.validate]\nsamples = 2e4\n', "sweep.validate.samples"),
+    ('[sweep.planner]\nbetween_steps = 2.0\n', "between_steps"),
+])
+def test_toml_integers_written_as_floats_say_how_to_write_them(capsys, no_planning, tmp_path, text, key):
+    cli_error(capsys, ["sweep", _spec(tmp_path, 'modes = ["dr"]\n' + text), "--out", str(tmp_path / "o")],
+              key, "expected an integer", "as a float: write")
+
+
+def test_planner_table_integer_written_as_float(capsys, no_planning, tmp_path):
+    def edit(d):
+        d["planner"]["iterations"] = 1e2
+    cli_error(capsys, ["plan", "--scenario", _scenario_file(tmp_path, edit)], "planner.iterations: ",
+              "as a float: write 100")

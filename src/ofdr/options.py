@@ -60,7 +60,9 @@ def _normalise(name: str, value: Any) -> Any:
                               "(write numbers without quotes)")
         if name in _INTS:
             if not isinstance(value, numbers.Integral):
-                raise OptionError(f"{name}: expected an integer, got {value!r}")
+                hint = (f" (TOML reads 1e2 or 100.0 as a float: write {int(value)})"
+                        if isinstance(value, float) and math.isfinite(value) and value == int(value) else "")
+                raise OptionError(f"{name}: expected an integer, got {value!r}{hint}")
             return int(value)
         if not isinstance(value, numbers.Real):
             raise OptionError(f"{name}: expected {want}{none_hint}, got {value!r}")

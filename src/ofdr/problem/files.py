@@ -155,6 +155,9 @@ def _format_pydantic(err: ValidationError, source: str) -> str:
                 else "")
         hint = " (write numbers without quotes)" if isinstance(got, str) and first["type"] in (
             "float_type", "int_type") else ""
+        if first["type"] == "int_type" and isinstance(got, float) and got == got and abs(got) < 1e300 \
+                and got == int(got):
+            hint = f" (TOML reads 1e2 or 100.0 as a float: write {int(got)})"
         msg = f"expected {_EXPECTED[first['type']]}, got {kind}{_toml_repr(got)}{hint}"
     more = f" (and {len(err.errors()) - 1} more problems)" if len(err.errors()) > 1 else ""
     return f"{source}: {loc or 'scenario'}: {msg}{more}"

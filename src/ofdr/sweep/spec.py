@@ -245,6 +245,8 @@ def _axis(source: str, key: str, value: Any, integer: bool) -> list[Any]:
         ok = isinstance(v, int) and not isinstance(v, bool) if integer else _is_number(v)
         if not ok:
             got = f"the string {v!r} (write numbers without quotes)" if isinstance(v, str) else repr(v)
+            if integer and isinstance(v, float) and math.isfinite(v) and v == int(v):
+                got += f" (TOML reads 1e2 or 100.0 as a float: write {int(v)})"
             raise _fail(source, where, f"expected {want}, got {got}")
         if not integer and not math.isfinite(v):
             raise _fail(source, where, f"expected a finite number, got {v!r}")
