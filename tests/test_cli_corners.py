@@ -537,3 +537,12 @@ def test_planner_table_integer_written_as_float(capsys, no_planning, tmp_path):
         d["planner"]["iterations"] = 1e2
     cli_error(capsys, ["plan", "--scenario", _scenario_file(tmp_path, edit)], "planner.iterations: ",
               "as a float: write 100")
+
+
+def test_replanning_over_the_limit_is_refused_with_an_estimate(capsys, tmp_path):
+    out = tmp_path / "out"
+    cli_error(capsys, ["run", "--iterations", "400", "--episodes", "1000", "--replan", "edge",
+                       "--replan-iterations", "1e7", "--quiet", "--no-figure", "--out", str(out)],
+              "--replan-iterations: 1,000 episodes x about", "replans x", "would take at least about",
+              "iterations/s", "--force")
+    assert not out.exists()

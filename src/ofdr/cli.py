@@ -377,6 +377,35 @@ def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "",
     return build_result(planner)
 
 
+def _check_replan_estimate(initial: Any, settings: Any, horizon: int) -> None:
+    """Replanning's cost from the initial plan's rate: episodes x replans per episode (the initial
+    plan's steps / T for ``edge``, / K for ``every:K``) x seconds per replan (its iterations at that
+    rate, or ``--replan-budget`` if shorter). A lower bound: flying and the episodes' own extra
+    steps are not counted."""
+    from ofdr.montecarlo.validate import _duration
+
+    rule, K = settings.replan_rule
+    if rule == "never" or initial.path is None:
+        return
+    steps = max(int(initial.path.steps), 1)
+    per_episode = max(steps // (horizon if rule == "edge" else K), 1)
+    iterations = settings.replan_iterations or initial.options.iterations
+    rate = int(initial.stats.get("iterations", initial.options.iterations)) / max(initial.planning_s, 1e-9)
+    per_replan = iterations / max(rate, 1e-9)
+    if settings.replan_budget is not None:
+        per_replan = min(per_replan, settings.replan_budget)
+    est = settings.episodes * per_episode * per_replan
+    if est > PLAN_TIME_LIMIT_S:
+        budget = settings.replan_budget
+        flag = "--replan-budget" if budget is not None and per_replan == budget else "--replan-iterations"
+        raise OptionError(
+            f"{flag}: {settings.episodes:,} episodes x about {per_episode:,} replans x "
+            f"{_duration(per_replan)} "
+            f"would take at least about {_duration(est)} (at the initial plan's {rate:,.0f} iterations/s), "
+            f"over the limit of {_duration(PLAN_TIME_LIMIT_S)}; lower {flag}, --episodes or --replan, or "
+            "pass --force")
+
+
 def _check_episodes_estimate(episodes: int, done: int, rate: float) -> None:
     from ofdr.montecarlo.validate import _duration
 
@@ -727,6 +756,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if initial.path is None:
         raise RunError(f"initial plan: no path to the goal ({' '.join(initial.message.split())}); "
                        "nothing to fly: plan longer (--iterations) or change the scenario")
+    if not args.force:
+        _check_replan_estimate(initial, settings, scenario.controller.horizon)
     show = not args.quiet and sys.stderr.isatty()
     import time
 
