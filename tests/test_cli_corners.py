@@ -546,3 +546,26 @@ def test_replanning_over_the_limit_is_refused_with_an_estimate(capsys, tmp_path)
               "--replan-iterations: 1,000 episodes x about", "replans x", "would take at least about",
               "iterations/s", "--force")
     assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["device", "fifo"])
+@pytest.mark.parametrize("command", ["plan", "validate", "sweep"])
+def test_devices_and_pipes_are_not_read(capsys, no_planning, tmp_path, kind, command):
+    import os
+
+    if kind == "device":
+        path = "/dev/zero"  # read_bytes() would never end
+    else:
+        path = str(tmp_path / "pipe.toml")
+        os.mkfifo(path)  # opening it would block until a writer comes
+    argv = {"plan": ["plan", "--scenario", path], "validate": ["validate", path],
+            "sweep": ["sweep", path, "--out", str(tmp_path / "o")]}[command]
+    what = "a character device" if kind == "device" else "a named pipe"
+    cli_error(capsys, argv, f"{path}: is {what}, not a file")
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_empty_scenario_name_in_a_spec(capsys, no_planning, tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text('[sweep]\nname = "t"\nscenarios = [""]\n')
+    cli_error(capsys, ["sweep", str(spec), "--out", str(tmp_path / "o")], "sweep.scenarios[0]: is empty")

@@ -300,7 +300,16 @@ def read_text_file(path: Path, label: str, error: type[Exception], hint: str = "
 
     A UTF-8 byte-order mark (which some Windows editors write) is dropped.
     """
+    import stat
+
     try:
+        mode = Path(path).stat().st_mode
+        if not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):  # a device or pipe would never end
+            what = ("a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
+                    else "a named pipe" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode)
+                    else "not a regular file")
+            fix = hint or "; give the path of a file"
+            raise error(f"{label} {shown_path(path)}: is {what}, not a file{fix}")
         data = Path(path).read_bytes()
     except FileNotFoundError:
         raise error(f"{label} {shown_path(path)}: not found{hint}") from None

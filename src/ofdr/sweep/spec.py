@@ -338,6 +338,8 @@ def _load_scenarios(source: str, names: list[str], base: Path | None,
         if name in BUILTIN:
             out[name] = (get(name), None)
             continue
+        if not name.strip():
+            raise _fail(source, key, "is empty; give a built-in name (see `ofdr scenarios`) or a .toml file")
         path = Path(name)
         if not path.is_absolute() and base is not None:
             path = base / path  # relative to the spec file, so the spec runs from any directory
