@@ -454,7 +454,7 @@ def test_tampered_run_settings_name_both_places(capsys, tmp_path, result_doc, ke
 
 # -- item 7: nonsense accepted silently --------------------------------------------------------
 
-@pytest.mark.parametrize("edit", ["drop", "rename"])
+@pytest.mark.parametrize("edit", ["drop", "rename", "workspace", "goal", "obstacle"])
 def test_result_whose_scenario_and_model_disagree(capsys, tmp_path, result_doc, edit):
     import copy
     import json
@@ -463,9 +463,15 @@ def test_result_whose_scenario_and_model_disagree(capsys, tmp_path, result_doc, 
     if edit == "drop":
         doc["scenario"]["obstacles"].pop()
         needles = ("scenario.obstacles: has", "but model.obstacles has", "plan again")
-    else:
+    elif edit == "rename":
         doc["scenario"]["obstacles"][0]["name"] = "other"
         needles = ("scenario.obstacles[0].name: 'other' differs from model.obstacles[0].name",)
+    elif edit == "obstacle":
+        doc["scenario"]["obstacles"][1]["vertices"][0][0] += 0.3
+        needles = ("scenario.obstacles[1].vertices: differ from model.obstacles[1].vertices", "plan again")
+    else:
+        doc["scenario"][edit]["vertices"][0][0] -= 0.05
+        needles = (f"scenario.{edit}.vertices: differ from {edit}.vertices", "plan again")
     path = tmp_path / "r.json"
     path.write_text(json.dumps(doc))
     cli_error(capsys, ["validate", str(path), "--samples", "100"], *needles)

@@ -647,6 +647,12 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
             r.fail(f"scenario.obstacles[{i}].name", f"{name!r} differs from model.obstacles[{i}].name "
                    f"{model.obstacle_names[i]!r}: the file was edited or damaged: plan again")
 
+    scen = r.get("scenario")
+    regions = [("workspace", workspace.vertices), ("goal", goal.vertices)]
+    regions += [(f"obstacles[{i}]", model.vertices[i, : model.n_faces[i]]) for i in range(n_obs)]
+    for key, vertices in regions:
+        _same_vertices(r, scen, key, vertices)
+
     # The obstacles as written for other readers: they must describe the same obstacles.
     if len(r.lst("obstacles")) != n_obs:
         r.fail("obstacles", f"expected {n_obs} entries (as model.obstacles), got {len(doc['obstacles'])}")
@@ -799,6 +805,28 @@ def _risk_method(r: _Reader, N: int, risk_bound: str) -> tuple[str, ...] | None:
         if m not in decided:
             r.fail(f"path.risk_method[{i}]", f"expected one of {', '.join(decided)}, got {m!r}")
     return tuple(v)
+
+
+def _same_vertices(r: Any, scen: Any, key: str, vertices: np.ndarray) -> None:
+    """The scenario's region ``key`` (when given by vertices) must be the one the run used."""
+    node: Any = scen
+    for part in key.replace("]", "").replace("[", ".").split("."):
+        if isinstance(node, dict):
+            node = node.get(part)
+        elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        else:
+            return
+    if not isinstance(node, dict) or "vertices" not in node:
+        return  # a box or rect: its vertices are derived (and checked when loaded as a scenario)
+    try:
+        given = np.asarray(node["vertices"], dtype=float)
+    except (TypeError, ValueError):
+        r.fail(f"scenario.{key}.vertices", "expected a list of [x, y] pairs")
+    if given.shape != np.shape(vertices) or not np.allclose(given, vertices, rtol=1e-9, atol=1e-12):
+        top = key if not key.startswith("obstacles") else f"model.{key}"
+        r.fail(f"scenario.{key}.vertices", f"differ from {top}.vertices (the region the run planned "
+               "in): the file was edited or damaged: plan again")
 
 
 def load_plan(source: str | Path | PlanResult) -> PlanFile:
