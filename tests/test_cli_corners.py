@@ -575,3 +575,13 @@ def test_an_empty_scenario_name_in_a_spec(capsys, no_planning, tmp_path):
     spec = tmp_path / "s.toml"
     spec.write_text('[sweep]\nname = "t"\nscenarios = [""]\n')
     cli_error(capsys, ["sweep", str(spec), "--out", str(tmp_path / "o")], "sweep.scenarios[0]: is empty")
+
+
+def test_sweep_limit_on_a_cluster_counts_its_workers(tmp_path):
+    from ofdr.errors import OptionError
+    from ofdr.sweep.spec import load_spec
+
+    spec = load_spec(_spec(tmp_path, 'modes = ["det", "cc"]\nseeds = 100\niterations = 100000000\n'))
+    with pytest.raises(OptionError, match="on the cluster's 2 workers"):
+        cli._check_sweep_limits(spec, None, cluster=2)
+    cli._check_sweep_limits(spec, None, cluster=200)  # 200 runs on 200 workers: about an hour

@@ -793,8 +793,9 @@ WORKER_BYTES = 250 * 2**20
 SWEEP_TIME_LIMIT_S = 86400.0
 
 
-def _check_sweep_limits(spec: Any, workers: int | None, cluster: bool) -> None:
-    """Refuse too many local workers and a campaign estimated over a day (``--force`` lifts both)."""
+def _check_sweep_limits(spec: Any, workers: int | None, cluster: int | None = None) -> None:
+    """Refuse too many local workers and a campaign estimated over a day (``--force`` lifts both);
+    ``cluster``: the number of workers of a running cluster (None: local workers)."""
     import os
 
     from ofdr.montecarlo.validate import _duration
@@ -807,14 +808,15 @@ def _check_sweep_limits(spec: Any, workers: int | None, cluster: bool) -> None:
             f"about {workers * WORKER_BYTES / 2**30:,.1f} GiB of memory (about {WORKER_BYTES // 2**20} MiB "
             f"each) and wait for the cores, over the limit of {MAX_WORKERS_PER_CORE} per core "
             f"({MAX_WORKERS_PER_CORE * cores}); lower --workers (default: one per core) or pass --force")
-    parallel = 1 if cluster or workers == 0 else (workers or cores)
+    parallel = cluster if cluster is not None else 1 if workers == 0 else (workers or cores)
     parallel = max(1, min(parallel, len(spec.runs)))
     est = estimate_seconds(spec) / parallel
     if est > SWEEP_TIME_LIMIT_S:
         what = ("[sweep.validate] samples" if spec.validate is not None
                 and estimate_seconds(spec, plans=False) > estimate_seconds(spec, validation=False)
                 else "sweep.iterations")
-        where = "the cluster" if cluster else f"{parallel} process{'es' if parallel > 1 else ''}"
+        where = (f"the cluster's {parallel} workers" if cluster is not None
+                 else f"{parallel} process{'es' if parallel > 1 else ''}")
         runs = f"{len(spec.runs):,} run{'s' if len(spec.runs) > 1 else ''}"
         raise OptionError(
             f"{spec.source}: {what}: the {runs} would take at least about {_duration(est)} "
@@ -839,7 +841,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for note in spec.notes:
         print(f"ofdr: note: {note}", file=sys.stderr)
     if not args.force:
-        _check_sweep_limits(spec, args.workers, args.scheduler is not None)
+        if args.scheduler is None:
+            _check_sweep_limits(spec, args.workers)
     check_output_dir(args.out, SWEEP_FILES)
     try:  # Dask and pyarrow are the extra `sweep`: say so before anything starts
         import distributed  # noqa: F401
@@ -865,6 +868,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             why = " ".join(str(err).split())
             raise OptionError(f"--scheduler: cannot connect to {args.scheduler} ({why}); is `dask scheduler` "
                               "running there?") from None
+        if not args.force:
+            try:
+                _check_sweep_limits(spec, None, len(client.scheduler_info().get("workers", {})))
+            except OptionError:
+                client.close()
+                raise
     if not args.quiet:
         import os
 
