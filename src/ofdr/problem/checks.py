@@ -284,15 +284,17 @@ def os_error_text(err: OSError, path: object = None) -> str:
 
     where = path if path is not None else err.filename
     why = err.strerror or str(err)
-    fix = {errno.ENAMETOOLONG: "; a file name may have at most 255 bytes: give a shorter path",
+    why = why[:1].lower() + why[1:]  # "File name too long" reads as the rest of the sentence
+    fix = {errno.ENAMETOOLONG: "; each name in a path may have at most 255 bytes (the whole path 4096): "
+                               "give a shorter path",
            errno.EACCES: "; check the permissions or choose another path",
+           errno.EPERM: "; check the permissions or choose another path",
            errno.EROFS: "; choose a path on a writable file system",
            errno.ENOSPC: "; free some space or choose another disk",
            errno.EISDIR: "; give a file, not a directory",
            errno.ENOTDIR: "; a part of the path is a file, not a directory: fix the path",
            errno.ELOOP: "; a symbolic link on the path loops: fix the link"}.get(err.errno or 0, "")
-    return f"{shown_path(where)}: {why.lower() if why[:1].isupper() else why}{fix}" if where is not None \
-        else f"{why}{fix}"
+    return f"{why}{fix}" if where is None else f"{shown_path(where)}: {why}{fix}"
 
 
 def read_text_file(path: Path, label: str, error: type[Exception], hint: str = "") -> str:
