@@ -113,8 +113,12 @@ def test_empty_paths_are_refused(capsys, no_planning, tmp_path, monkeypatch, arg
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 
+DEEP = "/".join(["a" * 200] * 25)  # every name short enough, the whole path over 4096 bytes
+
+
 @pytest.mark.parametrize("argv", [
     ["plan", "--scenario", LONG], ["plan", "--scenario", LONG + ".toml"],
+    ["plan", "--scenario", DEEP + ".toml"], ["validate", DEEP], ["plan", "--out", DEEP],
     ["run", "--scenario", LONG], ["run", "--scenario", LONG + ".toml"],
     ["compare", "--scenario", LONG + ".toml"],
     ["plan", "--out", LONG], ["plan", "--out", f"{LONG}/sub"], ["run", "--out", LONG],
@@ -127,6 +131,9 @@ def test_over_long_names_are_one_line(capsys, no_planning, tmp_path, monkeypatch
     if argv[0] == "validate" and argv[1] == "r.json":
         pytest.skip("needs a result file: covered by the plan/run --out cases")
     msg = cli_error(capsys, argv, "file name too long", "shorter path", "aaaa")
+    label = ("scenario file" if "--scenario" in argv else "result file" if argv[0] == "validate"
+             else "spec file" if argv[0] == "sweep" else "")
+    assert msg.startswith(f"ofdr: error: {label}"), msg
     assert len(msg) < 400
     assert list(tmp_path.iterdir()) == []
 

@@ -258,7 +258,13 @@ def get(name_or_path: str | Path) -> Scenario:
     if isinstance(name_or_path, str) and name_or_path in BUILTIN:
         return BUILTIN[name_or_path]()
     p = Path(name_or_path)
-    if p.suffix.lower() != ".toml" and not p.exists():
+    try:
+        exists = p.exists()
+    except OSError as err:  # a name too long, ...
+        from ofdr.problem.checks import os_error_text
+
+        raise ScenarioError(f"scenario file {os_error_text(err, p)}") from None
+    if p.suffix.lower() != ".toml" and not exists:
         raise ScenarioError(
             f"scenario: {name_or_path!r} is neither a built-in scenario "
             f"({', '.join(BUILTIN)}) nor a .toml file"

@@ -840,7 +840,13 @@ def load_plan(source: str | Path | PlanResult) -> PlanFile:
         return plan_from_document(json.loads(text), "result",
                                   sha256=hashlib.sha256(text.encode()).hexdigest())
     p = Path(source)
-    if p.is_dir():
+    try:
+        is_dir = p.is_dir()
+    except OSError as err:  # a name too long, ...
+        from ofdr.problem.checks import os_error_text
+
+        raise ResultFileError(f"result file {os_error_text(err, p)}") from None
+    if is_dir:
         if not (p / "result.json").exists() and (p / "compare.json").exists():
             subs = sorted(q.name for q in p.iterdir() if (q / "result.json").is_file())
             raise ResultFileError(f"result file {p}: a compare directory; validate one of its plans: "

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ofdr.errors import OptionError
+from ofdr.errors import OptionError, ScenarioError
 from ofdr.options import PlannerOptions
 from ofdr.problem.files import RUN_TABLE  # noqa: F401  (re-exported: where the [run] table is read from)
 from ofdr.problem.scenario import Scenario
@@ -42,7 +42,13 @@ def load_run_scenario(source: str | Path | Scenario) -> tuple[Scenario, dict[str
     if isinstance(source, str) and source in BUILTIN:
         return get(source), {}
     p = Path(source)
-    if p.suffix.lower() != ".toml" or not p.is_file():
+    try:
+        is_file = p.is_file()
+    except OSError as err:  # a name too long, ...
+        from ofdr.problem.checks import os_error_text
+
+        raise ScenarioError(f"scenario file {os_error_text(err, p)}") from None
+    if p.suffix.lower() != ".toml" or not is_file:
         return get(source), {}  # the error message of ofdr plan
     from ofdr.problem.files import read_scenario_file
 
