@@ -118,7 +118,7 @@ def test_one_naming_of_the_monte_carlo_seed():
     (["plan", "--mode", "gauss"], "--mode: invalid choice"),
     (["validate"], "result: missing"),
     (["compare", "stray"], "stray: unexpected argument"),
-    (["plan", "--m", "0.3"], "--m: ambiguous abbreviation"),
+    (["plan", "--m", "0.3"], "--m: unknown option of `ofdr plan`"),
 ])
 def test_argparse_errors_are_one_line(capsys, argv, field):
     assert _cli_error(capsys, argv).startswith(f"ofdr: error: {field}")
@@ -162,7 +162,7 @@ def test_contradictions_and_mistakes_are_refused_before_planning(capsys, no_plan
 def test_none_flags_reach_the_options(monkeypatch, capsys):
     seen = []
 
-    def fake_run(scenario, opts, quiet, label=""):
+    def fake_run(scenario, opts, quiet, label="", force=False):
         seen.append(dict(opts))
         raise KeyboardInterrupt  # stop right there (exit 130)
 
@@ -204,8 +204,8 @@ def test_row_labels_show_bound_and_allocation(capsys):
 def test_ctrl_c_without_out_does_not_claim_to_write(tmp_path):
     code, _, stderr = interrupt_when_ready(
         [sys.executable, "-m", "ofdr", "plan", "--mode", "det", "--iterations", "100000000",
-         "--quiet", "--no-figure"], tmp_path / "proc")
-    assert code == 0, stderr
+         "--force", "--quiet", "--no-figure"], tmp_path / "proc")
+    assert code == 130, stderr
     assert "interrupted" in stderr and "writing" not in stderr
     assert "nothing is written without --out" in stderr
 

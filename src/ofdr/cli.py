@@ -1,4 +1,5 @@
-"""Command-line interface: ``ofdr plan``, ``compare``, ``validate``, ``run``, ``sweep``, ``scenarios``.
+"""Command-line interface: ``ofdr plan``, ``compare``, ``validate``, ``run``, ``sweep``, ``scenarios``,
+``compile``.
 
 Heavy modules (the planner, numba, scipy, matplotlib) are imported by the commands that use them,
 so that ``ofdr --help`` and ``ofdr scenarios`` start quickly.
@@ -26,10 +27,12 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import re
 import signal
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -39,6 +42,7 @@ import numpy as np
 from ofdr import __version__
 from ofdr.errors import OfdrError, OptionError
 from ofdr.options import PlannerOptions
+from ofdr.problem.checks import os_error_text
 from ofdr.problem.scenario import ROOT_BELIEFS
 from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, WALLS
 
@@ -48,6 +52,13 @@ FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
 DEFAULT_MODES = "det,cc,dr,dr/per-obstacle"
 DEFAULT_FAMILIES = "gaussian,uniform,laplace,student-t,sparse,worst-case"
 DEFAULT_SAMPLES = 10000
+
+#: Exit status of every command stopped by Ctrl-C (128 + SIGINT, the shell's convention), whether
+#: it wrote what finished (marked ``"interrupted": true``) or was aborted by a second Ctrl-C.
+EXIT_INTERRUPTED = 130
+
+FORCE_PLAN_HELP = ("plan (and fly) however long it is estimated to take (without it, iterations or "
+                   "episodes estimated over an hour from the first second's rate are refused)")
 
 
 def _number_or_none(text: str) -> float | str:
@@ -59,16 +70,43 @@ def _number_or_none(text: str) -> float | str:
 
 _number_or_none.__name__ = "number (or none)"
 
+
+def _integer(text: str) -> int:
+    """An integer flag's value: ``100``, ``1e2``, ``1_000`` or ``1.0e3`` (a whole number however it is
+    written, as ``--samples`` takes it); ``1.5`` and ``abc`` are refused naming the flag."""
+    from decimal import Decimal, InvalidOperation
+
+    try:
+        value = Decimal(text.strip().replace("_", ""))
+    except InvalidOperation:
+        value = None
+    if value is None or not value.is_finite() or value != value.to_integral_value():
+        raise argparse.ArgumentTypeError(f"expected a whole number (e.g. 100 or 1e2), got {text!r}")
+    if value.adjusted() > 40:  # beyond every range below (seeds stop at 2**64 - 1, about 1.8e19)
+        raise argparse.ArgumentTypeError(f"{text!r} is far beyond any accepted value; give a smaller number")
+    return int(value)
+
+
+def _seconds(text: str) -> float:
+    """A positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds (e.g. 10), got {text!r}")
+    return value
+
 OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--alpha", dict(type=float, help="total risk per step, in (0, 0.5] (default 0.05)")),
     ("--risk-allocation", dict(choices=list(ALLOCATIONS),
                                help="split of alpha over obstacles (default optimal)")),
     ("--risk-bound", dict(choices=list(BOUNDS),
                           help=f"obstacle risk bound (default {PlannerOptions().risk_bound}; see README)")),
-    ("--iterations", dict(type=int, help="iterations to run (default 1200)")),
+    ("--iterations", dict(type=_integer, help="iterations to run (default 1200)")),
     ("--time-budget", dict(type=_number_or_none, metavar="S",
                            help="stop after this many seconds of planning, or none (default none)")),
-    ("--seed", dict(type=int, help="seed of the planner's sampling, in [0, 2**64 - 1] (default 0)")),
+    ("--seed", dict(type=_integer, help="seed of the planner's sampling, in [0, 2**64 - 1] (default 0)")),
     ("--goal-bias", dict(type=float, help="probability of sampling the goal (default 0.05)")),
     ("--max-step", dict(type=_number_or_none, metavar="M",
                         help="truncate samples to this distance in m, or none (default 0.2)")),
@@ -87,7 +125,7 @@ OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--walls", dict(choices=list(WALLS),
                      help="mean: only the mean stays in the room (paper); risk: the outside of each "
                      "workspace edge is an obstacle of the union bound (default mean)")),
-    ("--between-steps", dict(type=int, metavar="K",
+    ("--between-steps", dict(type=_integer, metavar="K",
                              help="union bound: interpolated beliefs checked between consecutive "
                              "steps (default 3)")),
 ]
@@ -113,7 +151,7 @@ def _generated_flags() -> None:
             OPTION_FLAGS.append((flag, dict(type=_number_or_none, help=f"{f.name}, or none "
                                             f"(default {f.default})")))
         else:
-            conv = {"int": int, "float": float}.get(kind, str)
+            conv = {"int": _integer, "float": float}.get(kind, str)
             OPTION_FLAGS.append((flag, dict(type=conv, help=f"{f.name} (default {f.default})")))
 
 
@@ -300,23 +338,149 @@ def _bar(show: bool, **kwargs: Any) -> Any:
     return tqdm(leave=False, file=sys.stderr, **kwargs)
 
 
-def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "") -> Any:
+#: A step still running after this many seconds says so on stderr (one line), and again when it is
+#: done; ``OFDR_SLOW_STEP_S`` in the environment overrides it (0: every step says so at once).
+SLOW_STEP_S = 3.0
+
+
+@contextmanager
+def _step(what: str, quiet: bool) -> Iterator[None]:
+    """Say ``ofdr: <what> ...`` on stderr if the step is still running after :data:`SLOW_STEP_S`
+    (where no progress bar shows it: set-up of a big scenario, planning into a log, drawing
+    figures), and ``ofdr: <what>: done in X s`` at its end once it has said so."""
+    if quiet:
+        yield
+        return
+    import os
+    import threading
+    import time
+
+    text = os.environ.get("OFDR_SLOW_STEP_S", "").strip()
+    try:
+        delay = float(text) if text else SLOW_STEP_S
+        if delay != delay:  # NaN
+            raise ValueError
+    except ValueError:
+        raise OptionError(f"OFDR_SLOW_STEP_S: must be a number of seconds, got {text!r} (unset it for "
+                          f"the default, {SLOW_STEP_S:g})") from None
+    lock, said = threading.Lock(), []
+    t0 = time.perf_counter()
+
+    def say() -> None:
+        with lock:
+            said.append(True)
+            print(f"ofdr: {what} ...", file=sys.stderr, flush=True)
+
+    timer = None
+    if delay <= 0:
+        say()
+    else:
+        timer = threading.Timer(delay, say)
+        timer.daemon = True
+        timer.start()
+    try:
+        yield
+    finally:
+        if timer is not None:
+            timer.cancel()
+        with lock:  # a line being printed now is finished first
+            if said:
+                print(f"ofdr: {what}: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+
+
+#: Longest a plan may be estimated to take (from its measured rate) before ``--force`` is needed.
+PLAN_TIME_LIMIT_S = 3600.0
+
+#: Seconds of planning the rate is measured over before the estimate is made.
+PLAN_PROBE_S = 1.0
+
+
+def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "", force: bool = False) -> Any:
+    """Plan; a plan estimated (from its rate over the first second) to take longer than
+    :data:`PLAN_TIME_LIMIT_S` stops with an :class:`OptionError` naming ``--iterations``, unless
+    ``force`` or a ``time_budget`` within the limit bounds it."""
+    import time
+
     from ofdr.api import resolve_options
     from ofdr.planning.planner import Planner
     from ofdr.results.result import build_result
 
     options = resolve_options(scenario, **opts)
-    planner = Planner(scenario, options)
+    name = f"{scenario.name}{f', {label}' if label else ''}"
+    with _step(f"setting up {name} ({len(scenario.obstacles)} obstacles)", quiet):
+        planner = Planner(scenario, options)
     show = not quiet and sys.stderr.isatty()
-    with _Stopper() as stopper, _bar(show, total=options.iterations, desc=label or options.mode,
-                                     unit="it") as bar:
+    bounded = options.time_budget is not None and options.time_budget <= PLAN_TIME_LIMIT_S
+    probe: list[float] = []  # (time, iterations) at the first report; emptied once estimated
+    with _step(f"planning {name}: {options.iterations} iterations", quiet or show), _Stopper() as stopper, \
+            _bar(show, total=options.iterations, desc=label or options.mode, unit="it") as bar:
         def progress(it: int, pl: Planner) -> bool:
             bar.update(it - bar.n)
             _mark_ready()
+            if not (force or bounded):
+                now = time.perf_counter()
+                if not probe:  # from the first report on: compilation and set-up are over
+                    probe.extend((now, float(it)))
+                elif len(probe) == 2 and now - probe[0] >= PLAN_PROBE_S and it > probe[1]:
+                    probe.append(0.0)
+                    rate = (it - probe[1]) / (now - probe[0])
+                    _check_plan_estimate(options.iterations, it, rate)
             return stopper.stop
 
         planner.run(progress=progress)
     return build_result(planner)
+
+
+def _check_replan_estimate(initial: Any, settings: Any, horizon: int) -> None:
+    """Replanning's cost from the initial plan's rate: episodes x replans per episode (the initial
+    plan's steps / T for ``edge``, / K for ``every:K``) x seconds per replan (its iterations at that
+    rate, or ``--replan-budget`` if shorter). A lower bound: flying and the episodes' own extra
+    steps are not counted."""
+    from ofdr.montecarlo.validate import _duration
+
+    rule, K = settings.replan_rule
+    if rule == "never" or initial.path is None:
+        return
+    steps = max(int(initial.path.steps), 1)
+    per_episode = max(steps // (horizon if rule == "edge" else K), 1)
+    iterations = settings.replan_iterations or initial.options.iterations
+    rate = int(initial.stats.get("iterations", initial.options.iterations)) / max(initial.planning_s, 1e-9)
+    per_replan = iterations / max(rate, 1e-9)
+    if settings.replan_budget is not None:
+        per_replan = min(per_replan, settings.replan_budget)
+    est = settings.episodes * per_episode * per_replan
+    if est > PLAN_TIME_LIMIT_S:
+        budget = settings.replan_budget
+        flag = "--replan-budget" if budget is not None and per_replan == budget else "--replan-iterations"
+        raise OptionError(
+            f"{flag}: {settings.episodes:,} episodes x about {per_episode:,} replans x "
+            f"{_duration(per_replan)} "
+            f"would take at least about {_duration(est)} (at the initial plan's {rate:,.0f} iterations/s), "
+            f"over the limit of {_duration(PLAN_TIME_LIMIT_S)}; lower {flag}, --episodes or --replan, or "
+            "pass --force")
+
+
+def _check_episodes_estimate(episodes: int, done: int, rate: float) -> None:
+    from ofdr.montecarlo.validate import _duration
+
+    est = (episodes - done) / rate
+    if est > PLAN_TIME_LIMIT_S:
+        raise OptionError(
+            f"--episodes: {episodes:,} episodes would take about {_duration(est)} at the measured "
+            f"{rate:.3g} episodes/s (the first {done}), over the limit of {_duration(PLAN_TIME_LIMIT_S)}; "
+            "fly fewer --episodes, replan less (--replan, --replan-iterations), or pass --force")
+
+
+def _check_plan_estimate(iterations: int, done: int, rate: float) -> None:
+    from ofdr.montecarlo.validate import _duration
+
+    est = (iterations - done) / rate
+    if est > PLAN_TIME_LIMIT_S:
+        raise OptionError(
+            f"--iterations: {iterations:,} iterations would take at least about {_duration(est)} at the "
+            f"measured {rate:,.0f} iterations/s (the tree grows slower as it grows), over the limit of "
+            f"{_duration(PLAN_TIME_LIMIT_S)}; lower --iterations, bound it with --time-budget, or pass "
+            "--force")
 
 
 def _summary_row(label: str, res: Any) -> dict[str, Any]:
@@ -360,10 +524,19 @@ def _interrupted_note(what: str, out: str | None) -> str:
     return f"ofdr: interrupted{what}; showing what was found (nothing is written without --out)"
 
 
-def cmd_plan(args: argparse.Namespace) -> int:
-    from ofdr.problem.builtin import get
+def _load_scenario(args: argparse.Namespace) -> Any:
+    """``--scenario`` with ``--root``; a file's ``[run]`` table is checked and ignored with a note."""
+    from ofdr.problem.files import run_table_note
+    from ofdr.run.core import load_run_scenario
 
-    scenario = _with_root(get(args.scenario), args.root)
+    scenario, table = load_run_scenario(args.scenario)
+    if table:
+        print(f"ofdr: note: {run_table_note(_scenario_where(args.scenario), args.command)}", file=sys.stderr)
+    return _with_root(scenario, args.root)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    scenario = _load_scenario(args)
     opts = _option_values(args)
     if args.mode is not None:
         opts["mode"] = args.mode
@@ -372,7 +545,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         from ofdr.results.files import check_output_dir
 
         check_output_dir(args.out)
-    res = _run_plan(scenario, opts, args.quiet)
+    res = _run_plan(scenario, opts, args.quiet, force=args.force)
     _print_table([_summary_row(_options_label(res.options), res)])
     if res.interrupted:
         print(_interrupted_note("", args.out), file=sys.stderr)
@@ -381,9 +554,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.out:
         from ofdr.results.files import write_result
 
-        for p in write_result(res, Path(args.out), figure=not args.no_figure):
+        with _step(f"writing {args.out}{'' if args.no_figure else ' (drawing the figure)'}", args.quiet):
+            written = write_result(res, Path(args.out), figure=not args.no_figure)
+        for p in written:
             print(f"wrote {p}")
-    return 0
+    return EXIT_INTERRUPTED if res.interrupted else 0
 
 
 def _validation_settings(args: argparse.Namespace, command: str) -> tuple[list[Any], int, int]:
@@ -407,9 +582,7 @@ def _validation_settings(args: argparse.Namespace, command: str) -> tuple[list[A
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from ofdr.problem.builtin import get
-
-    scenario = _with_root(get(args.scenario), args.root)
+    scenario = _load_scenario(args)
     where = _scenario_where(args.scenario)
     base = _option_values(args)
     settings = _validation_settings(args, "compare")
@@ -442,7 +615,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         check_output_file(figure)
     results = []
     for label, opts in runs:
-        res = _run_plan(scenario, opts, args.quiet, label)
+        res = _run_plan(scenario, opts, args.quiet, label, force=args.force)
         results.append((label, res))
         if res.interrupted:
             left = len(runs) - len(results)
@@ -450,6 +623,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                     args.out), file=sys.stderr)
             break
     rows = [_summary_row(label, res) for label, res in results]
+    interrupted = any(res.interrupted for _, res in results)
     _print_table(rows)
     for label, res in results:
         if not res.goal_reached:
@@ -462,6 +636,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 report = _validate_one(res, families, samples, seed, args.quiet, args.force)
                 vrows.extend(_validate_rows(label, report))
                 if report.interrupted:
+                    interrupted = True
                     break
         print()
         if vrows:
@@ -471,19 +646,22 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if out is not None:
         from ofdr.results.files import write_compare
 
-        write_compare(out, results, figure=figure, summary={
-            "scenario": scenario.name,
-            "seed": results[0][1].options.seed, "rows": rows,
-            "validation": vrows or None,
-            "validation_samples": settings[1] if args.validate else None,
-            "validation_seed": settings[2] if args.validate else None,
-        })
+        with _step(f"writing {out}", args.quiet):
+            write_compare(out, results, figure=figure, summary={
+                "scenario": scenario.name,
+                "interrupted": interrupted,
+                "seed": results[0][1].options.seed, "rows": rows,
+                "validation": vrows or None,
+                "validation_samples": settings[1] if args.validate else None,
+                "validation_seed": settings[2] if args.validate else None,
+            })
     if figure is not None:
         from ofdr.plotting import save_compare_figure
 
-        save_compare_figure(results, figure)
+        with _step(f"drawing {figure}", args.quiet):
+            save_compare_figure(results, figure)
         print(f"wrote {figure}")
-    return 0
+    return EXIT_INTERRUPTED if interrupted else 0
 
 
 def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
@@ -513,8 +691,10 @@ def _validate_one(source: Any, families: list[Any], samples: int, seed: int, qui
     from ofdr.results.schema import load_plan
 
     plan = load_plan(source)
-    report = validate(plan, families, samples=samples, seed=seed, quiet=quiet, force=force,
-                      progress=lambda *_: _mark_ready())
+    with _step(f"Monte Carlo: {samples} rollouts x {len(families)} noise famil"
+               f"{'y' if len(families) == 1 else 'ies'}", quiet or sys.stderr.isatty()):
+        report = validate(plan, families, samples=samples, seed=seed, quiet=quiet, force=force,
+                          progress=lambda *_: _mark_ready())
     for note in report.notes:
         print(f"ofdr: note: {note}", file=sys.stderr)
     if report.interrupted:
@@ -543,9 +723,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"{report.samples} rollouts per family{' asked, interrupted' if report.interrupted else ''}, "
           f"{report.rollout_steps_per_s / 1e6:.1f} M rollout-steps/s")
     if args.out:
-        for p in write_validation(report, Path(args.out), figure=not args.no_figure):
+        with _step(f"writing {args.out}{'' if args.no_figure else ' (drawing the figure)'}", args.quiet):
+            written = write_validation(report, Path(args.out), figure=not args.no_figure)
+        for p in written:
             print(f"wrote {p}")
-    return 130 if report.interrupted else 0
+    return EXIT_INTERRUPTED if report.interrupted else 0
 
 
 def _dropout(text: str) -> tuple[float, float] | str:
@@ -629,18 +811,28 @@ def cmd_run(args: argparse.Namespace) -> int:
         from ofdr.results.files import check_output_dir
 
         check_output_dir(args.out, RUN_FILES)
-    initial = _run_plan(scenario, opts, args.quiet, "initial plan")
+    initial = _run_plan(scenario, opts, args.quiet, "initial plan", force=args.force)
     if initial.interrupted:
         print("ofdr: interrupted during the initial plan; no episode flown", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     if initial.path is None:
         raise RunError(f"initial plan: no path to the goal ({' '.join(initial.message.split())}); "
                        "nothing to fly: plan longer (--iterations) or change the scenario")
+    if not args.force:
+        _check_replan_estimate(initial, settings, scenario.controller.horizon)
     show = not args.quiet and sys.stderr.isatty()
-    with _Stopper() as stopper, _bar(show, total=settings.episodes, desc="episodes", unit="ep") as bar:
+    import time
+
+    t0, checked = time.perf_counter(), [args.force]
+    with _step(f"flying {settings.episodes} episodes", args.quiet or show), _Stopper() as stopper, \
+            _bar(show, total=settings.episodes, desc="episodes", unit="ep") as bar:
         def progress(done: int, total: int) -> bool:
             bar.update(done - bar.n)
             _mark_ready()
+            elapsed = time.perf_counter() - t0
+            if not checked[0] and done and elapsed >= PLAN_PROBE_S:
+                checked[0] = True
+                _check_episodes_estimate(total, done, done / elapsed)
             return stopper.stop
 
         res = fly(scenario, initial.options, initial, settings, trace=trace, progress=progress)
@@ -651,9 +843,54 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"ofdr: interrupted; {len(res.episodes)} of {settings.episodes} episodes finished"
               + ("; writing them" if args.out else " (nothing is written without --out)"), file=sys.stderr)
     if args.out:
-        for p in write_run(res, Path(args.out), figure=not args.no_figure, stride=args.gif_stride):
+        with _step(f"writing {args.out}{'' if args.no_figure else ' (drawing run.png and episode.gif)'}",
+                   args.quiet):
+            written = write_run(res, Path(args.out), figure=not args.no_figure, stride=args.gif_stride)
+        for p in written:
             print(f"wrote {p}")
-    return 130 if res.interrupted else 0
+    return EXIT_INTERRUPTED if res.interrupted else 0
+
+
+#: Local worker processes per core a sweep may start without ``--force``.
+MAX_WORKERS_PER_CORE = 4
+
+#: Memory of one local worker process, roughly (its peak RSS on a 100 000-node tree is 240 MB).
+WORKER_BYTES = 250 * 2**20
+
+#: Longest a campaign may be estimated to take before ``--force`` is needed.
+SWEEP_TIME_LIMIT_S = 86400.0
+
+
+def _check_sweep_limits(spec: Any, workers: int | None, cluster: int | None = None) -> None:
+    """Refuse too many local workers and a campaign estimated over a day (``--force`` lifts both);
+    ``cluster``: the number of workers of a running cluster (None: local workers)."""
+    import os
+
+    from ofdr.montecarlo.validate import _duration
+    from ofdr.sweep.spec import ITERATIONS_PER_S, ROLLOUT_STEPS_PER_S, estimate_seconds
+
+    cores = os.cpu_count() or 1
+    if workers is not None and workers > MAX_WORKERS_PER_CORE * cores:
+        raise OptionError(
+            f"--workers: {workers:,} local processes on {cores} core{'s' if cores > 1 else ''} would need "
+            f"about {workers * WORKER_BYTES / 2**30:,.1f} GiB of memory (about {WORKER_BYTES // 2**20} MiB "
+            f"each) and wait for the cores, over the limit of {MAX_WORKERS_PER_CORE} per core "
+            f"({MAX_WORKERS_PER_CORE * cores}); lower --workers (default: one per core) or pass --force")
+    parallel = cluster if cluster is not None else 1 if workers == 0 else (workers or cores)
+    parallel = max(1, min(parallel, len(spec.runs)))
+    est = estimate_seconds(spec) / parallel
+    if est > SWEEP_TIME_LIMIT_S:
+        what = ("[sweep.validate] samples" if spec.validate is not None
+                and estimate_seconds(spec, plans=False) > estimate_seconds(spec, validation=False)
+                else "sweep.iterations")
+        where = (f"the cluster's {parallel} workers" if cluster is not None
+                 else f"{parallel} process{'es' if parallel > 1 else ''}")
+        runs = f"{len(spec.runs):,} run{'s' if len(spec.runs) > 1 else ''}"
+        raise OptionError(
+            f"{spec.source}: {what}: the {runs} would take at least about {_duration(est)} "
+            f"on {where} (at the fastest measured {ITERATIONS_PER_S:,} iterations/s and "
+            f"{ROLLOUT_STEPS_PER_S / 1e6:g} M rollout-steps/s), over the limit of "
+            f"{_duration(SWEEP_TIME_LIMIT_S)}; lower it, split the campaign, or pass --force")
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -669,6 +906,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from ofdr.sweep.records import SWEEP_FILES
 
     spec = load_spec(args.spec)  # every check before any work, the output directory's included
+    for note in spec.notes:
+        print(f"ofdr: note: {note}", file=sys.stderr)
+    if not args.force:
+        if args.scheduler is None:
+            _check_sweep_limits(spec, args.workers)
     check_output_dir(args.out, SWEEP_FILES)
     try:  # Dask and pyarrow are the extra `sweep`: say so before anything starts
         import distributed  # noqa: F401
@@ -694,6 +936,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             why = " ".join(str(err).split())
             raise OptionError(f"--scheduler: cannot connect to {args.scheduler} ({why}); is `dask scheduler` "
                               "running there?") from None
+        if not args.force:
+            try:
+                _check_sweep_limits(spec, None, len(client.scheduler_info().get("workers", {})))
+            except OptionError:
+                client.close()
+                raise
     if not args.quiet:
         import os
 
@@ -726,7 +974,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if res.interrupted:
         print(f"ofdr: interrupted; {len(spec.runs) - len(res.records)} runs not done; the same command "
               "resumes", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     return 0
 
 
@@ -743,12 +991,79 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compile(args: argparse.Namespace) -> int:
+    from ofdr.compile import PartResult, cache_dir, compile_parts, measured_text, select, unavailable
+
+    parts = select(args.parts)
+    why = unavailable()
+    if args.list:
+        _print_table([{"part": p.key, "kernels": p.title,
+                       "state": "-" if why else ("cached" if p.cached() else "not built"),
+                       "first build": measured_text([p.key]).split(": ", 1)[1],
+                       "used by": p.used_by} for p in parts])
+        if why:
+            print(f"ofdr: note: {why}: nothing to compile", file=sys.stderr)
+        return 0
+    if why is not None:
+        raise OptionError(f"compile: {why}; ofdr runs without compiled code (the same results, slower)")
+    current: list[PartResult] = []
+    done: list[PartResult] = []
+
+    def progress(i: int, n: int, res: PartResult) -> None:
+        p = res.part
+        if res.status == "running":
+            current[:] = [res]
+            _mark_ready()  # Ctrl-C now interrupts a build (tests wait for this)
+            if not args.quiet:
+                print(f"ofdr compile: [{i}/{n}] {p.title}: compiling ({measured_text([p.key])})",
+                      file=sys.stderr, flush=True)
+            return
+        done.append(res)
+        current.clear()
+        if not args.quiet:
+            state = "cached already" if res.status == "cached" else f"done in {res.seconds:.1f} s"
+            print(f"ofdr compile: [{i}/{n}] {p.title}: {state}", file=sys.stderr, flush=True)
+
+    if not args.quiet:
+        where = cache_dir()
+        print(f"ofdr compile: {len(parts)} part{'s' if len(parts) > 1 else ''}, each kept in numba's "
+              f"cache as it finishes{f' ({where})' if where else ''}", file=sys.stderr, flush=True)
+    try:
+        results = compile_parts([p.key for p in parts], progress=progress)
+    except KeyboardInterrupt:
+        where = f"while compiling the {current[0].part.title}" if current else "between parts"
+        print(f"ofdr compile: interrupted {where}; kept: {len(done)} finished part"
+              f"{'' if len(done) == 1 else 's'} and what of the next one was compiled; "
+              "`ofdr compile` again resumes", file=sys.stderr)
+        return 130
+    except RuntimeError as err:  # a part failed to build: its output, then one line
+        first, _, rest = str(err).partition("\n")
+        if rest:
+            print(rest, file=sys.stderr)
+        print(f"ofdr: error: compile: {first}", file=sys.stderr)
+        return 1
+    built = [r for r in results if r.status == "compiled"]
+    print(f"ofdr compile: {len(built)} part{'' if len(built) == 1 else 's'} compiled"
+          + (f" in {sum(r.seconds for r in built):.1f} s" if built else "")
+          + f", {len(results) - len(built)} cached already")
+    return 0
+
+
 class _UsageError(Exception):
     """A command-line mistake found by argparse, already worded as ``<field>: <problem>``."""
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors: ``<field>: <what is wrong>`` and where to find help."""
+    """argparse with one-line errors: ``<field>: <what is wrong>`` and where to find help.
+
+    Options are never abbreviated (``--mode`` is not ``--modes``), and a value that starts with a
+    minus and a digit (``-1``, ``-1:2``, ``-.5``) is a value, not an option (no flag looks like one).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs["allow_abbrev"] = False
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-\.?\d")
 
     def error(self, message: str) -> None:  # type: ignore[override]
         raise _UsageError(_reword(message, self.prog))
@@ -759,12 +1074,9 @@ def _reword(message: str, prog: str) -> str:
     if message.startswith("the following arguments are required:"):
         names = message.split(":", 1)[1].strip()
         if names == "command":
-            return (f"command: missing; give one of plan, compare, validate, run, sweep, scenarios "
-                    f"({help_hint})")
+            return (f"command: missing; give one of plan, compare, validate, run, sweep, scenarios, "
+                    f"compile ({help_hint})")
         return f"{names}: missing ({help_hint})"
-    if message.startswith("ambiguous option: "):
-        option, _, rest = message[len("ambiguous option: "):].partition(" ")
-        return f"{option}: ambiguous abbreviation, {rest}; spell the option out ({help_hint})"
     if message.startswith("argument "):
         field, _, rest = message[len("argument "):].partition(": ")
         field = field.split("/")[-1]
@@ -807,12 +1119,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"rollouts per noise family, e.g. 20000 or 2e4 (default {DEFAULT_SAMPLES}); "
                        "a run estimated over an hour is refused without --force")
         p.add_argument("--force", action="store_true",
-                       help="run the Monte Carlo check however long it is estimated to take")
+                       help="run however long it is estimated to take (without it, a Monte Carlo check, "
+                       "or a plan, estimated over an hour is refused)")
         p.add_argument("--noise", default=None,
                        help="comma-separated families: gaussian, uniform, laplace, student-t[:nu], "
                        "sparse[:p], worst-case[:union|obstacle] (worst-case: the union attack on a "
                        f"union plan, the single-obstacle attack otherwise) (default {DEFAULT_FAMILIES})")
-        p.add_argument(*seed_flags, dest="validate_seed", type=int, default=None,
+        p.add_argument(*seed_flags, dest="validate_seed", type=_integer, default=None,
                        help="seed of the Monte Carlo draws (noise and initial states), not the "
                        "planner's seed (default 0)")
 
@@ -833,6 +1146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", default=None, choices=["dr", "cc", "det"],
                    help="risk check: distributionally robust, Gaussian, deterministic (default dr)")
     p.add_argument("--out", help="directory for result.json, tree.npz and plan.png")
+    p.add_argument("--force", action="store_true", help=FORCE_PLAN_HELP)
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("compare", help="plan det, cc, dr (and dr/per-obstacle) with the same seed")
@@ -870,22 +1184,22 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, kw in OPTION_FLAGS:
         if flag != "--seed":
             p.add_argument(flag, **kw)
-    p.add_argument("--plan-seed", type=int, default=None,
+    p.add_argument("--plan-seed", type=_integer, default=None,
                    help="seed of the initial plan's sampling (the planner's seed; default 0)")
-    p.add_argument("--episodes", type=int, default=None, help="episodes to fly (default 100)")
+    p.add_argument("--episodes", type=_integer, default=None, help="episodes to fly (default 100)")
     p.add_argument("--replan", default=None, metavar="never|edge|every:K",
                    help="never: fly the initial plan; edge: replan from the current belief at every "
                    "node of the plan (every T steps); every:K: every K steps (default never)")
     p.add_argument("--replan-budget", type=_number_or_none, default=None, metavar="S",
                    help="seconds of planning per replan, or none (default none: only "
                    "--replan-iterations; a time budget makes runs machine-dependent)")
-    p.add_argument("--replan-iterations", type=int, default=None, metavar="N",
+    p.add_argument("--replan-iterations", type=_integer, default=None, metavar="N",
                    help="iterations per replan (default: --iterations)")
     p.add_argument("--noise", default=None,
                    help="noise family of the true world with the modelled moments: gaussian, uniform, "
                    "laplace, student-t[:nu], sparse[:p], worst-case[:union|obstacle] (the initial "
                    "plan's attack), or none (default gaussian)")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--seed", type=_integer, default=None,
                    help="seed of the episodes' worlds and of the replans, not the initial plan's "
                    "planner seed (--plan-seed) (default 0)")
     p.add_argument("--obstacle-velocity-error", type=float, default=None, metavar="E",
@@ -893,15 +1207,16 @@ def build_parser() -> argparse.ArgumentParser:
                    "(0.3: 30%% faster; default 0)")
     p.add_argument("--dropout", type=_dropout, default=None, metavar="T0:T1",
                    help="no measurement reaches the filter between T0 and T1 seconds (default none)")
-    p.add_argument("--max-steps", type=int, default=None,
+    p.add_argument("--max-steps", type=_integer, default=None,
                    help="stop an episode after this many steps (default 4 x the plan's + 10 T)")
-    p.add_argument("--animate-episode", type=int, default=0, metavar="I",
+    p.add_argument("--animate-episode", type=_integer, default=0, metavar="I",
                    help="episode drawn in episode.gif (default 0)")
-    p.add_argument("--gif-stride", type=int, default=None, metavar="K",
+    p.add_argument("--gif-stride", type=_integer, default=None, metavar="K",
                    help="draw every K-th step in episode.gif (default: at most 150 frames)")
     quiet(p)
     p.add_argument("--no-figure", action="store_true", help="no run.png and no episode.gif")
     p.add_argument("--out", help="directory for run.json, run.png and episode.gif")
+    p.add_argument("--force", action="store_true", help=FORCE_PLAN_HELP)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="a campaign of plans and Monte Carlo checks from a spec file, on Dask")
@@ -909,14 +1224,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True,
                    help="directory for runs.parquet, summary.csv, summary.png, benchmark.db, sweep.json; "
                    "finished runs found there are not redone")
-    p.add_argument("--workers", type=int, default=None,
+    p.add_argument("--workers", type=_integer, default=None,
                    help="local Dask worker processes (default: one per core; 0: run in this process)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="use the running Dask cluster at ADDRESS (tcp://host:8786) instead of local workers")
-    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+    p.add_argument("--connect-timeout", type=_seconds, default=10.0, metavar="S",
                    help="seconds to wait for --scheduler (default 10)")
     p.add_argument("--force", action="store_true",
-                   help="--out holds results of another spec: keep the runs both specs share, drop the rest")
+                   help="--out holds results of another spec: keep the runs both specs share, drop the "
+                   "rest; also: run a campaign estimated over a day, or more workers than 4 per core")
     p.add_argument("--retry-failed", action="store_true",
                    help="run again the runs recorded as failed (by default a failed run is finished)")
     p.add_argument("--no-figure", action="store_true", help="do not draw summary.png")
@@ -927,8 +1243,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dump", metavar="NAME", help="print a scenario as TOML (a template to edit)")
     quiet(p)
     p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser("compile", help="build the compiled (numba) kernels now, with progress, "
+                       "instead of on first use",
+                       description="Build numba's compiled kernels part by part, each kept in numba's "
+                       "on-disk cache as it finishes: an interrupted build resumes where it stopped; a "
+                       "part already cached is skipped.")
+    p.add_argument("parts", nargs="*", metavar="PART",
+                   help="checks, linear, nonlinear, nonlinear-loop, montecarlo, or all, paper (the "
+                   "linear robot's parts), unicycle (the nonlinear robots' parts); the parts they "
+                   "need are added (default: all)")
+    p.add_argument("--list", action="store_true",
+                   help="list the parts, whether each is cached and its measured build time; build nothing")
+    p.add_argument("--quiet", action="store_true", help="only the final line")
+    p.set_defaults(func=cmd_compile)
     ap.subparsers = sub  # type: ignore[attr-defined]
     return ap
+
+
+#: Path arguments: destination -> how the message names it.
+_PATH_ARGS = {"scenario": "--scenario", "result": "RESULT", "spec": "SPEC", "out": "--out",
+              "figure": "--figure"}
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """An empty path (an unset shell variable) is refused before any work, naming its argument."""
+    for dest, name in _PATH_ARGS.items():
+        value = getattr(args, dest, None)
+        if value is not None and not str(value).strip():
+            what = ("a built-in name or a .toml file" if dest == "scenario" else
+                    "a directory" if dest == "out" else "a file name" if dest == "figure" else "a path")
+            raise OptionError(f"{name}: empty path (an unset variable?); give {what}")
 
 
 def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
@@ -955,18 +1300,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"ofdr: error: {err}", file=sys.stderr)
             return 2
         try:
+            _check_paths(args)
             return int(args.func(args))
         except OfdrError as err:
             print(f"ofdr: error: {' '.join(str(err).split())}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
             print("ofdr: aborted", file=sys.stderr)
-            return 130
+            return EXIT_INTERRUPTED
         except BrokenPipeError:
             return 0
         except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as err:
             print(f"ofdr: error: numerics: {type(err).__name__} ({err}); the scenario's numbers are "
                   "out of range for float64 arithmetic: rescale its units", file=sys.stderr)
+            return 2
+        except OSError as err:  # every check names its path; this is the net under them
+            print(f"ofdr: error: {os_error_text(err)}", file=sys.stderr)
             return 2
         except MemoryError:
             print("ofdr: error: memory: the run does not fit in memory; use fewer --iterations or a "

@@ -576,8 +576,13 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
         got = r.get(f"options.{key}")
         if key == "risk_bound" and got == "auto":
             continue  # the run's risk_bound is the bound "auto" stood for
-        if got != value or isinstance(got, bool) or type(got) is not type(value):
+        if isinstance(got, bool) or type(got) is not type(value):
             r.fail(f"options.{key}", f"expected {value!r} (as the run's {key}), got {got!r}")
+        if got != value:
+            # Both are read back and neither is derived from the other: name both.
+            r.fail(f"{key} / options.{key}", f"{key} is {value!r} but options.{key} is {got!r} (the file "
+                   f"states the run's {key} twice; they must agree): the file was edited or damaged; "
+                   "restore the edited one, or plan again")
 
     # The map. (``scenario`` is a scenario file's content, checked when loaded as one.)
     r.obj("scenario")
@@ -629,6 +634,24 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
         model = StateModel.from_dict(m)
     except OfdrError as err:
         raise ResultFileError(f"{source}: model: {err}") from None
+
+    # The scenario the run planned in must be the model's map (the same obstacles, in order).
+    scen_obs = r.get("scenario").get("obstacles", [])
+    if not isinstance(scen_obs, list) or len(scen_obs) != n_obs:
+        got = len(scen_obs) if isinstance(scen_obs, list) else _type_name(scen_obs)
+        r.fail("scenario.obstacles", f"has {got} obstacles but model.obstacles has {n_obs}: the scenario "
+               "and the model describe different maps; the file was edited or damaged: plan again")
+    for i, o in enumerate(scen_obs):
+        name = (o.get("name") if isinstance(o, dict) else None) or f"O{i + 1}"
+        if name != model.obstacle_names[i]:
+            r.fail(f"scenario.obstacles[{i}].name", f"{name!r} differs from model.obstacles[{i}].name "
+                   f"{model.obstacle_names[i]!r}: the file was edited or damaged: plan again")
+
+    scen = r.get("scenario")
+    regions = [("workspace", workspace.vertices), ("goal", goal.vertices)]
+    regions += [(f"obstacles[{i}]", model.vertices[i, : model.n_faces[i]]) for i in range(n_obs)]
+    for key, vertices in regions:
+        _same_vertices(r, scen, key, vertices)
 
     # The obstacles as written for other readers: they must describe the same obstacles.
     if len(r.lst("obstacles")) != n_obs:
@@ -784,6 +807,28 @@ def _risk_method(r: _Reader, N: int, risk_bound: str) -> tuple[str, ...] | None:
     return tuple(v)
 
 
+def _same_vertices(r: Any, scen: Any, key: str, vertices: np.ndarray) -> None:
+    """The scenario's region ``key`` (when given by vertices) must be the one the run used."""
+    node: Any = scen
+    for part in key.replace("]", "").replace("[", ".").split("."):
+        if isinstance(node, dict):
+            node = node.get(part)
+        elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        else:
+            return
+    if not isinstance(node, dict) or "vertices" not in node:
+        return  # a box or rect: its vertices are derived (and checked when loaded as a scenario)
+    try:
+        given = np.asarray(node["vertices"], dtype=float)
+    except (TypeError, ValueError):
+        r.fail(f"scenario.{key}.vertices", "expected a list of [x, y] pairs")
+    if given.shape != np.shape(vertices) or not np.allclose(given, vertices, rtol=1e-9, atol=1e-12):
+        top = key if not key.startswith("obstacles") else f"model.{key}"
+        r.fail(f"scenario.{key}.vertices", f"differ from {top}.vertices (the region the run planned "
+               "in): the file was edited or damaged: plan again")
+
+
 def load_plan(source: str | Path | PlanResult) -> PlanFile:
     """A plan from a ``result.json`` path (or a directory holding one) or a :class:`PlanResult`.
 
@@ -795,7 +840,13 @@ def load_plan(source: str | Path | PlanResult) -> PlanFile:
         return plan_from_document(json.loads(text), "result",
                                   sha256=hashlib.sha256(text.encode()).hexdigest())
     p = Path(source)
-    if p.is_dir():
+    try:
+        is_dir = p.is_dir()
+    except OSError as err:  # a name too long, ...
+        from ofdr.problem.checks import os_error_text
+
+        raise ResultFileError(f"result file {os_error_text(err, p)}") from None
+    if is_dir:
         if not (p / "result.json").exists() and (p / "compare.json").exists():
             subs = sorted(q.name for q in p.iterdir() if (q / "result.json").is_file())
             raise ResultFileError(f"result file {p}: a compare directory; validate one of its plans: "

@@ -193,6 +193,8 @@ class SweepSpec:
     runs: tuple[RunSpec, ...]
     validate: ValidateSpec | None
     document: dict[str, Any] = field(hash=False)
+    #: Notes for the user (a scenario file's ``[run]` table, which a sweep ignores).
+    notes: tuple[str, ...] = field(default=(), hash=False, compare=False)
 
     @property
     def families(self) -> tuple[str, ...]:
@@ -243,6 +245,8 @@ def _axis(source: str, key: str, value: Any, integer: bool) -> list[Any]:
         ok = isinstance(v, int) and not isinstance(v, bool) if integer else _is_number(v)
         if not ok:
             got = f"the string {v!r} (write numbers without quotes)" if isinstance(v, str) else repr(v)
+            if integer and isinstance(v, float) and math.isfinite(v) and v == int(v):
+                got += f" (TOML reads 1e2 or 100.0 as a float: write {int(v)})"
             raise _fail(source, where, f"expected {want}, got {got}")
         if not integer and not math.isfinite(v):
             raise _fail(source, where, f"expected a finite number, got {v!r}")
@@ -318,9 +322,10 @@ def _variant_text(values: Mapping[str, Any], axes: Mapping[str, list[Any]]) -> s
     return " ".join(parts)
 
 
-def _load_scenarios(source: str, names: list[str],
-                    base: Path | None) -> dict[str, tuple[Scenario, str | None]]:
+def _load_scenarios(source: str, names: list[str], base: Path | None,
+                    notes: list[str] | None = None) -> dict[str, tuple[Scenario, str | None]]:
     from ofdr.problem.builtin import BUILTIN, get
+    from ofdr.problem.files import read_scenario_file, run_table_note
 
     if not names:
         raise _fail(source, "sweep.scenarios", "is an empty list; give built-in names (see `ofdr "
@@ -333,6 +338,8 @@ def _load_scenarios(source: str, names: list[str],
         if name in BUILTIN:
             out[name] = (get(name), None)
             continue
+        if not name.strip():
+            raise _fail(source, key, "is empty; give a built-in name (see `ofdr scenarios`) or a .toml file")
         path = Path(name)
         if not path.is_absolute() and base is not None:
             path = base / path  # relative to the spec file, so the spec runs from any directory
@@ -340,8 +347,11 @@ def _load_scenarios(source: str, names: list[str],
             if path.suffix.lower() != ".toml":
                 raise ScenarioError(f"{name!r} is neither a built-in scenario ({', '.join(BUILTIN)}) nor "
                                     "a .toml file")
-            out[name] = (get(path), str(path.resolve()))
-        except ScenarioError as err:
+            scenario, table = read_scenario_file(path)
+            out[name] = (scenario, str(path.resolve()))
+            if table and notes is not None:
+                notes.append(run_table_note(f"{key} ({name})", "sweep"))
+        except (ScenarioError, OptionError) as err:
             raise _fail(source, key, str(err).removeprefix("scenario: ")) from None
     return out
 
@@ -441,7 +451,8 @@ def build_spec(document: Mapping[str, Any], source: str = "spec", base: Path | N
         axes_all = dict(axes)
     modes = _modes(source, s.modes)
     validate = _validate_spec(source, s.validate_)
-    scenarios = _load_scenarios(source, s.scenarios, base)
+    notes: list[str] = []
+    scenarios = _load_scenarios(source, s.scenarios, base, notes)
     n_runs = (len(scenarios) * len(modes) * len(alphas) * len(seeds) * len(iterations)
               * math.prod(len(v) for v in axes.values()))
     if n_runs > MAX_RUNS:
@@ -497,7 +508,7 @@ def build_spec(document: Mapping[str, Any], source: str = "spec", base: Path | N
         raise _fail(source, "sweep", "two entries give the same run (e.g. a scenario file that is a copy of "
                     "another); list each once")
     return SweepSpec(name=s.name, source=source, scenarios={k: v[0] for k, v in scenarios.items()},
-                     runs=tuple(runs), validate=validate, document=dict(document))
+                     runs=tuple(runs), validate=validate, document=dict(document), notes=tuple(notes))
 
 
 def load_spec(spec: str | Path | Mapping[str, Any] | SweepSpec) -> SweepSpec:
@@ -521,6 +532,31 @@ def load_spec(spec: str | Path | Mapping[str, Any] | SweepSpec) -> SweepSpec:
     except tomllib.TOMLDecodeError as err:
         raise SweepError(f"spec file {path}: not valid TOML ({err})") from None
     return build_spec(document, f"spec file {path}", base=path.resolve().parent)
+
+
+#: Fastest planning rate measured (``det`` on ``paper``, compiled loop): estimates are lower bounds.
+ITERATIONS_PER_S = 30_000
+
+#: Fastest Monte Carlo rate assumed (rollout-steps per second and process; measured: 0.5-5 M).
+ROLLOUT_STEPS_PER_S = 20e6
+
+
+def estimate_seconds(spec: SweepSpec, plans: bool = True, validation: bool = True) -> float:
+    """A lower bound on a campaign's compute in one process, in seconds.
+
+    Each run plans its ``iterations`` (or its ``time_budget``, if shorter) at
+    :data:`ITERATIONS_PER_S`; with ``[sweep.validate]`` each run checks ``samples`` rollouts per
+    family of at least one edge (``controller.horizon + 1`` steps) at :data:`ROLLOUT_STEPS_PER_S`.
+    """
+    total = 0.0
+    for r in spec.runs:
+        if plans:
+            t = r.options.iterations / ITERATIONS_PER_S
+            total += t if r.options.time_budget is None else min(t, r.options.time_budget)
+        if validation and r.validate is not None:
+            steps = spec.scenarios[r.scenario].controller.horizon + 1
+            total += r.validate.samples * len(r.validate.noise) * steps / ROLLOUT_STEPS_PER_S
+    return total
 
 
 def spec_summary(spec: SweepSpec) -> dict[str, Any]:
