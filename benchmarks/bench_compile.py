@@ -6,8 +6,8 @@ Each repeat builds the parts (all by default; the parts they need are added) int
 ``NUMBA_CACHE_DIR`` — exactly what a first ``ofdr compile`` does after installing — one part at a
 time, each in its own process, and prints the seconds of each part with the load average before and
 after it (the machine is shared: say what else was running when you quote a figure). These are the
-figures of ``ofdr.compile.MEASURED`` (quiet: load average below 0.5 before the run; loaded: both
-cores busy with other work). A cold build takes minutes; nothing else of ofdr's is timed.
+figures of ``ofdr.compile.MEASURED``, under the loads ``ofdr.compile.CONDITIONS`` names. A cold
+build takes minutes; nothing else of ofdr's is timed.
 """
 
 from __future__ import annotations
@@ -44,11 +44,12 @@ def main(argv: list[str] | None = None) -> int:
                 times[p.key].append(dt)
                 print(f"repeat {r + 1}: {p.key:<15} {dt:7.1f} s   load average {load0:.2f} -> "
                       f"{os.getloadavg()[0]:.2f}", flush=True)
-    print(f"\nmedians of {args.repeats} cold build(s), seconds (ofdr.compile.MEASURED has quiet, loaded):")
+    print(f"\nmedians of {args.repeats} cold build(s), seconds (ofdr.compile.MEASURED: "
+          f"{' / '.join(compile_mod.CONDITIONS)}):")
     for key, ts in times.items():
-        quiet, loaded = compile_mod.MEASURED[key]
+        first, second = compile_mod.MEASURED[key]
         print(f"  {key:<15} {statistics.median(ts):7.1f}   "
-              f"(recorded: {quiet:.0f} quiet, {loaded:.0f} loaded)")
+              f"(recorded: {first:.0f} / {'-' if second is None else f'{second:.0f}'})")
     print(f"  {'total':<15} {sum(statistics.median(ts) for ts in times.values()):7.1f}")
     return 0
 

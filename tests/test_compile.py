@@ -51,11 +51,12 @@ def test_every_part_and_loop_kind_has_a_measured_time():
 
     assert set(compile_mod.MEASURED) == {p.key for p in compile_mod.PARTS}
     assert set(compile_mod.LOOP_PARTS) == set(compiled.KINDS)
-    for quiet, loaded in compile_mod.MEASURED.values():
-        assert 0 < quiet <= loaded
+    for lighter, heavier in compile_mod.MEASURED.values():
+        assert 0 < lighter and (heavier is None or lighter <= heavier)
+    assert "not measured on an oversubscribed" in compile_mod.measured_text(["checks", "montecarlo"])
     text = compile_mod.measured_text(["checks", "linear"])
     q = sum(compile_mod.MEASURED[k][0] for k in ("checks", "linear"))
-    assert compile_mod.duration_text(q) in text and "quiet" in text and "busy" in text
+    assert compile_mod.duration_text(q) in text and all(c in text for c in compile_mod.CONDITIONS)
     assert compile_mod.duration_text(59) == "59 s" and compile_mod.duration_text(600) == "10.0 min"
 
 

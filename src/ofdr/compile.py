@@ -42,15 +42,18 @@ from ofdr.errors import CompileNotice, OptionError
 from ofdr.risk._jit import HAVE_NUMBA
 
 #: Seconds each part took to build from an empty numba cache, after the parts before it, on the
-#: 2-core development machine: (quiet, loaded). "Loaded": both cores busy with other work.
-#: ``python benchmarks/bench_compile.py`` measures them again.
-MEASURED: dict[str, tuple[float, float]] = {
-    "checks": (12.0, 39.0),
-    "linear": (40.0, 555.0),
-    "nonlinear": (75.0, 485.0),
-    "nonlinear-loop": (300.0, 1396.0),
-    "montecarlo": (30.0, 33.0),
+#: 2-core development machine (``python benchmarks/bench_compile.py``), under the two loads of
+#: :data:`CONDITIONS`. The machine is shared: a build with nothing else running was not measured.
+MEASURED: dict[str, tuple[float, float | None]] = {
+    "checks": (20.0, 39.0),
+    "linear": (236.0, 555.0),
+    "nonlinear": (180.0, 485.0),
+    "nonlinear-loop": (677.0, 1396.0),
+    "montecarlo": (47.0, None),  # None: not measured under that load
 }
+#: The loads of :data:`MEASURED`'s two figures: one other job on the machine (load average 1.5–2),
+#: and oversubscribed (load average 3.5–4.5: the build shares the two cores with three jobs).
+CONDITIONS = ("beside one other job", "on an oversubscribed machine")
 
 
 def duration_text(seconds: float) -> str:
@@ -59,11 +62,12 @@ def duration_text(seconds: float) -> str:
 
 
 def measured_text(keys: Sequence[str]) -> str:
-    """How long the parts ``keys`` took together from an empty cache, quiet and loaded."""
-    quiet = sum(MEASURED[k][0] for k in keys)
-    loaded = sum(MEASURED[k][1] for k in keys)
-    return (f"measured on a 2-core machine: {duration_text(quiet)} quiet, "
-            f"{duration_text(loaded)} with both cores busy")
+    """How long the parts ``keys`` took together from an empty cache, under both loads."""
+    first = sum(MEASURED[k][0] for k in keys)
+    seconds = [MEASURED[k][1] for k in keys]
+    second = "not measured" if None in seconds else duration_text(sum(s or 0.0 for s in seconds))
+    return (f"measured on a 2-core machine: {duration_text(first)} {CONDITIONS[0]}, "
+            f"{second} {CONDITIONS[1]}")
 
 
 # ----------------------------------------------------------------------------- the parts
