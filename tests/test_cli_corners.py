@@ -531,7 +531,7 @@ def test_episodes_over_the_limit_are_refused_with_an_estimate(capsys, monkeypatc
     out = tmp_path / "out"
     cli_error(capsys, ["run", "--episodes", "50", "--iterations", "400", "--quiet", "--no-figure",
                        "--out", str(out)],
-              "--episodes: 50 episodes would take about", "episodes/s", "--force")
+              "--episodes: 50 episodes would take at least about", "episodes/s", "--force")
     assert not out.exists()
 
 

@@ -460,27 +460,28 @@ def _check_replan_estimate(initial: Any, settings: Any, horizon: int) -> None:
             "pass --force")
 
 
-def _check_episodes_estimate(episodes: int, done: int, rate: float) -> None:
+def _check_rate_estimate(flag: str, total: int, done: int, rate: float, unit: str, fix: str) -> None:
+    """Refuse (naming ``flag``) work of ``total`` ``unit`` estimated from the measured ``rate`` (after
+    ``done`` of them) to take longer than :data:`PLAN_TIME_LIMIT_S`; ``fix`` says what to lower."""
     from ofdr.montecarlo.validate import _duration
 
-    est = (episodes - done) / rate
+    est = (total - done) / rate
     if est > PLAN_TIME_LIMIT_S:
         raise OptionError(
-            f"--episodes: {episodes:,} episodes would take about {_duration(est)} at the measured "
-            f"{rate:.3g} episodes/s (the first {done}), over the limit of {_duration(PLAN_TIME_LIMIT_S)}; "
-            "fly fewer --episodes, replan less (--replan, --replan-iterations), or pass --force")
+            f"{flag}: {total:,} {unit} would take at least about {_duration(est)} at the measured "
+            f"{rate:,.3g} {unit}/s (the first {done:,}), over the limit of {_duration(PLAN_TIME_LIMIT_S)}; "
+            f"{fix}, or pass --force")
+
+
+def _check_episodes_estimate(episodes: int, done: int, rate: float) -> None:
+    _check_rate_estimate("--episodes", episodes, done, rate, "episodes",
+                         "fly fewer --episodes, replan less (--replan, --replan-iterations)")
 
 
 def _check_plan_estimate(iterations: int, done: int, rate: float) -> None:
-    from ofdr.montecarlo.validate import _duration
-
-    est = (iterations - done) / rate
-    if est > PLAN_TIME_LIMIT_S:
-        raise OptionError(
-            f"--iterations: {iterations:,} iterations would take at least about {_duration(est)} at the "
-            f"measured {rate:,.0f} iterations/s (the tree grows slower as it grows), over the limit of "
-            f"{_duration(PLAN_TIME_LIMIT_S)}; lower --iterations, bound it with --time-budget, or pass "
-            "--force")
+    # A lower bound: the tree grows slower as it grows.
+    _check_rate_estimate("--iterations", iterations, done, rate, "iterations",
+                         "lower --iterations, bound it with --time-budget")
 
 
 def _summary_row(label: str, res: Any) -> dict[str, Any]:
