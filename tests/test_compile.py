@@ -53,7 +53,7 @@ def test_every_part_and_loop_kind_has_a_measured_time():
     assert set(compile_mod.LOOP_PARTS) == set(compiled.KINDS)
     for lighter, heavier in compile_mod.MEASURED.values():
         assert 0 < lighter and (heavier is None or lighter <= heavier)
-    assert "not measured on an oversubscribed" in compile_mod.measured_text(["checks", "montecarlo"])
+    assert "not measured oversubscribed" in compile_mod.measured_text(["checks", "montecarlo"])
     text = compile_mod.measured_text(["checks", "linear"])
     q = sum(compile_mod.MEASURED[k][0] for k in ("checks", "linear"))
     assert compile_mod.duration_text(q) in text and all(c in text for c in compile_mod.CONDITIONS)

@@ -43,17 +43,19 @@ from ofdr.risk._jit import HAVE_NUMBA
 
 #: Seconds each part took to build from an empty numba cache, after the parts before it, on the
 #: 2-core development machine (``python benchmarks/bench_compile.py``), under the two loads of
-#: :data:`CONDITIONS`. The machine is shared: a build with nothing else running was not measured.
+#: :data:`CONDITIONS`.
 MEASURED: dict[str, tuple[float, float | None]] = {
-    "checks": (20.0, 39.0),
+    "checks": (15.0, 39.0),
     "linear": (236.0, 555.0),
     "nonlinear": (180.0, 485.0),
     "nonlinear-loop": (677.0, 1396.0),
-    "montecarlo": (47.0, None),  # None: not measured under that load
+    "montecarlo": (32.0, None),  # None: not measured under that load
 }
-#: The loads of :data:`MEASURED`'s two figures: one other job on the machine (load average 1.5–2),
-#: and oversubscribed (load average 3.5–4.5: the build shares the two cores with three jobs).
-CONDITIONS = ("beside one other job", "on an oversubscribed machine")
+#: The loads of :data:`MEASURED`'s two figures. "quiet": at most one other job (load average
+#: 1–2; numba compiles on one core, so one other job barely slows it: the nonlinear loop took
+#: 677 s alone and 677 s beside a benchmark); "oversubscribed": load average 3.5–4.5, the build
+#: sharing the two cores with three other jobs.
+CONDITIONS = ("quiet", "oversubscribed")
 
 
 def duration_text(seconds: float) -> str:
