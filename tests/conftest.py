@@ -68,6 +68,14 @@ def assert_same(a, b, where: str = "") -> None:
 DEADLINE_S = 600.0
 
 
+def sigint_as_at_a_terminal() -> None:
+    """``preexec_fn`` for a child that is to be interrupted: SIGINT back to its default. A test
+    runner started in the background by a non-interactive shell (``cmd &``, nohup) has SIGINT
+    ignored, an ignored signal is inherited across exec, and Python then installs no
+    KeyboardInterrupt handler: the child would never see the Ctrl-C the test sends."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupt_when_ready(argv: list[str], where: Path) -> tuple[int, str, str]:
     """Run ``argv`` (an ``ofdr`` command) with ``OFDR_READY_FILE`` set, wait for the file (the loop
     has begun), send SIGINT, and return the exit status, stdout and stderr. No fixed sleep: the
@@ -76,7 +84,8 @@ def interrupt_when_ready(argv: list[str], where: Path) -> tuple[int, str, str]:
     ready, out, err = where / "ready", where / "stdout", where / "stderr"
     env = {**os.environ, "OFDR_READY_FILE": str(ready)}
     with open(out, "w") as fo, open(err, "w") as fe:  # files, not pipes: nothing can block on output
-        proc = subprocess.Popen(argv, stdout=fo, stderr=fe, text=True, env=env)
+        proc = subprocess.Popen(argv, stdout=fo, stderr=fe, text=True, env=env,
+                                preexec_fn=sigint_as_at_a_terminal)
         try:
             deadline = time.monotonic() + DEADLINE_S
             while not ready.exists():

@@ -11,7 +11,7 @@ import threading
 import time
 
 import pytest
-from conftest import DEADLINE_S
+from conftest import DEADLINE_S, sigint_as_at_a_terminal
 
 import ofdr
 from ofdr.cli import main
@@ -140,7 +140,7 @@ def test_ctrl_c_of_a_distributed_sweep_writes_what_finished(tmp_path):
     out = tmp_path / "out"
     argv = [sys.executable, "-m", "ofdr", "sweep", str(spec), "--out", str(out), "--workers", "2", "--quiet"]
     proc = subprocess.Popen(argv, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=sigint_as_at_a_terminal)
     deadline = time.monotonic() + DEADLINE_S
     while not list((out / "parts").glob("*.parquet")) and proc.poll() is None:
         assert time.monotonic() < deadline, f"the sweep wrote no records in {DEADLINE_S:.0f} s"

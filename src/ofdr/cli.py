@@ -1014,7 +1014,6 @@ def cmd_compile(args: argparse.Namespace) -> int:
         p = res.part
         if res.status == "running":
             current[:] = [res]
-            _mark_ready()  # Ctrl-C now interrupts a build (tests wait for this)
             if not args.quiet:
                 print(f"ofdr compile: [{i}/{n}] {p.title}: compiling ({measured_text([p.key])})",
                       file=sys.stderr, flush=True)
@@ -1030,7 +1029,8 @@ def cmd_compile(args: argparse.Namespace) -> int:
         print(f"ofdr compile: {len(parts)} part{'s' if len(parts) > 1 else ''}, each kept in numba's "
               f"cache as it finishes{f' ({where})' if where else ''}", file=sys.stderr, flush=True)
     try:
-        results = compile_parts([p.key for p in parts], progress=progress)
+        # Ready once a build runs: a Ctrl-C from then on stops it (tests wait for this).
+        results = compile_parts([p.key for p in parts], progress=progress, started=_mark_ready)
     except KeyboardInterrupt:
         where = f"while compiling the {current[0].part.title}" if current else "between parts"
         print(f"ofdr compile: interrupted {where}; kept: {len(done)} finished part"

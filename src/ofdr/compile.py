@@ -302,28 +302,33 @@ def _can_spawn() -> bool:
     return os.path.basename(sys.executable).lower().startswith("python")
 
 
-def _build_in_child(part: Part) -> None:
+def _build_in_child(part: Part, started: Callable[[], None] | None = None) -> None:
     """Build one part in a child process (``python -m ofdr.compile KEY``) and wait for it.
 
     Why a child: numba compiles mostly inside LLVM, and a Ctrl-C that arrives there is raised in
     the next Python code to run — often a ctypes callback of llvmlite, which swallows it (the build
     would go on). Here the parent only waits, so it sees the Ctrl-C, stops the child and re-raises
-    it; what the child compiled so far is in numba's cache already.
+    it; what the child compiled so far is in numba's cache already. ``started()`` is called once the
+    child runs (a Ctrl-C from then on stops it; before, there is no child to stop).
     """
     import subprocess
 
     env = dict(os.environ, OFDR_COMPILE="foreground")
-    proc = subprocess.Popen([sys.executable, "-m", "ofdr.compile", part.key], stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    proc = None
     try:
+        proc = subprocess.Popen([sys.executable, "-m", "ofdr.compile", part.key], stdin=subprocess.DEVNULL,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        if started is not None:
+            started()
         out, _ = proc.communicate()
     except BaseException:  # Ctrl-C (or anything else): stop the build, keep what it wrote
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:  # pragma: no cover - a child that ignores SIGTERM
-            proc.kill()
-            proc.wait()
+        if proc is not None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:  # pragma: no cover - a child that ignores SIGTERM
+                proc.kill()
+                proc.wait()
         raise
     if proc.returncode != 0:
         tail = "\n".join(out.strip().splitlines()[-15:])
@@ -332,6 +337,7 @@ def _build_in_child(part: Part) -> None:
 
 def compile_parts(names: Sequence[str] | None = None, *,
                   progress: Callable[[int, int, PartResult], None] | None = None,
+                  started: Callable[[], None] | None = None,
                   in_process: bool = False) -> list[PartResult]:
     """Build the compiled kernels of the parts ``names`` asks for (all by default; see
     :func:`select`), one part at a time, each kept in numba's cache as soon as it is built.
@@ -344,6 +350,8 @@ def compile_parts(names: Sequence[str] | None = None, *,
     progress : callable, optional
         ``progress(i, n, result)`` before a part is built (``result.status == "running"``) and after
         it is done (``"compiled"`` or ``"cached"``); ``i`` counts from 1.
+    started : callable, optional
+        Called when a part's build has begun (its child process runs), each time.
     in_process : bool
         Build in this process. By default each part is built in a child process that this one
         waits for, so that a Ctrl-C stops the build at once (see :func:`_build_in_child`).
@@ -374,9 +382,11 @@ def compile_parts(names: Sequence[str] | None = None, *,
             if progress is not None:
                 progress(i, len(parts), PartResult(p, "running"))
             if in_process or not _can_spawn():
+                if started is not None:
+                    started()
                 _build_here(p.key)
             else:
-                _build_in_child(p)
+                _build_in_child(p, started)
             res = PartResult(p, "compiled", time.perf_counter() - t0)
         out.append(res)
         if progress is not None:
