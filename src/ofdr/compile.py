@@ -212,12 +212,17 @@ def _fingerprint() -> str:
     return h.hexdigest()[:20]
 
 
-def _marker(key: str) -> Path:
-    """This module's marker of a part (beside the edge-check kernels in numba's cache)."""
+def _kernel_cache() -> Path:
+    """The directory of the edge-check kernels in numba's cache (where the markers live)."""
     from ofdr.risk import kernels
 
     dispatcher: Any = kernels.union_screen_steps
-    return Path(dispatcher._cache.cache_path) / f"ofdr-compile-{key}-{_fingerprint()}.ok"
+    return Path(dispatcher._cache.cache_path)
+
+
+def _marker(key: str) -> Path:
+    """This module's marker of a part (beside the edge-check kernels in numba's cache)."""
+    return _kernel_cache() / f"ofdr-compile-{key}-{_fingerprint()}.ok"
 
 
 def _write_marker(key: str) -> None:
@@ -238,10 +243,7 @@ def cache_dir() -> str | None:
     if unavailable() is not None:
         return None
     try:
-        from ofdr.risk import kernels
-
-        dispatcher: Any = kernels.union_screen_steps
-        return str(dispatcher._cache.cache_path)
+        return str(_kernel_cache())
     except Exception:  # noqa: BLE001 - an unusual numba: say nothing
         return None
 
