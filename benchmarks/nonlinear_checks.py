@@ -39,7 +39,7 @@ from ofdr.belief import nonlinear as nl
 from ofdr.montecarlo.noise import parse_families
 from ofdr.montecarlo.validate import ClosedLoop, validate
 from ofdr.planning.planner import Planner
-from ofdr.problem.scenario import Controller
+from ofdr.problem.scenario import LQRWeights
 from ofdr.results.schema import load_plan
 
 
@@ -114,7 +114,7 @@ def flytrap() -> None:
     base = ofdr.scenarios.get("flytrap")
     c = base.controller
     for T, it in ((30, 6000), (15, 3000)):
-        sc = base.replace(controller=Controller(T, c.Q, c.R, c.QT))
+        sc = base.replace(controller=LQRWeights(T, c.Q, c.R, c.QT))
         r = ofdr.plan(sc, iterations=it, seed=0)
         print(f"flytrap {T} steps per edge, {it} iterations: "
               f"{'path ' + format(r.path.cost, '.2f') + ' m' if r.path is not None else 'no path'}")

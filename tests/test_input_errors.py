@@ -17,7 +17,7 @@ from ofdr.errors import OptionError, ScenarioError, ScenarioWarning
 from ofdr.options import PlannerOptions
 from ofdr.problem.files import dump_scenario_toml, load_scenario_file
 from ofdr.problem.geometry import ConvexPolygon
-from ofdr.problem.scenario import Controller, Obstacle, RobotModel
+from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel
 
 
 def _cli_error(capsys, argv) -> str:
@@ -142,7 +142,7 @@ def test_library_matrices_refuse_booleans_and_strings():
     with pytest.raises(ScenarioError, match=r"robot\.dt"):
         _robot(dt=True)
     with pytest.raises(ScenarioError, match=r"controller\.horizon"):
-        ofdr.scenarios.paper().replace(controller=Controller(True, np.eye(4), np.eye(2), np.eye(4)))
+        ofdr.scenarios.paper().replace(controller=LQRWeights(True, np.eye(4), np.eye(2), np.eye(4)))
 
 
 # ----------------------------------------------------------------------------- 7: numerical extremes
@@ -167,7 +167,7 @@ def test_huge_workspace_is_refused(tmp_path, capsys, paper):
 def test_overflowing_lqr_gains_are_refused(paper):
     with pytest.raises(ScenarioError, match="LQR steering gains overflow"):
         paper.replace(robot=_robot(A=1e11 * np.eye(4)),
-                      controller=Controller(40, paper.controller.Q, paper.controller.R,
+                      controller=LQRWeights(40, paper.controller.Q, paper.controller.R,
                                             paper.controller.QT))
 
 
@@ -212,7 +212,7 @@ def test_wrong_b_shape_is_blamed_on_b(tmp_path, capsys):
     msg = _cli_error(capsys, ["plan", "--scenario", str(f), "--quiet"])
     assert "robot.B" in msg and "4 x 2" in msg and "controller.R:" not in msg, msg
     with pytest.raises(ScenarioError, match=r"controller\.R"):  # a non-square R is R's fault
-        ofdr.scenarios.paper().replace(controller=Controller(5, np.eye(4), np.ones((2, 3)), np.eye(4)))
+        ofdr.scenarios.paper().replace(controller=LQRWeights(5, np.eye(4), np.ones((2, 3)), np.eye(4)))
 
 
 # ----------------------------------------------------------------------------- 11: questionable scenarios

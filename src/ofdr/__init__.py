@@ -14,10 +14,11 @@ __version__ = "0.1.0"
 if TYPE_CHECKING:
     from ofdr import run, sweep  # packages; callable: ofdr.run(...), ofdr.sweep(spec, out=...)
     from ofdr.api import plan
+    from ofdr.controller import Controller, ControllerError
     from ofdr.errors import OfdrError, OptionError, OutputError, ResultFileError, ScenarioError
     from ofdr.options import PlannerOptions
     from ofdr.problem import builtin as scenarios
-    from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
+    from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
     from ofdr.results.result import PathData, PlanResult
 
 #: Public name -> (module, attribute in it; None: the module itself).
@@ -28,7 +29,9 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "PathData": ("ofdr.results.result", "PathData"),
     "Scenario": ("ofdr.problem.scenario", "Scenario"),
     "RobotModel": ("ofdr.problem.scenario", "RobotModel"),
-    "Controller": ("ofdr.problem.scenario", "Controller"),
+    "LQRWeights": ("ofdr.problem.scenario", "LQRWeights"),
+    "Controller": ("ofdr.controller", "Controller"),
+    "ControllerError": ("ofdr.controller", "ControllerError"),
     "Obstacle": ("ofdr.problem.scenario", "Obstacle"),
     "scenarios": ("ofdr.problem.builtin", None),
     "OfdrError": ("ofdr.errors", "OfdrError"),
@@ -42,7 +45,8 @@ _LAZY: dict[str, tuple[str, str | None]] = {
 
 __all__ = [
     "__version__", "plan", "PlannerOptions", "PlanResult", "PathData", "Scenario", "RobotModel",
-    "Controller", "Obstacle", "scenarios", "OfdrError", "OptionError", "ScenarioError",
+    "LQRWeights", "Controller", "ControllerError", "Obstacle", "scenarios", "OfdrError", "OptionError",
+    "ScenarioError",
     "ResultFileError", "OutputError", "sweep", "run",
 ]
 

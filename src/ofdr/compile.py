@@ -13,7 +13,8 @@ checks           edge checks and union screen                     every plan
 linear           planner loop for linear robots                   ``paper`` and other linear robots
 nonlinear        iLQR steering, EKF and UKF edge beliefs          unicycle and car plans, their reader
 nonlinear-loop   planner loop for nonlinear robots                unicycle and car plans (300+ it)
-montecarlo       nonlinear flight (online EKF/UKF)                ``validate`` / ``run`` of those plans
+montecarlo       nonlinear flight (online EKF/UKF)                ``validate`` / ``run`` of those plans,
+                                                                  ``ofdr.Controller``
 ================ ================================================ ===================================
 
 A part that finishes is in numba's cache at once (numba writes every function as it compiles
@@ -132,7 +133,18 @@ def _build_montecarlo() -> None:
     from ofdr.results.schema import load_plan
 
     # The flight kernels take the estimator as data: an EKF plan's flight builds them all.
-    validate(load_plan(_path_plan("unicycle")), parse_families("gaussian"), samples=16, quiet=True)
+    plan = load_plan(_path_plan("unicycle"))
+    validate(plan, parse_families("gaussian"), samples=16, quiet=True)
+    # ofdr.Controller's one-robot steps (EKF and UKF, with a dropout: every branch).
+    from ofdr.controller import Controller
+
+    for estimator in ("ekf", "ukf"):
+        ctrl = Controller(plan.model, plan, root_mean=plan.root_mean, root_cov=plan.root_cov,
+                          root_gain=plan.root_gain, dt=plan.dt, estimator=estimator)
+        y = plan.model.C @ plan.root_mean
+        ctrl.step(y)
+        for t in range(min(3, ctrl.steps - 1)):
+            ctrl.step(None if t == 1 else y)
 
 
 def _loop_cached(kind: str) -> Callable[[], bool]:
@@ -181,7 +193,8 @@ PARTS: tuple[Part, ...] = (
          _nonlinear_cached),
     Part("nonlinear-loop", "planner loop, nonlinear robots", "unicycle and car plans of 300+ iterations",
          ("checks", "nonlinear"), _build_loop("EdgeKernel"), _loop_cached("EdgeKernel")),
-    Part("montecarlo", "nonlinear flight (Monte Carlo)", "validate and run of unicycle and car plans",
+    Part("montecarlo", "nonlinear flight (Monte Carlo, ofdr.Controller)",
+         "validate and run of unicycle and car plans; ofdr.Controller",
          ("nonlinear",), _build_montecarlo),
 )
 _BY_KEY = {p.key: p for p in PARTS}

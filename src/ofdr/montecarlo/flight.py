@@ -15,10 +15,9 @@ A flight is made of four pluggable pieces (the :class:`Flight` protocol):
 * ``measure(z, v) -> y`` — the sensors with standardised measurement noise ``v``
   (``y = C z + H F_v v``);
 * ``filter_step(zh, u, y, t) -> ẑ⁺`` — the robot's estimator: :class:`ScheduledGainFilter` (the
-  plan's exported gains ``L_t``, what ``validate`` flies) or :class:`OnlineKalmanFilter` (the
-  filter run online, its covariance and gain computed as the robot goes, with missing
-  measurements (dropouts) handled by skipping the correction; what ``run`` flies — with every
-  measurement present it reproduces the exported gains, tested).
+  plan's exported gains ``L_t``, what ``validate`` flies). ``ofdr run`` flies the robot's side
+  through :class:`ofdr.Controller` instead (one robot, the filter run online after a dropout),
+  with the truth and sensors of this module.
 
 A nonlinear robot is a second implementation of the same four pieces: :class:`NonlinearDynamics`
 (``F(z, u)`` and ``h(z)`` of the unicycle or bicycle, the planner's kernels),
@@ -36,7 +35,6 @@ from typing import Protocol
 
 import numpy as np
 
-from ofdr.belief.kalman import kalman_predict, kalman_update
 from ofdr.montecarlo.noise import sqrt_factor
 from ofdr.problem.model import StateModel
 
@@ -160,42 +158,6 @@ class ScheduledGainFilter:
         return pred + self.L[t] @ (y - d.C @ pred)
 
 
-class OnlineKalmanFilter:
-    """The Kalman filter run online: covariance ``S`` and gain computed at every step.
-
-    Every column shares ``S`` (for a linear model the covariance does not depend on the data).
-    ``filter_step`` with ``y = None`` (a dropout) only predicts. :attr:`S` is the filter error
-    covariance after the last step, :attr:`last_gain` its gain (zeros after a prediction only).
-
-    Parameters
-    ----------
-    dynamics : LinearDynamics
-    S0 : numpy.ndarray, shape (nz, nz)
-        Error covariance of the initial estimate.
-    """
-
-    def __init__(self, dynamics: LinearDynamics, S0: np.ndarray) -> None:
-        self.dyn = dynamics
-        m = dynamics.model
-        self._GWG = m.G @ m.W @ m.G.T
-        self._HVH = m.H @ m.V @ m.H.T
-        self.S = np.array(S0, dtype=float)
-        self.last_gain = np.zeros((dynamics.nz, m.C.shape[0]))
-
-    def filter_step(self, zh: np.ndarray, u: np.ndarray, y: np.ndarray | None, t: int,
-                    Bu: np.ndarray | None = None) -> np.ndarray:
-        d = self.dyn
-        S_pred = kalman_predict(self.S, d.A, self._GWG)
-        pred = d.A @ zh + (d.B @ u if Bu is None else Bu)
-        if y is None:
-            self.S = S_pred
-            self.last_gain = np.zeros_like(self.last_gain)
-            return pred
-        L, self.S = kalman_update(S_pred, d.C, self._HVH)
-        self.last_gain = L
-        return pred + L @ (y - d.C @ pred)
-
-
 class Flight:
     """The closed loop of one plan: ``policy`` on the estimate, ``dynamics`` for the truth and
     sensors, ``estimator`` for the filter.
@@ -203,12 +165,12 @@ class Flight:
     Parameters
     ----------
     dynamics : LinearDynamics or NonlinearDynamics
-    estimator : ScheduledGainFilter, OnlineKalmanFilter or OnlineNonlinearFilter
+    estimator : ScheduledGainFilter or OnlineNonlinearFilter
     policy : AffinePolicy or SaturatedPolicy
     """
 
     def __init__(self, dynamics: LinearDynamics | NonlinearDynamics,
-                 estimator: ScheduledGainFilter | OnlineKalmanFilter | OnlineNonlinearFilter,
+                 estimator: ScheduledGainFilter | OnlineNonlinearFilter,
                  policy: AffinePolicy | SaturatedPolicy) -> None:
         self.dynamics = dynamics
         self.estimator = estimator
@@ -327,8 +289,7 @@ class OnlineNonlinearFilter:
 
     ``filter_step`` with ``y = None`` (a dropout) only predicts. :attr:`covariances` holds the
     rollouts' error covariances, shape (R, nz, nz), after the last step, :attr:`gains` their
-    gains (R, nz, p); :attr:`S` and :attr:`last_gain` are those of the first rollout (the one an
-    episode flies), as :class:`OnlineKalmanFilter` has them.
+    gains (R, nz, p); :attr:`S` and :attr:`last_gain` are those of the first rollout.
 
     Parameters
     ----------

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ofdr.belief.propagator import BeliefPropagator, EdgeBeliefs
-from ofdr.problem.scenario import Controller
+from ofdr.problem.scenario import LQRWeights
 
 
 class EdgeCost:
@@ -16,13 +16,13 @@ class EdgeCost:
     kind : {"length", "lqg"}
     propagator : BeliefPropagator
         For the LQG cost: the policy along an edge and its estimate covariances.
-    controller : Controller
+    controller : LQRWeights
         Weights ``Q``, ``R``, ``Q_T`` of the LQG cost.
     compiled : bool
         Use the compiled length kernel (numba).
     """
 
-    def __init__(self, kind: str, propagator: BeliefPropagator, controller: Controller,
+    def __init__(self, kind: str, propagator: BeliefPropagator, controller: LQRWeights,
                  compiled: bool = False) -> None:
         self.kind, self.propagator, self.controller = kind, propagator, controller
         model = propagator.model

@@ -11,7 +11,7 @@ import numpy as np
 from ofdr.errors import ScenarioError
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.robots import NonlinearRobot
-from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
+from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
 
 #: The paper's obstacles, ``(x_left, y_bottom, width, height)`` (docs/design.md §6).
 PAPER_OBSTACLES = (
@@ -62,7 +62,7 @@ def paper() -> Scenario:
         name="paper",
         description="The paper's double integrator in a 2.4 m x 2.2 m room with five obstacles",
         robot=robot,
-        controller=Controller(5, Q, 0.02 * np.eye(2), Q),
+        controller=LQRWeights(5, Q, 0.02 * np.eye(2), Q),
         start_mean=np.zeros(4),
         start_cov=0.1 * np.eye(4),
         workspace=ConvexPolygon.box(-1.2, 1.2, -0.1, 2.1, "workspace"),
@@ -93,7 +93,7 @@ def paper_code() -> Scenario:
         description="The paper's map as the authors' code reads it (G = I, prior root, "
         "QT = diag(100,100,2,2), alpha per obstacle)",
         robot=robot,
-        controller=Controller(c.horizon, c.Q, c.R, np.diag([100.0, 100.0, 2.0, 2.0])),
+        controller=LQRWeights(c.horizon, c.Q, c.R, np.diag([100.0, 100.0, 2.0, 2.0])),
         root="prior",
         planner={"risk_allocation": "per-obstacle"},
     )
@@ -163,7 +163,7 @@ def unicycle() -> Scenario:
     return base.replace(
         name="unicycle",
         description="The paper's map with a unicycle (v <= 0.6 m/s, omega <= 2 rad/s) sensing its position",
-        robot=robot, controller=Controller(6, Q, np.diag([0.2, 0.05]), Q),
+        robot=robot, controller=LQRWeights(6, Q, np.diag([0.2, 0.05]), Q),
         start_mean=np.zeros(3), start_cov=np.diag([0.1, 0.1, 0.01]),
         planner={"metric": "euclidean", "gamma": 1.5},
     )
@@ -193,7 +193,7 @@ def car() -> Scenario:
         name="car",
         description="A kinematic car makes a U-turn around a wall, localising by range and bearing "
         "to three landmarks",
-        robot=robot, controller=Controller(8, Q, np.diag([0.05, 0.05]), np.diag([40.0, 40.0, 0.0, 1.0])),
+        robot=robot, controller=LQRWeights(8, Q, np.diag([0.05, 0.05]), np.diag([40.0, 40.0, 0.0, 1.0])),
         start_mean=np.array([0.4, 0.5, 0.0, 0.0]), start_cov=np.diag([0.01, 0.01, 0.005, 0.001]),
         workspace=ConvexPolygon.box(0.0, 4.0, 0.0, 3.0, "workspace"),
         goal=ConvexPolygon.box(0.2, 0.9, 2.2, 2.8, "goal"),
@@ -243,7 +243,7 @@ def flytrap() -> Scenario:
         name="flytrap",
         description="The 'fly trap with gap' unicycle map of the authors' nonlinear follow-up (their code's "
         "numbers)",
-        robot=robot, controller=Controller(15, Q, np.diag([1.0, 0.1]), 4.0 * Q),
+        robot=robot, controller=LQRWeights(15, Q, np.diag([1.0, 0.1]), 4.0 * Q),
         start_mean=np.array([4.0, 4.0, 0.0]), start_cov=0.1 * np.eye(3),
         workspace=ConvexPolygon.box(-5.0 + r, 5.0 - r, -5.0 + r, 5.0 - r, "workspace"),
         goal=ConvexPolygon.box(-1.0, 1.0, -2.5, -1.5, "goal"),

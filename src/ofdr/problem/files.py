@@ -21,7 +21,7 @@ from ofdr.errors import ScenarioError
 from ofdr.problem.checks import check_coordinates, read_text_file
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.robots import NonlinearRobot, nonlinear_robot_from_dict
-from ofdr.problem.scenario import Controller, Obstacle, RobotModel, Scenario
+from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
 
 Matrix = list[list[float]]
 
@@ -265,7 +265,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
     try:
         robot = _robot(s)
         Q = _array("controller.Q", s.controller.Q)
-        ctrl = Controller(
+        ctrl = LQRWeights(
             s.controller.horizon, Q, _array("controller.R", s.controller.R),
             _array("controller.QT", s.controller.QT) if s.controller.QT is not None else Q,
         )

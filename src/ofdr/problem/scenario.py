@@ -173,7 +173,7 @@ class RobotModel:
 
 
 @dataclass(frozen=True, eq=False)
-class Controller:
+class LQRWeights:
     """Finite-horizon LQR steering weights.
 
     Attributes
@@ -191,7 +191,7 @@ class Controller:
     R: np.ndarray
     QT: np.ndarray
 
-    def check(self, robot: RobotModel | NonlinearRobot) -> Controller:
+    def check(self, robot: RobotModel | NonlinearRobot) -> LQRWeights:
         horizon = as_int("controller.horizon", self.horizon)
         if horizon < 1:
             raise ScenarioError(f"controller.horizon: must be an integer >= 1, got {self.horizon}")
@@ -211,7 +211,7 @@ class Controller:
         R = check_covariance("controller.R", self.R, robot.m)
         if np.min(np.linalg.eigvalsh(R)) <= 0:
             raise ScenarioError("controller.R: must be positive definite (every input needs a cost)")
-        return Controller(horizon, Q, R, QT)
+        return LQRWeights(horizon, Q, R, QT)
 
 
 def _check_polygon_magnitude(name: str, poly: ConvexPolygon) -> None:
@@ -358,7 +358,7 @@ class Scenario:
     name : str
     robot : RobotModel or NonlinearRobot
         A linear robot, or a unicycle / kinematic bicycle (:mod:`ofdr.problem.robots`).
-    controller : Controller
+    controller : LQRWeights
     start_mean : numpy.ndarray, shape (n,)
         Mean of the robot's initial state (prior).
     start_cov : numpy.ndarray, shape (n, n)
@@ -381,7 +381,7 @@ class Scenario:
 
     name: str
     robot: RobotModel | NonlinearRobot
-    controller: Controller
+    controller: LQRWeights
     start_mean: np.ndarray
     start_cov: np.ndarray
     workspace: ConvexPolygon
@@ -400,7 +400,7 @@ class Scenario:
         if not isinstance(self.robot, RobotModel | NonlinearRobot):
             raise ScenarioError(f"robot: expected a RobotModel or a NonlinearRobot, "
                                 f"got {type(self.robot).__name__}")
-        for key, cls in (("controller", Controller), ("workspace", ConvexPolygon), ("goal", ConvexPolygon)):
+        for key, cls in (("controller", LQRWeights), ("workspace", ConvexPolygon), ("goal", ConvexPolygon)):
             if not isinstance(getattr(self, key), cls):
                 got = type(getattr(self, key)).__name__
                 raise ScenarioError(f"{key}: expected a {cls.__name__}, got {got}")

@@ -13,9 +13,10 @@ The true world of an episode (all from its own seed, ``SeedSequence(seed, spawn_
   attack (``ofdr validate``'s ``worst-case`` family for that plan), later steps Gaussian;
 * no measurement during the dropout window.
 
-The flight is :class:`ofdr.montecarlo.flight.Flight` — the same true dynamics and filter code as
-``ofdr validate`` — with the online Kalman filter (:class:`~ofdr.montecarlo.flight.OnlineKalmanFilter`),
-which equals the exported gains ``L_t`` as long as every measurement arrives.
+The truth is :mod:`ofdr.montecarlo.flight`'s dynamics and sensors (the same code as ``ofdr
+validate``); the robot's side is :class:`ofdr.Controller`, the object a user's own loop flies: the
+plan's exported gains ``L_t`` as long as every measurement arrives, the filter run online after a
+dropout, the plan's policy, and a replan adopted with :meth:`~ofdr.Controller.follow`.
 
 An episode ends when the current plan's policy is exhausted (its last step flown, or a replan
 from an estimate inside the goal returns a path of no steps) or after ``max_steps``. Being inside
@@ -31,15 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from ofdr.montecarlo.flight import (
-    AffinePolicy,
-    Flight,
-    LinearDynamics,
-    NonlinearDynamics,
-    OnlineKalmanFilter,
-    OnlineNonlinearFilter,
-    SaturatedPolicy,
-)
+from ofdr.controller import Controller
+from ofdr.montecarlo.flight import LinearDynamics, NonlinearDynamics
 from ofdr.montecarlo.noise import NoiseFamily
 from ofdr.options import PlannerOptions
 from ofdr.problem.model import StateModel
@@ -241,16 +235,13 @@ class RunContext:
         z = (self.root_mean + self.F0 @ eta0)[:, None]
         if self.velocity_index.size and st.obstacle_velocity_error:
             z[self.velocity_index, 0] += st.obstacle_velocity_error * self.root_mean[self.velocity_index]
-        zh = self.root_mean[:, None].copy()
         d = self.dynamics
-        kf: OnlineKalmanFilter | OnlineNonlinearFilter = (
-            OnlineKalmanFilter(d, self.root_cov) if isinstance(d, LinearDynamics)
-            else OnlineNonlinearFilter(d, self.root_cov, self.options.estimator == "ukf"))
+        ctrl = self.controller()
+        ctrl.observe(None)  # step 0: the root belief (the plan's, which holds the first measurement)
         path = self.path0
-        flight = Flight(d, kf, self.policy(path))
         goal, ws = self.scenario.goal, self.scenario.workspace
         nz = self.dynamics.nz
-        zs, zhs, Ss = [z[:, 0].copy()], [zh[:, 0].copy()], [kf.S.copy()]
+        zs, zhs, Ss = [z[:, 0].copy()], [ctrl.estimate], [ctrl.covariance]
         gains: list[np.ndarray] = []
         plan_idx, measured = [0], []
         plan_start, plan_means = [0], [path.mean]
@@ -259,7 +250,7 @@ class RunContext:
         collision: dict[str, Any] | None = None
         goal_step: int | None = None
         left = False
-        t = j = 0
+        t = 0
         plan_no = 0
         end = "max-steps"
 
@@ -284,33 +275,33 @@ class RunContext:
 
         observe(0, z[:, 0])
         while t < self.max_steps:
-            if self._due(t, j):
-                rp = self._replan(zh[:, 0], kf.S, t, plan_rng)
-                replans.append(self._replan_entry(rp, zh[:, 0], kf.S, t))
+            if self._due(t, ctrl.t):
+                zh, S = ctrl.estimate, ctrl.covariance
+                rp = self._replan(zh, S, t, plan_rng)
+                replans.append(self._replan_entry(rp, zh, S, t))
                 if rp.found:
                     assert rp.path is not None
-                    path, j = rp.path, 0
-                    flight.policy = self.policy(path)
+                    path = rp.path
+                    ctrl.follow(path)
                     plan_no += 1
                     plan_start.append(t)
                     plan_means.append(path.mean)
-            if j >= path.steps:
+            if ctrl.done:
                 end = "plan-done"
                 break
             meas = self.measured(t)
-            z, zh, _ = flight.step(z, zh, j, w[t][:, None], v[t][:, None] if meas else None)
+            u = ctrl.act()[:, None]
+            z = d.true_step(z, u, w[t][:, None])
+            ctrl.observe(d.measure(z, v[t][:, None])[:, 0] if meas else None)
             t += 1
-            j += 1
             observe(t, z[:, 0])
+            zs.append(z[:, 0].copy())
             if keep_trace:
-                zs.append(z[:, 0].copy())
-                zhs.append(zh[:, 0].copy())
-                Ss.append(kf.S.copy())
-                gains.append(kf.last_gain.copy())
+                zhs.append(ctrl.estimate)
+                Ss.append(ctrl.covariance)
+                gains.append(ctrl.gain)
                 plan_idx.append(plan_no)
                 measured.append(meas)
-            else:
-                zs.append(z[:, 0].copy())
         traj = np.array(zs)
         trace = None
         if keep_trace:
@@ -331,13 +322,12 @@ class RunContext:
             path_length=length, replans=replans, positions=pos, end_reason=end, trace=trace,
         )
 
-    def policy(self, path: PathData) -> AffinePolicy | SaturatedPolicy:
-        """The policy a path exports: affine (linear robot) or saturated about the nominal."""
-        d = self.dynamics
-        if isinstance(d, NonlinearDynamics):
-            assert path.u_nominal is not None
-            return SaturatedPolicy(path.K, path.u_nominal, path.mean, d)
-        return AffinePolicy(path.K, path.k)
+    def controller(self) -> Controller:
+        """The robot's controller for the initial plan, at its root belief (no first measurement:
+        an episode starts from the plan's root mean, as ``ofdr validate``'s rollouts do)."""
+        return Controller(self.model, self.path0, root_mean=self.root_mean, root_cov=self.root_cov,
+                          root_gain=np.zeros_like(self.initial.root_gain), dt=self.dt,
+                          estimator=self.options.estimator)
 
     def _replan(self, zh: np.ndarray, S: np.ndarray, t: int, rng: np.random.Generator) -> Replan:
         seed = int(rng.integers(0, 2**63))
