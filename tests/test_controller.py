@@ -403,3 +403,31 @@ def test_run_flies_the_controller(lin_plan):
     _, zhs, _, _ = _fly_controller(ctrl, d, res.model.prior_mean + ctx.F0 @ eta0, w, v, drop)
     np.testing.assert_array_equal(tr.zh, zhs)
     assert np.all(tr.gains[~tr.measured] == 0)
+
+
+def test_replan_from_the_current_belief_and_fly_it(lin_plan, tmp_path):
+    """replan() plans from the estimate and covariance (the plan's scenario and options, read
+    back from its result.json) and flies the new plan from its step 0."""
+    from ofdr.results.files import write_result
+
+    write_result(lin_plan, tmp_path, figure=False)
+    ctrl = Controller.from_plan(tmp_path)
+    ctrl.step(None)
+    for _ in range(6):
+        ctrl.step(lin_plan.model.C @ ctrl.planned_mean + 0.01)
+    with pytest.raises(ControllerError, match="^replan: observe step 7"):
+        ctrl.replan(iterations=300)
+    ctrl.observe(lin_plan.model.C @ ctrl.planned_mean + 0.01)
+    zh, S = ctrl.estimate, ctrl.covariance
+    rp = ctrl.replan(iterations=600, seed=2)
+    assert rp.found and rp.step == 7
+    assert ctrl.t == 0 and ctrl.steps == rp.path.steps
+    np.testing.assert_allclose(rp.path.mean[0], zh, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(rp.path.filter_cov[0], S, rtol=0, atol=1e-12)
+    u = ctrl.act()
+    np.testing.assert_allclose(u, rp.path.K[0] @ zh + rp.path.k[0], rtol=1e-12, atol=1e-12)
+    built = Controller(lin_plan.model, lin_plan.path, root_mean=lin_plan.model.prior_mean,
+                       root_cov=lin_plan.root_cov, root_gain=lin_plan.root_gain, dt=0.1)
+    built.observe(None)
+    with pytest.raises(ControllerError, match="from its pieces"):
+        built.replan()

@@ -58,12 +58,15 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from ofdr.errors import OfdrError
 from ofdr.problem.model import StateModel
+
+if TYPE_CHECKING:
+    from ofdr.run.replan import Replan
 
 #: Default sliding window of the innovation test, in measurements.
 DEFAULT_WINDOW = 10
@@ -339,6 +342,52 @@ class Controller:
         self._scheduled = self._on_schedule()
         self._read()
 
+    def replan(self, *, iterations: int | None = None, seed: int = 0,
+               budget: float | None = None) -> Replan:
+        """Plan anew from the current belief and fly the new plan if one is found (what to do when
+        :attr:`off_plan` fires and the robot can wait for a plan).
+
+        The scenario and options are the plan's (its ``result.json`` holds both); the new plan's
+        root is :attr:`estimate` with the error covariance :attr:`covariance`, cross-covariances
+        with estimated obstacles included, as ``ofdr run`` replans. Call it between
+        :meth:`observe` and :meth:`act`.
+
+        Parameters
+        ----------
+        iterations : int, optional
+            Planner iterations (default: the plan's).
+        seed : int
+            The replan's planner seed.
+        budget : float, optional
+            Seconds of planning at most.
+
+        Returns
+        -------
+        ofdr.run.replan.Replan
+            ``found``, the new ``path``, ``planning_s``, and when nothing was found the ``reason``
+            (the old plan is then kept).
+        """
+        from ofdr.options import PlannerOptions
+        from ofdr.problem.files import scenario_from_dict
+        from ofdr.run.replan import replan
+
+        if self.plan is None:
+            raise ControllerError("replan: this controller was built from its pieces; build it with "
+                                  "Controller.from_plan to replan with the plan's scenario and options")
+        if not self._observed:
+            raise ControllerError(f"replan: observe step {self._t}'s measurement first: the new plan starts "
+                                  "from the belief that holds it")
+        doc = self.plan.doc
+        scenario = scenario_from_dict(doc["scenario"], source="the plan's scenario")
+        options = PlannerOptions.from_mapping(doc["options"])
+        rp = replan(scenario, self.model, options, self._zh.copy(), self._S.copy(), self._elapsed,
+                    seed=seed, budget=budget,
+                    iterations=options.iterations if iterations is None else int(iterations))
+        if rp.found:
+            assert rp.path is not None
+            self.follow(rp.path)
+        return rp
+
     def _load(self, schedule: Schedule) -> None:
         """Take a plan's arrays (checked against the model) and what the monitor needs of them."""
         nz, m, p = self.nz, self.m, self.p
@@ -377,6 +426,7 @@ class Controller:
     def _restart(self, zh: np.ndarray, S: np.ndarray) -> None:
         """Step 0 of the loaded plan from the belief ``(zh, S)``; an empty monitor window."""
         self._t = 0
+        self._elapsed = 0  # steps flown since the reset, across replans
         self._zh, self._S = zh, S
         self._u = None
         self._u_next = None
@@ -468,6 +518,7 @@ class Controller:
         u = self._u_next if self._u_next is not None else self._fly.policy(self._t, self._zh)
         self._u = u
         self._t += 1
+        self._elapsed += 1
         self._observed = False
         return u.copy()
 
