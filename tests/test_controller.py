@@ -431,3 +431,16 @@ def test_replan_from_the_current_belief_and_fly_it(lin_plan, tmp_path):
     built.observe(None)
     with pytest.raises(ControllerError, match="from its pieces"):
         built.replan()
+
+
+def test_the_loop_in_the_docs_runs(capsys):
+    """docs/flying.md's loop, as written, flies the paper's plan to its end."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "flying.md").read_text()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    assert code.count("\n") <= 30
+    scope: dict = {}
+    exec(compile(code, "docs/flying.md", "exec"), scope)
+    assert scope["ctrl"].done and not scope["ctrl"].off_plan  # seeded: a consistent flight to the end
+    assert "estimate at the end" in capsys.readouterr().out
