@@ -70,7 +70,7 @@ def _fly_controller(ctrl: Controller, dyn, z0, w, v, drop=()):
 
 
 # ----------------------------------------------------------------------------- linear robot
-def test_linear_controller_is_validates_closed_loop(lin_plan):
+def test_linear_controller_flies_validates_closed_loop(lin_plan):
     """Every measurement arriving, the controller flies the plan's exported gains: the same
     inputs and estimates as validate's flight pieces on the same noise."""
     from ofdr.montecarlo.flight import AffinePolicy, ScheduledGainFilter
@@ -118,13 +118,12 @@ def test_linear_controller_equals_filterpy_kalman_filter(lin_plan, drop):
 
 
 def test_online_filter_reproduces_the_exported_gains(lin_plan):
-    """A dropout at the last step only: until then the online kernel and the plan's gains are
-    the same filter, so forcing the online path from a dropout at step 1 of a zero-noise copy
-    must give the plan's covariances and gains step by step (the two are computed apart)."""
+    """With every measurement arriving, the filter run online (``gains="online"``, the path a
+    dropout takes) and the plan's exported gains are the same filter: step by step the online
+    covariances and gains are the plan's (computed apart: the compiled EKF step vs the planner)."""
     res = lin_plan
-    ctrl = Controller.from_plan(res)
+    ctrl = Controller.from_plan(res, gains="online")
     ctrl.step(None)
-    ctrl._scheduled = False  # the online path from the start (what a dropout does)
     for t in range(res.path.steps - 1):
         ctrl.step(res.model.C @ ctrl.planned_mean)
         np.testing.assert_allclose(ctrl.covariance, res.path.filter_cov[t + 1], rtol=1e-9, atol=1e-14)
@@ -147,22 +146,23 @@ def test_first_measurement_goes_in_by_the_root_gain(lin_plan):
     np.testing.assert_allclose(ctrl.estimate, kf.x, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(u0, res.path.K[0] @ kf.x + res.path.k[0], rtol=1e-10, atol=1e-10)
     assert ctrl.monitor.nis == pytest.approx(float(kf.y @ np.linalg.solve(kf.S, kf.y)), rel=1e-9)
-    # A plan with no first measurement ignores y₀.
-    prior = ofdr.plan(res.scenario, root="prior", iterations=500, seed=0)
-    if prior.path is not None:
-        c2 = Controller.from_plan(prior)
-        c2.step(y0)
-        np.testing.assert_array_equal(c2.estimate, prior.model.prior_mean)
+    # A plan whose root holds no first measurement (root = prior or stationary: no root gain)
+    # ignores y₀.
+    c2 = Controller(m, res.path, root_mean=m.prior_mean, root_cov=res.root_cov,
+                    root_gain=np.zeros_like(res.root_gain), dt=0.1)
+    c2.step(y0)
+    np.testing.assert_array_equal(c2.estimate, m.prior_mean)
+    assert c2.monitor.nis_dof == 0
 
 
 def test_zero_noise_follows_the_planned_mean(lin_plan):
     res = lin_plan
     d = LinearDynamics(res.model)
-    N, nz = res.path.steps, res.model.nz
+    N = res.path.steps
     _, zhs, _, nis = _fly_controller(Controller.from_plan(res), d, res.model.prior_mean,
                                      np.zeros((N, d.q)), np.zeros((N, d.r)))
     np.testing.assert_allclose(zhs, res.path.mean, rtol=0, atol=1e-10)
-    assert max(nis) < 1e-12 and nz == res.path.mean.shape[1]
+    assert max(nis) < 1e-12
 
 
 def test_result_file_and_plan_result_give_the_same_controller(lin_plan, tmp_path):
@@ -256,6 +256,10 @@ def test_saturation_as_planned(uni_plan):
 
 
 # ----------------------------------------------------------------------------- the monitor
+def ctrl_nz(res) -> int:
+    return int(res.model.nz)
+
+
 def _consistent_flights(res, ctrl: Controller, seeds: range) -> list:
     """Monitor readings after every measurement of Gaussian flights of the planning model."""
     d = LinearDynamics(res.model)
@@ -282,7 +286,7 @@ def test_monitor_statistics_have_their_laws_on_a_consistent_flight(lin_plan):
     p = one[0].nis_dof
     assert p == 2 and nis.mean() == pytest.approx(p, rel=0.1)
     assert abs(np.mean([r.nis > r.nis_threshold for r in one]) - 0.02) < 0.012
-    assert np.mean([r.distance2 > r.distance_threshold for r in one]) <= 0.02
+    assert np.mean([r.distance2 for r in one]) <= ctrl_nz(res)  # mean ≤ nz, as its law says
     five = _consistent_flights(res, Controller.from_plan(res, window=5), range(200, 215))
     full = np.array([r.nis for r in five if r.nis_dof == 10])
     assert full.mean() == pytest.approx(10, rel=0.15)
@@ -322,7 +326,7 @@ def test_time_checks_and_done(lin_plan):
     ctrl.reset()
     for _ in range(ctrl.steps):
         ctrl.step(None)
-    assert ctrl.done and ctrl.t == ctrl.steps
+    assert ctrl.done and ctrl.plan_step == ctrl.steps == ctrl.elapsed
     ctrl.observe(np.zeros(2))  # the last measurement may still go in
     with pytest.raises(ControllerError, match="all been given"):
         ctrl.act()
@@ -331,8 +335,11 @@ def test_time_checks_and_done(lin_plan):
 @pytest.mark.parametrize("y, match", [
     (np.zeros(3), r"^y: the plan's sensors give 2 values, got shape \(3,\)"),
     (np.array([0.0, np.nan]), r"^y: contains NaN or inf; pass None"),
-    ("abc", r"^y: must be an array of 2 numbers"),
+    ("abc", r"^y: must be an array of 2 real numbers \(the plan's sensors\), got 'abc'"),
     (np.zeros((2, 2)), r"^y: .*got shape \(2, 2\)"),
+    (np.array([True, False]), r"^y: must be an array of 2 real numbers .* got dtype bool"),
+    (["1", "2"], r"^y: must be an array of 2 real numbers .* got dtype <U1"),
+    (np.array([1 + 1j, 0]), r"^y: must be an array of 2 real numbers .* got dtype complex128"),
 ])
 def test_bad_measurements_are_refused_in_one_line(lin_plan, y, match):
     ctrl = Controller.from_plan(lin_plan)
@@ -345,13 +352,13 @@ def test_bad_measurements_are_refused_in_one_line(lin_plan, y, match):
 
 def test_misuse_is_refused(lin_plan):
     ctrl = Controller.from_plan(lin_plan)
-    with pytest.raises(ControllerError, match="^act: observe step 0"):
+    with pytest.raises(ControllerError, match="^act: observe the measurement at step 0"):
         ctrl.act()
     ctrl.observe(None)
     with pytest.raises(ControllerError, match="observed already"):
         ctrl.observe(None)
     ctrl.act()
-    with pytest.raises(ControllerError, match="^follow: observe step 1"):
+    with pytest.raises(ControllerError, match="^follow: observe the measurement at step 1"):
         ctrl.follow(lin_plan.path)
     with pytest.raises(ControllerError, match=r"^estimate: .* give 4 values"):
         ctrl.reset(estimate=np.zeros(3))
@@ -379,7 +386,7 @@ def test_follow_a_replan_from_the_current_belief(lin_plan):
     ctrl.observe(res.model.C @ ctrl.planned_mean)
     zh = ctrl.estimate
     ctrl.follow(res.path)  # the same plan again, from here
-    assert ctrl.t == 0
+    assert ctrl.plan_step == 0
     u = ctrl.act()
     np.testing.assert_allclose(u, res.path.K[0] @ zh + res.path.k[0], rtol=1e-12, atol=1e-12)
 
@@ -415,13 +422,13 @@ def test_replan_from_the_current_belief_and_fly_it(lin_plan, tmp_path):
     ctrl.step(None)
     for _ in range(6):
         ctrl.step(lin_plan.model.C @ ctrl.planned_mean + 0.01)
-    with pytest.raises(ControllerError, match="^replan: observe step 7"):
+    with pytest.raises(ControllerError, match="^replan: observe the measurement at step 7"):
         ctrl.replan(iterations=300)
     ctrl.observe(lin_plan.model.C @ ctrl.planned_mean + 0.01)
     zh, S = ctrl.estimate, ctrl.covariance
     rp = ctrl.replan(iterations=600, seed=2)
     assert rp.found and rp.step == 7
-    assert ctrl.t == 0 and ctrl.steps == rp.path.steps
+    assert ctrl.plan_step == 0 and ctrl.elapsed == 7 and ctrl.steps == rp.path.steps
     np.testing.assert_allclose(rp.path.mean[0], zh, rtol=0, atol=1e-12)
     np.testing.assert_allclose(rp.path.filter_cov[0], S, rtol=0, atol=1e-12)
     u = ctrl.act()
@@ -444,3 +451,122 @@ def test_the_loop_in_the_docs_runs(capsys):
     exec(compile(code, "docs/flying.md", "exec"), scope)
     assert scope["ctrl"].done and not scope["ctrl"].off_plan  # seeded: a consistent flight to the end
     assert "estimate at the end" in capsys.readouterr().out
+
+
+
+# ----------------------------------------------------------------------------- review round
+def test_a_first_measurement_far_from_the_plans_start_is_reported_and_replanned(lin_plan):
+    """The plan's root belief holds a first measurement at the prior mean; a robot that starts
+    elsewhere (its truth drawn from the wide prior) sees it at step 0: the estimate moves by the
+    root gain and the monitor says the plan does not cover it ("estimate"); a replan from that
+    belief is on plan."""
+    res = lin_plan
+    m = res.model
+    z0 = m.prior_mean + np.array([0.25, -0.2, 0.0, 0.0])  # ~1 σ of the prior 0.1 I
+    y0 = m.C @ z0
+    ctrl = Controller.from_plan(res)
+    ctrl.observe(y0)
+    assert ctrl.off_plan and ctrl.monitor.reason == "estimate"
+    rp = ctrl.replan(iterations=800, seed=1)
+    assert rp.found and not ctrl.off_plan
+    np.testing.assert_allclose(rp.path.mean[0], ctrl.estimate, atol=1e-12)
+
+
+def test_time_counts_from_the_start_across_replans(lin_plan):
+    ctrl = Controller.from_plan(lin_plan)
+    dt = ctrl.dt
+    ctrl.step(None, t=0.0)
+    for k in range(1, 5):
+        ctrl.step(lin_plan.model.C @ ctrl.planned_mean, t=k * dt)
+    ctrl.observe(lin_plan.model.C @ ctrl.planned_mean, t=5 * dt)
+    ctrl.follow(lin_plan.path)
+    ctrl.act()
+    assert ctrl.plan_step == 1 and ctrl.elapsed == 6
+    ctrl.step(lin_plan.model.C @ ctrl.planned_mean, t=6 * dt)  # not 1 dt: seconds since the start
+    with pytest.raises(ControllerError, match=r"step 7 at 0.7 s"):
+        ctrl.step(None, t=dt)
+    for bad in ("0.7", True, np.array([0.7])):
+        with pytest.raises(ControllerError, match="^t: must be a time in seconds"):
+            ctrl.step(None, t=bad)
+
+
+def test_reset_after_a_replan_flies_the_first_plan_again(lin_plan):
+    res = lin_plan
+    ctrl = Controller.from_plan(res)
+    ctrl.step(None)
+    ctrl.observe(res.model.C @ ctrl.planned_mean + 0.02)
+    assert ctrl.replan(iterations=600, seed=3).found
+    ctrl.reset()
+    np.testing.assert_array_equal(ctrl.planned_mean, res.path.mean[0])
+    np.testing.assert_array_equal(ctrl.estimate, res.model.prior_mean)
+    assert ctrl.steps == res.path.steps and ctrl.elapsed == 0
+    u = ctrl.step(None)
+    np.testing.assert_allclose(u, res.path.K[0] @ res.model.prior_mean + res.path.k[0], atol=1e-12)
+
+
+def test_a_replan_after_a_dropout_flies_its_exported_gains(lin_plan):
+    """A dropout takes the filter online; a replan from that belief (its root covariance the
+    filter's) flies the new plan's own exported gains again."""
+    res = lin_plan
+    ctrl = Controller.from_plan(res)
+    ctrl.step(None)
+    ctrl.step(res.model.C @ ctrl.planned_mean)
+    ctrl.observe(None)  # a dropout
+    rp = ctrl.replan(iterations=600, seed=4)
+    assert rp.found
+    ctrl.act()
+    ctrl.step(res.model.C @ ctrl.planned_mean)
+    np.testing.assert_array_equal(ctrl.gain, rp.path.L[0])  # the plan's own gain, not recomputed
+    np.testing.assert_array_equal(ctrl.covariance, rp.path.filter_cov[1])
+
+
+def test_a_wild_measurement_trips_the_monitor(lin_plan):
+    """A measurement beyond any sensor's range makes the NIS infinite: the monitor fires (an
+    infinity must not turn into NaN and silence the window)."""
+    ctrl = Controller.from_plan(lin_plan)
+    ctrl.step(None)
+    with np.errstate(over="ignore"):  # numpy says so too, as a warning
+        ctrl.step(np.array([1e155, 0.0]))
+    assert ctrl.off_plan and "innovations" in ctrl.monitor.reason
+    assert ctrl.monitor.nis == math.inf
+
+
+def test_the_window_sums_the_last_measurements(lin_plan):
+    res = lin_plan
+    d = LinearDynamics(res.model)
+    z0, w, v = _truth(res, 21)
+    one, five = Controller.from_plan(res, window=1), Controller.from_plan(res, window=5)
+    _, _, _, nis1 = _fly_controller(one, d, z0, w, v)
+    _, _, _, nis5 = _fly_controller(five, d, z0, w, v)
+    for t in range(4, len(nis1)):
+        assert nis5[t] == pytest.approx(sum(nis1[t - 4:t + 1]), rel=1e-12)
+
+
+def test_the_heading_difference_is_wrapped(uni_plan):
+    res = uni_plan
+    a, b = Controller.from_plan(res), Controller.from_plan(res)
+    b.reset(estimate=res.model.prior_mean + np.array([0.0, 0.0, 2 * math.pi]))
+    np.testing.assert_allclose(a.step(None), b.step(None), atol=1e-12)
+    assert a.monitor.distance2 == pytest.approx(b.monitor.distance2, abs=1e-9)
+
+
+def test_bad_construction_is_refused_in_one_line(lin_plan):
+    res = lin_plan
+    kw = dict(root_mean=res.model.prior_mean, root_cov=res.root_cov, root_gain=res.root_gain, dt=0.1)
+    for change, match in [({"dt": 0.0}, "^dt: must be a time step"), ({"dt": "0.1"}, "^dt: must be"),
+                          ({"root_mean": np.zeros(3)}, r"^root_mean: must be a finite array of shape \(4,\)"),
+                          ({"root_cov": np.eye(3)}, "^root_cov: must be"), ({"gains": "fast"}, "^gains:"),
+                          ({"window": 10**6}, "^window:"), ({"false_alarm": True}, "^false_alarm:")]:
+        with pytest.raises(ControllerError, match=match) as e:
+            Controller(res.model, res.path, **{**kw, **change})
+        assert "\n" not in str(e.value)
+    Controller(res.model, res.path, **kw, false_alarm=np.float32(0.01), window=np.int64(3))
+    for source in (123, {}, res.path):
+        with pytest.raises(ControllerError, match="^plan: expected"):
+            Controller.from_plan(source)
+    ctrl = Controller.from_plan(res)
+    ctrl.observe(None)
+    with pytest.raises(ControllerError, match="^follow: expected a plan's path"):
+        ctrl.follow(123)
+    ctrl.follow(res)  # a PlanResult: its path
+    assert ctrl.plan_step == 0

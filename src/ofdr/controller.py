@@ -54,7 +54,9 @@ statistical linearisation of its sensor about the predicted belief).
 
 from __future__ import annotations
 
+import functools
 import math
+import numbers
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -136,10 +138,19 @@ class MonitorReading:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
+@functools.lru_cache(maxsize=256)
 def _chi2_quantile(q: float, dof: int) -> float:
+    """The χ² ``q`` quantile of ``dof`` degrees of freedom (``inf`` for none)."""
     from scipy.stats import chi2
 
     return float(chi2.ppf(q, dof)) if dof > 0 else math.inf
+
+
+def _real(name: str, v: Any, what: str) -> float:
+    """A real number (bool, complex and strings refused), as float."""
+    if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Real):
+        raise ControllerError(f"{name}: must be {what}, got {v!r}")
+    return float(v)
 
 
 class Controller:
@@ -160,39 +171,53 @@ class Controller:
     root_gain : numpy.ndarray, shape (nz, p)
         Gain of a first measurement ``y_0`` (zeros: the plan assumed none).
     dt : float
-        Seconds per step.
+        Seconds per step (> 0).
     estimator : {"ekf", "ukf"}
         Nonlinear robots: the filter the plan was made with.
+    gains : {"plan", "online"}
+        Linear robots: ``"plan"`` flies the plan's exported gains while every measurement arrives
+        (the Kalman filter online after a dropout); ``"online"`` runs the Kalman filter online
+        throughout (the same filter when nothing is lost, tested; slower).
     window : int
         Measurements in the innovation test's sliding window (>= 1).
     false_alarm : float
-        Per-test false-alarm probability under Gaussian noise, in (0, 0.5].
+        Per-test, per-step false-alarm probability under Gaussian noise, in (0, 0.5].
+    plan : PlanFile, optional
+        The plan read back (:meth:`from_plan` sets it; :meth:`replan` needs its scenario).
     """
 
     def __init__(self, model: StateModel, schedule: Schedule, *, root_mean: np.ndarray,
                  root_cov: np.ndarray, root_gain: np.ndarray, dt: float, estimator: str = "ekf",
-                 window: int = DEFAULT_WINDOW, false_alarm: float = DEFAULT_FALSE_ALARM) -> None:
-        if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
-            raise ControllerError(f"window: must be an integer >= 1 (measurements), got {window!r}")
-        if not (isinstance(false_alarm, float | int) and 0.0 < float(false_alarm) <= 0.5):
+                 gains: str = "plan", window: int = DEFAULT_WINDOW,
+                 false_alarm: float = DEFAULT_FALSE_ALARM, plan: Any = None) -> None:
+        if isinstance(window, bool) or not isinstance(window, int | np.integer) or not 1 <= window <= 100_000:
+            raise ControllerError(f"window: must be an integer in [1, 100000] (measurements), got {window!r}")
+        fa = _real("false_alarm", false_alarm, "a probability in (0, 0.5]")
+        if not 0.0 < fa <= 0.5:
             raise ControllerError(f"false_alarm: must be a probability in (0, 0.5], got {false_alarm!r}")
         if estimator not in ("ekf", "ukf"):
             raise ControllerError(f"estimator: must be 'ekf' or 'ukf', got {estimator!r}")
+        if gains not in ("plan", "online"):
+            raise ControllerError(f"gains: must be 'plan' or 'online', got {gains!r}")
+        self.dt = _real("dt", dt, "a time step in seconds > 0")
+        if not (self.dt > 0 and math.isfinite(self.dt)):
+            raise ControllerError(f"dt: must be a time step in seconds > 0, got {dt!r}")
         self.model = model
-        self.dt = float(dt)
+        self.plan = plan
         self.estimator = estimator
+        self.gains = gains
         self.nz = int(model.nz)
         self.m = int(model.B.shape[1])
         self.p = int(model.C.shape[0])
         self.window = int(window)
-        self.false_alarm = float(false_alarm)
-        self.root_mean = np.array(root_mean, dtype=float)
-        self.root_cov = np.array(root_cov, dtype=float)
-        self.root_gain = np.array(root_gain, dtype=float)
+        self.false_alarm = fa
+        nz, p = self.nz, self.p
+        self.root_mean = self._array("root_mean", root_mean, (nz,))
+        self.root_cov = self._array("root_cov", root_cov, (nz, nz))
+        self.root_gain = self._array("root_gain", root_gain, (nz, p))
         self._GWG = model.G @ model.W @ model.G.T
         self._HVH = model.H @ model.V @ model.H.T
-        self._nis_q = [_chi2_quantile(1.0 - self.false_alarm, self.p * i) for i in range(self.window + 1)]
-        self._dist_q = _chi2_quantile(1.0 - self.false_alarm, self.nz)
+        self._dist_q = _chi2_quantile(1.0 - fa, nz)
         self._fly: _LinearFilter | _NonlinearFilter = (
             _LinearFilter(model, self._GWG, self._HVH) if model.robot is None
             else _NonlinearFilter(model, estimator == "ukf"))
@@ -203,14 +228,20 @@ class Controller:
         self._u_next: np.ndarray | None = None  # the next input, if the filter step computed it
         self._reading: MonitorReading | None = None
         self._stats: tuple[float, float, int] = (0.0, 0.0, 0)
-        self._no_gain = np.zeros((self.nz, self.p))
+        self._no_gain = np.zeros((nz, p))
         self._gain = self._no_gain
+        self._zh: np.ndarray = self.root_mean
+        self._S: np.ndarray = self.root_cov
+        self._observed = False
+        self._t = self._elapsed = self._lost = 0
+        self._scheduled = False
+        self._initial = schedule
         self._load(schedule)
         self._restart(self.root_mean.copy(), self.root_cov.copy())
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_plan(cls, source: Any, *, window: int = DEFAULT_WINDOW,
+    def from_plan(cls, source: Any, *, gains: str = "plan", window: int = DEFAULT_WINDOW,
                   false_alarm: float = DEFAULT_FALSE_ALARM) -> Controller:
         """The controller of a plan.
 
@@ -220,13 +251,14 @@ class Controller:
             What :func:`ofdr.plan` returned, a plan read by :func:`ofdr.results.schema.load_plan`,
             or a ``result.json`` (or the run directory holding it). A file is read and checked as
             ``ofdr validate`` reads it (every policy term re-derived from the model).
-        window, false_alarm
-            The consistency monitor's (see the class).
+        gains, window, false_alarm
+            See the class.
 
         Raises
         ------
         ControllerError
-            The plan reached no goal (there is no controller to fly).
+            The plan reached no goal (there is no controller to fly), or ``source`` is none of the
+            above.
         ResultFileError
             An unreadable or inconsistent ``result.json``.
         """
@@ -236,17 +268,15 @@ class Controller:
         if isinstance(source, PlanResult) and source.path is None:
             raise ControllerError("plan: it reached no goal, so it has no controller to fly; plan with "
                                   "more iterations or a larger alpha")
+        if not isinstance(source, PlanResult | PlanFile | str | Path):
+            raise ControllerError(f"plan: expected what ofdr.plan returned or a result.json path, got "
+                                  f"{type(source).__name__}")
         plan = source if isinstance(source, PlanFile) else load_plan(
             source if isinstance(source, PlanResult) else Path(source))
-        ctrl = cls(plan.model, plan, root_mean=plan.root_mean, root_cov=plan.root_cov,
+        return cls(plan.model, plan, root_mean=plan.root_mean, root_cov=plan.root_cov,
                    root_gain=plan.root_gain, dt=plan.dt,
-                   estimator=str(plan.options.get("estimator") or "ekf"), window=window,
-                   false_alarm=false_alarm)
-        ctrl.plan = plan
-        return ctrl
-
-    plan: Any = None
-    """The :class:`~ofdr.results.schema.PlanFile` :meth:`from_plan` read (None otherwise)."""
+                   estimator=str(plan.options.get("estimator") or "ekf"), gains=gains, window=window,
+                   false_alarm=false_alarm, plan=plan)
 
     # ------------------------------------------------------------------ state
     @property
@@ -255,9 +285,15 @@ class Controller:
         return int(self._K.shape[0])
 
     @property
-    def t(self) -> int:
-        """The step whose input is next (0 … N)."""
+    def plan_step(self) -> int:
+        """Index of the next input in the plan being flown (0 … N; 0 again after a replan)."""
         return self._t
+
+    @property
+    def elapsed(self) -> int:
+        """Steps flown since :meth:`reset` (across replans): the next measurement's time is
+        ``elapsed · dt``."""
+        return self._elapsed
 
     @property
     def done(self) -> bool:
@@ -283,7 +319,7 @@ class Controller:
     @property
     def planned_mean(self) -> np.ndarray:
         """The plan's mean at the current step, shape (nz,)."""
-        return self._mean[min(self._t, self.steps)].copy()
+        return self._mean[self._t].copy()
 
     @property
     def monitor(self) -> MonitorReading:
@@ -291,8 +327,8 @@ class Controller:
         if self._reading is None:
             nis, d2, s = self._stats
             n = len(self._nis)
-            q_nis = self._nis_q[n]
-            bad_nis, bad_d = nis > q_nis, d2 > self._dist_q
+            q_nis = _chi2_quantile(1.0 - self.false_alarm, self.p * n)
+            bad_nis, bad_d = not nis <= q_nis, d2 > self._dist_q
             reason = ("innovations and estimate" if bad_nis and bad_d else "innovations" if bad_nis
                       else "estimate" if bad_d else None)
             self._reading = MonitorReading(step=s, nis=nis, nis_dof=self.p * n, nis_threshold=q_nis,
@@ -304,11 +340,13 @@ class Controller:
     def off_plan(self) -> bool:
         """Whether the monitor says the robot has left the plan (see the module docstring)."""
         nis, d2, _ = self._stats
-        return nis > self._nis_q[len(self._nis)] or d2 > self._dist_q
+        return (not nis <= _chi2_quantile(1.0 - self.false_alarm, self.p * len(self._nis))
+                or d2 > self._dist_q)
 
     # ------------------------------------------------------------------ the loop
     def reset(self, estimate: np.ndarray | None = None) -> None:
-        """Back to step 0 of the plan being flown: the root belief, an empty monitor window.
+        """Back to step 0 of the plan the controller was built with (a replan it followed is
+        dropped): the root belief, an empty monitor window.
 
         Parameters
         ----------
@@ -319,6 +357,8 @@ class Controller:
         zh = self.root_mean.copy()
         if estimate is not None:
             zh = self._vector("estimate", estimate, self.nz, "the environment state")
+        if self._schedule is not self._initial:
+            self._load(self._initial)
         self._restart(zh, self.root_cov.copy())
 
     def follow(self, schedule: Schedule) -> None:
@@ -330,15 +370,20 @@ class Controller:
         Parameters
         ----------
         schedule : Schedule
-            The new plan's path and policy (its ``filter_cov[0]`` is this controller's covariance
-            when the plan was made from it; otherwise the filter runs online).
+            The new plan's path and policy (e.g. a ``PathData``; its ``filter_cov[0]`` is this
+            controller's covariance when the plan was made from it, and then a linear robot flies
+            its exported gains again; otherwise the filter runs online).
         """
         if not self._observed:
-            raise ControllerError(f"follow: observe step {self._t}'s measurement first: the new plan starts "
-                                  "from the belief that holds it")
-        self._load(schedule)
+            raise ControllerError(f"follow: observe the measurement at step {self._elapsed} first: the new "
+                                  "plan starts from the belief that holds it")
+        path = getattr(schedule, "path", schedule)  # a PlanResult: its path
+        if not all(hasattr(path, a) for a in ("K", "k", "L", "mean", "cov", "filter_cov")):
+            raise ControllerError(f"follow: expected a plan's path (PathData), got {type(schedule).__name__}")
+        self._load(path)
         self._u = None  # step 0 of the new plan is the current belief, already observed
         self._u_next = None
+        self._lost = 0
         self._scheduled = self._on_schedule()
         self._read()
 
@@ -375,8 +420,8 @@ class Controller:
             raise ControllerError("replan: this controller was built from its pieces; build it with "
                                   "Controller.from_plan to replan with the plan's scenario and options")
         if not self._observed:
-            raise ControllerError(f"replan: observe step {self._t}'s measurement first: the new plan starts "
-                                  "from the belief that holds it")
+            raise ControllerError(f"replan: observe the measurement at step {self._elapsed} first: the new "
+                                  "plan starts from the belief that holds it")
         doc = self.plan.doc
         scenario = scenario_from_dict(doc["scenario"], source="the plan's scenario")
         options = PlannerOptions.from_mapping(doc["options"])
@@ -388,6 +433,119 @@ class Controller:
             self.follow(rp.path)
         return rp
 
+    def step(self, y: np.ndarray | None, t: float | None = None) -> np.ndarray:
+        """Fold the measurement of this step into the estimate and return this step's input
+        (:meth:`observe` then :meth:`act`).
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (p,), or None
+            The measurement taken at this step's time (after the previous input was held for
+            ``dt``; at step 0 the first measurement); None: none arrived (the filter predicts).
+        t : float, optional
+            The time of ``y`` in seconds since the start (:meth:`reset`); checked to be the next
+            step's, ``elapsed · dt``, within half a step.
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,)
+            The input to hold until the next step.
+
+        Raises
+        ------
+        ControllerError
+            ``y`` of the wrong size, not real or not finite, ``t`` not the next step's time, or
+            the plan done.
+        """
+        self.observe(y, t)
+        return self.act()
+
+    def observe(self, y: np.ndarray | None, t: float | None = None) -> None:
+        """Fold the measurement of this step into the estimate (predicting with the last input).
+
+        At step 0, ``y`` is the first measurement: it moves the estimate by the plan's root gain
+        (zero unless the plan's ``root`` is ``measured``), the covariance is the root's. After the
+        plan's last input (:attr:`done`) this folds in the final measurement, for an up-to-date
+        estimate and monitor.
+
+        Parameters
+        ----------
+        y, t
+            As :meth:`step`.
+
+        Raises
+        ------
+        ControllerError
+            As :meth:`step`; also a second call without :meth:`act` between.
+        """
+        if self._observed:
+            raise ControllerError(
+                f"observe: the measurement at step {self._elapsed} was observed already; "
+                + ("the plan is done: reset() or follow() a new plan" if self.done
+                   else "call act() for its input (or step(y) for both)"))
+        if t is not None:
+            self._check_time(t)
+        yv = None if y is None else self._vector("y", y, self.p, "the plan's sensors")
+        nis: float | None
+        d2: float | None = None
+        self._u_next = None
+        if self._t == 0 and self._u is None:  # step 0: the root belief, with y_0 by the root gain
+            nis = None
+            self._gain = self._no_gain
+            if yv is not None and self.root_gain.any():
+                innov = self._fly.innovation(yv, self._zh)
+                self._zh = self._zh + self.root_gain @ innov
+                nis = float(innov @ self._root_innov_inv @ innov)
+                self._gain = self.root_gain
+        else:
+            assert self._u is not None
+            if yv is None:
+                self._lost += 1
+                self._scheduled = False
+            if self._scheduled and yv is not None:
+                assert isinstance(self._fly, _LinearFilter)
+                self._zh, nis, d2, self._u_next = self._fly.scheduled(self._t - 1, self._zh, self._u, yv)
+                self._S = self._filter_cov[self._t]
+                self._gain = self._L[self._t - 1]
+            else:
+                self._zh, self._S, nis, d2, self._u_next = self._fly.online(self._t, self._zh, self._S,
+                                                                            self._u, yv)
+                self._gain = self._fly.gain
+        if nis is not None:
+            self._nis.append(nis if math.isfinite(nis) else math.inf)
+        self._read(d2)
+        self._observed = True
+
+    def act(self) -> np.ndarray:
+        """This step's input from the estimate (the second half of :meth:`step`).
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,)
+
+        Raises
+        ------
+        ControllerError
+            Before this step's :meth:`observe`, after the plan's last input, or when the estimate
+            is no longer finite.
+        """
+        if not self._observed:
+            raise ControllerError(f"act: observe the measurement at step {self._elapsed} first (observe(y), "
+                                  "or observe(None) when none arrived)")
+        if self.done:
+            raise ControllerError(f"act: the plan's {self.steps} inputs have all been given (done); reset() "
+                                  "to fly it again, or follow() a new plan")
+        if not np.isfinite(self._zh).all():
+            raise ControllerError("act: the estimate is no longer finite (a measurement far outside the "
+                                  "sensors' range?); reset() from a belief of your own")
+        u = self._u_next if self._u_next is not None else self._fly.policy(self._t, self._zh)
+        self._u = u
+        self._t += 1
+        self._elapsed += 1
+        self._observed = False
+        return u.copy()
+
+    # ------------------------------------------------------------------ helpers
     def _load(self, schedule: Schedule) -> None:
         """Take a plan's arrays (checked against the model) and what the monitor needs of them."""
         nz, m, p = self.nz, self.m, self.p
@@ -420,7 +578,7 @@ class Controller:
 
     def _on_schedule(self) -> bool:
         """The plan's exported gains hold while the filter covariance is the plan's (linear robots)."""
-        return (self.model.robot is None and self._lost == 0
+        return (self.model.robot is None and self.gains == "plan" and self._lost == 0
                 and np.array_equal(self._S, self._filter_cov[0]))
 
     def _restart(self, zh: np.ndarray, S: np.ndarray) -> None:
@@ -432,119 +590,40 @@ class Controller:
         self._u_next = None
         self._observed = False
         self._nis: deque[float] = deque(maxlen=self.window)
-        self._nis_total = 0.0
         self._lost = 0  # measurements lost (a dropout takes the filter off the plan's gains)
         self._scheduled = self._on_schedule()
         self._read()
 
-    def step(self, y: np.ndarray | None, t: float | None = None) -> np.ndarray:
-        """Fold the measurement of this step into the estimate and return this step's input.
-
-        Parameters
-        ----------
-        y : numpy.ndarray, shape (p,), or None
-            The measurement taken at this step's time (after the previous input was held for
-            ``dt``; at step 0 the first measurement); None: none arrived (the filter predicts).
-        t : float, optional
-            The time of ``y`` in seconds since the start; checked to be the next step's
-            (``t · dt`` within half a step).
-
-        Returns
-        -------
-        numpy.ndarray, shape (m,)
-            The input to hold until the next step.
-
-        Raises
-        ------
-        ControllerError
-            ``y`` of the wrong size or not finite, ``t`` not the next step's time, or the plan done.
-        """
-        self.observe(y, t)
-        return self.act()
-
-    def observe(self, y: np.ndarray | None, t: float | None = None) -> None:
-        """The first half of :meth:`step`: fold ``y`` in (predicting with the last input).
-
-        At the plan's last step (:attr:`done`) this folds in the final measurement, for an
-        up-to-date estimate and monitor; there is no input to give after it.
-        """
-        if self._observed:
-            raise ControllerError(f"observe: step {self._t}'s measurement was observed already; call act() "
-                                  "for its input (or step(y) for both)")
-        if t is not None:
-            self._check_time(t)
-        yv = None if y is None else self._vector("y", y, self.p, "the plan's sensors")
-        nis: float | None
-        d2: float | None = None
-        self._u_next = None
-        if self._t == 0 and self._u is None:  # step 0: the root belief, with y_0 by the root gain
-            nis = None
-            self._gain = self._no_gain
-            if yv is not None and self.root_gain.any():
-                innov = self._fly.innovation(yv, self._zh)
-                self._zh = self._zh + self.root_gain @ innov
-                nis = float(innov @ self._root_innov_inv @ innov)
-                self._gain = self.root_gain
-        else:
-            assert self._u is not None
-            if yv is None:
-                self._lost += 1
-                self._scheduled = False
-            if self._scheduled and yv is not None:
-                self._zh, nis, d2, self._u_next = self._fly.scheduled(self._t - 1, self._zh, self._u, yv)
-                self._S = self._filter_cov[self._t]
-                self._gain = self._L[self._t - 1]
-            else:
-                self._zh, self._S, nis, d2, self._u_next = self._fly.online(self._t, self._zh, self._S,
-                                                                            self._u, yv)
-                self._gain = self._fly.gain
-        if nis is not None:
-            if len(self._nis) == self.window:
-                self._nis_total -= self._nis[0]
-            self._nis.append(nis)
-            # A running sum, re-added now and then so that rounding does not accumulate.
-            self._nis_total = self._nis_total + nis if self._t % 256 else math.fsum(self._nis)
-        self._read(d2)
-        self._observed = True
-
-    def act(self) -> np.ndarray:
-        """The second half of :meth:`step`: this step's input, shape (m,), from the estimate."""
-        if not self._observed:
-            raise ControllerError(f"act: observe step {self._t}'s measurement first (observe(y), or "
-                                  "observe(None) when none arrived)")
-        if self.done:
-            raise ControllerError(f"step: the plan's {self.steps} inputs have all been given (done); reset() "
-                                  "to fly it again, or follow() a new plan")
-        u = self._u_next if self._u_next is not None else self._fly.policy(self._t, self._zh)
-        self._u = u
-        self._t += 1
-        self._elapsed += 1
-        self._observed = False
-        return u.copy()
-
-    # ------------------------------------------------------------------ helpers
     def _read(self, d2: float | None = None) -> None:
         """The monitor's statistics for the current estimate (``d2`` if known; the reading itself
-        is made on request)."""
-        s = min(self._t, self._mean.shape[0] - 1)
+        is made on request). The window's sum is re-added each time (a few terms; a running sum
+        would carry an infinity or rounding along)."""
+        s = self._t
         if d2 is None:
             d = self._fly.difference(self._zh, self._mean[s])
             d2 = float(d @ (self._cov_inv[s] @ d))
-        self._stats = (self._nis_total if self._nis else 0.0, d2, s)
+        self._stats = (math.fsum(self._nis) if self._nis else 0.0, d2, s)
         self._reading = None
 
     def _check_time(self, t: Any) -> None:
-        try:
-            tf = float(t)
-        except (TypeError, ValueError):
-            raise ControllerError(f"t: must be a time in seconds, got {t!r}") from None
+        tf = _real("t", t, "a time in seconds since the start")
         if not math.isfinite(tf):
             raise ControllerError(f"t: must be a finite time in seconds, got {t!r}")
-        k = self._t
+        k = self._elapsed
         if abs(tf - k * self.dt) > 0.5 * self.dt:
             raise ControllerError(
                 f"t: {tf:g} s is not the next step's time (step {k} at {k * self.dt:g} s, "
-                f"dt = {self.dt:g} s); call step once per dt, with t counted from the start of the plan")
+                f"dt = {self.dt:g} s); call step once per dt, with t counted from the start")
+
+    @staticmethod
+    def _array(name: str, v: Any, shape: tuple[int, ...]) -> np.ndarray:
+        try:
+            a = np.array(v, dtype=float)
+        except (TypeError, ValueError):
+            raise ControllerError(f"{name}: must be a real array of shape {shape}") from None
+        if a.shape != shape or not np.isfinite(a).all():
+            raise ControllerError(f"{name}: must be a finite array of shape {shape}, got shape {a.shape}")
+        return a
 
     @staticmethod
     def _vector(name: str, v: Any, n: int, what: str) -> np.ndarray:
@@ -552,17 +631,18 @@ class Controller:
             vals = v.tolist()  # the common case, checked on Python floats (cheaper than a ufunc for a few)
             if all(map(math.isfinite, vals)):
                 return np.array(vals)
-        try:
-            a = np.asarray(v, dtype=float)
-        except (TypeError, ValueError):
-            raise ControllerError(f"{name}: must be an array of {n} numbers ({what}), got {v!r}") from None
+        a = np.asarray(v) if isinstance(v, np.ndarray | list | tuple) else None
+        if a is None or a.dtype.kind not in "iuf" or a.dtype == bool:
+            got = f"dtype {a.dtype}" if a is not None else repr(v)
+            raise ControllerError(f"{name}: must be an array of {n} real numbers ({what}), got {got}")
+        a = a.astype(float)
         if a.shape != (n,):
-            a2 = a.reshape(-1) if a.size == n and a.ndim == 2 and 1 in a.shape else None
-            if a2 is None:
+            if a.size == n and a.ndim == 2 and 1 in a.shape:
+                a = a.reshape(-1)
+            else:
                 none = " or None when no measurement arrived" if name == "y" else ""
                 raise ControllerError(f"{name}: {what} give {n} values, got shape {a.shape}; pass an "
                                       f"array of shape ({n},){none}")
-            a = a2
         if not np.isfinite(a).all():
             fix = "; pass None when a measurement is missing" if name == "y" else ""
             raise ControllerError(f"{name}: contains NaN or inf{fix}")
@@ -766,10 +846,6 @@ class _NonlinearFilter:
     def root_innovation_inverse(self, P0: np.ndarray, mean: np.ndarray, HVH: np.ndarray) -> np.ndarray:
         self.nl.env_measure_jacobian(*self._args_h, np.ascontiguousarray(mean), self._Cz)
         return np.linalg.inv(self._Cz @ P0 @ self._Cz.T + HVH)
-
-    def scheduled(self, t: int, zh: np.ndarray, u: np.ndarray,
-                  y: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray | None]:
-        raise AssertionError("nonlinear robots run their filter online")
 
     def online(self, t: int, zh: np.ndarray, S: np.ndarray, u: np.ndarray,
                y: np.ndarray | None) -> _Stepped:

@@ -1,11 +1,13 @@
-"""One step of one robot's online filter and policy, in one compiled call (``ofdr.Controller``).
+"""The online EKF step on scratch arrays, and a controller's whole step in one compiled call
+(``ofdr.Controller``).
 
-A controller in a user's loop steps one robot at a time, so the cost of a step is mostly the cost
-of getting into compiled code: :func:`online_step` does the EKF (or, for a linear robot, the Kalman
-filter: the same equations with constant Jacobians) predict and update, the consistency monitor's
-two statistics and the next input in a single call. The arithmetic of the filter is that of
-:func:`ofdr.belief.nonlinear.filter_batch` (the same kernels, the innovation added in the same
-order), which ``ofdr validate`` flies.
+:func:`ekf_step_into` is the EKF (Jacobians at the estimate; for a linear robot the Kalman filter,
+its Jacobians being constant) predict and update in the arithmetic of
+:func:`ofdr.belief.nonlinear.ekf_predict_update` and :func:`~ofdr.belief.nonlinear.filter_batch`
+(the same kernels, loop orders and innovation order, so all give the same estimates), on scratch
+arrays made once by :func:`ekf_work`: the small matrices of a step cost more to allocate than to
+compute. :func:`policy_into` is the plan's saturated policy. :func:`online_step` is a controller's
+whole step in one compiled call: entering compiled code once is most of the cost of a step.
 """
 
 from __future__ import annotations
@@ -15,91 +17,202 @@ import math
 import numpy as np
 
 from ofdr.belief.nonlinear import (
+    _chol_apply,
+    _chol_inplace,
     _clip,
-    chol_solve,
-    ekf_predict_update,
     env_jacobians,
     env_measure,
     env_measure_jacobian,
     env_step,
-    mm,
-    mmt,
 )
 from ofdr.problem.robots import wrap_angle
 from ofdr.risk._jit import njit
 
 
 @njit
-def online_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y, zh, S, u, y, measured,
-                zbar, ubar, K, ulo, uhi, has_next, mean, cov_inv, zh_out, S_out, u_out, L_out):
-    """The filter after input ``u`` and measurement ``y``, the monitor and the next input.
+def _mm_into(A, B, out):
+    """``out = A @ B`` in the loop order of :func:`ofdr.belief.nonlinear.mm`."""
+    n, k = A.shape
+    m = B.shape[1]
+    for i in range(n):
+        for j in range(m):
+            out[i, j] = 0.0
+    for i in range(n):
+        for l in range(k):
+            a = A[i, l]
+            if a != 0.0:
+                for j in range(m):
+                    out[i, j] += a * B[l, j]
+
+
+@njit
+def _mmt_into(A, B, out):
+    """``out = A @ B.T`` in the loop order of :func:`ofdr.belief.nonlinear.mmt`."""
+    n, k = A.shape
+    m = B.shape[0]
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for l in range(k):
+                acc += A[i, l] * B[j, l]
+            out[i, j] = acc
+
+
+@njit
+def _symmetrise(M):
+    """``M ← (M + Mᵀ) / 2`` in place (the same values as the out-of-place form)."""
+    n = M.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (M[i, j] + M[j, i])
+            M[i, j] = s
+            M[j, i] = s
+
+
+@njit
+def ekf_work(nz, p, m):
+    """Scratch arrays of :func:`ekf_step_into` for a state of ``nz``, ``p`` measurements and
+    ``m`` inputs: ``(Az, Bz, Cz, xp, yp, T1, Sp, CS, M, Lc, X, col, IKC, T2, T3, T4, innov)``."""
+    return (np.empty((nz, nz)), np.empty((nz, m)), np.empty((p, nz)), np.empty(nz), np.empty(p),
+            np.empty((nz, nz)), np.empty((nz, nz)), np.empty((p, nz)), np.empty((p, p)), np.zeros((p, p)),
+            np.empty((p, nz)), np.empty(p), np.empty((nz, nz)), np.empty((nz, nz)), np.empty((nz, p)),
+            np.empty((nz, nz)), np.empty(p))
+
+
+@njit
+def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, measured, work,
+                  zh_out, S_out, L_out):
+    """One EKF step after input ``u``: predict, and update with ``y`` when ``measured``.
 
     Parameters
     ----------
     zh : numpy.ndarray, shape (nz,)
     S : numpy.ndarray, shape (nz, nz)
-        Estimate and error covariance before the step.
+        Estimate and error covariance before the step (may be ``zh_out``/``S_out`` themselves).
     u : numpy.ndarray, shape (m,)
-        The input held over the step.
     y : numpy.ndarray, shape (p,)
-        The measurement after the step (ignored unless ``measured``).
+        The measurement after the step (read only when ``measured``).
+    work : tuple
+        :func:`ekf_work`'s arrays. After the call ``work[6]`` is the predicted covariance ``S⁻``
+        and ``work[8]`` the innovation covariance ``Σ = C̃ S⁻ C̃ᵀ + HVHᵀ``.
+    zh_out, S_out, L_out : numpy.ndarray, shapes (nz,), (nz, nz), (nz, p)
+        Written: the estimate, covariance and gain (zeros without a measurement).
+
+    Returns
+    -------
+    float
+        The normalised innovation squared ``νᵀ Σ⁻¹ ν``; NaN without a measurement, inf when ``Σ``
+        is not positive definite (the update then uses ``C̃ S⁻`` unsolved, as ``filter_batch``).
+    """
+    Az, Bz, Cz, xp, yp, T1, Sp, CS, M, Lc, X, col, IKC, T2, T3, T4, innov = work
+    nz = zh.shape[0]
+    p = C.shape[0]
+    env_jacobians(code, fp, A, B, n, zh, u, Az, Bz)
+    env_step(code, fp, A, B, n, zh, u, xp)
+    _mm_into(Az, S, T1)
+    _mmt_into(T1, Az, Sp)
+    for i in range(nz):
+        for j in range(nz):
+            Sp[i, j] += GWG[i, j]
+    _symmetrise(Sp)
+    if not measured:
+        zh_out[:] = xp
+        S_out[:, :] = Sp
+        L_out[:, :] = 0.0
+        return math.nan
+    env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
+    env_measure(code, ip, C, landmarks, n, pr, xp, yp)
+    _mm_into(Cz, Sp, CS)
+    _mmt_into(CS, Cz, M)
+    for i in range(p):
+        for j in range(p):
+            M[i, j] += HVH[i, j]
+    X[:, :] = CS
+    ok = _chol_inplace(M, Lc)
+    if ok:
+        for c in range(nz):
+            for i in range(p):
+                col[i] = X[i, c]
+            _chol_apply(Lc, col)
+            for i in range(p):
+                X[i, c] = col[i]
+    for i in range(nz):
+        for j in range(p):
+            L_out[i, j] = X[j, i]
+    _mm_into(L_out, Cz, IKC)
+    for i in range(nz):
+        for j in range(nz):
+            IKC[i, j] = (1.0 if i == j else 0.0) - IKC[i, j]
+    _mm_into(IKC, Sp, T2)
+    _mmt_into(T2, IKC, S_out)
+    _mm_into(L_out, HVH, T3)
+    _mmt_into(T3, L_out, T4)
+    for i in range(nz):
+        for j in range(nz):
+            S_out[i, j] += T4[i, j]
+    _symmetrise(S_out)
+    for i in range(p):
+        d = y[i] - yp[i]
+        innov[i] = wrap_angle(d) if ang_y[i] else d
+    for j in range(nz):
+        acc = xp[j]
+        for i in range(p):
+            acc += L_out[j, i] * innov[i]
+        zh_out[j] = acc
+    if not ok:
+        return math.inf
+    # νᵀ Σ⁻¹ ν = ‖Lc⁻¹ ν‖² with the Cholesky factor of Σ the update used.
+    nis = 0.0
+    for i in range(p):
+        acc = innov[i]
+        for k in range(i):
+            acc -= Lc[i, k] * col[k]
+        col[i] = acc / Lc[i, i]
+        nis += col[i] * col[i]
+    return nis
+
+
+@njit
+def policy_into(zbar, ubar, K, ulo, uhi, ang_z, zh, u_out):
+    """``u_out = sat(ū + K (ẑ − z̄))``, the heading difference wrapped (a linear robot's affine
+    policy ``K ẑ + k`` is ``z̄ = 0``, ``ū = k`` and infinite limits)."""
+    m, nz = K.shape
+    for i in range(m):
+        acc = ubar[i]
+        for j in range(nz):
+            d = zh[j] - zbar[j]
+            if ang_z[j]:
+                d = wrap_angle(d)
+            acc += K[i, j] * d
+        u_out[i] = _clip(acc, ulo[i], uhi[i])
+
+
+@njit
+def online_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y, zh, S, u, y, measured,
+                zbar, ubar, K, ulo, uhi, has_next, mean, cov_inv, zh_out, S_out, u_out, L_out):
+    """A controller's step: the EKF after input ``u`` and measurement ``y``
+    (:func:`ekf_step_into`), the monitor's distance and the next input (:func:`policy_into`).
+
+    Parameters
+    ----------
     zbar, ubar, K : numpy.ndarray, shapes (nz,), (m,), (m, nz)
-        The next step's policy ``u = sat(ū + K (ẑ − z̄))`` (heading difference wrapped; a linear
-        robot's affine policy is ``z̄ = 0``, ``ū = k`` with infinite limits).
+        The next step's policy.
     has_next : bool
         Whether there is a next input (False after the plan's last step: ``u_out`` untouched).
     mean, cov_inv : numpy.ndarray, shapes (nz,), (nz, nz)
         The planned belief at the next step: its mean and inverse covariance.
-    zh_out, S_out, u_out, L_out : numpy.ndarray
-        Written: the new estimate, covariance, the next input and the gain applied (zeros
-        without a measurement).
 
     Returns
     -------
     nis : float
-        The normalised innovation squared ``νᵀ Σ⁻¹ ν`` (``Σ = C̃ S⁻ C̃ᵀ + HVHᵀ``); NaN without a
-        measurement.
+        See :func:`ekf_step_into`.
     d2 : float
-        ``(ẑ⁺ − z̄)ᵀ cov_inv (ẑ⁺ − z̄)``, the estimate's squared distance from the planned belief.
+        ``(ẑ⁺ − z̄)ᵀ cov_inv (ẑ⁺ − z̄)`` (heading difference wrapped).
     """
     nz = zh.shape[0]
-    p = C.shape[0]
-    m = u.shape[0]
-    Az = np.empty((nz, nz))
-    Bz = np.empty((nz, m))
-    xp = np.empty(nz)
-    env_jacobians(code, fp, A, B, n, zh, u, Az, Bz)
-    env_step(code, fp, A, B, n, zh, u, xp)
-    Sp = mmt(mm(Az, S), Az) + GWG
-    Sp = 0.5 * (Sp + Sp.T)
-    nis = math.nan
-    if measured:
-        Cz = np.empty((p, nz))
-        yp = np.empty(p)
-        env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
-        env_measure(code, ip, C, landmarks, n, pr, xp, yp)
-        L, Snew = ekf_predict_update(Az, S, GWG, Cz, HVH)
-        innov = np.empty((p, 1))
-        for i in range(p):
-            d = y[i] - yp[i]
-            innov[i, 0] = wrap_angle(d) if ang_y[i] else d
-        for j in range(nz):
-            acc = xp[j]
-            for i in range(p):
-                acc += L[j, i] * innov[i, 0]
-            zh_out[j] = acc
-        S_out[:, :] = Snew
-        L_out[:, :] = L
-        ok, X = chol_solve(mmt(mm(Cz, Sp), Cz) + HVH, innov)
-        nis = 0.0
-        for i in range(p):
-            nis += innov[i, 0] * X[i, 0]
-        if not ok:
-            nis = math.inf
-    else:
-        zh_out[:] = xp
-        S_out[:, :] = Sp
-        L_out[:, :] = 0.0
+    work = ekf_work(nz, C.shape[0], u.shape[0])
+    nis = ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, measured,
+                        work, zh_out, S_out, L_out)
     dz = np.empty(nz)
     for j in range(nz):
         d = zh_out[j] - mean[j]
@@ -111,12 +224,5 @@ def online_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y,
             acc += cov_inv[i, j] * dz[j]
         d2 += dz[i] * acc
     if has_next:
-        for i in range(m):
-            acc = ubar[i]
-            for j in range(nz):
-                d = zh_out[j] - zbar[j]
-                if ang_z[j]:
-                    d = wrap_angle(d)
-                acc += K[i, j] * d
-            u_out[i] = _clip(acc, ulo[i], uhi[i])
+        policy_into(zbar, ubar, K, ulo, uhi, ang_z, zh_out, u_out)
     return nis, d2

@@ -173,6 +173,7 @@ class RunContext:
         self._face_offsets = g.face_offsets
         self._names = g.obstacle_names
         self._pos = list(g.position_index)
+        self._controller: Controller | None = None
 
     # ------------------------------------------------------------------ the true world
     def noise(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -237,6 +238,7 @@ class RunContext:
             z[self.velocity_index, 0] += st.obstacle_velocity_error * self.root_mean[self.velocity_index]
         d = self.dynamics
         ctrl = self.controller()
+        ctrl.reset()
         ctrl.observe(None)  # step 0: the root belief (the plan's, which holds the first measurement)
         path = self.path0
         goal, ws = self.scenario.goal, self.scenario.workspace
@@ -275,7 +277,7 @@ class RunContext:
 
         observe(0, z[:, 0])
         while t < self.max_steps:
-            if self._due(t, ctrl.t):
+            if self._due(t, ctrl.plan_step):
                 zh, S = ctrl.estimate, ctrl.covariance
                 rp = self._replan(zh, S, t, plan_rng)
                 replans.append(self._replan_entry(rp, zh, S, t))
@@ -323,11 +325,15 @@ class RunContext:
         )
 
     def controller(self) -> Controller:
-        """The robot's controller for the initial plan, at its root belief (no first measurement:
-        an episode starts from the plan's root mean, as ``ofdr validate``'s rollouts do)."""
-        return Controller(self.model, self.path0, root_mean=self.root_mean, root_cov=self.root_cov,
-                          root_gain=np.zeros_like(self.initial.root_gain), dt=self.dt,
-                          estimator=self.options.estimator)
+        """The robot's controller for the initial plan (one per run, reset by each episode; no
+        first measurement: an episode starts from the plan's root mean, as ``ofdr validate``'s
+        rollouts do)."""
+        if self._controller is None:
+            self._controller = Controller(self.model, self.path0, root_mean=self.root_mean,
+                                          root_cov=self.root_cov,
+                                          root_gain=np.zeros_like(self.initial.root_gain), dt=self.dt,
+                                          estimator=self.options.estimator)
+        return self._controller
 
     def _replan(self, zh: np.ndarray, S: np.ndarray, t: int, rng: np.random.Generator) -> Replan:
         seed = int(rng.integers(0, 2**63))
