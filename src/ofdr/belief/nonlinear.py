@@ -120,33 +120,46 @@ def _clip(a, lo, hi):
 
 
 @njit
-def mm(A, B):
-    """``A @ B`` in plain loops: for the few-by-few matrices here a BLAS call costs more than the
-    arithmetic."""
+def mm_into(A, B, out):
+    """``out = A @ B`` in plain loops: for the few-by-few matrices here a BLAS call costs more than
+    the arithmetic."""
     n, k = A.shape
     m = B.shape[1]
-    out = np.zeros((n, m))
+    out[:, :] = 0.0
     for i in range(n):
         for l in range(k):
             a = A[i, l]
             if a != 0.0:
                 for j in range(m):
                     out[i, j] += a * B[l, j]
-    return out
 
 
 @njit
-def mmt(A, B):
-    """``A @ B.T`` in plain loops."""
+def mmt_into(A, B, out):
+    """``out = A @ B.T`` in plain loops."""
     n, k = A.shape
     m = B.shape[0]
-    out = np.empty((n, m))
     for i in range(n):
         for j in range(m):
             acc = 0.0
             for l in range(k):
                 acc += A[i, l] * B[j, l]
             out[i, j] = acc
+
+
+@njit
+def mm(A, B):
+    """``A @ B`` (:func:`mm_into` into a new array)."""
+    out = np.empty((A.shape[0], B.shape[1]))
+    mm_into(A, B, out)
+    return out
+
+
+@njit
+def mmt(A, B):
+    """``A @ B.T`` (:func:`mmt_into` into a new array)."""
+    out = np.empty((A.shape[0], B.shape[0]))
+    mmt_into(A, B, out)
     return out
 
 

@@ -24,38 +24,11 @@ from ofdr.belief.nonlinear import (
     env_measure,
     env_measure_jacobian,
     env_step,
+    mm_into,
+    mmt_into,
 )
 from ofdr.problem.robots import wrap_angle
 from ofdr.risk._jit import njit
-
-
-@njit
-def _mm_into(A, B, out):
-    """``out = A @ B`` in the loop order of :func:`ofdr.belief.nonlinear.mm`."""
-    n, k = A.shape
-    m = B.shape[1]
-    for i in range(n):
-        for j in range(m):
-            out[i, j] = 0.0
-    for i in range(n):
-        for l in range(k):
-            a = A[i, l]
-            if a != 0.0:
-                for j in range(m):
-                    out[i, j] += a * B[l, j]
-
-
-@njit
-def _mmt_into(A, B, out):
-    """``out = A @ B.T`` in the loop order of :func:`ofdr.belief.nonlinear.mmt`."""
-    n, k = A.shape
-    m = B.shape[0]
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for l in range(k):
-                acc += A[i, l] * B[j, l]
-            out[i, j] = acc
 
 
 @njit
@@ -109,8 +82,8 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
     p = C.shape[0]
     env_jacobians(code, fp, A, B, n, zh, u, Az, Bz)
     env_step(code, fp, A, B, n, zh, u, xp)
-    _mm_into(Az, S, T1)
-    _mmt_into(T1, Az, Sp)
+    mm_into(Az, S, T1)
+    mmt_into(T1, Az, Sp)
     for i in range(nz):
         for j in range(nz):
             Sp[i, j] += GWG[i, j]
@@ -122,8 +95,8 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
         return math.nan
     env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
     env_measure(code, ip, C, landmarks, n, pr, xp, yp)
-    _mm_into(Cz, Sp, CS)
-    _mmt_into(CS, Cz, M)
+    mm_into(Cz, Sp, CS)
+    mmt_into(CS, Cz, M)
     for i in range(p):
         for j in range(p):
             M[i, j] += HVH[i, j]
@@ -139,14 +112,14 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
     for i in range(nz):
         for j in range(p):
             L_out[i, j] = X[j, i]
-    _mm_into(L_out, Cz, IKC)
+    mm_into(L_out, Cz, IKC)
     for i in range(nz):
         for j in range(nz):
             IKC[i, j] = (1.0 if i == j else 0.0) - IKC[i, j]
-    _mm_into(IKC, Sp, T2)
-    _mmt_into(T2, IKC, S_out)
-    _mm_into(L_out, HVH, T3)
-    _mmt_into(T3, L_out, T4)
+    mm_into(IKC, Sp, T2)
+    mmt_into(T2, IKC, S_out)
+    mm_into(L_out, HVH, T3)
+    mmt_into(T3, L_out, T4)
     for i in range(nz):
         for j in range(nz):
             S_out[i, j] += T4[i, j]
