@@ -57,7 +57,8 @@ def test_every_part_and_loop_kind_has_a_measured_time():
     text = compile_mod.measured_text(["checks", "linear"])
     q = sum(compile_mod.MEASURED[k][0] for k in ("checks", "linear"))
     assert compile_mod.duration_text(q) in text and all(c in text for c in compile_mod.CONDITIONS)
-    assert compile_mod.duration_text(59) == "59 s" and compile_mod.duration_text(600) == "10.0 min"
+    assert compile_mod.duration_text(59) == "59 s" and compile_mod.duration_text(600) == "10 min"
+    assert compile_mod.duration_text(236) == "3.9 min" and compile_mod.duration_text(3600) == "60 min"
 
 
 def test_notices_say_the_measured_time_and_the_way_ahead():

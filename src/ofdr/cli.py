@@ -436,7 +436,7 @@ def _check_replan_estimate(initial: Any, settings: Any, horizon: int) -> None:
     plan's steps / T for ``edge``, / K for ``every:K``) x seconds per replan (its iterations at that
     rate, or ``--replan-budget`` if shorter). A lower bound: flying and the episodes' own extra
     steps are not counted."""
-    from ofdr.montecarlo.validate import _duration
+    from ofdr.text import duration_text
 
     rule, K = settings.replan_rule
     if rule == "never" or initial.path is None:
@@ -454,23 +454,23 @@ def _check_replan_estimate(initial: Any, settings: Any, horizon: int) -> None:
         flag = "--replan-budget" if budget is not None and per_replan == budget else "--replan-iterations"
         raise OptionError(
             f"{flag}: {settings.episodes:,} episodes x about {per_episode:,} replans x "
-            f"{_duration(per_replan)} "
-            f"would take at least about {_duration(est)} (at the initial plan's {rate:,.0f} iterations/s), "
-            f"over the limit of {_duration(PLAN_TIME_LIMIT_S)}; lower {flag}, --episodes or --replan, or "
+            f"{duration_text(per_replan)} would take at least about {duration_text(est)} (at the "
+            f"initial plan's {rate:,.0f} iterations/s), "
+            f"over the limit of {duration_text(PLAN_TIME_LIMIT_S)}; lower {flag}, --episodes or --replan, or "
             "pass --force")
 
 
 def _check_rate_estimate(flag: str, total: int, done: int, rate: float, unit: str, fix: str) -> None:
     """Refuse (naming ``flag``) work of ``total`` ``unit`` estimated from the measured ``rate`` (after
     ``done`` of them) to take longer than :data:`PLAN_TIME_LIMIT_S`; ``fix`` says what to lower."""
-    from ofdr.montecarlo.validate import _duration
+    from ofdr.text import duration_text
 
     est = (total - done) / rate
     if est > PLAN_TIME_LIMIT_S:
         raise OptionError(
-            f"{flag}: {total:,} {unit} would take at least about {_duration(est)} at the measured "
-            f"{rate:,.3g} {unit}/s (the first {done:,}), over the limit of {_duration(PLAN_TIME_LIMIT_S)}; "
-            f"{fix}, or pass --force")
+            f"{flag}: {total:,} {unit} would take at least about {duration_text(est)} at the measured "
+            f"{rate:,.3g} {unit}/s (the first {done:,}), over the limit of "
+            f"{duration_text(PLAN_TIME_LIMIT_S)}; {fix}, or pass --force")
 
 
 def _check_episodes_estimate(episodes: int, done: int, rate: float) -> None:
@@ -867,8 +867,8 @@ def _check_sweep_limits(spec: Any, workers: int | None, cluster: int | None = No
     ``cluster``: the number of workers of a running cluster (None: local workers)."""
     import os
 
-    from ofdr.montecarlo.validate import _duration
     from ofdr.sweep.spec import ITERATIONS_PER_S, ROLLOUT_STEPS_PER_S, estimate_seconds
+    from ofdr.text import duration_text
 
     cores = os.cpu_count() or 1
     if workers is not None and workers > MAX_WORKERS_PER_CORE * cores:
@@ -888,10 +888,10 @@ def _check_sweep_limits(spec: Any, workers: int | None, cluster: int | None = No
                  else f"{parallel} process{'es' if parallel > 1 else ''}")
         runs = f"{len(spec.runs):,} run{'s' if len(spec.runs) > 1 else ''}"
         raise OptionError(
-            f"{spec.source}: {what}: the {runs} would take at least about {_duration(est)} "
+            f"{spec.source}: {what}: the {runs} would take at least about {duration_text(est)} "
             f"on {where} (at the fastest measured {ITERATIONS_PER_S:,} iterations/s and "
             f"{ROLLOUT_STEPS_PER_S / 1e6:g} M rollout-steps/s), over the limit of "
-            f"{_duration(SWEEP_TIME_LIMIT_S)}; lower it, split the campaign, or pass --force")
+            f"{duration_text(SWEEP_TIME_LIMIT_S)}; lower it, split the campaign, or pass --force")
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:

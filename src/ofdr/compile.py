@@ -41,6 +41,7 @@ from typing import Any
 
 from ofdr.errors import CompileNotice, OptionError
 from ofdr.risk._jit import HAVE_NUMBA
+from ofdr.text import duration_text
 
 #: Seconds each part took to build from an empty numba cache, after the parts before it, on the
 #: 2-core development machine (``python benchmarks/bench_compile.py``), under the two loads of
@@ -57,11 +58,6 @@ MEASURED: dict[str, tuple[float, float | None]] = {
 #: 677 s alone and 677 s beside a benchmark); "oversubscribed": load average 3.5–4.5, the build
 #: sharing the two cores with three other jobs.
 CONDITIONS = ("quiet", "oversubscribed")
-
-
-def duration_text(seconds: float) -> str:
-    """``"40 s"`` or ``"8.2 min"``."""
-    return f"{seconds:.0f} s" if seconds < 100 else f"{seconds / 60:.1f} min"
 
 
 def measured_text(keys: Sequence[str]) -> str:

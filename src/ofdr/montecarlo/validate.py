@@ -72,6 +72,7 @@ from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
 from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons
 from ofdr.problem.model import StateModel
 from ofdr.results.schema import PlanFile
+from ofdr.text import duration_text
 
 _Z95 = 1.959963984540054
 
@@ -776,18 +777,6 @@ def _family_report(plan: PlanFile, label: str, acc: _Acc, allocated: np.ndarray,
     return rep
 
 
-def _duration(s: float) -> str:
-    if s < 120:
-        return f"{s:.0f} s"
-    if s < 2 * 3600:
-        return f"{s / 60:.0f} min"
-    if s < 2 * 86400:
-        return f"{s / 3600:.1f} h"
-    if s < 2 * 365 * 86400:
-        return f"{s / 86400:.1f} days"
-    return f"{s / (365 * 86400):.3g} years"
-
-
 def validate(
     plan: PlanFile,
     families: list[NoiseFamily],
@@ -912,9 +901,9 @@ def validate(
                             raise OptionError(
                                 f"--samples: {samples:,} rollouts x {len(run)} "
                                 f"{'family' if len(run) == 1 else 'families'} would take "
-                                f"about {_duration(est)} at the measured "
+                                f"about {duration_text(est)} at the measured "
                                 f"{(plan.steps + 1) / per / 1e6:.2g} M rollout-steps/s, over the "
-                                f"limit of {_duration(time_limit_s)}; lower --samples or pass --force"
+                                f"limit of {duration_text(time_limit_s)}; lower --samples or pass --force"
                             )
                     if progress is not None and progress(fam.label, acc.n, samples):
                         interrupted = True
