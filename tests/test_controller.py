@@ -385,8 +385,10 @@ def test_follow_a_replan_from_the_current_belief(lin_plan):
         ctrl.step(res.model.C @ ctrl.planned_mean)
     ctrl.observe(res.model.C @ ctrl.planned_mean)
     zh = ctrl.estimate
+    np.testing.assert_array_equal(ctrl.planned_covariance, res.path.cov[5])
     ctrl.follow(res.path)  # the same plan again, from here
     assert ctrl.plan_step == 0
+    np.testing.assert_array_equal(ctrl.planned_covariance, res.path.cov[0])
     u = ctrl.act()
     np.testing.assert_allclose(u, res.path.K[0] @ zh + res.path.k[0], rtol=1e-12, atol=1e-12)
 

@@ -322,6 +322,11 @@ class Controller:
         return self._mean[self._t].copy()
 
     @property
+    def planned_covariance(self) -> np.ndarray:
+        """The plan's true-state covariance at the current step, shape (nz, nz)."""
+        return np.array(self._schedule.cov[self._t], dtype=float)
+
+    @property
     def monitor(self) -> MonitorReading:
         """The consistency monitor's statistics after the last measurement."""
         if self._reading is None:
