@@ -433,3 +433,19 @@ def test_the_cli_prints_the_table(serial, tmp_path, capsys):
     assert any(line.split()[:4] == ["paper", "det", "0.05", "3"] and "2/3" in line for line in lines)
     assert f"wrote {d / 'out' / 'benchmark.db'}" in cap.out
     assert Path(d / "out" / "sweep.json").is_file()
+
+
+@pytest.mark.parametrize("mode, compiles", [("off", False), ("foreground", True), ("background", True)])
+def test_warm_up_honours_ofdr_compile(monkeypatch, mode, compiles):
+    """A worker's warm-up builds the planner loop ahead, unless OFDR_COMPILE=off says never to
+    start a compile (its plans then take the Python loop, as every plan does)."""
+    from ofdr.planning import compiled
+    from ofdr.sweep.run import warm_up
+
+    calls = []
+    monkeypatch.setenv("OFDR_COMPILE", mode)
+    monkeypatch.setattr(compiled, "HAVE_NUMBA", True)
+    monkeypatch.setattr(compiled, "compile_now", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(ofdr, "plan", lambda *a, **k: None)
+    warm_up([("det", "face", "optimal")])
+    assert bool(calls) == compiles

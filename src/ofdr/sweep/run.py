@@ -97,8 +97,9 @@ def warm_up(modes: list[tuple[str, str, str]]) -> float:
 
     t0 = time.perf_counter()
     if compiled.HAVE_NUMBA:
-        try:  # the compiled planner loop: loaded from numba's cache, or compiled (~40 s) once
-            compiled.compile_now()
+        try:  # the compiled planner loop: loaded from numba's cache, or compiled (minutes) once
+            if compiled.compile_mode() != "off":  # OFDR_COMPILE=off: never start a compile
+                compiled.compile_now()
         except Exception:  # noqa: BLE001 - best effort, as below: the Python loop grows the same trees
             pass
     for mode, bound, alloc in modes:
