@@ -68,6 +68,7 @@ from ofdr.errors import OfdrError
 from ofdr.problem.model import StateModel
 
 if TYPE_CHECKING:
+    from ofdr.belief.nonlinear import KernelModel
     from ofdr.run.replan import Replan
 
 #: Default sliding window of the innovation test, in measurements.
@@ -133,9 +134,6 @@ class MonitorReading:
     distance_threshold: float
     off_plan: bool
     reason: str | None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
 @functools.lru_cache(maxsize=256)
@@ -670,11 +668,10 @@ class _OnlineFilter:
     the Kalman filter of a linear robot (its constant Jacobians) or a nonlinear robot's EKF, the
     monitor's statistics and the next input."""
 
-    def __init__(self, model: StateModel) -> None:
-        from ofdr.belief.nonlinear import KernelModel
+    def __init__(self, model: StateModel, km: KernelModel) -> None:
         from ofdr.belief.online import online_step
 
-        self.km = km = KernelModel.of(model)
+        self.km = km
         self._kernel = online_step
         self._head = (km.code, km.fp, km.ip, km.A, km.B, km.C, km.landmarks, km.n, km.pr, km.GWG, km.HVH,
                       km.ang_z, km.ang_y)
@@ -717,7 +714,9 @@ class _LinearFilter:
     def __init__(self, model: StateModel, GWG: np.ndarray, HVH: np.ndarray) -> None:
         self.A, self.B, self.C = model.A, model.B, model.C
         self.GWG, self.HVH = GWG, HVH
-        self._online = _OnlineFilter(model)
+        from ofdr.belief.nonlinear import KernelModel
+
+        self._online = _OnlineFilter(model, KernelModel.of(model))
         self.gain = np.zeros((model.nz, model.C.shape[0]))
 
     def follow(self, K: np.ndarray, k: np.ndarray, u_nominal: np.ndarray | None, mean: np.ndarray,
@@ -817,7 +816,7 @@ class _NonlinearFilter:
         self._yp = np.empty(self.p)
         self._ang_z = np.flatnonzero(km.ang_z)
         self._ang_y = np.flatnonzero(km.ang_y)
-        self._online = _OnlineFilter(model)
+        self._online = _OnlineFilter(model, km)
         self.gain = np.zeros((self.nz, self.p))
         if ukf:
             self._ukf_w = nl.ukf_weights(self.nz)
@@ -827,14 +826,14 @@ class _NonlinearFilter:
         assert u_nominal is not None
         c = np.ascontiguousarray
         self.K, self.ubar, self.zbar, self.cov_inv = c(K), c(u_nominal), c(mean), c(cov_inv)
-        self._u = np.empty((1, self.m))
         self._online.follow(K, u_nominal, mean, mean, cov_inv)
 
     def policy(self, t: int, zh: np.ndarray) -> np.ndarray:
         km = self.km
-        self.nl.policy_batch(self.zbar[t], self.ubar[t], self.K[t], km.ulo, km.uhi, km.ang_z, zh[None, :],
-                             self._u)
-        return self._u[0].copy()
+        u = np.empty(self.m)
+        self.nl.policy_into(self.zbar[t], self.ubar[t], self.K[t], km.ulo, km.uhi, km.ang_z,
+                            np.ascontiguousarray(zh), u)
+        return u
 
     def _wrap(self, d: np.ndarray, idx: np.ndarray) -> np.ndarray:
         if idx.size:

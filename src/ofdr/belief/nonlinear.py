@@ -816,18 +816,25 @@ def env_measure_batch(code, ip, C, landmarks, n, pr, Z, out):
 
 
 @njit
-def policy_batch(zbar, ubar, K, ulo, uhi, ang_z, Zh, out):
-    """``out[r] = sat(ū + K (Ẑ[r] − z̄))``, the heading difference wrapped."""
+def policy_into(zbar, ubar, K, ulo, uhi, ang_z, zh, u_out):
+    """``u_out = sat(ū + K (ẑ − z̄))``, the heading difference wrapped (a linear robot's affine
+    policy ``K ẑ + k`` is ``z̄ = 0``, ``ū = k`` and infinite limits)."""
     m, nz = K.shape
+    for i in range(m):
+        acc = ubar[i]
+        for j in range(nz):
+            d = zh[j] - zbar[j]
+            if ang_z[j]:
+                d = wrap_angle(d)
+            acc += K[i, j] * d
+        u_out[i] = _clip(acc, ulo[i], uhi[i])
+
+
+@njit
+def policy_batch(zbar, ubar, K, ulo, uhi, ang_z, Zh, out):
+    """``out[r] = sat(ū + K (Ẑ[r] − z̄))`` for every row (:func:`policy_into`)."""
     for r in range(Zh.shape[0]):
-        for i in range(m):
-            acc = ubar[i]
-            for j in range(nz):
-                d = Zh[r, j] - zbar[j]
-                if ang_z[j]:
-                    d = wrap_angle(d)
-                acc += K[i, j] * d
-            out[r, i] = _clip(acc, ulo[i], uhi[i])
+        policy_into(zbar, ubar, K, ulo, uhi, ang_z, Zh[r], out[r])
 
 
 @njit

@@ -6,7 +6,7 @@ its Jacobians being constant) predict and update in the arithmetic of
 :func:`ofdr.belief.nonlinear.ekf_predict_update` and :func:`~ofdr.belief.nonlinear.filter_batch`
 (the same kernels, loop orders and innovation order, so all give the same estimates), on scratch
 arrays made once by :func:`ekf_work`: the small matrices of a step cost more to allocate than to
-compute. :func:`policy_into` is the plan's saturated policy. :func:`online_step` is a controller's
+compute. :func:`online_step` is a controller's
 whole step in one compiled call: entering compiled code once is most of the cost of a step.
 """
 
@@ -19,13 +19,13 @@ import numpy as np
 from ofdr.belief.nonlinear import (
     _chol_apply,
     _chol_inplace,
-    _clip,
     env_jacobians,
     env_measure,
     env_measure_jacobian,
     env_step,
     mm_into,
     mmt_into,
+    policy_into,
 )
 from ofdr.problem.robots import wrap_angle
 from ofdr.risk._jit import njit
@@ -84,9 +84,7 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
     env_step(code, fp, A, B, n, zh, u, xp)
     mm_into(Az, S, T1)
     mmt_into(T1, Az, Sp)
-    for i in range(nz):
-        for j in range(nz):
-            Sp[i, j] += GWG[i, j]
+    Sp += GWG
     _symmetrise(Sp)
     if not measured:
         zh_out[:] = xp
@@ -97,9 +95,7 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
     env_measure(code, ip, C, landmarks, n, pr, xp, yp)
     mm_into(Cz, Sp, CS)
     mmt_into(CS, Cz, M)
-    for i in range(p):
-        for j in range(p):
-            M[i, j] += HVH[i, j]
+    M += HVH
     X[:, :] = CS
     ok = _chol_inplace(M, Lc)
     if ok:
@@ -120,9 +116,7 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
     mmt_into(T2, IKC, S_out)
     mm_into(L_out, HVH, T3)
     mmt_into(T3, L_out, T4)
-    for i in range(nz):
-        for j in range(nz):
-            S_out[i, j] += T4[i, j]
+    S_out += T4
     _symmetrise(S_out)
     for i in range(p):
         d = y[i] - yp[i]
@@ -146,25 +140,11 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
 
 
 @njit
-def policy_into(zbar, ubar, K, ulo, uhi, ang_z, zh, u_out):
-    """``u_out = sat(ū + K (ẑ − z̄))``, the heading difference wrapped (a linear robot's affine
-    policy ``K ẑ + k`` is ``z̄ = 0``, ``ū = k`` and infinite limits)."""
-    m, nz = K.shape
-    for i in range(m):
-        acc = ubar[i]
-        for j in range(nz):
-            d = zh[j] - zbar[j]
-            if ang_z[j]:
-                d = wrap_angle(d)
-            acc += K[i, j] * d
-        u_out[i] = _clip(acc, ulo[i], uhi[i])
-
-
-@njit
 def online_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y, zh, S, u, y, measured,
                 zbar, ubar, K, ulo, uhi, has_next, mean, cov_inv, zh_out, S_out, u_out, L_out):
     """A controller's step: the EKF after input ``u`` and measurement ``y``
-    (:func:`ekf_step_into`), the monitor's distance and the next input (:func:`policy_into`).
+    (:func:`ekf_step_into`), the monitor's distance and the next input
+    (:func:`~ofdr.belief.nonlinear.policy_into`).
 
     Parameters
     ----------
