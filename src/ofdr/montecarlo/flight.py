@@ -289,7 +289,7 @@ class OnlineNonlinearFilter:
 
     ``filter_step`` with ``y = None`` (a dropout) only predicts. :attr:`covariances` holds the
     rollouts' error covariances, shape (R, nz, nz), after the last step, :attr:`gains` their
-    gains (R, nz, p); :attr:`S` and :attr:`last_gain` are those of the first rollout.
+    gains (R, nz, p).
 
     Parameters
     ----------
@@ -306,16 +306,6 @@ class OnlineNonlinearFilter:
         self.covariances = self.S0[None].copy()
         p = dynamics.model.C.shape[0]
         self.gains = np.zeros((1, dynamics.nz, p))
-
-    @property
-    def S(self) -> np.ndarray:
-        """The first rollout's error covariance, shape (nz, nz)."""
-        return self.covariances[0]
-
-    @property
-    def last_gain(self) -> np.ndarray:
-        """The first rollout's last gain, shape (nz, p)."""
-        return self.gains[0]
 
     def filter_step(self, zh: np.ndarray, u: np.ndarray, y: np.ndarray | None, t: int,
                     Bu: np.ndarray | None = None) -> np.ndarray:
