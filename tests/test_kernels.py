@@ -127,6 +127,8 @@ def test_union_kernel_equals_its_python_twin(monkeypatch, scenario, walls):
             pl.checker._union_problem, True)
     fast = kernels.union_check_kernel(*args)
     monkeypatch.setattr(kernels, "_screen_belief", kernels._screen_belief.py_func)
+    monkeypatch.setattr(kernels, "union_screen_steps", kernels.union_screen_steps.py_func)
+    monkeypatch.setattr(kernels, "union_screen_between", kernels.union_screen_between.py_func)
     monkeypatch.setattr(kernels, "obstacle_bounds_kernel", union._obstacle_bounds)
     monkeypatch.setattr(kernels, "anchor_bound_kernel", union._anchor_bound)
     slow = kernels.union_check_kernel.py_func(*args)

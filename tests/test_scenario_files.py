@@ -15,7 +15,8 @@ from ofdr.problem.files import dump_scenario_toml, load_scenario_file
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.scenario import Obstacle
 
-BUILTIN = ["paper", "paper-code", "paper-uncertain", "crossing", "unicycle", "car", "flytrap"]
+BUILTIN = ["paper", "paper-code", "paper-uncertain", "crossing", "unicycle", "car", "flytrap", "office",
+           "office-unicycle"]
 NUMBER = re.compile(r"(?<![\w.\"])-?\d+\.\d+(?:e[-+]?\d+)?|(?<![\w.\"])-?\d+e[-+]?\d+")
 
 
@@ -69,8 +70,9 @@ def test_dump_loads_back_to_the_same_scenario(name, tmp_path, capsys):
     assert tokens
     for tok in tokens:
         assert repr(float(tok)) == tok, tok
-    # Far fewer lines than one number per line (the 4 x 4 matrices were 26 lines each).
-    assert len(lines) < 170
+    # Far fewer lines than one number per line (the 4 x 4 matrices were 26 lines each); a map's
+    # pieces are four lines each.
+    assert len(lines) < 170 + 4 * len(sc.obstacles) * (sc.map is not None)
 
 
 def test_the_built_ins_define_decimals(capsys):

@@ -125,6 +125,9 @@ OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
     ("--walls", dict(choices=list(WALLS),
                      help="mean: only the mean stays in the room (paper); risk: the outside of each "
                      "workspace edge is an obstacle of the union bound (default mean)")),
+    ("--culling", dict(choices=["auto", "off"],
+                       help="union bound: leave out obstacles far from each belief, charged a "
+                       "Chebyshev tail of 10%% of alpha, when there are more than 64 (default auto)")),
     ("--between-steps", dict(type=_integer, metavar="K",
                              help="union bound: interpolated beliefs checked between consecutive "
                              "steps (default 3)")),

@@ -12,6 +12,7 @@ import numpy as np
 
 from ofdr.errors import OptionError
 from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, MODES, WALLS
+from ofdr.risk.culling import CULLING
 
 METRICS = ("lqr", "euclidean")
 NEAR_RULES = ("radius", "knearest")
@@ -133,6 +134,11 @@ class PlannerOptions:
     kernel : {"auto", "numba", "numpy"}
         Implementation of the edge check: the compiled numba kernel (``auto`` uses it when numba
         is installed and the bound is ``face``) or the numpy reference. Results are the same.
+    culling : {"auto", "off"}
+        ``union`` only: ``auto`` leaves out the known obstacles far from each belief (beyond the
+        box of its ``r``-σ ellipse) when there are more than 64 of them, charging them together
+        the Chebyshev tail ``2 / r²`` = 10 % of α (exact-or-conservative, :mod:`ofdr.risk.culling`);
+        ``off`` checks every obstacle at every belief.
     estimator : {"ekf", "ukf"}
         Nonlinear robots: the filter whose planning-time covariances the beliefs are (EKF
         Jacobians, or the UKF's unscented transform; :mod:`ofdr.belief.nonlinear`). A linear
@@ -163,6 +169,7 @@ class PlannerOptions:
     between_steps: int = 3
     kernel: str = "auto"
     estimator: str = "ekf"
+    culling: str = "auto"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -183,6 +190,7 @@ class PlannerOptions:
         choice("edge_cost", EDGE_COSTS)
         choice("kernel", KERNELS)
         choice("estimator", ESTIMATORS)
+        choice("culling", CULLING)
         if self.kernel == "numba":
             from ofdr.risk.kernels import HAVE_NUMBA
 

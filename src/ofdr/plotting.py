@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import matplotlib
 import numpy as np
 from matplotlib.axes import Axes
-from matplotlib.collections import EllipseCollection, LineCollection
+from matplotlib.collections import EllipseCollection, LineCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon as MplPolygon
 
@@ -77,6 +77,33 @@ def _obstacle(ax: Axes, name: str, vertices: np.ndarray, **kw: Any) -> None:
                 fontweight="bold", zorder=6,
                 bbox={"boxstyle": "round,pad=0.15", "fc": OBSTACLE_COLOR, "ec": "none", "alpha": 0.9})
     t.set_gid(f"label:{name}")
+
+
+#: With more known obstacles than this, names are not written on them (a map's pieces).
+MAX_LABELLED = 24
+
+
+def _known_obstacles(ax: Axes, named: Sequence[tuple[str, np.ndarray]], grid: Any = None) -> None:
+    """Known obstacles: each a labelled polygon, or — many of them (a map's pieces) — one collection
+    of outlined pieces without names, over the occupancy grid when there is one (``grid``, an
+    :class:`ofdr.problem.maps.OccupancyGrid`: occupied black, unknown grey, free white)."""
+    if grid is not None:
+        img = np.ones(grid.occupied.shape)
+        img[grid.unknown] = 0.75
+        img[grid.occupied] = 0.0
+        xmin, xmax, ymin, ymax = grid.extent
+        im = ax.imshow(img, cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=(xmin, xmax, ymin, ymax),
+                       interpolation="nearest", zorder=0)
+        im.set_gid("map")
+    if len(named) <= MAX_LABELLED:
+        for name, verts in named:
+            _obstacle(ax, name, verts)
+        return
+    pieces = PolyCollection([np.asarray(v, dtype=float) for _, v in named], closed=True,
+                            facecolors=OBSTACLE_COLOR, edgecolors="tab:orange", linewidths=0.4,
+                            alpha=0.6 if grid is not None else 1.0, zorder=1)
+    pieces.set_gid("obstacles")
+    ax.add_collection(pieces)
 
 
 def _axes_in_metres(ax: Axes, bounds: tuple[float, float, float, float]) -> None:
@@ -228,9 +255,8 @@ def draw_plan(ax: Axes, result: PlanResult, title: str | None = None,
     pos = list(result.model.position_index)
     ws = sc.workspace
     _polygon(ax, ws.vertices, "workspace", fill=False, ec="k", lw=1.2)
-    for ob in sc.obstacles:
-        if ob.kind == "known":
-            _obstacle(ax, ob.name, ob.shape.vertices)
+    grid = sc.map.grid if sc.map is not None else None
+    _known_obstacles(ax, [(ob.name, ob.shape.vertices) for ob in sc.obstacles if ob.kind == "known"], grid)
     _draw_estimated(ax, result, times)
     _polygon(ax, sc.goal.vertices, "goal", fc="tab:green", alpha=0.35, ec="g")
     if n > 1:
@@ -308,11 +334,13 @@ def validate_figure(report: ValidationReport) -> Figure:
     ax = fig.add_subplot(gs[0, :])
     _polygon(ax, plan.workspace.vertices, "workspace", fill=False, ec="k", lw=1.2)
     _polygon(ax, plan.goal.vertices, "goal", fc="tab:green", alpha=0.35, ec="g")
+    known = [(name, model.vertices[i, : model.n_faces[i]]) for i, name in enumerate(model.obstacle_names)
+             if model.obstacle_z_index[i] is None]
+    _known_obstacles(ax, known)
     for i, name in enumerate(model.obstacle_names):
         verts = model.vertices[i, : model.n_faces[i]]
         zi = model.obstacle_z_index[i]
         if zi is None:
-            _obstacle(ax, name, verts)
             continue
         # An estimated obstacle's polygon is relative to its reference point: draw it at the
         # planned mean of that point (at the start; moving ones also at the end, and their track).

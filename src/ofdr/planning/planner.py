@@ -128,7 +128,7 @@ class Planner:
         self.checker = RiskChecker(
             model, prop.store, scenario.workspace, options.mode, options.alpha,
             options.risk_allocation, options.resolved_risk_bound, options.kernel,
-            walls=options.walls, between_steps=options.between_steps,
+            walls=options.walls, between_steps=options.between_steps, culling=options.culling,
         )
         self.edge_cost = EdgeCost(options.edge_cost, prop, scenario.controller,
                                   compiled=self.checker.kernel == "numba")

@@ -252,9 +252,53 @@ def flytrap() -> Scenario:
     )
 
 
+#: Side of the built-in office's goal square (m), centred on ``maps.OFFICE_GOAL``.
+OFFICE_GOAL_SIZE = 0.6
+
+
+def office() -> Scenario:
+    """The paper's robot on an office floor map: 12 m x 8 m at 0.05 m per cell (a corridor, six rooms
+    with doors, furniture, sensor speckle), from the lower-left room to the upper-right one.
+
+    The map is :func:`ofdr.problem.maps.office_grid` (generated, no file; ``scripts/make_office_map.py``
+    writes it as a map_server PGM + YAML), unknown cells taken as obstacles; the workspace is its
+    extent. Robot, noise and controller as :func:`paper`; samples truncated to 0.5 m.
+    """
+    from ofdr.problem import maps  # lazy: shapely, PIL and yaml are not needed to import ofdr
+
+    base = paper()
+    sx, sy = maps.OFFICE_START
+    gx, gy = maps.OFFICE_GOAL
+    h = OFFICE_GOAL_SIZE / 2
+    sc = base.replace(
+        name="office",
+        description="The paper's robot across an office floor map (12 m x 8 m, 0.05 m cells), room to room",
+        start_mean=np.array([sx, sy, 0.0, 0.0]), obstacles=(),
+        workspace=ConvexPolygon.box(sx - 0.5, sx + 0.5, sy - 0.5, sy + 0.5, "workspace"),
+        goal=ConvexPolygon.box(sx - 0.2, sx + 0.2, sy - 0.2, sy + 0.2, "goal"),
+        planner={"max_step": 0.5, "iterations": 6000},
+    )
+    sc = sc.with_map(maps.office_grid())
+    return sc.replace(goal=ConvexPolygon.box(gx - h, gx + h, gy - h, gy + h, "goal"))
+
+
+def office_unicycle() -> Scenario:
+    """:func:`office` with the :func:`unicycle` robot (EKF beliefs, v <= 0.6 m/s)."""
+    uni = unicycle()
+    o = office()
+    sx, sy = o.start_mean[:2]
+    return o.replace(
+        name="office-unicycle",
+        description="A unicycle across the office floor map (12 m x 8 m, 0.05 m cells), room to room",
+        robot=uni.robot, controller=uni.controller, start_mean=np.array([sx, sy, 0.0]),
+        start_cov=uni.start_cov, planner={**uni.planner, "iterations": 6000},
+    )
+
+
 BUILTIN: dict[str, Callable[[], Scenario]] = {
     "paper": paper, "paper-code": paper_code, "paper-uncertain": paper_uncertain,
     "crossing": crossing, "unicycle": unicycle, "car": car, "flytrap": flytrap,
+    "office": office, "office-unicycle": office_unicycle,
 }
 
 

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 from ofdr.errors import ScenarioError
 from ofdr.problem.checks import check_coordinates, read_text_file
 from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.mapinfo import MapInfo, map_pieces, piece_obstacles
 from ofdr.problem.robots import NonlinearRobot, nonlinear_robot_from_dict
 from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
 
@@ -121,6 +122,22 @@ class _Obstacle(_Region):
     sensor_cov: Matrix | None = None
 
 
+class _Map(_Strict):
+    """``[map]``: a map file whose occupied set becomes convex obstacle pieces (``file`` a ROS
+    map_server YAML, or ``geojson``), or the record ``result.json`` holds of one (``kind``,
+    ``source``, ``sha256``, ... — the pieces are then the listed obstacles)."""
+
+    file: str | None = None
+    geojson: str | None = None
+    unknown: Literal["obstacle", "free"] | None = None
+    kind: str | None = None
+    source: str | None = None
+    sha256: str | None = None
+    pieces: int | None = None
+    extent: list[float] | None = None
+    resolution: float | None = None
+
+
 class _Scenario(_Strict):
     name: str = "custom"
     description: str = ""
@@ -130,10 +147,11 @@ class _Scenario(_Strict):
     noise: _Noise
     start: _Start
     controller: _Controller
-    workspace: _Workspace
+    workspace: _Workspace | None = None
     goal: _Region
     obstacles: list[_Obstacle] = []
     planner: dict[str, Any] = {}
+    map: _Map | None = None
 
 
 _EXPECTED = {"float_type": "a number", "int_type": "an integer", "string_type": "a string",
@@ -250,8 +268,43 @@ def _robot(s: _Scenario) -> RobotModel | NonlinearRobot:
                                       "noise": {"W": s.noise.W, "V": s.noise.V}})
 
 
-def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
+def _map(m: _Map, base: Path | None) -> tuple[tuple[Obstacle, ...], MapInfo]:
+    """The ``[map]`` table's pieces (none for a record: they are listed) and its :class:`MapInfo`."""
+    given = [k for k in ("file", "geojson") if getattr(m, k) is not None]
+    record = [k for k in ("kind", "source", "sha256", "pieces", "extent", "resolution")
+              if getattr(m, k) is not None]
+    if len(given) > 1:
+        raise ScenarioError("map: give file (a map_server YAML) or geojson, not both")
+    if given and record:
+        raise ScenarioError(f"map.{record[0]}: is part of a map record (result.json); with map.{given[0]} "
+                            "the map is read from the file, so leave it out")
+    if not given:
+        if not record:
+            raise ScenarioError("map: give file = \"map.yaml\" (a ROS map_server map) or geojson = "
+                                "\"map.geojson\"")
+        return (), MapInfo.from_dict(m.model_dump())
+    key = given[0]
+    text = getattr(m, key)
+    path = Path(text)
+    if not path.is_absolute() and base is not None:
+        path = base / path
+    if key == "file" and path.suffix.lower() not in (".yaml", ".yml"):
+        raise ScenarioError(f"map.file: {text!r} is not a map_server YAML (.yaml or .yml); for polygons "
+                            "use map.geojson")
+    if key == "geojson" and path.suffix.lower() not in (".geojson", ".json"):
+        raise ScenarioError(f"map.geojson: {text!r} is not a GeoJSON file (.geojson or .json)")
+    if key == "geojson" and m.unknown is not None:
+        raise ScenarioError("map.unknown: applies to occupancy grids (map.file), not to GeoJSON polygons")
+    pieces, info = map_pieces(path, m.unknown or "obstacle")
+    return piece_obstacles(pieces), info
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "scenario",
+                       base: str | Path | None = None) -> Scenario:
     """Build and validate a :class:`Scenario` from the plain form of :meth:`Scenario.to_dict`.
+
+    ``base`` is the directory relative map paths (``[map] file``) are read from (the scenario
+    file's; default the working directory).
 
     Raises
     ------
@@ -274,17 +327,28 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
                 raise ScenarioError(f"obstacles[{i}].name: is empty; give a name or leave the key out "
                                     f"for the default O{i + 1}")
         obstacles = tuple(_obstacle(o, i) for i, o in enumerate(s.obstacles))
+        info = None
+        if s.map is not None:
+            pieces, info = _map(s.map, None if base is None else Path(base))
+            obstacles = pieces + obstacles
         planner = dict(s.planner)
-        if s.workspace.walls is not None:
+        if s.workspace is None:
+            if info is None:
+                raise ScenarioError("workspace: required key is missing (give [workspace], or a [map] "
+                                    "whose extent is then the workspace)")
+            xmin, xmax, ymin, ymax = info.extent
+            workspace = ConvexPolygon.box(xmin, xmax, ymin, ymax, "workspace")
+        else:
+            workspace = s.workspace.polygon("workspace")
+        if s.workspace is not None and s.workspace.walls is not None:
             if planner.setdefault("walls", s.workspace.walls) != s.workspace.walls:
                 raise ScenarioError(f"planner.walls: {planner['walls']!r} contradicts workspace.walls "
                                     f"{s.workspace.walls!r}; give one of them")
         return Scenario(
             name=s.name, description=s.description, robot=robot, controller=ctrl,
             start_mean=_array("start.mean", s.start.mean), start_cov=_array("start.cov", s.start.cov),
-            root=s.root,
-            workspace=s.workspace.polygon("workspace"), goal=s.goal.polygon("goal"),
-            obstacles=obstacles, planner=planner,
+            root=s.root, workspace=workspace, goal=s.goal.polygon("goal"),
+            obstacles=obstacles, planner=planner, map=info,
         )
     except ScenarioError as err:
         raise ScenarioError(f"{source}: {err}") from None
@@ -323,7 +387,7 @@ def read_scenario_file(path: str | Path) -> tuple[Scenario, dict[str, Any]]:
         from ofdr.run.settings import RunSettings
 
         RunSettings.from_mapping(table, where=f"scenario file {p}: run")
-    return scenario_from_dict(data, source=f"scenario file {p}"), table
+    return scenario_from_dict(data, source=f"scenario file {p}", base=p.parent), table
 
 
 def load_scenario_file(path: str | Path) -> Scenario:
@@ -455,5 +519,8 @@ def dump_scenario_toml(scenario: Scenario) -> str:
     d["planner"] = {k: ("none" if v is None else v) for k, v in d["planner"].items()}
     for region in ("workspace", "goal"):
         d[region] = _with_region_form(d[region], "box")
-    d["obstacles"] = [_with_region_form(ob, "rect") for ob in d["obstacles"]]
+    # A map's pieces as boxes: their corners are the decimals of cell edges, widths often are not.
+    n_map = scenario.map.pieces if scenario.map is not None else 0
+    d["obstacles"] = [_with_region_form(ob, "box" if i < n_map else "rect")
+                      for i, ob in enumerate(d["obstacles"])]
     return "\n".join(_table_text(d, ())).lstrip("\n") + "\n"

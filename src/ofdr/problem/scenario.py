@@ -42,6 +42,7 @@ from ofdr.problem.checks import (
     unobservable_position,
 )
 from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.mapinfo import PIECE_PREFIX, MapInfo
 from ofdr.problem.robots import NonlinearRobot
 
 ROOT_BELIEFS = ("measured", "prior", "stationary")
@@ -377,6 +378,9 @@ class Scenario:
     planner : dict
         Default planner options for this scenario (overridden by explicit arguments).
     description : str
+    map : MapInfo or None
+        Where the map pieces among the obstacles came from (:meth:`with_map`, the ``[map]`` table):
+        the first ``map.pieces`` obstacles, named ``map1``, ``map2``, ...
     """
 
     name: str
@@ -390,6 +394,7 @@ class Scenario:
     root: str = "measured"
     planner: dict[str, Any] = field(default_factory=dict)
     description: str = ""
+    map: MapInfo | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.strip():
@@ -404,11 +409,22 @@ class Scenario:
             if not isinstance(getattr(self, key), cls):
                 got = type(getattr(self, key)).__name__
                 raise ScenarioError(f"{key}: expected a {cls.__name__}, got {got}")
+        if self.map is not None and not isinstance(self.map, MapInfo):
+            raise ScenarioError(f"map: expected a MapInfo (use Scenario.with_map), "
+                                f"got {type(self.map).__name__}")
         n = self.robot.n
         object.__setattr__(self, "controller", self.controller.check(self.robot))
         object.__setattr__(self, "start_mean", as_vector("start.mean", self.start_mean, n))
         object.__setattr__(self, "start_cov", check_covariance("start.cov", self.start_cov, n))
         object.__setattr__(self, "obstacles", self._named_obstacles())
+        if self.map is not None:
+            k = self.map.pieces
+            head = self.obstacles[:k]
+            if len(head) < k or any(ob.kind != "known" or ob.name != f"{PIECE_PREFIX}{i + 1}"
+                                    for i, ob in enumerate(head)):
+                raise ScenarioError(f"map.pieces: {k} map pieces must be the first obstacles, known and "
+                                    f"named {PIECE_PREFIX}1 ... {PIECE_PREFIX}{k} "
+                                    "(Scenario.with_map builds them)")
         if self.root not in ROOT_BELIEFS:
             raise ScenarioError(f"root: must be one of {', '.join(ROOT_BELIEFS)}, got {self.root!r}")
         object.__setattr__(self, "planner", self._checked_planner())
@@ -433,6 +449,11 @@ class Scenario:
         for ob in self.obstacles:
             label = ob.name
             if ob.kind == "known" and ob.shape.contains(p):
+                if self._is_map_piece(ob):
+                    raise ScenarioError(
+                        f"start.mean: start position ({p[0]:g}, {p[1]:g}) is in an occupied cell of the "
+                        f"map (piece {label}); move the start to free space"
+                    )
                 raise ScenarioError(
                     f"start.mean: start position ({p[0]:g}, {p[1]:g}) is inside obstacle "
                     f"{label}; move the start or the obstacle"
@@ -451,12 +472,41 @@ class Scenario:
             raise ScenarioError("goal: the goal region must lie inside the workspace")
         free = [ob for ob in self.obstacles
                 if ob.kind == "known" and ob.shape.contains_polygon(self.goal)]
+        if free and self._is_map_piece(free[0]):
+            raise ScenarioError(f"goal: the goal region lies entirely in occupied cells of the map (piece "
+                                f"{free[0].name}); move the goal to free space")
         if free:
             raise ScenarioError(f"goal: the goal region lies entirely inside obstacle {free[0].name}")
+        self._check_goal_covered()
         self._check_observable()
         self._check_memory()
         self._check_gains()
         self._warn_outside()
+
+    def _is_map_piece(self, ob: Obstacle) -> bool:
+        return self.map is not None and ob.name.startswith(PIECE_PREFIX) and ob.kind == "known"
+
+    def _check_goal_covered(self) -> None:
+        """Refuse a goal region covered by several known obstacles together (a goal in a map's
+        occupied cells), tested on a grid of points in the goal: no mean could end there."""
+        known = [ob.shape for ob in self.obstacles if ob.kind == "known"]
+        if len(known) < 2:
+            return
+        g = self.goal
+        xmin, xmax, ymin, ymax = g.bounds
+        gx, gy = np.meshgrid(np.linspace(xmin, xmax, 9), np.linspace(ymin, ymax, 9))
+        pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        pts = pts[g.contains(pts)]
+        lo = np.array([[sh.bounds[0], sh.bounds[2]] for sh in known])
+        hi = np.array([[sh.bounds[1], sh.bounds[3]] for sh in known])
+        covered = np.zeros(len(pts), bool)
+        near = (lo[:, 0] <= xmax) & (hi[:, 0] >= xmin) & (lo[:, 1] <= ymax) & (hi[:, 1] >= ymin)
+        for k in np.flatnonzero(near):
+            covered |= known[k].contains(pts)
+        if len(pts) and covered.all():
+            where = "occupied cells of the map" if self.map is not None else "the obstacles"
+            raise ScenarioError(f"goal: the goal region lies entirely in {where}; move the goal to "
+                                "free space")
 
     def _check_scale(self, p: np.ndarray) -> None:
         """Refuse a workspace narrower than one standard deviation of the robot's position (of the
@@ -627,6 +677,38 @@ class Scenario:
         d.update(changes)
         return Scenario(**d)
 
+    def with_map(self, source: object, *, unknown: str = "obstacle", workspace: str = "map") -> Scenario:
+        """This scenario in a map: the map's convex pieces become known obstacles ``map1``, ...
+
+        Parameters
+        ----------
+        source : path, OccupancyGrid or shapely geometry
+            As :func:`ofdr.problem.mapinfo.map_pieces` reads it (map_server YAML, GeoJSON, a grid
+            from :func:`ofdr.problem.maps.grid_from_array`, shapely (Multi)Polygons).
+        unknown : {"obstacle", "free"}
+            Occupancy grids: how unknown cells count.
+        workspace : {"map", "keep"}
+            ``map``: the workspace becomes the map's extent; ``keep``: this scenario's.
+
+        Returns
+        -------
+        Scenario
+            The obstacles are the map's pieces, then this scenario's obstacles that are not map
+            pieces (a previous map is replaced).
+        """
+        from ofdr.problem.mapinfo import map_pieces, piece_obstacles
+
+        if workspace not in ("map", "keep"):
+            raise ScenarioError(f"workspace: must be \"map\" (the map's extent) or \"keep\", "
+                                f"got {workspace!r}")
+        pieces, info = map_pieces(source, unknown)
+        own = tuple(ob for ob in self.obstacles if not self._is_map_piece(ob))
+        ws = self.workspace
+        if workspace == "map":
+            xmin, xmax, ymin, ymax = info.extent
+            ws = ConvexPolygon.box(xmin, xmax, ymin, ymax, "workspace")
+        return self.replace(obstacles=piece_obstacles(pieces) + own, workspace=ws, map=info)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain, JSON/TOML-serialisable form (the format :func:`scenario_from_dict` reads)."""
         r, c = self.robot, self.controller
@@ -655,4 +737,5 @@ class Scenario:
             "goal": {"vertices": self.goal.vertices.tolist()},
             "obstacles": [ob.to_dict() for ob in self.obstacles],
             "planner": dict(self.planner),
+            **({"map": self.map.to_dict()} if self.map is not None else {}),
         }

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +32,10 @@ from ofdr.problem.geometry import (
 from ofdr.problem.model import StateModel
 from ofdr.risk import bounds
 from ofdr.risk.bounds import risk_from_distance, tightening
+from ofdr.risk.culling import cull_radius, cull_tail, culls, face_cull, near_obstacles
 
+#: Culling: prepared SDPs (with their certificates) kept for this many near sets.
+MAX_CULLED_SETS = 256
 #: Tolerance on the workspace test of a mean (m): a mean on the boundary is inside.
 WORKSPACE_TOL = 1e-12
 #: A wall is seen by the compiled union screen as a rectangle this many room sizes deep.
@@ -201,8 +205,12 @@ class RiskChecker:
         kernel: str = "auto",
         walls: str = "mean",
         between_steps: int = 3,
+        culling: str = "auto",
     ) -> None:
         self.model, self.mode, self.alpha = model, mode, float(alpha)
+        self.culling = culling
+        self.cull_r = 0.0  # culling radius in σ (0: every obstacle is checked; ofdr.risk.culling)
+        self.cull_tail = 0.0
         self.walls, self.between_steps = walls, between_steps
         self.sdp_solves = 0
         self.sdp_seconds = 0.0
@@ -228,16 +236,40 @@ class RiskChecker:
         if bound == "union":
             self._setup_union(workspace)
         self._kernel_fn = kernels.check_kernel
+        cull = self._face_culling()
         self._kernel_problem = kernels.CheckProblem(
             rows=self._rows, offsets=self._offsets, ws_normals=self._ws_normals,
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1],
             mode=bounds.MODE_CODE[mode], allocation=bounds.ALLOCATION_CODE[allocation],
             alpha=self.alpha, limit=self._limit, kappa_limit=self._kappa_limit,
-            n_obs=n_obs, n_faces=F, ws_tol=WORKSPACE_TOL,
+            n_obs=n_obs, n_faces=F, ws_tol=WORKSPACE_TOL, **cull,
         )
         if self.kernel == "numba" or bound == "union":
             # Load (or compile) the kernel now, so that planning time does not include it.
             self.check(EdgeBeliefs(np.zeros((1, 2, model.nz)), np.zeros((1, 2), dtype=np.intp)))
+
+    def _face_culling(self) -> dict[str, Any]:
+        """The face kernel's culling fields (:func:`ofdr.risk.culling.face_cull`): only for the
+        compiled kernel, many obstacles, all of them known axis-aligned boxes."""
+        m, n_obs = self.model, self.n_obs
+        if not (self.kernel == "numba" and self.bound == "face" and culls(self.culling, n_obs)):
+            return {}
+        normals = m.face_normals
+        a = np.abs(normals)
+        boxes = (normals.shape[1] == 4 and np.allclose(a.max(axis=2), 1.0, atol=1e-12)
+                 and np.allclose(a.min(axis=2), 0.0, atol=1e-12)
+                 and np.allclose(normals.sum(axis=1), 0.0, atol=1e-12))  # ±x and ±y, each once
+        if not boxes or any(zi is not None for zi in m.obstacle_z_index):
+            return {}
+        fx = int(np.argmax(np.abs(normals[0, :, 0])))
+        fy = int(np.argmax(np.abs(normals[0, :, 1])))
+        r, tail = face_cull(self.mode, self.allocation, self.alpha, n_obs)
+        verts = m.vertices
+        bbox = np.stack([verts[:, :, 0].min(axis=1), verts[:, :, 0].max(axis=1),
+                         verts[:, :, 1].min(axis=1), verts[:, :, 1].max(axis=1)], axis=1)
+        self.cull_r, self.cull_tail = r, tail
+        return {"cull": True, "cull_r": r, "tail": tail, "bbox": np.ascontiguousarray(bbox),
+                "sx_col": fx * n_obs, "sy_col": fy * n_obs}
 
     def check(self, edges: EdgeBeliefs) -> EdgeCheck:
         """Check a batch of edges.
@@ -384,6 +416,7 @@ class RiskChecker:
             sdp.append((m.face_rows[i][keep], m.face_offsets[i][keep]))
         P = m.position_selector
         self.union_names = list(m.obstacle_names)
+        boxes = [np.r_[v[:, 0].min(), v[:, 0].max(), v[:, 1].min(), v[:, 1].max()] for v in verts]
         if self.walls == "risk":
             xmin, xmax, ymin, ymax = workspace.bounds
             depth = WALL_DEPTH * max(xmax - xmin, ymax - ymin)
@@ -399,6 +432,7 @@ class RiskChecker:
                 verts.append(pad)
                 rel.append(P)
                 frame.append(0)
+                boxes.append(np.r_[quad[:, 0].min(), quad[:, 0].max(), quad[:, 1].min(), quad[:, 1].max()])
             F = max(F, 4)
             verts = [np.concatenate([v, np.repeat(v[-1:], F - v.shape[0], axis=0)]) for v in verts]
         self._union_sdp_obstacles = sdp
@@ -406,12 +440,20 @@ class RiskChecker:
 
         self._union_sdp = PreparedUnionSDP(sdp, m.nz)
         self._union_rel = np.array(rel).reshape(len(rel), 2, m.nz)
+        self._union_frame = np.array(frame, dtype=np.int64)
+        self._union_bbox = np.array(boxes, dtype=float).reshape(len(boxes), 4)
+        # Culling (ofdr.risk.culling): far known obstacles are left out and charged a tail.
+        n_known = int(np.sum(self._union_frame == 0))
+        self.cull_r = cull_radius(self.alpha) if culls(self.culling, n_known) else 0.0
+        self.cull_tail = cull_tail(self.cull_r)
+        self._subset_sdps: dict[frozenset[int], Any] = {}
         self._union_problem = kernels.UnionProblem(
             rel=self._union_rel,
             vertices=np.ascontiguousarray(np.array(verts, dtype=float).reshape(len(verts), F, 2)),
             frame=np.array(frame, dtype=np.int64), ws_normals=self._ws_normals,
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
             n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
+            bbox=self._union_bbox, cull_r=self.cull_r, tail=self.cull_tail,
         )
         self._union_relcov_buf = np.zeros((64, len(rel), 2, 2))
         self._union_relcov_n = 0
@@ -535,13 +577,15 @@ class RiskChecker:
             ``T1 + t`` for an interpolated belief after step ``t`` (the rest stay undecided).
         """
         from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_SDP, M_UNDECIDED
-        from ofdr.risk.union import certified_quadratic
+        from ofdr.risk.union import CertificatePool, PreparedUnionSDP, certified_quadratic
 
         store = self.faces.store
 
         def decide(mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float, int]:
             # The screen left this belief open (its cheap bounds straddle alpha): first the
             # quadratics of earlier SDPs (valid certificates for any step), then a new SDP.
+            if self.cull_r > 0:
+                return decide_culled(mean, cov)
             b = self.certificates.bound(mean, cov)
             if b <= self.alpha:
                 self.certified += 1
@@ -554,6 +598,43 @@ class RiskChecker:
                 return False, min(b, 1.0), M_CHEAP  # refused, conservatively
             self.certificates.add(certified_quadratic(sol, self._union_sdp_obstacles))
             return sol.value <= self.alpha, sol.value, M_SDP
+
+        def decide_culled(mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float, int]:
+            # The obstacles near this belief (the screen's rule, ofdr.risk.culling) decide it, plus
+            # the Chebyshev tail of the rest. A certificate of an SDP over a set S of obstacles
+            # bounds the union of any subset of S, so it certifies beliefs whose near set is in S.
+            rel = self._union_rel
+            pos = rel @ mean
+            rcov = np.einsum("iaz,zy,iby->iab", rel, cov, rel)
+            near = near_obstacles(self._union_bbox, self._union_frame, pos, rcov, self.cull_r)
+            idx = tuple(int(i) for i in np.flatnonzero(near))
+            tail = self.cull_tail if len(idx) < near.shape[0] else 0.0
+            if not idx:
+                return tail <= self.alpha, tail, M_SDP
+            subsets = self._subset_sdps
+            want = frozenset(idx)
+            for have, (_, pool) in reversed(subsets.items()):
+                if pool.size and want <= have:
+                    b = pool.bound(mean, cov) + tail
+                    if b <= self.alpha:
+                        self.certified += 1
+                        return True, b, M_CERTIFICATE
+            entry = subsets.pop(want, None)
+            if entry is None:
+                if len(subsets) >= MAX_CULLED_SETS:  # bounded memory: forget the oldest
+                    subsets.pop(next(iter(subsets)))
+                entry = (PreparedUnionSDP([self._union_sdp_obstacles[i] for i in idx], self.model.nz),
+                         CertificatePool(self.model.nz, capacity=8))
+            subsets[want] = entry  # most recently used last
+            t0 = time.perf_counter()
+            sol = entry[0].solve(mean, cov)
+            self.sdp_seconds += time.perf_counter() - t0
+            self.sdp_solves += 1
+            if sol.status not in ("Solved", "AlmostSolved"):
+                return False, 1.0, M_CHEAP  # refused, conservatively
+            entry[1].add(certified_quadratic(sol, entry[0].obstacles))
+            value = min(1.0, sol.value + tail)
+            return value <= self.alpha, value, M_SDP
 
         if covs is None:
             assert keys is not None

@@ -47,6 +47,24 @@ class CheckProblem(NamedTuple):
     n_obs: int
     n_faces: int
     ws_tol: float
+    cull: bool = False
+    """Leave out obstacles far from each step (:mod:`ofdr.risk.culling`; axis-aligned boxes only)."""
+    cull_r: float = 0.0
+    """Half-widths of a step's box in standard deviations of x and y (0 for ``det``)."""
+    tail: float = 0.0
+    """The bound a left-out obstacle gets (at least its face bound: a box beyond ``cull_r`` σ)."""
+    bbox: np.ndarray = np.zeros((1, 4))
+    """``(n_obs, 4)`` each obstacle's ``(xmin, xmax, ymin, ymax)``."""
+    sx_col: int = 0
+    """Column of ``sigma_fm`` holding the position's x deviation (a box's right face), and y's."""
+    sy_col: int = 0
+
+
+@njit
+def _far(problem, i, x0, x1, y0, y1):
+    """Whether obstacle ``i``'s bounding box misses the box ``[x0, x1] × [y0, y1]``."""
+    bb = problem.bbox
+    return bb[i, 0] > x1 or bb[i, 1] < x0 or bb[i, 2] > y1 or bb[i, 3] < y0
 
 
 @njit
@@ -129,23 +147,40 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
     Returns
     -------
     (feasible, inside_ws) : (bool, bool)
+
+    Notes
+    -----
+    With ``problem.cull`` (every obstacle an axis-aligned box), an obstacle whose box misses the
+    box ``mean ± cull_r (σx, σy)`` of a step is not evaluated there: its x or y face is more than
+    ``cull_r`` σ away, so its face bound is at most ``problem.tail``, which it is given; a segment
+    tests only the obstacles meeting the box around both ends' boxes (the margins are at most
+    ``cull_r`` times the larger of the two ends' σ, so the others are clear of it).
     """
     rows, offsets = problem.rows, problem.offsets
     ws_normals, ws_offsets = problem.ws_normals, problem.ws_offsets
     pos0, pos1, mode, alloc = problem.pos0, problem.pos1, problem.mode, problem.allocation
     alpha, limit, kappa_limit = problem.alpha, problem.limit, problem.kappa_limit
     n_obs, n_faces, ws_tol = problem.n_obs, problem.n_faces, problem.ws_tol
+    cull = problem.cull
     T1, nz = means.shape
-    nF = n_obs * n_faces
     inside_ws = True
     for t in range(T1):
-        if _outside_workspace(means[t, pos0], means[t, pos1], ws_normals, ws_offsets, ws_tol):
+        px, py = means[t, pos0], means[t, pos1]
+        if _outside_workspace(px, py, ws_normals, ws_offsets, ws_tol):
             inside_ws = False
-        for col in range(nF):
-            acc = -offsets[col]
-            for z in range(nz):
-                acc += means[t, z] * rows[z, col]
-            s[t, col] = acc
+        hx = problem.cull_r * sigma_fm[keys[t], problem.sx_col]
+        hy = problem.cull_r * sigma_fm[keys[t], problem.sy_col]
+        for i in range(n_obs):
+            # A far obstacle's face values are not needed (NaN marks them as not computed).
+            if cull and _far(problem, i, px - hx, px + hx, py - hy, py + hy):
+                s[t, i] = math.nan
+                continue
+            for f in range(n_faces):
+                col = f * n_obs + i
+                acc = -offsets[col]
+                for z in range(nz):
+                    acc += means[t, z] * rows[z, col]
+                s[t, col] = acc
     for t in range(T1 - 1):
         segment_ok[t] = True
     all_ok = True
@@ -154,7 +189,9 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
         total = 0.0
         worst = 0.0
         for i in range(n_obs):
-            if mode == 0:
+            if cull and math.isnan(s[t, i]):
+                r = problem.tail
+            elif mode == 0:
                 smax = -math.inf
                 for f in range(n_faces):
                     v = s[t, f * n_obs + i]
@@ -196,9 +233,29 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
             for i in range(n_obs):
                 kap[t, i] = kappa_limit
     seg_all = True
+    x0 = x1 = y0 = y1 = 0.0
     for t in range(T1 - 1):
+        if cull:  # the box around both ends, as wide as the larger deviation (the margins' σ)
+            k0, k1 = keys[t], keys[t + 1]
+            hx = problem.cull_r * max(sigma_fm[k0, problem.sx_col], sigma_fm[k1, problem.sx_col])
+            hy = problem.cull_r * max(sigma_fm[k0, problem.sy_col], sigma_fm[k1, problem.sy_col])
+            x0 = min(means[t, pos0], means[t + 1, pos0]) - hx
+            x1 = max(means[t, pos0], means[t + 1, pos0]) + hx
+            y0 = min(means[t, pos1], means[t + 1, pos1]) - hy
+            y1 = max(means[t, pos1], means[t + 1, pos1]) + hy
         hit_any = False
         for i in range(n_obs):
+            if cull:
+                if _far(problem, i, x0, x1, y0, y1):
+                    continue
+                for u in (t, t + 1):  # face values of a step where this obstacle was left out
+                    if math.isnan(s[u, i]):
+                        for f in range(n_faces):
+                            col = f * n_obs + i
+                            acc = -offsets[col]
+                            for z in range(nz):
+                                acc += means[u, z] * rows[z, col]
+                            s[u, col] = acc
             clear = False
             for f in range(n_faces):
                 col = f * n_obs + i
@@ -305,54 +362,86 @@ class UnionProblem(NamedTuple):
     """Interpolated beliefs checked between consecutive steps."""
     ws_tol: float
     jitter: float
+    bbox: np.ndarray = np.zeros((1, 4))
+    """``(n_obs, 4)`` each polygon's ``(xmin, xmax, ymin, ymax)`` (read only when culling)."""
+    cull_r: float = 0.0
+    """Culling radius ``r`` in standard deviations (0: every obstacle is checked). A known
+    obstacle whose bounding box misses the box around the ``r``-σ ellipse of the position is
+    left out; all of them together are charged ``tail`` (:func:`ofdr.risk.culling.cull_tail`)."""
+    tail: float = 0.0
 
 
 @njit
-def _screen_belief(z, c, problem, q, W):
+def _screen_belief(z, c, problem, q, W, rout, near, fr):
     """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``.
 
-    Returns ``(r (n_obs,), value, method)`` with ``method`` one of the ``M_*`` codes.
+    Writes every obstacle's bound into ``rout (n_obs,)`` and returns ``(value, method)`` with
+    ``method`` one of the ``M_*`` codes. ``near``, ``fr`` (int64, ``(n_obs,)``) are scratch.
+    With culling (``problem.cull_r > 0``) the known obstacles outside the box of the ``r``-σ
+    ellipse are not screened: each gets the bound ``1 / (1 + r²)`` (its exact bound is below
+    it) and together they add ``problem.tail`` (the ellipse's Chebyshev tail, which bounds the
+    worst-case probability of their union) to every value the step is decided by.
     """
     rel, verts = problem.rel, problem.vertices
     n_obs, F = verts.shape[0], verts.shape[1]
     nz = z.shape[0]
+    cull_r = problem.cull_r
+    far_r = 1.0 / (1.0 + cull_r * cull_r)
+    k = 0
+    culled = False
     for i in range(n_obs):
         px = 0.0
         py = 0.0
-        for k in range(nz):
-            px += rel[i, 0, k] * z[k]
-            py += rel[i, 1, k] * z[k]
+        for j in range(nz):
+            px += rel[i, 0, j] * z[j]
+            py += rel[i, 1, j] * z[j]
+        if cull_r > 0.0 and problem.frame[i] == 0:
+            hx = cull_r * math.sqrt(max(c[i, 0, 0], 0.0))
+            hy = cull_r * math.sqrt(max(c[i, 1, 1], 0.0))
+            bb = problem.bbox
+            if bb[i, 0] > px + hx or bb[i, 1] < px - hx or bb[i, 2] > py + hy or bb[i, 3] < py - hy:
+                culled = True
+                rout[i] = far_r
+                continue
+        near[k] = i
+        fr[k] = problem.frame[i]
         jit = problem.jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
         l00 = math.sqrt(c[i, 0, 0] + jit)
         l10 = c[i, 1, 0] / l00
         l11 = math.sqrt(max(c[i, 1, 1] + jit - l10 * l10, jit))
-        q[i, 0] = px / l00
-        q[i, 1] = (py - l10 * q[i, 0]) / l11
+        q[k, 0] = px / l00
+        q[k, 1] = (py - l10 * q[k, 0]) / l11
         for v in range(F):
             w0 = verts[i, v, 0] / l00
-            W[i, v, 0] = w0
-            W[i, v, 1] = (verts[i, v, 1] - l10 * w0) / l11
+            W[k, v, 0] = w0
+            W[k, v, 1] = (verts[i, v, 1] - l10 * w0) / l11
+        k += 1
+    tail = problem.tail if culled else 0.0
     # The per-obstacle bounds decide most beliefs; the anchors' quadratics only the rest (the
     # same tests, in the same order, as ofdr.risk.union.union_screen_python).
-    r, dist, ux, uy, summed, largest, any_inside = obstacle_bounds_kernel(q, W)
+    r, dist, ux, uy, summed, largest, any_inside = obstacle_bounds_kernel(q[:k], W[:k])
+    for j in range(k):
+        rout[near[j]] = r[j]
     alpha = problem.alpha
     if any_inside:
-        return r, 1.0, M_INSIDE
+        return 1.0, M_INSIDE
     if largest > alpha:
-        return r, largest, M_SINGLE
-    if summed <= alpha:
-        return r, summed, M_SUMMED
-    cheap, exact = anchor_bound_kernel(q, W, problem.frame, r, dist, ux, uy)
+        return largest, M_SINGLE
+    if summed + tail <= alpha:
+        return summed + tail, M_SUMMED
+    cheap, exact = anchor_bound_kernel(q[:k], W[:k], fr[:k], r, dist, ux, uy)
     if exact:
         cheap = largest
     elif cheap > 1.0:
         cheap = 1.0
-    code = 1 if (exact or cheap <= alpha) else -1
-    if exact:
-        return r, cheap, M_SLAB
-    if code == 1:
-        return r, cheap, M_CHEAP
-    return r, cheap, M_UNDECIDED
+    cheap += tail
+    if cheap > 1.0:
+        cheap = 1.0
+    if exact and cheap <= alpha:
+        return cheap, M_SLAB
+    if cheap <= alpha:
+        return cheap, M_CHEAP
+    return cheap, M_UNDECIDED
 
 
 @njit
@@ -384,10 +473,10 @@ def union_screen_steps(means, keys, relcov, problem, risk, step_value, step_meth
                               problem.ws_offsets, problem.ws_tol):
             return False, False
     refused = False
+    near = np.empty(n_obs, np.int64)
+    fr = np.empty(n_obs, np.int64)
     for t in range(T1):
-        r, val, meth = _screen_belief(means[t], relcov[keys[t]], problem, q, W)
-        for i in range(n_obs):
-            risk[t, i] = r[i]
+        val, meth = _screen_belief(means[t], relcov[keys[t]], problem, q, W, risk[t], near, fr)
         step_value[t] = val
         step_method[t] = meth
         if meth == M_SINGLE or meth == M_INSIDE:
@@ -406,6 +495,9 @@ def union_screen_between(means, keys, relcov, problem, between_value, between_me
     n_obs = problem.vertices.shape[0]
     K = problem.n_between
     refused = False
+    rout = np.empty(n_obs)
+    near = np.empty(n_obs, np.int64)
+    fr = np.empty(n_obs, np.int64)
     for t in range(T1 - 1):
         c0 = relcov[keys[t]]
         c1 = relcov[keys[t + 1]]
@@ -417,7 +509,7 @@ def union_screen_between(means, keys, relcov, problem, between_value, between_me
                 for a in range(2):
                     for b in range(2):
                         c[i, a, b] = (1.0 - s) * c0[i, a, b] + s * c1[i, a, b]
-            r, val, meth = _screen_belief(z, c, problem, q, W)
+            val, meth = _screen_belief(z, c, problem, q, W, rout, near, fr)
             between_value[t, j] = val
             between_method[t, j] = meth
             if meth == M_SINGLE or meth == M_INSIDE:

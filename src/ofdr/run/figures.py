@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
 from matplotlib.patches import Polygon as MplPolygon
 
-from ofdr.plotting import OBSTACLE_COLOR, _axes_in_metres, _obstacle, _polygon, ellipse_params
+from ofdr.plotting import OBSTACLE_COLOR, _axes_in_metres, _known_obstacles, _polygon, ellipse_params
 
 if TYPE_CHECKING:
     from ofdr.run.core import RunResult
@@ -36,9 +36,8 @@ GIF_DPI = 100
 def _map(ax: Any, res: RunResult) -> None:
     sc = res.scenario
     _polygon(ax, sc.workspace.vertices, "workspace", fill=False, ec="k", lw=1.2)
-    for ob in sc.obstacles:
-        if ob.kind == "known":
-            _obstacle(ax, ob.name, ob.shape.vertices)
+    _known_obstacles(ax, [(ob.name, ob.shape.vertices) for ob in sc.obstacles if ob.kind == "known"],
+                     sc.map.grid if sc.map is not None else None)
     _polygon(ax, sc.goal.vertices, "goal", fc="tab:green", alpha=0.35, ec="g")
     _axes_in_metres(ax, sc.workspace.bounds)
 
