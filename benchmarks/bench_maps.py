@@ -3,9 +3,8 @@ the set-up of a large occupancy grid, and the office crossing per seed.
 
 Run:  python benchmarks/bench_maps.py [--repeats 3] [--iterations 1200] [--seeds 5]
 
-Maps: the built-in office (paper robot, 248 boxes at 0.05 m) and the same office with 1 750 sensor
-speckle cells scattered in its free space (about 2 000 boxes; speckle is what SLAM maps are full
-of, and each cell is a real obstacle). Per map and configuration — ``det``, ``cc``,
+Maps: the built-in office (paper robot, 248 boxes at 0.05 m, including its speckle cells) and nine
+offices in a 3 x 3 block (36 m x 24 m, 2 232 boxes). Per map and configuration — ``det``, ``cc``,
 ``dr/per-obstacle`` (face bound) and ``dr`` (the union bound, the default) — the median planning
 time of ``--repeats`` seeds of the compiled loop, with culling (``auto``) and without (``off``),
 interleaved so machine load hits all alike; ratios are of medians in the same run. Then the set-up
@@ -36,29 +35,14 @@ CONFIGS = [
 ]
 
 
-def speckled_office(n_speckle: int = 1750, seed: int = 0) -> ofdr.Scenario:
-    """The office with ``n_speckle`` isolated occupied cells in free space away from start and goal."""
-    grid = maps.office_grid()
-    occ = grid.occupied.copy()
-    rng = np.random.default_rng(seed)
-    free = np.argwhere(grid.free)
-    xy = np.array(grid.origin) + (free[:, ::-1] + 0.5) * grid.resolution
-    far = (np.hypot(*(xy - maps.OFFICE_START).T) > 0.6) & (np.hypot(*(xy - maps.OFFICE_GOAL).T) > 0.6)
-    # Isolated: no two speckles side by side (each stays its own piece).
-    pick = free[far][rng.permutation(int(far.sum()))]
-    taken = np.zeros_like(occ)
-    n = 0
-    for r, c in pick:
-        if n == n_speckle:
-            break
-        box = (slice(max(r - 1, 0), r + 2), slice(max(c - 1, 0), c + 2))
-        if taken[box].any() or occ[box].any():
-            continue
-        occ[r, c] = taken[r, c] = True
-        n += 1
-    speck = maps.OccupancyGrid(occ, grid.unknown, grid.resolution, grid.origin,
-                               source="bench:speckled-office")
-    return ofdr.scenarios.get("office").with_map(speck).replace(name="office-speckled")
+def map_2000() -> ofdr.Scenario:
+    """Nine offices in a 3 x 3 block (36 m x 24 m, 2 232 box pieces), starting in the first office's
+    lower-left room (its goal, in that office's upper-right room, is far outside a 1 200-iteration
+    tree: the figure here is the cost per iteration of a tree growing among thousands of pieces)."""
+    one = maps.office_grid()
+    big = maps.OccupancyGrid(np.tile(one.occupied, (3, 3)), np.tile(one.unknown, (3, 3)), one.resolution,
+                             one.origin, source="bench:nine-offices")
+    return ofdr.scenarios.get("office").with_map(big).replace(name="nine-offices")
 
 
 def plan_time(sc: ofdr.Scenario, iterations: int, seed: int, kw: dict) -> tuple[float, int]:
@@ -95,7 +79,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5, help="office crossings of the default dr (0: skip)")
     ap.add_argument("--no-setup", action="store_true", help="skip the 4 000 x 4 000 set-up")
     args = ap.parse_args()
-    maps_ = {"office": ofdr.scenarios.get("office"), "office + speckle": speckled_office()}
+    maps_ = {"office": ofdr.scenarios.get("office"), "nine offices": map_2000()}
     for sc in maps_.values():  # warm-up: imports, compiled code from the cache
         for _, kw in CONFIGS:
             plan_time(sc, 30, 0, kw)

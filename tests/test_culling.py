@@ -193,6 +193,7 @@ def test_office_plan_reaches_the_goal_and_every_step_holds_over_all_pieces(offic
     assert worst <= ALPHA + 1e-6, worst
 
 
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="the face bound culls in the compiled kernel only")
 @pytest.mark.parametrize("mode,allocation", [("det", "optimal"), ("cc", "optimal"), ("cc", "per-obstacle"),
                                              ("dr", "per-obstacle"), ("dr", "optimal")])
 def test_face_bound_culling_on_a_grid_map_is_exact_or_conservative(office, mode, allocation):
@@ -234,3 +235,28 @@ def test_face_bound_culling_on_a_grid_map_is_exact_or_conservative(office, mode,
     if mode == "cc" or allocation == "per-obstacle":  # (dr's optimal share reaches far: few are left out)
         left_out = (c[1] == chk.cull_tail) & (f[1] < chk.cull_tail)
         assert left_out[c[4]].mean() > 0.5
+
+
+def test_shared_frame_screen_is_the_per_obstacle_screen_bit_for_bit(beliefs):
+    """Many known obstacles see the same robot position: the screen computes its whitening once
+    (UnionProblem.shared). The result must be that of the per-obstacle computation, exactly."""
+    culled, edges = beliefs
+    chk = culled.checker
+    assert chk._union_problem.shared
+    args = (np.ascontiguousarray(edges.means), edges.keys.astype(np.int64), chk._relcov())
+    a = kernels.union_check_kernel(*args, chk._union_problem, True)
+    b = kernels.union_check_kernel(*args, chk._union_problem._replace(shared=False), True)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x, y)
+
+
+def test_face_deviations_of_a_map_by_one_matrix_product(beliefs):
+    """Many faces: σ_f² = vec(Σ)·vec(r_f r_fᵀ) as one product, against the per-face formula."""
+    culled, _ = beliefs
+    faces = culled.checker.faces
+    faces.sync()
+    rows = faces.model.face_rows
+    cov = faces.store.true_cov(np.arange(faces._n))
+    ref = np.sqrt(np.maximum(np.einsum("ifz,kzy,ify->kif", rows, cov, rows), 0.0))
+    assert rows.shape[0] > CULL_MIN_OBSTACLES
+    np.testing.assert_allclose(faces.sigma, ref, rtol=1e-12, atol=1e-15)

@@ -127,7 +127,7 @@ def test_every_name_the_readme_imports_from_ofdr_resolves():
     # The README's top-level names that are not subpackages are public (in __all__); the error
     # classes import without numba (a script that only catches them stays light).
     top = {n.split(".")[1] for n in dotted} | set(errors)
-    subpackages = {"belief", "montecarlo", "planning", "plotting", "results"}
+    subpackages = {"belief", "montecarlo", "planning", "plotting", "problem", "results"}
     assert top - subpackages <= set(ofdr.__all__), top - subpackages - set(ofdr.__all__)
     code = (f"import sys\nfrom ofdr import {', '.join(errors)}\n"
             "print(' '.join(m for m in ('numba', 'llvmlite', 'scipy') if m in sys.modules))")

@@ -202,3 +202,24 @@ def test_scenario_dict_round_trip_keeps_the_map_record():
     again = scenario_from_dict(sc.to_dict())
     assert again.map == sc.map and again.map.grid is None
     assert again.to_dict() == sc.to_dict()
+
+
+def test_the_example_office_file_is_the_builtin_office():
+    """examples/maps/office.toml reads office.yaml (written by scripts/make_office_map.py): the same
+    pieces, workspace, start, goal and planner defaults as the built-in office."""
+    a = load_scenario_file(ROOT / "examples" / "maps" / "office.toml")
+    b = ofdr.scenarios.get("office")
+    assert len(a.obstacles) == len(b.obstacles)
+    for x, y in zip(a.obstacles, b.obstacles, strict=True):
+        assert np.array_equal(x.shape.vertices, y.shape.vertices) and x.name == y.name
+    assert a.workspace.bounds == b.workspace.bounds and a.goal.bounds == b.goal.bounds
+    assert np.array_equal(a.start_mean, b.start_mean) and a.planner == b.planner
+    assert a.map.source.endswith("office.yaml") and a.map.pieces == b.map.pieces
+
+
+def test_the_office_script_writes_the_example_files(tmp_path):
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_office_map.py"), "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    for name in ("office.yaml", "office.pgm"):
+        assert (tmp_path / name).read_bytes() == (ROOT / "examples" / "maps" / name).read_bytes()

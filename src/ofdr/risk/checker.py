@@ -32,7 +32,7 @@ from ofdr.problem.geometry import (
 from ofdr.problem.model import StateModel
 from ofdr.risk import bounds
 from ofdr.risk.bounds import risk_from_distance, tightening
-from ofdr.risk.culling import cull_radius, cull_tail, culls, face_cull, near_obstacles
+from ofdr.risk.culling import CULL_MIN_OBSTACLES, cull_radius, cull_tail, culls, face_cull, near_obstacles
 
 #: Culling: prepared SDPs (with their certificates) kept for this many near sets.
 MAX_CULLED_SETS = 256
@@ -120,7 +120,8 @@ class FaceStatistics:
         self.model, self.store = model, store
         n_obs, F = model.face_offsets.shape
         self._n = 0
-        self.sigma = np.zeros((0, n_obs, F))
+        self._shape = (n_obs, F)
+        self._outer: np.ndarray | None = None
         self.sigma_fm = np.zeros((0, F * n_obs))
         self.inv_sigma_fm = np.zeros((0, F * n_obs))
         self._whitened: tuple[np.ndarray, ...] | None = None
@@ -131,23 +132,36 @@ class FaceStatistics:
         n_new = self.store.size
         if n_new == self._n:
             return
-        cap = self.sigma.shape[0]
+        cap = self.sigma_fm.shape[0]
         if n_new > cap:
             new = max(2 * cap, n_new)
-            for name in ("sigma", "sigma_fm", "inv_sigma_fm"):
+            for name in ("sigma_fm", "inv_sigma_fm"):
                 old = getattr(self, name)
                 grown = np.zeros((new,) + old.shape[1:])
                 grown[: self._n] = old[: self._n]
                 setattr(self, name, grown)
         rows = self.model.face_rows
         cov = self.store.true_cov(np.arange(self._n, n_new))
-        sig = np.sqrt(np.maximum(np.einsum("ifz,kzy,ify->kif", rows, cov, rows), 0.0))
-        self.sigma[self._n : n_new] = sig
+        if rows.shape[0] > CULL_MIN_OBSTACLES:  # a map's many faces: one matrix product (BLAS)
+            n_obs, F, nz = rows.shape
+            if self._outer is None:  # r_f r_fᵀ of every face, flattened: σ_f² = vec(Σ) · vec(r_f r_fᵀ)
+                flat = rows.reshape(n_obs * F, nz)
+                self._outer = np.einsum("fz,fy->fzy", flat, flat).reshape(n_obs * F, nz * nz).T.copy()
+            var = (cov.reshape(-1, nz * nz) @ self._outer).reshape(-1, n_obs, F)
+        else:  # (the summation order the golden trees were recorded with)
+            var = np.einsum("ifz,kzy,ify->kif", rows, cov, rows)
+        sig = np.sqrt(np.maximum(var, 0.0))
         fm = sig.transpose(0, 2, 1).reshape(n_new - self._n, -1)
         self.sigma_fm[self._n : n_new] = fm
         self.inv_sigma_fm[self._n : n_new] = 1.0 / np.maximum(fm, MIN_SIGMA)
         self._n = n_new
         self._whitened = None
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Face standard deviations ``(n_keys, n_obs, F)`` (a view of :attr:`sigma_fm`)."""
+        n_obs, F = self._shape
+        return self.sigma_fm[: self._n].reshape(self._n, F, n_obs).transpose(0, 2, 1)
 
     def truncate(self, n: int) -> None:
         """Forget the statistics of store rows ``n`` and above (the store dropped or moved them)."""
@@ -453,7 +467,7 @@ class RiskChecker:
             frame=np.array(frame, dtype=np.int64), ws_normals=self._ws_normals,
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
             n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
-            bbox=self._union_bbox, cull_r=self.cull_r, tail=self.cull_tail,
+            bbox=self._union_bbox, cull_r=self.cull_r, tail=self.cull_tail, **self._shared_frame(),
         )
         self._union_relcov_buf = np.zeros((64, len(rel), 2, 2))
         self._union_relcov_n = 0
@@ -461,6 +475,30 @@ class RiskChecker:
         from ofdr.risk.union import CertificatePool
 
         self.certificates = CertificatePool(m.nz)
+
+    def _shared_frame(self) -> dict[str, Any]:
+        """``UnionProblem.shared``: many frame-0 obstacles that all see the robot's own position."""
+        known = np.flatnonzero(self._union_frame == 0)
+        same = np.all(self._union_rel[known] == self._union_rel[known[:1]])
+        if known.size <= CULL_MIN_OBSTACLES or not same:
+            return {}
+        return {"shared": True, "i0": int(known[0])}
+
+    def _relative_moments(self, mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean ``(n_obs, 2)`` and covariance ``(n_obs, 2, 2)`` of every union obstacle's relative
+        position at one belief (frame-0 obstacles sharing the robot's position computed once)."""
+        rel = self._union_rel
+        up = self._union_problem
+        if not up.shared:
+            return rel @ mean, np.einsum("iaz,zy,iby->iab", rel, cov, rel)
+        own = np.flatnonzero(self._union_frame != 0)
+        r0 = rel[up.i0]
+        pos = np.broadcast_to(r0 @ mean, (rel.shape[0], 2)).copy()
+        rcov = np.broadcast_to(r0 @ cov @ r0.T, (rel.shape[0], 2, 2)).copy()
+        if own.size:
+            pos[own] = rel[own] @ mean
+            rcov[own] = np.einsum("iaz,zy,iby->iab", rel[own], cov, rel[own])
+        return pos, rcov
 
     def _relcov(self) -> np.ndarray:
         """Covariance of every obstacle's relative position at every key, (n_keys, n_obs, 2, 2)."""
@@ -473,7 +511,15 @@ class RiskChecker:
                 grown[:have] = buf[:have]
                 self._union_relcov_buf = buf = grown
             cov = self.faces.store.true_cov(np.arange(have, n))
-            buf[have:n] = np.einsum("iaz,kzy,iby->kiab", self._union_rel, cov, self._union_rel)
+            rel, up = self._union_rel, self._union_problem
+            if up.shared:  # every frame-0 obstacle sees the robot's position: one product
+                r0 = rel[up.i0]
+                buf[have:n] = (r0 @ cov @ r0.T)[:, None]
+                own = np.flatnonzero(self._union_frame != 0)
+                if own.size:
+                    buf[have:n, own] = np.einsum("iaz,kzy,iby->kiab", rel[own], cov, rel[own])
+            else:
+                buf[have:n] = np.einsum("iaz,kzy,iby->kiab", rel, cov, rel)
             self._union_relcov_n = n
         return self._union_relcov_buf[:n]
 
@@ -603,9 +649,7 @@ class RiskChecker:
             # The obstacles near this belief (the screen's rule, ofdr.risk.culling) decide it, plus
             # the Chebyshev tail of the rest. A certificate of an SDP over a set S of obstacles
             # bounds the union of any subset of S, so it certifies beliefs whose near set is in S.
-            rel = self._union_rel
-            pos = rel @ mean
-            rcov = np.einsum("iaz,zy,iby->iab", rel, cov, rel)
+            pos, rcov = self._relative_moments(mean, cov)
             near = near_obstacles(self._union_bbox, self._union_frame, pos, rcov, self.cull_r)
             idx = tuple(int(i) for i in np.flatnonzero(near))
             tail = self.cull_tail if len(idx) < near.shape[0] else 0.0

@@ -369,6 +369,10 @@ class UnionProblem(NamedTuple):
     obstacle whose bounding box misses the box around the ``r``-σ ellipse of the position is
     left out; all of them together are charged ``tail`` (:func:`ofdr.risk.culling.cull_tail`)."""
     tail: float = 0.0
+    shared: bool = False
+    """Every frame-0 obstacle has the same ``rel`` (the robot's position) and so the same relative
+    covariance: the screen computes them once, from obstacle ``i0`` (a map's many pieces)."""
+    i0: int = 0
 
 
 @njit
@@ -387,28 +391,49 @@ def _screen_belief(z, c, problem, q, W, rout, near, fr):
     nz = z.shape[0]
     cull_r = problem.cull_r
     far_r = 1.0 / (1.0 + cull_r * cull_r)
+    bb = problem.bbox
+    shared = problem.shared
+    i0 = problem.i0
+    # The frame-0 position, its whitening and its culling box, once (see UnionProblem.shared).
+    px0 = py0 = l000 = l100 = l110 = hx0 = hy0 = 0.0
+    if shared:
+        for j in range(nz):
+            px0 += rel[i0, 0, j] * z[j]
+            py0 += rel[i0, 1, j] * z[j]
+        jit = problem.jitter * (c[i0, 0, 0] + c[i0, 1, 1]) + 1e-300
+        l000 = math.sqrt(c[i0, 0, 0] + jit)
+        l100 = c[i0, 1, 0] / l000
+        l110 = math.sqrt(max(c[i0, 1, 1] + jit - l100 * l100, jit))
+        hx0 = cull_r * math.sqrt(max(c[i0, 0, 0], 0.0))
+        hy0 = cull_r * math.sqrt(max(c[i0, 1, 1], 0.0))
     k = 0
     culled = False
     for i in range(n_obs):
-        px = 0.0
-        py = 0.0
-        for j in range(nz):
-            px += rel[i, 0, j] * z[j]
-            py += rel[i, 1, j] * z[j]
-        if cull_r > 0.0 and problem.frame[i] == 0:
+        mine = shared and problem.frame[i] == 0
+        if mine:
+            px, py, hx, hy = px0, py0, hx0, hy0
+        else:
+            px = 0.0
+            py = 0.0
+            for j in range(nz):
+                px += rel[i, 0, j] * z[j]
+                py += rel[i, 1, j] * z[j]
             hx = cull_r * math.sqrt(max(c[i, 0, 0], 0.0))
             hy = cull_r * math.sqrt(max(c[i, 1, 1], 0.0))
-            bb = problem.bbox
+        if cull_r > 0.0 and problem.frame[i] == 0:
             if bb[i, 0] > px + hx or bb[i, 1] < px - hx or bb[i, 2] > py + hy or bb[i, 3] < py - hy:
                 culled = True
                 rout[i] = far_r
                 continue
         near[k] = i
         fr[k] = problem.frame[i]
-        jit = problem.jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
-        l00 = math.sqrt(c[i, 0, 0] + jit)
-        l10 = c[i, 1, 0] / l00
-        l11 = math.sqrt(max(c[i, 1, 1] + jit - l10 * l10, jit))
+        if mine:
+            l00, l10, l11 = l000, l100, l110
+        else:
+            jit = problem.jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
+            l00 = math.sqrt(c[i, 0, 0] + jit)
+            l10 = c[i, 1, 0] / l00
+            l11 = math.sqrt(max(c[i, 1, 1] + jit - l10 * l10, jit))
         q[k, 0] = px / l00
         q[k, 1] = (py - l10 * q[k, 0]) / l11
         for v in range(F):
@@ -506,6 +531,8 @@ def union_screen_between(means, keys, relcov, problem, between_value, between_me
             for k in range(nz):
                 z[k] = (1.0 - s) * means[t, k] + s * means[t + 1, k]
             for i in range(n_obs):
+                if problem.shared and problem.frame[i] == 0 and i != problem.i0:
+                    continue  # read from i0's (UnionProblem.shared)
                 for a in range(2):
                     for b in range(2):
                         c[i, a, b] = (1.0 - s) * c0[i, a, b] + s * c1[i, a, b]
