@@ -219,11 +219,22 @@ def test_face_bound_culling_on_a_grid_map_is_exact_or_conservative(office, mode,
     c = kernels.check_kernel(*args, problem)
     f = kernels.check_kernel(*args, problem._replace(cull=False))
     assert np.array_equal(c[4], f[4])
-    assert not np.any(c[0] & ~f[0])  # feasible with culling => feasible without
-    assert not np.any(c[2] & ~f[2])  # per step
-    both = c[0] & f[0]
-    assert np.array_equal(c[3][both], f[3][both])
+    assert not np.any(c[2] & ~f[2])  # a step culling accepts is accepted without it
     assert np.all(c[1] >= f[1] - 1e-15)  # every obstacle's bound: at least the exact face bound
+    if allocation == "optimal":
+        # A valid split of α: on every accepted edge the exact bounds of every box sum to <= α
+        # (the segments then use the culled split, whose left-out boxes are clear by their margin:
+        # on a tight step that can accept a segment the split of the full check refuses).
+        acc = c[0]
+        assert np.all(f[1][acc].sum(axis=-1) <= ALPHA + 1e-12)
+    else:
+        assert not np.any(c[0] & ~f[0])  # feasible with culling => feasible without
+        both = c[0] & f[0]
+        assert np.array_equal(c[3][both], f[3][both])
+    bad = np.ascontiguousarray(edges.means[:3]).copy()
+    bad[:, 2, 3] = np.nan  # a non-finite mean (a velocity) is refused, not read as a left-out box
+    out = kernels.check_kernel(bad, edges.keys[:3].astype(np.int64), *args[2:], problem)
+    assert not out[0].any()
     if mode == "dr" and allocation == "optimal":
         # 248 Cantelli bounds summed exceed α anywhere in the office, culled or not: maps need the
         # union bound (the default of dr) or a per-obstacle allocation.

@@ -223,3 +223,25 @@ def test_the_office_script_writes_the_example_files(tmp_path):
     assert p.returncode == 0, p.stderr
     for name in ("office.yaml", "office.pgm"):
         assert (tmp_path / name).read_bytes() == (ROOT / "examples" / "maps" / name).read_bytes()
+
+
+def test_a_partial_map_record_is_one_line_and_own_obstacles_named_map_stay(tmp_path):
+    occ = np.zeros((40, 60), int)
+    _write_grid(tmp_path, occ)
+    (tmp_path / "s.toml").write_text(_scenario_text('[map]\nkind = "occupancy"\n', start=(0.5, 2.0),
+                                                    goal=(4.5, 5.0, 2.0, 2.5),
+                                                    workspace="[workspace]\nbox = [0.0, 6.0, 0.0, 4.0]\n\n"))
+    with pytest.raises(ScenarioError, match="map.source: missing from the map record"):
+        load_scenario_file(tmp_path / "s.toml")
+    from shapely.geometry import box
+
+    from ofdr.problem.geometry import ConvexPolygon
+    from ofdr.problem.scenario import Obstacle
+
+    base = ofdr.scenarios.paper()
+    shelf = Obstacle(ConvexPolygon.box(-1.1, -0.9, 1.6, 1.8), "mapshelf")
+    sc = base.replace(obstacles=base.obstacles + (shelf,))
+    twice = sc.with_map(box(0.6, 0.7, 1.4, 1.5), workspace="keep").with_map(box(0.6, 0.8, 1.4, 1.5),
+                                                                              workspace="keep")
+    names = [ob.name for ob in twice.obstacles]
+    assert names[0] == "map1" and "mapshelf" in names and len(names) == 1 + len(base.obstacles) + 1

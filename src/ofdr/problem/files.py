@@ -282,7 +282,7 @@ def _map(m: _Map, base: Path | None) -> tuple[tuple[Obstacle, ...], MapInfo]:
         if not record:
             raise ScenarioError("map: give file = \"map.yaml\" (a ROS map_server map) or geojson = "
                                 "\"map.geojson\"")
-        return (), MapInfo.from_dict(m.model_dump())
+        return (), MapInfo.from_dict(m.model_dump(exclude_none=True))
     key = given[0]
     text = getattr(m, key)
     path = Path(text)

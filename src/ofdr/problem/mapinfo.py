@@ -92,6 +92,10 @@ class MapInfo:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> MapInfo:
         """The record :meth:`to_dict` writes (``result.json``'s ``scenario.map``)."""
+        missing = [k for k in ("kind", "source", "sha256", "pieces", "extent") if d.get(k) is None]
+        if missing:
+            raise ScenarioError(f"map.{missing[0]}: missing from the map record; give file = \"...\" (or "
+                                "geojson = \"...\") to read a map, or the whole record result.json holds")
         try:
             return cls(kind=d["kind"], source=str(d["source"]), sha256=str(d["sha256"]),
                        pieces=d["pieces"], extent=tuple(d["extent"]), unknown=d.get("unknown"),

@@ -484,7 +484,8 @@ class Scenario:
         self._warn_outside()
 
     def _is_map_piece(self, ob: Obstacle) -> bool:
-        return self.map is not None and ob.name.startswith(PIECE_PREFIX) and ob.kind == "known"
+        """Whether ``ob`` is one of the map's pieces (the first ``map.pieces`` obstacles)."""
+        return self.map is not None and any(ob is p for p in self.obstacles[: self.map.pieces])
 
     def _check_goal_covered(self) -> None:
         """Refuse a goal region covered by several known obstacles together (a goal in a map's
@@ -702,7 +703,7 @@ class Scenario:
             raise ScenarioError(f"workspace: must be \"map\" (the map's extent) or \"keep\", "
                                 f"got {workspace!r}")
         pieces, info = map_pieces(source, unknown)
-        own = tuple(ob for ob in self.obstacles if not self._is_map_piece(ob))
+        own = self.obstacles[self.map.pieces:] if self.map is not None else self.obstacles
         ws = self.workspace
         if workspace == "map":
             xmin, xmax, ymin, ymax = info.extent

@@ -163,6 +163,15 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
     n_obs, n_faces, ws_tol = problem.n_obs, problem.n_faces, problem.ws_tol
     cull = problem.cull
     T1, nz = means.shape
+    if cull:  # NaN marks a left-out obstacle's face values below: a non-finite mean is refused first
+        for t in range(T1):
+            for z in range(nz):
+                if not math.isfinite(means[t, z]):
+                    for u in range(T1):
+                        step_ok[u] = False
+                    for u in range(T1 - 1):
+                        segment_ok[u] = False
+                    return False, False
     inside_ws = True
     for t in range(T1):
         px, py = means[t, pos0], means[t, pos1]
