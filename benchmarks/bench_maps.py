@@ -6,10 +6,11 @@ Run:  python benchmarks/bench_maps.py [--repeats 3] [--iterations 1200] [--seeds
 Maps: the built-in office (paper robot, 248 boxes at 0.05 m, including its speckle cells) and nine
 offices in a 3 x 3 block (36 m x 24 m, 2 232 boxes). Per map and configuration — ``det``, ``cc``,
 ``dr/per-obstacle`` (face bound) and ``dr`` (the union bound, the default) — the median planning
-time of ``--repeats`` seeds of the compiled loop, with culling (``auto``) and without (``off``),
-interleaved so machine load hits all alike; ratios are of medians in the same run. Then the set-up
-of a 4 000 x 4 000 grid (grid to pieces to a scenario to a planner), and the default ``dr`` across
-the office for ``--seeds`` seeds: goal reached, planning seconds, path length.
+time of ``--repeats`` seeds of the compiled loop with culling (``auto``), and of ``--off-repeats``
+seeds without (``off``), interleaved so machine load hits all alike; ratios are of medians in the
+same run. Then the set-up of a 4 000 x 4 000 grid (grid to pieces to a scenario to a planner),
+and the default ``dr`` across the office for ``--seeds`` seeds: goal reached, planning seconds,
+path length.
 """
 
 from __future__ import annotations
@@ -62,13 +63,17 @@ def setup_time(side: int = 4000) -> dict[str, float]:
     grid = maps.OccupancyGrid(occ, unk, 0.05, (-0.2, -0.2), source="bench:tiled-office")
     pieces = maps.grid_pieces(grid)
     out["grid to pieces"] = time.perf_counter() - t
+    out["pieces"] = float(len(pieces))
     t = time.perf_counter()
-    sc = ofdr.scenarios.get("office").with_map(grid)
+    try:
+        sc = ofdr.scenarios.get("office").with_map(grid)
+    except ofdr.ScenarioError as err:  # the set-up's memory check (see the README's limitations)
+        print(f"scenario refused: {err}")
+        return out
     out["pieces to scenario"] = time.perf_counter() - t
     t = time.perf_counter()
     Planner(sc, resolve_options(sc, iterations=10))
     out["planner set-up"] = time.perf_counter() - t
-    out["pieces"] = float(len(pieces))
     return out
 
 
@@ -77,6 +82,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=1200)
     ap.add_argument("--seeds", type=int, default=5, help="office crossings of the default dr (0: skip)")
+    ap.add_argument("--off-repeats", type=int, default=1,
+                    help="seeds of the culling-off rows (the union without culling is slow: default 1)")
     ap.add_argument("--no-setup", action="store_true", help="skip the 4 000 x 4 000 set-up")
     args = ap.parse_args()
     maps_ = {"office": ofdr.scenarios.get("office"), "nine offices": map_2000()}
@@ -90,6 +97,8 @@ def main() -> None:
         for seed in range(args.repeats):
             for name, kw in CONFIGS:
                 for cull in ("auto", "off"):
+                    if cull == "off" and seed >= args.off_repeats:
+                        continue
                     rows.setdefault(f"{name} [{cull}]", []).append(
                         plan_time(sc, args.iterations, seed, {**kw, "culling": cull}))
         print(f"\n## {label}: {len(sc.obstacles)} pieces")
