@@ -271,3 +271,57 @@ def test_face_deviations_of_a_map_by_one_matrix_product(beliefs):
     ref = np.sqrt(np.maximum(np.einsum("ifz,kzy,ify->kif", rows, cov, rows), 0.0))
     assert rows.shape[0] > CULL_MIN_OBSTACLES
     np.testing.assert_allclose(faces.sigma, ref, rtol=1e-12, atol=1e-15)
+
+
+def _random_edges(pl, sc, n=300, seed=11):
+    rng = np.random.default_rng(seed)
+    xmin, xmax, ymin, ymax = sc.workspace.bounds
+    starts = np.tile(pl.model.prior_mean, (n, 1))
+    starts[:, :2] = rng.uniform([xmin + 0.3, ymin + 0.3], [xmax - 0.3, ymax - 0.3], size=(n, 2))
+    starts[:, 2:4] = rng.normal(0, 0.3, (n, 2))
+    return pl.propagator.propagate(starts, rng.integers(0, 8, size=n) * pl.T,
+                                   starts[:, :2] + rng.uniform(-0.3, 0.3, size=(n, 2)))
+
+
+@pytest.mark.parametrize("case", ["walls", "estimated"])
+def test_culling_with_walls_as_risk_and_with_an_estimated_obstacle(office, case):
+    """Walls as obstacles of the union (huge quads, culled when far) and an estimated obstacle among
+    the map's pieces (its own frame: never culled, its relative covariance its own): culled
+    acceptances are never refused by the full screen, and the shared-frame screen is bit-identical."""
+    from ofdr.problem.geometry import ConvexPolygon
+    from ofdr.problem.scenario import Obstacle
+
+    sc, opts = office, PlannerOptions()
+    if case == "walls":
+        opts = PlannerOptions(walls="risk")
+    else:
+        cart = Obstacle(ConvexPolygon.box(-0.2, 0.2, -0.2, 0.2), "cart", kind="estimated", motion="static",
+                        mean=np.array([6.0, 4.0]), cov=0.03**2 * np.eye(2), sensor="relative",
+                        sensor_cov=0.02**2 * np.eye(2))
+        sc = office.replace(obstacles=office.obstacles + (cart,))
+    pl = Planner(sc, opts)
+    chk = pl.checker
+    up = chk._union_problem
+    assert up.cull_r > 0 and up.shared
+    assert (case == "estimated") == bool(np.any(chk._union_frame != 0))
+    edges = _random_edges(pl, sc)
+    args = (np.ascontiguousarray(edges.means), edges.keys.astype(np.int64), chk._relcov())
+    c = kernels.union_check_kernel(*args, up, True)
+    f = kernels.union_check_kernel(*args, up._replace(cull_r=0.0, tail=0.0), True)
+    ns = kernels.union_check_kernel(*args, up._replace(shared=False), True)
+    for x, y in zip(c, ns, strict=True):
+        assert np.array_equal(x, y)
+    inside = c[0]
+    for mc, mf in ((c[3][inside], f[3][inside]), (c[5][inside], f[5][inside])):
+        assert not np.any(np.isin(mc, ACCEPTED) & np.isin(mf, REFUSED))
+        assert np.array_equal(np.isin(mc, REFUSED), np.isin(mf, REFUSED))
+    assert np.isin(c[3][inside], ACCEPTED).sum() > 100
+    # The numpy twin of the relative moments (the SDP path) against the per-obstacle formula.
+    mean = edges.means[0, 1]
+    cov = pl.propagator.store.true_cov(np.array([edges.keys[0, 1]]))[0]
+    pos, rcov = chk._relative_moments(mean, cov)
+    rel = chk._union_rel
+    np.testing.assert_allclose(pos, rel @ mean, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(rcov, np.einsum("iaz,zy,iby->iab", rel, cov, rel), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(chk._relcov()[edges.keys[0, 1]], np.einsum("iaz,zy,iby->iab", rel, cov, rel),
+                               rtol=1e-12, atol=1e-15)
