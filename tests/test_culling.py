@@ -25,6 +25,17 @@ ACCEPTED = (kernels.M_SUMMED, kernels.M_SLAB, kernels.M_CHEAP)
 REFUSED = (kernels.M_SINGLE, kernels.M_INSIDE)
 
 
+def _random_edges(pl, sc, n=300, seed=11, reach=0.3):
+    """Random edges anywhere in the room (depths 0..7), each to a target within ``reach`` m."""
+    rng = np.random.default_rng(seed)
+    xmin, xmax, ymin, ymax = sc.workspace.bounds
+    starts = np.tile(pl.model.prior_mean, (n, 1))
+    starts[:, :2] = rng.uniform([xmin + 0.3, ymin + 0.3], [xmax - 0.3, ymax - 0.3], size=(n, 2))
+    starts[:, 2:4] = rng.normal(0, 0.3, (n, 2))
+    return pl.propagator.propagate(starts, rng.integers(0, 8, size=n) * pl.T,
+                                   starts[:, :2] + rng.uniform(-reach, reach, size=(n, 2)))
+
+
 @pytest.fixture(scope="module")
 def office():
     return ofdr.scenarios.get("office")
@@ -34,15 +45,7 @@ def office():
 def beliefs(office):
     """Random edges over the office (means anywhere in the room, depths 0..7) for both checkers."""
     culled = Planner(office, PlannerOptions())
-    rng = np.random.default_rng(5)
-    n = 600
-    xmin, xmax, ymin, ymax = office.workspace.bounds
-    starts = np.tile(culled.model.prior_mean, (n, 1))
-    starts[:, :2] = rng.uniform([xmin + 0.3, ymin + 0.3], [xmax - 0.3, ymax - 0.3], size=(n, 2))
-    starts[:, 2:4] = rng.normal(0, 0.3, (n, 2))
-    edges = culled.propagator.propagate(starts, rng.integers(0, 8, size=n) * culled.T,
-                                        starts[:, :2] + rng.uniform(-0.3, 0.3, size=(n, 2)))
-    return culled, edges
+    return culled, _random_edges(culled, office, n=600, seed=5)
 
 
 def _screen(pl, edges, cull=True):
@@ -205,14 +208,7 @@ def test_face_bound_culling_on_a_grid_map_is_exact_or_conservative(office, mode,
     chk = pl.checker
     problem = chk._kernel_problem
     assert problem.cull, "the office's pieces are boxes: the face kernel culls"
-    rng = np.random.default_rng(7)
-    n = 600
-    xmin, xmax, ymin, ymax = office.workspace.bounds
-    starts = np.tile(pl.model.prior_mean, (n, 1))
-    starts[:, :2] = rng.uniform([xmin + 0.3, ymin + 0.3], [xmax - 0.3, ymax - 0.3], size=(n, 2))
-    starts[:, 2:4] = rng.normal(0, 0.3, (n, 2))
-    edges = pl.propagator.propagate(starts, rng.integers(0, 8, size=n) * pl.T,
-                                    starts[:, :2] + rng.uniform(-0.4, 0.4, size=(n, 2)))
+    edges = _random_edges(pl, office, n=600, seed=7, reach=0.4)
     chk.faces.sync()
     args = (np.ascontiguousarray(edges.means), edges.keys.astype(np.int64), chk.faces.sigma_fm,
             chk.faces.inv_sigma_fm)
@@ -272,15 +268,6 @@ def test_face_deviations_of_a_map_by_one_matrix_product(beliefs):
     assert rows.shape[0] > CULL_MIN_OBSTACLES
     np.testing.assert_allclose(faces.sigma, ref, rtol=1e-12, atol=1e-15)
 
-
-def _random_edges(pl, sc, n=300, seed=11):
-    rng = np.random.default_rng(seed)
-    xmin, xmax, ymin, ymax = sc.workspace.bounds
-    starts = np.tile(pl.model.prior_mean, (n, 1))
-    starts[:, :2] = rng.uniform([xmin + 0.3, ymin + 0.3], [xmax - 0.3, ymax - 0.3], size=(n, 2))
-    starts[:, 2:4] = rng.normal(0, 0.3, (n, 2))
-    return pl.propagator.propagate(starts, rng.integers(0, 8, size=n) * pl.T,
-                                   starts[:, :2] + rng.uniform(-0.3, 0.3, size=(n, 2)))
 
 
 @pytest.mark.parametrize("case", ["walls", "estimated"])
