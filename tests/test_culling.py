@@ -17,6 +17,7 @@ import ofdr
 from ofdr.options import PlannerOptions
 from ofdr.planning.planner import Planner
 from ofdr.risk import kernels
+from ofdr.risk.checker import MIN_SIGMA
 from ofdr.risk.culling import CULL_MIN_OBSTACLES, CULL_SHARE, cull_radius, cull_tail, culls, near_obstacles
 from ofdr.risk.union import union_sdp
 
@@ -210,8 +211,8 @@ def test_face_bound_culling_on_a_grid_map_is_exact_or_conservative(office, mode,
     assert problem.cull, "the office's pieces are boxes: the face kernel culls"
     edges = _random_edges(pl, office, n=600, seed=7, reach=0.4)
     chk.faces.sync()
-    args = (np.ascontiguousarray(edges.means), edges.keys.astype(np.int64), chk.faces.sigma_fm,
-            chk.faces.inv_sigma_fm)
+    args = (np.ascontiguousarray(edges.means), edges.keys.astype(np.int64), chk.faces.sd,
+            chk.faces.inv_sd)
     c = kernels.check_kernel(*args, problem)
     f = kernels.check_kernel(*args, problem._replace(cull=False))
     assert np.array_equal(c[4], f[4])
@@ -258,7 +259,8 @@ def test_shared_frame_screen_is_the_per_obstacle_screen_bit_for_bit(beliefs):
 
 
 def test_face_deviations_of_a_map_by_one_matrix_product(beliefs):
-    """Many faces: σ_f² = vec(Σ)·vec(r_f r_fᵀ) as one product, against the per-face formula."""
+    """Many faces: σ_f² = vec(Σ)·vec(r_f r_fᵀ) as one product over the distinct face rows (a grid's
+    boxes have four: ±x, ±y), against the per-face formula; the paper's faces keep a column each."""
     culled, _ = beliefs
     faces = culled.checker.faces
     faces.sync()
@@ -266,7 +268,15 @@ def test_face_deviations_of_a_map_by_one_matrix_product(beliefs):
     cov = faces.store.true_cov(np.arange(faces._n))
     ref = np.sqrt(np.maximum(np.einsum("ifz,kzy,ify->kif", rows, cov, rows), 0.0))
     assert rows.shape[0] > CULL_MIN_OBSTACLES
+    assert faces.sd.shape[1] == 4 and faces.sd_col.shape == (rows.shape[0] * rows.shape[1],)
     np.testing.assert_allclose(faces.sigma, ref, rtol=1e-12, atol=1e-15)
+    keys = np.array([[0, 3], [faces._n - 1, 1]])
+    np.testing.assert_array_equal(faces.inv_sigma_at(keys),
+                                  1.0 / np.maximum(faces.sigma_at(keys), MIN_SIGMA))
+    paper = Planner(ofdr.scenarios.get("paper"), PlannerOptions(iterations=1)).checker.faces
+    n_obs, F, _ = paper.model.face_rows.shape
+    assert paper.sd.shape[1] == paper.sd_col.shape[0] == n_obs * F
+    np.testing.assert_array_equal(paper.sd_col, np.arange(paper.sd_col.shape[0]))
 
 
 

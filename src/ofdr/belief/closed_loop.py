@@ -29,10 +29,16 @@ def closed_loop(
     Abar : numpy.ndarray, shape (2 nz, 2 nz)
     Gbar : numpy.ndarray, shape (2 nz, q + r)
     """
-    nz = A.shape[0]
+    nz, q = G.shape
     LC = L @ C
-    Abar = np.block([[A, B @ K], [LC @ A, A - LC @ A + B @ K]])
-    Gbar = np.block([[G, np.zeros((nz, H.shape[1]))], [LC @ G, L @ H]])
+    BK, LCA = B @ K, LC @ A
+    # Blocks filled in place (np.block's bookkeeping cost more than the products at nz = 4).
+    Abar = np.empty((2 * nz, 2 * nz))
+    Abar[:nz, :nz], Abar[:nz, nz:] = A, BK
+    Abar[nz:, :nz], Abar[nz:, nz:] = LCA, A - LCA + BK
+    Gbar = np.zeros((2 * nz, q + H.shape[1]))
+    Gbar[:nz, :q] = G
+    Gbar[nz:, :q], Gbar[nz:, q:] = LC @ G, L @ H
     return Abar, Gbar
 
 

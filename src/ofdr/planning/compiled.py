@@ -178,9 +178,10 @@ class LoopState(NamedTuple):
     """``(h,)`` best-cost history: iteration numbers."""
     hist_cost: np.ndarray
     """``(h,)`` and costs."""
-    sigma_fm: np.ndarray
-    """``(n_keys, F * n_obs)`` face standard deviations per covariance key (face bound)."""
-    inv_sigma_fm: np.ndarray
+    face_sd: np.ndarray
+    """``(n_keys, n_sd)`` face standard deviations per covariance key and distinct face row
+    (face bound; :class:`ofdr.risk.checker.FaceStatistics`)."""
+    inv_face_sd: np.ndarray
     relcov: np.ndarray
     """``(n_keys, n_union, 2, 2)`` relative-position covariances per key (union bound)."""
     Pi: np.ndarray
@@ -296,7 +297,7 @@ class EdgeBatch(NamedTuple):
     covariances (:func:`~ofdr.belief.edge_kernels.per_edge`) also each edge's own belief rows
     ``0..T`` (row 0 the parent's): nominal inputs ``U (n, T, m)``, gains ``K (n, T, m, nz)``,
     ``Pi (n, T1, 2nz, 2nz)``, ``Sf (n, T1, nz, nz)``, ``Lg (n, T1, nz, p)``, what the risk check
-    derives from them (``rel (n, T1, n_u, 2, 2)`` relative covariances, ``fm``/``ifm (n, T1, F n_obs)``
+    derives from them (``rel (n, T1, n_u, 2, 2)`` relative covariances, ``fm``/``ifm (n, T1, n_sd)``
     face deviations and their inverses) and ``ready (n,)`` (beliefs computed). Depth-cached
     propagators get one-row placeholders there.
     """
@@ -326,7 +327,7 @@ def _batch(P, n):
     R = T1 if own else 1
     Tm = P.T if own else 1
     n_u = P.union_problem.rel.shape[0]
-    nf = P.check.rows.shape[1]
+    nf = P.check.sd_rows.shape[1]
     return EdgeBatch(
         np.empty((n, T1, nz)), np.empty((n, T1), np.int64), np.zeros((n, T1, P.n_obs)),
         np.zeros((n, T1)), np.zeros((n, T1), np.int8), np.empty((b, Tm, P.n_in)),
@@ -370,7 +371,7 @@ def _derive(P, B, a):
     union obstacle and the deviations of every face (as :class:`ofdr.risk.checker.RiskChecker`)."""
     nz = P.nz
     rel = P.union_problem.rel
-    rows = P.check.rows
+    rows = P.check.sd_rows
     for t in range(P.T + 1):
         Pt = B.Pi[a, t]
         if P.union:
@@ -562,7 +563,7 @@ def _feasible(P, S, X, B, a):
         if per_edge(P.edges):
             fm, ifm = B.fm[a], B.ifm[a]
         else:
-            fm, ifm = S.sigma_fm, S.inv_sigma_fm
+            fm, ifm = S.face_sd, S.inv_face_sd
         ok, _ = check_edge(B.means[a], B.keys[a], fm, ifm, P.check, B.risk[a], X.step_ok,
                            X.segment_ok, X.s, X.kap)
         return ok
@@ -1115,17 +1116,17 @@ class CompiledLoop:
         faces = chk.faces
         if per:
             n_keys = self._n_keys
-            sigma_fm = inv_sigma_fm = np.zeros((1, faces.sigma_fm.shape[1]))
+            face_sd = inv_face_sd = np.zeros((1, faces.sd.shape[1]))
         else:
             n_keys = faces._n if chk.bound != "union" else min(faces._n, relcov.shape[0])
-            sigma_fm, inv_sigma_fm = faces.sigma_fm, faces.inv_sigma_fm
+            face_sd, inv_face_sd = faces.sd, faces.inv_sd
         return LoopState(
             target=t.target, parent=t.parent, depth=t.depth, means=t.means, keys=t.keys, risk=t.risk,
             step_risk=t.step_risk, step_method=t.step_method, edge_cost=t.edge_cost, cost=t.cost,
             in_goal=t.in_goal, first_child=t.first_child, next_sibling=t.next_sibling,
             last_child=t.last_child, meta=self.meta, best_cost=self.best_cost, counters=c,
-            hist_it=self.hist_it, hist_cost=self.hist_cost, sigma_fm=sigma_fm,
-            inv_sigma_fm=inv_sigma_fm, relcov=relcov, Pi=store.Pi, Sf=store.S, Lg=store.L, cert_M=cert_M,
+            hist_it=self.hist_it, hist_cost=self.hist_cost, face_sd=face_sd,
+            inv_face_sd=inv_face_sd, relcov=relcov, Pi=store.Pi, Sf=store.S, Lg=store.L, cert_M=cert_M,
             cert_state=cert_state, n_keys=int(n_keys),
             grid=self.grid.arrays, grid_limit=int(4 * self.grid.n_built),
         )

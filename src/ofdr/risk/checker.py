@@ -106,9 +106,14 @@ def _any_over_faces(x: np.ndarray, n_faces: int) -> np.ndarray:
 
 class FaceStatistics:
     """Per-key statistics of every obstacle face, derived from a belief store and kept in step
-    with it as it grows: ``sigma[k]`` the std of each face value (shape ``(n_obs, F)``), its
-    face-major flat copies for the fast paths, and (on request) the obstacles whitened by each
-    key's ``Cov(p − c)``.
+    with it as it grows: the standard deviation of each face value, and (on request) the
+    obstacles whitened by each key's ``Cov(p − c)``.
+
+    A face value's deviation depends only on the face's row of ``rows`` (its normal in the state):
+    faces that share a row share a column of :attr:`sd` (``sd_col`` maps each face-major face
+    ``f * n_obs + i`` to it). A map's thousands of boxes have four distinct rows (±x, ±y), so the
+    tables stay four columns wide however many pieces the map has. Up to ``CULL_MIN_OBSTACLES``
+    obstacles every face has its own column (the arithmetic the golden trees were recorded with).
 
     Parameters
     ----------
@@ -119,11 +124,25 @@ class FaceStatistics:
     def __init__(self, model: StateModel, store: BeliefStore) -> None:
         self.model, self.store = model, store
         n_obs, F = model.face_offsets.shape
+        nz = model.nz
         self._n = 0
         self._shape = (n_obs, F)
-        self._outer: np.ndarray | None = None
-        self.sigma_fm = np.zeros((0, F * n_obs))
-        self.inv_sigma_fm = np.zeros((0, F * n_obs))
+        flat = model.face_rows.transpose(1, 0, 2).reshape(F * n_obs, nz)  # face-major rows
+        self._shared = n_obs > CULL_MIN_OBSTACLES
+        if self._shared:
+            uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+            self.sd_rows = np.ascontiguousarray(uniq.T)
+            self.sd_col = inverse.reshape(-1).astype(np.int64)
+            # r rᵀ of every distinct row, flattened: σ² = vec(Σ) · vec(r rᵀ), one matrix product.
+            self._outer = np.einsum("fz,fy->fzy", uniq, uniq).reshape(len(uniq), nz * nz).T.copy()
+        else:
+            self.sd_rows = np.ascontiguousarray(flat.T)
+            self.sd_col = np.arange(F * n_obs, dtype=np.int64)
+        n_sd = self.sd_rows.shape[1]
+        self.sd = np.zeros((0, n_sd))
+        """``(capacity, n_sd)`` standard deviations per key and distinct row (rows ``>= n`` unset)."""
+        self.inv_sd = np.zeros((0, n_sd))
+        """``1 / max(sd, MIN_SIGMA)``."""
         self._whitened: tuple[np.ndarray, ...] | None = None
         self.sync()
 
@@ -132,36 +151,39 @@ class FaceStatistics:
         n_new = self.store.size
         if n_new == self._n:
             return
-        cap = self.sigma_fm.shape[0]
+        cap = self.sd.shape[0]
         if n_new > cap:
             new = max(2 * cap, n_new)
-            for name in ("sigma_fm", "inv_sigma_fm"):
+            for name in ("sd", "inv_sd"):
                 old = getattr(self, name)
                 grown = np.zeros((new,) + old.shape[1:])
                 grown[: self._n] = old[: self._n]
                 setattr(self, name, grown)
-        rows = self.model.face_rows
         cov = self.store.true_cov(np.arange(self._n, n_new))
-        if rows.shape[0] > CULL_MIN_OBSTACLES:  # a map's many faces: one matrix product (BLAS)
-            n_obs, F, nz = rows.shape
-            if self._outer is None:  # r_f r_fᵀ of every face, flattened: σ_f² = vec(Σ) · vec(r_f r_fᵀ)
-                flat = rows.reshape(n_obs * F, nz)
-                self._outer = np.einsum("fz,fy->fzy", flat, flat).reshape(n_obs * F, nz * nz).T.copy()
-            var = (cov.reshape(-1, nz * nz) @ self._outer).reshape(-1, n_obs, F)
+        if self._shared:
+            nz = cov.shape[-1]
+            sd = np.sqrt(np.maximum(cov.reshape(-1, nz * nz) @ self._outer, 0.0))
         else:  # (the summation order the golden trees were recorded with)
-            var = np.einsum("ifz,kzy,ify->kif", rows, cov, rows)
-        sig = np.sqrt(np.maximum(var, 0.0))
-        fm = sig.transpose(0, 2, 1).reshape(n_new - self._n, -1)
-        self.sigma_fm[self._n : n_new] = fm
-        self.inv_sigma_fm[self._n : n_new] = 1.0 / np.maximum(fm, MIN_SIGMA)
+            var = np.einsum("ifz,kzy,ify->kif", self.model.face_rows, cov, self.model.face_rows)
+            sd = np.sqrt(np.maximum(var, 0.0)).transpose(0, 2, 1).reshape(n_new - self._n, -1)
+        self.sd[self._n : n_new] = sd
+        self.inv_sd[self._n : n_new] = 1.0 / np.maximum(sd, MIN_SIGMA)
         self._n = n_new
         self._whitened = None
 
+    def sigma_at(self, keys: np.ndarray) -> np.ndarray:
+        """Face standard deviations at ``keys`` (any shape ``K``), face-major: ``K + (F * n_obs,)``."""
+        return self.sd[keys][..., self.sd_col]
+
+    def inv_sigma_at(self, keys: np.ndarray) -> np.ndarray:
+        """``1 / max(σ, MIN_SIGMA)`` at ``keys``, as :meth:`sigma_at`."""
+        return self.inv_sd[keys][..., self.sd_col]
+
     @property
     def sigma(self) -> np.ndarray:
-        """Face standard deviations ``(n_keys, n_obs, F)`` (a view of :attr:`sigma_fm`)."""
+        """Face standard deviations ``(n_keys, n_obs, F)``."""
         n_obs, F = self._shape
-        return self.sigma_fm[: self._n].reshape(self._n, F, n_obs).transpose(0, 2, 1)
+        return self.sigma_at(np.arange(self._n)).reshape(self._n, F, n_obs).transpose(0, 2, 1)
 
     def truncate(self, n: int) -> None:
         """Forget the statistics of store rows ``n`` and above (the store dropped or moved them)."""
@@ -256,7 +278,8 @@ class RiskChecker:
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1],
             mode=bounds.MODE_CODE[mode], allocation=bounds.ALLOCATION_CODE[allocation],
             alpha=self.alpha, limit=self._limit, kappa_limit=self._kappa_limit,
-            n_obs=n_obs, n_faces=F, ws_tol=WORKSPACE_TOL, **cull,
+            n_obs=n_obs, n_faces=F, ws_tol=WORKSPACE_TOL, sd_rows=self.faces.sd_rows,
+            sd_col=self.faces.sd_col, **cull,
         )
         if self.kernel == "numba" or bound == "union":
             # Load (or compile) the kernel now, so that planning time does not include it.
@@ -283,7 +306,7 @@ class RiskChecker:
                          verts[:, :, 1].min(axis=1), verts[:, :, 1].max(axis=1)], axis=1)
         self.cull_r, self.cull_tail = r, tail
         return {"cull": True, "cull_r": r, "tail": tail, "bbox": np.ascontiguousarray(bbox),
-                "sx_col": fx * n_obs, "sy_col": fy * n_obs}
+                "sx_col": int(self.faces.sd_col[fx * n_obs]), "sy_col": int(self.faces.sd_col[fy * n_obs])}
 
     def check(self, edges: EdgeBeliefs) -> EdgeCheck:
         """Check a batch of edges.
@@ -307,7 +330,7 @@ class RiskChecker:
         if self.kernel == "numba":
             out = self._kernel_fn(
                 np.ascontiguousarray(means), np.ascontiguousarray(keys, dtype=np.int64),
-                faces.sigma_fm, faces.inv_sigma_fm, self._kernel_problem,
+                faces.sd, faces.inv_sd, self._kernel_problem,
             )
             return EdgeCheck(out[0], out[1], out[2], out[3], out[4])
         N, T1, _ = means.shape
@@ -369,13 +392,13 @@ class RiskChecker:
         """Per-obstacle risk ``(N, T1, n_obs)``; face values and face sigmas, face-major
         ``(N, T1, F * n_obs)``."""
         s = means @ self._rows - self._offsets
-        sigma = self.faces.sigma_fm[keys]
+        sigma = self.faces.sigma_at(keys)
         if self.mode == "det":
             risk = (_max_over_faces(s, self._F) < 0).astype(float)
         elif self.bound == "polytope":
             risk = self._polytope_risk(means, keys, s)
         else:
-            dmax = _max_over_faces(s * self.faces.inv_sigma_fm[keys], self._F)
+            dmax = _max_over_faces(s * self.faces.inv_sigma_at(keys), self._F)
             risk = risk_from_distance(self.mode, dmax)
         return risk, s, sigma
 

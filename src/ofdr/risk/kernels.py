@@ -47,6 +47,11 @@ class CheckProblem(NamedTuple):
     n_obs: int
     n_faces: int
     ws_tol: float
+    sd_rows: np.ndarray
+    """``(nz, n_sd)`` the distinct face rows whose deviations the σ tables hold
+    (:class:`ofdr.risk.checker.FaceStatistics`)."""
+    sd_col: np.ndarray
+    """``(F * n_obs,)`` int64: the σ tables' column of each face-major face."""
     cull: bool = False
     """Leave out obstacles far from each step (:mod:`ofdr.risk.culling`; axis-aligned boxes only)."""
     cull_r: float = 0.0
@@ -56,7 +61,7 @@ class CheckProblem(NamedTuple):
     bbox: np.ndarray = np.zeros((1, 4))
     """``(n_obs, 4)`` each obstacle's ``(xmin, xmax, ymin, ymax)``."""
     sx_col: int = 0
-    """Column of ``sigma_fm`` holding the position's x deviation (a box's right face), and y's."""
+    """Column of the σ tables holding the position's x deviation (a box's right face), and y's."""
     sy_col: int = 0
 
 
@@ -126,14 +131,16 @@ def _outside_workspace(px, py, ws_normals, ws_offsets, ws_tol):
 
 
 @njit
-def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segment_ok, s, kap):
+def check_edge(means, keys, sd, inv_sd, problem, risk, step_ok, segment_ok, s, kap):
     """The face-bound check of one edge, written into the given rows (see :func:`check_kernel`).
 
     Parameters
     ----------
     means : numpy.ndarray, shape (T1, nz)
     keys : numpy.ndarray of int64, shape (T1,)
-    sigma_fm, inv_sigma_fm : numpy.ndarray, shape (n_keys, F * n_obs)
+    sd, inv_sd : numpy.ndarray, shape (n_keys, n_sd)
+        Face standard deviations per key and distinct face row (``problem.sd_col`` maps a face
+        to its column), and their inverses.
     problem : CheckProblem
     risk : numpy.ndarray, shape (T1, n_obs)
         Output: every obstacle's bound at every step.
@@ -161,7 +168,7 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
     pos0, pos1, mode, alloc = problem.pos0, problem.pos1, problem.mode, problem.allocation
     alpha, limit, kappa_limit = problem.alpha, problem.limit, problem.kappa_limit
     n_obs, n_faces, ws_tol = problem.n_obs, problem.n_faces, problem.ws_tol
-    cull = problem.cull
+    cull, sd_col = problem.cull, problem.sd_col
     T1, nz = means.shape
     if cull:  # NaN marks a left-out obstacle's face values below: a non-finite mean is refused first
         for t in range(T1):
@@ -177,8 +184,8 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
         px, py = means[t, pos0], means[t, pos1]
         if _outside_workspace(px, py, ws_normals, ws_offsets, ws_tol):
             inside_ws = False
-        hx = problem.cull_r * sigma_fm[keys[t], problem.sx_col]
-        hy = problem.cull_r * sigma_fm[keys[t], problem.sy_col]
+        hx = problem.cull_r * sd[keys[t], problem.sx_col]
+        hy = problem.cull_r * sd[keys[t], problem.sy_col]
         for i in range(n_obs):
             # A far obstacle's face values are not needed (NaN marks them as not computed).
             if cull and _far(problem, i, px - hx, px + hx, py - hy, py + hy):
@@ -211,7 +218,7 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
                 dmax = -math.inf
                 for f in range(n_faces):
                     col = f * n_obs + i
-                    v = s[t, col] * inv_sigma_fm[tau, col]
+                    v = s[t, col] * inv_sd[tau, sd_col[col]]
                     if v > dmax:
                         dmax = v
                 if mode == 2:
@@ -246,8 +253,8 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
     for t in range(T1 - 1):
         if cull:  # the box around both ends, as wide as the larger deviation (the margins' σ)
             k0, k1 = keys[t], keys[t + 1]
-            hx = problem.cull_r * max(sigma_fm[k0, problem.sx_col], sigma_fm[k1, problem.sx_col])
-            hy = problem.cull_r * max(sigma_fm[k0, problem.sy_col], sigma_fm[k1, problem.sy_col])
+            hx = problem.cull_r * max(sd[k0, problem.sx_col], sd[k1, problem.sx_col])
+            hy = problem.cull_r * max(sd[k0, problem.sy_col], sd[k1, problem.sy_col])
             x0 = min(means[t, pos0], means[t + 1, pos0]) - hx
             x1 = max(means[t, pos0], means[t + 1, pos0]) + hx
             y0 = min(means[t, pos1], means[t + 1, pos1]) - hy
@@ -268,8 +275,8 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
             clear = False
             for f in range(n_faces):
                 col = f * n_obs + i
-                m0 = kap[t, i] * sigma_fm[keys[t], col]
-                m1 = kap[t + 1, i] * sigma_fm[keys[t + 1], col]
+                m0 = kap[t, i] * sd[keys[t], sd_col[col]]
+                m1 = kap[t + 1, i] * sd[keys[t + 1], sd_col[col]]
                 m = m0 if m0 > m1 else m1
                 if s[t, col] >= m and s[t + 1, col] >= m:
                     clear = True
@@ -279,8 +286,8 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
             lo, hi, flat_ok = 0.0, 1.0, True
             for f in range(n_faces):
                 col = f * n_obs + i
-                m0 = kap[t, i] * sigma_fm[keys[t], col]
-                m1 = kap[t + 1, i] * sigma_fm[keys[t + 1], col]
+                m0 = kap[t, i] * sd[keys[t], sd_col[col]]
+                m1 = kap[t + 1, i] * sd[keys[t + 1], sd_col[col]]
                 m = m0 if m0 > m1 else m1
                 ds = s[t + 1, col] - s[t, col]
                 gap = m - s[t, col]
@@ -300,16 +307,17 @@ def check_edge(means, keys, sigma_fm, inv_sigma_fm, problem, risk, step_ok, segm
 
 
 @njit
-def check_kernel(means, keys, sigma_fm, inv_sigma_fm, problem):
+def check_kernel(means, keys, sd, inv_sd, problem):
     """The edge check of :meth:`ofdr.risk.checker.RiskChecker.check` (face bound) in loops.
 
     Parameters
     ----------
     means : numpy.ndarray, shape (N, T1, nz)
     keys : numpy.ndarray of int64, shape (N, T1)
-        Store keys of each step's covariances (rows of ``sigma_fm``).
-    sigma_fm, inv_sigma_fm : numpy.ndarray, shape (n_keys, F * n_obs)
-        Face standard deviations per key and their inverses, face-major.
+        Store keys of each step's covariances (rows of ``sd``).
+    sd, inv_sd : numpy.ndarray, shape (n_keys, n_sd)
+        Face standard deviations per key and distinct face row, and their inverses
+        (:class:`ofdr.risk.checker.FaceStatistics`).
     problem : CheckProblem
 
     Returns
@@ -326,8 +334,8 @@ def check_kernel(means, keys, sigma_fm, inv_sigma_fm, problem):
     s = np.empty((T1, n_obs * problem.n_faces))
     kap = np.empty((T1, n_obs))
     for n in range(N):
-        feasible[n], inside_ws[n] = check_edge(means[n], keys[n], sigma_fm, inv_sigma_fm, problem,
-                                               risk[n], step_ok[n], segment_ok[n], s, kap)
+        feasible[n], inside_ws[n] = check_edge(means[n], keys[n], sd, inv_sd, problem, risk[n],
+                                               step_ok[n], segment_ok[n], s, kap)
     return feasible, risk, step_ok, segment_ok, inside_ws
 
 
