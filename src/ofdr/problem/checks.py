@@ -261,8 +261,9 @@ def planner_reserve_bytes(horizon: int, nz: int, n_obs: int, n_faces: int, p: in
 
     The covariance cache holds per time index the joint covariance of true state and estimate
     ``(2 nz)²``, the filter covariance ``nz²``, the Kalman gain ``nz p`` and three copies of the
-    face standard deviations ``n_obs F`` (at most: faces sharing a normal share a column), for ``8 T + 1`` indices (eight edges deep; it doubles as
-    the tree deepens). The tree reserves 1024 nodes of ``T + 1`` means ``nz`` and risks ``n_obs``.
+    face standard deviations ``n_obs F`` (at most: faces sharing a normal share a column), for
+    ``8 T + 1`` indices (eight edges deep; it doubles as the tree deepens). The tree reserves 1024
+    nodes of ``T + 1`` means ``nz`` and risks ``n_obs``.
     Everything is float64 (8 bytes).
     """
     cache = (8 * horizon + 1) * ((2 * nz) ** 2 + nz * nz + nz * p + 3 * n_obs * n_faces)
