@@ -1,10 +1,13 @@
-"""Monte Carlo throughput: rollout-steps per second of ``ofdr validate`` on the paper scenario.
+"""Monte Carlo throughput: rollout-steps per second of ``ofdr validate``.
 
-Run:  python benchmarks/bench_validate.py [--repeats 5] [--samples 20000]
+Run:  python benchmarks/bench_validate.py [--repeats 5] [--samples 20000] [--scenario paper]
 
 One rollout-step is one time step of one rollout: true dynamics, measurement, Kalman update,
 policy and the collision test against every obstacle, plus drawing its noise. The plan is the
-``det`` plan of the paper scenario (seed 0, 1200 iterations); medians over ``repeats`` runs.
+``det`` plan of the scenario (seed 0, the scenario's iterations); medians over ``repeats`` runs.
+With many obstacles (``--scenario office``) each family also runs with the full inside test (every
+face of every piece at every rollout, :data:`ofdr.montecarlo.inside.BUCKET_MIN_OBSTACLES` lifted),
+interleaved, for the ratio.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import argparse
 import statistics
 
 import ofdr
+from ofdr.montecarlo import inside
 from ofdr.montecarlo.noise import parse_families
 from ofdr.montecarlo.validate import validate
 from ofdr.results.schema import load_plan
@@ -22,19 +26,27 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--samples", type=int, default=20000)
+    ap.add_argument("--scenario", default="paper")
+    ap.add_argument("--families", default="gaussian,laplace,student-t,sparse,worst-case")
     args = ap.parse_args()
-    res = ofdr.plan("paper", mode="det", seed=0)
+    res = ofdr.plan(args.scenario, mode="det", seed=0)
     plan = load_plan(res)
     print(f"# plan: {plan.steps} steps, {plan.n_obstacles} obstacles; {args.samples} rollouts, "
           f"{args.repeats} repeats")
-    print(f"{'family':14s} {'median M rollout-steps/s':>26s} {'min..max':>14s}")
-    for fam in ("gaussian", "laplace", "student-t", "sparse", "worst-case"):
-        rates = []
+    print(f"{'family':26s} {'median M rollout-steps/s':>14s} {'min..max':>14s}")
+    variants = [("", inside.BUCKET_MIN_OBSTACLES)]
+    if plan.n_obstacles > inside.BUCKET_MIN_OBSTACLES:
+        variants.append((" (full test)", 10**9))
+    for fam in args.families.split(","):
+        rates: dict[str, list[float]] = {label: [] for label, _ in variants}
         for r in range(args.repeats):
-            rep = validate(plan, parse_families(fam), samples=args.samples, seed=r, keep=0)
-            rates.append(rep.rollout_steps_per_s / 1e6)
-        print(f"{fam:14s} {statistics.median(rates):26.2f} {min(rates):6.2f}..{max(rates):6.2f}")
-
+            for label, limit in variants:
+                inside.BUCKET_MIN_OBSTACLES = limit
+                rep = validate(plan, parse_families(fam), samples=args.samples, seed=r, keep=0)
+                rates[label].append(rep.rollout_steps_per_s / 1e6)
+        inside.BUCKET_MIN_OBSTACLES = variants[0][1]
+        for label, rs in rates.items():
+            print(f"{fam + label:26s} {statistics.median(rs):14.2f} {min(rs):6.2f}..{max(rs):6.2f}")
 
 if __name__ == "__main__":
     main()

@@ -68,6 +68,7 @@ from ofdr.montecarlo.flight import (
     SaturatedPolicy,
     ScheduledGainFilter,
 )
+from ofdr.montecarlo.inside import InsideTest
 from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
 from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons
 from ofdr.problem.model import StateModel
@@ -433,9 +434,9 @@ class ClosedLoop:
         self.n_obs, self.F = n_obs, F
         self._oo = geo.face_offsets.T.reshape(-1)
         M = geo.face_rows.transpose(1, 0, 2).reshape(F * n_obs, nz) if n_obs else np.zeros((0, nz))
-        # Only the columns of Z that matter (robot position, estimated obstacles' positions):
-        # a few broadcast multiply-adds beat a matrix product with a tiny inner dimension.
-        self._face_cols = [(j, M[:, j : j + 1].copy()) for j in range(M.shape[1]) if np.any(M[:, j])]
+        # Which rollouts are inside which obstacle (bucketed when a map has many pieces).
+        self._inside = InsideTest(M, self._oo, n_obs, geo.vertices,
+                                  np.array([zi is None for zi in geo.obstacle_z_index], dtype=bool))
         self._pos = list(plan.position_index)
         # The true dynamics, sensors and filter: the one implementation ofdr run flies too.
         self.dynamics: LinearDynamics | NonlinearDynamics = (
@@ -616,10 +617,9 @@ class ClosedLoop:
         """
         p = self.plan
         R = eta.shape[1]
-        N, nz, n_obs, F = self.N, self.nz, self.n_obs, self.F
+        N, nz, n_obs = self.N, self.nz, self.n_obs
         init, ws, vs = self.slices()
         flight = self.flight()
-        oo = self._oo[:, None]  # (F n_obs, 1)
         wn, wo = p.workspace_normals, p.workspace_offsets[:, None]
         z = p.root_mean[:, None] + self.F0 @ eta[init]
         zh = np.repeat(p.root_mean[:, None], R, axis=1)
@@ -648,14 +648,9 @@ class ClosedLoop:
             # The union event of the step: inside any obstacle (or outside the room with walls = risk).
             anyi = outside.copy() if self.walls_risk else np.zeros(R, bool)
             if n_obs:
-                sv = -oo
-                for j, col in self._face_cols:
-                    sv = sv + col * z[j]
-                ins = sv[:n_obs] <= 0.0
-                for f in range(1, F):
-                    ins &= sv[f * n_obs : (f + 1) * n_obs] <= 0.0
-                inside_counts[t] += np.count_nonzero(ins, axis=1)
-                anyi |= ins.any(axis=0)
+                counts, ins_any = self._inside(z, pos)
+                inside_counts[t] += counts
+                anyi |= ins_any
             any_counts[t] += int(np.count_nonzero(anyi))
             hit |= anyi
             dev = z - p.mean[t][:, None]
