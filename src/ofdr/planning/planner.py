@@ -59,6 +59,9 @@ class PlannerStats:
     sdp_seconds: float = 0.0
     certified: int = 0
     """Union bound: beliefs decided by an earlier SDP's quadratic (no new solve)."""
+    refuted: int = 0
+    """Union bound: beliefs refused by an earlier SDP's worst-case law (a lower bound above α,
+    :mod:`ofdr.risk.lower`; no new solve)."""
     loop: str = ""
     """The implementation that ran the iterations: ``compiled`` or ``python``."""
     edges_propagated: int = 0
@@ -516,6 +519,7 @@ class Planner:
         st.loop = self.loop
         st.sdp_solves, st.sdp_seconds = self.checker.sdp_solves, self.checker.sdp_seconds
         st.certified = getattr(self.checker, "certified", 0)
+        st.refuted = getattr(self.checker, "refuted", 0)
         self.elapsed += time.perf_counter() - t0
 
     def explain(self) -> str:

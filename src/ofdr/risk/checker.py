@@ -229,6 +229,7 @@ class RiskChecker:
         self.sdp_solves = 0
         self.sdp_seconds = 0.0
         self.certified = 0
+        self.refuted = 0  # beliefs refused by an earlier SDP's worst-case law (ofdr.risk.lower)
         self.allocation, self.bound = allocation, bound
         self.faces = FaceStatistics(model, store)
         n_obs = model.n_obstacles
@@ -475,6 +476,10 @@ class RiskChecker:
         from ofdr.risk.union import CertificatePool
 
         self.certificates = CertificatePool(m.nz)
+        from ofdr.risk.lower import LawPool
+
+        sdp_ = self._union_sdp
+        self._laws = None if sdp_._fallback else LawPool(sdp_.k, len(sdp_._kept))
 
     def _shared_frame(self) -> dict[str, Any]:
         """``UnionProblem.shared``: many frame-0 obstacles that all see the robot's own position."""
@@ -622,7 +627,7 @@ class RiskChecker:
             -1 if every open belief is within α; else the first failing one: its step ``t``, or
             ``T1 + t`` for an interpolated belief after step ``t`` (the rest stay undecided).
         """
-        from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_SDP, M_UNDECIDED
+        from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_SDP, M_SINGLE, M_UNDECIDED
         from ofdr.risk.union import CertificatePool, PreparedUnionSDP, certified_quadratic
 
         store = self.faces.store
@@ -636,13 +641,24 @@ class RiskChecker:
             if b <= self.alpha:
                 self.certified += 1
                 return True, b, M_CERTIFICATE
+            laws, sdp = self._laws, self._union_sdp
+            if laws is not None:
+                # An earlier SDP's worst-case law, re-weighted for this step's moments: a lower
+                # bound above alpha refuses the belief as the SDP would (ofdr.risk.lower).
+                V = sdp.V
+                lb = laws.bound(V.T @ mean, V.T @ cov @ V, self.alpha)
+                if lb > self.alpha:
+                    self.refuted += 1
+                    return False, min(lb, 1.0), M_SINGLE
             t0 = time.perf_counter()
-            sol = self._union_sdp.solve(mean, cov)
+            sol = sdp.solve(mean, cov)
             self.sdp_seconds += time.perf_counter() - t0
             self.sdp_solves += 1
             if sol.status not in ("Solved", "AlmostSolved"):
                 return False, min(b, 1.0), M_CHEAP  # refused, conservatively
             self.certificates.add(certified_quadratic(sol, self._union_sdp_obstacles))
+            if laws is not None and sdp.last_law is not None:
+                laws.add(*sdp.last_law)
             return sol.value <= self.alpha, sol.value, M_SDP
 
         def decide_culled(mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float, int]:

@@ -754,6 +754,8 @@ class PreparedUnionSDP:
         self._whole = any(len(rows) == 0 for _, rows, _, _ in kept)
         self._kept = [item for item in kept if len(item[1])]
         self._fallback = self._whole or not self._kept
+        #: The last solve's worst-case law ``(points (m, k), masses (m,))`` (:meth:`_law`), or None.
+        self.last_law: tuple[np.ndarray, np.ndarray] | None = None
         if self._fallback:  # degenerate obstacle sets: the general path handles them
             return
         allrows = np.vstack([Rk / np.linalg.norm(Rk, axis=1, keepdims=True) for _, _, Rk, _ in self._kept])
@@ -763,6 +765,8 @@ class PreparedUnionSDP:
         self._RV = [Rk @ self.V for _, _, Rk, _ in self._kept]
         self._nf = tuple(len(rows) for _, rows, _, _ in self._kept)
         self._A: Any = None
+        self._solver: Any = None  # built at the first solve, then updated in place (same pattern)
+        self._inside_rows: np.ndarray | None = None
 
     def _solver_parts(self) -> tuple:
         if self._A is None:
@@ -778,20 +782,29 @@ class PreparedUnionSDP:
                 self._cones.append(clarabel.NonnegativeConeT(T))
             self._settings = _settings(self.tol)
             self._struct = (perm, template, g_slots, h_slots, bvec, qvec, N)
+            self._g_all = np.concatenate(g_slots)
+            self._h_all = np.concatenate(h_slots)
         return self._struct
 
     def solve(self, mean: np.ndarray, cov: np.ndarray) -> UnionSolution:
         """The exact worst-case probability of the union at one step (see :func:`union_sdp`)."""
+        self.last_law = None
         if self._fallback:
             return union_sdp(mean, cov, self.obstacles, tol=self.tol)
-        import clarabel
-
         mean = np.asarray(mean, dtype=float)
-        cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
+        cov = np.asarray(cov, dtype=float)
+        cov = 0.5 * (cov + cov.T)
         n, k, V = self.n, self.k, self.V
-        for _, _, Rk, bk in self._kept:
-            if np.all(Rk @ mean <= bk):
-                return self._trivial(1.0, "inside")
+        if self._inside_rows is None:  # every kept row stacked, for one product per step
+            self._inside_rows = np.vstack([Rk for _, _, Rk, _ in self._kept])
+            self._inside_b = np.concatenate([bk for _, _, _, bk in self._kept])
+            self._inside_starts = np.cumsum((0,) + self._nf[:-1])
+            self._RV_all = np.vstack(self._RV)
+            self._row_obstacle = np.repeat(np.arange(len(self._nf)), self._nf)
+            self._RV_nrm2 = np.einsum("fk,fk->f", self._RV_all, self._RV_all)
+        viol = self._inside_rows @ mean - self._inside_b
+        if np.any(np.maximum.reduceat(viol, self._inside_starts) <= 0.0):
+            return self._trivial(1.0, "inside")
         ybar = V.T @ mean
         cy = V.T @ cov @ V
         cy = 0.5 * (cy + cy.T)
@@ -802,23 +815,29 @@ class PreparedUnionSDP:
             cy = cy + _JITTER * tr * np.eye(k)
         L = np.linalg.cholesky(cy)
         perm, template, g_slots, h_slots, bvec, qvec, N = self._solver_parts()
+        # Faces in whitened coordinates, all obstacles at once: unit rows G and offsets h.
+        Gt = self._RV_all @ L
+        scale = np.sqrt(np.einsum("fk,fk->f", Gt, Gt))
         vv = template.copy()
-        scales = []
-        for (_, _, Rk, bk), RV, gs, hs in zip(self._kept, self._RV, g_slots, h_slots, strict=True):
-            Gt = RV @ L
-            scale = np.linalg.norm(Gt, axis=1)
-            vv[gs] = (-(Gt / scale[:, None]) / np.sqrt(2.0)).ravel()
-            vv[hs] = (bk - Rk @ mean) / scale
-            scales.append(scale)
-        self._A.data[:] = vv[perm]
-        sol = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings).solve()
+        vv[self._g_all] = (-(Gt / scale[:, None]) / np.sqrt(2.0)).ravel()
+        vv[self._h_all] = (-viol) / scale
+        data = vv[perm]
+        if self._solver is None:
+            import clarabel
+
+            self._A.data[:] = data
+            self._solver = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings)
+        else:  # the same sparsity pattern: new values, the KKT structure kept
+            self._solver.update(A=data)
+        sol = self._solver.solve()
         x = np.asarray(sol.x)
         m1 = k + 1
         Mz = _smat(x[:N], m1)
+        self.last_law = self._law(np.asarray(sol.z), N, ybar, L)
         tau_full = [np.zeros(c) for c in self.row_counts]
         t0 = N
-        for (i, rows, _, _), F, scale in zip(self._kept, self._nf, scales, strict=True):
-            tau_full[i][rows] = x[t0:t0 + F] / scale
+        for (i, rows, _, _), F in zip(self._kept, self._nf, strict=True):
+            tau_full[i][rows] = x[t0:t0 + F] / scale[t0 - N:t0 - N + F]
             t0 += F
         Tm = np.zeros((k + 1, n + 1))
         Linv = np.linalg.inv(L)
@@ -829,6 +848,40 @@ class PreparedUnionSDP:
         return UnionSolution(value=float(min(max(float(sol.obj_val), 0.0), 1.0)), M=0.5 * (M + M.T),
                              tau=tuple(tau_full), status=str(sol.status), dim=k,
                              solve_time=float(sol.solve_time))
+
+    def _law(self, z: np.ndarray, N: int, ybar: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The worst-case law read off the SDP's dual (:mod:`ofdr.risk.lower`): for each obstacle
+        the barycentre of its mass, in ``y = V^T xi`` coordinates (moved inside the obstacle if the
+        solver left it outside by its tolerance; dropped if that fails), and the mass."""
+        k = self.k
+        nk = len(self._kept)
+        # Obstacle j's dual matrix Z_j is cone j + 1; in svec order its (k, k) entry is the last and
+        # its (a, k) entries (a < k) are at off + a, scaled by sqrt 2.
+        off = k * (k + 1) // 2
+        zc = z[N:N * (nk + 1)].reshape(nk, N)
+        mass = zc[:, N - 1].copy()
+        use = mass > 1e-8  # smaller masses add nothing to a bound (and their barycentres are noise)
+        mass[~use] = 0.0
+        w = np.where(use, mass, 1.0)
+        pts = ybar + ((zc[:, off:off + k] / np.sqrt(2.0)) / w[:, None]) @ L.T
+        # Points the solver left outside by its tolerance: moved across each violated face, all
+        # obstacles at once (a few rounds for faces that are not orthogonal), then checked.
+        RVa, ba, rows_of = self._RV_all, self._inside_b, self._row_obstacle
+        eps = 1e-12 * (1.0 + np.abs(ba))
+        for _ in range(4):
+            viol = np.einsum("fk,fk->f", RVa, pts[rows_of]) - ba
+            bad = (viol > 0.0) & use[rows_of]
+            if not bad.any():
+                break
+            step = np.where(bad, (viol + eps) / self._RV_nrm2, 0.0)
+            delta = np.zeros_like(pts)
+            np.add.at(delta, rows_of, -step[:, None] * RVa)
+            pts += delta
+        else:
+            viol = np.einsum("fk,fk->f", RVa, pts[rows_of]) - ba
+        outside = np.maximum.reduceat(viol, self._inside_starts) > 0.0
+        mass[outside] = 0.0
+        return pts, mass
 
     def _trivial(self, value: float, status: str) -> UnionSolution:
         M = np.zeros((self.n + 1, self.n + 1))
@@ -1486,15 +1539,15 @@ def certified_quadratic(solution: UnionSolution, obstacles: Sequence[ObstacleLik
     """
     M = 0.5 * (solution.M + solution.M.T)
     n1 = M.shape[0]
-    deficit = max(0.0, -float(np.linalg.eigvalsh(M)[0]))
-    for (R, b), tau in zip(obstacles, solution.tau, strict=True):
-        # M - e eᵀ + Σ_j τ_j [[0, r_j/2], [r_jᵀ/2, -b_j]] = M - e eᵀ + [[0, g/2], [gᵀ/2, -τ·b]], g = Rᵀτ.
+    # M itself and, per obstacle, M - e eᵀ + Σ_j τ_j [[0, r_j/2], [r_jᵀ/2, -b_j]]
+    # = M - e eᵀ + [[0, g/2], [gᵀ/2, -τ·b]] with g = Rᵀτ: their smallest eigenvalues in one call.
+    C = np.repeat(M[None], 1 + len(obstacles), axis=0)
+    for i, ((R, b), tau) in enumerate(zip(obstacles, solution.tau, strict=True)):
         g = np.asarray(R, float).T @ tau
-        C = M.copy()
-        C[:-1, -1] += 0.5 * g
-        C[-1, :-1] += 0.5 * g
-        C[-1, -1] -= 1.0 + float(np.asarray(b, float) @ tau)
-        deficit = max(deficit, -float(np.linalg.eigvalsh(C)[0]))
+        C[i + 1, :-1, -1] += 0.5 * g
+        C[i + 1, -1, :-1] += 0.5 * g
+        C[i + 1, -1, -1] -= 1.0 + float(np.asarray(b, float) @ tau)
+    deficit = max(0.0, -float(np.linalg.eigvalsh(C)[:, 0].min()))
     return M + (deficit * (1.0 + 1e-9) + 1e-15) * np.eye(n1)
 
 
