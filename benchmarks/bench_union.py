@@ -4,8 +4,9 @@ Run:  python benchmarks/bench_union.py [--repeats 5] [--iterations 3000]
 
 Both planners run on the paper scenario with seeds 0..repeats-1, interleaved (machine load hits
 both alike). Printed per seed: planning time of each, their ratio, and for the union planner the
-number of exact SDPs solved, their total time, and the beliefs decided by an earlier SDP's
-quadratic (a certificate, no new solve). The issue's budget is a ratio of medians <= 3.
+number of exact SDPs solved, their total time, the beliefs decided by an earlier SDP's
+quadratic (a certificate, no new solve) and those refused by an earlier SDP's worst-case law (a
+lower bound above alpha, no new solve). The issue's budget is a ratio of medians <= 2.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def main() -> None:
     print(f"# ofdr {ofdr.__version__}, python {platform.python_version()}, {args.scenario}, "
           f"{args.iterations} iterations")
     print(f"{'seed':>4s} {'union s':>8s} {'per-obs s':>9s} {'ratio':>6s} {'SDPs':>5s} {'SDP s':>6s} "
-          f"{'ms/SDP':>7s} {'certified':>9s} {'goal':>5s} {'cost m':>7s}")
+          f"{'ms/SDP':>7s} {'certified':>9s} {'refuted':>7s} {'goal':>5s} {'cost m':>7s}")
     tu, tp = [], []
     for seed in range(args.repeats):
         u = ofdr.plan(sc, iterations=args.iterations, seed=seed)
@@ -40,6 +41,7 @@ def main() -> None:
         per = 1e3 * st["sdp_seconds"] / max(st["sdp_solves"], 1)
         print(f"{seed:4d} {u.planning_s:8.2f} {p.planning_s:9.2f} {u.planning_s / p.planning_s:6.2f} "
               f"{st['sdp_solves']:5d} {st['sdp_seconds']:6.2f} {per:7.2f} {st['certified']:9d} "
+              f"{st.get('refuted', 0):7d} "
               f"{'yes' if u.goal_reached else 'no':>5s} {u.path.cost if u.path else float('nan'):7.3f}")
     print(f"median: union {statistics.median(tu):.2f} s, per-obstacle {statistics.median(tp):.2f} s, "
           f"ratio of medians {statistics.median(tu) / statistics.median(tp):.2f}")
@@ -57,8 +59,8 @@ def sdp_values(sc: ofdr.Scenario, iterations: int) -> None:
     solver, values = pl.checker._union_sdp, []
     solve = solver.solve
 
-    def recording(mean, cov):
-        sol = solve(mean, cov)
+    def recording(mean, cov, alpha=None):
+        sol = solve(mean, cov)  # solved to the end (not stopped at the decision): the exact value
         values.append(sol.value)
         return sol
 

@@ -87,11 +87,13 @@ def test_law_bound_python_twin_agrees():
     assert fast == pytest.approx(slow, rel=1e-12)
 
 
-def test_law_refusals_do_not_change_decisions(paper):
-    """Refusing by an earlier SDP's law only saves solves: the same tree as solving every time."""
+def test_law_refusals_and_early_stops_do_not_change_decisions(paper):
+    """Refusing by an earlier SDP's law and stopping an SDP once its iterate proves the decision
+    only save work: the same tree as solving every open belief's SDP to the end."""
     a = Planner(paper, PlannerOptions(seed=2))
     b = Planner(paper, PlannerOptions(seed=2))
     b.checker._laws = None  # never refuse by a law
+    b.checker.early = False  # every SDP solved to the end
     a.run(termination=IterationLimit(400))
     b.run(termination=IterationLimit(400))
     assert a.checker.refuted > 0 and b.checker.refuted == 0
@@ -100,3 +102,31 @@ def test_law_refusals_do_not_change_decisions(paper):
     assert n == b.tree.n > 50
     np.testing.assert_array_equal(a.tree.parent[:n], b.tree.parent[:n])
     np.testing.assert_array_equal(a.tree.means[:n], b.tree.means[:n])
+
+
+def test_early_decisions_are_proved_and_agree_with_the_exact_sdp():
+    """solve(..., alpha) stops when the iterates decide; each early decision carries its proof
+    (a certificate with bound <= alpha, or a law of mass > alpha) and agrees with the full solve."""
+    obs = _boxes()
+    early, full = PreparedUnionSDP(obs, 2), PreparedUnionSDP(obs, 2)
+    rng = np.random.default_rng(4)
+    alpha = 0.05
+    seen = set()
+    for _ in range(120):
+        mean = np.array([-0.3, 0.55]) + rng.normal(0, 0.1, 2)
+        A = rng.normal(0, 1, (2, 2))
+        cov = 0.045**2 * (A @ A.T + 0.3 * np.eye(2))
+        exact = full.solve(mean, cov)
+        if exact.status not in ("Solved", "AlmostSolved") or exact.value >= 1.0:
+            continue
+        sol = early.solve(mean, cov, alpha)
+        seen.add(sol.status)
+        assert (sol.value <= alpha) == (exact.value <= alpha), (sol.status, sol.value, exact.value)
+        Om = np.block([[cov + np.outer(mean, mean), mean[:, None]], [mean[None, :], np.ones((1, 1))]])
+        bound = float(np.trace(sol.M @ Om))
+        assert bound >= exact.value - 1e-7  # sol.M is a valid certificate
+        if sol.status == "Certified":
+            assert bound <= alpha + 1e-12 and sol.value >= exact.value - 1e-9
+        if sol.status == "Refuted":
+            assert alpha < sol.value <= exact.value + 1e-8
+    assert {"Certified", "Refuted"} <= seen

@@ -230,6 +230,7 @@ class RiskChecker:
         self.sdp_seconds = 0.0
         self.certified = 0
         self.refuted = 0  # beliefs refused by an earlier SDP's worst-case law (ofdr.risk.lower)
+        self.early = True  # SDPs stop once their iterates prove the decision (PreparedUnionSDP.solve)
         self.allocation, self.bound = allocation, bound
         self.faces = FaceStatistics(model, store)
         n_obs = model.n_obstacles
@@ -651,14 +652,20 @@ class RiskChecker:
                     self.refuted += 1
                     return False, min(lb, 1.0), M_SINGLE
             t0 = time.perf_counter()
-            sol = sdp.solve(mean, cov)
+            sol = sdp.solve(mean, cov, self.alpha if self.early else None)  # stops once proved
             self.sdp_seconds += time.perf_counter() - t0
             self.sdp_solves += 1
+            if laws is not None and sdp.last_law is not None:
+                laws.add(*sdp.last_law)
+            if sol.status == "Certified":  # an upper bound <= alpha (sol.M is a certificate)
+                self.certificates.add(sol.M)
+                return True, sol.value, M_CERTIFICATE
+            if sol.status == "Refuted":  # a law with the step's moments: a lower bound > alpha
+                self.certificates.add(sol.M)
+                return False, sol.value, M_SINGLE
             if sol.status not in ("Solved", "AlmostSolved"):
                 return False, min(b, 1.0), M_CHEAP  # refused, conservatively
             self.certificates.add(certified_quadratic(sol, self._union_sdp_obstacles))
-            if laws is not None and sdp.last_law is not None:
-                laws.add(*sdp.last_law)
             return sol.value <= self.alpha, sol.value, M_SDP
 
         def decide_culled(mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float, int]:

@@ -719,6 +719,12 @@ def union_sdp(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[ObstacleLik
     return sol
 
 
+#: :meth:`PreparedUnionSDP.solve` with ``alpha``: the iterates decide once both objectives are
+#: this far (relative) on one side of alpha and both residuals are below :data:`EARLY_RESIDUAL`.
+EARLY_MARGIN = 0.002
+EARLY_RESIDUAL = 1e-3
+
+
 class PreparedUnionSDP:
     """:func:`union_sdp` for many steps against the same obstacles (the planner's exact decisions).
 
@@ -786,8 +792,19 @@ class PreparedUnionSDP:
             self._h_all = np.concatenate(h_slots)
         return self._struct
 
-    def solve(self, mean: np.ndarray, cov: np.ndarray) -> UnionSolution:
-        """The exact worst-case probability of the union at one step (see :func:`union_sdp`)."""
+    def solve(self, mean: np.ndarray, cov: np.ndarray, alpha: float | None = None) -> UnionSolution:
+        """The exact worst-case probability of the union at one step (see :func:`union_sdp`).
+
+        With ``alpha``, only the decision ``U <= alpha`` is wanted: the interior-point method
+        stops once its iterates lie clearly on one side of ``alpha`` (:data:`EARLY_MARGIN`), and
+        the decision is then proved from the iterate alone: status ``"Certified"`` — the iterate's
+        quadratic shifted by its eigenvalue deficit (in whitened coordinates) is a certificate
+        with ``tr(M Omega) = value <= alpha``; ``"Refuted"`` — the iterate's dual names point
+        masses inside the obstacles whose re-scaled law has exactly the step's moments and mass
+        ``value > alpha`` (:mod:`ofdr.risk.lower`). ``M`` is a valid certificate in both cases.
+        If neither proof holds the solve continues to the end (the exact value, as without
+        ``alpha``).
+        """
         self.last_law = None
         if self._fallback:
             return union_sdp(mean, cov, self.obstacles, tol=self.tol)
@@ -829,9 +846,15 @@ class PreparedUnionSDP:
             self._solver = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings)
         else:  # the same sparsity pattern: new values, the KKT structure kept
             self._solver.update(A=data)
-        sol = self._solver.solve()
-        x = np.asarray(sol.x)
         m1 = k + 1
+        sol = None
+        if alpha is not None:
+            early, sol = self._early(alpha, N, ybar, cy, L, Gt / scale[:, None], -viol / scale)
+            if early is not None:
+                return early
+        if sol is None:
+            sol = self._solver.solve()
+        x = np.asarray(sol.x)
         Mz = _smat(x[:N], m1)
         self.last_law = self._law(np.asarray(sol.z), N, ybar, L)
         tau_full = [np.zeros(c) for c in self.row_counts]
@@ -848,6 +871,74 @@ class PreparedUnionSDP:
         return UnionSolution(value=float(min(max(float(sol.obj_val), 0.0), 1.0)), M=0.5 * (M + M.T),
                              tau=tuple(tau_full), status=str(sol.status), dim=k,
                              solve_time=float(sol.solve_time))
+
+    def _to_original(self, Mz: np.ndarray, ybar: np.ndarray, L: np.ndarray) -> np.ndarray:
+        """The quadratic ``[z;1]^T Mz [z;1]`` with ``z = L^{-1}(V^T xi - ybar)`` as a matrix in ``xi``."""
+        n, k = self.n, self.k
+        Tm = np.zeros((k + 1, n + 1))
+        Linv = np.linalg.inv(L)
+        Tm[:k, :n] = Linv @ self.V.T
+        Tm[:k, n] = -Linv @ ybar
+        Tm[k, n] = 1.0
+        M = Tm.T @ Mz @ Tm
+        return 0.5 * (M + M.T)
+
+    def _early(self, alpha: float, N: int, ybar: np.ndarray, cy: np.ndarray, L: np.ndarray,
+               G: np.ndarray, h: np.ndarray) -> tuple[UnionSolution | None, Any]:
+        """Solve until the iterates decide ``U <= alpha`` and prove the decision (see :meth:`solve`).
+
+        Returns ``(decided, None)``; or ``(None, sol)`` when the solver ended by itself (``sol`` its
+        solution); or ``(None, None)`` when neither proof holds (the caller solves again)."""
+        from ofdr.risk.lower import law_bound
+
+        lo, hi = alpha * (1.0 - EARLY_MARGIN), alpha * (1.0 + EARLY_MARGIN)
+
+        def decided(info: Any) -> bool:
+            if info.iterations < 2 or info.res_primal > EARLY_RESIDUAL or info.res_dual > EARLY_RESIDUAL:
+                return False
+            cp, cd = info.cost_primal, info.cost_dual
+            return max(cp, cd) < lo or min(cp, cd) > hi
+
+        solver = self._solver
+        solver.set_termination_callback(decided)
+        try:
+            sol = solver.solve()
+        finally:
+            solver.unset_termination_callback()
+        if str(sol.status) != "CallbackTerminated":
+            return None, sol  # ended by itself (solved, or failed)
+        k = self.k
+        m1 = k + 1
+        x = np.asarray(sol.x)
+        Mz = _smat(x[:N], m1)
+        tau = np.maximum(x[N:], 0.0)
+        # Certificate: q(z) >= 0 and q >= 1 on every obstacle hold exactly after adding c I, c the
+        # largest eigenvalue deficit of Mz and of Mz - e e^T + sum_j tau_j [[0, g_j/2], [g_j^T/2, -h_j]]
+        # (whitened unit rows g_j, offsets h_j: the SDP's own data at this step).
+        nk = len(self._kept)
+        C = np.repeat(Mz[None], nk + 1, axis=0)
+        g = np.zeros((nk, k))
+        np.add.at(g, self._row_obstacle, tau[:, None] * G)
+        th = np.zeros(nk)
+        np.add.at(th, self._row_obstacle, tau * h)
+        C[1:, :k, k] += 0.5 * g
+        C[1:, k, :k] += 0.5 * g
+        C[1:, k, k] -= 1.0 + th
+        deficit = max(0.0, -float(np.linalg.eigvalsh(C)[:, 0].min()))
+        Mc = Mz + (deficit * (1.0 + 1e-9) + 1e-15) * np.eye(m1)
+        M = self._to_original(Mc, ybar, L)
+        upper = float(np.trace(Mc))  # tr(Mc Omega_z) with Omega_z = I here (<= it with a jitter)
+        self.last_law = pts, mass = self._law(np.asarray(sol.z), N, ybar, L)
+        tau_full = tuple(np.zeros(c) for c in self.row_counts)
+        if upper <= alpha:
+            return UnionSolution(value=upper, M=M, tau=tau_full, status="Certified", dim=k,
+                                 solve_time=float(sol.solve_time)), None
+        lower = float(law_bound(pts[None], mass[None], 1, 0, ybar, cy, alpha))
+        if lower > alpha:
+            return UnionSolution(value=min(lower, 1.0), M=M, tau=tau_full, status="Refuted", dim=k,
+                                 solve_time=float(sol.solve_time)), None
+        self.last_law = None
+        return None, None
 
     def _law(self, z: np.ndarray, N: int, ybar: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The worst-case law read off the SDP's dual (:mod:`ofdr.risk.lower`): for each obstacle
