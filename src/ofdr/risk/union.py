@@ -771,7 +771,7 @@ class PreparedUnionSDP:
         self._RV = [Rk @ self.V for _, _, Rk, _ in self._kept]
         self._nf = tuple(len(rows) for _, rows, _, _ in self._kept)
         self._A: Any = None
-        self._solver: Any = None  # built at the first solve, then updated in place (same pattern)
+        self._solver: Any = None  # the last step's solver
         self._inside_rows: np.ndarray | None = None
 
     def _solver_parts(self) -> tuple:
@@ -788,8 +788,6 @@ class PreparedUnionSDP:
                 self._cones.append(clarabel.NonnegativeConeT(T))
             self._settings = _settings(self.tol)
             self._struct = (perm, template, g_slots, h_slots, bvec, qvec, N)
-            self._g_all = np.concatenate(g_slots)
-            self._h_all = np.concatenate(h_slots)
         return self._struct
 
     def solve(self, mean: np.ndarray, cov: np.ndarray, alpha: float | None = None) -> UnionSolution:
@@ -812,16 +810,16 @@ class PreparedUnionSDP:
         cov = np.asarray(cov, dtype=float)
         cov = 0.5 * (cov + cov.T)
         n, k, V = self.n, self.k, self.V
-        if self._inside_rows is None:  # every kept row stacked, for one product per step
+        if self._inside_rows is None:  # every kept row stacked (for _law)
             self._inside_rows = np.vstack([Rk for _, _, Rk, _ in self._kept])
             self._inside_b = np.concatenate([bk for _, _, _, bk in self._kept])
             self._inside_starts = np.cumsum((0,) + self._nf[:-1])
             self._RV_all = np.vstack(self._RV)
             self._row_obstacle = np.repeat(np.arange(len(self._nf)), self._nf)
             self._RV_nrm2 = np.einsum("fk,fk->f", self._RV_all, self._RV_all)
-        viol = self._inside_rows @ mean - self._inside_b
-        if np.any(np.maximum.reduceat(viol, self._inside_starts) <= 0.0):
-            return self._trivial(1.0, "inside")
+        for _, _, Rk, bk in self._kept:
+            if np.all(Rk @ mean <= bk):
+                return self._trivial(1.0, "inside")
         ybar = V.T @ mean
         cy = V.T @ cov @ V
         cy = 0.5 * (cy + cy.T)
@@ -832,27 +830,36 @@ class PreparedUnionSDP:
             cy = cy + _JITTER * tr * np.eye(k)
         L = np.linalg.cholesky(cy)
         perm, template, g_slots, h_slots, bvec, qvec, N = self._solver_parts()
-        # Faces in whitened coordinates, all obstacles at once: unit rows G and offsets h.
-        Gt = self._RV_all @ L
-        scale = np.sqrt(np.einsum("fk,fk->f", Gt, Gt))
+        # Faces in whitened coordinates: unit rows G and offsets h (obstacle by obstacle, the
+        # arithmetic of union_sdp, so that both give the same values to the last digit).
         vv = template.copy()
-        vv[self._g_all] = (-(Gt / scale[:, None]) / np.sqrt(2.0)).ravel()
-        vv[self._h_all] = (-viol) / scale
-        data = vv[perm]
-        if self._solver is None:
-            import clarabel
+        Gs, hs_, scales = [], [], []
+        for (_, _, Rk, bk), RV, gs, hs in zip(self._kept, self._RV, g_slots, h_slots, strict=True):
+            Gt = RV @ L
+            sc = np.linalg.norm(Gt, axis=1)
+            G1, h1 = Gt / sc[:, None], (bk - Rk @ mean) / sc
+            vv[gs] = (-G1 / np.sqrt(2.0)).ravel()
+            vv[hs] = h1
+            Gs.append(G1)
+            hs_.append(h1)
+            scales.append(sc)
+        scale = np.concatenate(scales)
+        self._A.data[:] = vv[perm]
+        import clarabel
 
-            self._A.data[:] = data
-            self._solver = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings)
-        else:  # the same sparsity pattern: new values, the KKT structure kept
-            self._solver.update(A=data)
+        # A new solver each step: Clarabel's update() would keep the first step's equilibration,
+        # so values would differ from union_sdp's in the last digits (and M, not unique, by more).
+        self._solver = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings)
         m1 = k + 1
         sol = None
         if alpha is not None:
-            early, sol = self._early(alpha, N, ybar, cy, L, Gt / scale[:, None], -viol / scale)
+            early, sol = self._early(alpha, N, ybar, cy, L, np.vstack(Gs), np.concatenate(hs_))
             if early is not None:
                 return early
         if sol is None:
+            if alpha is not None:  # stopped without a proof: solved again, from scratch, to the end
+                self._solver = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones,
+                                                      self._settings)
             sol = self._solver.solve()
         x = np.asarray(sol.x)
         Mz = _smat(x[:N], m1)
