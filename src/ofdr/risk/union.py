@@ -719,6 +719,12 @@ def union_sdp(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[ObstacleLik
     return sol
 
 
+#: :meth:`PreparedUnionSDP.solve` with ``alpha``: the iterates decide once both objectives are
+#: this far (relative) on one side of alpha and both residuals are below :data:`EARLY_RESIDUAL`.
+EARLY_MARGIN = 0.002
+EARLY_RESIDUAL = 1e-3
+
+
 class PreparedUnionSDP:
     """:func:`union_sdp` for many steps against the same obstacles (the planner's exact decisions).
 
@@ -754,6 +760,8 @@ class PreparedUnionSDP:
         self._whole = any(len(rows) == 0 for _, rows, _, _ in kept)
         self._kept = [item for item in kept if len(item[1])]
         self._fallback = self._whole or not self._kept
+        #: The last solve's worst-case law ``(points (m, k), masses (m,))`` (:meth:`_law`), or None.
+        self.last_law: tuple[np.ndarray, np.ndarray] | None = None
         if self._fallback:  # degenerate obstacle sets: the general path handles them
             return
         allrows = np.vstack([Rk / np.linalg.norm(Rk, axis=1, keepdims=True) for _, _, Rk, _ in self._kept])
@@ -763,6 +771,8 @@ class PreparedUnionSDP:
         self._RV = [Rk @ self.V for _, _, Rk, _ in self._kept]
         self._nf = tuple(len(rows) for _, rows, _, _ in self._kept)
         self._A: Any = None
+        self._solver: Any = None  # the last step's solver
+        self._inside_rows: np.ndarray | None = None
 
     def _solver_parts(self) -> tuple:
         if self._A is None:
@@ -780,15 +790,33 @@ class PreparedUnionSDP:
             self._struct = (perm, template, g_slots, h_slots, bvec, qvec, N)
         return self._struct
 
-    def solve(self, mean: np.ndarray, cov: np.ndarray) -> UnionSolution:
-        """The exact worst-case probability of the union at one step (see :func:`union_sdp`)."""
+    def solve(self, mean: np.ndarray, cov: np.ndarray, alpha: float | None = None) -> UnionSolution:
+        """The exact worst-case probability of the union at one step (see :func:`union_sdp`).
+
+        With ``alpha``, only the decision ``U <= alpha`` is wanted: the interior-point method
+        stops once its iterates lie clearly on one side of ``alpha`` (:data:`EARLY_MARGIN`), and
+        the decision is then proved from the iterate alone: status ``"Certified"`` — the iterate's
+        quadratic shifted by its eigenvalue deficit (in whitened coordinates) is a certificate
+        with ``tr(M Omega) = value <= alpha``; ``"Refuted"`` — the iterate's dual names point
+        masses inside the obstacles whose re-scaled law has exactly the step's moments and mass
+        ``value > alpha`` (:mod:`ofdr.risk.lower`). ``M`` is a valid certificate in both cases.
+        If neither proof holds the solve continues to the end (the exact value, as without
+        ``alpha``).
+        """
+        self.last_law = None
         if self._fallback:
             return union_sdp(mean, cov, self.obstacles, tol=self.tol)
-        import clarabel
-
         mean = np.asarray(mean, dtype=float)
-        cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
+        cov = np.asarray(cov, dtype=float)
+        cov = 0.5 * (cov + cov.T)
         n, k, V = self.n, self.k, self.V
+        if self._inside_rows is None:  # every kept row stacked (for _law)
+            self._inside_rows = np.vstack([Rk for _, _, Rk, _ in self._kept])
+            self._inside_b = np.concatenate([bk for _, _, _, bk in self._kept])
+            self._inside_starts = np.cumsum((0,) + self._nf[:-1])
+            self._RV_all = np.vstack(self._RV)
+            self._row_obstacle = np.repeat(np.arange(len(self._nf)), self._nf)
+            self._RV_nrm2 = np.einsum("fk,fk->f", self._RV_all, self._RV_all)
         for _, _, Rk, bk in self._kept:
             if np.all(Rk @ mean <= bk):
                 return self._trivial(1.0, "inside")
@@ -802,23 +830,44 @@ class PreparedUnionSDP:
             cy = cy + _JITTER * tr * np.eye(k)
         L = np.linalg.cholesky(cy)
         perm, template, g_slots, h_slots, bvec, qvec, N = self._solver_parts()
+        # Faces in whitened coordinates: unit rows G and offsets h (obstacle by obstacle, the
+        # arithmetic of union_sdp, so that both give the same values to the last digit).
         vv = template.copy()
-        scales = []
+        Gs, hs_, scales = [], [], []
         for (_, _, Rk, bk), RV, gs, hs in zip(self._kept, self._RV, g_slots, h_slots, strict=True):
             Gt = RV @ L
-            scale = np.linalg.norm(Gt, axis=1)
-            vv[gs] = (-(Gt / scale[:, None]) / np.sqrt(2.0)).ravel()
-            vv[hs] = (bk - Rk @ mean) / scale
-            scales.append(scale)
+            sc = np.linalg.norm(Gt, axis=1)
+            G1, h1 = Gt / sc[:, None], (bk - Rk @ mean) / sc
+            vv[gs] = (-G1 / np.sqrt(2.0)).ravel()
+            vv[hs] = h1
+            Gs.append(G1)
+            hs_.append(h1)
+            scales.append(sc)
+        scale = np.concatenate(scales)
         self._A.data[:] = vv[perm]
-        sol = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings).solve()
-        x = np.asarray(sol.x)
+        import clarabel
+
+        # A new solver each step: Clarabel's update() would keep the first step's equilibration,
+        # so values would differ from union_sdp's in the last digits (and M, not unique, by more).
+        self._solver = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings)
         m1 = k + 1
+        sol = None
+        if alpha is not None:
+            early, sol = self._early(alpha, N, ybar, cy, L, np.vstack(Gs), np.concatenate(hs_))
+            if early is not None:
+                return early
+        if sol is None:
+            if alpha is not None:  # stopped without a proof: solved again, from scratch, to the end
+                self._solver = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones,
+                                                      self._settings)
+            sol = self._solver.solve()
+        x = np.asarray(sol.x)
         Mz = _smat(x[:N], m1)
+        self.last_law = self._law(np.asarray(sol.z), N, ybar, L)
         tau_full = [np.zeros(c) for c in self.row_counts]
         t0 = N
-        for (i, rows, _, _), F, scale in zip(self._kept, self._nf, scales, strict=True):
-            tau_full[i][rows] = x[t0:t0 + F] / scale
+        for (i, rows, _, _), F in zip(self._kept, self._nf, strict=True):
+            tau_full[i][rows] = x[t0:t0 + F] / scale[t0 - N:t0 - N + F]
             t0 += F
         Tm = np.zeros((k + 1, n + 1))
         Linv = np.linalg.inv(L)
@@ -829,6 +878,108 @@ class PreparedUnionSDP:
         return UnionSolution(value=float(min(max(float(sol.obj_val), 0.0), 1.0)), M=0.5 * (M + M.T),
                              tau=tuple(tau_full), status=str(sol.status), dim=k,
                              solve_time=float(sol.solve_time))
+
+    def _to_original(self, Mz: np.ndarray, ybar: np.ndarray, L: np.ndarray) -> np.ndarray:
+        """The quadratic ``[z;1]^T Mz [z;1]`` with ``z = L^{-1}(V^T xi - ybar)`` as a matrix in ``xi``."""
+        n, k = self.n, self.k
+        Tm = np.zeros((k + 1, n + 1))
+        Linv = np.linalg.inv(L)
+        Tm[:k, :n] = Linv @ self.V.T
+        Tm[:k, n] = -Linv @ ybar
+        Tm[k, n] = 1.0
+        M = Tm.T @ Mz @ Tm
+        return 0.5 * (M + M.T)
+
+    def _early(self, alpha: float, N: int, ybar: np.ndarray, cy: np.ndarray, L: np.ndarray,
+               G: np.ndarray, h: np.ndarray) -> tuple[UnionSolution | None, Any]:
+        """Solve until the iterates decide ``U <= alpha`` and prove the decision (see :meth:`solve`).
+
+        Returns ``(decided, None)``; or ``(None, sol)`` when the solver ended by itself (``sol`` its
+        solution); or ``(None, None)`` when neither proof holds (the caller solves again)."""
+        from ofdr.risk.lower import law_bound
+
+        lo, hi = alpha * (1.0 - EARLY_MARGIN), alpha * (1.0 + EARLY_MARGIN)
+
+        def decided(info: Any) -> bool:
+            if info.iterations < 2 or info.res_primal > EARLY_RESIDUAL or info.res_dual > EARLY_RESIDUAL:
+                return False
+            cp, cd = info.cost_primal, info.cost_dual
+            return max(cp, cd) < lo or min(cp, cd) > hi
+
+        solver = self._solver
+        solver.set_termination_callback(decided)
+        try:
+            sol = solver.solve()
+        finally:
+            solver.unset_termination_callback()
+        if str(sol.status) != "CallbackTerminated":
+            return None, sol  # ended by itself (solved, or failed)
+        k = self.k
+        m1 = k + 1
+        x = np.asarray(sol.x)
+        Mz = _smat(x[:N], m1)
+        tau = np.maximum(x[N:], 0.0)
+        # Certificate: q(z) >= 0 and q >= 1 on every obstacle hold exactly after adding c I, c the
+        # largest eigenvalue deficit of Mz and of Mz - e e^T + sum_j tau_j [[0, g_j/2], [g_j^T/2, -h_j]]
+        # (whitened unit rows g_j, offsets h_j: the SDP's own data at this step).
+        nk = len(self._kept)
+        C = np.repeat(Mz[None], nk + 1, axis=0)
+        g = np.zeros((nk, k))
+        np.add.at(g, self._row_obstacle, tau[:, None] * G)
+        th = np.zeros(nk)
+        np.add.at(th, self._row_obstacle, tau * h)
+        C[1:, :k, k] += 0.5 * g
+        C[1:, k, :k] += 0.5 * g
+        C[1:, k, k] -= 1.0 + th
+        deficit = max(0.0, -float(np.linalg.eigvalsh(C)[:, 0].min()))
+        Mc = Mz + (deficit * (1.0 + 1e-9) + 1e-15) * np.eye(m1)
+        M = self._to_original(Mc, ybar, L)
+        upper = float(np.trace(Mc))  # tr(Mc Omega_z) with Omega_z = I here (<= it with a jitter)
+        self.last_law = pts, mass = self._law(np.asarray(sol.z), N, ybar, L)
+        tau_full = tuple(np.zeros(c) for c in self.row_counts)
+        if upper <= alpha:
+            return UnionSolution(value=upper, M=M, tau=tau_full, status="Certified", dim=k,
+                                 solve_time=float(sol.solve_time)), None
+        lower = float(law_bound(pts[None], mass[None], 1, 0, ybar, cy, alpha))
+        if lower > alpha:
+            return UnionSolution(value=min(lower, 1.0), M=M, tau=tau_full, status="Refuted", dim=k,
+                                 solve_time=float(sol.solve_time)), None
+        self.last_law = None
+        return None, None
+
+    def _law(self, z: np.ndarray, N: int, ybar: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The worst-case law read off the SDP's dual (:mod:`ofdr.risk.lower`): for each obstacle
+        the barycentre of its mass, in ``y = V^T xi`` coordinates (moved inside the obstacle if the
+        solver left it outside by its tolerance; dropped if that fails), and the mass."""
+        k = self.k
+        nk = len(self._kept)
+        # Obstacle j's dual matrix Z_j is cone j + 1; in svec order its (k, k) entry is the last and
+        # its (a, k) entries (a < k) are at off + a, scaled by sqrt 2.
+        off = k * (k + 1) // 2
+        zc = z[N:N * (nk + 1)].reshape(nk, N)
+        mass = zc[:, N - 1].copy()
+        use = mass > 1e-8  # smaller masses add nothing to a bound (and their barycentres are noise)
+        mass[~use] = 0.0
+        w = np.where(use, mass, 1.0)
+        pts = ybar + ((zc[:, off:off + k] / np.sqrt(2.0)) / w[:, None]) @ L.T
+        # Points the solver left outside by its tolerance: moved across each violated face, all
+        # obstacles at once (a few rounds for faces that are not orthogonal), then checked.
+        RVa, ba, rows_of = self._RV_all, self._inside_b, self._row_obstacle
+        eps = 1e-12 * (1.0 + np.abs(ba))
+        for _ in range(4):
+            viol = np.einsum("fk,fk->f", RVa, pts[rows_of]) - ba
+            bad = (viol > 0.0) & use[rows_of]
+            if not bad.any():
+                break
+            step = np.where(bad, (viol + eps) / self._RV_nrm2, 0.0)
+            delta = np.zeros_like(pts)
+            np.add.at(delta, rows_of, -step[:, None] * RVa)
+            pts += delta
+        else:
+            viol = np.einsum("fk,fk->f", RVa, pts[rows_of]) - ba
+        outside = np.maximum.reduceat(viol, self._inside_starts) > 0.0
+        mass[outside] = 0.0
+        return pts, mass
 
     def _trivial(self, value: float, status: str) -> UnionSolution:
         M = np.zeros((self.n + 1, self.n + 1))
@@ -1486,15 +1637,15 @@ def certified_quadratic(solution: UnionSolution, obstacles: Sequence[ObstacleLik
     """
     M = 0.5 * (solution.M + solution.M.T)
     n1 = M.shape[0]
-    deficit = max(0.0, -float(np.linalg.eigvalsh(M)[0]))
-    for (R, b), tau in zip(obstacles, solution.tau, strict=True):
-        # M - e eᵀ + Σ_j τ_j [[0, r_j/2], [r_jᵀ/2, -b_j]] = M - e eᵀ + [[0, g/2], [gᵀ/2, -τ·b]], g = Rᵀτ.
+    # M itself and, per obstacle, M - e eᵀ + Σ_j τ_j [[0, r_j/2], [r_jᵀ/2, -b_j]]
+    # = M - e eᵀ + [[0, g/2], [gᵀ/2, -τ·b]] with g = Rᵀτ: their smallest eigenvalues in one call.
+    C = np.repeat(M[None], 1 + len(obstacles), axis=0)
+    for i, ((R, b), tau) in enumerate(zip(obstacles, solution.tau, strict=True)):
         g = np.asarray(R, float).T @ tau
-        C = M.copy()
-        C[:-1, -1] += 0.5 * g
-        C[-1, :-1] += 0.5 * g
-        C[-1, -1] -= 1.0 + float(np.asarray(b, float) @ tau)
-        deficit = max(deficit, -float(np.linalg.eigvalsh(C)[0]))
+        C[i + 1, :-1, -1] += 0.5 * g
+        C[i + 1, -1, :-1] += 0.5 * g
+        C[i + 1, -1, -1] -= 1.0 + float(np.asarray(b, float) @ tau)
+    deficit = max(0.0, -float(np.linalg.eigvalsh(C)[:, 0].min()))
     return M + (deficit * (1.0 + 1e-9) + 1e-15) * np.eye(n1)
 
 
