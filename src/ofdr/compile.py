@@ -105,6 +105,14 @@ def _build_checks() -> None:
     sc = ofdr.scenarios.get("paper")
     for mode in ("det", "dr", "cc"):
         _python_plan(sc, mode=mode, iterations=3)
+    # The union's law bounds (ofdr.risk.lower): a plan first calls them after its second SDP.
+    import numpy as np
+
+    from ofdr.risk.lower import LawPool
+
+    pool = LawPool(2, 1)
+    pool.add(np.zeros((1, 2)), np.ones(1))
+    pool.bound(np.zeros(2), np.eye(2), 0.05)
 
 
 def _build_loop(kind: str) -> Callable[[], None]:
