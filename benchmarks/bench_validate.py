@@ -29,7 +29,10 @@ def main() -> None:
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--families", default="gaussian,laplace,student-t,sparse,worst-case")
     args = ap.parse_args()
-    res = ofdr.plan(args.scenario, mode="det", seed=0)
+    try:
+        res = ofdr.plan(args.scenario, mode="det", seed=0)
+    except ofdr.OfdrError as e:
+        ap.error(str(e))
     plan = load_plan(res)
     print(f"# plan: {plan.steps} steps, {plan.n_obstacles} obstacles; {args.samples} rollouts, "
           f"{args.repeats} repeats")
