@@ -154,3 +154,30 @@ def test_ctrl_c_of_a_distributed_sweep_writes_what_finished(tmp_path):
     assert 1 <= len(done) < 32
     assert f"{len(done)} of 32 in" in stdout
     assert (out / "summary.csv").is_file() and (out / "benchmark.db").is_file()
+
+
+def test_ctrl_c_quiets_the_teardown_loggers_before_the_interrupt_unwinds():
+    """The SIGINT handler itself quiets tornado/distributed, so the first ``except`` that sees the
+    KeyboardInterrupt (distributed's ``sync``, which schedules the callback that logs a traceback)
+    already runs with them quiet: quieting them later raced with the event-loop thread."""
+    import logging
+
+    from ofdr.sweep.run import QUIET_AFTER_CTRL_C, _quiet_after_ctrl_c
+
+    loggers = [logging.getLogger(name) for name in QUIET_AFTER_CTRL_C]
+    before = [lg.level for lg in loggers]
+    handler = signal.getsignal(signal.SIGINT)
+    seen = []
+    try:
+        with pytest.raises(KeyboardInterrupt), _quiet_after_ctrl_c():
+            assert all(lg.level <= logging.ERROR for lg in loggers)
+            try:
+                signal.raise_signal(signal.SIGINT)
+            except KeyboardInterrupt:
+                seen = [lg.level for lg in loggers]
+                raise
+        assert seen and all(level > logging.CRITICAL for level in seen)
+        assert signal.getsignal(signal.SIGINT) is handler
+    finally:
+        for lg, level in zip(loggers, before, strict=True):
+            lg.setLevel(level)

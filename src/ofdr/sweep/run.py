@@ -224,21 +224,39 @@ def _local_client(workers: int) -> Iterator[Any]:
             client = Client(cluster)
             try:
                 yield client
-            except KeyboardInterrupt:
-                _quiet_teardown()
-                raise
             finally:
                 client.close()
         finally:
             cluster.close()
 
 
-def _quiet_teardown() -> None:
-    """After Ctrl-C, closing the cluster cancels what was in flight; tornado and distributed then
-    log the cancelled callbacks' tracebacks (at ERROR level, which ``silence_logs`` keeps). They
-    are noise to a user who asked to stop: the sweep itself says what it kept."""
-    for name in ("tornado.application", "tornado.general", "asyncio", "distributed"):
-        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+QUIET_AFTER_CTRL_C = ("tornado.application", "tornado.general", "asyncio", "distributed")
+
+
+@contextmanager
+def _quiet_after_ctrl_c() -> Iterator[None]:
+    """Ctrl-C during a distributed sweep cancels what was in flight; tornado and distributed then
+    log the cancelled callbacks' tracebacks at ERROR level (``silence_logs`` keeps those; one is
+    distributed's own ``NameError`` in ``sync``'s cancel callback). They are noise to a user who
+    asked to stop: the sweep itself says what it kept. The loggers are quieted by the SIGINT
+    handler itself, before KeyboardInterrupt unwinds into distributed: quieting them in an
+    ``except`` clause raced with the event-loop thread, which logs as soon as the interrupt
+    reaches ``sync`` (CI saw the traceback). The loggers stay quiet afterwards in this process:
+    teardown callbacks can run after the sweep returns."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupted(signum: int, frame: Any) -> None:
+        for name in QUIET_AFTER_CTRL_C:
+            logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGINT, interrupted)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def _progress(total: int, initial: int, name: str, quiet: bool) -> Any:
@@ -374,10 +392,11 @@ def run_sweep(
                     warm = _serial(todo, spec, store, bar, clock)
                 elif todo and client is None:
                     n = workers if workers is not None else (os.cpu_count() or 1)
-                    with _local_client(n) as local:
+                    with _quiet_after_ctrl_c(), _local_client(n) as local:
                         warm = _distributed(todo, spec, store, bar, local, clock)
                 elif todo:
-                    warm = _distributed(todo, spec, store, bar, client, clock)
+                    with _quiet_after_ctrl_c():
+                        warm = _distributed(todo, spec, store, bar, client, clock)
             except KeyboardInterrupt:
                 interrupted = True
             except OSError as err:  # distributed's CommClosedError is one: the cluster went away
