@@ -475,6 +475,34 @@ def test_validate_flies_the_nonlinear_truth_with_the_online_filter(uni_plan):
     assert "moment_error" in rep.to_dict()["families"]["gaussian"]
 
 
+def test_moment_error_counts_a_full_turn_of_the_heading_as_no_error(uni_plan):
+    """The same flight against the plan's headings turned by 2π (the same headings): the same
+    deviations. Unwrapped, one flight circling once showed as a 2π moment error (flytrap's
+    thousands, issue 20)."""
+    import dataclasses
+
+    from ofdr.montecarlo.noise import parse_families
+    from ofdr.montecarlo.validate import ClosedLoop
+    from ofdr.problem.geometry import wrap_differences
+    from ofdr.results.schema import load_plan
+
+    plan = load_plan(uni_plan)
+    mean = plan.mean.copy()
+    mean[:, 2] += 2.0 * np.pi
+    turned = dataclasses.replace(plan, mean=mean)
+    loop, loop2 = ClosedLoop(plan), ClosedLoop(turned)
+    eta = loop.draw(parse_families("gaussian")[0], np.random.default_rng(5), 64, None)
+    a, b = loop.simulate(eta, estimate=True), loop2.simulate(eta, estimate=True)
+    np.testing.assert_array_equal(a["xy"], b["xy"])  # the policy wraps: the same flight
+    for key in ("dev_sum", "dev_outer", "est_sum", "est_outer", "err_sum", "err_outer"):
+        np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-9, err_msg=key)
+    assert np.abs(a["dev_sum"][:, 2]).max() < 64 * np.pi  # each wrapped row within [−π, π)
+    d = np.array([[2 * np.pi + 0.1, -3 * np.pi], [1.0, 7.0]])
+    np.testing.assert_allclose(wrap_differences(d.copy(), np.array([True, False])),
+                               [[0.1, -np.pi], [1.0, 7.0]], atol=1e-12)
+    np.testing.assert_array_equal(wrap_differences(d.copy(), np.zeros(0, dtype=int)), d)
+
+
 @pytest.mark.slow
 def test_run_flies_a_nonlinear_robot_and_replans_from_its_belief():
     res = ofdr.run("unicycle", episodes=2, replan="edge", replan_iterations=150, noise="gaussian",

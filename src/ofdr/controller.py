@@ -65,6 +65,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from ofdr.errors import OfdrError
+from ofdr.problem.geometry import wrap_differences
 from ofdr.problem.model import StateModel
 
 if TYPE_CHECKING:
@@ -835,17 +836,12 @@ class _NonlinearFilter:
                             np.ascontiguousarray(zh), u)
         return u
 
-    def _wrap(self, d: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        if idx.size:
-            d[idx] = (d[idx] + np.pi) % (2.0 * np.pi) - np.pi
-        return d
-
     def difference(self, zh: np.ndarray, mean: np.ndarray) -> np.ndarray:
-        return self._wrap(zh - mean, self._ang_z)
+        return wrap_differences(zh - mean, self._ang_z)
 
     def innovation(self, y: np.ndarray, zh: np.ndarray) -> np.ndarray:
         self.nl.env_measure(*self._args_h, np.ascontiguousarray(zh), self._yp)
-        return self._wrap(y - self._yp, self._ang_y)
+        return wrap_differences(y - self._yp, self._ang_y)
 
     def root_innovation_inverse(self, P0: np.ndarray, mean: np.ndarray, HVH: np.ndarray) -> np.ndarray:
         self.nl.env_measure_jacobian(*self._args_h, np.ascontiguousarray(mean), self._Cz)
@@ -872,7 +868,7 @@ class _NonlinearFilter:
             S_new, L, _, Ct, fb, yb = nl.ukf_step(*self._args_f[:2], km.ip, km.A, km.B, km.C, km.landmarks,
                                                   km.n, km.pr, km.GWG, km.HVH, zh.copy(), S.copy(), u,
                                                   km.ang_z, km.ang_y, lam, Wm, Wc)
-            innov = self._wrap(y - yb, self._ang_y)
+            innov = wrap_differences(y - yb, self._ang_y)
             self.gain = L
             zh_new = fb.copy()
             for i in range(self.p):  # the order filter_batch adds the terms in

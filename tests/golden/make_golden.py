@@ -8,6 +8,7 @@ terminal means, and the best path's nodes, cost and node-end means.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -44,10 +45,21 @@ def tree_fingerprint(res) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     return tree.n_nodes, tree.parent, tree.cost, tree.terminal_mean
 
 
+def scenario_as_recorded(name: str):
+    """The scenario a case was recorded with. A built-in scenario whose definition changed after
+    its cases were recorded is pinned here as it was, so the golden cases keep testing the
+    planner's arithmetic, not the scenario's choices."""
+    if name == "flytrap":  # issue 20 gave the built-in a heading weight (Q = diag(10, 10, 1))
+        sc = ofdr.scenarios.get("flytrap")
+        Q = np.diag([10.0, 10.0, 0.0])
+        return dataclasses.replace(sc, controller=ofdr.LQRWeights(15, Q, np.diag([1.0, 0.1]), 4.0 * Q))
+    return name
+
+
 def record(case: dict) -> dict:
     """The fingerprint of one plan: what must not change."""
     opts = {k: v for k, v in case.items() if k != "scenario"}
-    res = ofdr.plan(case["scenario"], **opts)
+    res = ofdr.plan(scenario_as_recorded(case["scenario"]), **opts)
     n, parent, cost, terminal = tree_fingerprint(res)
     out = {
         "case": case,

@@ -70,7 +70,7 @@ from ofdr.montecarlo.flight import (
 )
 from ofdr.montecarlo.inside import InsideTest
 from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
-from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons
+from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons, wrap_differences
 from ofdr.problem.model import StateModel
 from ofdr.results.schema import PlanFile
 from ofdr.text import duration_text
@@ -443,6 +443,10 @@ class ClosedLoop:
             LinearDynamics(geo) if geo.robot is None else NonlinearDynamics(geo))
         # With walls = "risk" leaving the room is inside the union (a violation).
         self.walls_risk = walls_are_risk(plan)
+        # A heading that turned once more than the plan's is the same heading: deviations from the
+        # plan's moments wrap it (else one flight circling once shows as a 2π moment error).
+        self._angles = (np.flatnonzero(self.dynamics.kernel.ang_z)
+                        if isinstance(self.dynamics, NonlinearDynamics) else np.zeros(0, dtype=np.int64))
 
     @property
     def Fw(self) -> np.ndarray:
@@ -611,9 +615,10 @@ class ClosedLoop:
             ``exit_counts (N+1,)`` (outside the room at each step), ``hit_count``, ``exit_count``
             (rollouts inside the union / outside the workspace at some step), ``dev_sum (N+1,
             nz)``, ``dev_outer (N+1, nz, nz)`` (sums of deviations of the true state from the
-            planned mean), ``xy (keep, N+1, 2)`` and ``hit_keep (keep,)`` of the first ``keep``
-            rollouts; with ``estimate`` also ``est_sum``, ``est_outer`` (the estimate's deviation
-            from the planned mean) and ``err_sum``, ``err_outer`` (true state minus estimate).
+            planned mean, headings wrapped), ``xy (keep, N+1, 2)`` and ``hit_keep (keep,)`` of
+            the first ``keep`` rollouts; with ``estimate`` also ``est_sum``, ``est_outer`` (the
+            estimate's deviation from the planned mean) and ``err_sum``, ``err_outer`` (true state
+            minus estimate), headings wrapped as well.
         """
         p = self.plan
         R = eta.shape[1]
@@ -653,14 +658,14 @@ class ClosedLoop:
                 anyi |= ins_any
             any_counts[t] += int(np.count_nonzero(anyi))
             hit |= anyi
-            dev = z - p.mean[t][:, None]
+            dev = wrap_differences(z - p.mean[t][:, None], self._angles)
             dev_sum[t] = dev.sum(axis=1)
             dev_outer[t] = dev @ dev.T
             if estimate:
-                e = zh - p.mean[t][:, None]
+                e = wrap_differences(zh - p.mean[t][:, None], self._angles)
                 extra["est_sum"][t] = e.sum(axis=1)
                 extra["est_outer"][t] = e @ e.T
-                e = z - zh
+                e = wrap_differences(z - zh, self._angles)
                 extra["err_sum"][t] = e.sum(axis=1)
                 extra["err_outer"][t] = e @ e.T
             if k:

@@ -213,6 +213,8 @@ FLYTRAP_OBSTACLES = (
     (-4.3, -3.5, 6.3, 0.5),
 )
 FLYTRAP_ROBOT_RADIUS = 0.255
+#: The LQR's weight on the heading error in ``flytrap`` (it was 0 until issue 20: see :func:`flytrap`).
+FLYTRAP_HEADING_WEIGHT = 1.0
 
 
 def flytrap() -> Scenario:
@@ -228,13 +230,22 @@ def flytrap() -> Scenario:
     1e-7 .. 1e-2), our risk checks and LQR weights (theirs steer by an NLP), ``max_step`` 1 m
     (their ``SATLIM``), 15 steps per edge (their 30 gave 6 s edges that did not enter the trap's
     0.49 m gap within 6000 iterations; 15 finds a path in 3000, the scenario's default).
+
+    The LQR weights the heading (``Q = diag(10, 10, 1)``, ``Q_T = 4 Q``). Without it (this scenario
+    until issue 20; the golden cases keep it) the plan's beliefs did not describe its flight: on a
+    short edge the nominal crawls (0.03-0.07 m/s) and the LQR, free to turn, steers sideways errors
+    by large heading changes; the planned heading deviation reached 0.6 rad, where ``cos``/``sin``
+    are far from their linearisation, and 1-2 % of the flights lost the nominal for good (their
+    position several decimetres off; path position covariance up to 140x the planned one). With the
+    weight the heading deviation stays below 0.15 rad and the flown moments match the planned ones
+    (issue 20; ``benchmarks/nonlinear_checks.py --flytrap-moments``).
     """
     r = FLYTRAP_ROBOT_RADIUS
     robot = NonlinearRobot(
         model="unicycle", dt=0.2, v_max=0.5, omega_max=np.pi, G=np.eye(3), W=1e-3 * np.eye(3),
         V=1e-3 * np.eye(3), position=True, heading=True,
     )
-    Q = np.diag([10.0, 10.0, 0.0])
+    Q = np.diag([10.0, 10.0, FLYTRAP_HEADING_WEIGHT])
     obstacles = tuple(
         Obstacle(ConvexPolygon.rect(x - r, y - r, w + 2 * r, h + 2 * r, name=f"O{i + 1}"), f"O{i + 1}")
         for i, (x, y, w, h) in enumerate(FLYTRAP_OBSTACLES)

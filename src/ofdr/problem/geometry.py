@@ -13,6 +13,28 @@ import numpy as np
 from ofdr.errors import ScenarioError
 
 
+def wrap_differences(d: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``d`` with its angle rows wrapped to ``[−π, π)``, in place (numpy; the formula of the
+    kernels' ``wrap_angle``).
+
+    Parameters
+    ----------
+    d : numpy.ndarray, shape (nz,) or (nz, R)
+        Differences of states (a true state minus a mean or an estimate).
+    rows : numpy.ndarray, shape (nz,) bool or (k,) int
+        Which rows are angles (a heading).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``d`` itself.
+    """
+    rows = np.asarray(rows)
+    if rows.size and (rows.dtype != bool or rows.any()):
+        d[rows] = (d[rows] + np.pi) % (2.0 * np.pi) - np.pi
+    return d
+
+
 @dataclass(frozen=True, eq=False)
 class ConvexPolygon:
     """A convex polygon in the plane.
