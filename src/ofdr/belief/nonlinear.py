@@ -125,7 +125,9 @@ def mm_into(A, B, out):
     the arithmetic."""
     n, k = A.shape
     m = B.shape[1]
-    out[:, :] = 0.0
+    for i in range(n):
+        for j in range(m):
+            out[i, j] = 0.0
     for i in range(n):
         for l in range(k):
             a = A[i, l]

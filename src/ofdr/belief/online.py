@@ -32,6 +32,15 @@ from ofdr.risk._jit import njit
 
 
 @njit
+def _add_into(M, D):
+    """``M += D`` in plain loops (numba's array expression costs more than the arithmetic at these
+    sizes; the same values)."""
+    for i in range(M.shape[0]):
+        for j in range(M.shape[1]):
+            M[i, j] += D[i, j]
+
+
+@njit
 def _symmetrise(M):
     """``M ← (M + Mᵀ) / 2`` in place (the same values as the out-of-place form)."""
     n = M.shape[0]
@@ -84,19 +93,24 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
     env_step(code, fp, A, B, n, zh, u, xp)
     mm_into(Az, S, T1)
     mmt_into(T1, Az, Sp)
-    Sp += GWG
+    _add_into(Sp, GWG)
     _symmetrise(Sp)
     if not measured:
-        zh_out[:] = xp
-        S_out[:, :] = Sp
-        L_out[:, :] = 0.0
+        for i in range(nz):
+            zh_out[i] = xp[i]
+            for j in range(nz):
+                S_out[i, j] = Sp[i, j]
+            for j in range(p):
+                L_out[i, j] = 0.0
         return math.nan
     env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
     env_measure(code, ip, C, landmarks, n, pr, xp, yp)
     mm_into(Cz, Sp, CS)
     mmt_into(CS, Cz, M)
-    M += HVH
-    X[:, :] = CS
+    _add_into(M, HVH)
+    for i in range(p):
+        for j in range(nz):
+            X[i, j] = CS[i, j]
     ok = _chol_inplace(M, Lc)
     if ok:
         for c in range(nz):
@@ -116,7 +130,7 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
     mmt_into(T2, IKC, S_out)
     mm_into(L_out, HVH, T3)
     mmt_into(T3, L_out, T4)
-    S_out += T4
+    _add_into(S_out, T4)
     _symmetrise(S_out)
     for i in range(p):
         d = y[i] - yp[i]

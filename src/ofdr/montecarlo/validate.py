@@ -73,6 +73,7 @@ from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
 from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons, wrap_differences
 from ofdr.problem.model import StateModel
 from ofdr.results.schema import PlanFile
+from ofdr.risk._jit import HAVE_NUMBA
 from ofdr.text import duration_text
 
 _Z95 = 1.959963984540054
@@ -445,6 +446,7 @@ class ClosedLoop:
         self.walls_risk = walls_are_risk(plan)
         # A heading that turned once more than the plan's is the same heading: deviations from the
         # plan's moments wrap it (else one flight circling once shows as a 2π moment error).
+        self.use_compiled_flight = True
         self._angles = (np.flatnonzero(self.dynamics.kernel.ang_z)
                         if isinstance(self.dynamics, NonlinearDynamics) else np.zeros(0, dtype=np.int64))
 
@@ -485,6 +487,30 @@ class ClosedLoop:
         C[:pr] = 0.0
         C[:pr, :n] = g.robot.measure_jacobian(p.mean[j + 1, :n])
         return A, B, C
+
+    @property
+    def compiled_flight(self) -> bool:
+        """Whether :meth:`simulate` flies a nonlinear robot's rollouts through every step in one
+        compiled call (:mod:`ofdr.montecarlo.rollouts`: the same arithmetic as the flight pieces,
+        about 5x faster); False without numba, for a linear robot (a few dense products a step)
+        and when :attr:`use_compiled_flight` is turned off."""
+        return self.use_compiled_flight and HAVE_NUMBA and isinstance(self.dynamics, NonlinearDynamics)
+
+    def _fly_compiled(self, z0: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """True states and estimates of every step, shape (N + 1, nz, R) (:func:`rollouts.fly`)."""
+        from ofdr.montecarlo import rollouts
+
+        p, d = self.plan, self.dynamics
+        assert isinstance(d, NonlinearDynamics) and p.u_nominal is not None
+        _, ws, vs = self.slices()
+        R, N = eta.shape[1], self.N
+        W = np.empty((N, self.nz, R))
+        V = np.empty((N, d.HFv.shape[0], R))
+        for t in range(N):  # the flight pieces' products, so the same noise to the bit
+            np.matmul(d.GFw, eta[ws[t]], out=W[t])
+            np.matmul(d.HFv, eta[vs[t]], out=V[t])
+        return rollouts.fly(d.kernel, p.options.get("estimator") == "ukf", p.mean, p.u_nominal, p.K, z0,
+                            p.root_mean, p.root_cov, W, V)
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
         """Positions in the stacked noise η of the initial state, each ``w_t`` and each ``v_{t+1}``."""
@@ -642,8 +668,11 @@ class ClosedLoop:
         k = min(keep, R)
         xy = np.zeros((k, N + 1, 2))
         pos_idx = self._pos
+        flown = self._fly_compiled(z, eta) if self.compiled_flight else None
         for t in range(N + 1):
-            if t > 0:
+            if flown is not None:  # every step already flown, rollout-major
+                z, zh = flown[0][t], flown[1][t]  # the pieces' layouts: the same sums, bit for bit
+            elif t > 0:
                 j = t - 1
                 z, zh, _ = flight.step(z, zh, j, eta[ws[j]], eta[vs[j]])
             pos = z[pos_idx]

@@ -93,15 +93,20 @@ def robot_step(code, fp, A, B, x, u, out):
 def robot_jacobians(code, fp, A, B, x, u, Ax, Bu):
     """``Ax = ∂f/∂x`` (n, n) and ``Bu = ∂f/∂u`` (n, m) at ``(x, u)``, written in place."""
     dt = fp[0]
+    n, m = Ax.shape[0], Bu.shape[1]
+    # Plain loops, not slice assignments: at these sizes numba's slices cost more than the values.
     if code == LINEAR:
-        Ax[:, :] = A
-        Bu[:, :] = B
+        for i in range(n):
+            for j in range(n):
+                Ax[i, j] = A[i, j]
+            for j in range(m):
+                Bu[i, j] = B[i, j]
         return
-    n = x.shape[0]
-    Ax[:, :] = 0.0
-    Bu[:, :] = 0.0
     for i in range(n):
-        Ax[i, i] = 1.0
+        for j in range(n):
+            Ax[i, j] = 1.0 if i == j else 0.0
+        for j in range(m):
+            Bu[i, j] = 0.0
     c, s = math.cos(x[2]), math.sin(x[2])
     if code == UNICYCLE:
         Ax[0, 2] = -dt * u[0] * s
@@ -154,9 +159,13 @@ def robot_measure(code, ip, C, landmarks, x, out):
 def robot_measure_jacobian(code, ip, C, landmarks, x, out):
     """``out (p_r, n) = ∂h/∂x`` at ``x``."""
     if code == LINEAR:
-        out[:, :] = C
+        for i in range(out.shape[0]):
+            for j in range(out.shape[1]):
+                out[i, j] = C[i, j]
         return
-    out[:, :] = 0.0
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = 0.0
     k = 0
     if ip[0]:
         out[0, 0] = 1.0

@@ -1,0 +1,224 @@
+"""Every step of a chunk of nonlinear rollouts in one compiled call (``ofdr validate``'s flights).
+
+The flight pieces of :mod:`ofdr.montecarlo.flight` enter compiled code four times a step for all
+rollouts at once and allocate the small matrices of every rollout's EKF step: about 6 µs per
+rollout-step, most of it the allocations. :func:`fly_chunk` flies each rollout through all ``N``
+steps in one loop on scratch arrays made once per rollout, with the same kernels and arithmetic:
+
+* the policy :func:`~ofdr.belief.nonlinear.policy_into` (``sat(ū + K (ẑ − z̄))``, heading
+  wrapped), the truth ``F(z, u) + G w`` and the measurement ``h(z) + H v`` by the robot's model;
+* the EKF step :func:`~ofdr.belief.online.ekf_step_into` (``ofdr.Controller``'s: Jacobians at the
+  estimate, Joseph form, wrapped innovations), or the UKF step
+  :func:`~ofdr.belief.nonlinear.ukf_step` as :func:`~ofdr.belief.nonlinear.filter_batch` calls it.
+
+When the state is the robot alone (no estimated obstacle, the usual case) the robot's functions
+and the EKF's small-matrix helpers are compiled *into* the loop (numba's ``inline="always"``
+applied to the very same Python functions, rebound to each other), which removes the calls and
+the array views that the Z-space wrappers make: the source of the arithmetic stays where it is.
+With estimated obstacles the loop calls the Z-space kernels.
+
+The rollouts are split over numba's threads (``prange``; each rollout's flight is independent, so
+the result does not depend on the split). The parallel loop is also what makes one thread fast:
+numba compiles its body knowing that the arrays do not alias, which halves the time of a step
+(0.4 → 0.7 M rollout-steps/s on one core, measured).
+"""
+
+from __future__ import annotations
+
+import threading
+import types
+from typing import Any
+
+import numba
+import numpy as np
+
+from ofdr.belief import nonlinear as nl
+from ofdr.belief import online
+from ofdr.problem import robots
+
+
+def _inline(f: Any, **names: Any) -> Any:
+    """``f`` (a :func:`ofdr.risk._jit.njit` function) compiled to be inlined into its callers,
+    with the global names in ``names`` rebound (to other inlined functions)."""
+    py = f.py_func
+    g = dict(py.__globals__)
+    g.update(names)
+    fn = types.FunctionType(py.__code__, g, py.__name__, py.__defaults__, py.__closure__)
+    fn.__qualname__ = py.__qualname__
+    return numba.njit(inline="always")(fn)
+
+
+_wrap = _inline(robots.wrap_angle)
+_robot_step = _inline(robots.robot_step)
+_robot_jacobians = _inline(robots.robot_jacobians)
+_robot_measure = _inline(robots.robot_measure, wrap_angle=_wrap)
+_robot_measure_jacobian = _inline(robots.robot_measure_jacobian)
+
+
+# The Z-space wrappers when Z is the robot's state alone (n == nz; no obstacle rows).
+@numba.njit(inline="always")
+def _step_robot_only(code, fp, A, B, n, z, u, out):
+    _robot_step(code, fp, A, B, z, u, out)
+
+
+@numba.njit(inline="always")
+def _jacobians_robot_only(code, fp, A, B, n, z, u, Az, Bz):
+    _robot_jacobians(code, fp, A, B, z, u, Az, Bz)
+
+
+@numba.njit(inline="always")
+def _measure_robot_only(code, ip, C, landmarks, n, pr, z, out):
+    _robot_measure(code, ip, C, landmarks, z, out)
+
+
+@numba.njit(inline="always")
+def _measure_jacobian_robot_only(code, ip, C, landmarks, n, pr, z, out):
+    _robot_measure_jacobian(code, ip, C, landmarks, z, out)
+
+
+_policy = _inline(nl.policy_into, wrap_angle=_wrap, _clip=_inline(nl._clip))
+_ekf_robot_only = _inline(
+    online.ekf_step_into,
+    env_step=_step_robot_only, env_jacobians=_jacobians_robot_only, env_measure=_measure_robot_only,
+    env_measure_jacobian=_measure_jacobian_robot_only, mm_into=_inline(nl.mm_into),
+    mmt_into=_inline(nl.mmt_into), _chol_inplace=_inline(nl._chol_inplace),
+    _chol_apply=_inline(nl._chol_apply), _symmetrise=_inline(online._symmetrise),
+    _add_into=_inline(online._add_into), wrap_angle=_wrap,
+)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def fly_chunk(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z, ang_y, ukf, zbar,
+              ubar, K, Z0, zh0, S0, W, V, Zs, Zhs):
+    """Fly rollouts of the nonlinear closed loop through every step, in place.
+
+    Parameters
+    ----------
+    code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z, ang_y
+        The model as :class:`~ofdr.belief.nonlinear.KernelModel` packs it.
+    ukf : bool
+        The UKF (else the EKF) as the online filter.
+    zbar : numpy.ndarray, shape (N + 1, nz)
+    ubar : numpy.ndarray, shape (N, m)
+    K : numpy.ndarray, shape (N, m, nz)
+        The policy ``u_t = sat(ū_t + K_t (ẑ_t − z̄_t))``.
+    Z0 : numpy.ndarray, shape (nz, R)
+        True initial states.
+    zh0 : numpy.ndarray, shape (nz,)
+    S0 : numpy.ndarray, shape (nz, nz)
+        The initial estimate and its error covariance (every rollout's).
+    W : numpy.ndarray, shape (N, nz, R)
+        Process noise as it enters the state, ``G w_t``.
+    V : numpy.ndarray, shape (N, p, R)
+        Measurement noise as it enters, ``H v_{t+1}``.
+    Zs : numpy.ndarray, shape (N + 1, nz, R)
+    Zhs : numpy.ndarray, shape (N + 1, R, nz)
+        Written: true states and estimates at steps ``0..N`` (the layouts the flight pieces
+        return; see :func:`fly`).
+    """
+    nz, R = Z0.shape
+    N, m = ubar.shape
+    p = C.shape[0]
+    robot_only = n == nz and code != robots.LINEAR
+    lam, Wm, Wc = nl.ukf_weights(nz)
+    for r in numba.prange(R):
+        work = online.ekf_work(nz, p, m)
+        z = np.empty(nz)
+        for j in range(nz):
+            z[j] = Z0[j, r]
+        zh = zh0.copy()
+        S = S0.copy()
+        L = np.empty((nz, p))
+        u = np.empty(m)
+        nxt = np.empty(nz)
+        y = np.empty(p)
+        innov = np.empty(p)
+        for j in range(nz):
+            Zs[0, j, r] = z[j]
+            Zhs[0, r, j] = zh[j]
+        for t in range(N):
+            _policy(zbar[t], ubar[t], K[t], ulo, uhi, ang_z, zh, u)
+            if robot_only:
+                _step_robot_only(code, fp, A, B, n, z, u, nxt)
+            else:
+                nl.env_step(code, fp, A, B, n, z, u, nxt)
+            for j in range(nz):
+                z[j] = nxt[j] + W[t, j, r]
+            if robot_only:
+                _measure_robot_only(code, ip, C, landmarks, n, pr, z, y)
+            else:
+                nl.env_measure(code, ip, C, landmarks, n, pr, z, y)
+            for i in range(p):
+                y[i] += V[t, i, r]
+            if ukf:  # as filter_batch: the UKF step, then the update with the wrapped innovation
+                Snew, Lu, _, _, fb, yb = nl.ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH,
+                                                     zh.copy(), S.copy(), u, ang_z, ang_y, lam, Wm, Wc)
+                for i in range(p):
+                    d = y[i] - yb[i]
+                    innov[i] = robots.wrap_angle(d) if ang_y[i] else d
+                for j in range(nz):
+                    acc = fb[j]
+                    for i in range(p):
+                        acc += Lu[j, i] * innov[i]
+                    zh[j] = acc
+                S[:, :] = Snew
+            elif robot_only:
+                _ekf_robot_only(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, True,
+                                work, zh, S, L)
+            else:
+                online.ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y,
+                                     True, work, zh, S, L)
+            for j in range(nz):
+                Zs[t + 1, j, r] = z[j]
+                Zhs[t + 1, r, j] = zh[j]
+
+
+#: numba's ``workqueue`` threading layer (the fallback when neither OpenMP nor TBB loads) must not be
+#: entered by two threads at once; ofdr's own calls are serialised here.
+_LAUNCH = threading.Lock()
+
+
+def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray,
+        zh0: np.ndarray, S0: np.ndarray, W: np.ndarray, V: np.ndarray,
+        n_threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """True states and estimates of ``R`` rollouts at every step (:func:`fly_chunk`).
+
+    Parameters
+    ----------
+    km : KernelModel
+    ukf : bool
+    zbar, ubar, K : numpy.ndarray, shapes (N + 1, nz), (N, m), (N, m, nz)
+    Z0 : numpy.ndarray, shape (nz, R)
+    zh0 : numpy.ndarray, shape (nz,)
+    S0 : numpy.ndarray, shape (nz, nz)
+    W : numpy.ndarray, shape (N, nz, R)
+    V : numpy.ndarray, shape (N, p, R)
+    n_threads : int, optional
+        numba threads to split the rollouts over (default: numba's, the CPUs; the result does not
+        depend on it).
+
+    Returns
+    -------
+    Zs : numpy.ndarray, shape (N + 1, nz, R)
+        True states: ``Zs[t]`` is row-major, as the pieces' truth.
+    Zhs : numpy.ndarray, shape (N + 1, nz, R)
+        Estimates: ``Zhs[t]`` is a transposed view of a row-major (R, nz) array, as the pieces'
+        filter returns it (numpy's sums over rollouts then add in the same order).
+    """
+    c = np.ascontiguousarray
+    nz, R = Z0.shape
+    N = ubar.shape[0]
+    Zs = np.empty((N + 1, nz, R))
+    Zhs = np.empty((N + 1, R, nz))
+    args = (km.code, km.fp, km.ip, km.A, km.B, km.C, km.landmarks, km.n, km.pr, km.GWG, km.HVH, km.ulo,
+            km.uhi, km.ang_z, km.ang_y, bool(ukf), c(zbar, dtype=float), c(ubar, dtype=float),
+            c(K, dtype=float), *(c(a, dtype=float) for a in (Z0, zh0, S0, W, V)), Zs, Zhs)
+    with _LAUNCH:
+        before = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(n_threads or numba.config.NUMBA_NUM_THREADS,
+                                         numba.config.NUMBA_NUM_THREADS)))
+        try:
+            fly_chunk(*args)
+        finally:
+            numba.set_num_threads(before)
+    return Zs, Zhs.transpose(0, 2, 1)
