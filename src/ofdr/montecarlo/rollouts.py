@@ -40,7 +40,7 @@ from ofdr.problem import robots
 def _inline(f: Any, **names: Any) -> Any:
     """``f`` (a :func:`ofdr.risk._jit.njit` function) compiled to be inlined into its callers,
     with the global names in ``names`` rebound (to other inlined functions)."""
-    py = f.py_func
+    py = getattr(f, "py_func", f)
     g = dict(py.__globals__)
     g.update(names)
     fn = types.FunctionType(py.__code__, g, py.__name__, py.__defaults__, py.__closure__)
@@ -215,8 +215,8 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
             c(K, dtype=float), *(c(a, dtype=float) for a in (Z0, zh0, S0, W, V)), Zs, Zhs)
     with _LAUNCH:
         before = numba.get_num_threads()
-        numba.set_num_threads(max(1, min(n_threads or numba.config.NUMBA_NUM_THREADS,
-                                         numba.config.NUMBA_NUM_THREADS)))
+        most = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+        numba.set_num_threads(max(1, min(n_threads or most, most)))
         try:
             fly_chunk(*args)
         finally:
