@@ -7,7 +7,9 @@ policy and the collision test against every obstacle, plus drawing its noise. Th
 ``det`` plan of the scenario (seed 0, the scenario's iterations); medians over ``repeats`` runs.
 With many obstacles (``--scenario office``) each family also runs with the full inside test (every
 face of every piece at every rollout, :data:`ofdr.montecarlo.inside.BUCKET_MIN_OBSTACLES` lifted),
-interleaved, for the ratio.
+interleaved, for the ratio. For a nonlinear robot (``--scenario unicycle``, ``car``) each family
+also runs with the flight pieces (policy, truth, sensors and online filter called step by step for
+all rollouts) instead of the compiled rollouts of :mod:`ofdr.montecarlo.rollouts`, interleaved.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import statistics
 import ofdr
 from ofdr.montecarlo import inside
 from ofdr.montecarlo.noise import parse_families
-from ofdr.montecarlo.validate import validate
+from ofdr.montecarlo.validate import ClosedLoop, validate
 from ofdr.results.schema import load_plan
 
 
@@ -37,17 +39,21 @@ def main() -> None:
     print(f"# plan: {plan.steps} steps, {plan.n_obstacles} obstacles; {args.samples} rollouts, "
           f"{args.repeats} repeats")
     print(f"{'family':26s} {'median M rollout-steps/s':>14s} {'min..max':>14s}")
-    variants = [("", inside.BUCKET_MIN_OBSTACLES)]
+    variants = [("", inside.BUCKET_MIN_OBSTACLES, True)]
     if plan.n_obstacles > inside.BUCKET_MIN_OBSTACLES:
-        variants.append((" (full test)", 10**9))
+        variants.append((" (full test)", 10**9, True))
+    if plan.model.robot is not None:  # a nonlinear robot: also the flight pieces, step by step
+        variants.append((" (flight pieces)", inside.BUCKET_MIN_OBSTACLES, False))
     for fam in args.families.split(","):
-        rates: dict[str, list[float]] = {label: [] for label, _ in variants}
+        rates: dict[str, list[float]] = {label: [] for label, _, _ in variants}
         for r in range(args.repeats):
-            for label, limit in variants:
+            for label, limit, compiled in variants:
                 inside.BUCKET_MIN_OBSTACLES = limit
+                ClosedLoop.use_compiled_flight = compiled
                 rep = validate(plan, parse_families(fam), samples=args.samples, seed=r, keep=0)
                 rates[label].append(rep.rollout_steps_per_s / 1e6)
         inside.BUCKET_MIN_OBSTACLES = variants[0][1]
+        ClosedLoop.use_compiled_flight = True
         for label, rs in rates.items():
             print(f"{fam + label:26s} {statistics.median(rs):14.2f} {min(rs):6.2f}..{max(rs):6.2f}")
 

@@ -3,6 +3,7 @@
 Run:  python benchmarks/nonlinear_checks.py                 # rows, limit share, covariance, seeds, no-numba
       python benchmarks/nonlinear_checks.py --compile       # also the first-use compile time (~70 s)
       python benchmarks/nonlinear_checks.py --flytrap       # also flytrap, 30 vs 15 steps per edge (~4 min)
+      python benchmarks/nonlinear_checks.py --flytrap-moments   # only flytrap's heading weight (~8 min)
 
 Printed:
 
@@ -20,6 +21,14 @@ Printed:
   cache (the kernels compile);
 * ``--flytrap``: whether ``flytrap`` finds a path with 30 steps per edge (the authors') in 6000
   iterations and with 15 (ours) in 3000, seed 0.
+* ``--flytrap-moments``: ``flytrap`` planned (3000 iterations, seeds 0-4) with the LQR's heading
+  weight 0 (the scenario before issue 20; the golden cases' version) and 1 (the built-in), each
+  path flown 4000 times by a simulator written here in numpy from the unicycle's equations (not
+  ofdr's flight code: truth, EKF with Jacobians at the estimate, saturated policy): the largest
+  planned heading standard deviation, the mean error in planned standard deviations, the ratio of
+  the flown to the planned position covariance's trace (median, max, share of steps above 1) and
+  the share of flights ending more than 0.3 m from the planned mean; and ``ofdr validate``'s own
+  ``moment_err`` (Gaussian, 4000 rollouts).
 """
 
 from __future__ import annotations
@@ -120,11 +129,90 @@ def flytrap() -> None:
               f"{'path ' + format(r.path.cost, '.2f') + ' m' if r.path is not None else 'no path'}")
 
 
+def _fly_unicycle(result: dict, R: int, seed: int) -> dict:
+    """Fly a unicycle plan's exported policy (``result.json`` as a dict) ``R`` times, in numpy from
+    the model's equations: ``x⁺ = x + dt (v cos θ, v sin θ, ω) + w``, ``y = x + v`` (full-state
+    sensing), the EKF with Jacobians at the estimate, ``u = sat(ū + K (x̂ − x̄))`` with the heading
+    difference wrapped. Returns the moment figures over the plan's steps."""
+    m, pol, path = result["model"], result["policy"], result["path"]
+    dt = m["dt"]
+    v_max, w_max = m["robot"]["robot"]["v_max"], m["robot"]["robot"]["omega_max"]
+    W, V = np.array(m["W"]), np.array(m["V"])
+    K, ubar, zbar = np.array(pol["K"]), np.array(pol["u_nominal"]), np.array(pol["z_nominal"])
+    mean, cov = np.array(path["mean"]), np.array(path["cov"])
+    rng = np.random.default_rng(seed)
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    x = rng.multivariate_normal(m["root_mean"], m["root_cov"], R)
+    xh = np.repeat(np.array(m["root_mean"], dtype=float)[None], R, 0)
+    P = np.repeat(np.array(m["root_cov"], dtype=float)[None], R, 0)
+    err, ratio = [], []
+    for t in range(len(ubar)):
+        d = xh - zbar[t]
+        d[:, 2] = wrap(d[:, 2])
+        u = np.clip(ubar[t] + d @ K[t].T, [-v_max, -w_max], [v_max, w_max])
+
+        def f(s, u=u):
+            v, w = dt * u[:, 0], dt * u[:, 1]
+            return np.stack([s[:, 0] + v * np.cos(s[:, 2]), s[:, 1] + v * np.sin(s[:, 2]), s[:, 2] + w], 1)
+
+        A = np.repeat(np.eye(3)[None], R, 0)
+        A[:, 0, 2] = -dt * u[:, 0] * np.sin(xh[:, 2])
+        A[:, 1, 2] = dt * u[:, 0] * np.cos(xh[:, 2])
+        x = f(x) + rng.multivariate_normal(np.zeros(3), W, R)
+        y = x + rng.multivariate_normal(np.zeros(3), V, R)
+        xp, Pp = f(xh), A @ P @ A.transpose(0, 2, 1) + W
+        G = Pp @ np.linalg.inv(Pp + V)
+        nu = y - xp
+        nu[:, 2] = wrap(nu[:, 2])
+        xh, P = xp + np.einsum("rij,rj->ri", G, nu), (np.eye(3) - G) @ Pp
+        dev = x - mean[t + 1]
+        dev[:, 2] = wrap(dev[:, 2])
+        err.append(np.linalg.norm(dev[:, :2].mean(0)) / np.sqrt(np.trace(cov[t + 1][:2, :2])))
+        ratio.append(np.trace(np.cov(dev[:, :2].T)) / np.trace(cov[t + 1][:2, :2]))
+    ratio_a = np.array(ratio)
+    lost = float(np.mean(np.linalg.norm(x[:, :2] - mean[-1, :2], axis=1) > 0.3))
+    return {"heading_sd": float(np.sqrt(cov[1:, 2, 2]).max()), "mean_err": max(err),
+            "ratio_median": float(np.median(ratio_a)), "ratio_max": float(ratio_a.max()),
+            "above": float(np.mean(ratio_a > 1.0)), "lost": lost}
+
+
+def flytrap_moments() -> None:
+    import json
+
+    base = ofdr.scenarios.get("flytrap")
+    c = base.controller
+    print("flytrap (3000 iterations): heading weight, seed, path m, max planned heading sd (rad), "
+          "mean error (sd), flown/planned position trace median / max / share > 1, flights > 0.3 m "
+          "off at the end, validate moment_err (mean / cov)")
+    for weight in (0.0, 1.0):
+        Q = c.Q.copy()
+        Q[2, 2] = weight
+        sc = base.replace(controller=LQRWeights(c.horizon, Q, c.R, 4.0 * Q))
+        for seed in range(5):
+            r = ofdr.plan(sc, seed=seed)
+            if r.path is None:
+                print(f"  {weight:.0f}  {seed}  no path")
+                continue
+            doc = json.loads(json.dumps(r.to_dict()))  # result.json as a reader gets it
+            fig = _fly_unicycle(doc, 4000, seed)
+            rep = validate(load_plan(r), parse_families("gaussian"), samples=4000, seed=seed, quiet=True)
+            fam = rep.families["gaussian"]
+            print(f"  {weight:.0f}  {seed}  {r.path.cost:5.2f}  {fig['heading_sd']:.3f}  "
+                  f"{fig['mean_err']:.2f}  {fig['ratio_median']:.2f} / {fig['ratio_max']:.1f} / "
+                  f"{fig['above']:.0%}  {fig['lost']:.1%}  {fam.mean_error.max():.2f} / "
+                  f"{fam.cov_error.max():.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--compile", action="store_true", help="also time the first-use compilation")
     ap.add_argument("--flytrap", action="store_true", help="also flytrap with 30 vs 15 steps per edge")
+    ap.add_argument("--flytrap-moments", action="store_true",
+                    help="only flytrap's heading weight 0 vs 1: planned against flown moments")
     args = ap.parse_args()
+    if args.flytrap_moments:
+        flytrap_moments()
+        return
     ofdr.plan("unicycle", iterations=20)  # load the kernels
     rows()
     limit_share()

@@ -686,11 +686,16 @@ def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
             "path_collision": round(fr.path_collision, 4),
             "moment_err": f"{fr.mean_error.max():.3f}/{fr.cov_error.max():.3f}",
         })
+        worst = fr.between_worst()
+        if worst is not None:  # ofdr validate --between: the worst instant between two samples
+            p, lo, hi, step, tau = worst
+            rows[-1]["between_steps"] = f"{p:.4f} [{lo:.4f}, {hi:.4f}] @{step}+{tau:.2f}"
+            rows[-1]["between_exceeds"] = bool(lo > alpha)
     return rows
 
 
 def _validate_one(source: Any, families: list[Any], samples: int, seed: int, quiet: bool,
-                  force: bool = False) -> Any:
+                  force: bool = False, between: int = 0) -> Any:
     from ofdr.montecarlo.validate import validate
     from ofdr.results.schema import load_plan
 
@@ -698,7 +703,7 @@ def _validate_one(source: Any, families: list[Any], samples: int, seed: int, qui
     with _step(f"Monte Carlo: {samples} rollouts x {len(families)} noise famil"
                f"{'y' if len(families) == 1 else 'ies'}", quiet or sys.stderr.isatty()):
         report = validate(plan, families, samples=samples, seed=seed, quiet=quiet, force=force,
-                          progress=lambda *_: _mark_ready())
+                          progress=lambda *_: _mark_ready(), between=between)
     for note in report.notes:
         print(f"ofdr: note: {note}", file=sys.stderr)
     if report.interrupted:
@@ -720,7 +725,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     families, samples, seed = _validation_settings(args, "validate")
     if args.out:
         check_output_dir(args.out, VALIDATE_FILES)
-    report = _validate_one(args.result, families, samples, seed, args.quiet, args.force)
+    report = _validate_one(args.result, families, samples, seed, args.quiet, args.force, args.between)
     rows = _validate_rows(_plan_label(report.plan), report)
     if rows:
         _print_table(rows)
@@ -1173,6 +1178,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("result", help="result.json (or the directory holding it) from `ofdr plan --out`")
     validation_flags(p, ("--seed", "--validate-seed"))
     quiet(p)
+    p.add_argument("--between", type=_integer, default=0, metavar="S",
+                   help="also check S-1 instants between every two samples (S in 2..64; the motion "
+                   "between samples as the model reads it: a held input, the step's noise at its end); "
+                   "reported per family as between_steps (default 0: sample times only)")
     p.add_argument("--out", help="directory for validate.json and validate.png")
     p.add_argument("--no-figure", action="store_true", help="do not draw the figure")
     p.set_defaults(func=cmd_validate)

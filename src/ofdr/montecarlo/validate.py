@@ -83,6 +83,8 @@ TIME_LIMIT_S = 3600.0
 
 #: Largest request accepted for ``samples`` at all (counts stay exact in int64 far beyond this).
 MAX_SAMPLES = 10**15
+#: Most sub-steps per step of ``validate(between=...)``.
+MAX_BETWEEN = 64
 
 
 class MonteCarloError(OfdrError):
@@ -188,6 +190,20 @@ class FamilyReport:
     union_planned: np.ndarray | None = None
     """Union plans: ``path.risk``, the per-step union value as the planner decided it (≤ α)."""
     union_method: tuple[str, ...] | None = None
+    between: np.ndarray | None = None
+    """``validate(between=S)``: per step ``t`` and sub-step ``k``, the share of rollouts inside the
+    union at ``t + k/S`` of the step (see :meth:`ClosedLoop.substep_maps`), shape (N, S − 1)."""
+    between_ci: tuple[np.ndarray, np.ndarray] | None = None
+
+    def between_worst(self) -> tuple[float, float, float, int, float] | None:
+        """The largest between-step share ``(p, ci_low, ci_high, step, τ)``, or None without the
+        check (or a plan of 0 steps)."""
+        if self.between is None or self.between.size == 0 or self.between_ci is None:
+            return None
+        t, k = np.unravel_index(int(np.argmax(self.between)), self.between.shape)
+        S = self.between.shape[1] + 1
+        return (float(self.between[t, k]), float(self.between_ci[0][t, k]), float(self.between_ci[1][t, k]),
+                int(t), (k + 1) / S)
 
     @property
     def step_allowance(self) -> np.ndarray:
@@ -314,6 +330,16 @@ class FamilyReport:
             d["union"] = self._union_dict()
         if self.worst_case is not None:
             d["worst_case"] = self._worst_case_dict()
+        worst = self.between_worst()
+        if worst is not None and self.between is not None and self.between_ci is not None:
+            d["between"] = {
+                "substeps": int(self.between.shape[1] + 1),
+                "share": self.between.tolist(),
+                "ci_low": self.between_ci[0].tolist(),
+                "ci_high": self.between_ci[1].tolist(),
+                "max": worst[0], "max_ci": [worst[1], worst[2]], "max_step": worst[3], "max_tau": worst[4],
+                "exceeds_alpha": bool(worst[1] > self.alpha),
+            }
         return d
 
     def check_finite(self) -> None:
@@ -331,6 +357,8 @@ class FamilyReport:
             items["union.planned"] = self.union_planned
         if isinstance(self.worst_case, UnionAttack):
             items["worst_case.mass"] = self.worst_case.mass
+        if self.between is not None:
+            items["between"] = self.between
         for key, value in items.items():
             if not np.all(np.isfinite(np.asarray(value, dtype=float))):
                 raise MonteCarloError(
@@ -421,6 +449,10 @@ class ClosedLoop:
         If any array of the plan is NaN or infinite.
     """
 
+    #: Fly nonlinear rollouts in one compiled call when numba is there (:attr:`compiled_flight`);
+    #: False (on an instance or the class) takes the flight pieces, for comparison.
+    use_compiled_flight: bool = True
+
     def __init__(self, plan: PlanFile) -> None:
         self.plan = plan
         self.model = geo = plan.model
@@ -446,7 +478,6 @@ class ClosedLoop:
         self.walls_risk = walls_are_risk(plan)
         # A heading that turned once more than the plan's is the same heading: deviations from the
         # plan's moments wrap it (else one flight circling once shows as a 2π moment error).
-        self.use_compiled_flight = True
         self._angles = (np.flatnonzero(self.dynamics.kernel.ang_z)
                         if isinstance(self.dynamics, NonlinearDynamics) else np.zeros(0, dtype=np.int64))
 
@@ -511,6 +542,50 @@ class ClosedLoop:
             np.matmul(d.HFv, eta[vs[t]], out=V[t])
         return rollouts.fly(d.kernel, p.options.get("estimator") == "ukf", p.mean, p.u_nominal, p.K, z0,
                             p.root_mean, p.root_cov, W, V)
+
+    def substep_maps(self, between: int) -> list[tuple[np.ndarray, np.ndarray]] | np.ndarray:
+        """How the state moves between two samples, at the sub-steps ``τ = k / between`` of ``dt``
+        (``k = 1 .. between − 1``), for :meth:`simulate`'s between-step check.
+
+        The discrete model is read as a zero-order hold: the input is held over the step and the
+        step's noise arrives at its end. A linear robot's ``z(τ dt) = A_τ z_t + B_τ u_t`` with
+        ``[[A_τ, B_τ], [0, I]]`` the principal ``τ``-th power of ``[[A, B], [0, I]]`` (for the
+        double integrator ``p + τ dt v + (τ dt)²/2 a``, the continuous motion under a held
+        acceleration). A nonlinear robot's model is one Euler step of ``dt``; its sub-steps lie on
+        that step's segment, ``z_t + τ (F(z_t, u_t) − z_t)``.
+
+        Returns
+        -------
+        list of (A_τ, B_τ) for a linear robot, shapes (nz, nz), (nz, m); the ``τ`` values, shape
+        (between − 1,), for a nonlinear one.
+
+        Raises
+        ------
+        OptionError
+            A linear model with no real continuous-time reading (``[[A, B], [0, I]]`` has an
+            eigenvalue on the closed negative real axis).
+        """
+        taus = np.arange(1, between) / between
+        if isinstance(self.dynamics, NonlinearDynamics):
+            return taus
+        from scipy.linalg import fractional_matrix_power
+
+        g = self.model
+        nz, m = g.A.shape[0], g.B.shape[1]
+        M = np.eye(nz + m)
+        M[:nz, :nz], M[:nz, nz:] = g.A, g.B
+        ev = np.linalg.eigvals(M)
+        if np.any((np.abs(ev.imag) < 1e-12) & (ev.real <= 0.0)):
+            raise OptionError("--between: the model's A has an eigenvalue on the negative real axis: it "
+                              "has no real continuous-time reading between samples; drop --between")
+        maps = []
+        for tau in taus:
+            P = np.real_if_close(fractional_matrix_power(M, tau), tol=1e6)
+            if np.iscomplexobj(P):
+                raise OptionError("--between: the model has no real continuous-time reading between "
+                                  "samples; drop --between")
+            maps.append((np.ascontiguousarray(P[:nz, :nz]), np.ascontiguousarray(P[:nz, nz:])))
+        return maps
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
         """Positions in the stacked noise η of the initial state, each ``w_t`` and each ``v_{t+1}``."""
@@ -620,7 +695,8 @@ class ClosedLoop:
             eta += np.outer(wc.u, z2 - wc.u @ eta)
         return eta
 
-    def simulate(self, eta: np.ndarray, keep: int = 0, estimate: bool = False) -> dict[str, Any]:
+    def simulate(self, eta: np.ndarray, keep: int = 0, estimate: bool = False,
+                 between: int = 0) -> dict[str, Any]:
         """Fly ``R`` rollouts with stacked standardised noise ``eta``, shape (D, R).
 
         States are kept column-wise, ``(nz, R)``, so each step is a few dense matrix products.
@@ -644,7 +720,9 @@ class ClosedLoop:
             planned mean, headings wrapped), ``xy (keep, N+1, 2)`` and ``hit_keep (keep,)`` of
             the first ``keep`` rollouts; with ``estimate`` also ``est_sum``, ``est_outer`` (the
             estimate's deviation from the planned mean) and ``err_sum``, ``err_outer`` (true state
-            minus estimate), headings wrapped as well.
+            minus estimate), headings wrapped as well; with ``between`` also ``between_counts
+            (N, between - 1)``: rollouts inside the union at the sub-steps ``k / between`` of each
+            step (:meth:`substep_maps`).
         """
         p = self.plan
         R = eta.shape[1]
@@ -669,12 +747,29 @@ class ClosedLoop:
         xy = np.zeros((k, N + 1, 2))
         pos_idx = self._pos
         flown = self._fly_compiled(z, eta) if self.compiled_flight else None
+        maps = self.substep_maps(between) if between > 1 else None
+        between_counts = np.zeros((N, max(between - 1, 0)), dtype=np.int64)
         for t in range(N + 1):
+            z_prev = z
             if flown is not None:  # every step already flown, rollout-major
                 z, zh = flown[0][t], flown[1][t]  # the pieces' layouts: the same sums, bit for bit
             elif t > 0:
                 j = t - 1
-                z, zh, _ = flight.step(z, zh, j, eta[ws[j]], eta[vs[j]])
+                z, zh, u = flight.step(z, zh, j, eta[ws[j]], eta[vs[j]])
+            if maps is not None and t > 0:
+                j = t - 1
+                if isinstance(maps, list):  # linear: z(τ) = A_τ z_t + B_τ u_t
+                    assert flown is None  # the compiled rollouts fly nonlinear robots only
+                    subs = [A_k @ z_prev + B_k @ u for A_k, B_k in maps]
+                else:  # nonlinear: on the Euler step's segment, z_t + τ (F(z_t, u_t) − z_t)
+                    end = z - self.dynamics.GFw @ eta[ws[j]]
+                    subs = [z_prev + tau * (end - z_prev) for tau in maps]
+                for i_sub, z_sub in enumerate(subs):
+                    p_sub = z_sub[pos_idx]
+                    ins = (wn @ p_sub > wo).any(axis=0) if self.walls_risk else np.zeros(R, bool)
+                    if n_obs:
+                        ins |= self._inside(z_sub, p_sub)[1]
+                    between_counts[j, i_sub] = int(np.count_nonzero(ins))
             pos = z[pos_idx]
             outside = (wn @ pos > wo).any(axis=0)
             exit_counts[t] = np.count_nonzero(outside)
@@ -702,7 +797,7 @@ class ClosedLoop:
         return {"inside_counts": inside_counts, "any_counts": any_counts, "exit_counts": exit_counts,
                 "hit_count": int(np.count_nonzero(hit)), "exit_count": int(np.count_nonzero(exit_)),
                 "dev_sum": dev_sum, "dev_outer": dev_outer, "xy": xy, "hit_keep": hit[:k].copy(),
-                **extra}
+                **extra, **({"between_counts": between_counts} if between > 1 else {})}
 
 
 def _check_plan_finite(plan: PlanFile, geo: StateModel) -> None:
@@ -748,15 +843,18 @@ class _Acc:
     xy: np.ndarray | None = None
     hit_keep: np.ndarray | None = None
     exit_step: Any = 0
+    between: Any = None
 
     def add(self, R: int, out: dict[str, Any]) -> _Acc:
         first = self.xy is None
+        b = out.get("between_counts")
         return _Acc(
             self.n + R, self.inside + out["inside_counts"], self.any + out["any_counts"],
             self.dev_sum + out["dev_sum"], self.dev_outer + out["dev_outer"],
             self.hit + out["hit_count"], self.exit + out["exit_count"],
             out["xy"] if first else self.xy, out["hit_keep"] if first else self.hit_keep,
             self.exit_step + out["exit_counts"],
+            None if b is None else (b if self.between is None else self.between + b),
         )
 
 
@@ -801,6 +899,8 @@ def _family_report(plan: PlanFile, label: str, acc: _Acc, allocated: np.ndarray,
         exit_step=exit_step, exit_step_ci=wilson_interval(acc.exit_step, n), walls_counted=walls_counted,
         exit_bound=exit_bound, union_planned=np.asarray(plan.risk, dtype=float) if union else None,
         union_method=plan.risk_method if union else None,
+        between=None if acc.between is None else acc.between / n,
+        between_ci=None if acc.between is None else wilson_interval(acc.between, n),
     )
     rep.check_finite()
     return rep
@@ -818,6 +918,7 @@ def validate(
     progress: Callable[[str, int, int], bool | None] | None = None,
     time_limit_s: float | None = TIME_LIMIT_S,
     force: bool = False,
+    between: int = 0,
 ) -> ValidationReport:
     """Monte Carlo validation of a plan.
 
@@ -846,6 +947,11 @@ def validate(
         first chunk, to take longer than this (default one hour). None: no limit.
     force : bool
         Run whatever the estimate.
+    between : int
+        0 (default): sample times only. ``S`` in 2..64: also count, at ``S − 1`` evenly spaced
+        instants between every two samples, the rollouts inside the union (the motion between
+        samples as :meth:`ClosedLoop.substep_maps` reads the model): the check of the planner's
+        between-step rule (``FamilyReport.between``).
 
     Returns
     -------
@@ -866,12 +972,19 @@ def validate(
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
         raise OptionError(f"--seed: must be a non-negative integer, got {seed!r}")
     samples, seed = int(samples), int(seed)
+    if isinstance(between, bool) or not isinstance(between, numbers.Integral) or not (
+            between == 0 or 2 <= between <= MAX_BETWEEN):
+        raise OptionError(f"--between: must be 0 (off) or an integer in [2, {MAX_BETWEEN}] (sub-steps "
+                          f"per step), got {between!r}")
+    between = int(between)
     if not families:
         raise OptionError("--noise: give at least one family")
     labels = [f.label for f in families]
     if len(set(labels)) != len(labels):
         raise OptionError(f"--noise: a family is listed twice ({', '.join(labels)})")
     loop = ClosedLoop(plan)
+    if between:
+        loop.substep_maps(between)  # refuses a model without a continuous-time reading, up front
     wcs: dict[str, WorstCase | UnionAttack] = {}
     skipped: dict[str, str] = {}
     attacks: dict[str, WorstCase | UnionAttack | NothingToAttack] = {}
@@ -919,7 +1032,7 @@ def validate(
                     # Overflow and NaN are caught by the explicit check below, not as warnings.
                     with np.errstate(over="ignore", invalid="ignore"):
                         eta = loop.draw(fam, rng, R, wc)
-                        out = loop.simulate(eta, keep=keep if acc.n == 0 else 0)
+                        out = loop.simulate(eta, keep=keep if acc.n == 0 else 0, between=between)
                     _check_chunk_finite(eta, out, fam.label)
                     acc = acc.add(R, out)
                     bar.update(R)
