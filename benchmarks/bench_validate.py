@@ -1,10 +1,12 @@
 """Monte Carlo throughput: rollout-steps per second of ``ofdr validate``.
 
-Run:  python benchmarks/bench_validate.py [--repeats 5] [--samples 20000] [--scenario paper]
+Run:  python benchmarks/bench_validate.py [--repeats 5] [--samples 20000] [--scenario paper] [--mode det]
+      python benchmarks/bench_validate.py --scenario car --mode dr --families gaussian,worst-case
 
 One rollout-step is one time step of one rollout: true dynamics, measurement, Kalman update,
 policy and the collision test against every obstacle, plus drawing its noise. The plan is the
-``det`` plan of the scenario (seed 0, the scenario's iterations); medians over ``repeats`` runs.
+``det`` plan of the scenario (``--mode``, ``--seed``; the scenario's iterations); medians over
+``repeats`` runs.
 With many obstacles (``--scenario office``) each family also runs with the full inside test (every
 face of every piece at every rollout, :data:`ofdr.montecarlo.inside.BUCKET_MIN_OBSTACLES` lifted),
 interleaved, for the ratio. For a nonlinear robot (``--scenario unicycle``, ``car``) each family
@@ -30,12 +32,13 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=20000)
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--families", default="gaussian,laplace,student-t,sparse,worst-case")
+    ap.add_argument("--mode", default="det", choices=["det", "cc", "dr"], help="the plan mode (default det)")
+    ap.add_argument("--seed", type=int, default=0, help="the planner's seed (default 0)")
     args = ap.parse_args()
     try:
-        res = ofdr.plan(args.scenario, mode="det", seed=0)
-    except ofdr.OfdrError as e:
+        plan = load_plan(ofdr.plan(args.scenario, mode=args.mode, seed=args.seed))
+    except ofdr.OfdrError as e:  # an unknown scenario, or a plan that did not reach the goal
         ap.error(str(e))
-    plan = load_plan(res)
     print(f"# plan: {plan.steps} steps, {plan.n_obstacles} obstacles; {args.samples} rollouts, "
           f"{args.repeats} repeats")
     print(f"{'family':26s} {'median M rollout-steps/s':>14s} {'min..max':>14s}")

@@ -51,7 +51,7 @@ MEASURED: dict[str, tuple[float, float | None]] = {
     "linear": (236.0, 555.0),
     "nonlinear": (180.0, 485.0),
     "nonlinear-loop": (677.0, 1396.0),
-    "montecarlo": (32.0, None),  # None: not measured under that load
+    "montecarlo": (135.0, None),  # None: not measured under that load (with the rollouts of issue 20)
 }
 #: The loads of :data:`MEASURED`'s two figures. "quiet": at most one other job (load average
 #: 1–2; numba compiles on one core, so one other job barely slows it: the nonlinear loop took
