@@ -1032,7 +1032,9 @@ def validate(
                     # Overflow and NaN are caught by the explicit check below, not as warnings.
                     with np.errstate(over="ignore", invalid="ignore"):
                         eta = loop.draw(fam, rng, R, wc)
-                        out = loop.simulate(eta, keep=keep if acc.n == 0 else 0, between=between)
+                        # ``between`` only when asked: a simulate replaced for a test need not take it.
+                        extra = {"between": between} if between else {}
+                        out = loop.simulate(eta, keep=keep if acc.n == 0 else 0, **extra)
                     _check_chunk_finite(eta, out, fam.label)
                     acc = acc.add(R, out)
                     bar.update(R)
