@@ -19,8 +19,9 @@ With estimated obstacles the loop calls the Z-space kernels.
 
 The rollouts are split over numba's threads (``prange``; each rollout's flight is independent, so
 the result does not depend on the split). The parallel loop is also what makes one thread fast:
-numba compiles its body knowing that the arrays do not alias, which halves the time of a step
-(0.4 → 0.7 M rollout-steps/s on one core, measured). The threads are numba's threading layer's:
+numba compiles a parallel loop's body knowing that its arrays do not alias (no user-level flag
+does this for a plain loop), which roughly halved the time of a step on one thread when this was
+written. The threads are numba's threading layer's:
 with GNU OpenMP (the layer numba picks on Linux when no TBB is installed) a process that forks
 after a nonlinear ``validate`` must not run one again in the forked child (OpenMP is not fork-safe;
 start worker processes with ``spawn``, as Dask and ``ofdr sweep`` do). Calls from several Python

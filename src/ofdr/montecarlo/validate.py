@@ -478,6 +478,7 @@ class ClosedLoop:
         self.walls_risk = walls_are_risk(plan)
         # A heading that turned once more than the plan's is the same heading: deviations from the
         # plan's moments wrap it (else one flight circling once shows as a 2π moment error).
+        self._substeps: dict[int, list[tuple[np.ndarray, np.ndarray]] | np.ndarray] = {}
         self._angles = (np.flatnonzero(self.dynamics.kernel.ang_z)
                         if isinstance(self.dynamics, NonlinearDynamics) else np.zeros(0, dtype=np.int64))
 
@@ -527,8 +528,23 @@ class ClosedLoop:
         and when :attr:`use_compiled_flight` is turned off."""
         return self.use_compiled_flight and HAVE_NUMBA and isinstance(self.dynamics, NonlinearDynamics)
 
-    def _fly_compiled(self, z0: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """True states and estimates of every step, shape (N + 1, nz, R) (:func:`rollouts.fly`)."""
+    def _union_event(self, z: np.ndarray,
+                     pos: np.ndarray) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """``(counts, outside, in_union)`` of states ``z (nz, R)`` at positions ``pos (2, R)``:
+        rollouts inside each obstacle (None without obstacles), outside the room, and inside the
+        union (any obstacle, or outside the room with walls = risk)."""
+        p = self.plan
+        outside = (p.workspace_normals @ pos > p.workspace_offsets[:, None]).any(axis=0)
+        in_union = outside.copy() if self.walls_risk else np.zeros(z.shape[1], bool)
+        counts = None
+        if self.n_obs:
+            counts, ins_any = self._inside(z, pos)
+            in_union |= ins_any
+        return counts, outside, in_union
+
+    def _fly_compiled(self, z0: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """True states and estimates of every step, shape (N + 1, nz, R) (:func:`rollouts.fly`),
+        and the process noise as it entered, ``G F_w w_t``, shape (N, nz, R)."""
         from ofdr.montecarlo import rollouts
 
         p, d = self.plan, self.dynamics
@@ -540,8 +556,9 @@ class ClosedLoop:
         for t in range(N):  # the flight pieces' products, so the same noise to the bit
             np.matmul(d.GFw, eta[ws[t]], out=W[t])
             np.matmul(d.HFv, eta[vs[t]], out=V[t])
-        return rollouts.fly(d.kernel, p.options.get("estimator") == "ukf", p.mean, p.u_nominal, p.K, z0,
-                            p.root_mean, p.root_cov, W, V)
+        Zs, Zhs = rollouts.fly(d.kernel, p.options.get("estimator") == "ukf", p.mean, p.u_nominal, p.K, z0,
+                               p.root_mean, p.root_cov, W, V)
+        return Zs, Zhs, W
 
     def substep_maps(self, between: int) -> list[tuple[np.ndarray, np.ndarray]] | np.ndarray:
         """How the state moves between two samples, at the sub-steps ``τ = k / between`` of ``dt``
@@ -565,8 +582,12 @@ class ClosedLoop:
             A linear model with no real continuous-time reading (``[[A, B], [0, I]]`` has an
             eigenvalue on the closed negative real axis).
         """
+        cached = self._substeps.get(between)
+        if cached is not None:  # every chunk asks again
+            return cached
         taus = np.arange(1, between) / between
         if isinstance(self.dynamics, NonlinearDynamics):
+            self._substeps[between] = taus
             return taus
         from scipy.linalg import fractional_matrix_power
 
@@ -585,6 +606,7 @@ class ClosedLoop:
                 raise OptionError("--between: the model has no real continuous-time reading between "
                                   "samples; drop --between")
             maps.append((np.ascontiguousarray(P[:nz, :nz]), np.ascontiguousarray(P[:nz, nz:])))
+        self._substeps[between] = maps
         return maps
 
     def slices(self) -> tuple[slice, list[slice], list[slice]]:
@@ -729,7 +751,6 @@ class ClosedLoop:
         N, nz, n_obs = self.N, self.nz, self.n_obs
         init, ws, vs = self.slices()
         flight = self.flight()
-        wn, wo = p.workspace_normals, p.workspace_offsets[:, None]
         z = p.root_mean[:, None] + self.F0 @ eta[init]
         zh = np.repeat(p.root_mean[:, None], R, axis=1)
         inside_counts = np.zeros((N + 1, n_obs), dtype=np.int64)
@@ -762,24 +783,18 @@ class ClosedLoop:
                     assert flown is None  # the compiled rollouts fly nonlinear robots only
                     subs = [A_k @ z_prev + B_k @ u for A_k, B_k in maps]
                 else:  # nonlinear: on the Euler step's segment, z_t + τ (F(z_t, u_t) − z_t)
-                    end = z - self.dynamics.GFw @ eta[ws[j]]
+                    w = flown[2][j] if flown is not None else self.dynamics.GFw @ eta[ws[j]]
+                    end = z - w
                     subs = [z_prev + tau * (end - z_prev) for tau in maps]
                 for i_sub, z_sub in enumerate(subs):
-                    p_sub = z_sub[pos_idx]
-                    ins = (wn @ p_sub > wo).any(axis=0) if self.walls_risk else np.zeros(R, bool)
-                    if n_obs:
-                        ins |= self._inside(z_sub, p_sub)[1]
-                    between_counts[j, i_sub] = int(np.count_nonzero(ins))
+                    in_union = self._union_event(z_sub, z_sub[pos_idx])[2]
+                    between_counts[j, i_sub] = int(np.count_nonzero(in_union))
             pos = z[pos_idx]
-            outside = (wn @ pos > wo).any(axis=0)
+            counts, outside, anyi = self._union_event(z, pos)
             exit_counts[t] = np.count_nonzero(outside)
             exit_ |= outside
-            # The union event of the step: inside any obstacle (or outside the room with walls = risk).
-            anyi = outside.copy() if self.walls_risk else np.zeros(R, bool)
-            if n_obs:
-                counts, ins_any = self._inside(z, pos)
+            if counts is not None:
                 inside_counts[t] += counts
-                anyi |= ins_any
             any_counts[t] += int(np.count_nonzero(anyi))
             hit |= anyi
             dev = wrap_differences(z - p.mean[t][:, None], self._angles)
