@@ -4,6 +4,7 @@ Run:  python benchmarks/nonlinear_checks.py                 # rows, limit share,
       python benchmarks/nonlinear_checks.py --compile       # also the first-use compile time (~70 s)
       python benchmarks/nonlinear_checks.py --flytrap       # also flytrap, 30 vs 15 steps per edge (~4 min)
       python benchmarks/nonlinear_checks.py --flytrap-moments   # only flytrap's heading weight (~8 min)
+      python benchmarks/nonlinear_checks.py --attack        # only the worst-case law, independently (~3 min)
 
 Printed:
 
@@ -29,6 +30,11 @@ Printed:
   the flown to the planned position covariance's trace (median, max, share of steps above 1) and
   the share of flights ending more than 0.3 m from the planned mean; and ``ofdr validate``'s own
   ``moment_err`` (Gaussian, 4000 rollouts).
+* ``--attack``: ``unicycle`` and ``flytrap`` (3000 iterations, seed 0): the ``worst-case`` family's
+  noise (20 000 rollouts), as built on the linearisation and as searched on the nonlinear loop
+  (``tune_for_truth``), flown by the same simulator: P(in an obstacle) at the attacked step (point in
+  polygon from the scenario's vertices) beside ``ofdr validate``'s flight of the same noise and the
+  union bound.
 """
 
 from __future__ import annotations
@@ -129,23 +135,33 @@ def flytrap() -> None:
               f"{'path ' + format(r.path.cost, '.2f') + ' m' if r.path is not None else 'no path'}")
 
 
-def _fly_unicycle(result: dict, R: int, seed: int) -> dict:
+def _fly_unicycle(result: dict, R: int, seed: int, noise: tuple | None = None) -> dict:
     """Fly a unicycle plan's exported policy (``result.json`` as a dict) ``R`` times, in numpy from
-    the model's equations: ``x⁺ = x + dt (v cos θ, v sin θ, ω) + w``, ``y = x + v`` (full-state
-    sensing), the EKF with Jacobians at the estimate, ``u = sat(ū + K (x̂ − x̄))`` with the heading
-    difference wrapped. Returns the moment figures over the plan's steps."""
+    the model's equations: ``x⁺ = x + dt (v cos θ, v sin θ, ω) + w``, ``y = C x + v`` (the plan's
+    linear sensors: the position, or the full state), the EKF with Jacobians at the estimate,
+    ``u = sat(ū + K (x̂ − x̄))`` with the heading difference wrapped. ``noise`` = ``(x0 (R, 3),
+    w (N, R, 3), v (N, R, p))`` flies given noise instead of drawing Gaussian noise. Returns the
+    moment figures over the plan's steps and the positions, shape (N + 1, R, 2)."""
     m, pol, path = result["model"], result["policy"], result["path"]
     dt = m["dt"]
+    sensor = m["robot"]["sensor"]
+    if sensor["landmarks"]:
+        raise SystemExit("this simulator flies linear sensors only (position, heading)")
+    C = np.array(m["C"], dtype=float)
     v_max, w_max = m["robot"]["robot"]["v_max"], m["robot"]["robot"]["omega_max"]
     W, V = np.array(m["W"]), np.array(m["V"])
     K, ubar, zbar = np.array(pol["K"]), np.array(pol["u_nominal"]), np.array(pol["z_nominal"])
     mean, cov = np.array(path["mean"]), np.array(path["cov"])
     rng = np.random.default_rng(seed)
     wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
-    x = rng.multivariate_normal(m["root_mean"], m["root_cov"], R)
+    heading_seen = bool(sensor["heading"])
+    if noise is None:
+        x = rng.multivariate_normal(m["root_mean"], m["root_cov"], R)
+    else:
+        x = noise[0].copy()
     xh = np.repeat(np.array(m["root_mean"], dtype=float)[None], R, 0)
     P = np.repeat(np.array(m["root_cov"], dtype=float)[None], R, 0)
-    err, ratio = [], []
+    err, ratio, xy = [], [], [x[:, :2].copy()]
     for t in range(len(ubar)):
         d = xh - zbar[t]
         d[:, 2] = wrap(d[:, 2])
@@ -158,13 +174,19 @@ def _fly_unicycle(result: dict, R: int, seed: int) -> dict:
         A = np.repeat(np.eye(3)[None], R, 0)
         A[:, 0, 2] = -dt * u[:, 0] * np.sin(xh[:, 2])
         A[:, 1, 2] = dt * u[:, 0] * np.cos(xh[:, 2])
-        x = f(x) + rng.multivariate_normal(np.zeros(3), W, R)
-        y = x + rng.multivariate_normal(np.zeros(3), V, R)
+        if noise is None:
+            x = f(x) + rng.multivariate_normal(np.zeros(3), W, R)
+            y = x @ C.T + rng.multivariate_normal(np.zeros(len(V)), V, R)
+        else:
+            x = f(x) + noise[1][t]
+            y = x @ C.T + noise[2][t]
+        xy.append(x[:, :2].copy())
         xp, Pp = f(xh), A @ P @ A.transpose(0, 2, 1) + W
-        G = Pp @ np.linalg.inv(Pp + V)
-        nu = y - xp
-        nu[:, 2] = wrap(nu[:, 2])
-        xh, P = xp + np.einsum("rij,rj->ri", G, nu), (np.eye(3) - G) @ Pp
+        G = Pp @ C.T @ np.linalg.inv(C @ Pp @ C.T + V)
+        nu = y - xp @ C.T
+        if heading_seen:
+            nu[:, -1] = wrap(nu[:, -1])
+        xh, P = xp + np.einsum("rij,rj->ri", G, nu), (np.eye(3) - G @ C) @ Pp
         dev = x - mean[t + 1]
         dev[:, 2] = wrap(dev[:, 2])
         err.append(np.linalg.norm(dev[:, :2].mean(0)) / np.sqrt(np.trace(cov[t + 1][:2, :2])))
@@ -173,7 +195,53 @@ def _fly_unicycle(result: dict, R: int, seed: int) -> dict:
     lost = float(np.mean(np.linalg.norm(x[:, :2] - mean[-1, :2], axis=1) > 0.3))
     return {"heading_sd": float(np.sqrt(cov[1:, 2, 2]).max()), "mean_err": max(err),
             "ratio_median": float(np.median(ratio_a)), "ratio_max": float(ratio_a.max()),
-            "above": float(np.mean(ratio_a > 1.0)), "lost": lost}
+            "above": float(np.mean(ratio_a > 1.0)), "lost": lost, "xy": np.array(xy)}
+
+
+def _inside_polygons(result: dict, xy: np.ndarray) -> np.ndarray:
+    """Which positions ``xy`` (R, 2) lie in a scenario obstacle (closed convex polygons, from their
+    vertices in ``result.json``; not ofdr's face rows), shape (R,)."""
+    inside = np.zeros(len(xy), bool)
+    for ob in result["scenario"]["obstacles"]:
+        v = np.array(ob["vertices"], dtype=float)
+        e = np.roll(v, -1, axis=0) - v
+        dx, dy = xy[:, 0][:, None] - v[:, 0][None], xy[:, 1][:, None] - v[:, 1][None]
+        cross = e[:, 0][None] * dy - e[:, 1][None] * dx  # (R, edges): left of every edge if CCW
+        sign = 1.0 if (v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]).sum() > 0 else -1.0
+        inside |= np.all(sign * cross >= 0, axis=1)
+    return inside
+
+
+def attack() -> None:
+    """The worst-case family's searched law flown by this file's simulator: the same noise as
+    ``ofdr validate`` flies, through an independent implementation of the truth."""
+    import json
+
+    from ofdr.montecarlo.attack import build_union_attack
+    from ofdr.montecarlo.validate import wilson_interval
+
+    R = 20000
+    fam = parse_families("worst-case")[0]
+    print(f"worst-case family, {R} rollouts, 3000 iterations, seed 0: scenario, attacked step, the "
+          "union bound there, P(in an obstacle) there by this simulator [95 %] and by ofdr validate's "
+          "flight (the same noise), for the law built on the linearisation and the searched one")
+    for name in ("unicycle", "flytrap"):
+        r = ofdr.plan(name, iterations=3000, seed=0)
+        doc = json.loads(json.dumps(r.to_dict()))
+        loop = ClosedLoop(load_plan(r))
+        d = loop.dynamics
+        init, ws, vs = loop.slices()
+        for label, law in (("linearised", build_union_attack(loop)), ("searched", loop.union_attack(0))):
+            eta = loop.draw(fam, np.random.default_rng(7), R, law)
+            x0 = (loop.plan.root_mean[:, None] + loop.F0 @ eta[init]).T
+            w = np.stack([(d.GFw @ eta[ws[t]]).T for t in range(loop.N)])
+            v = np.stack([(d.HFv @ eta[vs[t]]).T for t in range(loop.N)])
+            fig = _fly_unicycle(doc, R, 0, noise=(x0, w, v))
+            k = int(_inside_polygons(doc, fig["xy"][law.step]).sum())
+            lo, hi = wilson_interval(np.array([k]), R)
+            theirs = int(loop.simulate(eta)["any_counts"][law.step])
+            print(f"  {name:9s} {label:10s} step {law.step:3d}  bound {law.value:.4f}  here "
+                  f"{k / R:.4f} [{lo[0]:.4f}, {hi[0]:.4f}]  ofdr {theirs / R:.4f}")
 
 
 def flytrap_moments() -> None:
@@ -209,7 +277,12 @@ def main() -> None:
     ap.add_argument("--flytrap", action="store_true", help="also flytrap with 30 vs 15 steps per edge")
     ap.add_argument("--flytrap-moments", action="store_true",
                     help="only flytrap's heading weight 0 vs 1: planned against flown moments")
+    ap.add_argument("--attack", action="store_true",
+                    help="only the worst-case family's law flown by this file's own simulator")
     args = ap.parse_args()
+    if args.attack:
+        attack()
+        return
     if args.flytrap_moments:
         flytrap_moments()
         return

@@ -682,7 +682,8 @@ def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
             "exceeds_alpha": bool(fr.step_total_ci[0][t] > alpha),
             "worst_ratio": round(fr.worst_ratio, 3),
             "attack_mass": (None if fr.worst_case is None
-                            else f"{fr.worst_case.kind} {fr.worst_case.mass:.4f} @{fr.worst_case.step}"),
+                            else f"{fr.worst_case.kind} {fr.worst_case.mass:.4f} @{fr.worst_case.step}"
+                            + (" searched" if getattr(fr.worst_case, "search", None) else "")),
             "path_collision": round(fr.path_collision, 4),
             "moment_err": f"{fr.mean_error.max():.3f}/{fr.cov_error.max():.3f}",
         })

@@ -45,14 +45,28 @@ planned value wherever ``path.risk`` is exact (``sdp``, ``slab``); where a step 
 feasible by a cheaper upper bound (``summed``, ``cheap``, ``certificate``) ``path.risk`` may
 exceed ``U_t``, and attacking the largest ``path.risk`` would attack a step whose true worst case
 is smaller. The plan's value at the attacked step is reported beside (``planned``).
+
+Nonlinear robots
+----------------
+``S`` is then the closed loop linearised along the nominal, and ``Z_t = m_t + S η`` holds to first
+order only: an atom on an obstacle's boundary lands a little off it (second-order terms) and
+spread (``ζ`` acts through them), so most of the law's mass misses (on ``unicycle`` a few per cent
+of it lands inside). Any law of ``y`` with mean 0 and covariance ``I_r`` still keeps every noise
+term's planned moments — the argument above does not use linearity — so :func:`tune_for_truth`
+searches that set on the nonlinear closed loop itself: inside atoms moved into their obstacles,
+their noise Newton-corrected with ``S`` as Jacobian, their weight scaled down as far as the
+moments require, the law with the most rollouts inside kept. What it finds is a lower bound on
+the worst case of the truth, not the worst case.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from ofdr.problem.geometry import wrap_differences
 
 if TYPE_CHECKING:
     from ofdr.montecarlo.validate import ClosedLoop
@@ -141,6 +155,13 @@ class UnionAttack:
     """Orthonormal noise directions the state at the attacked step sees, shape (D, r)."""
     Y: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
     """Their coordinates for each atom, shape (K, r): weighted mean 0, covariance ``I_r``."""
+    span: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
+    """``U`` of the thin SVD ``S = U diag(s) Qᵀ`` of the state's sensitivity, shape (nz, r)."""
+    scales: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    """Its singular values ``s``, shape (r,): the state moves by ``U diag(s) y`` (linearised)."""
+    search: TruthSearch | None = None
+    """For a nonlinear robot, how the law was tuned on the nonlinear closed loop
+    (:func:`tune_for_truth`); None for a linear one (its law is realised exactly)."""
 
     kind = "union"
 
@@ -162,6 +183,7 @@ class UnionAttack:
             "union_exact": self.union.tolist(),
             "union_exact_max": float(self.union.max(initial=0.0)),
             "steps_union_over_alpha": over.tolist(),
+            "search": None if self.search is None else self.search.to_dict(),
         }
 
 
@@ -247,4 +269,215 @@ def build_union_attack(loop: ClosedLoop) -> UnionAttack:
     planned = float(plan.risk[t]) if plan.risk_bound == "union" else None
     return UnionAttack(step=t, value=float(union[t]), mass=mass, planned=planned, union=union,
                        names=tuple(names), mass_by_member=members.astype(float) @ w, atoms=atoms,
-                       weights=w, Q=Q, Y=Y)
+                       weights=w, Q=Q, Y=Y, span=U, scales=s)
+
+
+# --- The attack on the nonlinear truth -------------------------------------------------------------
+
+#: Rollouts per atom and candidate law in :func:`tune_for_truth` (common to every candidate).
+SEARCH_ROLLOUTS = 200
+#: Depths tried: how far each inside atom's target moves into its obstacle, in standard deviations
+#: of its rollouts' realised states along that way (0: the SDP's atom, on the boundary).
+SEARCH_DEPTHS = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0)
+#: Newton corrections of the inside atoms' noise per depth (each one flight).
+SEARCH_CORRECTIONS = 2
+#: The search's random stream is ``SeedSequence(seed, spawn_key=(_SEARCH_KEY,))``: a stream of its
+#: own, so the families' draws (children ``0, 1, …`` of the seed) are the same with or without it.
+_SEARCH_KEY = 1_000_003
+
+
+@dataclass(frozen=True)
+class TruthSearch:
+    """How :func:`tune_for_truth` tuned the union attack on a nonlinear closed loop.
+
+    Every figure is a stratified Monte Carlo estimate on the search's own rollouts (``per_atom``
+    per atom, the same noise for every candidate); the validation's rollouts, drawn afresh, give
+    the unbiased figure (``measured`` in the report).
+    """
+
+    per_atom: int
+    """Rollouts per atom and candidate."""
+    seed: int
+    """The validation's seed; the search draws from its own child stream of it."""
+    linearised: float
+    """Realised probability inside the union at the attacked step of the law built on the
+    linearisation (the attack as for a linear robot)."""
+    tuned: float
+    """The same for the chosen law (``>= linearised``: that law is a candidate)."""
+    depth: float
+    """Chosen depth (standard deviations into the obstacle); ``nan`` when the linearised law won."""
+    corrections: int
+    """Newton corrections of the chosen law (0 for the linearised one)."""
+    scale: float
+    """Factor on the inside atoms' weights that kept the moments exact at that depth (``γ``)."""
+    candidates: int
+    """Laws compared (each one flight of every atom's rollouts)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"per_atom": self.per_atom, "seed": self.seed, "linearised": self.linearised,
+                "tuned": self.tuned, "depth": None if np.isnan(self.depth) else self.depth,
+                "corrections": self.corrections, "scale": self.scale, "candidates": self.candidates}
+
+
+def _inward(x: np.ndarray, obstacles: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Unit direction from ``x`` (nz,) into the first member that contains it: minus the sum of the
+    unit normals of its faces within 1e-6 of the least slack (the bisector at a corner)."""
+    for R, b in obstacles:
+        slack = b - R @ x
+        if np.all(slack >= -1e-9):
+            norms = np.linalg.norm(R, axis=1)
+            norms = np.where(norms > 0, norms, 1.0)
+            rel = slack / norms
+            act = rel <= rel.min() + 1e-6
+            d = -(R[act] / norms[act, None]).sum(axis=0)
+            if np.linalg.norm(d) < 1e-9:  # opposite faces of a sliver: the nearest face alone
+                d = -R[int(np.argmin(rel))] / norms[int(np.argmin(rel))]
+            return d / np.linalg.norm(d)
+    return np.zeros_like(x)
+
+
+def complete_law(Yi: np.ndarray, wi: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """A whitened law (mean 0, covariance ``I_r``) made of the inside atoms ``Yi`` (K, r) with
+    weights ``γ wi`` (K,) and a light symmetric outside part, with the largest ``γ <= 1`` for which
+    that exists.
+
+    The remaining law must have mass ``1 − γU``, first moment ``−γ s₁`` and second moment
+    ``I − γ M₂``: it exists iff its moment matrix ``I_{r+1} − γ M₁`` is PSD, with ``M₁ = Σ_k wi_k
+    [1; y_k][1; y_k]ᵀ`` (an affine condition in ``γ``), i.e. iff ``γ <= 1 / λ_max(M₁)``. The outside
+    part is then the symmetric atoms of :func:`_light_remainder` (mean ``m_o``, covariance ``C_o``).
+
+    Returns
+    -------
+    Y : numpy.ndarray, shape (K + k, r)
+        The inside atoms first, then the outside ones; re-centred and re-whitened exactly.
+    w : numpy.ndarray, shape (K + k,)
+    gamma : float
+    """
+    r = Yi.shape[1]
+    lift = np.hstack([np.ones((len(wi), 1)), Yi])
+    M1 = lift.T @ (lift * wi[:, None])
+    lam_max = float(np.linalg.eigvalsh(0.5 * (M1 + M1.T))[-1])
+    gamma = min(1.0, (1.0 - 1e-9) / lam_max) if lam_max > 0 else 1.0
+    wg = gamma * wi
+    Uin = float(wg.sum())
+    s1 = wg @ Yi
+    M2 = Yi.T @ (Yi * wg[:, None])
+    mo = -s1 / (1.0 - Uin)
+    Co = (np.eye(r) - M2) / (1.0 - Uin) - np.outer(mo, mo)
+    lam, vec = np.linalg.eigh(0.5 * (Co + Co.T))
+    good = lam > 1e-12 * max(float(lam.max()), 1e-300)
+    lam, vec = lam[good], vec[:, good]
+    if len(lam):
+        pi = lam / (2 * lam.sum())
+        Sx = vec * np.sqrt(lam / (2 * pi))
+        Yo, wo = mo + np.vstack([Sx.T, -Sx.T]), (1.0 - Uin) * np.concatenate([pi, pi])
+    else:
+        Yo, wo = mo[None, :], np.array([1.0 - Uin])
+    Y, w = np.vstack([Yi, Yo]), np.concatenate([wg, wo])
+    m = w @ Y
+    C = (Y - m).T @ ((Y - m) * w[:, None])
+    Lc = np.linalg.cholesky(0.5 * (C + C.T))
+    return np.linalg.solve(Lc, (Y - m).T).T, w, gamma
+
+
+def tune_for_truth(attack: UnionAttack, loop: ClosedLoop, seed: int, *, per_atom: int = SEARCH_ROLLOUTS,
+                   depths: tuple[float, ...] = SEARCH_DEPTHS,
+                   corrections: int = SEARCH_CORRECTIONS) -> UnionAttack:
+    """The union attack tuned on the nonlinear closed loop: a search over laws with the planned
+    moments for one that puts the most rollouts inside the union at the attacked step.
+
+    For a nonlinear robot the attack's noise ``η = Q y + (I − QQᵀ) ζ`` does not land the state on
+    the atoms: ``S = ∂Z_t/∂η`` is the linearisation, the realised state of an atom's rollouts is
+    shifted (second-order terms) and spread (``ζ`` moves it through them), and an atom on an
+    obstacle's boundary lands inside for a fraction of its rollouts only. Every law of ``y`` with
+    mean 0 and covariance ``I_r`` keeps every noise term's planned moments (the module notes), so
+    the search may change the law freely within that set:
+
+    * each inside atom's target moves ``depth`` standard deviations (of its rollouts' realised
+      state, along the way in) into its obstacle, the bisector at a corner;
+    * its noise ``y_k`` is corrected by Newton steps with the linearisation as Jacobian,
+      ``y_k += diag(1/s) Uᵀ (target_k − mean realised state_k)`` (``corrections`` flights);
+    * the inside weights are scaled by the largest ``γ <= 1`` for which an outside part completes
+      the moments exactly (:func:`complete_law`).
+
+    Candidates are the linearised law and every (depth, correction) pair; the one with the largest
+    realised probability on common rollouts (``per_atom`` per atom, the same ``ζ`` for every
+    candidate, stratified by atom) is kept. A derivative-free search on a grid, not a proof of
+    the worst law: the realised probability is a lower bound on how far the truth can be pushed.
+
+    Parameters
+    ----------
+    attack : UnionAttack
+        From :func:`build_union_attack` on the same loop.
+    loop : ClosedLoop
+    seed : int
+        The search draws from ``SeedSequence(seed, spawn_key=(_SEARCH_KEY,))``.
+    per_atom : int
+        Rollouts per atom and candidate.
+    depths : tuple of float
+        Depths tried.
+    corrections : int
+        Newton corrections per depth.
+
+    Returns
+    -------
+    UnionAttack
+        With the chosen law (``Y``, ``weights``; ``atoms`` their linearised images), ``mass`` and
+        ``mass_by_member`` as realised on the search's rollouts, and :attr:`UnionAttack.search`.
+    """
+    t, plan = attack.step, loop.plan
+    obstacles, _ = union_obstacles(plan)
+    U, s, Q = attack.span, attack.scales, attack.Q
+    mean = plan.mean[t]
+    angles = loop._angles
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_SEARCH_KEY,)))
+    G = rng.standard_normal((loop.D, per_atom))
+    zeta = G - Q @ (Q.T @ G)
+
+    def fly(Y: np.ndarray) -> np.ndarray:
+        """Realised states of every atom's rollouts, shape (K, nz, per_atom)."""
+        K = Y.shape[0]
+        eta = np.tile(zeta, K) + Q @ np.repeat(Y.T, per_atom, axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            Z = loop.states_at(t, eta)
+        return Z.reshape(loop.nz, K, per_atom).transpose(1, 0, 2)
+
+    def score(Z: np.ndarray, w: np.ndarray) -> float:
+        K = Z.shape[0]
+        ins = in_union(Z.transpose(0, 2, 1).reshape(-1, loop.nz), obstacles).reshape(K, per_atom)
+        return float(w @ ins.mean(axis=1))
+
+    def to_y(X: np.ndarray) -> np.ndarray:
+        return ((X - mean) @ U) / s
+
+    inside = in_union(attack.atoms, obstacles)
+    Xi, wi = attack.atoms[inside], attack.weights[inside]
+    Zb = fly(attack.Y)
+    best = (score(Zb, attack.weights), np.nan, 0, 1.0, attack.Y, attack.weights, Zb)
+    linearised = best[0]
+    n_cand = 1
+    if len(wi):
+        dirs = np.array([_inward(x, obstacles) for x in Xi])
+        spread = np.array([np.std(d @ Zk) for d, Zk in zip(dirs, Zb[inside], strict=True)])
+        spread = np.where(np.isfinite(spread), spread, 0.0)
+        for depth in depths:
+            T = Xi + depth * spread[:, None] * dirs
+            c = np.zeros((len(wi), len(s)))
+            for k in range(corrections + 1):
+                Y, w, gamma = complete_law(to_y(T) + c, wi)
+                Z = fly(Y)
+                n_cand += 1
+                f = score(Z, w)
+                if f > best[0]:
+                    best = (f, float(depth), k, gamma, Y, w, Z)
+                if k < corrections:  # Newton: pull each inside atom's mean realised state onto its target
+                    dev = Z[: len(wi)] - T[:, :, None]
+                    wrap_differences(dev.transpose(1, 0, 2), angles)
+                    miss = np.nan_to_num(dev.mean(axis=2))
+                    c -= (miss @ U) / s
+    f, depth, k, gamma, Y, w, Z = best
+    members = np.array([[np.all(Zk.T @ R.T <= b, axis=1).mean() for R, b in obstacles] for Zk in Z])
+    search = TruthSearch(per_atom=per_atom, seed=seed, linearised=linearised, tuned=f, depth=depth,
+                         corrections=k, scale=gamma, candidates=n_cand)
+    return replace(attack, mass=f, mass_by_member=w @ members, atoms=mean + (Y * s) @ U.T, weights=w,
+                   Y=Y, search=search)

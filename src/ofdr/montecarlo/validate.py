@@ -12,12 +12,13 @@ Union plans (``risk_bound = "union"``): the per-step union probability is also c
 planned union value ``path.risk`` (:attr:`FamilyReport.union_planned`: ratio, and whether the
 interval's lower end exceeds α or the planned value), and ``worst-case`` is the union attack of
 :mod:`ofdr.montecarlo.attack` (the SDP's worst-case law at the step of the largest union value;
-``worst-case:union`` runs it on any plan, ``worst-case:obstacle`` the single-obstacle attack on
-any plan). With ``walls = "risk"`` the walls are members of the union: a rollout outside the room
-at a step is inside the union there (``step_total``, ``path_collision`` count it) and the
-per-step exit probability is compared with what the plan allowed (:attr:`FamilyReport.exit_step`).
-With ``walls = "mean"`` leaving the room is reported separately (``workspace_exit``, ``exit_step``)
-and is no violation.
+``worst-case:union`` runs it on any plan, ``worst-case:obstacle`` the single-obstacle attack on any
+plan; for a nonlinear robot the union attack's law is searched on the nonlinear closed loop,
+:func:`~ofdr.montecarlo.attack.tune_for_truth`). With ``walls = "risk"`` the walls are members of
+the union: a rollout outside the room at a step is inside the union there (``step_total``,
+``path_collision`` count it) and the per-step exit probability is compared with what the plan
+allowed (:attr:`FamilyReport.exit_step`). With ``walls = "mean"`` leaving the room is reported
+separately (``workspace_exit``, ``exit_step``) and is no violation.
 
 The root is the planning-time belief: the true initial state is ``root_mean + F₀ η₀`` with
 ``F₀ F₀ᵀ = root_cov`` and the initial estimate equals ``root_mean``.
@@ -53,8 +54,10 @@ import numpy as np
 from ofdr.belief.closed_loop import closed_loop
 from ofdr.errors import OfdrError, OptionError, ResultFileError
 from ofdr.montecarlo.attack import (
+    SEARCH_ROLLOUTS,
     UnionAttack,
     build_union_attack,
+    tune_for_truth,
     union_obstacles,
     union_values,
     walls_are_risk,
@@ -542,23 +545,48 @@ class ClosedLoop:
             in_union |= ins_any
         return counts, outside, in_union
 
-    def _fly_compiled(self, z0: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """True states and estimates of every step, shape (N + 1, nz, R) (:func:`rollouts.fly`),
-        and the process noise as it entered, ``G F_w w_t``, shape (N, nz, R)."""
+    def _fly_compiled(self, z0: np.ndarray, eta: np.ndarray,
+                      upto: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """True states and estimates of every step ``0..N`` (or ``0..upto``), shape (N + 1, nz, R)
+        (:func:`rollouts.fly`), and the process noise as it entered, ``G F_w w_t``, shape (N, nz, R)."""
         from ofdr.montecarlo import rollouts
 
         p, d = self.plan, self.dynamics
         assert isinstance(d, NonlinearDynamics) and p.u_nominal is not None
         _, ws, vs = self.slices()
-        R, N = eta.shape[1], self.N
+        R, N = eta.shape[1], self.N if upto is None else upto
         W = np.empty((N, self.nz, R))
         V = np.empty((N, d.HFv.shape[0], R))
         for t in range(N):  # the flight pieces' products, so the same noise to the bit
             np.matmul(d.GFw, eta[ws[t]], out=W[t])
             np.matmul(d.HFv, eta[vs[t]], out=V[t])
-        Zs, Zhs = rollouts.fly(d.kernel, p.options.get("estimator") == "ukf", p.mean, p.u_nominal, p.K, z0,
-                               p.root_mean, p.root_cov, W, V)
+        Zs, Zhs = rollouts.fly(d.kernel, p.options.get("estimator") == "ukf", p.mean[: N + 1],
+                               p.u_nominal[:N], p.K[:N], z0, p.root_mean, p.root_cov, W, V)
         return Zs, Zhs, W
+
+    def states_at(self, t: int, eta: np.ndarray) -> np.ndarray:
+        """True states of ``R`` rollouts at step ``t`` (flown no further), shape (nz, R).
+
+        The same flight as :meth:`simulate`'s (compiled when :attr:`compiled_flight`, else the
+        flight pieces), for the attack's search (:func:`ofdr.montecarlo.attack.tune_for_truth`).
+
+        Parameters
+        ----------
+        t : int
+            Step in ``0..N``.
+        eta : numpy.ndarray, shape (D, R)
+            Stacked standardised noise, as :meth:`simulate` takes it.
+        """
+        init, ws, vs = self.slices()
+        p = self.plan
+        z = p.root_mean[:, None] + self.F0 @ eta[init]
+        if self.compiled_flight:
+            return self._fly_compiled(z, eta, upto=t)[0][t]
+        zh = np.repeat(p.root_mean[:, None], eta.shape[1], axis=1)
+        flight = self.flight()
+        for j in range(t):
+            z, zh, _ = flight.step(z, zh, j, eta[ws[j]], eta[vs[j]])
+        return z
 
     def substep_maps(self, between: int) -> list[tuple[np.ndarray, np.ndarray]] | np.ndarray:
         """How the state moves between two samples, at the sub-steps ``τ = k / between`` of ``dt``
@@ -683,16 +711,22 @@ class ClosedLoop:
         return WorstCase(int(t), int(i), d, 1.0 / (1.0 + dprime**2),
                          gg / np.linalg.norm(gg), u / np.linalg.norm(u), dprime)
 
-    def union_attack(self) -> UnionAttack:
+    def union_attack(self, seed: int = 0, *, per_atom: int = SEARCH_ROLLOUTS) -> UnionAttack:
         """The union attack (:mod:`ofdr.montecarlo.attack`): at the step of the largest exact union
         value, noise whose state there follows the union SDP's worst-case law, all moments exact.
+        For a nonlinear robot the law is then tuned on the nonlinear closed loop
+        (:func:`~ofdr.montecarlo.attack.tune_for_truth`, ``per_atom`` rollouts per atom and
+        candidate, drawn from a child of ``numpy.random.SeedSequence(seed)`` of its own).
 
         Raises
         ------
         NothingToAttack
             If the union is empty or its worst-case value is 0 at every step.
         """
-        return build_union_attack(self)
+        attack = build_union_attack(self)
+        if isinstance(self.dynamics, NonlinearDynamics):
+            attack = tune_for_truth(attack, self, seed, per_atom=per_atom)
+        return attack
 
     def exit_bound(self) -> np.ndarray:
         """Per step, the exact worst-case probability of being outside the room (the walls' union
@@ -943,7 +977,10 @@ def validate(
         From :func:`ofdr.results.schema.load_plan`.
     families : list of NoiseFamily
         Distinct families. ``worst-case`` is skipped with a note when the plan has nothing to
-        attack, unless it is the only one (then :class:`NothingToAttack`).
+        attack, unless it is the only one (then :class:`NothingToAttack`). For a nonlinear robot
+        its union attack is first tuned on the nonlinear closed loop
+        (:func:`~ofdr.montecarlo.attack.tune_for_truth`: about 20 flights of a few thousand
+        rollouts to the attacked step, from the seed's own search stream).
     samples : int
         Rollouts per family, in ``[1, MAX_SAMPLES]``.
     seed : int
@@ -1007,8 +1044,12 @@ def validate(
         if fam.name == "worst-case":
             kind = fam.attack or ("union" if plan.risk_bound == "union" else "obstacle")
             if kind not in attacks:
+                if kind == "union" and isinstance(loop.dynamics, NonlinearDynamics) and (
+                        not quiet and sys.stderr.isatty()):  # before the bar: the search takes seconds
+                    print("validate: worst-case: searching the law on the nonlinear closed loop ...",
+                          file=sys.stderr, flush=True)
                 try:
-                    attacks[kind] = loop.union_attack() if kind == "union" else loop.worst_case()
+                    attacks[kind] = loop.union_attack(seed) if kind == "union" else loop.worst_case()
                 except NothingToAttack as err:
                     attacks[kind] = err
             got = attacks[kind]

@@ -153,7 +153,7 @@ class RunContext:
         self.attack: Any = None
         if self.family is not None and self.family.name == "worst-case":
             kind = self.family.attack or ("union" if self.loop.plan.risk_bound == "union" else "obstacle")
-            self.attack = self.loop.union_attack() if kind == "union" else self.loop.worst_case()
+            self.attack = self.loop.union_attack(settings.seed) if kind == "union" else self.loop.worst_case()
         self.root_mean = self.model.prior_mean.copy()
         self.root_cov = initial.root_cov.copy()
         self.F0 = self.loop.F0
