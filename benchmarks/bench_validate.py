@@ -2,6 +2,7 @@
 
 Run:  python benchmarks/bench_validate.py [--repeats 5] [--samples 20000] [--scenario paper] [--mode det]
       python benchmarks/bench_validate.py --scenario car --mode dr --families gaussian,worst-case
+      python benchmarks/bench_validate.py --scenario unicycle --estimator ukf --samples 2000
 
 One rollout-step is one time step of one rollout: true dynamics, measurement, Kalman update,
 policy and the collision test against every obstacle, plus drawing its noise. The plan is the
@@ -34,9 +35,12 @@ def main() -> None:
     ap.add_argument("--families", default="gaussian,laplace,student-t,sparse,worst-case")
     ap.add_argument("--mode", default="det", choices=["det", "cc", "dr"], help="the plan mode (default det)")
     ap.add_argument("--seed", type=int, default=0, help="the planner's seed (default 0)")
+    ap.add_argument("--estimator", default=None, choices=["ekf", "ukf"],
+                    help="a nonlinear robot's filter (default: the scenario's)")
     args = ap.parse_args()
     try:
-        plan = load_plan(ofdr.plan(args.scenario, mode=args.mode, seed=args.seed))
+        extra = {} if args.estimator is None else {"estimator": args.estimator}
+        plan = load_plan(ofdr.plan(args.scenario, mode=args.mode, seed=args.seed, **extra))
     except ofdr.OfdrError as e:  # an unknown scenario, or a plan that did not reach the goal
         ap.error(str(e))
     print(f"# plan: {plan.steps} steps, {plan.n_obstacles} obstacles; {args.samples} rollouts, "

@@ -94,15 +94,74 @@ def test_the_search_pushes_the_truth_towards_the_bound(searched):
     assert a.mass_by_member.sum() >= a.mass - 1e-12
 
 
+def test_the_search_corrects_and_moves_in(searched, uni):
+    """The chosen law is a corrected one at a positive depth, and each ingredient pays: without
+    Newton corrections, or at depth 0 only, the search finds less (a flipped Newton sign or a
+    missing step leaves the corrected candidates no better than the uncorrected ones)."""
+    loop, base, a = searched
+    assert a.search.corrections > 0 and a.search.depth > 0
+    flat = atk.tune_for_truth(base, loop, 0, per_atom=60, corrections=0)
+    shallow = atk.tune_for_truth(base, loop, 0, per_atom=60, depths=(0.0,))
+    assert flat.search.candidates == 1 + len(atk.SEARCH_DEPTHS)
+    assert flat.mass < a.mass and shallow.mass < a.mass
+
+
+def test_inward_points_into_the_obstacle():
+    box = [(np.array([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]), np.array([1.0, 1, 2, 0]))]
+    d = atk._inward(np.array([1.0, 2.0, 0.3]), box)  # the corner (1, 2): along the bisector
+    np.testing.assert_allclose(d, [-np.sqrt(0.5), -np.sqrt(0.5), 0.0], atol=1e-12)
+    d = atk._inward(np.array([0.2, 0.0, 0.0]), box)  # on the face y = 0: its inward normal
+    np.testing.assert_allclose(d, [0.0, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_array_equal(atk._inward(np.array([5.0, 5.0, 0.0]), box), 0.0)
+
+
 def test_the_search_estimate_is_what_plain_sampling_through_the_whole_flight_measures(searched):
     """The stratified estimate (states flown to the step only) against the attack drawn as
-    ``validate`` draws it and flown through every step by ``simulate``: the same probability."""
+    ``validate`` draws it and flown through every step by ``simulate``: the same probability
+    within both sampling errors (the estimate's stratified variance ``Σ w_k² / (4 n)`` at most)
+    and its small upward bias (best of 19 on its own rollouts)."""
     loop, _, a = searched
     R = 6000
     eta = loop.draw(parse_families("worst-case")[0], np.random.default_rng(11), R, a)
     p = loop.simulate(eta)["any_counts"][a.step] / R
-    sd = np.sqrt(a.mass * (1 - a.mass) / R + a.mass * (1 - a.mass) / (60 * len(a.weights)))
-    assert abs(p - a.mass) < 4.5 * sd + 0.01
+    sd = np.sqrt(a.mass * (1 - a.mass) / R + (a.weights**2).sum() / (4 * 60))
+    assert -4.5 * sd - 0.003 < p - a.mass < 4.5 * sd
+
+
+@pytest.mark.parametrize("bad", ["all", "first-depth"])
+def test_a_flight_that_overflows_is_never_the_law_kept(uni, monkeypatch, bad):
+    """A candidate whose flight has a non-finite state scores -inf (validate would refuse the
+    family) and no Newton step is taken from it; the search ends with a finite law."""
+    loop = ClosedLoop(load_plan(uni))
+    base = atk.build_union_attack(loop)
+    real = loop.states_at
+    calls = []
+
+    def flaky(t, eta):
+        Z = real(t, eta)
+        calls.append(1)
+        if (bad == "all" and len(calls) > 1) or (bad == "first-depth" and len(calls) == 2):
+            Z[0, -1] = np.inf  # one rollout of the last atom
+        return Z
+
+    monkeypatch.setattr(loop, "states_at", flaky)
+    a = atk.tune_for_truth(base, loop, 0, per_atom=40)
+    assert np.isfinite(a.mass) and np.all(np.isfinite(a.Y))
+    n = len(atk.SEARCH_DEPTHS)
+    if bad == "all":  # every depth stops at its first flight; the linearised law is kept
+        assert a.search.candidates == 1 + n and np.isnan(a.search.depth) and a.mass == a.search.linearised
+    else:  # depth 0 stops at its first flight, the others run their corrections
+        assert a.search.candidates == 2 + (n - 1) * (atk.SEARCH_CORRECTIONS + 1)
+        assert a.search.depth > 0
+    assert json.dumps(a.search.to_dict(), allow_nan=False)
+
+
+def test_bad_search_arguments_are_refused(searched):
+    loop, base, _ = searched
+    with pytest.raises(ValueError, match="per_atom"):
+        atk.tune_for_truth(base, loop, 0, per_atom=1)
+    with pytest.raises(ValueError, match="outside 0"):
+        loop.states_at(loop.N + 1, np.zeros((loop.D, 2)))
 
 
 def test_states_at_a_step_are_the_whole_flights(uni):

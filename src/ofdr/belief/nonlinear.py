@@ -632,15 +632,14 @@ def ukf_predict(code, fp, A, B, n, GWG, x, S, u, ang_z, lam, Wm, Wc):
 
 
 @njit
-def ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, ang_y, lam, Wm, Wc):
-    """One UKF predict + update covariance step about ``x`` (filterpy's: the update draws sigma
-    points afresh from the predicted mean and covariance). Returns ``S⁺, L, Ã, C̃, x⁻, ŷ``: the
-    filtered covariance, the gain,
-    the regression (statistical linearisation) matrices of the dynamics and the sensor, and the
-    predicted state and measurement means."""
+def ukf_filter_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, ang_y, lam, Wm, Wc):
+    """One UKF predict + update step about ``x`` (filterpy's: the update draws sigma points afresh
+    from the predicted mean and covariance): what a flight needs. Returns ``S⁺, L, x⁻, ŷ`` (the
+    filtered covariance, the gain, the predicted state and measurement means) and, for
+    :func:`ukf_step`, ``Xs, Df, S⁻, Pxy`` (the prediction's sigma points and residuals, the
+    predicted covariance, the cross covariance)."""
     p = C.shape[0]
     Xs, fbar, Df, Sp = ukf_predict(code, fp, A, B, n, GWG, x, S, u, ang_z, lam, Wm, Wc)
-    Dx = _residuals(Xs, x, ang_z)
     # The update draws sigma points afresh from the prediction (as filterpy does: the cross
     # covariance then includes the process noise).
     Xp = _sigma_points(fbar, Sp, lam)
@@ -655,6 +654,19 @@ def ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, 
     L = np.linalg.solve(Pyy.T, Pxy.T).T
     Snew = Sp - L @ Pyy @ L.T
     Snew = 0.5 * (Snew + Snew.T)
+    return Snew, L, fbar, ybar, Xs, Df, Sp, Pxy
+
+
+@njit
+def ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, ang_y, lam, Wm, Wc):
+    """:func:`ukf_filter_step` and the regression (statistical linearisation) matrices of the
+    dynamics and the sensor the planner's beliefs need. Returns ``S⁺, L, Ã, C̃, x⁻, ŷ``.
+
+    A flight needs no ``Ã, C̃``: their two pseudo-inverses cost three quarters of the step, so
+    flights call :func:`ukf_filter_step` (the same ``S⁺, L, x⁻, ŷ``, bit for bit)."""
+    Snew, L, fbar, ybar, Xs, Df, Sp, Pxy = ukf_filter_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG,
+                                                            HVH, x, S, u, ang_z, ang_y, lam, Wm, Wc)
+    Dx = _residuals(Xs, x, ang_z)
     Pxf = (Dx.T * Wc) @ Df
     At = (np.linalg.pinv(S) @ Pxf).T
     Ct = (np.linalg.pinv(Sp) @ Pxy).T
@@ -872,8 +884,9 @@ def filter_batch(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y
     lam, Wm, Wc = ukf_weights(nz)
     for r in range(R):
         if ukf and measured:
-            Snew, L, _, _, fb, yb = ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH,
-                                             Zh[r].copy(), S[r].copy(), U[r], ang_z, ang_y, lam, Wm, Wc)
+            Snew, L, fb, yb, _, _, _, _ = ukf_filter_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH,
+                                                          Zh[r].copy(), S[r].copy(), U[r], ang_z, ang_y, lam,
+                                                          Wm, Wc)
             xp[:] = fb
             yp[:] = yb
         elif ukf:  # a prediction only

@@ -62,7 +62,7 @@ the worst case of the truth, not the worst case.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -138,7 +138,8 @@ class UnionAttack:
     value: float
     """Exact worst-case probability of the union at that step (the SDP)."""
     mass: float
-    """Probability the realised law puts inside the union at that step (``≈ value``)."""
+    """Probability the realised law puts inside the union at that step (``≈ value``); for a
+    searched law (:attr:`search`) the search's estimate on the nonlinear loop."""
     planned: float | None
     """``path.risk`` at that step (the union value as the planner decided it), None for other plans."""
     union: np.ndarray = field(repr=False)
@@ -146,9 +147,11 @@ class UnionAttack:
     names: tuple[str, ...] = ()
     """Names of the union's members: obstacles, then walls (with ``walls = "risk"``)."""
     mass_by_member: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
-    """Mass of the law inside each member (atoms in two members count in both)."""
+    """Mass of the law inside each member (atoms in two members count in both); for a searched law
+    as realised on the search's rollouts."""
     atoms: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
-    """The law's atoms ``x_k`` of the state at the attacked step, shape (K, nz)."""
+    """The law's atoms ``x_k`` of the state at the attacked step, shape (K, nz); for a searched law
+    their linearised images ``m_t + U diag(s) y_k`` (the nonlinear loop lands near, not on them)."""
     weights: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     """Their probabilities, shape (K,), summing to 1."""
     Q: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
@@ -187,6 +190,48 @@ class UnionAttack:
         }
 
 
+def _whiten(Y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``Y`` (K, r) re-centred and re-whitened exactly under weights ``w`` (K,): weighted mean 0,
+    covariance ``I_r`` (removes a law's rounding; a move of about 1e-12 for an exact one)."""
+    m = w @ Y
+    C = (Y - m).T @ ((Y - m) * w[:, None])
+    Lc = np.linalg.cholesky(0.5 * (C + C.T))
+    return np.linalg.solve(Lc, (Y - m).T).T
+
+
+def _remainder(Yi: np.ndarray, wi: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """What a law of mean 0 and covariance ``I`` leaves outside the atoms ``Yi`` (K, r) of weights
+    ``wi`` (K,): its mean ``m_o`` (r,), covariance ``C_o`` (r, r) and mass ``1 − Σ wi``."""
+    U = float(wi.sum())
+    s1 = wi @ Yi
+    M2 = Yi.T @ (Yi * wi[:, None])
+    mo = -s1 / (1.0 - U)
+    Co = (np.eye(Yi.shape[1]) - M2) / (1.0 - U) - np.outer(mo, mo)
+    return mo, 0.5 * (Co + Co.T), 1.0 - U
+
+
+def _symmetric_atoms(mo: np.ndarray, Co: np.ndarray, mass: float,
+                     equal: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Atoms ``m_o ± c_j v_j`` over the positive eigenpairs ``(λ_j, v_j)`` of ``C_o``, probability
+    ``π_j`` each: mean ``m_o``, covariance ``Σ_j 2 π_j c_j² v_j v_jᵀ = C_o`` for ``c_j = sqrt(λ_j /
+    (2 π_j))``. ``π_j ∝ λ_j`` (every atom at radius ``sqrt(tr C_o)``, the smallest reach when one
+    direction dominates) or, with ``equal``, equal (radius ``sqrt(p λ_j)``). Total weight ``mass``.
+
+    Returns
+    -------
+    Y : numpy.ndarray, shape (2 p, r) (one atom ``m_o`` when ``C_o`` is 0)
+    w : numpy.ndarray, shape (2 p,)
+    """
+    lam, vec = np.linalg.eigh(Co)
+    good = lam > 1e-12 * max(float(lam.max()), 1e-300)
+    lam, vec = lam[good], vec[:, good]
+    if not len(lam):
+        return mo[None, :], np.array([mass])
+    pi = np.full(len(lam), 0.5 / len(lam)) if equal else lam / (2 * lam.sum())
+    S = vec * np.sqrt(lam / (2 * pi))
+    return mo + np.vstack([S.T, -S.T]), mass * np.concatenate([pi, pi])
+
+
 def _light_remainder(Y: np.ndarray, w: np.ndarray, inside) -> tuple[np.ndarray, np.ndarray]:
     """The same inside atoms, with the law's outside part replaced by a light-tailed one of the same
     moments, when that one stays outside the union (else the law unchanged).
@@ -196,34 +241,19 @@ def _light_remainder(Y: np.ndarray, w: np.ndarray, inside) -> tuple[np.ndarray, 
     the *sampled* covariance is far off. With the inside part (mass ``U``, first and second moments
     ``s₁``, ``M₂``) fixed, any outside law of mass ``1 − U``, mean ``m_o = −s₁/(1 − U)`` and covariance
     ``C_o = (I − M₂)/(1 − U) − m_o m_oᵀ`` keeps the total law's moments exactly (``C_o`` is the
-    covariance of the old outside part, so PSD). A symmetric one, ``m_o ± c_j v_j`` over the positive
-    eigenpairs ``(λ_j, v_j)`` of ``C_o``, is used if none of its atoms lies in the union.
+    covariance of the old outside part, so PSD). The symmetric atoms of :func:`_symmetric_atoms`
+    (first ``π_j ∝ λ_j``, then equal ``π_j``) are used if none of them lies in the union.
     """
     ins = inside(Y)
     U = float(w[ins].sum())
     if not (0.0 < U < 1.0) or ins.all():
         return Y, w
     Yi, wi = Y[ins], w[ins]
-    s1 = wi @ Yi
-    M2 = Yi.T @ (Yi * wi[:, None])
-    mo = -s1 / (1.0 - U)
-    Co = (np.eye(Y.shape[1]) - M2) / (1.0 - U) - np.outer(mo, mo)
-    lam, vec = np.linalg.eigh(0.5 * (Co + Co.T))
-    good = lam > 1e-12 * max(float(lam.max()), 1e-300)
-    lam, vec = lam[good], vec[:, good]
-    if not len(lam):
-        candidates = [(mo[None, :], np.ones(1))]
-    else:
-        # Atoms m_o ± c_j v_j with probability π_j each: covariance sum_j 2 π_j c_j² v_j v_jᵀ = C_o
-        # for c_j = sqrt(λ_j / (2 π_j)). First π_j ∝ λ_j (every atom at radius sqrt(tr C_o), the
-        # smallest reach when one direction dominates), then equal π_j (radius sqrt(p λ_j)).
-        candidates = []
-        for pi in (lam / (2 * lam.sum()), np.full(len(lam), 0.5 / len(lam))):
-            S = vec * np.sqrt(lam / (2 * pi))
-            candidates.append((mo + np.vstack([S.T, -S.T]), np.concatenate([pi, pi])))
-    for new, pn in candidates:
+    mo, Co, mass = _remainder(Yi, wi)
+    for equal in (False, True):
+        new, pn = _symmetric_atoms(mo, Co, mass, equal)
         if not inside(new).any():
-            return np.vstack([Yi, new]), np.concatenate([wi, (1.0 - U) * pn])
+            return np.vstack([Yi, new]), np.concatenate([wi, pn])
     return Y, w
 
 
@@ -257,11 +287,7 @@ def build_union_attack(loop: ClosedLoop) -> UnionAttack:
     r = int(np.sum(s > _RANK_TOL * s[0]))
     U, s, Q = U[:, :r], s[:r], Vt[:r].T
     Y = ((X - mean) @ U) / s
-    # Exact mean 0 and covariance I_r (removes the law's rounding and any jitter of a singular span).
-    m = w @ Y
-    C = (Y - m).T @ ((Y - m) * w[:, None])
-    Lc = np.linalg.cholesky(0.5 * (C + C.T))
-    Y = np.linalg.solve(Lc, (Y - m).T).T
+    Y = _whiten(Y, w)  # exact moments (the law's rounding, any jitter of a singular span)
     Y, w = _light_remainder(Y, w, lambda Yc: in_union(mean + (Yc * s) @ U.T, obstacles))
     atoms = mean + (Y * s) @ U.T
     members = np.array([np.all(atoms @ Rr.T <= b, axis=1) for Rr, b in obstacles])  # (n, K)
@@ -301,7 +327,7 @@ class TruthSearch:
     """The validation's seed; the search draws from its own child stream of it."""
     linearised: float
     """Realised probability inside the union at the attacked step of the law built on the
-    linearisation (the attack as for a linear robot)."""
+    linearisation (the attack as for a linear robot); ``-inf`` when a flight of it overflowed."""
     tuned: float
     """The same for the chosen law (``>= linearised``: that law is a candidate)."""
     depth: float
@@ -314,14 +340,31 @@ class TruthSearch:
     """Laws compared (each one flight of every atom's rollouts)."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"per_atom": self.per_atom, "seed": self.seed, "linearised": self.linearised,
-                "tuned": self.tuned, "depth": None if np.isnan(self.depth) else self.depth,
+        def num(x: float) -> float | None:  # strict JSON: a non-finite figure is null
+            return float(x) if np.isfinite(x) else None
+
+        return {"per_atom": self.per_atom, "seed": self.seed, "linearised": num(self.linearised),
+                "tuned": num(self.tuned), "depth": num(self.depth),
                 "corrections": self.corrections, "scale": self.scale, "candidates": self.candidates}
 
 
 def _inward(x: np.ndarray, obstacles: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """Unit direction from ``x`` (nz,) into the first member that contains it: minus the sum of the
-    unit normals of its faces within 1e-6 of the least slack (the bisector at a corner)."""
+    """Unit direction from a point into the first union member that contains it.
+
+    Minus the sum of the unit normals of the member's faces within 1e-6 of the least slack: the
+    inward normal on a face, the bisector at a corner.
+
+    Parameters
+    ----------
+    x : numpy.ndarray, shape (nz,)
+    obstacles : list of (R (k, nz), b (k,))
+        The union's members ``{Z : R Z <= b}`` (:func:`union_obstacles`).
+
+    Returns
+    -------
+    numpy.ndarray, shape (nz,)
+        Zeros when no member contains ``x``.
+    """
     for R, b in obstacles:
         slack = b - R @ x
         if np.all(slack >= -1e-9):
@@ -337,47 +380,54 @@ def _inward(x: np.ndarray, obstacles: list[tuple[np.ndarray, np.ndarray]]) -> np
 
 
 def complete_law(Yi: np.ndarray, wi: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """A whitened law (mean 0, covariance ``I_r``) made of the inside atoms ``Yi`` (K, r) with
-    weights ``γ wi`` (K,) and a light symmetric outside part, with the largest ``γ <= 1`` for which
-    that exists.
+    """A whitened law (mean 0, covariance ``I_r``): the atoms ``Yi`` with weights ``γ wi`` and a
+    symmetric remainder, for the largest ``γ <= 1`` for which a remainder exists.
 
-    The remaining law must have mass ``1 − γU``, first moment ``−γ s₁`` and second moment
-    ``I − γ M₂``: it exists iff its moment matrix ``I_{r+1} − γ M₁`` is PSD, with ``M₁ = Σ_k wi_k
-    [1; y_k][1; y_k]ᵀ`` (an affine condition in ``γ``), i.e. iff ``γ <= 1 / λ_max(M₁)``. The outside
-    part is then the symmetric atoms of :func:`_light_remainder` (mean ``m_o``, covariance ``C_o``).
+    The remainder must have mass ``1 − γU``, first moment ``−γ s₁`` and second moment ``I − γ M₂``:
+    it exists iff its moment matrix ``I_{r+1} − γ M₁`` is PSD, with ``M₁ = Σ_k wi_k [1; y_k][1;
+    y_k]ᵀ`` (PSD, so the feasible ``γ`` are ``[0, 1 / λ_max(M₁)]``); ``γ`` is taken a hair below
+    that, so the remainder keeps a positive mass. It is :func:`_symmetric_atoms` of its mean and
+    covariance (``π_j ∝ λ_j``); unlike :func:`_light_remainder`'s it may lie in the union (the
+    search counts every rollout that lands inside, whichever atom it came from).
+
+    Parameters
+    ----------
+    Yi : numpy.ndarray, shape (K, r)
+        Atoms that keep their place (the search's inside atoms).
+    wi : numpy.ndarray, shape (K,)
+        Their weights before scaling, summing to less than 1.
 
     Returns
     -------
     Y : numpy.ndarray, shape (K + k, r)
-        The inside atoms first, then the outside ones; re-centred and re-whitened exactly.
+        ``Yi`` first, then the remainder's atoms (those of weight 0 dropped); re-whitened exactly.
     w : numpy.ndarray, shape (K + k,)
+        Their weights, summing to 1.
     gamma : float
+        The factor on ``wi``.
     """
-    r = Yi.shape[1]
     lift = np.hstack([np.ones((len(wi), 1)), Yi])
     M1 = lift.T @ (lift * wi[:, None])
     lam_max = float(np.linalg.eigvalsh(0.5 * (M1 + M1.T))[-1])
     gamma = min(1.0, (1.0 - 1e-9) / lam_max) if lam_max > 0 else 1.0
-    wg = gamma * wi
-    Uin = float(wg.sum())
-    s1 = wg @ Yi
-    M2 = Yi.T @ (Yi * wg[:, None])
-    mo = -s1 / (1.0 - Uin)
-    Co = (np.eye(r) - M2) / (1.0 - Uin) - np.outer(mo, mo)
-    lam, vec = np.linalg.eigh(0.5 * (Co + Co.T))
-    good = lam > 1e-12 * max(float(lam.max()), 1e-300)
-    lam, vec = lam[good], vec[:, good]
-    if len(lam):
-        pi = lam / (2 * lam.sum())
-        Sx = vec * np.sqrt(lam / (2 * pi))
-        Yo, wo = mo + np.vstack([Sx.T, -Sx.T]), (1.0 - Uin) * np.concatenate([pi, pi])
-    else:
-        Yo, wo = mo[None, :], np.array([1.0 - Uin])
-    Y, w = np.vstack([Yi, Yo]), np.concatenate([wg, wo])
-    m = w @ Y
-    C = (Y - m).T @ ((Y - m) * w[:, None])
-    Lc = np.linalg.cholesky(0.5 * (C + C.T))
-    return np.linalg.solve(Lc, (Y - m).T).T, w, gamma
+    mo, Co, mass = _remainder(Yi, gamma * wi)
+    Yo, wo = _symmetric_atoms(mo, Co, mass, equal=False)
+    keep = wo > 1e-12  # at the limit of γ some eigenvalue of C_o is ~0: atoms no draw would pick
+    Y, w = np.vstack([Yi, Yo[keep]]), np.concatenate([gamma * wi, wo[keep]])
+    return _whiten(Y, w), w / w.sum(), gamma
+
+
+class _Candidate(NamedTuple):
+    """One law the search compared: its realised probability and how it was made."""
+
+    score: float
+    depth: float
+    corrections: int
+    gamma: float
+    Y: np.ndarray
+    w: np.ndarray
+    Z: np.ndarray
+    """Realised states of its rollouts, shape (K, nz, per_atom)."""
 
 
 def tune_for_truth(attack: UnionAttack, loop: ClosedLoop, seed: int, *, per_atom: int = SEARCH_ROLLOUTS,
@@ -394,16 +444,18 @@ def tune_for_truth(attack: UnionAttack, loop: ClosedLoop, seed: int, *, per_atom
     the search may change the law freely within that set:
 
     * each inside atom's target moves ``depth`` standard deviations (of its rollouts' realised
-      state, along the way in) into its obstacle, the bisector at a corner;
+      state, along the way in) into its obstacle, the bisector at a corner (:func:`_inward`);
     * its noise ``y_k`` is corrected by Newton steps with the linearisation as Jacobian,
       ``y_k += diag(1/s) Uᵀ (target_k − mean realised state_k)`` (``corrections`` flights);
-    * the inside weights are scaled by the largest ``γ <= 1`` for which an outside part completes
-      the moments exactly (:func:`complete_law`).
+    * the inside weights are scaled by the largest ``γ <= 1`` for which a remainder completes the
+      moments exactly (:func:`complete_law`).
 
     Candidates are the linearised law and every (depth, correction) pair; the one with the largest
-    realised probability on common rollouts (``per_atom`` per atom, the same ``ζ`` for every
-    candidate, stratified by atom) is kept. A derivative-free search on a grid, not a proof of
-    the worst law: the realised probability is a lower bound on how far the truth can be pushed.
+    estimated probability inside (``Σ_k w_k`` × the share of atom ``k``'s rollouts inside, on
+    ``per_atom`` rollouts per atom with the same ``ζ`` for every candidate) is kept. A candidate
+    with a non-finite realised state is never kept. A derivative-free search on a grid, not a proof
+    of the worst law: what it reaches is a lower bound on how far the truth can be pushed, and its
+    estimate of the winner is biased up (best of many, on the rollouts it was tuned on).
 
     Parameters
     ----------
@@ -413,7 +465,7 @@ def tune_for_truth(attack: UnionAttack, loop: ClosedLoop, seed: int, *, per_atom
     seed : int
         The search draws from ``SeedSequence(seed, spawn_key=(_SEARCH_KEY,))``.
     per_atom : int
-        Rollouts per atom and candidate.
+        Rollouts per atom and candidate, at least 2.
     depths : tuple of float
         Depths tried.
     corrections : int
@@ -424,25 +476,41 @@ def tune_for_truth(attack: UnionAttack, loop: ClosedLoop, seed: int, *, per_atom
     UnionAttack
         With the chosen law (``Y``, ``weights``; ``atoms`` their linearised images), ``mass`` and
         ``mass_by_member`` as realised on the search's rollouts, and :attr:`UnionAttack.search`.
+
+    Raises
+    ------
+    ValueError
+        ``per_atom < 2`` or ``corrections < 0``.
     """
+    if per_atom < 2 or corrections < 0:
+        raise ValueError(f"tune_for_truth: per_atom must be >= 2 and corrections >= 0, got {per_atom}, "
+                         f"{corrections}")
     t, plan = attack.step, loop.plan
     obstacles, _ = union_obstacles(plan)
     U, s, Q = attack.span, attack.scales, attack.Q
     mean = plan.mean[t]
-    angles = loop._angles
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_SEARCH_KEY,)))
     G = rng.standard_normal((loop.D, per_atom))
     zeta = G - Q @ (Q.T @ G)
+    # Atoms per flight so that the stacked noise stays within about validate's chunk (4 M numbers).
+    group = max(1, 4_000_000 // max(loop.D * per_atom, 1))
 
     def fly(Y: np.ndarray) -> np.ndarray:
         """Realised states of every atom's rollouts, shape (K, nz, per_atom)."""
-        K = Y.shape[0]
-        eta = np.tile(zeta, K) + Q @ np.repeat(Y.T, per_atom, axis=1)
-        with np.errstate(over="ignore", invalid="ignore"):
-            Z = loop.states_at(t, eta)
-        return Z.reshape(loop.nz, K, per_atom).transpose(1, 0, 2)
+        out = np.empty((Y.shape[0], loop.nz, per_atom))
+        for a in range(0, Y.shape[0], group):
+            Yg = Y[a : a + group]
+            eta = np.tile(zeta, len(Yg)) + Q @ np.repeat(Yg.T, per_atom, axis=1)
+            with np.errstate(over="ignore", invalid="ignore"):
+                Z = loop.states_at(t, eta)
+            out[a : a + len(Yg)] = Z.reshape(loop.nz, len(Yg), per_atom).transpose(1, 0, 2)
+        return out
 
     def score(Z: np.ndarray, w: np.ndarray) -> float:
+        """``Σ_k w_k`` × share of atom k's rollouts inside; -inf with a non-finite state (validate
+        would refuse the family: never the law to keep)."""
+        if not np.isfinite(Z).all():
+            return -np.inf
         K = Z.shape[0]
         ins = in_union(Z.transpose(0, 2, 1).reshape(-1, loop.nz), obstacles).reshape(K, per_atom)
         return float(w @ ins.mean(axis=1))
@@ -453,13 +521,12 @@ def tune_for_truth(attack: UnionAttack, loop: ClosedLoop, seed: int, *, per_atom
     inside = in_union(attack.atoms, obstacles)
     Xi, wi = attack.atoms[inside], attack.weights[inside]
     Zb = fly(attack.Y)
-    best = (score(Zb, attack.weights), np.nan, 0, 1.0, attack.Y, attack.weights, Zb)
-    linearised = best[0]
+    best = _Candidate(score(Zb, attack.weights), np.nan, 0, 1.0, attack.Y, attack.weights, Zb)
+    linearised = best.score
     n_cand = 1
-    if len(wi):
+    if len(wi) and np.isfinite(Zb[inside]).all():
         dirs = np.array([_inward(x, obstacles) for x in Xi])
         spread = np.array([np.std(d @ Zk) for d, Zk in zip(dirs, Zb[inside], strict=True)])
-        spread = np.where(np.isfinite(spread), spread, 0.0)
         for depth in depths:
             T = Xi + depth * spread[:, None] * dirs
             c = np.zeros((len(wi), len(s)))
@@ -468,13 +535,14 @@ def tune_for_truth(attack: UnionAttack, loop: ClosedLoop, seed: int, *, per_atom
                 Z = fly(Y)
                 n_cand += 1
                 f = score(Z, w)
-                if f > best[0]:
-                    best = (f, float(depth), k, gamma, Y, w, Z)
-                if k < corrections:  # Newton: pull each inside atom's mean realised state onto its target
-                    dev = Z[: len(wi)] - T[:, :, None]
-                    wrap_differences(dev.transpose(1, 0, 2), angles)
-                    miss = np.nan_to_num(dev.mean(axis=2))
-                    c -= (miss @ U) / s
+                if f > best.score:
+                    best = _Candidate(f, float(depth), k, gamma, Y, w, Z)
+                if k == corrections or not np.isfinite(f):
+                    break  # no correction from non-finite states: the next depth starts afresh
+                # Newton: pull each inside atom's mean realised state onto its target.
+                dev = Z[: len(wi)] - T[:, :, None]
+                wrap_differences(dev.transpose(1, 0, 2), loop.angles)
+                c -= (dev.mean(axis=2) @ U) / s
     f, depth, k, gamma, Y, w, Z = best
     members = np.array([[np.all(Zk.T @ R.T <= b, axis=1).mean() for R, b in obstacles] for Zk in Z])
     search = TruthSearch(per_atom=per_atom, seed=seed, linearised=linearised, tuned=f, depth=depth,

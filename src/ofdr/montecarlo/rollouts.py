@@ -9,7 +9,8 @@ steps in one loop on scratch arrays made once per rollout, with the same kernels
   wrapped), the truth ``F(z, u) + G w`` and the measurement ``h(z) + H v`` by the robot's model;
 * the EKF step :func:`~ofdr.belief.online.ekf_step_into` (``ofdr.Controller``'s: Jacobians at the
   estimate, Joseph form, wrapped innovations), or the UKF step
-  :func:`~ofdr.belief.nonlinear.ukf_step` as :func:`~ofdr.belief.nonlinear.filter_batch` calls it.
+  :func:`~ofdr.belief.nonlinear.ukf_filter_step` as :func:`~ofdr.belief.nonlinear.filter_batch`
+  calls it.
 
 When the state is the robot alone (no estimated obstacle, the usual case) the robot's functions
 and the EKF's small-matrix helpers are compiled *into* the loop (numba's ``inline="always"``
@@ -156,8 +157,9 @@ def fly_chunk(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z
             for i in range(p):
                 y[i] += V[t, i, r]
             if ukf:  # as filter_batch: the UKF step, then the update with the wrapped innovation
-                Snew, Lu, _, _, fb, yb = nl.ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH,
-                                                     zh.copy(), S.copy(), u, ang_z, ang_y, lam, Wm, Wc)
+                Snew, Lu, fb, yb, _, _, _, _ = nl.ukf_filter_step(
+                    code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, zh.copy(), S.copy(), u, ang_z, ang_y,
+                    lam, Wm, Wc)
                 for i in range(p):
                     d = y[i] - yb[i]
                     innov[i] = robots.wrap_angle(d) if ang_y[i] else d

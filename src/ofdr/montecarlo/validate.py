@@ -486,6 +486,11 @@ class ClosedLoop:
                         if isinstance(self.dynamics, NonlinearDynamics) else np.zeros(0, dtype=np.int64))
 
     @property
+    def angles(self) -> np.ndarray:
+        """Rows of the state that are angles (a heading), shape (k,) int: deviations wrap them."""
+        return self._angles
+
+    @property
     def Fw(self) -> np.ndarray:
         """Factor of the process noise covariance, ``Fw Fwᵀ = W``, shape (q, q)."""
         return self.dynamics.Fw
@@ -547,8 +552,9 @@ class ClosedLoop:
 
     def _fly_compiled(self, z0: np.ndarray, eta: np.ndarray,
                       upto: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """True states and estimates of every step ``0..N`` (or ``0..upto``), shape (N + 1, nz, R)
-        (:func:`rollouts.fly`), and the process noise as it entered, ``G F_w w_t``, shape (N, nz, R)."""
+        """True states and estimates of every step ``0..N``, shape (N + 1, nz, R) (:func:`rollouts.fly`),
+        and the process noise as it entered, ``G F_w w_t``, shape (N, nz, R); with ``upto`` the steps
+        ``0..upto`` only (``N`` read as ``upto`` in those shapes)."""
         from ofdr.montecarlo import rollouts
 
         p, d = self.plan, self.dynamics
@@ -576,7 +582,14 @@ class ClosedLoop:
             Step in ``0..N``.
         eta : numpy.ndarray, shape (D, R)
             Stacked standardised noise, as :meth:`simulate` takes it.
+
+        Raises
+        ------
+        ValueError
+            ``t`` outside ``0..N``.
         """
+        if not 0 <= t <= self.N:
+            raise ValueError(f"states_at: step {t} outside 0..{self.N}")
         init, ws, vs = self.slices()
         p = self.plan
         z = p.root_mean[:, None] + self.F0 @ eta[init]
