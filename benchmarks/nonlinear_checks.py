@@ -231,7 +231,10 @@ def attack() -> None:
         loop = ClosedLoop(load_plan(r))
         d = loop.dynamics
         init, ws, vs = loop.slices()
-        for label, law in (("linearised", build_union_attack(loop)), ("searched", loop.union_attack(0))):
+        t0 = time.perf_counter()
+        searched = loop.union_attack(0)
+        print(f"  {name}: the search took {time.perf_counter() - t0:.1f} s")
+        for label, law in (("linearised", build_union_attack(loop)), ("searched", searched)):
             eta = loop.draw(fam, np.random.default_rng(7), R, law)
             x0 = (loop.plan.root_mean[:, None] + loop.F0 @ eta[init]).T
             w = np.stack([(d.GFw @ eta[ws[t]]).T for t in range(loop.N)])

@@ -55,7 +55,7 @@ of it lands inside). Any law of ``y`` with mean 0 and covariance ``I_r`` still k
 term's planned moments — the argument above does not use linearity — so :func:`tune_for_truth`
 searches that set on the nonlinear closed loop itself: inside atoms moved into their obstacles,
 their noise Newton-corrected with ``S`` as Jacobian, their weight scaled down as far as the
-moments require, the law with the most rollouts inside kept. What it finds is a lower bound on
+moments require, the law with the largest estimated probability inside kept. What it finds is a lower bound on
 the worst case of the truth, not the worst case.
 """
 

@@ -479,9 +479,9 @@ class ClosedLoop:
             LinearDynamics(geo) if geo.robot is None else NonlinearDynamics(geo))
         # With walls = "risk" leaving the room is inside the union (a violation).
         self.walls_risk = walls_are_risk(plan)
+        self._substeps: dict[int, list[tuple[np.ndarray, np.ndarray]] | np.ndarray] = {}
         # A heading that turned once more than the plan's is the same heading: deviations from the
         # plan's moments wrap it (else one flight circling once shows as a 2π moment error).
-        self._substeps: dict[int, list[tuple[np.ndarray, np.ndarray]] | np.ndarray] = {}
         self._angles = (np.flatnonzero(self.dynamics.kernel.ang_z)
                         if isinstance(self.dynamics, NonlinearDynamics) else np.zeros(0, dtype=np.int64))
 
