@@ -15,6 +15,15 @@ import ofdr
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.scenario import Obstacle
 
+#: The project's documentation: the README and the pages of ``docs/`` (the site's sources).
+ROOT = Path(__file__).resolve().parents[1]
+DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def documentation_text() -> str:
+    """The README and every ``docs/*.md`` page, one after the other (what a reader can find)."""
+    return "\n\n".join(f.read_text() for f in DOC_FILES)
+
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under pytest-xdist (``-n``), the tests marked slow go first (stable order otherwise): the

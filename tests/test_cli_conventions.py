@@ -57,11 +57,13 @@ def test_every_option_is_a_flag():
             assert {f"--{name}", f"--no-{name}"} & flags, (command, f.name)
 
 
-def test_every_readme_option_is_a_flag():
-    text = README.read_text()
-    table = text.split("## Options", 1)[1].split("\n## ", 1)[0]
-    names = re.findall(r"^\| `([a-z_]+)` \|", table, flags=re.M)
-    assert "kernel" in names and len(names) >= 15
+@pytest.mark.parametrize("page", ["README.md", "docs/options.md"])
+def test_every_documented_option_is_a_flag(page):
+    text = (README.parent / page).read_text()
+    table = text.split("# Options", 1)[1].split("\n## ", 1)[0]
+    names = [n for cell in re.findall(r"^\| ((?:`[a-z_]+`(?:, )?)+) \|", table, flags=re.M)
+             for n in re.findall(r"`([a-z_]+)`", cell)]
+    assert "kernel" in names and "mu_max" in names and len(names) >= 19
     for command in ("plan", "compare"):
         flags = _flags(command)
         for name in names:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 import ofdr.cli as cli
@@ -320,11 +318,13 @@ def test_compare_ctrl_c_exits_130_with_what_finished_marked(tmp_path):
     assert "interrupted during det" in stderr and "Traceback" not in stderr
 
 
-def test_readme_states_the_ctrl_c_convention():
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+def test_the_docs_state_the_ctrl_c_convention():
     import re
 
-    assert re.search(r"stopped by Ctrl-C ends with exit\s+status 130", readme)
+    from conftest import ROOT
+
+    assert re.search(r"stopped by Ctrl-C ends with exit\s+status 130", (ROOT / "docs" / "cli.md").read_text())
+    assert re.search(r"Ctrl-C stops cleanly.*exits 130", (ROOT / "README.md").read_text(), flags=re.S)
 
 
 # -- item 6: messages that name the wrong field ------------------------------------------------

@@ -88,15 +88,16 @@ def test_compiled_functions_are_lazy_until_used():
 
 
 def _readme_names() -> tuple[list[str], list[str]]:
-    """The dotted ``ofdr.…`` names the README mentions, and the error classes its Library section
-    lists as importable from ``ofdr`` (written there without the prefix)."""
+    """The dotted ``ofdr.…`` names the documentation (README and ``docs/``) mentions, and the error
+    classes the Library page lists as importable from ``ofdr`` (written there without the prefix)."""
     import re
-    from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    from conftest import documentation_text
+
+    text = documentation_text()
     dotted = sorted(set(re.findall(r"\bofdr(?:\.[A-Za-z_]\w*)+", text)))
     m = re.search(r"Errors are `ofdr\.OfdrError`[^:]*subclasses: ([^.]*)\.", text)
-    assert m, "the README's list of error classes moved; update this test"
+    assert m, "docs/library.md's list of error classes moved; update this test"
     errors = re.findall(r"`(\w+)`", m.group(1))
     return dotted, errors
 
@@ -124,10 +125,10 @@ def test_every_name_the_readme_imports_from_ofdr_resolves():
         cls = getattr(ofdr, name)
         assert isinstance(cls, type) and issubclass(cls, ofdr.OfdrError), name
         assert name in ofdr.__all__, name
-    # The README's top-level names that are not subpackages are public (in __all__); the error
+    # The documentation's top-level names that are not subpackages are public (in __all__); the error
     # classes import without numba (a script that only catches them stays light).
     top = {n.split(".")[1] for n in dotted} | set(errors)
-    subpackages = {"belief", "montecarlo", "planning", "plotting", "problem", "results"}
+    subpackages = {"belief", "cli", "montecarlo", "planning", "plotting", "problem", "results"}
     assert top - subpackages <= set(ofdr.__all__), top - subpackages - set(ofdr.__all__)
     code = (f"import sys\nfrom ofdr import {', '.join(errors)}\n"
             "print(' '.join(m for m in ('numba', 'llvmlite', 'scipy') if m in sys.modules))")

@@ -119,13 +119,15 @@ def test_a_rectangle_whose_width_has_no_short_decimal_is_exact(tmp_path):
 
 
 def test_the_readme_reads_runs_parquet_with_what_the_install_provides():
-    """pandas is in no extra: the README's reading suggestions use pyarrow / ofdr, and a pandas one
-    says to install pandas first."""
+    """pandas is in no extra: the documentation's reading suggestions use pyarrow / ofdr, and a
+    pandas one says to install pandas first."""
     import tomllib as _toml
     from pathlib import Path
 
+    from conftest import documentation_text
+
     root = Path(__file__).resolve().parents[1]
-    text = (root / "README.md").read_text()
+    text = documentation_text()
     extras = _toml.loads((root / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     assert not any(dep.startswith("pandas") for deps in extras.values() for dep in deps)
     assert "ofdr.sweep.read_records(DIR)" in text and "pyarrow.parquet.read_table" in text

@@ -41,10 +41,19 @@ import numpy as np
 
 from ofdr import __version__
 from ofdr.errors import OfdrError, OptionError
-from ofdr.options import PlannerOptions
+from ofdr.options import (
+    PlannerOptions,
+    choices,
+    flag_names,
+    option_specs,
+    options_label,
+    parse_planners,
+    planner_key,
+    planner_label,
+)
 from ofdr.problem.checks import os_error_text
 from ofdr.problem.scenario import ROOT_BELIEFS
-from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, WALLS
+from ofdr.risk.bounds import ALLOCATIONS, BOUNDS
 
 #: Figure formats ``--figure`` writes (by the path's suffix).
 FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
@@ -97,68 +106,43 @@ def _seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds (e.g. 10), got {text!r}")
     return value
 
-OPTION_FLAGS: list[tuple[str, dict[str, Any]]] = [
-    ("--alpha", dict(type=float, help="total risk per step, in (0, 0.5] (default 0.05)")),
-    ("--risk-allocation", dict(choices=list(ALLOCATIONS),
-                               help="split of alpha over obstacles (default optimal)")),
-    ("--risk-bound", dict(choices=list(BOUNDS),
-                          help=f"obstacle risk bound (default {PlannerOptions().risk_bound}; see README)")),
-    ("--iterations", dict(type=_integer, help="iterations to run (default 1200)")),
-    ("--time-budget", dict(type=_number_or_none, metavar="S",
-                           help="stop after this many seconds of planning, or none (default none)")),
-    ("--seed", dict(type=_integer, help="seed of the planner's sampling, in [0, 2**64 - 1] (default 0)")),
-    ("--goal-bias", dict(type=float, help="probability of sampling the goal (default 0.05)")),
-    ("--max-step", dict(type=_number_or_none, metavar="M",
-                        help="truncate samples to this distance in m, or none (default 0.2)")),
-    ("--no-max-step", dict(action="store_true", help="do not truncate samples (= --max-step none)")),
-    ("--metric", dict(choices=["lqr", "euclidean"], help="nearest/near metric (default lqr)")),
-    ("--near", dict(choices=["radius", "knearest"], help="near-set rule (default radius)")),
-    ("--gamma", dict(type=float, help="RRT* radius constant, metric units (default 20)")),
-    ("--mu-max", dict(type=_number_or_none, metavar="MU",
-                      help="cap on the near radius, metric units, or none (default none)")),
-    ("--edge-cost", dict(choices=["length", "lqg"], help="edge cost (default length)")),
-    ("--no-rewire", dict(action="store_true", help="skip the RRT* rewiring step")),
-    ("--kernel", dict(choices=["auto", "numba", "numpy"],
-                      help="edge-check implementation (default auto: numba when installed)")),
-    ("--estimator", dict(choices=["ekf", "ukf"],
-                         help="nonlinear robots: the filter the beliefs are planned for (default ekf)")),
-    ("--walls", dict(choices=list(WALLS),
-                     help="mean: only the mean stays in the room (paper); risk: the outside of each "
-                     "workspace edge is an obstacle of the union bound (default mean)")),
-    ("--culling", dict(choices=["auto", "off"],
-                       help="union bound: leave out obstacles far from each belief, charged a "
-                       "Chebyshev tail of 10%% of alpha, when there are more than 64 (default auto)")),
-    ("--between-steps", dict(type=_integer, metavar="K",
-                             help="union bound: interpolated beliefs checked between consecutive "
-                             "steps (default 3)")),
-]
-
-#: Switch flags: destination -> (option, value it sets).
-_SWITCHES: dict[str, tuple[str, Any]] = {"no_max_step": ("max_step", "none"), "no_rewire": ("rewire", False)}
-
-
-def _generated_flags() -> None:
-    """A flag for every PlannerOptions field without one above, so each option is a flag."""
-    covered = {flag[2:].replace("-", "_") for flag, _ in OPTION_FLAGS} | {o for o, _ in _SWITCHES.values()}
-    for f in fields(PlannerOptions):
-        if f.name in covered or f.name == "mode":  # mode: plan --mode, compare --modes
+def _option_flags() -> tuple[list[tuple[str, dict[str, Any]]], dict[str, tuple[str, Any]]]:
+    """The planner options' flags, generated from the options table (:mod:`ofdr.options`), and the
+    switches among them: destination -> (option, value it sets)."""
+    flags: list[tuple[str, dict[str, Any]]] = []
+    switches: dict[str, tuple[str, Any]] = {}
+    defaults = {f.name: f.default for f in fields(PlannerOptions)}
+    for name, spec in option_specs().items():
+        names, default = flag_names(name), defaults[name]
+        if not names:
             continue
-        flag = "--" + f.name.replace("_", "-")
-        kind = str(f.type)
-        if kind == "bool":
-            dest = ("no_" if f.default else "") + f.name
-            _SWITCHES[dest] = (f.name, not f.default)
-            flag = "--" + dest.replace("_", "-")
-            OPTION_FLAGS.append((flag, dict(action="store_true", help=f"set {f.name} to {not f.default}")))
-        elif "None" in kind:
-            OPTION_FLAGS.append((flag, dict(type=_number_or_none, help=f"{f.name}, or none "
-                                            f"(default {f.default})")))
+        if spec.kind == "bool":  # a switch to the other value: --no-rewire
+            dest = names[0][2:].replace("-", "_")
+            switches[dest] = (name, not default)
+            flags.append((names[0], dict(action="store_true",
+                                         help=f"{spec.help}: {'off' if default else 'on'} "
+                                         f"(default {'on' if default else 'off'})")))
+            continue
+        shown = "none" if default is None else f"{default:g}" if isinstance(default, float) else default
+        if spec.kind == "choice":
+            kw: dict[str, Any] = dict(choices=list(choices(name)), help=f"{spec.help} (default {shown})")
         else:
-            conv = {"int": _integer, "float": float}.get(kind, str)
-            OPTION_FLAGS.append((flag, dict(type=conv, help=f"{f.name} (default {f.default})")))
+            unit = f" {spec.unit}" if spec.unit else ""
+            none = f", or none for {spec.none}" if spec.none else ""
+            kw = dict(type=_number_or_none if spec.none else _integer if spec.kind == "int" else float,
+                      help=f"{spec.help}; {spec.interval()}{unit}{none} (default {shown})")
+        if spec.metavar:
+            kw["metavar"] = spec.metavar
+        kw["help"] = kw["help"].replace("%", "%%")  # argparse formats help with %
+        flags.append((names[0], kw))
+        for switch in names[1:]:  # --no-max-step: the option set to none
+            switches[switch[2:].replace("-", "_")] = (name, "none")
+            flags.append((switch, dict(action="store_true",
+                                       help=f"{name} none: {spec.none} (= {names[0]} none)")))
+    return flags, switches
 
 
-_generated_flags()
+OPTION_FLAGS, _SWITCHES = _option_flags()
 
 
 def _with_root(scenario: Any, root: str | None) -> Any:
@@ -213,68 +197,12 @@ def _resolve(scenario: Any, opts: dict[str, Any], where: str,
         raise
 
 
-def _default_bound(mode: str, risk_allocation: str) -> str:
-    """The bound a planner uses when ``risk_bound`` is left at its default."""
-    o = PlannerOptions(mode=mode, risk_allocation=risk_allocation)
-    return str(getattr(o, "resolved_risk_bound", o.risk_bound))
-
-
-def _label(mode: str, risk_bound: str | None = None, risk_allocation: str = "optimal") -> str:
-    """``mode[/bound][/allocation]`` with the defaults left out (``det`` has no allocation).
-
-    The bound is shown when it differs from the one the default ``risk_bound`` gives this mode and
-    allocation; the allocation when it is not ``optimal``.
-    """
-    parts = [mode]
-    default = _default_bound(mode, risk_allocation)
-    if risk_bound not in (None, default, PlannerOptions().risk_bound):
-        parts.append(risk_bound)
-    if mode != "det" and risk_allocation != "optimal":
-        parts.append(risk_allocation)
-    return "/".join(parts)
-
-
-def _effective(options: Any) -> tuple[str, str, str]:
-    bound = str(getattr(options, "resolved_risk_bound", options.risk_bound))
-    return options.mode, bound, options.risk_allocation
-
-
-def _options_label(options: Any) -> str:
-    return _label(*_effective(options))
-
-
-def _planner_key(options: Any) -> tuple:
-    """Options that plan the same tree compare equal (``auto`` and the bound it stands for)."""
-    d = options.to_dict()
-    d["risk_bound"] = _effective(options)[1]
-    return tuple(sorted(d.items()))
-
-
 def _parse_modes(text: str) -> list[tuple[str, dict[str, Any]]]:
-    """``--modes`` items: ``mode[/bound][/allocation]``, e.g. ``det,cc,dr/polytope/per-obstacle``."""
-    from ofdr.risk.bounds import ALLOCATIONS, BOUNDS, MODES
-
-    grammar = (f"each item is mode[/bound][/allocation] with mode {'|'.join(MODES)}, bound "
-               f"{'|'.join(BOUNDS)}, allocation {'|'.join(ALLOCATIONS)} (e.g. det,cc,dr/polytope)")
-    out = []
-    for k, raw in enumerate(text.split(",")):
-        item = raw.strip()
-        if not item:
-            raise OptionError(f"--modes: item {k + 1} of {text!r} is empty; {grammar}")
-        mode, *rest = [p.strip() for p in item.split("/")]
-        if mode not in MODES:
-            raise OptionError(f"--modes: {item!r}: unknown mode {mode!r}; {grammar}")
-        extra: dict[str, Any] = {"mode": mode}
-        for part in rest:
-            key = "risk_bound" if part in BOUNDS else "risk_allocation" if part in ALLOCATIONS else None
-            if key is None:
-                raise OptionError(f"--modes: {item!r}: {part!r} is neither a bound nor an allocation; "
-                                  f"{grammar}")
-            if key in extra:
-                raise OptionError(f"--modes: {item!r}: gives the {key.split('_')[1]} twice; {grammar}")
-            extra[key] = part
-        out.append((item, extra))
-    return out
+    """``--modes`` items: ``mode[/bound][/allocation]`` (:func:`ofdr.options.parse_planners`)."""
+    try:
+        return parse_planners(text)
+    except OptionError as err:
+        raise OptionError(f"--modes: {err}") from None
 
 
 class _Stopper:
@@ -550,7 +478,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
         check_output_dir(args.out)
     res = _run_plan(scenario, opts, args.quiet, force=args.force)
-    _print_table([_summary_row(_options_label(res.options), res)])
+    _print_table([_summary_row(options_label(res.options), res)])
     if res.interrupted:
         print(_interrupted_note("", args.out), file=sys.stderr)
     if not res.goal_reached:
@@ -598,8 +526,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     for item, extra in _parse_modes(args.modes if explicit else DEFAULT_MODES):
         opts = {**base, **extra}
         options = _resolve(scenario, opts, where, (item, extra))
-        label = _options_label(options)
-        key = _planner_key(options)
+        label = options_label(options)
+        key = planner_key(options)
         if key in seen:
             same = ("is listed twice" if item == seen[key]
                     else f"is the same planner as {seen[key]!r} ({label} with these options)")
@@ -717,7 +645,7 @@ def _validate_one(source: Any, families: list[Any], samples: int, seed: int, qui
 def _plan_label(plan: Any) -> str:
     doc = getattr(plan, "doc", None) or {}
     bound = doc.get("risk_bound")
-    return _label(str(plan.mode), None if bound is None else str(bound), str(plan.risk_allocation))
+    return planner_label(str(plan.mode), None if bound is None else str(bound), str(plan.risk_allocation))
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -1153,7 +1081,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plan", help="plan one tree and its best path")
     common(p)
-    p.add_argument("--mode", default=None, choices=["dr", "cc", "det"],
+    p.add_argument("--mode", default=None, choices=list(choices("mode")),
                    help="risk check: distributionally robust, Gaussian, deterministic (default dr)")
     p.add_argument("--out", help="directory for result.json, tree.npz and plan.png")
     p.add_argument("--force", action="store_true", help=FORCE_PLAN_HELP)
@@ -1194,7 +1122,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "settings below (default crossing)")
     p.add_argument("--root", choices=list(ROOT_BELIEFS), default=None,
                    help="root belief of the initial plan (default: the scenario's)")
-    p.add_argument("--mode", default=None, choices=["dr", "cc", "det"], help="risk check (default dr)")
+    p.add_argument("--mode", default=None, choices=list(choices("mode")), help="risk check (default dr)")
     for flag, kw in OPTION_FLAGS:
         if flag != "--seed":
             p.add_argument(flag, **kw)
@@ -1234,7 +1162,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="a campaign of plans and Monte Carlo checks from a spec file, on Dask")
-    p.add_argument("spec", help="sweep spec (TOML, see README: Campaigns)")
+    p.add_argument("spec", help="sweep spec (TOML, see docs/sweep.md)")
     p.add_argument("--out", required=True,
                    help="directory for runs.parquet, summary.csv, summary.png, benchmark.db, sweep.json; "
                    "finished runs found there are not redone")

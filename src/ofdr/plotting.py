@@ -28,6 +28,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon as MplPolygon
 
 from ofdr.errors import OutputError
+from ofdr.options import options_label, planner_label
 from ofdr.results.atomic import atomic_write_bytes
 
 if TYPE_CHECKING:
@@ -117,25 +118,9 @@ def _axes_in_metres(ax: Axes, bounds: tuple[float, float, float, float]) -> None
     ax.tick_params(labelsize=7)
 
 
-def label(mode: str, risk_bound: str, risk_allocation: str) -> str:
-    """``mode[/bound][/allocation]`` as the CLI labels planners: the bound when it is not the one
-    the default ``risk_bound`` gives this mode and allocation, the allocation when it is not
-    ``optimal`` (``det`` has none)."""
-    from ofdr.options import PlannerOptions
-
-    default = PlannerOptions(mode=mode, risk_allocation=risk_allocation)
-    parts = [mode]
-    if risk_bound not in (default.risk_bound, getattr(default, "resolved_risk_bound", default.risk_bound)):
-        parts.append(risk_bound)
-    if mode != "det" and risk_allocation != "optimal":
-        parts.append(risk_allocation)
-    return "/".join(parts)
-
-
 def plan_label(options: Any) -> str:
-    """:func:`label` of a planner's options (``auto`` read as the bound it stands for)."""
-    bound = str(getattr(options, "resolved_risk_bound", options.risk_bound))
-    return label(options.mode, bound, options.risk_allocation)
+    """The planner's label as the CLI prints it (:func:`ofdr.options.options_label`)."""
+    return options_label(options)
 
 
 def plan_title(result: PlanResult, label: str | None = None) -> str:
@@ -367,7 +352,7 @@ def validate_figure(report: ValidationReport) -> Figure:
     ax.plot(m[:, 0], m[:, 1], color="tab:orange", lw=2.0, label="planned mean", gid="planned-mean")
     ax.plot(m[0, 0], m[0, 1], "o", color="k", ms=6, gid="start")
     _axes_in_metres(ax, plan.workspace.bounds)
-    name = label(plan.mode, plan.risk_bound, plan.risk_allocation)
+    name = planner_label(plan.mode, plan.risk_bound, plan.risk_allocation)
     ax.set_title(f"{name}, α = {plan.alpha:g}: {n_roll} of {report.samples} "
                  f"{first.family if first else ''} rollouts (red: touch an obstacle)\n"
                  f"below: P(inside an obstacle) per step, {report.samples} rollouts per family, "

@@ -164,7 +164,7 @@ def _format_pydantic(err: ValidationError, source: str) -> str:
     loc = _location(first["loc"])
     msg = first["msg"]
     if first["type"] == "extra_forbidden":
-        msg = "unknown key (check its spelling against the README's scenario format)"
+        msg = "unknown key (check its spelling against the keys in docs/scenarios.md)"
     elif first["type"] == "missing":
         msg = "required key is missing"
     elif first["type"] in _EXPECTED:
@@ -261,7 +261,7 @@ def _robot(s: _Scenario) -> RobotModel | NonlinearRobot:
     for t, k in _LINEAR_ONLY:
         if getattr(tables[t], k) is not None:
             raise ScenarioError(f"{t}.{k}: a {s.robot.model} robot has no {k} (its model gives the dynamics "
-                                "and sensors; see the README's nonlinear robots)")
+                                "and sensors; see docs/nonlinear.md)")
     robot = {k: v for k, v in s.robot.model_dump().items() if v is not None and k != "position_index"}
     sensor = {k: v for k, v in s.sensor.model_dump().items() if v is not None}
     return nonlinear_robot_from_dict({"robot": robot, "sensor": sensor,

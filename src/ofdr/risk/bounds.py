@@ -8,14 +8,20 @@ Mahalanobis distance to it.
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 import numpy as np
 
 from ofdr.risk._jit import njit
 
-MODES = ("det", "cc", "dr")
-ALLOCATIONS = ("optimal", "uniform", "per-obstacle")
-BOUNDS = ("auto", "face", "polytope", "union")
-WALLS = ("mean", "risk")
+Mode = Literal["det", "cc", "dr"]
+Allocation = Literal["optimal", "uniform", "per-obstacle"]
+Bound = Literal["auto", "face", "polytope", "union"]
+Walls = Literal["mean", "risk"]
+MODES: tuple[str, ...] = get_args(Mode)
+ALLOCATIONS: tuple[str, ...] = get_args(Allocation)
+BOUNDS: tuple[str, ...] = get_args(Bound)
+WALLS: tuple[str, ...] = get_args(Walls)
 
 
 def tightening(mode: str, alpha: np.ndarray | float) -> np.ndarray:

@@ -28,6 +28,7 @@ boxes containing the mean (``r = 0``).
 from __future__ import annotations
 
 import math
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -35,7 +36,8 @@ import numpy as np
 CULL_SHARE = 0.1
 #: ``culling = "auto"`` culls when the union has more obstacles than this.
 CULL_MIN_OBSTACLES = 64
-CULLING = ("auto", "off")
+Culling = Literal["auto", "off"]
+CULLING: tuple[str, ...] = get_args(Culling)
 
 
 def cull_radius(alpha: float, share: float = CULL_SHARE) -> float:

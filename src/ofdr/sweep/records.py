@@ -51,7 +51,7 @@ CONSOLIDATE_EVERY_S = 10.0
 NONDETERMINISTIC = ("planning_s", "record_id", "worker", "started", "finished", "wall_s",
                     "validate_s")
 
-#: Per noise family: column suffix and its meaning (the README's record table repeats these).
+#: Per noise family: column suffix and its meaning (docs/sweep.md's record table repeats these).
 FAMILY_FIELDS: dict[str, str] = {
     "worst_violation": "largest per-step P(inside any obstacle) over the path (the step's union)",
     "ci_low": "95 % Wilson interval of worst_violation, lower end",

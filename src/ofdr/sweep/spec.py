@@ -47,7 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ofdr import __version__
 from ofdr.errors import OfdrError, OptionError, ScenarioError
-from ofdr.options import MAX_SEED, PlannerOptions
+from ofdr.options import MAX_SEED, PlannerOptions, options_label, parse_planners, planner_key
 from ofdr.problem.scenario import Scenario
 
 
@@ -227,7 +227,7 @@ def _fail(source: str, key: str, what: str) -> SweepError:
 def _format_pydantic(err: ValidationError, source: str) -> str:
     from ofdr.problem.files import _format_pydantic as fmt
 
-    return fmt(err, source).replace("the README's scenario format", "the README's sweep spec format")
+    return fmt(err, source).replace("docs/scenarios.md", "docs/sweep.md")
 
 
 def _is_number(v: Any) -> bool:
@@ -384,8 +384,6 @@ def _validate_spec(source: str, v: _Validate | None) -> ValidateSpec | None:
 
 
 def _modes(source: str, items: list[str]) -> list[tuple[str, dict[str, Any]]]:
-    from ofdr.cli import _parse_modes
-
     if not items:
         raise _fail(source, "sweep.modes", 'is an empty list; give items such as "dr" or "dr/per-obstacle"')
     out = []
@@ -393,9 +391,9 @@ def _modes(source: str, items: list[str]) -> list[tuple[str, dict[str, Any]]]:
         if "," in item:
             raise _fail(source, f"sweep.modes[{i}]", f"{item!r}: give one planner per list item")
         try:
-            out.extend(_parse_modes(item))
+            out.extend(parse_planners(item))
         except OptionError as err:
-            raise _fail(source, f"sweep.modes[{i}]", str(err).removeprefix("--modes: ")) from None
+            raise _fail(source, f"sweep.modes[{i}]", str(err)) from None
     return out
 
 
@@ -425,8 +423,6 @@ def build_spec(document: Mapping[str, Any], source: str = "spec", base: Path | N
         One line naming the key that is wrong and how to fix it.
     """
     from ofdr.api import resolve_options
-    from ofdr.cli import _options_label, _planner_key
-
     try:
         doc = _File.model_validate(dict(document))
     except ValidationError as err:
@@ -483,13 +479,13 @@ def build_spec(document: Mapping[str, Any], source: str = "spec", base: Path | N
                                                  f"{err}") from None
                             if seed == seeds[0] and alpha == alphas[0]:
                                 # Two items that plan the same trees collide at every alpha and seed.
-                                pkey = _planner_key(options)
+                                pkey = planner_key(options)
                                 if pkey in seen:
                                     raise _fail(source, "sweep.modes", f"{item!r} is the same planner as "
                                                 f"{seen[pkey]!r} on scenario {scen_text}; list each "
                                                 "planner once")
                                 seen[pkey] = item
-                            label = _options_label(options) + (f" {shown}" if shown else "")
+                            label = options_label(options) + (f" {shown}" if shown else "")
                             resolved = options.to_dict()
                             resolved["risk_bound"] = options.resolved_risk_bound
                             identity = _hash({"scenario": scen_hash, "options": resolved})
