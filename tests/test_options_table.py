@@ -9,8 +9,8 @@ from dataclasses import fields
 
 import numpy as np
 import pytest
-
 from conftest import ROOT
+
 from ofdr.cli import build_parser, main
 from ofdr.errors import OptionError
 from ofdr.options import (

@@ -103,7 +103,8 @@ def test_replan_from_a_node_belief_reproduces_its_subtree():
     assert np.abs(S[:4, 4:]).max() > 1e-8  # robot-obstacle cross-covariance present
     zh = tree.means[node, -1]
     new_sc = belief_scenario(sc, pl.model, zh, S)
-    prop = belief_propagator(new_sc, S)
+    prop = belief_propagator(new_sc)
+    np.testing.assert_array_equal(prop.root_cov, 0.5 * (S + S.T))  # the joint prior, no update
     A, B = pl.model.A, pl.model.B
     E = store.estimate_cov(np.array([key]))[0]
     checked = 0

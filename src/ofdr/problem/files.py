@@ -66,6 +66,10 @@ class _Start(_Strict):
     cov: Matrix
 
 
+class _Prior(_Strict):
+    cov: Matrix
+
+
 class _Controller(_Strict):
     horizon: int = 5
     Q: Matrix
@@ -152,6 +156,7 @@ class _Scenario(_Strict):
     obstacles: list[_Obstacle] = []
     planner: dict[str, Any] = {}
     map: _Map | None = None
+    prior: _Prior | None = None
 
 
 _EXPECTED = {"float_type": "a number", "int_type": "an integer", "string_type": "a string",
@@ -349,6 +354,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario",
             start_mean=_array("start.mean", s.start.mean), start_cov=_array("start.cov", s.start.cov),
             root=s.root, workspace=workspace, goal=s.goal.polygon("goal"),
             obstacles=obstacles, planner=planner, map=info,
+            prior_cov=None if s.prior is None else _array("prior.cov", s.prior.cov),
         )
     except ScenarioError as err:
         raise ScenarioError(f"{source}: {err}") from None

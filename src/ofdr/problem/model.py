@@ -159,7 +159,8 @@ class StateModel:
             A=A, B=B, G=G, C=C, H=H, W=W, V=V,
             n_robot=r.n, position_index=r.position_index, **faces,
             obstacle_names=tuple(ob.name for ob in scenario.obstacles),
-            prior_mean=np.concatenate(means), prior_cov=_blockdiag(covs),
+            prior_mean=np.concatenate(means),
+            prior_cov=_blockdiag(covs) if scenario.prior_cov is None else np.array(scenario.prior_cov),
             obstacle_z_index=tuple(z_index), robot=nonlinear,
         )
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from ofdr.errors import OfdrError, ScenarioError, ScenarioWarning
 from ofdr.problem.checks import (
+    COV_RTOL,
     MAX_MAGNITUDE,
     MEMORY_LIMIT_BYTES,
     MIN_DT,
@@ -381,6 +382,13 @@ class Scenario:
     map : MapInfo or None
         Where the map pieces among the obstacles came from (:meth:`with_map`, the ``[map]`` table):
         the first ``map.pieces`` obstacles, named ``map1``, ``map2``, ...
+    prior_cov : numpy.ndarray, shape (nz, nz), or None
+        The joint prior covariance of the environment state ``Z = [robot; estimated obstacles'
+        states]`` (in the order of :attr:`obstacles`), cross-covariances included — the
+        ``[prior] cov`` table. Its diagonal blocks must equal ``start_cov`` and each estimated
+        obstacle's ``cov``; it adds what they cannot say, how the robot's and the obstacles'
+        errors are correlated (a belief after relative measurements, e.g. a replan's root). None:
+        the block-diagonal prior of those blocks.
     """
 
     name: str
@@ -395,6 +403,7 @@ class Scenario:
     planner: dict[str, Any] = field(default_factory=dict)
     description: str = ""
     map: MapInfo | None = None
+    prior_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.strip():
@@ -427,6 +436,8 @@ class Scenario:
                                     "(Scenario.with_map builds them)")
         if self.root not in ROOT_BELIEFS:
             raise ScenarioError(f"root: must be one of {', '.join(ROOT_BELIEFS)}, got {self.root!r}")
+        if self.prior_cov is not None:
+            object.__setattr__(self, "prior_cov", self._checked_joint_prior(self.prior_cov))
         object.__setattr__(self, "planner", self._checked_planner())
         for key in ("workspace", "goal"):
             _check_polygon_magnitude(key, getattr(self, key))
@@ -600,6 +611,33 @@ class Scenario:
                 ScenarioWarning, stacklevel=4,
             )
 
+    def prior_blocks(self) -> list[tuple[str, slice, np.ndarray]]:
+        """The diagonal blocks of the joint prior: ``(key, its slice of Z, its covariance)`` for
+        the robot (``start.cov``) and each estimated obstacle (``obstacles[i].cov``), in ``Z``'s order."""
+        n = self.robot.n
+        out = [("start.cov", slice(0, n), self.start_cov)]
+        for i, ob in enumerate(self.obstacles):
+            if ob.state_dim:
+                assert ob.cov is not None  # an estimated obstacle has its prior
+                out.append((f"obstacles[{i}].cov", slice(n, n + ob.state_dim), ob.cov))
+                n += ob.state_dim
+        return out
+
+    def _checked_joint_prior(self, value: object) -> np.ndarray:
+        blocks = self.prior_blocks()
+        nz = blocks[-1][1].stop
+        why = (f"Z = [robot; estimated obstacles' states]: {self.robot.n} robot states + "
+               f"{nz - self.robot.n} obstacle states")
+        P = check_covariance("prior.cov", value, nz, why=why)
+        scale = max(float(np.max(np.abs(P))), 1e-300)
+        for key, sl, block in blocks:
+            if np.max(np.abs(P[sl, sl] - block), initial=0.0) > COV_RTOL * scale:
+                raise ScenarioError(
+                    f"prior.cov: its block [{sl.start}:{sl.stop}, {sl.start}:{sl.stop}] differs from "
+                    f"{key}; the joint prior's diagonal blocks are the robot's start.cov and each "
+                    "estimated obstacle's cov (it only adds their cross-covariances): make them equal")
+        return P
+
     def _check_memory(self) -> None:
         nz = self.robot.n + sum(ob.state_dim for ob in self.obstacles)
         p_robot = self.robot.p if isinstance(self.robot, NonlinearRobot) else self.robot.C.shape[0]
@@ -739,4 +777,5 @@ class Scenario:
             "obstacles": [ob.to_dict() for ob in self.obstacles],
             "planner": dict(self.planner),
             **({"map": self.map.to_dict()} if self.map is not None else {}),
+            **({"prior": {"cov": self.prior_cov.tolist()}} if self.prior_cov is not None else {}),
         }

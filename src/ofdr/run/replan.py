@@ -9,9 +9,9 @@ root is not conditioned again):
 
 * robot ``start_mean = ẑ_t[:n]``, ``start_cov = S_t[:n, :n]``;
 * each estimated obstacle's ``mean``/``cov`` its block of ``ẑ_t`` / ``S_t``;
-* the root covariance of the belief propagator is the **whole** ``S_t``, cross-covariances between
-  robot and obstacles included (a scenario holds block-diagonal priors only; with relative sensors
-  the blocks are correlated), so the new plan's beliefs are exactly the closed loop's from ``ẑ_t``.
+* the joint prior ``prior_cov`` is the **whole** ``S_t``, cross-covariances between robot and
+  obstacles included (with relative sensors the blocks are correlated), so the new plan's beliefs
+  are exactly the closed loop's from ``ẑ_t``: a replan is a scenario, planned as any other.
 
 **Re-grow, not re-root.** The covariance of a node depends on its depth, i.e. on the root belief:
 when the root's covariance changes (as it does at every step: the true ``S_t`` differs from the
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ofdr.belief.linear import DepthCovariances, LinearPropagator
+from ofdr.belief.linear import LinearPropagator
 from ofdr.belief.nonlinear import NonlinearPropagator
 from ofdr.errors import OfdrError, ScenarioWarning
 from ofdr.options import PlannerOptions
@@ -42,7 +42,7 @@ from ofdr.results.result import PathData
 
 
 def belief_scenario(scenario: Scenario, model: StateModel, zh: np.ndarray, S: np.ndarray) -> Scenario:
-    """The scenario whose prior is the belief ``(ẑ, S)`` (``root = "prior"``).
+    """The scenario whose prior is the belief ``(ẑ, S)`` (``root = "prior"``, joint prior ``S``).
 
     Parameters
     ----------
@@ -73,40 +73,19 @@ def belief_scenario(scenario: Scenario, model: StateModel, zh: np.ndarray, S: np
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioWarning)
         return scenario.replace(start_mean=zh[:n].copy(), start_cov=S[:n, :n].copy(),
-                                obstacles=tuple(obstacles), root="prior")
+                                obstacles=tuple(obstacles), root="prior", prior_cov=S)
 
 
-def belief_propagator(scenario: Scenario, S: np.ndarray,
-                      estimator: str = "ekf") -> LinearPropagator | NonlinearPropagator:
-    """The linear belief propagator of ``scenario`` (from :func:`belief_scenario`) rooted at the
-    whole covariance ``S`` (cross-covariances included), with no root update.
-
-    A plain :class:`~ofdr.belief.linear.LinearPropagator` (so the planner runs its compiled loop)
-    whose covariance store is rebuilt from ``Π₀ = diag(S, 0)`` when ``S`` is not block-diagonal.
-    """
-    S = 0.5 * (S + S.T)
-    if isinstance(scenario.robot, NonlinearRobot):
-        # Per-edge beliefs: only the root row of the store is the belief.
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ScenarioWarning)
-            nprop = NonlinearPropagator(scenario, estimator=estimator)
-        nz = S.shape[0]
-        Pi0 = np.zeros((2 * nz, 2 * nz))
-        Pi0[:nz, :nz] = S
-        k = nprop.root_key
-        nprop.store.Pi[k], nprop.store.S[k], nprop.store.L[k] = Pi0, S, 0.0
-        nprop.root_cov, nprop.root_gain = S.copy(), np.zeros_like(nprop.root_gain)
-        return nprop
+def belief_propagator(scenario: Scenario, estimator: str = "ekf") -> LinearPropagator | NonlinearPropagator:
+    """The belief propagator of a scenario from :func:`belief_scenario`: rooted at its joint prior
+    (cross-covariances included) with no root update, as every scenario with ``root = "prior"``.
+    A plain :class:`~ofdr.belief.linear.LinearPropagator` for a linear robot (so the planner runs
+    its compiled loop), a :class:`~ofdr.belief.nonlinear.NonlinearPropagator` otherwise."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioWarning)
-        prop = LinearPropagator(scenario)
-    if not np.array_equal(prop.root_cov, S):
-        gain = np.zeros_like(prop.root_gain)
-        prop.root_cov, prop.root_gain = S.copy(), gain
-        prop.covariances = DepthCovariances(prop.model, prop.Kz, S.copy(), gain)
-        prop.covariances.ensure(4 * prop.horizon)
-        prop.store = prop.covariances.store
-    return prop
+        if isinstance(scenario.robot, NonlinearRobot):
+            return NonlinearPropagator(scenario, estimator=estimator)
+        return LinearPropagator(scenario)
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,7 +165,7 @@ def replan(scenario: Scenario, model: StateModel, options: PlannerOptions, zh: n
     try:
         scen = belief_scenario(scenario, model, zh, S)
         opts = dataclasses.replace(options, seed=int(seed), iterations=int(iterations), time_budget=budget)
-        planner = Planner(scen, opts, propagator=belief_propagator(scen, S, options.estimator))
+        planner = Planner(scen, opts, propagator=belief_propagator(scen, options.estimator))
         planner.run()
     except OfdrError as err:
         return Replan(step, False, None, time.perf_counter() - t0, message=" ".join(str(err).split()),
