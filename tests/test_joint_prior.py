@@ -90,7 +90,8 @@ def test_a_plan_with_a_joint_prior_writes_and_reads_it(joint, tmp_path):
 
 
 @pytest.mark.parametrize(("edit", "message"), [
-    (lambda P: P[:3, :3], r"prior\.cov: expected shape 14 x 14 \(Z = .*4 robot states \+ 10 obstacle states\)"),
+    (lambda P: P[:3, :3],
+     r"prior\.cov: expected shape 14 x 14 \(Z = .*4 robot states \+ 10 obstacle states\)"),
     (lambda P: P + np.triu(np.full_like(P, 1e-3), 1), r"prior\.cov: covariance must be symmetric"),
     (lambda P: P - 2 * np.eye(len(P)) * np.abs(P).max(), r"prior\.cov: covariance must be positive"),
     (lambda P: _bump(P, 0, 0), r"prior\.cov: its block \[0:4, 0:4\] differs from start\.cov"),

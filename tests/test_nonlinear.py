@@ -597,3 +597,16 @@ def test_compiled_loop_takes_nonlinear_robots_and_refuses_a_propagator_without_a
 
     with pytest.raises(OptionError, match="compiled loop does not support"):
         Planner(unicycle, PlannerOptions(iterations=5), propagator=NoCompiledForm(unicycle), loop="compiled")
+
+
+def test_an_unknown_robot_code_is_an_error_not_another_robots_motion():
+    """A model added to ``MODELS`` without its kernel branches fails loudly (it used to fall
+    through to the linear robot's step and the bicycle's Jacobians)."""
+    from ofdr.problem.robots import robot_jacobians, robot_step
+
+    fp, x, u = np.array([0.1, 0.3]), np.zeros(4), np.zeros(2)
+    A, B = np.eye(4), np.zeros((4, 2))
+    with pytest.raises(ValueError, match="unknown robot code"):
+        robot_step(99, fp, A, B, x, u, np.empty(4))
+    with pytest.raises(ValueError, match="unknown robot code"):
+        robot_jacobians(99, fp, A, B, x, u, np.empty((4, 4)), np.empty((4, 2)))

@@ -78,7 +78,7 @@ def robot_step(code, fp, A, B, x, u, out):
         out[1] = x[1] + dt * v * s
         out[2] = x[2] + dt * v * math.tan(u[1]) / fp[1]
         out[3] = v + dt * u[0]
-    else:
+    elif code == LINEAR:
         n, m = A.shape[0], B.shape[1]
         for i in range(n):
             acc = 0.0
@@ -87,6 +87,8 @@ def robot_step(code, fp, A, B, x, u, out):
             for j in range(m):
                 acc += B[i, j] * u[j]
             out[i] = acc
+    else:  # a model added to MODELS without its branch here: an error, not another robot's motion
+        raise ValueError("robot_step: unknown robot code (add the model's branch)")
 
 
 @njit
@@ -114,7 +116,7 @@ def robot_jacobians(code, fp, A, B, x, u, Ax, Bu):
         Bu[0, 0] = dt * c
         Bu[1, 0] = dt * s
         Bu[2, 1] = dt
-    else:
+    elif code == BICYCLE:
         v, L = x[3], fp[1]
         t = math.tan(u[1])
         Ax[0, 2] = -dt * v * s
@@ -124,6 +126,8 @@ def robot_jacobians(code, fp, A, B, x, u, Ax, Bu):
         Ax[2, 3] = dt * t / L
         Bu[3, 0] = dt
         Bu[2, 1] = dt * v * (1.0 + t * t) / L
+    else:
+        raise ValueError("robot_jacobians: unknown robot code (add the model's branch)")
 
 
 @njit
@@ -341,7 +345,9 @@ class NonlinearRobot:
     def input_high(self) -> np.ndarray:
         if self.model == "unicycle":
             return np.array([self.v_max, self.omega_max])
-        return np.array([self.a_max, self.delta_max])
+        if self.model == "bicycle":
+            return np.array([self.a_max, self.delta_max])
+        raise AssertionError(f"input_high: no limits for model {self.model!r} (add its branch)")
 
     @property
     def angle_rows(self) -> np.ndarray:
@@ -394,8 +400,10 @@ class NonlinearRobot:
         robot: dict[str, Any] = {"model": self.model, "dt": self.dt, "G": self.G.tolist()}
         if self.model == "unicycle":
             robot.update(v_max=_finite(self.v_max), omega_max=_finite(self.omega_max))
-        else:
+        elif self.model == "bicycle":
             robot.update(wheelbase=self.wheelbase, a_max=_finite(self.a_max), delta_max=self.delta_max)
+        else:
+            raise AssertionError(f"to_dict: no parameters for model {self.model!r} (add its branch)")
         sensor: dict[str, Any] = {"position": self.position, "heading": self.heading,
                                   "landmarks": [{"x": float(a), "y": float(b)} for a, b in self.landmarks]}
         assert self.H is not None
