@@ -11,7 +11,10 @@ from pathlib import Path
 import pytest
 from conftest import interrupt_when_ready
 
-import ofdr.cli as cli
+import ofdr.cli.common as cli_common
+import ofdr.cli.plan as cli_plan
+import ofdr.cli.run as cli_run
+import ofdr.cli.validate as cli_validate
 from ofdr.cli import build_parser, main
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -32,7 +35,8 @@ def no_planning(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("planning started before the arguments were checked")
 
-    monkeypatch.setattr(cli, "_run_plan", refuse)
+    for module in (cli_plan, cli_run):  # the commands that plan
+        monkeypatch.setattr(module, "_run_plan", refuse)
 
 
 def _subparser(name):
@@ -95,7 +99,7 @@ def test_validate_passes_quiet_down(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "ofdr.montecarlo.validate", types.SimpleNamespace(validate=validate))
     monkeypatch.setitem(sys.modules, "ofdr.results.schema", types.SimpleNamespace(load_plan=lambda s: s))
-    assert cli._validate_one("plan", [], 7, 3, True) is report
+    assert cli_validate._validate_one("plan", [], 7, 3, True) is report
     assert seen == {"samples": 7, "seed": 3, "quiet": True}
 
 
@@ -168,7 +172,7 @@ def test_none_flags_reach_the_options(monkeypatch, capsys):
         seen.append(dict(opts))
         raise KeyboardInterrupt  # stop right there (exit 130)
 
-    monkeypatch.setattr(cli, "_run_plan", fake_run)
+    monkeypatch.setattr(cli_plan, "_run_plan", fake_run)
     assert main(["plan", "--max-step", "none", "--time-budget", "none", "--mu-max", "None"]) == 130
     assert main(["plan", "--no-max-step", "--kernel", "numpy"]) == 130
     assert seen[0] == {"max_step": "none", "time_budget": "none", "mu_max": "none"}
@@ -218,7 +222,7 @@ def test_the_ready_file_is_written_once_a_loop_runs(monkeypatch, tmp_path, capsy
 
     ready = tmp_path / "ready"
     monkeypatch.setenv("OFDR_READY_FILE", str(ready))
-    monkeypatch.setattr(cli, "_ready", False)
+    monkeypatch.setattr(cli_common, "_ready", False)
     assert main(["plan", "--iterations", "0", "--quiet", "--no-figure"]) == 2
     assert not ready.exists()
     # (progress is reported between chunks of iterations: a run of a few iterations may end first)

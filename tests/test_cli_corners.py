@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
 import ofdr.cli as cli
+import ofdr.cli.plan as cli_plan
+import ofdr.cli.planning as cli_planning
+import ofdr.cli.run as cli_run
+import ofdr.cli.sweep as cli_sweep
 from ofdr.cli import main
 
 
@@ -14,7 +20,8 @@ def no_planning(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("planning started before the arguments were checked")
 
-    monkeypatch.setattr(cli, "_run_plan", refuse)
+    for module in (cli_plan, cli_run):  # the commands that plan
+        monkeypatch.setattr(module, "_run_plan", refuse)
 
 
 def cli_error(capsys, argv, *needles: str) -> str:
@@ -154,7 +161,7 @@ def test_os_error_net_names_the_path(capsys, monkeypatch):
     ap = cli.build_parser()
     args = ap.parse_args(["scenarios"])
     args.func = boom
-    monkeypatch.setattr(cli.argparse.ArgumentParser, "parse_known_args", lambda self, argv=None: (args, []))
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_known_args", lambda self, argv=None: (args, []))
     cli_error(capsys, ["scenarios"], "/some/where: permission denied", "permissions")
 
 
@@ -179,7 +186,7 @@ def test_run_table_is_accepted_with_a_note(capsys, monkeypatch, tmp_path, comman
     def stop(*args, **kwargs):
         raise _Stop
 
-    monkeypatch.setattr(cli, "_run_plan", stop)
+    monkeypatch.setattr(cli_plan, "_run_plan", stop)
     path = _with_run_table(tmp_path)
     with pytest.raises(_Stop):  # the scenario loaded: planning was about to start
         main([command, "--scenario", path, "--quiet"])
@@ -236,8 +243,8 @@ def test_bad_run_table_is_refused_everywhere(capsys, no_planning, tmp_path, comm
 @pytest.fixture
 def tiny_plan_limit(monkeypatch):
     """Every plan longer than a microsecond is over the limit, estimated from its first reports."""
-    monkeypatch.setattr(cli, "PLAN_TIME_LIMIT_S", 1e-6)
-    monkeypatch.setattr(cli, "PLAN_PROBE_S", 0.0)
+    monkeypatch.setattr(cli_planning, "PLAN_TIME_LIMIT_S", 1e-6)
+    monkeypatch.setattr(cli_planning, "PLAN_PROBE_S", 0.0)
 
 
 @pytest.mark.parametrize("command", [["plan", "--mode", "det"], ["compare", "--modes", "det,cc"],
@@ -252,7 +259,7 @@ def test_iterations_over_the_limit_are_refused_with_an_estimate(capsys, tiny_pla
 
 def test_force_or_a_time_budget_lifts_the_plan_limit(capsys, tiny_plan_limit, monkeypatch):
     assert main(["plan", "--mode", "det", "--iterations", "30", "--quiet", "--no-figure", "--force"]) == 0
-    monkeypatch.setattr(cli, "PLAN_TIME_LIMIT_S", 10.0)
+    monkeypatch.setattr(cli_planning, "PLAN_TIME_LIMIT_S", 10.0)
     assert main(["plan", "--mode", "det", "--iterations", "1e9", "--time-budget", "0.5", "--quiet",
                  "--no-figure"]) == 0
     capsys.readouterr()
@@ -525,9 +532,10 @@ def test_a_landmark_at_the_start_is_refused(capsys, no_planning, tmp_path):
 
 
 def test_episodes_over_the_limit_are_refused_with_an_estimate(capsys, monkeypatch, tmp_path):
-    monkeypatch.setattr(cli, "PLAN_TIME_LIMIT_S", 1e-6)
-    monkeypatch.setattr(cli, "PLAN_PROBE_S", 0.0)
-    monkeypatch.setattr(cli, "_check_plan_estimate", lambda *a: None)  # the initial plan goes through
+    monkeypatch.setattr(cli_planning, "PLAN_TIME_LIMIT_S", 1e-6)
+    for module in (cli_planning, cli_run):  # the initial plan's probe and the episodes'
+        monkeypatch.setattr(module, "PLAN_PROBE_S", 0.0)
+    monkeypatch.setattr(cli_planning, "_check_plan_estimate", lambda *a: None)  # the initial plan passes
     out = tmp_path / "out"
     cli_error(capsys, ["run", "--episodes", "50", "--iterations", "400", "--quiet", "--no-figure",
                        "--out", str(out)],
@@ -590,5 +598,5 @@ def test_sweep_limit_on_a_cluster_counts_its_workers(tmp_path):
 
     spec = load_spec(_spec(tmp_path, 'modes = ["det", "cc"]\nseeds = 100\niterations = 100000000\n'))
     with pytest.raises(OptionError, match="on the cluster's 2 workers"):
-        cli._check_sweep_limits(spec, None, cluster=2)
-    cli._check_sweep_limits(spec, None, cluster=200)  # 200 runs on 200 workers: about an hour
+        cli_sweep._check_sweep_limits(spec, None, cluster=2)
+    cli_sweep._check_sweep_limits(spec, None, cluster=200)  # 200 runs on 200 workers: about an hour

@@ -14,6 +14,7 @@ from conftest import interrupt_when_ready
 
 import ofdr
 from ofdr import compile as compile_mod
+from ofdr.cli import compile as cli_compile
 from ofdr.cli import main
 from ofdr.errors import CompileNotice
 from ofdr.options import PlannerOptions
@@ -127,7 +128,7 @@ def test_a_failed_part_is_reported_and_not_marked(monkeypatch, capsys):
     def fails(*a, **k):
         raise RuntimeError("building the edge checks failed (exit status 1):\nTraceback ...\nkaputt")
 
-    monkeypatch.setattr(compile_mod, "compile_parts", fails)
+    monkeypatch.setattr(cli_compile, "compile_parts", fails)  # what `ofdr compile` calls
     assert main(["compile", "checks", "--quiet"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "ofdr: error: compile: building the edge checks failed (exit status 1):"

@@ -157,12 +157,12 @@ def _cli_bad_values() -> list[tuple[str, str, str]]:
 
 @pytest.mark.parametrize(("flag", "text", "named"), _cli_bad_values())
 def test_every_flag_refuses_a_bad_value_in_one_line(capsys, monkeypatch, flag, text, named):
-    import ofdr.cli as cli
+    import ofdr.cli.plan as cli_plan
 
     def refuse(*args, **kwargs):
         raise AssertionError("planning started before the arguments were checked")
 
-    monkeypatch.setattr(cli, "_run_plan", refuse)
+    monkeypatch.setattr(cli_plan, "_run_plan", refuse)
     code = main(["plan", flag, text, "--quiet", "--no-figure"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err

@@ -17,8 +17,8 @@ import pytest
 from conftest import DEADLINE_S
 
 import ofdr
-from ofdr import cli
 from ofdr.cli import main
+from ofdr.cli import plan as cli_plan
 from ofdr.errors import OfdrError, OutputError
 from ofdr.results import atomic
 from ofdr.results.files import (
@@ -141,7 +141,7 @@ def _no_planning(monkeypatch):
     def boom(*a: Any, **k: Any) -> Any:
         raise AssertionError("planned although the output location is bad")
 
-    monkeypatch.setattr(cli, "_run_plan", boom)
+    monkeypatch.setattr(cli_plan, "_run_plan", boom)  # plan and compare
 
 
 def _one_line_error(capsys, argv: list[str]) -> str:

@@ -345,7 +345,7 @@ def test_worst_case_episode_uses_the_initial_plans_attack(crossing_plan):
     (["run", "--alpha", "0.9"], "ofdr: error: alpha"),
 ])
 def test_cli_errors_before_any_work(capsys, monkeypatch, argv, start):
-    import ofdr.cli as cli
+    from ofdr.cli import run as cli
 
     monkeypatch.setattr(cli, "_run_plan", lambda *a, **k: (_ for _ in ()).throw(AssertionError("planned")))
     assert main(argv) == 2

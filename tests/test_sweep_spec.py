@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import ofdr
-from ofdr.cli import _option_values, build_parser, main
+from ofdr.cli import build_parser, main
+from ofdr.cli.flags import _option_values
 from ofdr.problem.files import dump_scenario_toml
 from ofdr.sweep.records import plan_command
 from ofdr.sweep.spec import SweepError, build_spec, load_spec
