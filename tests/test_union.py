@@ -382,6 +382,55 @@ def test_decide_union_agrees_with_sdp():
     assert set(methods) == {"inside", "single", "summed", "slab", "cheap", "sdp"}, methods
 
 
+def test_solver_status_names():
+    """Clarabel's enum members map to their names (what results store); a solve that ends early
+    is not ``solved`` and its decision falls back to the cheap bound."""
+    import clarabel
+
+    S = clarabel.SolverStatus
+    assert un.solver_status_name(S.Solved) == "Solved"
+    assert un.solver_status_name(S.AlmostSolved) == "AlmostSolved"
+    assert un.solver_status_name(S.MaxIterations) == "MaxIterations"
+    assert un.solver_status_name(S.PrimalInfeasible) == "PrimalInfeasible"
+    assert un.solver_status_name(S.CallbackTerminated) == "CallbackTerminated"
+    assert set(un.SOLVED_STATUSES) == {un.solver_status_name(S.Solved), un.solver_status_name(S.AlmostSolved)}
+    rng = np.random.default_rng(3)
+    mean, cov, obstacles, _ = random_layout(rng, 3, mean=rng.standard_normal(2))
+    sol = un.union_sdp(mean, cov, obstacles)
+    assert sol.status == "Solved" and sol.solved and isinstance(sol.status, str)
+    assert not un.union_sdp(mean + 100.0, cov, obstacles + [(np.eye(2), mean + 101.0)]).solved  # inside
+
+
+def test_a_failed_solve_is_named_and_refused(monkeypatch):
+    settings = un._settings
+
+    def one_iteration(tol):
+        s = settings(tol)
+        s.max_iter = 1
+        return s
+
+    monkeypatch.setattr(un, "_settings", one_iteration)
+    rng = np.random.default_rng(3)
+    mean, cov, obstacles, _ = random_layout(rng, 3, mean=rng.standard_normal(2))
+    sol = un.union_sdp(mean, cov, obstacles)
+    assert sol.status == "MaxIterations" and not sol.solved
+    prep = un.PreparedUnionSDP(obstacles, 2)
+    assert prep.solve(mean, cov).status == "MaxIterations"
+    # The early stop (alpha given) that cannot run to a decision ends the same way.
+    assert prep.solve(mean, cov, alpha=0.5).status == "MaxIterations"
+    # decide_union refuses a step whose SDP failed, with the cheap bound as its value, even where
+    # the solved SDP accepts it (alpha between U and the cheap bound).
+    cb = un.cheap_union_bound(mean, cov, obstacles)
+    alpha = 0.1785
+    assert cb.largest < alpha < cb.summed and cb.bound > alpha and not cb.exact
+    monkeypatch.setattr(un, "_settings", settings)
+    assert un.decide_union(mean, cov, obstacles, alpha) == un.UnionDecision(
+        feasible=True, value=pytest.approx(0.17823, abs=1e-5), method="sdp")
+    monkeypatch.setattr(un, "_settings", one_iteration)
+    dec = un.decide_union(mean, cov, obstacles, alpha)
+    assert dec == un.UnionDecision(feasible=False, value=cb.bound, method="cheap")
+
+
 # --------------------------------------------------------------------------------------------------
 # joint space (estimated obstacles)
 # --------------------------------------------------------------------------------------------------

@@ -8,6 +8,33 @@ from __future__ import annotations
 
 import numpy as np
 
+from ofdr.risk._jit import njit
+
+
+@njit
+def closed_loop_blocks(A, BK, LC, LCA, G, LCG, LH):
+    """``(Ā, Ḡ)`` of :func:`closed_loop` from the step's products (the one layout of the blocks).
+
+    ``BK = B K``, ``LC = L C``, ``LCA = L C A``, ``LCG = L C G``, ``LH = L H``: computed by the
+    caller (numpy's ``@`` in :func:`closed_loop`, the compiled kernels' own products in
+    :mod:`ofdr.belief.nonlinear`), so that each keeps its arithmetic to the last bit.
+    """
+    nz, q = G.shape
+    Abar = np.empty((2 * nz, 2 * nz))
+    Abar[:nz, :nz] = A
+    Abar[:nz, nz:] = BK
+    Abar[nz:, :nz] = LCA
+    Abar[nz:, nz:] = A - LCA + BK
+    Gbar = np.zeros((2 * nz, q + LH.shape[1]))
+    Gbar[:nz, :q] = G
+    Gbar[nz:, :q] = LCG
+    Gbar[nz:, q:] = LH
+    return Abar, Gbar
+
+
+#: :func:`closed_loop_blocks` as plain Python (numpy callers need no compiled code).
+_blocks = getattr(closed_loop_blocks, "py_func", closed_loop_blocks)
+
 
 def closed_loop(
     A: np.ndarray, B: np.ndarray, C: np.ndarray, G: np.ndarray, H: np.ndarray,
@@ -29,17 +56,9 @@ def closed_loop(
     Abar : numpy.ndarray, shape (2 nz, 2 nz)
     Gbar : numpy.ndarray, shape (2 nz, q + r)
     """
-    nz, q = G.shape
     LC = L @ C
-    BK, LCA = B @ K, LC @ A
     # Blocks filled in place (np.block's bookkeeping cost more than the products at nz = 4).
-    Abar = np.empty((2 * nz, 2 * nz))
-    Abar[:nz, :nz], Abar[:nz, nz:] = A, BK
-    Abar[nz:, :nz], Abar[nz:, nz:] = LCA, A - LCA + BK
-    Gbar = np.zeros((2 * nz, q + H.shape[1]))
-    Gbar[:nz, :q] = G
-    Gbar[nz:, :q], Gbar[nz:, q:] = LC @ G, L @ H
-    return Abar, Gbar
+    return _blocks(A, B @ K, LC, LC @ A, G, LC @ G, L @ H)
 
 
 def propagate_policy(

@@ -305,17 +305,16 @@ class LinearPropagator:
         return K, k
 
 
-#: Convergence of the stationary filter: relative change of the covariance per step.
-STATIONARY_RTOL = 1e-12
-STATIONARY_MAX_STEPS = 100_000
-
-
 def stationary_filter(A: np.ndarray, G: np.ndarray, W: np.ndarray, C: np.ndarray, H: np.ndarray,
-                      V: np.ndarray, S0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The Kalman filter's steady state, reached by running predict/update from ``S0``.
+                      V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Kalman filter's steady state: the stabilising solution of the filter's Riccati equation.
 
     A robot that waits at rest with its filter running ends with this estimation-error
-    covariance (the paper's numbers: position std 0.020 m, velocity std 0.080 m/s).
+    covariance (the paper's numbers: position std 0.020 m, velocity std 0.080 m/s). The predicted
+    covariance ``P`` solves the filter DARE ``P = A P Aᵀ − A P Cᵀ (C P Cᵀ + H V Hᵀ)⁻¹ C P Aᵀ + G W Gᵀ``
+    (:func:`scipy.linalg.solve_discrete_are` on the dual pair ``(Aᵀ, Cᵀ)``); the filtered
+    covariance and the gain are one Kalman update of it. The stabilising solution is unique, so
+    the filter reaches it from any start.
 
     Returns
     -------
@@ -327,16 +326,48 @@ def stationary_filter(A: np.ndarray, G: np.ndarray, W: np.ndarray, C: np.ndarray
     Raises
     ------
     ValueError
-        When the recursion does not settle (an unobservable, unstable mode).
+        When there is no stabilising solution (an unobservable, unstable mode; also an unobserved
+        mode on the unit circle, which no filter drives to a steady state from every start).
     """
+    import scipy.linalg  # lazy: scipy stays out of ``import ofdr``
+
+    A = np.asarray(A, dtype=float)
+    C = np.asarray(C, dtype=float)
+    n, p = A.shape[0], C.shape[0]
     GWG, HVH = G @ W @ G.T, H @ V @ H.T
-    S = np.asarray(S0, dtype=float)
-    for _ in range(STATIONARY_MAX_STEPS):
-        L, S_new = kalman_update(kalman_predict(S, A, GWG), C, HVH)
-        if np.abs(S_new - S).max() <= STATIONARY_RTOL * max(np.abs(S_new).max(), 1e-300):
-            return S_new, L
-        S = S_new
-    raise ValueError("the Kalman filter has no steady state (an unobservable mode grows)")
+    GWG, HVH = 0.5 * (GWG + GWG.T), 0.5 * (HVH + HVH.T)
+    try:
+        if p == 0:  # no sensor: the predicted covariance solves the Lyapunov equation
+            if np.max(np.abs(np.linalg.eigvals(A)), initial=0.0) >= 1.0:
+                raise ValueError("unstable")
+            P = scipy.linalg.solve_discrete_lyapunov(A, GWG)
+        else:
+            P = scipy.linalg.solve_discrete_are(A.T, C.T, GWG, HVH)
+    except (np.linalg.LinAlgError, ValueError):
+        raise ValueError(NO_STEADY_STATE) from None
+    scale = max(float(np.abs(P).max(initial=0.0)), float(np.abs(GWG).max(initial=0.0)), 1e-300)
+    if not (np.all(np.isfinite(P)) and float(np.abs(P - P.T).max(initial=0.0)) <= STATIONARY_RTOL * scale):
+        raise ValueError(NO_STEADY_STATE)
+    P = 0.5 * (P + P.T)
+    try:
+        L, S = kalman_update(P, C, HVH) if p else (np.zeros((n, 0)), P)
+    except np.linalg.LinAlgError:  # a singular innovation covariance
+        raise ValueError(NO_STEADY_STATE) from None
+    ok = bool(np.all(np.isfinite(L)) and np.all(np.isfinite(S)))
+    if ok:  # the stabilising solution: PSD, a fixed point, and a stable predicted-error loop
+        Sp = kalman_predict(S, A, GWG)
+        ok = (np.linalg.eigvalsh(P)[0] >= -STATIONARY_RTOL * scale
+              and float(np.abs(Sp - P).max()) <= STATIONARY_RTOL * scale
+              and float(np.max(np.abs(np.linalg.eigvals(A - A @ L @ C)), initial=0.0)) < 1.0)
+    if not ok:
+        raise ValueError(NO_STEADY_STATE)
+    return S, L
+
+
+#: The stationary filter's checks: a solution's eigenvalues may be this far (relative) below zero,
+#: and one predict/update may move it by this much (relative) and still count as the fixed point.
+STATIONARY_RTOL = 1e-9
+NO_STEADY_STATE = "the Kalman filter has no steady state (an unobservable mode grows)"
 
 
 def root_belief(
@@ -369,19 +400,18 @@ def root_belief(
     if root == "stationary":
         if robot is None:
             raise ValueError("root 'stationary' needs the robot model")
-        return stationary_root(S0, L0, prior_cov, robot.A, robot.G, robot.W, robot.C, robot.H, robot.V)
+        return stationary_root(S0, L0, robot.A, robot.G, robot.W, robot.C, robot.H, robot.V)
     return S0, L0
 
 
-def stationary_root(S0: np.ndarray, L0: np.ndarray, prior_cov: np.ndarray, A: np.ndarray,
-                    G: np.ndarray, W: np.ndarray, C: np.ndarray, H: np.ndarray,
-                    V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def stationary_root(S0: np.ndarray, L0: np.ndarray, A: np.ndarray, G: np.ndarray, W: np.ndarray,
+                    C: np.ndarray, H: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The measured root ``(S0, L0)`` with the robot's block (its ``n = A.shape[0]`` states) replaced
     by the steady state of the robot's filter ``(A, G, W, C, H, V)`` (:func:`stationary_filter`,
     which raises ValueError when there is none); no root gain.
     """
     n = A.shape[0]
-    Sr, _ = stationary_filter(A, G, W, C, H, V, prior_cov[:n, :n])
+    Sr, _ = stationary_filter(A, G, W, C, H, V)
     S0 = S0.copy()
     S0[:n, :] = 0.0
     S0[:, :n] = 0.0

@@ -36,6 +36,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ofdr.belief.closed_loop import closed_loop_blocks
 from ofdr.belief.edge_kernels import register as register_edge_kernel
 from ofdr.belief.kalman import kalman_update
 from ofdr.belief.linear import stationary_root
@@ -508,21 +509,10 @@ def steer_edge(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb):
 # ---------------------------------------------------------------- beliefs: EKF / UKF about the nominal
 @njit
 def _closed_loop_cov(Az, Bz, Cz, Kz, L, Gz, Hz, noise, Pi):
-    """``Ā Π Āᵀ + Ḡ N Ḡᵀ`` of the linearised closed loop (as :func:`ofdr.belief.closed_loop.closed_loop`)."""
-    nz = Az.shape[0]
+    """``Ā Π Āᵀ + Ḡ N Ḡᵀ`` of the linearised closed loop (the blocks of
+    :func:`ofdr.belief.closed_loop.closed_loop`, from this module's products)."""
     LC = mm(L, Cz)
-    LCA = mm(LC, Az)
-    BK = mm(Bz, Kz)
-    Ab = np.zeros((2 * nz, 2 * nz))
-    Ab[:nz, :nz] = Az
-    Ab[:nz, nz:] = BK
-    Ab[nz:, :nz] = LCA
-    Ab[nz:, nz:] = Az - LCA + BK
-    q, r = Gz.shape[1], Hz.shape[1]
-    Gb = np.zeros((2 * nz, q + r))
-    Gb[:nz, :q] = Gz
-    Gb[nz:, :q] = mm(LC, Gz)
-    Gb[nz:, q:] = mm(L, Hz)
+    Ab, Gb = closed_loop_blocks(Az, mm(Bz, Kz), LC, mm(LC, Az), Gz, mm(LC, Gz), mm(L, Hz))
     out = mmt(mm(Ab, Pi), Ab) + mmt(mm(Gb, noise), Gb)
     return 0.5 * (out + out.T)
 
@@ -1203,7 +1193,7 @@ def nonlinear_root_belief(model: StateModel, prior_cov: np.ndarray, root: str,
         n, pr = model.n_robot, robot.p
         assert robot.H is not None
         try:  # the robot at rest: its Jacobians at the prior mean and zero input
-            return stationary_root(S0, L0, prior_cov, model.A[:n, :n], robot.G, robot.W,
+            return stationary_root(S0, L0, model.A[:n, :n], robot.G, robot.W,
                                    model.C[:pr, :n], robot.H, robot.V)
         except ValueError:
             raise ScenarioError(

@@ -686,7 +686,7 @@ class RiskChecker:
             if sol.status == "Refuted":  # a law with the step's moments: a lower bound > alpha
                 self.certificates.add(sol.M)
                 return False, sol.value, M_SINGLE
-            if sol.status not in ("Solved", "AlmostSolved"):
+            if not sol.solved:
                 return False, min(b, 1.0), M_CHEAP  # refused, conservatively
             self.certificates.add(certified_quadratic(sol, self._union_sdp_obstacles))
             return sol.value <= self.alpha, sol.value, M_SDP
@@ -720,7 +720,7 @@ class RiskChecker:
             sol = entry[0].solve(mean, cov)
             self.sdp_seconds += time.perf_counter() - t0
             self.sdp_solves += 1
-            if sol.status not in ("Solved", "AlmostSolved"):
+            if not sol.solved:
                 return False, 1.0, M_CHEAP  # refused, conservatively
             entry[1].add(certified_quadratic(sol, entry[0].obstacles))
             value = min(1.0, sol.value + tail)

@@ -60,6 +60,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "HAVE_NUMBA",
+    "SOLVED_STATUSES",
     "CheapBound",
     "UnionDecision",
     "UnionSolution",
@@ -69,6 +70,7 @@ __all__ = [
     "polygon_bounds_2d",
     "polytope_bound",
     "primal_lp_value",
+    "solver_status_name",
     "union_screen_kernel",
     "union_screen_python",
     "union_sdp",
@@ -107,8 +109,9 @@ class UnionSolution:
         Multipliers of the faces of each obstacle in the caller's row order (0 for dropped rows),
         such that ``M - e e^T + sum_j tau_ij [[0, r_j/2], [r_j^T/2, -b_j]]`` is PSD.
     status : str
-        Clarabel's status (``"Solved"``, ``"AlmostSolved"``, ...), or ``"inside"``, ``"empty"``,
-        ``"deterministic"`` when no solve was needed.
+        The name of Clarabel's ``SolverStatus`` (``"Solved"``, ``"AlmostSolved"``, ...;
+        :func:`solver_status_name`), or ``"inside"``, ``"empty"``, ``"deterministic"`` when no
+        solve was needed, or ``"Certified"`` / ``"Refuted"`` (:meth:`PreparedUnionSDP.solve`).
     dim : int
         Dimension ``k`` of the reduced problem (the SDP matrices are ``(k + 1) x (k + 1)``).
     solve_time : float
@@ -121,6 +124,29 @@ class UnionSolution:
     status: str
     dim: int
     solve_time: float
+
+    @property
+    def solved(self) -> bool:
+        """Whether Clarabel solved the SDP to the end (``value`` is then the exact ``U``)."""
+        return self.status in SOLVED_STATUSES
+
+
+#: Names (:func:`solver_status_name`) of the Clarabel statuses whose solution is the exact value.
+SOLVED_STATUSES = ("Solved", "AlmostSolved")
+
+
+@functools.cache
+def _solver_status_names() -> dict[Any, str]:
+    import clarabel
+
+    S = clarabel.SolverStatus
+    return {getattr(S, a): a for a in dir(S) if isinstance(getattr(S, a), S)}
+
+
+def solver_status_name(status: Any) -> str:
+    """The readable name of a ``clarabel.SolverStatus`` member (``"Solved"``, ``"MaxIterations"``,
+    ...): the one conversion from Clarabel's enum to :attr:`UnionSolution.status`."""
+    return _solver_status_names().get(status, str(status))
 
 
 @dataclass(frozen=True)
@@ -686,7 +712,7 @@ def _union_sdp_reduced(red: _Reduced, tol: float) -> tuple[UnionSolution, tuple 
     for p, t in zip(red.polys, taus, strict=True):
         tau_full[p.index][p.rows] = t / p.scale
     out = UnionSolution(value=float(min(max(value, 0.0), 1.0)), M=_to_original(red, Mz), tau=tuple(tau_full),
-                        status=str(sol.status), dim=red.k, solve_time=float(sol.solve_time))
+                        status=solver_status_name(sol.status), dim=red.k, solve_time=float(sol.solve_time))
     return out, (Mz, taus, Zs)
 
 
@@ -849,6 +875,9 @@ class PreparedUnionSDP:
 
         # A new solver each step: Clarabel's update() would keep the first step's equilibration,
         # so values would differ from union_sdp's in the last digits (and M, not unique, by more).
+        # Measured (issue 23, clarabel 0.11.1): update() saves ~0.14 ms of ~0.87 ms per SDP, but
+        # values move by up to 1e-9, M by 3e-5 (relative), a status now and then (Solved vs
+        # AlmostSolved), and the planner's trees with them.
         self._solver = clarabel.DefaultSolver(self._P, qvec, self._A, bvec, self._cones, self._settings)
         m1 = k + 1
         sol = None
@@ -876,7 +905,7 @@ class PreparedUnionSDP:
         Tm[k, n] = 1.0
         M = Tm.T @ Mz @ Tm
         return UnionSolution(value=float(min(max(float(sol.obj_val), 0.0), 1.0)), M=0.5 * (M + M.T),
-                             tau=tuple(tau_full), status=str(sol.status), dim=k,
+                             tau=tuple(tau_full), status=solver_status_name(sol.status), dim=k,
                              solve_time=float(sol.solve_time))
 
     def _to_original(self, Mz: np.ndarray, ybar: np.ndarray, L: np.ndarray) -> np.ndarray:
@@ -906,13 +935,15 @@ class PreparedUnionSDP:
             cp, cd = info.cost_primal, info.cost_dual
             return max(cp, cd) < lo or min(cp, cd) > hi
 
+        import clarabel
+
         solver = self._solver
         solver.set_termination_callback(decided)
         try:
             sol = solver.solve()
         finally:
             solver.unset_termination_callback()
-        if str(sol.status) != "CallbackTerminated":
+        if sol.status != clarabel.SolverStatus.CallbackTerminated:
             return None, sol  # ended by itself (solved, or failed)
         k = self.k
         m1 = k + 1
@@ -1112,7 +1143,7 @@ def decide_union(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[Obstacle
     if cb.bound <= alpha:
         return UnionDecision(feasible=True, value=cb.bound, method="cheap")
     sol, _ = _union_sdp_reduced(red, tol)
-    if sol.status not in ("Solved", "AlmostSolved"):
+    if not sol.solved:
         return UnionDecision(feasible=False, value=cb.bound, method="cheap")
     return UnionDecision(feasible=bool(sol.value <= alpha), value=sol.value, method="sdp")
 
