@@ -60,7 +60,7 @@ import numbers
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 
@@ -318,7 +318,7 @@ class Controller:
     @property
     def planned_mean(self) -> np.ndarray:
         """The plan's mean at the current step, shape (nz,)."""
-        return self._mean[self._t].copy()
+        return cast(np.ndarray, self._mean[self._t].copy())
 
     @property
     def planned_covariance(self) -> np.ndarray:
@@ -657,7 +657,7 @@ class Controller:
 def _whitener(P: np.ndarray) -> np.ndarray:
     """``W`` with ``Wᵀ W = P`` for PSD ``P`` (batched, shape (..., n, n)): ``‖W x‖² = xᵀ P x``."""
     lam, U = np.linalg.eigh(0.5 * (P + np.swapaxes(P, -1, -2)))
-    return np.sqrt(np.clip(lam, 0.0, None))[..., :, None] * np.swapaxes(U, -1, -2)
+    return cast(np.ndarray, np.sqrt(np.clip(lam, 0.0, None))[..., :, None] * np.swapaxes(U, -1, -2))
 
 
 #: An online filter step's result: ``ẑ_t, S_t``, the NIS (None without a measurement), ``d²``, ``u_t``.
@@ -768,13 +768,13 @@ class _LinearFilter:
         return M
 
     def policy(self, t: int, zh: np.ndarray) -> np.ndarray:
-        return self.K[t] @ zh + self.k[t]
+        return cast(np.ndarray, self.K[t] @ zh + self.k[t])
 
     def difference(self, zh: np.ndarray, mean: np.ndarray) -> np.ndarray:
-        return zh - mean
+        return cast(np.ndarray, zh - mean)
 
     def innovation(self, y: np.ndarray, zh: np.ndarray) -> np.ndarray:
-        return y - self.C @ zh
+        return cast(np.ndarray, y - self.C @ zh)
 
     def root_innovation_inverse(self, P0: np.ndarray, mean: np.ndarray, HVH: np.ndarray) -> np.ndarray:
         return np.linalg.inv(self.C @ P0 @ self.C.T + HVH)

@@ -29,35 +29,42 @@ Registering a new kind is :func:`register` with its tuple type and the three fun
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from ofdr.risk._jit import HAVE_NUMBA
 
-_KINDS: dict[type, tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any], bool]] = {}
+if TYPE_CHECKING:
+    import numpy as np
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+_KINDS: dict[type, tuple[Callable[..., int], Callable[..., int], Callable[..., int], bool]] = {}
 
 
-def register(kind: type, nominal: Callable[..., Any], beliefs: Callable[..., Any],
-             rows_needed: Callable[..., Any], per_edge_rows: bool) -> None:
+def register(kind: type, nominal: Callable[..., int], beliefs: Callable[..., int],
+             rows_needed: Callable[..., int], per_edge_rows: bool) -> None:
     """Make the compiled loop accept edge kernels of type ``kind`` (see the module doc)."""
     _KINDS[kind] = (nominal, beliefs, rows_needed, per_edge_rows)
 
 
-def edge_nominal(kern, m0, k0, px, py, means, keys, U, K):
+def edge_nominal(kern: Any, m0: np.ndarray, k0: int, px: float, py: float, means: np.ndarray,
+                 keys: np.ndarray, U: np.ndarray, K: np.ndarray) -> int:
     """See the module doc (Python dispatch; numba specialises by the kernel's type)."""
     return _KINDS[type(kern)][0](kern, m0, k0, px, py, means, keys, U, K)
 
 
-def edge_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
+def edge_beliefs(kern: Any, Pi0: np.ndarray, S0: np.ndarray, means: np.ndarray, U: np.ndarray, K: np.ndarray,
+                 Pi: np.ndarray, Sf: np.ndarray, Lg: np.ndarray) -> int:
     """See the module doc."""
     return _KINDS[type(kern)][1](kern, Pi0, S0, means, U, K, Pi, Sf, Lg)
 
 
-def rows_needed(kern, T, max_depth, rows):
+def rows_needed(kern: Any, T: int, max_depth: int, rows: int) -> int:
     """See the module doc."""
     return _KINDS[type(kern)][2](kern, T, max_depth, rows)
 
 
-def per_edge(kern):
+def per_edge(kern: Any) -> bool:
     """See the module doc."""
     return _KINDS[type(kern)][3]
 
@@ -75,7 +82,12 @@ def install() -> None:
     from numba.core import types
     from numba.extending import overload
 
-    def _kind_of(kern: Any) -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any], bool]:
+    # numba is untyped. strict=False: numba's strict check compares the typing function's
+    # parameters with the implementation's, annotations included, so annotating either side
+    # (mypy --strict) would fail it.
+    ov: Callable[..., Callable[[_F], _F]] = overload
+
+    def _kind_of(kern: Any) -> tuple[Callable[..., int], Callable[..., int], Callable[..., int], bool]:
         cls = getattr(kern, "instance_class", None)
         if cls not in _KINDS:
             raise TypeError(f"no compiled edge kernel registered for {kern}")
@@ -84,26 +96,28 @@ def install() -> None:
         return (getattr(nominal, "py_func", nominal), getattr(beliefs, "py_func", beliefs),
                 getattr(needed, "py_func", needed), rows)
 
-    @overload(edge_nominal)
-    def _ov_nominal(kern, m0, k0, px, py, means, keys, U, K):
+    @ov(edge_nominal, strict=False)
+    def _ov_nominal(kern: Any, m0: Any, k0: Any, px: Any, py: Any, means: Any, keys: Any, U: Any,
+                    K: Any) -> Callable[..., int] | None:
         if isinstance(kern, types.BaseNamedTuple):
             return _kind_of(kern)[0]
         return None
 
-    @overload(edge_beliefs)
-    def _ov_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
+    @ov(edge_beliefs, strict=False)
+    def _ov_beliefs(kern: Any, Pi0: Any, S0: Any, means: Any, U: Any, K: Any, Pi: Any, Sf: Any,
+                    Lg: Any) -> Callable[..., int] | None:
         if isinstance(kern, types.BaseNamedTuple):
             return _kind_of(kern)[1]
         return None
 
-    @overload(rows_needed)
-    def _ov_rows_needed(kern, T, max_depth, rows):
+    @ov(rows_needed, strict=False)
+    def _ov_rows_needed(kern: Any, T: Any, max_depth: Any, rows: Any) -> Callable[..., int] | None:
         if isinstance(kern, types.BaseNamedTuple):
             return _kind_of(kern)[2]
         return None
 
-    @overload(per_edge)
-    def _ov_per_edge(kern):
+    @ov(per_edge, strict=False)
+    def _ov_per_edge(kern: Any) -> Callable[[Any], bool] | None:
         if isinstance(kern, types.BaseNamedTuple):
             if _kind_of(kern)[3]:
                 return lambda kern: True

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 
 def kalman_predict(S: np.ndarray, A: np.ndarray, GWG: np.ndarray) -> np.ndarray:
     """Predicted covariance ``A S Aᵀ + G W Gᵀ``, shape (n, n)."""
     Sp = A @ S @ A.T + GWG
-    return 0.5 * (Sp + Sp.T)
+    return cast(np.ndarray, 0.5 * (Sp + Sp.T))
 
 
 def kalman_update(S_pred: np.ndarray, C: np.ndarray, HVH: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -30,9 +30,12 @@ from ofdr.belief.nonlinear import (
 from ofdr.problem.robots import wrap_angle
 from ofdr.risk._jit import njit
 
+#: :func:`ekf_work`'s scratch arrays.
+EkfWork = tuple[np.ndarray, ...]
+
 
 @njit
-def _add_into(M, D):
+def _add_into(M: np.ndarray, D: np.ndarray) -> None:
     """``M += D`` in plain loops (numba's array expression costs more than the arithmetic at these
     sizes; the same values)."""
     for i in range(M.shape[0]):
@@ -41,7 +44,7 @@ def _add_into(M, D):
 
 
 @njit
-def _symmetrise(M):
+def _symmetrise(M: np.ndarray) -> None:
     """``M ← (M + Mᵀ) / 2`` in place (the same values as the out-of-place form)."""
     n = M.shape[0]
     for i in range(n):
@@ -52,7 +55,7 @@ def _symmetrise(M):
 
 
 @njit
-def ekf_work(nz, p, m):
+def ekf_work(nz: int, p: int, m: int) -> EkfWork:
     """Scratch arrays of :func:`ekf_step_into` for a state of ``nz``, ``p`` measurements and
     ``m`` inputs: ``(Az, Bz, Cz, xp, yp, T1, Sp, CS, M, Lc, X, col, IKC, T2, T3, T4, innov)``."""
     return (np.empty((nz, nz)), np.empty((nz, m)), np.empty((p, nz)), np.empty(nz), np.empty(p),
@@ -62,8 +65,10 @@ def ekf_work(nz, p, m):
 
 
 @njit
-def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, measured, work,
-                  zh_out, S_out, L_out):
+def ekf_step_into(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+                  landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ang_y: np.ndarray,
+                  zh: np.ndarray, S: np.ndarray, u: np.ndarray, y: np.ndarray, measured: bool, work: EkfWork,
+                  zh_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> float:
     """One EKF step after input ``u``: predict, and update with ``y`` when ``measured``.
 
     Parameters
@@ -154,8 +159,13 @@ def ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, 
 
 
 @njit
-def online_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y, zh, S, u, y, measured,
-                zbar, ubar, K, ulo, uhi, has_next, mean, cov_inv, zh_out, S_out, u_out, L_out):
+def online_step(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+                landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ang_z: np.ndarray,
+                ang_y: np.ndarray, zh: np.ndarray, S: np.ndarray, u: np.ndarray, y: np.ndarray,
+                measured: bool,
+                zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, ulo: np.ndarray, uhi: np.ndarray,
+                has_next: bool, mean: np.ndarray, cov_inv: np.ndarray, zh_out: np.ndarray, S_out: np.ndarray,
+                u_out: np.ndarray, L_out: np.ndarray) -> tuple[float, float]:
     """A controller's step: the EKF after input ``u`` and measurement ``y``
     (:func:`ekf_step_into`), the monitor's distance and the next input
     (:func:`~ofdr.belief.nonlinear.policy_into`).

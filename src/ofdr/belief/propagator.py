@@ -11,7 +11,7 @@ edge (an EKF about each nominal) appends rows per edge. Nothing outside a propag
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
@@ -111,11 +111,11 @@ class BeliefStore:
 
     def filter_cov(self, keys: np.ndarray | int) -> np.ndarray:
         """Kalman filter error covariance ``S`` (``true = estimate + filter``), ``(..., nz, nz)``."""
-        return self.S[keys]
+        return cast(np.ndarray, self.S[keys])
 
     def gain(self, keys: np.ndarray | int) -> np.ndarray:
         """Kalman gain applied with the measurement of that step, shape ``(..., nz, p)``."""
-        return self.L[keys]
+        return cast(np.ndarray, self.L[keys])
 
 
 class BeliefPropagator(Protocol):

@@ -13,7 +13,7 @@ How
 The closed loop is linear, so the true state at step ``t`` is an affine image of the stacked
 whitened noise ``η`` (initial state, every ``w_s``, every ``v_s``; ``D`` numbers, mean 0 and
 identity covariance for every family): ``Z_t = m_t + S η`` with ``S = ∂Z_t/∂η`` of shape
-``(nz, D)`` (:meth:`ofdr.montecarlo.validate.ClosedLoop._sensitivity`) and ``S Sᵀ = Σ_t``. Take the
+``(nz, D)`` (:meth:`ofdr.montecarlo.closed_loop.ClosedLoop._sensitivity`) and ``S Sᵀ = Σ_t``. Take the
 thin SVD ``S = U diag(s) Qᵀ`` (``r`` non-zero singular values, ``Q`` of shape ``(D, r)``
 orthonormal: the noise directions the state at step ``t`` sees) and the worst-case law's atoms
 ``x_k`` (weights ``w_k``) for ``(m_t, S Sᵀ)``. Every atom's deviation lies in ``range(Σ_t) =
@@ -61,8 +61,9 @@ the worst case of the truth, not the worst case.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import numpy as np
 
@@ -232,7 +233,8 @@ def _symmetric_atoms(mo: np.ndarray, Co: np.ndarray, mass: float,
     return mo + np.vstack([S.T, -S.T]), mass * np.concatenate([pi, pi])
 
 
-def _light_remainder(Y: np.ndarray, w: np.ndarray, inside) -> tuple[np.ndarray, np.ndarray]:
+def _light_remainder(Y: np.ndarray, w: np.ndarray,
+                     inside: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The same inside atoms, with the law's outside part replaced by a light-tailed one of the same
     moments, when that one stays outside the union (else the law unchanged).
 
@@ -375,7 +377,7 @@ def _inward(x: np.ndarray, obstacles: list[tuple[np.ndarray, np.ndarray]]) -> np
             d = -(R[act] / norms[act, None]).sum(axis=0)
             if np.linalg.norm(d) < 1e-9:  # opposite faces of a sliver: the nearest face alone
                 d = -R[int(np.argmin(rel))] / norms[int(np.argmin(rel))]
-            return d / np.linalg.norm(d)
+            return cast(np.ndarray, d / np.linalg.norm(d))
     return np.zeros_like(x)
 
 
@@ -516,7 +518,7 @@ def tune_for_truth(attack: UnionAttack, loop: ClosedLoop, seed: int, *, per_atom
         return float(w @ ins.mean(axis=1))
 
     def to_y(X: np.ndarray) -> np.ndarray:
-        return ((X - mean) @ U) / s
+        return cast(np.ndarray, ((X - mean) @ U) / s)
 
     inside = in_union(attack.atoms, obstacles)
     Xi, wi = attack.atoms[inside], attack.weights[inside]

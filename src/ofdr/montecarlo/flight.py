@@ -1,6 +1,6 @@
 """The one implementation of the simulated closed loop: true dynamics, measurements, filter, policy.
 
-``ofdr validate`` (:class:`ofdr.montecarlo.validate.ClosedLoop`) and ``ofdr run``
+``ofdr validate`` (:class:`ofdr.montecarlo.closed_loop.ClosedLoop`) and ``ofdr run``
 (:mod:`ofdr.run.episode`) both fly a plan through these pieces, so the true dynamics and the
 filter exist once. Every piece works on **columns**: a state is ``(nz, R)``, one column a rollout,
 so a step of ``R`` rollouts is a few dense matrix products.
@@ -31,7 +31,7 @@ that of ``validate``'s loop before this module existed (bit-identical reports).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
@@ -88,7 +88,7 @@ class AffinePolicy:
 
     def __call__(self, zh: np.ndarray, t: int) -> np.ndarray:
         """Inputs of step ``t``, shape (m, R), for estimates ``zh (nz, R)``."""
-        return self.K[t] @ zh + self.k[t][:, None]
+        return cast(np.ndarray, self.K[t] @ zh + self.k[t][:, None])
 
 
 class _NoiseEntry:
@@ -121,18 +121,18 @@ class LinearDynamics(_NoiseEntry):
 
     def input_effect(self, u: np.ndarray) -> np.ndarray:
         """``B u``, shape (nz, R)."""
-        return self.B @ u
+        return cast(np.ndarray, self.B @ u)
 
     def true_step(self, z: np.ndarray, u: np.ndarray, w: np.ndarray,
                   Bu: np.ndarray | None = None) -> np.ndarray:
         """Next true state ``A z + B u + G F_w w``, shape (nz, R) (``Bu``: ``B u`` if known)."""
         if Bu is None:
             Bu = self.B @ u
-        return self.A @ z + Bu + self.GFw @ w
+        return cast(np.ndarray, self.A @ z + Bu + self.GFw @ w)
 
     def measure(self, z: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Measurement ``C z + H F_v v``, shape (p, R)."""
-        return self.C @ z + self.HFv @ v
+        return cast(np.ndarray, self.C @ z + self.HFv @ v)
 
 
 class ScheduledGainFilter:
@@ -154,8 +154,8 @@ class ScheduledGainFilter:
         d = self.dyn
         pred = d.A @ zh + (d.B @ u if Bu is None else Bu)
         if y is None:
-            return pred
-        return pred + self.L[t] @ (y - d.C @ pred)
+            return cast(np.ndarray, pred)
+        return cast(np.ndarray, pred + self.L[t] @ (y - d.C @ pred))
 
 
 class Flight:
@@ -240,7 +240,7 @@ class NonlinearDynamics(_NoiseEntry):
         out = np.empty((z.shape[1], self.nz))
         env_step_batch(k.code, k.fp, k.A, k.B, k.n, np.ascontiguousarray(z.T),
                        np.ascontiguousarray(u.T), out)
-        return out.T + self.GFw @ w
+        return cast(np.ndarray, out.T + self.GFw @ w)
 
     def measure(self, z: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Measurement, shape (p, R) (bearings in ``[−π, π)`` before the noise)."""
@@ -249,7 +249,7 @@ class NonlinearDynamics(_NoiseEntry):
         k = self.kernel
         out = np.empty((z.shape[1], k.C.shape[0]))
         env_measure_batch(k.code, k.ip, k.C, k.landmarks, k.n, k.pr, np.ascontiguousarray(z.T), out)
-        return out.T + self.HFv @ v
+        return cast(np.ndarray, out.T + self.HFv @ v)
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,7 +13,7 @@ shape differs.
 * ``sparse[:p]`` — 0 with probability ``1 − p``, ``±1/√p`` with probability ``p/2`` each, per
   coordinate: rare, large shocks (default p = 0.05).
 * ``worst-case[:union|obstacle]`` — built per plan. ``obstacle`` (see
-  :meth:`ofdr.montecarlo.validate.ClosedLoop.worst_case`): the stacked noise is
+  :meth:`ofdr.montecarlo.closed_loop.ClosedLoop.worst_case`): the stacked noise is
   ``η = ĝ ξ + (I − ĝĝᵀ) ζ`` with ``ξ`` the two-point variable that makes Cantelli's bound tight on
   the plan's most critical obstacle and ``ζ`` Gaussian. ``union`` (see
   :mod:`ofdr.montecarlo.attack`): at the step of the largest exact union value, the state follows
@@ -24,6 +24,7 @@ shape differs.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -115,7 +116,7 @@ class NoiseFamily:
         assert self.param is not None
         if n == "student-t":
             nu = self.param
-            return rng.standard_t(nu, shape) * np.sqrt((nu - 2.0) / nu)
+            return cast(np.ndarray, rng.standard_t(nu, shape) * np.sqrt((nu - 2.0) / nu))
         if n == "sparse":
             p = self.param
             u = rng.random(shape)
@@ -167,4 +168,4 @@ def parse_families(text: str) -> list[NoiseFamily]:
 def sqrt_factor(cov: np.ndarray) -> np.ndarray:
     """A factor ``F`` with ``F Fᵀ = cov`` for a PSD (possibly singular) matrix, shape (n, n)."""
     w, U = np.linalg.eigh(0.5 * (cov + cov.T))
-    return U * np.sqrt(np.maximum(w, 0.0))
+    return cast(np.ndarray, U * np.sqrt(np.maximum(w, 0.0)))

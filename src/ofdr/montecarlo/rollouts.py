@@ -33,7 +33,8 @@ from __future__ import annotations
 
 import threading
 import types
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
 
 import numba
 import numpy as np
@@ -41,6 +42,13 @@ import numpy as np
 from ofdr.belief import nonlinear as nl
 from ofdr.belief import online
 from ofdr.problem import robots
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _njit(**options: Any) -> Callable[[_F], _F]:
+    """``numba.njit(**options)``, typed (numba has no type information)."""
+    return cast(Callable[[_F], _F], numba.njit(**options))
 
 
 def _inline(f: Any, **names: Any) -> Any:
@@ -62,23 +70,27 @@ _robot_measure_jacobian = _inline(robots.robot_measure_jacobian)
 
 
 # The Z-space wrappers when Z is the robot's state alone (n == nz; no obstacle rows).
-@numba.njit(inline="always")
-def _step_robot_only(code, fp, A, B, n, z, u, out):
+@_njit(inline="always")
+def _step_robot_only(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, z: np.ndarray,
+                     u: np.ndarray, out: np.ndarray) -> None:
     _robot_step(code, fp, A, B, z, u, out)
 
 
-@numba.njit(inline="always")
-def _jacobians_robot_only(code, fp, A, B, n, z, u, Az, Bz):
+@_njit(inline="always")
+def _jacobians_robot_only(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, z: np.ndarray,
+                          u: np.ndarray, Az: np.ndarray, Bz: np.ndarray) -> None:
     _robot_jacobians(code, fp, A, B, z, u, Az, Bz)
 
 
-@numba.njit(inline="always")
-def _measure_robot_only(code, ip, C, landmarks, n, pr, z, out):
+@_njit(inline="always")
+def _measure_robot_only(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, n: int, pr: int,
+                        z: np.ndarray, out: np.ndarray) -> None:
     _robot_measure(code, ip, C, landmarks, z, out)
 
 
-@numba.njit(inline="always")
-def _measure_jacobian_robot_only(code, ip, C, landmarks, n, pr, z, out):
+@_njit(inline="always")
+def _measure_jacobian_robot_only(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, n: int,
+                                 pr: int, z: np.ndarray, out: np.ndarray) -> None:
     _robot_measure_jacobian(code, ip, C, landmarks, z, out)
 
 
@@ -93,9 +105,12 @@ _ekf_robot_only = _inline(
 )
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
-def fly_chunk(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z, ang_y, ukf, zbar,
-              ubar, K, Z0, zh0, S0, W, V, Zs, Zhs):
+@_njit(cache=True, nogil=True, parallel=True)
+def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+              landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ulo: np.ndarray,
+              uhi: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, ukf: bool, zbar: np.ndarray,
+              ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray,
+              V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray) -> None:
     """Fly rollouts of the nonlinear closed loop through every step, in place.
 
     Parameters
@@ -217,6 +232,7 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
     N = ubar.shape[0]
     Zs = np.empty((N + 1, nz, R))
     Zhs = np.empty((N + 1, R, nz))
+    args: tuple[Any, ...]
     args = (km.code, km.fp, km.ip, km.A, km.B, km.C, km.landmarks, km.n, km.pr, km.GWG, km.HVH, km.ulo,
             km.uhi, km.ang_z, km.ang_y, bool(ukf), c(zbar, dtype=float), c(ubar, dtype=float),
             c(K, dtype=float), *(c(a, dtype=float) for a in (Z0, zh0, S0, W, V)), Zs, Zhs)

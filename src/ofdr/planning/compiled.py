@@ -57,7 +57,8 @@ from ofdr.planning.grid import (
 )
 from ofdr.planning.sampling import MAX_TRIES
 from ofdr.planning.tree import attach_child, detach_child
-from ofdr.risk._jit import HAVE_NUMBA, njit, numba
+from ofdr.risk._jit import HAVE_NUMBA as HAVE_NUMBA  # re-exported (ofdr.sweep.run reads it here)
+from ofdr.risk._jit import njit, numba
 from ofdr.risk.checker import MIN_SIGMA
 from ofdr.risk.kernels import (
     M_CERTIFICATE,
@@ -212,8 +213,13 @@ def _exact(handle: int, means: np.ndarray, covs: np.ndarray, step_risk: np.ndarr
 
 
 if HAVE_NUMBA:
-    @numba.njit(cache=True)
-    def _exact_decisions(handle, means, covs, step_risk, step_method, between_risk, between_method):
+    # numba is untyped; typed here so that the decorated function keeps its signature
+    _objmode_njit: Callable[[Callable[..., int]], Callable[..., int]] = numba.njit(cache=True)
+
+    @_objmode_njit
+    def _exact_decisions(handle: int, means: np.ndarray, covs: np.ndarray, step_risk: np.ndarray,
+                          step_method: np.ndarray, between_risk: np.ndarray,
+                          between_method: np.ndarray) -> int:
         with numba.objmode(failed="int64"):
             failed = _exact(handle, means, covs, step_risk, step_method, between_risk, between_method)
         return failed
@@ -223,7 +229,7 @@ else:  # pragma: no cover - the compiled loop is not used without numba
 
 # --------------------------------------------------------------------------- small pieces
 @njit
-def _sample(rng, P):
+def _sample(rng: np.random.Generator, P: LoopProblem) -> np.ndarray:
     """One target position, exactly as :class:`ofdr.planning.sampling.GoalBiasedSampler`."""
     goal = rng.random() < P.goal_bias
     if goal:
@@ -264,7 +270,7 @@ def _sample(rng, P):
 
 
 @njit
-def _query_coords(P, px, py, out):
+def _query_coords(P: LoopProblem, px: float, py: float, out: np.ndarray) -> None:
     """Metric coordinates of a target position (other state coordinates zero)."""
     if P.lqr_metric:
         for d in range(out.shape[0]):
@@ -275,7 +281,7 @@ def _query_coords(P, px, py, out):
 
 
 @njit
-def _node_coords(P, z, out):
+def _node_coords(P: LoopProblem, z: np.ndarray, out: np.ndarray) -> None:
     """Metric coordinates of a terminal mean ``z (nz,)``."""
     if P.lqr_metric:
         nr = P.metric.shape[0]
@@ -319,7 +325,7 @@ class EdgeBatch(NamedTuple):
 
 
 @njit
-def _batch(P, n):
+def _batch(P: LoopProblem, n: int) -> EdgeBatch:
     """An :class:`EdgeBatch` for ``n`` edges."""
     T1, nz = P.T + 1, P.nz
     own = per_edge(P.edges)
@@ -337,7 +343,8 @@ def _batch(P, n):
 
 
 @njit
-def _propagate(P, S, B, a, m0, k0, px, py):
+def _propagate(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int, m0: np.ndarray, k0: int, px: float,
+               py: float) -> None:
     """Edge ``a`` of batch ``B`` from a parent's terminal mean ``m0 (nz,)`` (key ``k0``) to
     ``(px, py)``: its means and keys (and, per-edge, the nominal its beliefs need later)."""
     S.counters[C_PROP] += 1
@@ -349,7 +356,7 @@ def _propagate(P, S, B, a, m0, k0, px, py):
 
 
 @njit
-def _start_from_store(P, S, B, a, k0):
+def _start_from_store(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int, k0: int) -> None:
     """Per-edge beliefs: edge ``a`` starts from the store's row ``k0`` (a tree node's end)."""
     if per_edge(P.edges):
         B.Pi[a, 0] = S.Pi[k0]
@@ -357,7 +364,7 @@ def _start_from_store(P, S, B, a, k0):
 
 
 @njit
-def _start_from_edge(P, B, a, C, c):
+def _start_from_edge(P: LoopProblem, B: EdgeBatch, a: int, C: EdgeBatch, c: int) -> None:
     """Per-edge beliefs: edge ``a`` of ``B`` starts where edge ``c`` of batch ``C`` ends."""
     if per_edge(P.edges):
         T = P.T
@@ -366,7 +373,7 @@ def _start_from_edge(P, B, a, C, c):
 
 
 @njit
-def _derive(P, B, a):
+def _derive(P: LoopProblem, B: EdgeBatch, a: int) -> None:
     """What the risk check reads of edge ``a``'s own rows: relative-position covariances of every
     union obstacle and the deviations of every face (as :class:`ofdr.risk.checker.RiskChecker`)."""
     nz = P.nz
@@ -399,7 +406,7 @@ def _derive(P, B, a):
 
 
 @njit
-def _ensure(P, B, a):
+def _ensure(P: LoopProblem, B: EdgeBatch, a: int) -> None:
     """Per-edge beliefs: compute edge ``a``'s rows (EKF/UKF about its nominal) unless done."""
     if per_edge(P.edges) and not B.ready[a]:
         edge_beliefs(P.edges, B.Pi[a, 0], B.Sf[a, 0], B.means[a], B.U[a], B.K[a], B.Pi[a], B.Sf[a],
@@ -409,22 +416,22 @@ def _ensure(P, B, a):
 
 
 @njit
-def _rel_source(P, S, B, a):
+def _rel_source(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int) -> np.ndarray:
     """The relative covariances the keys of edge ``a`` address: its own rows or the store's."""
     if per_edge(P.edges):
-        return B.rel[a]
+        return B.rel[a]  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
     return S.relcov
 
 
 @njit
-def _pi_source(P, S, B, a):
+def _pi_source(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int) -> np.ndarray:
     if per_edge(P.edges):
-        return B.Pi[a]
+        return B.Pi[a]  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
     return S.Pi
 
 
 @njit
-def _length(P, means):
+def _length(P: LoopProblem, means: np.ndarray) -> float:
     """Length of an edge's mean polyline, ``means (T + 1, nz)`` (the ``length`` edge cost)."""
     acc = 0.0
     for t in range(means.shape[0] - 1):
@@ -435,7 +442,7 @@ def _length(P, means):
 
 
 @njit
-def _in_goal(P, z):
+def _in_goal(P: LoopProblem, z: np.ndarray) -> bool:
     """Whether a mean ``z (nz,)`` lies in the goal polygon (boundary included)."""
     for k in range(P.goal_offsets.shape[0]):
         if not P.goal_normals[k, 0] * z[P.pos0] + P.goal_normals[k, 1] * z[P.pos1] - P.goal_offsets[k] <= 0.0:
@@ -464,7 +471,7 @@ class Scratch(NamedTuple):
 
 
 @njit
-def _union_screen(P, S, X, B, a):
+def _union_screen(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
     """The union screen of edge ``a``'s steps; whether the edge is still open (inside the room,
     no step refused). Writes its ``risk`` (obstacles only) and ``srisk``/``smeth``."""
     _ensure(P, B, a)
@@ -480,7 +487,7 @@ def _union_screen(P, S, X, B, a):
 
 
 @njit
-def _union_resolve(P, S, X, B, a):
+def _union_resolve(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
     """An open edge's between-step screen, then the exact decisions its screens left open."""
     means, keys, srisk, smeth = B.means[a], B.keys[a], B.srisk[a], B.smeth[a]
     open_ = False
@@ -513,7 +520,9 @@ def _union_resolve(P, S, X, B, a):
 
 
 @njit
-def _certify_in_order(P, S, means, keys, Pi, srisk, smeth, bval, bmeth, z, cov):
+def _certify_in_order(P: LoopProblem, S: LoopState, means: np.ndarray, keys: np.ndarray, Pi: np.ndarray,
+                      srisk: np.ndarray, smeth: np.ndarray, bval: np.ndarray, bmeth: np.ndarray,
+                      z: np.ndarray, cov: np.ndarray) -> bool:
     """Certify open beliefs with the pool until one fails; whether every open belief passed.
 
     ``Pi`` holds the covariances ``keys`` address; ``z (nz,)`` and ``cov (nz, nz)`` are scratch
@@ -554,7 +563,7 @@ def _certify_in_order(P, S, means, keys, Pi, srisk, smeth, bval, bmeth, z, cov):
 
 
 @njit
-def _feasible(P, S, X, B, a):
+def _feasible(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
     """Check edge ``a`` of batch ``B``: the face bound, or the union screen then its exact
     decisions (its ``risk`` and, for the union bound, ``srisk``/``smeth`` are written)."""
     S.counters[C_CHECK] += 1
@@ -573,7 +582,7 @@ def _feasible(P, S, X, B, a):
 
 
 @njit
-def _offer_best(S, node):
+def _offer_best(S: LoopState, node: int) -> None:
     """Make ``node`` (in the goal) the best if it is cheaper, or as cheap with a lower id."""
     c = S.cost[node]
     b = S.meta[M_BEST]
@@ -583,19 +592,19 @@ def _offer_best(S, node):
 
 
 @njit
-def _attach(S, i, parent):
+def _attach(S: LoopState, i: int, parent: int) -> None:
     """Append ``i`` to ``parent``'s children (:func:`ofdr.planning.tree.attach_child`)."""
     attach_child(S.first_child, S.next_sibling, S.last_child, i, parent)
 
 
 @njit
-def _detach(S, i):
+def _detach(S: LoopState, i: int) -> None:
     """Remove ``i`` from its parent's children, keeping their order."""
     detach_child(S.first_child, S.next_sibling, S.last_child, S.parent, i)
 
 
 @njit
-def _write_edge(P, S, node, B, a, new):
+def _write_edge(P: LoopProblem, S: LoopState, node: int, B: EdgeBatch, a: int, new: bool) -> None:
     """Store edge ``a`` of ``B`` as node ``node``'s (the union's step records only under the union
     bound, as :meth:`BeliefTree.add`); ``S.parent[node]`` must be set.
 
@@ -626,14 +635,15 @@ def _write_edge(P, S, node, B, a, new):
 
 
 @njit
-def _argsort_stable(x, n):
+def _argsort_stable(x: np.ndarray, n: int) -> np.ndarray:
     """Stable argsort of ``x[:n]`` (ties keep their order, as numpy's stable sort)."""
     return np.argsort(x[:n], kind="mergesort")
 
 
 # --------------------------------------------------------------------------- the iteration
 @njit
-def _try_reparent(P, S, X, j, new, E, k, ecost_j):
+def _try_reparent(P: LoopProblem, S: LoopState, X: Scratch, j: int, new: int, E: EdgeBatch, k: int,
+                  ecost_j: float) -> bool:
     """:meth:`Planner._try_reparent`: re-propagate ``j``'s subtree under ``new`` (its first edge
     is edge ``k`` of batch ``E``); commit only if every node stays feasible and no cost rises."""
     T1 = P.T + 1
@@ -760,7 +770,7 @@ def _try_reparent(P, S, X, j, new, E, k, ecost_j):
 
 
 @njit
-def _rewire(P, S, X, new, others, n_others):
+def _rewire(P: LoopProblem, S: LoopState, X: Scratch, new: int, others: np.ndarray, n_others: int) -> None:
     """:meth:`Planner._rewire`: offer ``new`` as parent to ``others``, best gain first, checking
     an edge only when the cost would drop."""
     T1 = P.T + 1
@@ -799,7 +809,8 @@ def _rewire(P, S, X, new, others, n_others):
 
 
 @njit
-def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
+def _step(rng: np.random.Generator, P: LoopProblem, S: LoopState, X: Scratch, iteration: int,
+          near_buf: np.ndarray, dbuf: np.ndarray, anc: np.ndarray) -> None:
     """One iteration of Algorithm 1 (:meth:`Planner.step`).
 
     ``near_buf (cap,)`` int64 and ``dbuf (cap,)`` are scratch for the neighbour queries;
@@ -925,7 +936,8 @@ def _step(rng, P, S, X, iteration, near_buf, dbuf, anc):
 
 
 @njit
-def run_iterations(rng, P, S, first_iteration, n_iter, anc):
+def run_iterations(rng: np.random.Generator, P: LoopProblem, S: LoopState, first_iteration: int, n_iter: int,
+                   anc: np.ndarray) -> tuple[int, int]:
     """Run up to ``n_iter`` iterations; returns ``(done, why)`` with ``why`` one of ``DONE``,
     ``NEED_ROOM`` (the next iteration might run out of tree rows, covariance rows, grid cells or
     history rows; nothing of it was done) or ``STOPPED`` (a stop request during an SDP)."""
@@ -1211,7 +1223,7 @@ class CompiledLoop:
 #: Source files whose compiled code the loop uses (a change of any of them means a new compile).
 _SOURCES = ("planning/compiled.py", "planning/grid.py", "planning/tree.py", "belief/linear.py",
             "belief/edge_kernels.py", "belief/nonlinear.py", "problem/robots.py",
-            "risk/kernels.py", "risk/union.py", "risk/bounds.py", "risk/_jit.py")
+            "belief/closed_loop.py", "risk/kernels.py", "risk/union.py", "risk/bounds.py", "risk/_jit.py")
 #: The kinds of propagator the loop is compiled for (one compiled loop each), by the name of
 #: their edge kernel's type, with the scenario :func:`compile_now` plans to compile each.
 KINDS = {"LinearEdges": "paper", "EdgeKernel": "unicycle"}

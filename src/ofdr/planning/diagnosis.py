@@ -10,7 +10,9 @@ from ofdr.risk import bounds
 from ofdr.risk.bounds import tightening
 
 if TYPE_CHECKING:
+    from ofdr.belief.propagator import EdgeBeliefs
     from ofdr.planning.planner import Planner
+    from ofdr.risk.checker import EdgeCheck
 
 
 def explain(planner: Planner) -> str:
@@ -113,7 +115,8 @@ def explain_stuck_root(planner: Planner, n_dir: int = 32) -> str:
     )
 
 
-def _union_bottleneck(pl: Planner, edges, chk, inside: np.ndarray, n_dir: int, step: float) -> str:
+def _union_bottleneck(pl: Planner, edges: EdgeBeliefs, chk: EdgeCheck, inside: np.ndarray, n_dir: int,
+                      step: float) -> str:
     """The best probe edge under the union bound: its worst step, the union value there and the
     obstacle (or wall) with the largest single bound."""
     assert chk.step_risk is not None

@@ -51,18 +51,18 @@ class GridArrays(NamedTuple):
 
 
 @njit
-def _cell_of(px, py, fparams, iparams):
+def _cell_of(px: float, py: float, fparams: np.ndarray, iparams: np.ndarray) -> int:
     x0, y0, h = fparams[0], fparams[1], fparams[2]
     nx, ny = iparams[0], iparams[1]
     fx = (px - x0) / h
     fy = (py - y0) / h
     if not (fx >= 0.0 and fy >= 0.0 and fx < nx and fy < ny):  # also catches NaN
-        return nx * ny
-    return int(fy) * nx + int(fx)
+        return nx * ny  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
+    return int(fy) * nx + int(fx)  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
 
 
 @njit
-def grid_insert(G, i, cm, px, py):
+def grid_insert(G: GridArrays, i: int, cm: np.ndarray, px: float, py: float) -> None:
     """File point ``i`` with metric coordinates ``cm (dim,)`` at position ``(px, py)``."""
     for d in range(cm.shape[0]):
         G.coords[i, d] = cm[d]
@@ -79,7 +79,7 @@ def grid_insert(G, i, cm, px, py):
 
 
 @njit
-def _unlink(G, i):
+def _unlink(G: GridArrays, i: int) -> None:
     c = G.cell[i]
     p, n = G.prv[i], G.nxt[i]
     if p >= 0:
@@ -91,21 +91,21 @@ def _unlink(G, i):
 
 
 @njit
-def grid_add(G, i, cm, px, py):
+def grid_add(G: GridArrays, i: int, cm: np.ndarray, px: float, py: float) -> None:
     """Add point ``i`` (ids ``0, 1, 2, ...`` in order)."""
     grid_insert(G, i, cm, px, py)
     G.iparams[2] = i + 1
 
 
 @njit
-def grid_move(G, i, cm, px, py):
+def grid_move(G: GridArrays, i: int, cm: np.ndarray, px: float, py: float) -> None:
     """Give point ``i`` new coordinates."""
     _unlink(G, i)
     grid_insert(G, i, cm, px, py)
 
 
 @njit
-def _d2(G, i, qm):
+def _d2(G: GridArrays, i: int, qm: np.ndarray) -> float:
     acc = 0.0
     for d in range(qm.shape[0]):
         e = G.coords[i, d] - qm[d]
@@ -114,7 +114,7 @@ def _d2(G, i, qm):
 
 
 @njit
-def _query_cell(qx, qy, fparams, iparams):
+def _query_cell(qx: float, qy: float, fparams: np.ndarray, iparams: np.ndarray) -> tuple[int, int, float]:
     """The query's cell indices (clamped into the grid) and its distance to that cell."""
     x0, y0, h = fparams[0], fparams[1], fparams[2]
     nx, ny = iparams[0], iparams[1]
@@ -129,17 +129,17 @@ def _query_cell(qx, qy, fparams, iparams):
 
 
 @njit
-def grid_nearest(G, qm, qx, qy):
+def grid_nearest(G: GridArrays, qm: np.ndarray, qx: float, qy: float) -> int:
     """Id of the point nearest to metric query ``qm`` (position ``(qx, qy)``); lowest id on ties
     (:func:`grid_knearest` with ``k = 1``); -1 when there are no points."""
     out = np.full(1, -1, np.int64)
     d = np.empty(1)
     grid_knearest(G, qm, qx, qy, 1, out, d)
-    return out[0]
+    return out[0]  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
 
 
 @njit
-def grid_within(G, qm, qx, qy, r, out):
+def grid_within(G: GridArrays, qm: np.ndarray, qx: float, qy: float, r: float, out: np.ndarray) -> int:
     """Ids of all points within metric distance ``r`` of ``qm``, sorted, into ``out``; returns
     their count."""
     n = G.iparams[2]
@@ -178,7 +178,7 @@ def grid_within(G, qm, qx, qy, r, out):
 
 
 @njit
-def _offer(kbest, kd, m, k, j, d):
+def _offer(kbest: np.ndarray, kd: np.ndarray, m: int, k: int, j: int, d: float) -> int:
     """Insert ``(d, j)`` into the sorted lists ``kd``/``kbest`` of length ``m`` (at most ``k``)."""
     if m == k and not (d < kd[m - 1] or (d == kd[m - 1] and j < kbest[m - 1])):
         return m
@@ -193,7 +193,8 @@ def _offer(kbest, kd, m, k, j, d):
 
 
 @njit
-def grid_knearest(G, qm, qx, qy, k, out, dbuf):
+def grid_knearest(G: GridArrays, qm: np.ndarray, qx: float, qy: float, k: int, out: np.ndarray,
+                  dbuf: np.ndarray) -> int:
     """The ``k`` points nearest to ``qm`` (fewer if there are fewer), nearest first (lower id first
     on ties), into ``out``; returns their count. ``dbuf`` is scratch of length >= ``k``."""
     n = G.iparams[2]
@@ -230,7 +231,7 @@ def grid_knearest(G, qm, qx, qy, k, out, dbuf):
 
 
 @njit
-def grid_refile(G):
+def grid_refile(G: GridArrays) -> None:
     """File every point anew (after the cell size or the arrays changed)."""
     G.head[:] = -1
     for i in range(G.iparams[2]):

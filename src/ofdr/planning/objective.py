@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from ofdr.belief.propagator import BeliefPropagator, EdgeBeliefs
@@ -44,7 +46,7 @@ class EdgeCost:
                 return self._length_kernel(means, self._pos[0], self._pos[1])
             pos = means[:, :, self._pos]
             d = pos[:, 1:] - pos[:, :-1]
-            return np.sqrt(np.einsum("ntk,ntk->nt", d, d)).sum(axis=1)
+            return cast(np.ndarray, np.sqrt(np.einsum("ntk,ntk->nt", d, d)).sum(axis=1))
         c, nr, T = self.controller, self._nr, self._T
         N = means.shape[0]
         targets = np.broadcast_to(targets, (N, 2))
@@ -57,7 +59,7 @@ class EdgeCost:
         effort = np.einsum("ntm,mk,ntk->n", u, c.R, u)
         term = np.einsum("nj,jk,nk->n", e[:, T], c.QT, e[:, T])
         covc = np.array([self.covariance_cost(edges.keys[n], K[n]) for n in range(N)])
-        return stage + effort + term + covc
+        return cast(np.ndarray, stage + effort + term + covc)
 
     def covariance_cost(self, keys: np.ndarray, K: np.ndarray) -> float:
         """Covariance part of an edge's expected LQG cost: ``Σ_j tr((Q + KᵀRK) Cov(ẑ_j)) + tr(Q_T Cov(ẑ_T))``.

@@ -16,7 +16,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -206,14 +206,14 @@ class Planner:
         """Metric coordinates of Z-means, shape (N, nz) -> (N, dim)."""
         if self._metric is None:
             return means[:, self.pos]
-        return means[:, : self._nr] @ self._metric
+        return cast(np.ndarray, means[:, : self._nr] @ self._metric)
 
     def _query_point(self, p: np.ndarray) -> np.ndarray:
         if self._metric is None:
             return p
         x = np.zeros(self._nr)
         x[self.pos] = p
-        return x @ self._metric
+        return cast(np.ndarray, x @ self._metric)
 
     def near_radius(self, n: int) -> float:
         """Near radius ``min(γ sqrt(log n / n), μ_max)`` for a tree of ``n`` nodes (metric units)."""
@@ -242,7 +242,7 @@ class Planner:
         return edges, self.checker.check(edges)
 
     def _cost_rises(self, new: np.ndarray, old: np.ndarray) -> np.ndarray:
-        return new > old + COST_RTOL * np.maximum(1.0, np.abs(old))
+        return cast(np.ndarray, new > old + COST_RTOL * np.maximum(1.0, np.abs(old)))
 
     # ----------------------------------------------------------------- the loop
     def step(self, iteration: int) -> None:

@@ -8,7 +8,8 @@ from ofdr.risk._jit import njit
 
 
 @njit
-def attach_child(first_child, next_sibling, last_child, i, parent):
+def attach_child(first_child: np.ndarray, next_sibling: np.ndarray, last_child: np.ndarray, i: int,
+                 parent: int) -> None:
     """Append node ``i`` to ``parent``'s children (the link arrays of :class:`BeliefTree`)."""
     next_sibling[i] = -1
     last = last_child[parent]
@@ -20,7 +21,8 @@ def attach_child(first_child, next_sibling, last_child, i, parent):
 
 
 @njit
-def detach_child(first_child, next_sibling, last_child, parent, i):
+def detach_child(first_child: np.ndarray, next_sibling: np.ndarray, last_child: np.ndarray,
+                 parent: np.ndarray, i: int) -> None:
     """Remove node ``i`` from the children of ``parent[i]``, keeping the others' order."""
     old = parent[i]
     prev = -1

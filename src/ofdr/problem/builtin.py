@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -27,7 +28,8 @@ def _decimal(x: object) -> np.ndarray:
     """Computed entries as the decimals they stand for (``0.1**2 / 2`` is 0.005000000000000001 in
     binary; the scenario means 0.005): 12 significant digits, so that ``ofdr scenarios --dump``
     writes what the scenario defines and the file reads back to the same numbers."""
-    return np.vectorize(lambda v: float(f"{v:.12g}"), otypes=[float])(np.asarray(x, dtype=float))
+    rounded = np.vectorize(lambda v: float(f"{v:.12g}"), otypes=[float])
+    return cast(np.ndarray, rounded(np.asarray(x, dtype=float)))
 
 
 def double_integrator(dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:

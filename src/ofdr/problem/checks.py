@@ -5,6 +5,7 @@ from __future__ import annotations
 import numbers
 from collections.abc import Sequence
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -189,7 +190,7 @@ def check_covariance(
             f"{np.min(np.linalg.eigvalsh(arr)):.3g})"
         )
     arr.setflags(write=False)
-    return arr
+    return cast(np.ndarray, arr)
 
 
 def check_index(name: str, value: Sequence[int], n: int) -> tuple[int, ...]:

@@ -7,6 +7,7 @@ normals: inside ⇔ ``normals @ p <= offsets``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
@@ -145,18 +146,18 @@ class ConvexPolygon:
         numpy.ndarray of bool, shape (...)
         """
         s = np.asarray(points) @ self.normals.T - self.offsets
-        return np.all(s <= tol, axis=-1)
+        return cast(np.ndarray, np.all(s <= tol, axis=-1))
 
     def interior_contains(self, points: np.ndarray) -> np.ndarray:
         """Points strictly inside (``normals @ p < offsets``), shape (...)."""
         s = np.asarray(points) @ self.normals.T - self.offsets
-        return np.all(s < 0.0, axis=-1)
+        return cast(np.ndarray, np.all(s < 0.0, axis=-1))
 
     def contains_polygon(self, other: ConvexPolygon) -> bool:
         """True when every vertex of ``other`` lies in this polygon (so all of it does)."""
         return bool(np.all(self.contains(other.vertices, tol=1e-12)))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"normals": self.normals.tolist(), "offsets": self.offsets.tolist()}
 
 
@@ -177,7 +178,7 @@ def point_segment_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     t = np.sum((q - a) * ab, axis=-1) / np.where(denom > 0, denom, 1.0)
     t = np.clip(t, 0.0, 1.0)
     d = q - (a + t[..., None] * ab)
-    return np.sqrt(np.sum(d * d, axis=-1))
+    return cast(np.ndarray, np.sqrt(np.sum(d * d, axis=-1)))
 
 
 def segment_hits_halfspaces(s0: np.ndarray, s1: np.ndarray, margin: np.ndarray) -> np.ndarray:
@@ -209,7 +210,7 @@ def segment_hits_halfspaces(s0: np.ndarray, s1: np.ndarray, margin: np.ndarray) 
     flat_ok = np.all(inc | dec | (gap > 0), axis=-1)
     lo = np.maximum(lower, 0.0)
     hi = np.minimum(upper, 1.0)
-    return flat_ok & (lo < hi)
+    return cast(np.ndarray, flat_ok & (lo < hi))
 
 
 def segment_polygon_distance(

@@ -33,7 +33,7 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -201,7 +201,7 @@ class OccupancyGrid:
     @property
     def free(self) -> np.ndarray:
         """Free cells (neither occupied nor unknown), shape (H, W)."""
-        return ~(self.occupied | self.unknown)
+        return cast(np.ndarray, ~(self.occupied | self.unknown))
 
     def cell_bounds(self, row: int, col: int) -> tuple[float, float, float, float]:
         """World rectangle ``(xmin, xmax, ymin, ymax)`` of cell ``(row, col)`` (row 0 = bottom)."""
@@ -287,12 +287,12 @@ def _pil_grey(im: PILImage.Image) -> np.ndarray:
         a = np.clip(np.asarray(im, dtype=np.int64), 0, 65535)
         return ((a * 255 + 32767) // 65535).astype(np.float64)
     if mode == "RGB":
-        return np.asarray(im, dtype=np.float64).mean(axis=-1)
+        return cast(np.ndarray, np.asarray(im, dtype=np.float64).mean(axis=-1))
     if mode not in ("RGBA",):
         im = im.convert("RGBA" if (mode.endswith("A") or "transparency" in im.info) else "RGB")
         if im.mode == "RGB":
-            return np.asarray(im, dtype=np.float64).mean(axis=-1)
-    return np.asarray(im, dtype=np.float64)[..., :3].mean(axis=-1)
+            return cast(np.ndarray, np.asarray(im, dtype=np.float64).mean(axis=-1))
+    return cast(np.ndarray, np.asarray(im, dtype=np.float64)[..., :3].mean(axis=-1))
 
 
 def _read_image(path: Path, label: str) -> tuple[np.ndarray, bytes]:

@@ -44,13 +44,14 @@ MAX_STEER = 1.4
 
 
 @njit
-def wrap_angle(a):
+def wrap_angle(a: float) -> float:
     """``a`` wrapped to ``[−π, π)``."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @njit
-def robot_step(code, fp, A, B, x, u, out):
+def robot_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
+               out: np.ndarray) -> None:
     """One step of the robot's mean dynamics, ``out = f(x, u)`` (no noise).
 
     Parameters
@@ -92,7 +93,8 @@ def robot_step(code, fp, A, B, x, u, out):
 
 
 @njit
-def robot_jacobians(code, fp, A, B, x, u, Ax, Bu):
+def robot_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
+                    Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = ∂f/∂x`` (n, n) and ``Bu = ∂f/∂u`` (n, m) at ``(x, u)``, written in place."""
     dt = fp[0]
     n, m = Ax.shape[0], Bu.shape[1]
@@ -131,7 +133,8 @@ def robot_jacobians(code, fp, A, B, x, u, Ax, Bu):
 
 
 @njit
-def robot_measure(code, ip, C, landmarks, x, out):
+def robot_measure(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, x: np.ndarray,
+                  out: np.ndarray) -> None:
     """The robot's sensor rows ``out (p_r,) = h(x)``.
 
     ``ip = (position, heading)`` flags (0/1) for the nonlinear models; a linear robot reads
@@ -160,7 +163,8 @@ def robot_measure(code, ip, C, landmarks, x, out):
 
 
 @njit
-def robot_measure_jacobian(code, ip, C, landmarks, x, out):
+def robot_measure_jacobian(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, x: np.ndarray,
+                           out: np.ndarray) -> None:
     """``out (p_r, n) = ∂h/∂x`` at ``x``."""
     if code == LINEAR:
         for i in range(out.shape[0]):
@@ -331,7 +335,7 @@ class NonlinearRobot:
     @property
     def p(self) -> int:
         """Number of sensor rows."""
-        return 2 * int(self.position) + int(self.heading) + 2 * self.landmarks.shape[0]
+        return 2 * int(self.position) + int(self.heading) + 2 * int(self.landmarks.shape[0])
 
     @property
     def heading_index(self) -> int:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import uuid
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -132,11 +132,11 @@ class TreeData:
     @property
     def terminal_cov(self) -> np.ndarray:
         """True-state covariances at the nodes, shape (n, nz, nz)."""
-        return self.covariances[self.cov_index[:, -1]]
+        return cast(np.ndarray, self.covariances[self.cov_index[:, -1]])
 
     def step_covs(self) -> np.ndarray:
         """True-state covariance of every step of every edge, shape (n, T + 1, nz, nz)."""
-        return self.covariances[self.cov_index]
+        return cast(np.ndarray, self.covariances[self.cov_index])
 
     # Pickled compactly: step 0 of an edge repeats its parent's last step (means, risk, covariance
     # row), so it is stored only for the rows where it does not (the root, and any edge whose step

@@ -34,7 +34,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, cast
 
 import numpy as np
 
@@ -96,8 +96,8 @@ def dumps_strict(doc: Any, indent: int | None = 1) -> str:
 # --------------------------------------------------------------------------- writing
 
 
-def _arr(a: np.ndarray) -> list:
-    return np.asarray(a, dtype=float).tolist()
+def _arr(a: np.ndarray) -> list[Any]:
+    return cast(list[Any], np.asarray(a, dtype=float).tolist())
 
 
 def _polygon_entry(poly: ConvexPolygon) -> dict[str, Any]:
@@ -171,7 +171,7 @@ def result_document(res: PlanResult) -> dict[str, Any]:
         if p.u_nominal is not None:
             # A nonlinear robot: u_t = sat(u_nominal_t + K_t (ẑ_t − z_nominal_t)), limits in model.robot.
             doc["policy"].update(u_nominal=_arr(p.u_nominal), z_nominal=_arr(p.mean))
-    return json_ready(doc)
+    return cast(dict[str, Any], json_ready(doc))
 
 
 # --------------------------------------------------------------------------- the plan as read
@@ -242,7 +242,7 @@ class PlanFile:
     min_clearance: float
     workspace: ConvexPolygon
     goal: ConvexPolygon
-    options: dict
+    options: dict[str, Any]
     mode: str
     risk_allocation: str
     risk_bound: str
@@ -254,7 +254,7 @@ class PlanFile:
     source: str
     path: Path | None
     sha256: str
-    doc: dict
+    doc: dict[str, Any]
     u_nominal: np.ndarray | None = None
 
     @property
@@ -391,13 +391,13 @@ class _Reader:
                 cur = cur[part]
         return cur
 
-    def obj(self, key: str) -> dict:
+    def obj(self, key: str) -> dict[str, Any]:
         v = self.get(key)
         if not isinstance(v, dict):
             self.fail(key, f"expected an object, got {_type_name(v)}")
         return v
 
-    def lst(self, key: str) -> list:
+    def lst(self, key: str) -> list[Any]:
         v = self.get(key)
         if not isinstance(v, list):
             self.fail(key, f"expected a list, got {_type_name(v)}")
@@ -764,7 +764,7 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
     )
 
 
-def _check_nonlinear_robot(r: _Reader, doc: dict, model: StateModel, u_nominal: np.ndarray) -> None:
+def _check_nonlinear_robot(r: _Reader, doc: dict[str, Any], model: StateModel, u_nominal: np.ndarray) -> None:
     """A nonlinear plan's robot: one description (model, scenario), its noise the model's, its
     nominal inputs within the share of the limits the planner keeps them in."""
     from ofdr.belief.nonlinear import NOMINAL_LIMIT_SHARE

@@ -8,7 +8,7 @@ Mahalanobis distance to it.
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from typing import Literal, cast, get_args
 
 import numpy as np
 
@@ -35,9 +35,9 @@ def tightening(mode: str, alpha: np.ndarray | float) -> np.ndarray:
     if mode == "cc":
         from scipy.special import ndtri  # lazy: scipy.special is slow to import
 
-        return -ndtri(a)  # = Φ⁻¹(1 − α), exact also for tiny α
+        return cast(np.ndarray, -ndtri(a))  # = Φ⁻¹(1 − α), exact also for tiny α
     if mode == "dr":
-        return np.sqrt((1.0 - a) / a)
+        return cast(np.ndarray, np.sqrt((1.0 - a) / a))
     raise ValueError(f"unknown mode {mode!r}")
 
 
@@ -49,11 +49,11 @@ def risk_from_distance(mode: str, d: np.ndarray) -> np.ndarray:
     if mode == "cc":
         from scipy.special import ndtr
 
-        return ndtr(-d)
+        return cast(np.ndarray, ndtr(-d))
     if mode == "dr":
         # 1 / (1 + d²) for d > 0, and 1 for d <= 0 (where max(d, 0) = 0).
         dpos = np.maximum(d, 0.0)
-        return 1.0 / (1.0 + dpos * dpos)
+        return cast(np.ndarray, 1.0 / (1.0 + dpos * dpos))
     raise ValueError(f"unknown mode {mode!r}")
 
 
@@ -94,8 +94,8 @@ def step_ok(risk: np.ndarray, allocation: str, alpha: float) -> np.ndarray:
     if risk.shape[-1] == 0:
         return np.ones(risk.shape[:-1], bool)
     if allocation == "optimal":
-        return risk.sum(axis=-1) <= alpha
-    return risk.max(axis=-1) <= obstacle_limit(allocation, alpha, risk.shape[-1])
+        return cast(np.ndarray, risk.sum(axis=-1) <= alpha)
+    return cast(np.ndarray, risk.max(axis=-1) <= obstacle_limit(allocation, alpha, risk.shape[-1]))
 
 
 def allocated(risk: np.ndarray, allocation: str, alpha: float) -> np.ndarray:
@@ -111,7 +111,7 @@ def allocated(risk: np.ndarray, allocation: str, alpha: float) -> np.ndarray:
     if allocation != "optimal":
         return np.full_like(risk, obstacle_limit(allocation, alpha, n))
     slack = (alpha - risk.sum(axis=-1)) / max(n, 1)
-    return np.clip(risk + slack[..., None], MIN_ALLOCATED, alpha)
+    return cast(np.ndarray, np.clip(risk + slack[..., None], MIN_ALLOCATED, alpha))
 
 
 @njit

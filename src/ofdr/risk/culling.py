@@ -28,7 +28,7 @@ boxes containing the mean (``r = 0``).
 from __future__ import annotations
 
 import math
-from typing import Literal, get_args
+from typing import Literal, cast, get_args
 
 import numpy as np
 
@@ -99,4 +99,4 @@ def near_obstacles(bbox: np.ndarray, frame: np.ndarray, pos: np.ndarray, cov: np
     hy = r * np.sqrt(np.maximum(cov[:, 1, 1], 0.0))
     px, py = pos[:, 0], pos[:, 1]
     far = (bbox[:, 0] > px + hx) | (bbox[:, 1] < px - hx) | (bbox[:, 2] > py + hy) | (bbox[:, 3] < py - hy)
-    return ~(far & (frame == 0))
+    return cast(np.ndarray, ~(far & (frame == 0)))

@@ -66,10 +66,10 @@ class CheckProblem(NamedTuple):
 
 
 @njit
-def _far(problem, i, x0, x1, y0, y1):
+def _far(problem: CheckProblem | UnionProblem, i: int, x0: float, x1: float, y0: float, y1: float) -> bool:
     """Whether obstacle ``i``'s bounding box misses the box ``[x0, x1] × [y0, y1]``."""
     bb = problem.bbox
-    return bb[i, 0] > x1 or bb[i, 1] < x0 or bb[i, 2] > y1 or bb[i, 3] < y0
+    return bb[i, 0] > x1 or bb[i, 1] < x0 or bb[i, 2] > y1 or bb[i, 3] < y0  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
 
 
 @njit
@@ -122,7 +122,8 @@ def _kappa(mode: int, a: float) -> float:
 
 
 @njit
-def _outside_workspace(px, py, ws_normals, ws_offsets, ws_tol):
+def _outside_workspace(px: float, py: float, ws_normals: np.ndarray, ws_offsets: np.ndarray,
+                       ws_tol: float) -> bool:
     """Whether the point ``(px, py)`` violates a workspace half-space by more than ``ws_tol``."""
     for k in range(ws_offsets.shape[0]):
         if ws_normals[k, 0] * px + ws_normals[k, 1] * py - ws_offsets[k] > ws_tol:
@@ -131,7 +132,9 @@ def _outside_workspace(px, py, ws_normals, ws_offsets, ws_tol):
 
 
 @njit
-def check_edge(means, keys, sd, inv_sd, problem, risk, step_ok, segment_ok, s, kap):
+def check_edge(means: np.ndarray, keys: np.ndarray, sd: np.ndarray, inv_sd: np.ndarray, problem: CheckProblem,
+               risk: np.ndarray, step_ok: np.ndarray, segment_ok: np.ndarray, s: np.ndarray,
+               kap: np.ndarray) -> tuple[bool, bool]:
     """The face-bound check of one edge, written into the given rows (see :func:`check_kernel`).
 
     Parameters
@@ -307,7 +310,8 @@ def check_edge(means, keys, sd, inv_sd, problem, risk, step_ok, segment_ok, s, k
 
 
 @njit
-def check_kernel(means, keys, sd, inv_sd, problem):
+def check_kernel(means: np.ndarray, keys: np.ndarray, sd: np.ndarray, inv_sd: np.ndarray,
+                 problem: CheckProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The edge check of :meth:`ofdr.risk.checker.RiskChecker.check` (face bound) in loops.
 
     Parameters
@@ -340,7 +344,7 @@ def check_kernel(means, keys, sd, inv_sd, problem):
 
 
 @njit
-def path_length_kernel(means, pos0, pos1):
+def path_length_kernel(means: np.ndarray, pos0: int, pos1: int) -> np.ndarray:
     """Length of each edge's mean polyline: ``means (N, T1, nz) -> (N,)``."""
     N, T1, _ = means.shape
     out = np.zeros(N)
@@ -393,7 +397,8 @@ class UnionProblem(NamedTuple):
 
 
 @njit
-def _screen_belief(z, c, problem, q, W, rout, near, fr):
+def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.ndarray, W: np.ndarray,
+                   rout: np.ndarray, near: np.ndarray, fr: np.ndarray) -> tuple[float, int]:
     """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``.
 
     Writes every obstacle's bound into ``rout (n_obs,)`` and returns ``(value, method)`` with
@@ -487,7 +492,9 @@ def _screen_belief(z, c, problem, q, W, rout, near, fr):
 
 
 @njit
-def union_screen_steps(means, keys, relcov, problem, risk, step_value, step_method, q, W):
+def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, problem: UnionProblem,
+                       risk: np.ndarray, step_value: np.ndarray, step_method: np.ndarray, q: np.ndarray,
+                       W: np.ndarray) -> tuple[bool, bool]:
     """Union screen of one edge's steps, written into the given rows.
 
     Parameters
@@ -527,7 +534,9 @@ def union_screen_steps(means, keys, relcov, problem, risk, step_value, step_meth
 
 
 @njit
-def union_screen_between(means, keys, relcov, problem, between_value, between_method, q, W, z, c):
+def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, problem: UnionProblem,
+                         between_value: np.ndarray, between_method: np.ndarray, q: np.ndarray, W: np.ndarray,
+                         z: np.ndarray, c: np.ndarray) -> bool:
     """Union screen of the ``K`` interpolated beliefs between each pair of one edge's steps.
 
     ``between_value``, ``between_method`` (shape ``(T1 - 1, K)``) are written; ``z (nz,)`` and
@@ -562,7 +571,9 @@ def union_screen_between(means, keys, relcov, problem, between_value, between_me
 
 
 @njit
-def union_check_kernel(means, keys, relcov, problem, between):
+def union_check_kernel(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, problem: UnionProblem,
+                       between: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                               np.ndarray]:
     """Union-bound screen of a batch of edges, at every step and (if ``between``) between steps.
 
     Parameters

@@ -40,7 +40,7 @@ SCALE_SAFETY = 1.0 - 1e-9
 
 
 @njit
-def _top_eig(A, k1, v):
+def _top_eig(A: np.ndarray, k1: int, v: np.ndarray) -> float:
     """Largest eigenvalue of the symmetric PSD ``A (k1, k1)``; its unit eigenvector into ``v``.
 
     3 x 3 (2-D obstacles): closed form (trigonometric, absolute error ~ 1e-16 |A|) and the
@@ -52,7 +52,7 @@ def _top_eig(A, k1, v):
         p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
         if not p2 > 0.0:  # a multiple of the identity
             v[0], v[1], v[2] = 1.0, 0.0, 0.0
-            return q
+            return q  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
         pp = math.sqrt(p2 / 6.0)
         b00, b11, b22 = (a00 - q) / pp, (a11 - q) / pp, (a22 - q) / pp
         b01, b02, b12 = a01 / pp, a02 / pp, a12 / pp
@@ -85,15 +85,15 @@ def _top_eig(A, k1, v):
             v[2] /= nrm
         else:
             v[0], v[1], v[2] = 1.0, 0.0, 0.0
-        return lam
+        return lam  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
     lam, vec = np.linalg.eigh(A)
     for a in range(k1):
         v[a] = vec[a, k1 - 1]
-    return lam[k1 - 1]
+    return lam[k1 - 1]  # type: ignore[no-any-return, unused-ignore]  # numpy indexing is Any
 
 
 @njit
-def _entry_bound(Et, p, m, k1, A, v):
+def _entry_bound(Et: np.ndarray, p: np.ndarray, m: int, k1: int, A: np.ndarray, v: np.ndarray) -> float:
     """``sum p / lambda_max(sum_j p_j Et_j Et_j^T)`` for whitened points ``Et (k1, m)`` (the
     binding direction into ``v``), times the safety factor; 0.0 if degenerate."""
     tot = 0.0
@@ -117,7 +117,8 @@ def _entry_bound(Et, p, m, k1, A, v):
 
 
 @njit
-def _whiten_entry(pts, mass, e, Li, k, Et, p):
+def _whiten_entry(pts: np.ndarray, mass: np.ndarray, e: int, Li: np.ndarray, k: int, Et: np.ndarray,
+                  p: np.ndarray) -> int:
     """Whitened homogeneous points ``Li [x; 1]`` of entry ``e`` with positive mass into
     ``Et (k + 1, m)`` and their masses into ``p``; returns ``m``."""
     m = 0
@@ -135,7 +136,8 @@ def _whiten_entry(pts, mass, e, Li, k, Et, p):
 
 
 @njit
-def law_bound(pts, mass, size, newest, ybar, C, alpha):
+def law_bound(pts: np.ndarray, mass: np.ndarray, size: int, newest: int, ybar: np.ndarray, C: np.ndarray,
+              alpha: float) -> float:
     """Largest lower bound on the union's worst-case probability over the pool's first ``size``
     entries (``pts (cap, m, k)``, ``mass (cap, m)``, zero mass = unused; tried newest first from
     index ``newest``) at a step whose obstacle coordinates have mean ``ybar (k,)`` and

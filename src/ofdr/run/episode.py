@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -216,7 +216,7 @@ class RunContext:
         if not self._names:
             return np.zeros(0, bool)
         vals = self._face_rows @ z - self._face_offsets
-        return np.all(vals <= 0.0, axis=1)
+        return cast(np.ndarray, np.all(vals <= 0.0, axis=1))
 
     # ------------------------------------------------------------------ one episode
     def fly(self, index: int, keep_trace: bool = False) -> EpisodeRecord:

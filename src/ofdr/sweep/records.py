@@ -173,7 +173,7 @@ def plan_fields(res: Any) -> dict[str, Any]:
 
 
 def validation_fields(report: Any, families: Sequence[str]) -> dict[str, Any]:
-    """Columns of a :class:`~ofdr.montecarlo.validate.ValidationReport` (None for skipped families)."""
+    """Columns of a :class:`~ofdr.montecarlo.report.ValidationReport` (None for skipped families)."""
     import numpy as np
 
     out: dict[str, Any] = {"validate_s": report.elapsed_s,

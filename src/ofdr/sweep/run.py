@@ -218,14 +218,15 @@ def _local_client(workers: int) -> Iterator[Any]:
     with dask.config.set({"distributed.scheduler.allowed-failures": 1,
                           "distributed.worker.daemon": False}):
         with _children_ignore_ctrl_c():
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR)
+            cluster = LocalCluster(  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                silence_logs=logging.ERROR)
         try:
-            client = Client(cluster)
+            client = Client(cluster)  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
             try:
                 yield client
             finally:
-                client.close()
+                client.close()  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
         finally:
             cluster.close()
 
@@ -295,7 +296,7 @@ def _distributed(todo: list[RunSpec], spec: SweepSpec, store: RecordStore, bar: 
         runs[fut.key] = run
         futures.append(fut)
     try:
-        for fut in as_completed(futures):
+        for fut in as_completed(futures):  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
             run = runs[fut.key]
             if fut.status == "finished":
                 record = fut.result()

@@ -13,7 +13,7 @@ One row per scenario × planner × α (a planner is a ``modes`` item with its va
   ``_max``, ``F.worst_ratio_max_bonf_wilson95_low`` / ``_high`` (the 95 % interval of the plan with
   the largest ratio: Wilson score intervals of every step's collision count at the Bonferroni level
   ``1 − 0.05/steps``, divided by the step's allowance, maxima over steps — see
-  :meth:`ofdr.montecarlo.validate.FamilyReport.worst_ratio_interval`), ``F.exceeds_alpha`` (plans
+  :meth:`ofdr.montecarlo.report.FamilyReport.worst_ratio_interval`), ``F.exceeds_alpha`` (plans
   whose worst step's interval lies above α).
 
 ``summary.png``: one column of panels per scenario; the first row the success rate against α (one
