@@ -62,3 +62,26 @@ def test_the_slug_is_githubs():
         "the-union-bound-the-papers-guarantee-without-waste"
     assert _slug("Closed loop: `ofdr run`") == "closed-loop-ofdr-run"
     assert _slug("Start-up and first use") == "start-up-and-first-use"
+
+
+def test_every_public_name_is_in_the_api_reference():
+    """Each name of ``ofdr.__all__`` has an entry in docs/api.md (under its own name or the module
+    that defines it), so the generated reference covers the public API."""
+    import types
+
+    import ofdr
+
+    api = (ROOT / "docs" / "api.md").read_text()
+    missing = []
+    for name in ofdr.__all__:
+        if name == "__version__":
+            continue
+        obj = getattr(ofdr, name)
+        where = {f"ofdr.{name}"}
+        if isinstance(obj, types.ModuleType):
+            where.add(obj.__name__)
+        elif hasattr(obj, "__qualname__"):
+            where.add(f"{obj.__module__}.{obj.__qualname__}")
+        if not any(f":: {w}" in api or f":: {w}." in api for w in where):
+            missing.append(name)
+    assert not missing, f"not in docs/api.md: {missing}"

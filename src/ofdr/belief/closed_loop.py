@@ -12,7 +12,8 @@ from ofdr.risk._jit import njit
 
 
 @njit
-def closed_loop_blocks(A, BK, LC, LCA, G, LCG, LH):
+def closed_loop_blocks(A: np.ndarray, BK: np.ndarray, LC: np.ndarray, LCA: np.ndarray, G: np.ndarray,
+                       LCG: np.ndarray, LH: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(Ā, Ḡ)`` of :func:`closed_loop` from the step's products (the one layout of the blocks).
 
     ``BK = B K``, ``LC = L C``, ``LCA = L C A``, ``LCG = L C G``, ``LH = L H``: computed by the

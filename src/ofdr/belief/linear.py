@@ -12,7 +12,7 @@ Two facts make this cheap (DESIGN §3):
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 
@@ -45,7 +45,8 @@ def embed_gains(env: StateModel, gains: LQRGains) -> tuple[np.ndarray, np.ndarra
 
 
 @njit
-def affine_means(m0, px, py, PhiT, PsiT, out):
+def affine_means(m0: np.ndarray, px: float, py: float, PhiT: np.ndarray, PsiT: np.ndarray,
+                 out: np.ndarray) -> None:
     """One edge's per-step means ``out (T + 1, nz) = m0 @ PhiT + (px, py) @ PsiT`` in plain loops.
 
     The one implementation of the sum's order for the compiled paths (the batch kernel below and
@@ -60,7 +61,7 @@ def affine_means(m0, px, py, PhiT, PsiT, out):
 
 
 @njit
-def affine_means_batch(m0, targets, PhiT, PsiT):
+def affine_means_batch(m0: np.ndarray, targets: np.ndarray, PhiT: np.ndarray, PsiT: np.ndarray) -> np.ndarray:
     """:func:`affine_means` of a batch: ``m0 (N or 1, nz)``, ``targets (N or 1, 2)`` ->
     ``(N, T + 1, nz)`` (a single row is shared by every edge)."""
     nz = PhiT.shape[0]
@@ -85,7 +86,8 @@ class LinearEdges(NamedTuple):
 
 
 @njit
-def _linear_nominal(kern, m0, k0, px, py, means, keys, U, K):
+def _linear_nominal(kern: LinearEdges, m0: np.ndarray, k0: int, px: float, py: float, means: np.ndarray,
+                    keys: np.ndarray, U: np.ndarray, K: np.ndarray) -> int:
     affine_means(m0, px, py, kern.PhiT, kern.PsiT, means)
     for t in range(keys.shape[0]):
         keys[t] = k0 + t
@@ -93,12 +95,13 @@ def _linear_nominal(kern, m0, k0, px, py, means, keys, U, K):
 
 
 @njit
-def _no_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
+def _no_beliefs(kern: LinearEdges, Pi0: np.ndarray, S0: np.ndarray, means: np.ndarray, U: np.ndarray,
+                K: np.ndarray, Pi: np.ndarray, Sf: np.ndarray, Lg: np.ndarray) -> int:
     return 0
 
 
 @njit
-def _linear_rows_needed(kern, T, max_depth, rows):
+def _linear_rows_needed(kern: LinearEdges, T: int, max_depth: int, rows: int) -> int:
     # See LinearPropagator.reserve_rows.
     return (2 * max_depth + 2) * T + 1
 
@@ -155,7 +158,7 @@ class MeanMap:
                                       np.ascontiguousarray(np.atleast_2d(target), dtype=float),
                                       self.PhiT, self.PsiT)
         out = m0 @ self.PhiT + target @ self.PsiT
-        return out.reshape(out.shape[0], self.horizon + 1, -1)
+        return cast(np.ndarray, out.reshape(out.shape[0], self.horizon + 1, -1))
 
 
 class DepthCovariances:

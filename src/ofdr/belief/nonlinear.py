@@ -68,7 +68,8 @@ UKF_ALPHA, UKF_BETA, UKF_KAPPA = 1.0, 2.0, 0.0
 
 # ---------------------------------------------------------------- Z-space model (robot + obstacles)
 @njit
-def env_step(code, fp, A, B, n, z, u, out):
+def env_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, z: np.ndarray, u: np.ndarray,
+             out: np.ndarray) -> None:
     """``out = F(z, u)``: the robot by its model, the obstacle block linearly (``A[n:, n:]``)."""
     nz = z.shape[0]
     if code == LINEAR:
@@ -83,7 +84,8 @@ def env_step(code, fp, A, B, n, z, u, out):
 
 
 @njit
-def env_jacobians(code, fp, A, B, n, z, u, Az, Bz):
+def env_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, z: np.ndarray,
+                  u: np.ndarray, Az: np.ndarray, Bz: np.ndarray) -> None:
     """``Az = ∂F/∂z`` (nz, nz), ``Bz = ∂F/∂u`` (nz, m)."""
     Az[:, :] = A
     Bz[:, :] = B
@@ -92,7 +94,8 @@ def env_jacobians(code, fp, A, B, n, z, u, Az, Bz):
 
 
 @njit
-def env_measure(code, ip, C, landmarks, n, pr, z, out):
+def env_measure(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, n: int, pr: int,
+                z: np.ndarray, out: np.ndarray) -> None:
     """``out = h(z)``: the robot's ``pr`` sensor rows by its model, obstacle rows ``C[pr:] z``."""
     if code == LINEAR:
         robot_measure(code, ip, C, landmarks, z, out)
@@ -106,7 +109,8 @@ def env_measure(code, ip, C, landmarks, n, pr, z, out):
 
 
 @njit
-def env_measure_jacobian(code, ip, C, landmarks, n, pr, z, out):
+def env_measure_jacobian(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, n: int, pr: int,
+                         z: np.ndarray, out: np.ndarray) -> None:
     """``out = ∂h/∂z`` (p, nz)."""
     out[:, :] = C
     if code != LINEAR:
@@ -116,12 +120,12 @@ def env_measure_jacobian(code, ip, C, landmarks, n, pr, z, out):
 
 # ---------------------------------------------------------------- steering: iLQR + TV-LQR
 @njit
-def _clip(a, lo, hi):
+def _clip(a: float, lo: float, hi: float) -> float:
     return lo if a < lo else (hi if a > hi else a)
 
 
 @njit
-def mm_into(A, B, out):
+def mm_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
     """``out = A @ B`` in plain loops: for the few-by-few matrices here a BLAS call costs more than
     the arithmetic."""
     n, k = A.shape
@@ -138,7 +142,7 @@ def mm_into(A, B, out):
 
 
 @njit
-def mmt_into(A, B, out):
+def mmt_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
     """``out = A @ B.T`` in plain loops."""
     n, k = A.shape
     m = B.shape[0]
@@ -151,7 +155,7 @@ def mmt_into(A, B, out):
 
 
 @njit
-def mm(A, B):
+def mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``A @ B`` (:func:`mm_into` into a new array)."""
     out = np.empty((A.shape[0], B.shape[1]))
     mm_into(A, B, out)
@@ -159,7 +163,7 @@ def mm(A, B):
 
 
 @njit
-def mmt(A, B):
+def mmt(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``A @ B.T`` (:func:`mmt_into` into a new array)."""
     out = np.empty((A.shape[0], B.shape[0]))
     mmt_into(A, B, out)
@@ -167,7 +171,7 @@ def mmt(A, B):
 
 
 @njit
-def _chol_inplace(M, Lc):
+def _chol_inplace(M: np.ndarray, Lc: np.ndarray) -> bool:
     """Cholesky factor of ``M`` into ``Lc`` (lower); False unless ``M`` is positive definite."""
     n = M.shape[0]
     for j in range(n):
@@ -186,7 +190,7 @@ def _chol_inplace(M, Lc):
 
 
 @njit
-def _chol_apply(Lc, x):
+def _chol_apply(Lc: np.ndarray, x: np.ndarray) -> None:
     """``x ← (Lc Lcᵀ)⁻¹ x`` in place (one right-hand side)."""
     n = Lc.shape[0]
     for i in range(n):
@@ -202,7 +206,7 @@ def _chol_apply(Lc, x):
 
 
 @njit
-def chol_solve(M, Rhs):
+def chol_solve(M: np.ndarray, Rhs: np.ndarray) -> tuple[bool, np.ndarray]:
     """``M⁻¹ Rhs`` by Cholesky in plain loops; ``(ok, X)`` with ``ok`` False unless ``M`` is
     positive definite."""
     n = M.shape[0]
@@ -221,7 +225,7 @@ def chol_solve(M, Rhs):
 
 
 @njit
-def _quad_err(x, xs, M, ang):
+def _quad_err(x: np.ndarray, xs: np.ndarray, M: np.ndarray, ang: int) -> float:
     """``eᵀ M e`` with ``e = x − xs`` (the heading difference wrapped)."""
     n = x.shape[0]
     c = 0.0
@@ -236,7 +240,9 @@ def _quad_err(x, xs, M, ang):
 
 
 @njit
-def _rollout(code, fp, A, B, x0, Xref, Uref, kff, Kfb, alpha, ulo, uhi, ang, X, U):
+def _rollout(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, Xref: np.ndarray,
+             Uref: np.ndarray, kff: np.ndarray, Kfb: np.ndarray, alpha: float, ulo: np.ndarray,
+             uhi: np.ndarray, ang: int, X: np.ndarray, U: np.ndarray) -> None:
     """Forward pass: ``u_t = clip(ū_t + α k_t + K_t (x_t − x̄_t))``; returns nothing (X, U written)."""
     T, m = U.shape
     n = x0.shape[0]
@@ -254,7 +260,8 @@ def _rollout(code, fp, A, B, x0, Xref, Uref, kff, Kfb, alpha, ulo, uhi, ang, X, 
 
 
 @njit
-def _total_cost(X, U, xs, Q, R, QT, ang):
+def _total_cost(X: np.ndarray, U: np.ndarray, xs: np.ndarray, Q: np.ndarray, R: np.ndarray, QT: np.ndarray,
+                ang: int) -> float:
     T, m = U.shape
     c = 0.0
     for t in range(T):
@@ -289,7 +296,7 @@ class BackwardWork(NamedTuple):
 
 
 @njit
-def backward_work(n, m):
+def backward_work(n: int, m: int) -> BackwardWork:
     """A :class:`BackwardWork` for ``n`` states and ``m`` inputs."""
     return BackwardWork(np.empty((n, n)), np.empty((n, m)), np.empty(n), np.empty(n), np.empty((n, n)),
                         np.empty(n), np.empty(m), np.empty((n, n)), np.empty((n, m)), np.empty((n, n)),
@@ -298,7 +305,9 @@ def backward_work(n, m):
 
 
 @njit
-def _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W):
+def _backward(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.ndarray, U: np.ndarray,
+              xs: np.ndarray, Q: np.ndarray, R: np.ndarray, QT: np.ndarray, mu: float, ulo: np.ndarray,
+              uhi: np.ndarray, ang: int, kff: np.ndarray, Kfb: np.ndarray, W: BackwardWork) -> bool:
     """Gauss–Newton backward pass with clamped inputs; False if ``Q_uu`` is not positive definite.
 
     All in plain loops over preallocated scratch ``W`` (:class:`BackwardWork`; the matrices are
@@ -422,7 +431,8 @@ def _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W
 
 
 @njit
-def _initial_controls(code, fp, A, B, x0, ps, ulo, uhi, U):
+def _initial_controls(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
+                      ulo: np.ndarray, uhi: np.ndarray, U: np.ndarray) -> None:
     """A first guess: turn toward the target and drive at the speed that reaches it in time."""
     T = U.shape[0]
     U[:, :] = 0.0
@@ -450,7 +460,9 @@ def _initial_controls(code, fp, A, B, x0, ps, ulo, uhi, U):
 
 
 @njit
-def steer_edge(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb):
+def steer_edge(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
+               Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, ang: int,
+               X: np.ndarray, U: np.ndarray, Kfb: np.ndarray) -> int:
     """Nominal ``X (T+1, n)``, ``U (T, m)`` and TV-LQR gains ``Kfb (T, m, n)`` of one edge.
 
     Returns the number of iLQR iterations taken.
@@ -508,17 +520,19 @@ def steer_edge(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb):
 
 # ---------------------------------------------------------------- beliefs: EKF / UKF about the nominal
 @njit
-def _closed_loop_cov(Az, Bz, Cz, Kz, L, Gz, Hz, noise, Pi):
+def _closed_loop_cov(Az: np.ndarray, Bz: np.ndarray, Cz: np.ndarray, Kz: np.ndarray, L: np.ndarray,
+                     Gz: np.ndarray, Hz: np.ndarray, noise: np.ndarray, Pi: np.ndarray) -> np.ndarray:
     """``Ā Π Āᵀ + Ḡ N Ḡᵀ`` of the linearised closed loop (the blocks of
     :func:`ofdr.belief.closed_loop.closed_loop`, from this module's products)."""
     LC = mm(L, Cz)
     Ab, Gb = closed_loop_blocks(Az, mm(Bz, Kz), LC, mm(LC, Az), Gz, mm(LC, Gz), mm(L, Hz))
     out = mmt(mm(Ab, Pi), Ab) + mmt(mm(Gb, noise), Gb)
-    return 0.5 * (out + out.T)
+    return 0.5 * (out + out.T)  # type: ignore[no-any-return, unused-ignore]  # numpy arithmetic is Any
 
 
 @njit
-def ekf_predict_update(Az, S, GWG, Cz, HVH):
+def ekf_predict_update(Az: np.ndarray, S: np.ndarray, GWG: np.ndarray, Cz: np.ndarray,
+                       HVH: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """EKF covariance step: ``S⁻ = A S Aᵀ + GWGᵀ``, then the gain and the Joseph-form update with
     the sensor Jacobian ``Cz`` (as :func:`ofdr.belief.kalman.kalman_update`). Returns ``(L, S⁺)``."""
     Sp = mmt(mm(Az, S), Az) + GWG
@@ -532,8 +546,11 @@ def ekf_predict_update(Az, S, GWG, Cz, HVH):
 
 
 @njit
-def ekf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z, U, Kz, Pi0, S0,
-             Pi_out, S_out, L_out):
+def ekf_edge(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+             landmarks: np.ndarray, n: int, pr: int, Gz: np.ndarray, Hz: np.ndarray, GWG: np.ndarray,
+             HVH: np.ndarray, noise: np.ndarray, Z: np.ndarray, U: np.ndarray, Kz: np.ndarray,
+             Pi0: np.ndarray, S0: np.ndarray, Pi_out: np.ndarray, S_out: np.ndarray,
+             L_out: np.ndarray) -> None:
     """Per-step ``Π, S, L`` of one edge under the EKF linearised about the nominal ``Z, U``."""
     T = U.shape[0]
     nz = Z.shape[1]
@@ -553,7 +570,7 @@ def ekf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z
 
 
 @njit
-def ukf_weights(nz):
+def ukf_weights(nz: int) -> tuple[float, np.ndarray, np.ndarray]:
     """Merwe scaled sigma-point weights ``(λ, Wm (2nz+1,), Wc (2nz+1,))``."""
     lam = UKF_ALPHA * UKF_ALPHA * (nz + UKF_KAPPA) - nz
     Wm = np.full(2 * nz + 1, 0.5 / (nz + lam))
@@ -564,7 +581,7 @@ def ukf_weights(nz):
 
 
 @njit
-def _sigma_points(x, P, lam):
+def _sigma_points(x: np.ndarray, P: np.ndarray, lam: float) -> np.ndarray:
     """``2 nz + 1`` sigma points (rows): ``x``, ``x ± columns of chol((nz + λ) P)``."""
     nz = x.shape[0]
     M = (nz + lam) * P
@@ -579,7 +596,7 @@ def _sigma_points(x, P, lam):
 
 
 @njit
-def _ut_mean(Y, Wm, ang_mask):
+def _ut_mean(Y: np.ndarray, Wm: np.ndarray, ang_mask: np.ndarray) -> np.ndarray:
     """Weighted mean of rows, angles averaged as wrapped differences from the first row."""
     d = Y.shape[1]
     out = np.zeros(d)
@@ -598,17 +615,19 @@ def _ut_mean(Y, Wm, ang_mask):
 
 
 @njit
-def _residuals(Y, mean, ang_mask):
+def _residuals(Y: np.ndarray, mean: np.ndarray, ang_mask: np.ndarray) -> np.ndarray:
     D = Y - mean
     for j in range(Y.shape[1]):
         if ang_mask[j]:
             for i in range(Y.shape[0]):
                 D[i, j] = wrap_angle(D[i, j])
-    return D
+    return D  # type: ignore[no-any-return, unused-ignore]  # numpy arithmetic is Any
 
 
 @njit
-def ukf_predict(code, fp, A, B, n, GWG, x, S, u, ang_z, lam, Wm, Wc):
+def ukf_predict(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, GWG: np.ndarray,
+                x: np.ndarray, S: np.ndarray, u: np.ndarray, ang_z: np.ndarray, lam: float, Wm: np.ndarray,
+                Wc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The UKF's prediction about ``x``: sigma points ``Xs``, their images ``Fs``, the predicted
     mean ``x⁻``, residuals ``Df = Fs − x⁻`` and covariance ``S⁻`` (process noise included)."""
     Xs = _sigma_points(x, S, lam)
@@ -622,7 +641,11 @@ def ukf_predict(code, fp, A, B, n, GWG, x, S, u, ang_z, lam, Wm, Wc):
 
 
 @njit
-def ukf_filter_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, ang_y, lam, Wm, Wc):
+def ukf_filter_step(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+                    landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, x: np.ndarray,
+                    S: np.ndarray, u: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, lam: float,
+                    Wm: np.ndarray, Wc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                             np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One UKF predict + update step about ``x`` (filterpy's: the update draws sigma points afresh
     from the predicted mean and covariance): what a flight needs. Returns ``S⁺, L, x⁻, ŷ`` (the
     filtered covariance, the gain, the predicted state and measurement means) and, for
@@ -648,7 +671,10 @@ def ukf_filter_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, 
 
 
 @njit
-def ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, ang_y, lam, Wm, Wc):
+def ukf_step(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+             landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, x: np.ndarray,
+             S: np.ndarray, u: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, lam: float, Wm: np.ndarray,
+             Wc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`ukf_filter_step` and the regression (statistical linearisation) matrices of the
     dynamics and the sensor the planner's beliefs need. Returns ``S⁺, L, Ã, C̃, x⁻, ŷ``.
 
@@ -664,8 +690,11 @@ def ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, x, S, u, ang_z, 
 
 
 @njit
-def ukf_edge(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z, U, Kz, Pi0, S0,
-             ang_z, ang_y, Pi_out, S_out, L_out):
+def ukf_edge(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+             landmarks: np.ndarray, n: int, pr: int, Gz: np.ndarray, Hz: np.ndarray, GWG: np.ndarray,
+             HVH: np.ndarray, noise: np.ndarray, Z: np.ndarray, U: np.ndarray, Kz: np.ndarray,
+             Pi0: np.ndarray, S0: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, Pi_out: np.ndarray,
+             S_out: np.ndarray, L_out: np.ndarray) -> None:
     """Per-step ``Π, S, L`` of one edge with the UKF about the nominal (see :func:`ukf_step`)."""
     T = U.shape[0]
     nz = Z.shape[1]
@@ -721,7 +750,8 @@ class EdgeKernel(NamedTuple):
 
 
 @njit
-def nominal_edge(E, z0, ps, means, U, K):
+def nominal_edge(E: EdgeKernel, z0: np.ndarray, ps: np.ndarray, means: np.ndarray, U: np.ndarray,
+                 K: np.ndarray) -> int:
     """The nominal of one edge from ``z0 (nz,)`` to the target position ``ps (2,)``: means
     ``(T + 1, nz)`` (the obstacle block by its linear model), inputs ``U (T, m)`` and the Z-space
     TV-LQR gains ``K (T, m, nz)`` (zero on the obstacle block). Returns the iLQR iterations."""
@@ -745,7 +775,8 @@ def nominal_edge(E, z0, ps, means, U, K):
 
 
 @njit
-def edge_beliefs(E, means, U, K, Pi0, S0, Pi_out, S_out, L_out):
+def edge_beliefs(E: EdgeKernel, means: np.ndarray, U: np.ndarray, K: np.ndarray, Pi0: np.ndarray,
+                 S0: np.ndarray, Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
     """Per-step ``Π (T, 2nz, 2nz)``, ``S (T, nz, nz)`` and ``L (T, nz, p)`` of one edge about its
     nominal (:func:`nominal_edge`), from the parent's terminal ``Π0``, ``S0``: EKF or UKF."""
     if E.ukf:
@@ -757,8 +788,9 @@ def edge_beliefs(E, means, U, K, Pi0, S0, Pi_out, S_out, L_out):
 
 
 @njit
-def propagate_edges(E, start_means, start_Pi, start_S, targets, means, U_out, K_out, Pi_out, S_out,
-                    L_out):
+def propagate_edges(E: EdgeKernel, start_means: np.ndarray, start_Pi: np.ndarray, start_S: np.ndarray,
+                    targets: np.ndarray, means: np.ndarray, U_out: np.ndarray, K_out: np.ndarray,
+                    Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
     """A batch of edges: nominal means ``(N, T+1, nz)``, inputs, Z-space gains and covariances
     (:func:`nominal_edge`, then :func:`edge_beliefs`, per edge)."""
     N = means.shape[0]
@@ -772,7 +804,8 @@ def propagate_edges(E, start_means, start_Pi, start_S, targets, means, U_out, K_
 
 
 @njit
-def _loop_nominal(kern, m0, k0, px, py, means, keys, U, K):
+def _loop_nominal(kern: EdgeKernel, m0: np.ndarray, k0: int, px: float, py: float, means: np.ndarray,
+                  keys: np.ndarray, U: np.ndarray, K: np.ndarray) -> int:
     """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_nominal`: the edge's own rows
     ``0..T`` (row 0 the parent's terminal belief, see :func:`_loop_beliefs`)."""
     ps = np.empty(2)
@@ -785,7 +818,8 @@ def _loop_nominal(kern, m0, k0, px, py, means, keys, U, K):
 
 
 @njit
-def _loop_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
+def _loop_beliefs(kern: EdgeKernel, Pi0: np.ndarray, S0: np.ndarray, means: np.ndarray, U: np.ndarray,
+                  K: np.ndarray, Pi: np.ndarray, Sf: np.ndarray, Lg: np.ndarray) -> int:
     """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_beliefs` (the parent's belief in
     row 0, the edge's steps in rows ``1..T``)."""
     Pi[0] = Pi0
@@ -796,7 +830,7 @@ def _loop_beliefs(kern, Pi0, S0, means, U, K, Pi, Sf, Lg):
 
 
 @njit
-def _loop_rows_needed(kern, T, max_depth, rows):
+def _loop_rows_needed(kern: EdgeKernel, T: int, max_depth: int, rows: int) -> int:
     # A new node's edge takes T rows; a rewire overwrites the rows its nodes own.
     return rows + T
 
@@ -806,21 +840,24 @@ register_edge_kernel(EdgeKernel, _loop_nominal, _loop_beliefs, _loop_rows_needed
 
 # ---------------------------------------------------------------- flying it: the online filters
 @njit
-def env_step_batch(code, fp, A, B, n, Z, U, out):
+def env_step_batch(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, Z: np.ndarray,
+                   U: np.ndarray, out: np.ndarray) -> None:
     """``out[r] = F(Z[r], U[r])`` for every rollout ``r`` (rows)."""
     for r in range(Z.shape[0]):
         env_step(code, fp, A, B, n, Z[r], U[r], out[r])
 
 
 @njit
-def env_measure_batch(code, ip, C, landmarks, n, pr, Z, out):
+def env_measure_batch(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, n: int, pr: int,
+                      Z: np.ndarray, out: np.ndarray) -> None:
     """``out[r] = h(Z[r])`` for every rollout ``r`` (rows)."""
     for r in range(Z.shape[0]):
         env_measure(code, ip, C, landmarks, n, pr, Z[r], out[r])
 
 
 @njit
-def policy_into(zbar, ubar, K, ulo, uhi, ang_z, zh, u_out):
+def policy_into(zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, ulo: np.ndarray, uhi: np.ndarray,
+                ang_z: np.ndarray, zh: np.ndarray, u_out: np.ndarray) -> None:
     """``u_out = sat(ū + K (ẑ − z̄))``, the heading difference wrapped (a linear robot's affine
     policy ``K ẑ + k`` is ``z̄ = 0``, ``ū = k`` and infinite limits)."""
     m, nz = K.shape
@@ -835,15 +872,18 @@ def policy_into(zbar, ubar, K, ulo, uhi, ang_z, zh, u_out):
 
 
 @njit
-def policy_batch(zbar, ubar, K, ulo, uhi, ang_z, Zh, out):
+def policy_batch(zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, ulo: np.ndarray, uhi: np.ndarray,
+                 ang_z: np.ndarray, Zh: np.ndarray, out: np.ndarray) -> None:
     """``out[r] = sat(ū + K (Ẑ[r] − z̄))`` for every row (:func:`policy_into`)."""
     for r in range(Zh.shape[0]):
         policy_into(zbar, ubar, K, ulo, uhi, ang_z, Zh[r], out[r])
 
 
 @njit
-def filter_batch(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y, ukf, Zh, S, U, Y,
-                 measured, L_out):
+def filter_batch(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+                 landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ang_z: np.ndarray,
+                 ang_y: np.ndarray, ukf: bool, Zh: np.ndarray, S: np.ndarray, U: np.ndarray, Y: np.ndarray,
+                 measured: bool, L_out: np.ndarray) -> None:
     """The online filter of every rollout, in place: the EKF with Jacobians at the estimate
     (``ukf`` False) or the UKF (the transform planning used); angle innovations wrapped.
 
@@ -911,8 +951,11 @@ def filter_batch(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y
 
 
 @njit
-def fly_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang, ang_z, ang_y, ukf,
-             zbar, ubar, K, Z, Zh, S, w, v):
+def fly_step(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+             landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ulo: np.ndarray,
+             uhi: np.ndarray, ang: int, ang_z: np.ndarray, ang_y: np.ndarray, ukf: bool, zbar: np.ndarray,
+             ubar: np.ndarray, K: np.ndarray, Z: np.ndarray, Zh: np.ndarray, S: np.ndarray, w: np.ndarray,
+             v: np.ndarray) -> None:
     """One step of ``R`` rollouts of the nonlinear closed loop, in place: the policy
     :func:`policy_batch`, the truth ``z⁺ = F(z, u) + w``, the measurement ``y = h(z⁺) + v`` and
     the online filter :func:`filter_batch`.

@@ -94,7 +94,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         from distributed import Client  # lazy: heavy dependency (Dask)
 
         try:
-            client = Client(args.scheduler, timeout=args.connect_timeout)
+            client = Client(args.scheduler, timeout=args.connect_timeout)  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
         except (OSError, TimeoutError, ValueError) as err:
             why = " ".join(str(err).split())
             raise OptionError(f"--scheduler: cannot connect to {args.scheduler} ({why}); is `dask scheduler` "
@@ -103,7 +103,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             try:
                 _check_sweep_limits(spec, None, len(client.scheduler_info().get("workers", {})))
             except OptionError:
-                client.close()
+                client.close()  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
                 raise
     if not args.quiet:
         n = args.workers if args.workers is not None else os.cpu_count() or 1
@@ -117,7 +117,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                         figure=not args.no_figure, on_open=opened)
     finally:
         if client is not None:
-            client.close()
+            client.close()  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
     from ofdr.sweep.summary import table_rows  # lazy: start-up time (its CSV and file writers)
 
     if res.summary:

@@ -4,7 +4,7 @@ events counted at every step and between samples, and the ``worst-case`` family'
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -204,12 +204,12 @@ class ClosedLoop:
         p = self.plan
         z = p.root_mean[:, None] + self.F0 @ eta[init]
         if self.compiled_flight:
-            return self._fly_compiled(z, eta, upto=t)[0][t]
+            return cast(np.ndarray, self._fly_compiled(z, eta, upto=t)[0][t])
         zh = np.repeat(p.root_mean[:, None], eta.shape[1], axis=1)
         flight = self.flight()
         for j in range(t):
             z, zh, _ = flight.step(z, zh, j, eta[ws[j]], eta[vs[j]])
-        return z
+        return cast(np.ndarray, z)
 
     def substep_maps(self, between: int) -> list[tuple[np.ndarray, np.ndarray]] | np.ndarray:
         """How the state moves between two samples, at the sub-steps ``τ = k / between`` of ``dt``

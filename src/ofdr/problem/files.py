@@ -186,7 +186,7 @@ def _format_pydantic(err: ValidationError, source: str) -> str:
     return f"{source}: {loc or 'scenario'}: {msg}{more}"
 
 
-def _location(loc: tuple) -> str:
+def _location(loc: tuple[Any, ...]) -> str:
     """``("obstacles", 2, "mean", 0)`` → ``obstacles[2].mean[0]``."""
     out = ""
     for part in loc:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -173,11 +173,11 @@ class FaceStatistics:
 
     def sigma_at(self, keys: np.ndarray) -> np.ndarray:
         """Face standard deviations at ``keys`` (any shape ``K``), face-major: ``K + (F * n_obs,)``."""
-        return self.sd[keys][..., self.sd_col]
+        return cast(np.ndarray, self.sd[keys][..., self.sd_col])
 
     def inv_sigma_at(self, keys: np.ndarray) -> np.ndarray:
         """``1 / max(σ, MIN_SIGMA)`` at ``keys``, as :meth:`sigma_at`."""
-        return self.inv_sd[keys][..., self.sd_col]
+        return cast(np.ndarray, self.inv_sd[keys][..., self.sd_col])
 
     @property
     def sigma(self) -> np.ndarray:
@@ -742,7 +742,7 @@ class RiskChecker:
             f, v, meth = decide((1 - s) * means[t] + s * means[t + 1], cov)
             between_risk[t, j], between_method[t, j] = v, meth
             if not f:
-                return T1 + int(t)
+                return cast(int, T1 + int(t))
         return -1
 
     def resolve_all(self, edges: EdgeBeliefs, chk: EdgeCheck) -> bool:

@@ -47,7 +47,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -361,7 +361,8 @@ class _Reduced:
     jitter: float
 
 
-def _as_problem(mean, cov, obstacles) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+def _as_problem(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[ObstacleLike]
+                ) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     mean = np.asarray(mean, dtype=float).reshape(-1)
     n = mean.size
     cov = np.asarray(cov, dtype=float)
@@ -387,7 +388,8 @@ def _as_problem(mean, cov, obstacles) -> tuple[np.ndarray, np.ndarray, list[tupl
     return mean, cov, obs
 
 
-def _reduce(mean, cov, obstacles, geometry: bool = True) -> _Reduced:
+def _reduce(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[ObstacleLike],
+            geometry: bool = True) -> _Reduced:
     """Reduce and whiten; ``geometry=False`` skips vertices, rays and distances (SDP only)."""
     mean, cov, obs = _as_problem(mean, cov, obstacles)
     n = mean.size
@@ -409,7 +411,7 @@ def _reduce(mean, cov, obstacles, geometry: bool = True) -> _Reduced:
     counts = tuple(len(b) for _, b in obs)
     whole = tuple(i for i, rows, _, _ in kept if len(rows) == 0)  # no row left: the whole space
     kept = [item for item in kept if len(item[1])]
-    base = dict(n=n, mean=mean, cov=cov, n_obstacles=len(obs), row_counts=counts, whole=whole)
+    base: dict[str, Any] = dict(n=n, mean=mean, cov=cov, n_obstacles=len(obs), row_counts=counts, whole=whole)
     if not kept:
         return _Reduced(k=0, V=np.zeros((n, 0)), ybar=np.zeros(0), L=np.zeros((0, 0)), polys=(),
                         inside=inside, deterministic=False, jitter=0.0, **base)
@@ -594,7 +596,9 @@ def _settings(tol: float) -> Any:
 
 
 @functools.lru_cache(maxsize=64)
-def _sdp_structure(k: int, nf: tuple[int, ...]):
+def _sdp_structure(k: int, nf: tuple[int, ...]) -> tuple[
+        np.ndarray, np.ndarray, tuple[int, int], np.ndarray, np.ndarray, tuple[np.ndarray, ...],
+        tuple[np.ndarray, ...], np.ndarray, np.ndarray, int, int]:
     """The SDP's constant parts for a reduced dimension ``k`` and face counts ``nf``.
 
     Returns the CSC pattern of the constraint matrix (``indices``, ``indptr``, ``shape``), the
@@ -648,7 +652,8 @@ def _sdp_structure(k: int, nf: tuple[int, ...]):
             tuple(h_slots), bvec, qvec, N, T)
 
 
-def _solve_reduced_sdp(red: _Reduced, tol: float):
+def _solve_reduced_sdp(red: _Reduced, tol: float
+                       ) -> tuple[float, np.ndarray, list[np.ndarray], list[np.ndarray], Any]:
     """Solve the SDP in whitened coordinates (Omega = I). Returns (value, Mz, tau_z list, Z list, sol)."""
     import clarabel
     import scipy.sparse as sp
@@ -688,7 +693,7 @@ def _to_original(red: _Reduced, Mz: np.ndarray) -> np.ndarray:
     T[:k, n] = -Linv @ red.ybar
     T[k, n] = 1.0
     M = T.T @ Mz @ T
-    return 0.5 * (M + M.T)
+    return cast(np.ndarray, 0.5 * (M + M.T))
 
 
 def _trivial_solution(red: _Reduced, value: float, status: str) -> UnionSolution:
@@ -700,7 +705,8 @@ def _trivial_solution(red: _Reduced, value: float, status: str) -> UnionSolution
     return UnionSolution(value=value, M=M, tau=tau, status=status, dim=red.k, solve_time=0.0)
 
 
-def _union_sdp_reduced(red: _Reduced, tol: float) -> tuple[UnionSolution, tuple | None]:
+def _union_sdp_reduced(red: _Reduced, tol: float) -> tuple[
+        UnionSolution, tuple[np.ndarray, list[np.ndarray], list[np.ndarray]] | None]:
     if red.inside:
         return _trivial_solution(red, 1.0, "inside"), None
     if red.deterministic:
@@ -800,7 +806,8 @@ class PreparedUnionSDP:
         self._solver: Any = None  # the last step's solver
         self._inside_rows: np.ndarray | None = None
 
-    def _solver_parts(self) -> tuple:
+    def _solver_parts(self) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...], tuple[np.ndarray, ...],
+                                     np.ndarray, np.ndarray, int]:
         if self._A is None:
             import clarabel
             import scipy.sparse as sp
@@ -917,7 +924,7 @@ class PreparedUnionSDP:
         Tm[:k, n] = -Linv @ ybar
         Tm[k, n] = 1.0
         M = Tm.T @ Mz @ Tm
-        return 0.5 * (M + M.T)
+        return cast(np.ndarray, 0.5 * (M + M.T))
 
     def _early(self, alpha: float, N: int, ybar: np.ndarray, cy: np.ndarray, L: np.ndarray,
                G: np.ndarray, h: np.ndarray) -> tuple[UnionSolution | None, Any]:
@@ -933,7 +940,7 @@ class PreparedUnionSDP:
             if info.iterations < 2 or info.res_primal > EARLY_RESIDUAL or info.res_dual > EARLY_RESIDUAL:
                 return False
             cp, cd = info.cost_primal, info.cost_dual
-            return max(cp, cd) < lo or min(cp, cd) > hi
+            return cast(bool, max(cp, cd) < lo or min(cp, cd) > hi)
 
         import clarabel
 
@@ -1153,7 +1160,8 @@ def decide_union(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[Obstacle
 # --------------------------------------------------------------------------------------------------
 
 
-def _obstacle_bounds(q: np.ndarray, W: np.ndarray):
+def _obstacle_bounds(q: np.ndarray, W: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, bool]:
     """Per-obstacle part of the screen: Marshall--Olkin bound ``r``, whitened distance, unit
     direction to the nearest point, and whether the mean is inside any polygon."""
     n = q.shape[0]
@@ -1222,7 +1230,7 @@ def _obstacle_bounds(q: np.ndarray, W: np.ndarray):
 
 
 def _anchor_bound(q: np.ndarray, W: np.ndarray, frame: np.ndarray, r: np.ndarray, dist: np.ndarray,
-                  ux: np.ndarray, uy: np.ndarray):
+                  ux: np.ndarray, uy: np.ndarray) -> tuple[float, bool]:
     """Nearest-quadratic part of the screen: every obstacle as anchor; ``(cheap, exact)``."""
     n = q.shape[0]
     nf = W.shape[1]
@@ -1265,7 +1273,8 @@ obstacle_bounds_kernel = njit(_obstacle_bounds)
 anchor_bound_kernel = njit(_anchor_bound)
 
 
-def union_screen_python(q: np.ndarray, W: np.ndarray, frame: np.ndarray, alpha: float):
+def union_screen_python(q: np.ndarray, W: np.ndarray, frame: np.ndarray, alpha: float
+                        ) -> tuple[np.ndarray, float, float, bool, int]:
     """2-D union screen (plain Python; :func:`union_screen_kernel` is its compiled twin).
 
     Parameters
@@ -1319,7 +1328,8 @@ union_screen_kernel = njit(union_screen_python)
 """Compiled :func:`union_screen_python` (numba ``njit(cache=True)``; the plain function without numba)."""
 
 
-def fast_union_screen(q: np.ndarray, W: np.ndarray, frame: np.ndarray, alpha: float):
+def fast_union_screen(q: np.ndarray, W: np.ndarray, frame: np.ndarray, alpha: float
+                      ) -> tuple[np.ndarray, float, float, bool, int]:
     """:func:`union_screen_kernel` with its arguments converted to the dtypes it needs.
 
     Parameters and returns as :func:`union_screen_python`.
@@ -1466,10 +1476,12 @@ def _sdp_atoms(red: _Reduced, Mz: np.ndarray, Zs: list[np.ndarray], box: float) 
         if reg.ok:
             pts.extend(reg.minimise(Q, c, c0, count=2))
     atoms = np.array(pts).reshape(-1, k)
-    return atoms[np.all(np.isfinite(atoms), axis=1) & (np.abs(atoms).max(axis=1, initial=0.0) <= box)]
+    return cast(np.ndarray, atoms[np.all(np.isfinite(atoms), axis=1)
+                                  & (np.abs(atoms).max(axis=1, initial=0.0) <= box)])
 
 
-def _primal_lp(red: _Reduced, seed: np.ndarray | None, box: float, max_iter: int, tol: float):
+def _primal_lp(red: _Reduced, seed: np.ndarray | None, box: float, max_iter: int, tol: float
+               ) -> tuple[float, np.ndarray, np.ndarray, int, bool]:
     """Column generation for max P(union) over discrete laws with moments (0, I) in whitened coords.
 
     Returns (value, atoms (K, k), weights (K,), iterations, converged).
@@ -1529,7 +1541,8 @@ def _primal_lp(red: _Reduced, seed: np.ndarray | None, box: float, max_iter: int
     return float(-res.fun), Z[keep], w[keep], it, converged
 
 
-def _lp_setup(mean, cov, obstacles, seed_with_sdp: bool, box: float, tol: float):
+def _lp_setup(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[ObstacleLike], seed_with_sdp: bool,
+              box: float, tol: float) -> tuple[_Reduced, np.ndarray | None]:
     red = _reduce(mean, cov, obstacles)
     seed = None
     if not (red.inside or red.deterministic or not red.polys) and seed_with_sdp:
@@ -1677,11 +1690,11 @@ def certified_quadratic(solution: UnionSolution, obstacles: Sequence[ObstacleLik
         C[i + 1, -1, :-1] += 0.5 * g
         C[i + 1, -1, -1] -= 1.0 + float(np.asarray(b, float) @ tau)
     deficit = max(0.0, -float(np.linalg.eigvalsh(C)[:, 0].min()))
-    return M + (deficit * (1.0 + 1e-9) + 1e-15) * np.eye(n1)
+    return cast(np.ndarray, M + (deficit * (1.0 + 1e-9) + 1e-15) * np.eye(n1))
 
 
 @njit
-def certificate_bound(M, size, mean, cov):
+def certificate_bound(M: np.ndarray, size: int, mean: np.ndarray, cov: np.ndarray) -> float:
     """``min_k tr(M_k Omega)`` over the first ``size`` quadratics ``M (cap, n + 1, n + 1)`` with
     ``Omega = E[[xi; 1][xi; 1]^T]`` of a step with ``mean (n,)`` and ``cov (n, n)``; ``inf`` if none.
 
