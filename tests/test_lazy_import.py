@@ -128,7 +128,7 @@ def test_every_name_the_readme_imports_from_ofdr_resolves():
     # The documentation's top-level names that are not subpackages are public (in __all__); the error
     # classes import without numba (a script that only catches them stays light).
     top = {n.split(".")[1] for n in dotted} | set(errors)
-    subpackages = {"belief", "cli", "montecarlo", "planning", "plotting", "problem", "results"}
+    subpackages = {"belief", "cli", "montecarlo", "planning", "plotting", "problem", "results", "risk"}
     assert top - subpackages <= set(ofdr.__all__), top - subpackages - set(ofdr.__all__)
     code = (f"import sys\nfrom ofdr import {', '.join(errors)}\n"
             "print(' '.join(m for m in ('numba', 'llvmlite', 'scipy') if m in sys.modules))")

@@ -610,3 +610,7 @@ def test_an_unknown_robot_code_is_an_error_not_another_robots_motion():
         robot_step(99, fp, A, B, x, u, np.empty(4))
     with pytest.raises(ValueError, match="unknown robot code"):
         robot_jacobians(99, fp, A, B, x, u, np.empty((4, 4)), np.empty((4, 2)))
+    from ofdr.belief.nonlinear import _initial_controls
+
+    with pytest.raises(ValueError, match="unknown robot code"):
+        _initial_controls(99, fp, A, B, x, np.ones(2), -np.ones(2), np.ones(2), np.empty((3, 2)))

@@ -317,3 +317,29 @@ def test_json_ready_encodes_inf_as_null_and_refuses_nan():
                        "d": np.array([True])}) == {"a": [1.0, None, None], "b": 2.0, "c": 3, "d": [True]}
     with pytest.raises(ValueError, match=r"families\.x\[1\] is NaN"):
         json_ready({"families": {"x": [0.0, math.nan]}})
+
+
+def test_a_plan_in_memory_and_its_written_file_are_the_same_plan(tmp_path):
+    """load_plan(PlanResult) reads the document without a JSON text round trip; the file written
+    from the same result gives an equal plan and the same sha256 (provenance names the file)."""
+    import dataclasses
+
+    import ofdr
+    from ofdr.results.files import write_result
+    from ofdr.results.schema import load_plan
+
+    res = ofdr.plan("paper", mode="det", iterations=200, seed=0)
+    assert res.path is not None
+    write_result(res, tmp_path, figure=False)
+    mem, disk = load_plan(res), load_plan(tmp_path)
+    assert mem.sha256 == disk.sha256
+    assert mem.path is None and disk.path == tmp_path / "result.json"
+    for f in dataclasses.fields(mem):
+        a, b = getattr(mem, f.name), getattr(disk, f.name)
+        if f.name in ("source", "path", "model", "workspace", "goal"):
+            continue
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=f.name)
+        else:
+            assert a == b, f.name
+    np.testing.assert_array_equal(mem.model.prior_cov, disk.model.prior_cov)

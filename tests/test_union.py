@@ -409,7 +409,7 @@ def test_a_failed_solve_is_named_and_refused(monkeypatch):
         s.max_iter = 1
         return s
 
-    monkeypatch.setattr(un, "_settings", one_iteration)
+    monkeypatch.setattr(un.sdp, "_settings", one_iteration)
     rng = np.random.default_rng(3)
     mean, cov, obstacles, _ = random_layout(rng, 3, mean=rng.standard_normal(2))
     sol = un.union_sdp(mean, cov, obstacles)
@@ -423,10 +423,10 @@ def test_a_failed_solve_is_named_and_refused(monkeypatch):
     cb = un.cheap_union_bound(mean, cov, obstacles)
     alpha = 0.1785
     assert cb.largest < alpha < cb.summed and cb.bound > alpha and not cb.exact
-    monkeypatch.setattr(un, "_settings", settings)
+    monkeypatch.setattr(un.sdp, "_settings", settings)
     assert un.decide_union(mean, cov, obstacles, alpha) == un.UnionDecision(
         feasible=True, value=pytest.approx(0.17823, abs=1e-5), method="sdp")
-    monkeypatch.setattr(un, "_settings", one_iteration)
+    monkeypatch.setattr(un.sdp, "_settings", one_iteration)
     dec = un.decide_union(mean, cov, obstacles, alpha)
     assert dec == un.UnionDecision(feasible=False, value=cb.bound, method="cheap")
 

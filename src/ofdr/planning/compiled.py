@@ -1220,10 +1220,10 @@ class CompiledLoop:
 # ``OFDR_COMPILE=foreground`` compiles in the planning process instead (CI, benchmarks);
 # ``python -m ofdr.planning.compiled`` compiles now.
 
-#: Source files whose compiled code the loop uses (a change of any of them means a new compile).
-_SOURCES = ("planning/compiled.py", "planning/grid.py", "planning/tree.py", "belief/linear.py",
-            "belief/edge_kernels.py", "belief/nonlinear.py", "problem/robots.py",
-            "belief/closed_loop.py", "risk/kernels.py", "risk/union.py", "risk/bounds.py", "risk/_jit.py")
+#: Source files whose compiled code the loop uses besides every file with an ``@njit`` kernel
+#: (a change of any of them means a new compile; numba's own cache does not track callees that
+#: are inlined from other files).
+_SOURCES = ("planning/compiled.py", "belief/edge_kernels.py", "risk/_jit.py")
 #: The kinds of propagator the loop is compiled for (one compiled loop each), by the name of
 #: their edge kernel's type, with the scenario :func:`compile_now` plans to compile each.
 KINDS = {"LinearEdges": "paper", "EdgeKernel": "unicycle"}
@@ -1247,7 +1247,9 @@ def _marker(kind: str = "LinearEdges") -> Any:
 
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256(f"{numba.__version__} {sys.version} {root}".encode())
-    for rel in _SOURCES:
+    kernels = {p.relative_to(root).as_posix() for p in root.rglob("*.py")
+               if "@njit" in p.read_text(encoding="utf-8")}
+    for rel in sorted(kernels | set(_SOURCES)):
         st = (root / rel).stat()
         h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
     dispatcher: Any = run_iterations  # a numba dispatcher (its cache knows where it lives)

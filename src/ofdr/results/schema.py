@@ -832,13 +832,15 @@ def _same_vertices(r: Any, scen: Any, key: str, vertices: np.ndarray) -> None:
 def load_plan(source: str | Path | PlanResult) -> PlanFile:
     """A plan from a ``result.json`` path (or a directory holding one) or a :class:`PlanResult`.
 
-    A :class:`PlanResult` goes through the same strict JSON text a file holds, so both give equal
-    plans.
+    A :class:`PlanResult` is read from its document (:func:`result_document`, already plain
+    JSON-ready data: no text round trip) by the same checking reader as a file, so both give equal
+    plans; its ``sha256`` is that of the ``result.json`` bytes writing it would give (the same as
+    the file's once written, so a validation in memory names the file it belongs to).
     """
     if isinstance(source, PlanResult):
-        text = dumps_strict(result_document(source), indent=None)
-        return plan_from_document(json.loads(text), "result",
-                                  sha256=hashlib.sha256(text.encode()).hexdigest())
+        doc = result_document(source)
+        text = dumps_strict(doc) + "\n"  # exactly what ofdr.results.files writes
+        return plan_from_document(doc, "result", sha256=hashlib.sha256(text.encode()).hexdigest())
     p = Path(source)
     try:
         is_dir = p.is_dir()

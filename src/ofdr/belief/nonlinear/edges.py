@@ -1,0 +1,142 @@
+"""The compiled edge kernel of the nonlinear propagator: :class:`EdgeKernel`, a batch of edges
+(nominal, then beliefs) and the compiled loop's kernels, registered at import
+(:mod:`ofdr.belief.edge_kernels`)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from ofdr.belief.edge_kernels import register as register_edge_kernel
+from ofdr.belief.nonlinear.ekf import ekf_edge
+from ofdr.belief.nonlinear.env import env_step
+from ofdr.belief.nonlinear.ilqr import steer_edge
+from ofdr.belief.nonlinear.ukf import ukf_edge
+from ofdr.risk._jit import njit
+
+
+class EdgeKernel(NamedTuple):
+    """Everything the one-edge kernels need, packed once per planner (:meth:`KernelModel.edge_kernel`).
+
+    The Z-space model of :class:`KernelModel`, the robot blocks ``Ar (n, n)``, ``Br (n, m)``, the
+    LQR weights, the nominal's input limits (:data:`NOMINAL_LIMIT_SHARE` of the full ones), the
+    estimator (``ukf``) and the horizon ``T``. It is also the type by which the compiled planner
+    loop picks this propagator's kernels (:mod:`ofdr.planning.compiled`).
+    """
+
+    code: int
+    fp: np.ndarray
+    ip: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    landmarks: np.ndarray
+    n: int
+    pr: int
+    Gz: np.ndarray
+    Hz: np.ndarray
+    GWG: np.ndarray
+    HVH: np.ndarray
+    noise: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    QT: np.ndarray
+    ulo: np.ndarray
+    uhi: np.ndarray
+    ang: int
+    ang_z: np.ndarray
+    ang_y: np.ndarray
+    ukf: bool
+    T: int
+    Ar: np.ndarray
+    Br: np.ndarray
+
+
+@njit
+def nominal_edge(E: EdgeKernel, z0: np.ndarray, ps: np.ndarray, means: np.ndarray, U: np.ndarray,
+                 K: np.ndarray) -> int:
+    """The nominal of one edge from ``z0 (nz,)`` to the target position ``ps (2,)``: means
+    ``(T + 1, nz)`` (the obstacle block by its linear model), inputs ``U (T, m)`` and the Z-space
+    TV-LQR gains ``K (T, m, nz)`` (zero on the obstacle block). Returns the iLQR iterations."""
+    T = E.T
+    n = E.n
+    nz = z0.shape[0]
+    X = np.empty((T + 1, n))
+    Kr = np.empty((T, U.shape[1], n))
+    it = steer_edge(E.code, E.fp, E.Ar, E.Br, z0[:n].copy(), ps, E.Q, E.R, E.QT, E.ulo, E.uhi, E.ang,
+                    X, U, Kr)
+    means[:, :n] = X
+    means[0] = z0
+    nxt = np.empty(nz)
+    for t in range(T):
+        env_step(E.code, E.fp, E.A, E.B, n, means[t], U[t], nxt)
+        for i in range(n, nz):
+            means[t + 1, i] = nxt[i]
+    K[:] = 0.0
+    K[:, :, :n] = Kr
+    return it
+
+
+@njit
+def edge_beliefs(E: EdgeKernel, means: np.ndarray, U: np.ndarray, K: np.ndarray, Pi0: np.ndarray,
+                 S0: np.ndarray, Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
+    """Per-step ``Π (T, 2nz, 2nz)``, ``S (T, nz, nz)`` and ``L (T, nz, p)`` of one edge about its
+    nominal (:func:`nominal_edge`), from the parent's terminal ``Π0``, ``S0``: EKF or UKF."""
+    if E.ukf:
+        ukf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+                 E.noise, means, U, K, Pi0, S0, E.ang_z, E.ang_y, Pi_out, S_out, L_out)
+    else:
+        ekf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+                 E.noise, means, U, K, Pi0, S0, Pi_out, S_out, L_out)
+
+
+@njit
+def propagate_edges(E: EdgeKernel, start_means: np.ndarray, start_Pi: np.ndarray, start_S: np.ndarray,
+                    targets: np.ndarray, means: np.ndarray, U_out: np.ndarray, K_out: np.ndarray,
+                    Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
+    """A batch of edges: nominal means ``(N, T+1, nz)``, inputs, Z-space gains and covariances
+    (:func:`nominal_edge`, then :func:`edge_beliefs`, per edge)."""
+    N = means.shape[0]
+    for e in range(N):
+        z0 = start_means[e if start_means.shape[0] > 1 else 0]
+        ps = targets[e if targets.shape[0] > 1 else 0]
+        nominal_edge(E, z0, ps, means[e], U_out[e], K_out[e])
+        k = e if start_Pi.shape[0] > 1 else 0
+        edge_beliefs(E, means[e], U_out[e], K_out[e], start_Pi[k], start_S[k], Pi_out[e], S_out[e],
+                     L_out[e])
+
+
+@njit
+def _loop_nominal(kern: EdgeKernel, m0: np.ndarray, k0: int, px: float, py: float, means: np.ndarray,
+                  keys: np.ndarray, U: np.ndarray, K: np.ndarray) -> int:
+    """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_nominal`: the edge's own rows
+    ``0..T`` (row 0 the parent's terminal belief, see :func:`_loop_beliefs`)."""
+    ps = np.empty(2)
+    ps[0] = px
+    ps[1] = py
+    nominal_edge(kern, m0, ps, means, U, K)
+    for t in range(keys.shape[0]):
+        keys[t] = t
+    return 0
+
+
+@njit
+def _loop_beliefs(kern: EdgeKernel, Pi0: np.ndarray, S0: np.ndarray, means: np.ndarray, U: np.ndarray,
+                  K: np.ndarray, Pi: np.ndarray, Sf: np.ndarray, Lg: np.ndarray) -> int:
+    """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_beliefs` (the parent's belief in
+    row 0, the edge's steps in rows ``1..T``)."""
+    Pi[0] = Pi0
+    Sf[0] = S0
+    Lg[0] = 0.0
+    edge_beliefs(kern, means, U, K, Pi0, S0, Pi[1:], Sf[1:], Lg[1:])
+    return 0
+
+
+@njit
+def _loop_rows_needed(kern: EdgeKernel, T: int, max_depth: int, rows: int) -> int:
+    # A new node's edge takes T rows; a rewire overwrites the rows its nodes own.
+    return rows + T
+
+
+register_edge_kernel(EdgeKernel, _loop_nominal, _loop_beliefs, _loop_rows_needed, True)

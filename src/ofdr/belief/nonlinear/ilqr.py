@@ -1,0 +1,316 @@
+"""Steering one edge: the iLQR nominal (clamped inputs, line search, Levenberg–Marquardt) and
+the TV-LQR gains about it (see :mod:`ofdr.belief.nonlinear`)."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from ofdr.belief.nonlinear.linalg import _chol_apply, _chol_inplace, _clip
+from ofdr.problem.robots import BICYCLE, LINEAR, UNICYCLE, robot_jacobians, robot_step, wrap_angle
+from ofdr.risk._jit import njit
+
+#: The nominal inputs stay within this share of the input limits: the rest is the feedback's
+#: room, so that the policy rarely saturates about the nominal and the linearised beliefs hold.
+NOMINAL_LIMIT_SHARE = 0.6
+#: iLQR iterations per edge at most, and the relative cost decrease at which it stops.
+ILQR_MAX_ITER = 12
+ILQR_RTOL = 1e-3
+
+
+@njit
+def _quad_err(x: np.ndarray, xs: np.ndarray, M: np.ndarray, ang: int) -> float:
+    """``eᵀ M e`` with ``e = x − xs`` (the heading difference wrapped)."""
+    n = x.shape[0]
+    c = 0.0
+    # The heading difference is wrapped once (the same numbers as wrapping it at every use).
+    ea = wrap_angle(x[ang] - xs[ang]) if ang >= 0 else 0.0
+    for i in range(n):
+        ei = ea if i == ang else x[i] - xs[i]
+        for j in range(n):
+            ej = ea if j == ang else x[j] - xs[j]
+            c += ei * M[i, j] * ej
+    return c
+
+
+@njit
+def _rollout(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, Xref: np.ndarray,
+             Uref: np.ndarray, kff: np.ndarray, Kfb: np.ndarray, alpha: float, ulo: np.ndarray,
+             uhi: np.ndarray, ang: int, X: np.ndarray, U: np.ndarray) -> None:
+    """Forward pass: ``u_t = clip(ū_t + α k_t + K_t (x_t − x̄_t))``; returns nothing (X, U written)."""
+    T, m = U.shape
+    n = x0.shape[0]
+    X[0] = x0
+    for t in range(T):
+        # The heading difference wrapped once per step (the same numbers as per input).
+        da = wrap_angle(X[t, ang] - Xref[t, ang]) if ang >= 0 else 0.0
+        for i in range(m):
+            v = Uref[t, i] + alpha * kff[t, i]
+            for j in range(n):
+                d = da if j == ang else X[t, j] - Xref[t, j]
+                v += Kfb[t, i, j] * d
+            U[t, i] = _clip(v, ulo[i], uhi[i])
+        robot_step(code, fp, A, B, X[t], U[t], X[t + 1])
+
+
+@njit
+def _total_cost(X: np.ndarray, U: np.ndarray, xs: np.ndarray, Q: np.ndarray, R: np.ndarray, QT: np.ndarray,
+                ang: int) -> float:
+    T, m = U.shape
+    c = 0.0
+    for t in range(T):
+        c += _quad_err(X[t], xs, Q, ang)
+        for i in range(m):
+            for j in range(m):
+                c += U[t, i] * R[i, j] * U[t, j]
+    return c + _quad_err(X[T], xs, QT, ang)
+
+
+class BackwardWork(NamedTuple):
+    """Scratch of :func:`_backward` (allocated once per edge: the pass runs up to 14 times)."""
+
+    Ax: np.ndarray
+    Bu: np.ndarray
+    e: np.ndarray
+    Vx: np.ndarray
+    Vxx: np.ndarray
+    Qx: np.ndarray
+    Qu: np.ndarray
+    VA: np.ndarray
+    VB: np.ndarray
+    Qxx: np.ndarray
+    Qux: np.ndarray
+    Quu: np.ndarray
+    Lc: np.ndarray
+    kf: np.ndarray
+    idx: np.ndarray
+    Qf: np.ndarray
+    Lf: np.ndarray
+    col: np.ndarray
+
+
+@njit
+def backward_work(n: int, m: int) -> BackwardWork:
+    """A :class:`BackwardWork` for ``n`` states and ``m`` inputs."""
+    return BackwardWork(np.empty((n, n)), np.empty((n, m)), np.empty(n), np.empty(n), np.empty((n, n)),
+                        np.empty(n), np.empty(m), np.empty((n, n)), np.empty((n, m)), np.empty((n, n)),
+                        np.empty((m, n)), np.empty((m, m)), np.zeros((m, m)), np.empty(m),
+                        np.empty(m, dtype=np.int64), np.empty((m, m)), np.zeros((m, m)), np.empty(m))
+
+
+@njit
+def _backward(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.ndarray, U: np.ndarray,
+              xs: np.ndarray, Q: np.ndarray, R: np.ndarray, QT: np.ndarray, mu: float, ulo: np.ndarray,
+              uhi: np.ndarray, ang: int, kff: np.ndarray, Kfb: np.ndarray, W: BackwardWork) -> bool:
+    """Gauss–Newton backward pass with clamped inputs; False if ``Q_uu`` is not positive definite.
+
+    All in plain loops over preallocated scratch ``W`` (:class:`BackwardWork`; the matrices are
+    2-4 wide: allocation and BLAS calls would cost more than the arithmetic).
+    """
+    T, m = U.shape
+    n = X.shape[1]
+    Ax, Bu, e, Vx, Vxx, Qx, Qu, VA, VB = W.Ax, W.Bu, W.e, W.Vx, W.Vxx, W.Qx, W.Qu, W.VA, W.VB
+    Qxx, Qux, Quu, Lc, kf, idx, Qf, Lf, col = W.Qxx, W.Qux, W.Quu, W.Lc, W.kf, W.idx, W.Qf, W.Lf, W.col
+    for i in range(n):
+        e[i] = X[T, i] - xs[i]
+    if ang >= 0:
+        e[ang] = wrap_angle(e[ang])
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += QT[i, j] * e[j]
+            Vxx[i, j] = QT[i, j]
+        Vx[i] = acc
+    for t in range(T - 1, -1, -1):
+        robot_jacobians(code, fp, A, B, X[t], U[t], Ax, Bu)
+        for i in range(n):
+            e[i] = X[t, i] - xs[i]
+        if ang >= 0:
+            e[ang] = wrap_angle(e[ang])
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += Q[i, j] * e[j] + Ax[j, i] * Vx[j]
+            Qx[i] = acc
+        for a in range(m):
+            acc = 0.0
+            for b in range(m):
+                acc += R[a, b] * U[t, b]
+            for j in range(n):
+                acc += Bu[j, a] * Vx[j]
+            Qu[a] = acc
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += Vxx[i, k] * Ax[k, j]
+                VA[i, j] = acc
+            for a in range(m):
+                acc = 0.0
+                for k in range(n):
+                    acc += Vxx[i, k] * Bu[k, a]
+                VB[i, a] = acc
+        for i in range(n):
+            for j in range(n):
+                acc = Q[i, j]
+                for k in range(n):
+                    acc += Ax[k, i] * VA[k, j]
+                Qxx[i, j] = acc
+        for a in range(m):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += Bu[k, a] * VA[k, j]
+                Qux[a, j] = acc
+            for b in range(m):
+                acc = R[a, b]
+                for k in range(n):
+                    acc += Bu[k, a] * VB[k, b]
+                Quu[a, b] = acc
+            Quu[a, a] += mu
+        if not _chol_inplace(Quu, Lc):
+            return False
+        for a in range(m):
+            kf[a] = -Qu[a]
+        _chol_apply(Lc, kf)
+        # Free inputs: not on a limit that the unconstrained step would push further.
+        nf = 0
+        for a in range(m):
+            if not ((U[t, a] >= uhi[a] and kf[a] > 0) or (U[t, a] <= ulo[a] and kf[a] < 0)):
+                idx[nf] = a
+                nf += 1
+        for a in range(m):
+            kff[t, a] = 0.0
+            for j in range(n):
+                Kfb[t, a, j] = 0.0
+        if nf:
+            Qs = Qf[:nf, :nf]
+            Ls = Lf[:nf, :nf]
+            for a in range(nf):
+                for b in range(nf):
+                    Qs[a, b] = Quu[idx[a], idx[b]]
+            _chol_inplace(Qs, Ls)
+            cs = col[:nf]
+            for c in range(n + 1):
+                for a in range(nf):
+                    cs[a] = -(Qu[idx[a]] if c == 0 else Qux[idx[a], c - 1])
+                _chol_apply(Ls, cs)
+                for a in range(nf):
+                    if c == 0:
+                        kff[t, idx[a]] = cs[a]
+                    else:
+                        Kfb[t, idx[a], c - 1] = cs[a]
+        k, K = kff[t], Kfb[t]
+        # Vx = Qx + Kᵀ Quu k + Kᵀ Qu + Quxᵀ k;  Vxx = Qxx + Kᵀ Quu K + Kᵀ Qux + Quxᵀ K.
+        for a in range(m):
+            acc = Qu[a]
+            for b in range(m):
+                acc += Quu[a, b] * k[b]
+            kf[a] = acc  # Quu k + Qu
+        for i in range(n):
+            acc = Qx[i]
+            for a in range(m):
+                acc += K[a, i] * kf[a] + Qux[a, i] * k[a]
+            Vx[i] = acc
+        for i in range(n):
+            for j in range(i, n):
+                acc = Qxx[i, j]
+                for a in range(m):
+                    acc += K[a, i] * Qux[a, j] + Qux[a, i] * K[a, j]
+                    for b in range(m):
+                        acc += K[a, i] * Quu[a, b] * K[b, j]
+                Vxx[i, j] = acc
+                Vxx[j, i] = acc
+    return True
+
+
+@njit
+def _initial_controls(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
+                      ulo: np.ndarray, uhi: np.ndarray, U: np.ndarray) -> None:
+    """A first guess: turn toward the target and drive at the speed that reaches it in time."""
+    T = U.shape[0]
+    U[:, :] = 0.0
+    if code == LINEAR:
+        return
+    x = x0.copy()
+    nxt = np.empty_like(x)
+    dt = fp[0]
+    for t in range(T):
+        dx, dy = ps[0] - x[0], ps[1] - x[1]
+        err = wrap_angle(math.atan2(dy, dx) - x[2])
+        dist = math.sqrt(dx * dx + dy * dy)
+        left = max(T - t, 1) * dt
+        if code == UNICYCLE:  # (v, ω)
+            U[t, 1] = _clip(err / max(dt * max(T / 3.0, 1.0), dt), ulo[1], uhi[1])
+            U[t, 0] = _clip(dist * math.cos(err) / left, ulo[0], uhi[0])
+        elif code == BICYCLE:  # (a, δ)
+            vdes = dist * math.cos(err) / left
+            U[t, 0] = _clip((vdes - x[3]) / dt, ulo[0], uhi[0])
+            w = err / max(dt * max(T / 3.0, 1.0), dt)
+            v = x[3] if abs(x[3]) > 1e-3 else 1e-3
+            U[t, 1] = _clip(math.atan(w * fp[1] / v), ulo[1], uhi[1])
+        else:  # a model added without its first guess here
+            raise ValueError("_initial_controls: unknown robot code (add the model's first guess)")
+        robot_step(code, fp, A, B, x, U[t], nxt)
+        x[:] = nxt
+
+
+@njit
+def steer_edge(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
+               Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, ang: int,
+               X: np.ndarray, U: np.ndarray, Kfb: np.ndarray) -> int:
+    """Nominal ``X (T+1, n)``, ``U (T, m)`` and TV-LQR gains ``Kfb (T, m, n)`` of one edge.
+
+    Returns the number of iLQR iterations taken.
+    """
+    T, m = U.shape
+    n = x0.shape[0]
+    xs = np.zeros(n)
+    xs[0], xs[1] = ps[0], ps[1]
+    if ang >= 0:
+        xs[ang] = math.atan2(ps[1] - x0[1], ps[0] - x0[0])
+    kff = np.zeros((T, m))
+    Xn = np.empty((T + 1, n))
+    Un = np.empty((T, m))
+    W = backward_work(n, m)
+    _initial_controls(code, fp, A, B, x0, ps, ulo, uhi, U)
+    Kfb[:] = 0.0
+    _rollout(code, fp, A, B, x0, X, U, kff, Kfb, 0.0, ulo, uhi, ang, X, U)
+    J = _total_cost(X, U, xs, Q, R, QT, ang)
+    mu = 0.0
+    it = 0
+    for _ in range(ILQR_MAX_ITER):
+        it += 1
+        if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W):
+            mu = max(1e-6, 10.0 * mu)
+            continue
+        accepted = False
+        alpha = 1.0
+        for _ in range(8):
+            _rollout(code, fp, A, B, x0, X, U, kff, Kfb, alpha, ulo, uhi, ang, Xn, Un)
+            Jn = _total_cost(Xn, Un, xs, Q, R, QT, ang)
+            if Jn < J:
+                accepted = True
+                break
+            alpha *= 0.3
+        if not accepted:
+            if mu >= 1e6:
+                break
+            mu = max(1e-6, 10.0 * mu)
+            continue
+        X[:] = Xn
+        U[:] = Un
+        done = J - Jn <= ILQR_RTOL * max(J, 1e-300)
+        J = Jn
+        mu = mu * 0.1 if mu > 1e-6 else 0.0
+        if done:
+            break
+    # The policy: the unregularised LQR gains about the final nominal, on every input (the
+    # nominal keeps a margin from the limits, so the feedback has room).
+    free_lo = np.full(m, -np.inf)
+    free_hi = np.full(m, np.inf)
+    if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, 0.0, free_lo, free_hi, ang, kff, Kfb, W):
+        _backward(code, fp, A, B, X, U, xs, Q, R, QT, max(mu, 1e-6), free_lo, free_hi, ang, kff, Kfb, W)
+    return it

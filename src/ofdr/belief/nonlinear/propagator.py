@@ -1,0 +1,238 @@
+"""The :class:`NonlinearPropagator` (store, compaction), the root belief of a nonlinear robot and
+the marker that says its kernels are in numba's cache."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ofdr.belief.kalman import kalman_update
+from ofdr.belief.linear import stationary_root
+from ofdr.belief.nonlinear.edges import EdgeKernel, propagate_edges
+from ofdr.belief.nonlinear.kernel_model import KernelModel
+from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
+from ofdr.errors import ScenarioError
+from ofdr.problem.model import StateModel
+from ofdr.problem.robots import LINEAR, NonlinearRobot
+from ofdr.problem.scenario import RobotModel, Scenario
+from ofdr.risk._jit import HAVE_NUMBA
+
+ESTIMATORS = ("ekf", "ukf")
+
+
+class NonlinearPropagator:
+    """The :class:`~ofdr.belief.propagator.BeliefPropagator` of a nonlinear robot (see the module).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its robot a :class:`~ofdr.problem.robots.NonlinearRobot`, or a linear
+        :class:`~ofdr.problem.scenario.RobotModel` run through this path (the check that the path
+        reduces to the linear planner).
+    model : StateModel, optional
+    estimator : {"ekf", "ukf"}
+    """
+
+    def __init__(self, scenario: Scenario, model: StateModel | None = None, estimator: str = "ekf") -> None:
+        if estimator not in ESTIMATORS:
+            raise ScenarioError(f"estimator: must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+        self.estimator = estimator
+        self.model = model = model if model is not None else StateModel.from_scenario(scenario)
+        c = scenario.controller
+        self.horizon = T = c.horizon
+        self.kernel_model = km = KernelModel.of(model, scenario.robot.dt)
+        nz, n = model.nz, model.n_robot
+        self._Q, self._R, self._QT = (np.ascontiguousarray(a, dtype=float) for a in (c.Q, c.R, c.QT))
+        self._edge_kernel = km.edge_kernel(self._Q, self._R, self._QT, estimator == "ukf", T)
+        self.store = BeliefStore(nz, model.C.shape[0], capacity=64 * (T + 1))
+        S0, L0 = nonlinear_root_belief(model, model.prior_cov, scenario.root, scenario.robot)
+        Pi0 = np.zeros((2 * nz, 2 * nz))
+        Pi0[:nz, :nz] = S0
+        self.root_cov, self.root_gain = S0, L0
+        self.root_key = self.store.append(Pi0, S0, L0)
+        self.root_mean = model.prior_mean.copy()
+        # The nearest-node metric: the position block of the terminal weight (heading and speed
+        # are not sampled, so they do not enter the distance to a sample).
+        metric = np.zeros((n, n))
+        pos = list(model.position_index)
+        metric[np.ix_(pos, pos)] = c.QT[np.ix_(pos, pos)]
+        if km.code == LINEAR:  # the linear planner's LQR cost-to-go metric
+            from ofdr.belief.lqr import lqr_tracking
+
+            r = scenario.robot
+            assert isinstance(r, RobotModel)
+            metric = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, T).P[0]
+        self.metric = metric
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load (or, on first use, compile, said by a CompileNotice with the measured time) the
+        kernels now, so that a plan's time is planning time."""
+        if not HAVE_NUMBA or kernels_loaded():
+            return
+        if not kernels_cached():
+            from ofdr.compile import notify_first_use
+
+            notify_first_use("nonlinear", stacklevel=4)
+        pos = list(self.model.position_index)
+        self._edges(self.root_mean[None], np.array([self.root_key]), self.root_mean[pos] + 0.01)
+
+    # The policy along edges is recomputed by the same kernel (deterministic) when asked for.
+    def _edges(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        start_means = np.ascontiguousarray(np.atleast_2d(start_means), dtype=float)
+        targets = np.ascontiguousarray(np.atleast_2d(targets), dtype=float)
+        start_keys = np.asarray(start_keys, dtype=np.intp)
+        N = max(start_means.shape[0], targets.shape[0], start_keys.shape[0])
+        T, nz = self.horizon, self.model.nz
+        k = self.kernel_model
+        m, p = k.B.shape[1], k.C.shape[0]
+        means = np.empty((N, T + 1, nz))
+        U = np.empty((N, T, m))
+        K = np.empty((N, T, m, nz))
+        Pi = np.empty((N, T, 2 * nz, 2 * nz))
+        S = np.empty((N, T, nz, nz))
+        L = np.empty((N, T, nz, p))
+        st = self.store
+        first = HAVE_NUMBA and not kernels_loaded()
+        propagate_edges(self._edge_kernel, start_means, np.ascontiguousarray(st.Pi[start_keys]),
+                        np.ascontiguousarray(st.S[start_keys]), targets, means, U, K, Pi, S, L)
+        if first:
+            _mark_cached()
+        return means, U, K, Pi, S, L
+
+    def edge_kernel(self) -> EdgeKernel:
+        """The compiled form of :meth:`propagate` for the compiled loop (:mod:`ofdr.belief.edge_kernels`)."""
+        return self._edge_kernel
+
+    def reserve_rows(self, new_nodes: int, max_depth: int) -> int:
+        """Make room in the store for ``new_nodes`` more edges (``T`` rows each: in the compiled loop
+        a node owns its edge's rows and a rewire overwrites them); returns the rows available."""
+        st = self.store
+        st.reserve(st.size + self.horizon * new_nodes)
+        return int(st.Pi.shape[0])
+
+    def propagate(self, start_means: np.ndarray, start_keys: np.ndarray, targets: np.ndarray) -> EdgeBeliefs:
+        """Beliefs along a batch of edges (see :meth:`BeliefPropagator.propagate`); appends
+        ``N · T`` rows to the store."""
+        start_keys = np.asarray(start_keys, dtype=np.intp)
+        means, _, _, Pi, S, L = self._edges(start_means, start_keys, targets)
+        N, T = means.shape[0], self.horizon
+        st = self.store
+        base = st.size
+        st.reserve(base + N * T)
+        st.Pi[base : base + N * T] = Pi.reshape(N * T, *Pi.shape[2:])
+        st.S[base : base + N * T] = S.reshape(N * T, *S.shape[2:])
+        st.L[base : base + N * T] = L.reshape(N * T, *L.shape[2:])
+        st._n = base + N * T
+        keys = np.empty((N, T + 1), dtype=np.intp)
+        keys[:, 0] = np.broadcast_to(start_keys, (N,))
+        keys[:, 1:] = base + np.arange(N * T, dtype=np.intp).reshape(N, T)
+        return EdgeBeliefs(means, keys)
+
+    def policy(self, start_means: np.ndarray, start_keys: np.ndarray,
+               targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``K (N, T, m, nz)`` and ``k (N, T, m)`` with ``u_t = sat(K_t ẑ_t + k_t)``, i.e.
+        ``k_t = ū_t − K_t z̄_t`` (see :meth:`nominal_inputs` for ``ū``)."""
+        means, U, K, _, _, _ = self._edges(start_means, start_keys, targets)
+        k = U - np.einsum("ntmz,ntz->ntm", K, means[:, :-1])
+        return K, k
+
+    def nominal_inputs(self, start_means: np.ndarray, start_keys: np.ndarray,
+                       targets: np.ndarray) -> np.ndarray:
+        """The nominal inputs ``ū`` of a batch of edges, shape (N, T, m)."""
+        return self._edges(start_means, start_keys, targets)[1]
+
+    @property
+    def input_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` input limits, each shape (m,)."""
+        return self.kernel_model.ulo, self.kernel_model.uhi
+
+    def compact(self, mark: int, keys: np.ndarray) -> np.ndarray:
+        """Drop the store rows at or above ``mark`` that ``keys`` does not use; the kept rows move
+        down (in order) and the remapped ``keys`` are returned.
+
+        Parameters
+        ----------
+        mark : int
+            Rows below it are kept as they are (the store's size when the iteration began).
+        keys : numpy.ndarray of int, shape (k, T + 1)
+            The keys of the nodes the iteration committed.
+        """
+        st = self.store
+        live = np.unique(keys[keys >= mark])
+        new = mark + np.arange(live.size)
+        if live.size:
+            st.Pi[new] = st.Pi[live]
+            st.S[new] = st.S[live]
+            st.L[new] = st.L[live]
+        st._n = mark + live.size
+        out = keys.copy()
+        hi = keys >= mark
+        out[hi] = mark + np.searchsorted(live, keys[hi])
+        return out
+
+
+def nonlinear_root_belief(model: StateModel, prior_cov: np.ndarray, root: str,
+                          robot: NonlinearRobot | RobotModel) -> tuple[np.ndarray, np.ndarray]:
+    """Root covariance and gain: the prior (``prior``), or conditioned on the first measurement with
+    the sensor Jacobian at the prior mean (``measured``), or the filter's steady state at rest
+    (``stationary``; refused when the filter at rest has none, e.g. a heading that no sensor sees).
+    """
+    prior_cov = np.asarray(prior_cov, dtype=float)
+    if root == "prior":
+        return prior_cov.copy(), np.zeros((model.nz, model.C.shape[0]))
+    L0, S0 = kalman_update(prior_cov, model.C, model.H @ model.V @ model.H.T)
+    if root == "stationary":
+        if isinstance(robot, RobotModel):
+            from ofdr.belief.linear import root_belief
+
+            return root_belief(model, prior_cov, root, robot)
+        n, pr = model.n_robot, robot.p
+        assert robot.H is not None
+        try:  # the robot at rest: its Jacobians at the prior mean and zero input
+            return stationary_root(S0, L0, model.A[:n, :n], robot.G, robot.W,
+                                   model.C[:pr, :n], robot.H, robot.V)
+        except ValueError:
+            raise ScenarioError(
+                "root: 'stationary' needs the filter of the robot at rest to settle, and with these "
+                "sensors it does not (a state no sensor sees grows without bound, e.g. the heading "
+                "with position sensing only); use root = \"measured\"") from None
+    return S0, L0
+
+
+def _marker() -> Any:
+    """The file that says the kernels of this install are in numba's cache."""
+    import hashlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    kernels = ("linalg", "env", "ilqr", "ekf", "ukf", "edges", "flight_kernels", "kernel_model", "propagator")
+    for rel in (*(f"belief/nonlinear/{k}.py" for k in kernels), "problem/robots.py", "risk/_jit.py"):
+        st = (root / rel).stat()
+        h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
+    dispatcher: Any = propagate_edges
+    return Path(dispatcher._cache.cache_path) / f"ofdr-nonlinear-{h.hexdigest()[:20]}.ok"
+
+
+def kernels_loaded() -> bool:
+    """Whether this process has compiled (or loaded) the planning kernels already."""
+    dispatcher: Any = propagate_edges
+    return bool(getattr(dispatcher, "signatures", ()))
+
+
+def kernels_cached() -> bool:
+    """Whether the nonlinear kernels were compiled and cached by an earlier process."""
+    try:
+        return bool(_marker().exists())
+    except Exception:  # noqa: BLE001 - no cache to ask (JIT disabled, no cache locator): say nothing
+        return True
+
+
+def _mark_cached() -> None:
+    try:
+        _marker().touch()
+    except Exception:  # noqa: BLE001 - a read-only cache: the notice shows again, nothing else
+        pass
