@@ -215,18 +215,9 @@ ALIASES: dict[str, tuple[str, ...]] = {
 def _fingerprint() -> str:
     """numba, Python and every source file with compiled kernels (path, mtime, size): an edit
     elsewhere (the CLI, the docs) leaves the kernels valid, as it leaves numba's cache valid."""
-    import hashlib
+    from ofdr.risk._jit import kernel_sources_fingerprint
 
-    import numba
-
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256(f"{numba.__version__} {sys.version} {root}".encode())
-    for p in sorted(root.rglob("*.py")):
-        if "@njit" not in p.read_text(encoding="utf-8"):
-            continue
-        st = p.stat()
-        h.update(f"{p.relative_to(root)} {st.st_mtime_ns} {st.st_size}".encode())
-    return h.hexdigest()[:20]
+    return kernel_sources_fingerprint()
 
 
 def _kernel_cache() -> Path:

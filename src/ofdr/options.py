@@ -310,6 +310,7 @@ def choices(name: str) -> tuple[str, ...]:
 
 
 _SPECS: dict[str, OptionSpec] = {f.name: f.metadata["ofdr"] for f in fields(PlannerOptions)}
+_DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(PlannerOptions)}
 _HINTS = get_type_hints(PlannerOptions)
 _CHOICES: dict[str, tuple[str, ...]] = {
     name: tuple(get_args(_HINTS[name])) for name, s in _SPECS.items() if s.kind == "choice"
@@ -404,8 +405,7 @@ def flag_names(name: str) -> list[str]:
     if not spec.cli:
         return []
     if spec.kind == "bool":
-        default = next(f.default for f in fields(PlannerOptions) if f.name == name)
-        return [f"--no-{dashed}" if default else f"--{dashed}"]
+        return [f"--no-{dashed}" if _DEFAULTS[name] else f"--{dashed}"]
     return [f"--{dashed}"] + ([f"--no-{dashed}"] if spec.none_flag else [])
 
 

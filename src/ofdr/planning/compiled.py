@@ -58,7 +58,7 @@ from ofdr.planning.grid import (
 from ofdr.planning.sampling import MAX_TRIES
 from ofdr.planning.tree import attach_child, detach_child
 from ofdr.risk._jit import HAVE_NUMBA as HAVE_NUMBA  # re-exported (ofdr.sweep.run reads it here)
-from ofdr.risk._jit import njit, numba
+from ofdr.risk._jit import kernel_sources_fingerprint, njit, numba
 from ofdr.risk.checker import MIN_SIGMA
 from ofdr.risk.kernels import (
     M_CERTIFICATE,
@@ -1241,20 +1241,11 @@ _LOCK_SECONDS = 3 * 3600.0
 
 def _marker(kind: str = "LinearEdges") -> Any:
     """Path of the marker that says the loop's compiled code for ``kind`` is in numba's cache."""
-    import hashlib
-    import sys
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256(f"{numba.__version__} {sys.version} {root}".encode())
-    kernels = {p.relative_to(root).as_posix() for p in root.rglob("*.py")
-               if "@njit" in p.read_text(encoding="utf-8")}
-    for rel in sorted(kernels | set(_SOURCES)):
-        st = (root / rel).stat()
-        h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
     dispatcher: Any = run_iterations  # a numba dispatcher (its cache knows where it lives)
     cache = dispatcher._cache
-    return Path(cache.cache_path) / f"ofdr-loop-{kind}-{h.hexdigest()[:20]}.ok"
+    return Path(cache.cache_path) / f"ofdr-loop-{kind}-{kernel_sources_fingerprint(_SOURCES)}.ok"
 
 
 def compile_mode() -> str:

@@ -15,10 +15,12 @@ instead of being ignored.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar, cast
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -116,6 +118,32 @@ def njit(f: F) -> F:
     if HAVE_NUMBA:
         return cast(F, LazyDispatcher(f))
     return f
+
+
+@functools.cache
+def _kernel_files() -> tuple[str, ...]:
+    """Paths (relative to the package) of the source files that define ``@njit`` kernels."""
+    root = Path(__file__).resolve().parents[1]
+    return tuple(sorted(p.relative_to(root).as_posix() for p in root.rglob("*.py")
+                        if "@njit" in p.read_text(encoding="utf-8")))
+
+
+def kernel_sources_fingerprint(extra: tuple[str, ...] = ()) -> str:
+    """A hash of numba's and Python's versions, the package's location and the path, mtime and
+    size of every source file with an ``@njit`` kernel (plus ``extra`` paths, relative to the
+    package): the key of every "compiled and cached" marker. numba's own cache checks only the
+    file of the function it caches, not callees inlined from other files; a marker keyed on all
+    kernel files is rebuilt after any kernel edit."""
+    import hashlib
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    version = _numba().__version__ if HAVE_NUMBA else "none"
+    h = hashlib.sha256(f"{version} {sys.version} {root}".encode())
+    for rel in sorted(set(_kernel_files()) | set(extra)):
+        st = (root / rel).stat()
+        h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
+    return h.hexdigest()[:20]
 
 
 def loaded() -> bool:

@@ -16,7 +16,7 @@ from ofdr.errors import ScenarioError
 from ofdr.problem.model import StateModel
 from ofdr.problem.robots import LINEAR, NonlinearRobot
 from ofdr.problem.scenario import RobotModel, Scenario
-from ofdr.risk._jit import HAVE_NUMBA
+from ofdr.risk._jit import HAVE_NUMBA, kernel_sources_fingerprint
 
 ESTIMATORS = ("ekf", "ukf")
 
@@ -204,17 +204,11 @@ def nonlinear_root_belief(model: StateModel, prior_cov: np.ndarray, root: str,
 
 def _marker() -> Any:
     """The file that says the kernels of this install are in numba's cache."""
-    import hashlib
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[2]
-    h = hashlib.sha256()
-    kernels = ("linalg", "env", "ilqr", "ekf", "ukf", "edges", "flight_kernels", "kernel_model", "propagator")
-    for rel in (*(f"belief/nonlinear/{k}.py" for k in kernels), "problem/robots.py", "risk/_jit.py"):
-        st = (root / rel).stat()
-        h.update(f"{rel} {st.st_mtime_ns} {st.st_size}".encode())
     dispatcher: Any = propagate_edges
-    return Path(dispatcher._cache.cache_path) / f"ofdr-nonlinear-{h.hexdigest()[:20]}.ok"
+    key = kernel_sources_fingerprint(("risk/_jit.py",))
+    return Path(dispatcher._cache.cache_path) / f"ofdr-nonlinear-{key}.ok"
 
 
 def kernels_loaded() -> bool:
