@@ -104,6 +104,7 @@ NONLINEAR_CASES = [
     ("unicycle", 200, dict(mode="dr", risk_bound="face", risk_allocation="per-obstacle", seed=2)),
     ("unicycle", 200, dict(mode="cc", near="knearest", seed=3)),
     ("unicycle", 200, dict(mode="det", metric="euclidean", rewire=False, seed=4)),
+    ("diffdrive", 200, dict(seed=5)),
     ("car", 150, dict(seed=1)),
     ("car", 100, dict(estimator="ukf", walls="risk", seed=2)),
     ("flytrap", 120, dict(mode="dr", risk_bound="face", alpha=0.2)),

@@ -16,7 +16,7 @@ from ofdr.options import PlannerOptions
 from ofdr.planning.planner import Planner
 from ofdr.problem import builtin
 from ofdr.problem.files import dump_scenario_toml, load_scenario_file, scenario_from_dict
-from ofdr.problem.robots import NonlinearRobot, wrap_angle
+from ofdr.problem.robots import NonlinearRobot, nonlinear_robot, wrap_angle
 from ofdr.results.schema import dumps_strict, plan_from_document
 
 filterpy = pytest.importorskip("filterpy.kalman")
@@ -49,7 +49,7 @@ def uni_plan():
 
 
 # ----------------------------------------------------------------------------- models
-@pytest.mark.parametrize("name", ["unicycle", "car", "flytrap"])
+@pytest.mark.parametrize("name", ["unicycle", "diffdrive", "car", "flytrap"])
 def test_jacobians_match_finite_differences(name):
     r = builtin.get(name).robot
     assert isinstance(r, NonlinearRobot)
@@ -95,7 +95,7 @@ def _edge(scn, target, estimator="ekf"):
     return prop, e, U
 
 
-@pytest.mark.parametrize("name", ["unicycle", "car"])
+@pytest.mark.parametrize("name", ["unicycle", "diffdrive", "car"])
 def test_planning_ekf_equals_filterpy_extended_kalman_filter(name):
     scn = builtin.get(name)
     prop, e, U = _edge(scn, scn.start_position + np.array([0.25, 0.15]))
@@ -137,7 +137,7 @@ def _residual_fn(ang):
     return res
 
 
-@pytest.mark.parametrize("name", ["unicycle", "car"])
+@pytest.mark.parametrize("name", ["unicycle", "diffdrive", "car"])
 def test_planning_ukf_equals_filterpy_unscented_kalman_filter(name):
     scn = builtin.get(name)
     prop, e, U = _edge(scn, scn.start_position + np.array([0.25, 0.15]), "ukf")
@@ -385,7 +385,7 @@ def test_small_noise_monte_carlo_converges_to_the_planned_moments(uni_plan):
 
 
 # ----------------------------------------------------------------------------- scenario files and errors
-@pytest.mark.parametrize("name", ["unicycle", "car", "flytrap"])
+@pytest.mark.parametrize("name", ["unicycle", "diffdrive", "car", "flytrap"])
 def test_nonlinear_scenarios_round_trip_through_toml(tmp_path, name):
     scn = builtin.get(name)
     f = tmp_path / f"{name}.toml"
@@ -529,7 +529,7 @@ def test_parameters_of_the_other_model_are_refused():
     with pytest.raises(ScenarioError, match=r"robot\.v_max: not a parameter of a bicycle"):
         scenario_from_dict(d)
     with pytest.raises(ScenarioError, match=r"robot\.wheelbase: not a parameter of a unicycle"):
-        NonlinearRobot(model="unicycle", G=np.eye(3), W=np.eye(3), V=np.eye(2), wheelbase=0.5)
+        nonlinear_robot("unicycle", G=np.eye(3), W=np.eye(3), V=np.eye(2), wheelbase=0.5)
     d = _toml_dict("unicycle")
     d["robot"]["v_max"] = "none"  # no limit, as "inf"
     assert np.isinf(scenario_from_dict(d).robot.v_max)

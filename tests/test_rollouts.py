@@ -64,7 +64,7 @@ def _case(name: str, estimated: bool, ukf: bool, R: int = 40, N: int = 25, seed:
 
 @pytest.mark.parametrize("name,estimated,ukf", [
     ("unicycle", False, False), ("unicycle", False, True), ("car", False, False), ("car", False, True),
-    ("unicycle", True, False), ("car", True, True),
+    ("unicycle", True, False), ("car", True, True), ("diffdrive", False, False),
 ])
 def test_compiled_rollouts_equal_the_flight_pieces(name, estimated, ukf):
     from ofdr.montecarlo import rollouts

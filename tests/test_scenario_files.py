@@ -15,8 +15,8 @@ from ofdr.problem.files import dump_scenario_toml, load_scenario_file
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.scenario import Obstacle
 
-BUILTIN = ["paper", "paper-code", "paper-uncertain", "crossing", "unicycle", "car", "flytrap", "office",
-           "office-unicycle"]
+BUILTIN = ["paper", "paper-code", "paper-uncertain", "crossing", "unicycle", "diffdrive", "car", "flytrap",
+           "office", "office-unicycle"]
 NUMBER = re.compile(r"(?<![\w.\"])-?\d+\.\d+(?:e[-+]?\d+)?|(?<![\w.\"])-?\d+e[-+]?\d+")
 
 

@@ -178,20 +178,20 @@ class Hardware:
 def scenario(name: str) -> Scenario:
     """A scenario by name: a built-in one, or ``unicycle-heading``.
 
-    ``unicycle-heading`` is ``unicycle`` with a heading sensor as well (``NonlinearRobot(...,
+    ``unicycle-heading`` is ``unicycle`` with a heading sensor as well (``Unicycle(...,
     heading=True)``; heading noise std 0.02 rad, an IMU's yaw): the EKF then observes the heading
     directly instead of only through the motion of the position.
     """
     import ofdr
-    from ofdr.problem.robots import NonlinearRobot
+    from ofdr.problem.robots import Unicycle
 
     if name != "unicycle-heading":
         return ofdr.scenarios.get(name)
     base = ofdr.scenarios.unicycle()
     r = base.robot
-    assert isinstance(r, NonlinearRobot)
+    assert isinstance(r, Unicycle)
     V = np.diag([r.V[0, 0], r.V[1, 1], 0.02**2])
-    robot = NonlinearRobot(model="unicycle", dt=r.dt, v_max=r.v_max, omega_max=r.omega_max, G=r.G, W=r.W,
+    robot = Unicycle(dt=r.dt, v_max=r.v_max, omega_max=r.omega_max, G=r.G, W=r.W,
                            V=V, position=True, heading=True)
     return base.replace(name="unicycle-heading",
                         description="unicycle with a heading sensor (std 0.02 rad) as well as position",

@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from ofdr.errors import OfdrError, OptionError, OutputError, ResultFileError, ScenarioError
     from ofdr.options import PlannerOptions
     from ofdr.problem import builtin as scenarios
+    from ofdr.problem.robots import Bicycle, DiffDrive, Robot, Unicycle
     from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
     from ofdr.results.result import PathData, PlanResult
 
@@ -29,6 +30,10 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "PathData": ("ofdr.results.result", "PathData"),
     "Scenario": ("ofdr.problem.scenario", "Scenario"),
     "RobotModel": ("ofdr.problem.scenario", "RobotModel"),
+    "Robot": ("ofdr.problem.robots", "Robot"),
+    "Unicycle": ("ofdr.problem.robots", "Unicycle"),
+    "Bicycle": ("ofdr.problem.robots", "Bicycle"),
+    "DiffDrive": ("ofdr.problem.robots", "DiffDrive"),
     "LQRWeights": ("ofdr.problem.scenario", "LQRWeights"),
     "Controller": ("ofdr.controller", "Controller"),
     "ControllerError": ("ofdr.controller", "ControllerError"),
@@ -45,6 +50,7 @@ _LAZY: dict[str, tuple[str, str | None]] = {
 
 __all__ = [
     "__version__", "plan", "PlannerOptions", "PlanResult", "PathData", "Scenario", "RobotModel",
+    "Robot", "Unicycle", "Bicycle", "DiffDrive",
     "LQRWeights", "Controller", "ControllerError", "Obstacle", "scenarios", "OfdrError", "OptionError",
     "ScenarioError",
     "ResultFileError", "OutputError", "sweep", "run",

@@ -207,9 +207,9 @@ def plan_legend_handles(result: PlanResult, ellipses: bool = True) -> list[Any]:
                             label="1-σ position ellipse at node ends"))
     if result.path is not None:
         h.append(Line2D([], [], color="tab:orange", lw=2.2, label="best path"))
-        if result.model.robot is not None:
+        if result.model.heading_index is not None:
             h.append(Line2D([], [], marker=r"$\rightarrow$", ms=9, color="k", ls="none", label="heading"))
-    lm = result.model.robot.landmarks if result.model.robot is not None else np.zeros((0, 2))
+    lm = result.model.landmarks
     if lm.shape[0]:
         h.append(Line2D([], [], marker="*", color="tab:purple", ms=11, mec="k", mew=0.5, ls="none",
                         label="landmark"))
@@ -257,18 +257,18 @@ def draw_plan(ax: Axes, result: PlanResult, title: str | None = None,
                 offset_transform=ax.transData, facecolors="none", edgecolors="tab:red",
                 linewidths=0.4, alpha=0.6,
             ))
-    lm = result.model.robot.landmarks if result.model.robot is not None else np.zeros((0, 2))
+    lm = result.model.landmarks
     if lm.shape[0]:  # range-bearing landmarks of a nonlinear robot
         ax.plot(lm[:, 0], lm[:, 1], "*", color="tab:purple", ms=11, mec="k", mew=0.5, zorder=5,
                 label="landmark", gid="landmarks")
     if result.path is not None:
         p = result.path.mean[:, pos]
         ax.plot(p[:, 0], p[:, 1], color="tab:orange", lw=2.2, label="best path", gid="path")
-        robot = result.model.robot
-        if robot is not None:  # a nonlinear robot: its heading along the path, every edge end
+        heading = result.model.heading_index
+        if heading is not None:  # a robot with a heading: drawn along the path, every edge end
             T = max(result.horizon, 1)
             idx = np.arange(0, result.path.steps + 1, T)
-            th = result.path.mean[idx, robot.heading_index]
+            th = result.path.mean[idx, heading]
             size = 0.025 * float(np.ptp(ws.vertices, axis=0).max())
             ax.quiver(p[idx, 0], p[idx, 1], np.cos(th), np.sin(th), angles="xy", scale_units="xy",
                       scale=1.0 / size, width=0.004, color="k", zorder=4, gid="heading",

@@ -249,9 +249,10 @@ class LinearPropagator:
     def __init__(self, scenario: Scenario, model: StateModel | None = None) -> None:
         self.model = model = model if model is not None else StateModel.from_scenario(scenario)
         c, r = scenario.controller, scenario.robot
-        if not isinstance(r, RobotModel):
+        if not isinstance(r, RobotModel):  # a type check for the reader (and mypy), not a dispatch
             raise ScenarioError(f"robot: a {r.model} is not linear; its beliefs are "
-                                "ofdr.belief.nonlinear.NonlinearPropagator's")
+                                "ofdr.belief.nonlinear.NonlinearPropagator's (ofdr.belief.factory."
+                                "propagator_for picks the right one)")
         self.horizon = T = c.horizon
         self.gains = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, T)
         self.Kz, self.Fp = embed_gains(model, self.gains)

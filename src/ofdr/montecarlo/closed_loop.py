@@ -27,6 +27,7 @@ from ofdr.montecarlo.flight import (
     OnlineNonlinearFilter,
     SaturatedPolicy,
     ScheduledGainFilter,
+    dynamics_for,
 )
 from ofdr.montecarlo.inside import InsideTest
 from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
@@ -85,8 +86,7 @@ class ClosedLoop:
                                   np.array([zi is None for zi in geo.obstacle_z_index], dtype=bool))
         self._pos = list(plan.position_index)
         # The true dynamics, sensors and filter: the one implementation ofdr run flies too.
-        self.dynamics: LinearDynamics | NonlinearDynamics = (
-            LinearDynamics(geo) if geo.robot is None else NonlinearDynamics(geo))
+        self.dynamics: LinearDynamics | NonlinearDynamics = dynamics_for(geo)
         # With walls = "risk" leaving the room is inside the union (a violation).
         self.walls_risk = walls_are_risk(plan)
         self._substeps: dict[int, list[tuple[np.ndarray, np.ndarray]] | np.ndarray] = {}

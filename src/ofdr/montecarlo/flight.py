@@ -252,6 +252,12 @@ class NonlinearDynamics(_NoiseEntry):
         return cast(np.ndarray, out.T + self.HFv @ v)
 
 
+def dynamics_for(model: StateModel) -> LinearDynamics | NonlinearDynamics:
+    """The true dynamics and sensors of a plan's model: linear matrices, or the nonlinear model's
+    compiled kernels (the one choice of the two; ``ofdr validate`` and ``ofdr run`` both ask here)."""
+    return LinearDynamics(model) if model.robot is None else NonlinearDynamics(model)
+
+
 @dataclass(frozen=True, eq=False)
 class SaturatedPolicy:
     """``u_t = sat(ū_t + K_t (ẑ_t − z̄_t))``, the policy a nonlinear plan exports (heading

@@ -20,7 +20,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from ofdr.belief.linear import LinearPropagator
+from ofdr.belief.factory import propagator_for
 from ofdr.belief.propagator import BeliefPropagator, EdgeBeliefs
 from ofdr.options import PlannerOptions
 from ofdr.planning import diagnosis
@@ -82,19 +82,8 @@ Callback = Callable[[int, "Planner"], bool | None]
 
 
 def default_propagator(scenario: Scenario, options: PlannerOptions) -> BeliefPropagator:
-    """The scenario's belief model: linear (Kalman filter + LQR), or for a unicycle / bicycle the
-    EKF/UKF about iLQR nominals (:mod:`ofdr.belief.nonlinear`)."""
-    from ofdr.problem.robots import NonlinearRobot
-
-    if isinstance(scenario.robot, NonlinearRobot):
-        from ofdr.belief.nonlinear import NonlinearPropagator
-        from ofdr.errors import OptionError
-
-        if options.edge_cost == "lqg":
-            raise OptionError("edge_cost: 'lqg' is for linear robots (its covariance part is cached per "
-                              "depth); use edge_cost 'length' with a nonlinear robot")
-        return NonlinearPropagator(scenario, estimator=options.estimator)
-    return LinearPropagator(scenario)
+    """The scenario's belief model for these options (:func:`ofdr.belief.factory.propagator_for`)."""
+    return propagator_for(scenario, estimator=options.estimator, edge_cost=options.edge_cost)
 
 
 class Planner:

@@ -1,5 +1,6 @@
 """Built-in scenarios: the paper's experiment, the authors' published-code reading of it, moving
-and uncertain obstacles, and nonlinear robots (unicycle, car, the authors' follow-up map)."""
+and uncertain obstacles, and nonlinear robots (unicycle, differential drive, car, the authors'
+follow-up map)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 
 from ofdr.errors import ScenarioError
 from ofdr.problem.geometry import ConvexPolygon
-from ofdr.problem.robots import NonlinearRobot
+from ofdr.problem.robots import Bicycle, DiffDrive, Unicycle
 from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
 
 #: The paper's obstacles, ``(x_left, y_bottom, width, height)`` (docs/design.md §6).
@@ -46,6 +47,16 @@ def double_integrator(dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
+def _paper_robot() -> RobotModel:
+    """The paper's double integrator, ``G = B``, ``W = 0.1 [[2, 1], [1, 2]]``, ``V = 1e-3 I``."""
+    dt = 0.1
+    A, B = double_integrator(dt)
+    return RobotModel(
+        A=A, B=B, G=B, C=np.hstack([np.eye(2), np.zeros((2, 2))]), H=np.eye(2),
+        W=0.1 * np.array([[2.0, 1.0], [1.0, 2.0]]), V=1e-3 * np.eye(2), dt=dt,
+    )
+
+
 def paper() -> Scenario:
     """The experiment of Renganathan, Shames & Summers (IFAC 2020), read as docs/design.md §2/§6 says.
 
@@ -53,12 +64,7 @@ def paper() -> Scenario:
     ``0.1 I`` conditioned on the first position measurement, ``T = 5``,
     ``Q = QT = diag(40, 40, 2, 2)``, ``R = 0.02 I``.
     """
-    dt = 0.1
-    A, B = double_integrator(dt)
-    robot = RobotModel(
-        A=A, B=B, G=B, C=np.hstack([np.eye(2), np.zeros((2, 2))]), H=np.eye(2),
-        W=0.1 * np.array([[2.0, 1.0], [1.0, 2.0]]), V=1e-3 * np.eye(2), dt=dt,
-    )
+    robot = _paper_robot()
     Q = np.diag([40.0, 40.0, 2.0, 2.0])
     return Scenario(
         name="paper",
@@ -84,8 +90,7 @@ def paper_code() -> Scenario:
     ``QT = diag(100, 100, 2, 2)`` and risk ``α`` given to every obstacle (``per-obstacle``).
     """
     base = paper()
-    r = base.robot
-    assert isinstance(r, RobotModel)
+    r = _paper_robot()
     W4 = np.zeros((4, 4))
     W4[2:, 2:] = 0.1 * np.array([[2.0, 1.0], [1.0, 2.0]])
     robot = RobotModel(A=r.A, B=r.B, G=np.eye(4), C=r.C, H=r.H, W=W4, V=r.V, dt=r.dt)
@@ -157,8 +162,8 @@ def unicycle() -> Scenario:
     ``Q = Q_T = diag(40, 40, 0)``, ``R = diag(0.2, 0.05)``.
     """
     base = paper()
-    robot = NonlinearRobot(
-        model="unicycle", dt=0.1, v_max=0.6, omega_max=2.0, G=np.eye(3),
+    robot = Unicycle(
+        dt=0.1, v_max=0.6, omega_max=2.0, G=np.eye(3),
         W=np.diag([0.003**2, 0.003**2, 0.01**2]), V=1e-3 * np.eye(2), position=True,
     )
     Q = np.diag([40.0, 40.0, 0.0])
@@ -168,6 +173,29 @@ def unicycle() -> Scenario:
         robot=robot, controller=LQRWeights(6, Q, np.diag([0.2, 0.05]), Q),
         start_mean=np.zeros(3), start_cov=np.diag([0.1, 0.1, 0.01]),
         planner={"metric": "euclidean", "gamma": 1.5},
+    )
+
+
+def diffdrive() -> Scenario:
+    """The ``unicycle`` scenario flown by a differential-drive robot commanding its wheel speeds.
+
+    Wheel radius 0.05 m, track 0.25 m, ``|ω_l|, |ω_r| <= 12`` rad/s (at most 0.6 m/s straight,
+    4.8 rad/s turning in place), the unicycle's noise, sensor, prior, map and ``Q``; the input
+    weight is the unicycle's ``R = diag(0.2, 0.05)`` on ``(v, ω)`` written in wheel speeds,
+    ``Jᵀ R J`` with ``(v, ω) = J (ω_l, ω_r)``.
+    """
+    uni = unicycle()
+    robot = DiffDrive(
+        dt=0.1, wheel_radius=0.05, track=0.25, wheel_speed_max=12.0, G=np.eye(3),
+        W=np.diag([0.003**2, 0.003**2, 0.01**2]), V=1e-3 * np.eye(2), position=True,
+    )
+    J = np.array([[0.025, 0.025], [-0.2, 0.2]])  # (v, ω) per wheel speed: r / 2, r / b
+    c = uni.controller
+    return uni.replace(
+        name="diffdrive",
+        description="The paper's map with a differential-drive robot (wheel speeds <= 12 rad/s) sensing "
+        "its position",
+        robot=robot, controller=LQRWeights(c.horizon, c.Q, _decimal(J.T @ np.diag([0.2, 0.05]) @ J), c.QT),
     )
 
 
@@ -184,8 +212,8 @@ def car() -> Scenario:
     position. The room is 4 m x 3 m; a wall from the left edge to x = 3 m separates the start
     (lower left, heading east) from the goal (upper left).
     """
-    robot = NonlinearRobot(
-        model="bicycle", dt=0.1, wheelbase=0.3, a_max=1.0, delta_max=0.6, G=np.eye(4),
+    robot = Bicycle(
+        dt=0.1, wheelbase=0.3, a_max=1.0, delta_max=0.6, G=np.eye(4),
         W=_decimal(np.diag([0.002**2, 0.002**2, 0.005**2, 0.02**2])),
         V=_decimal(np.diag([0.05**2, 0.03**2] * len(CAR_LANDMARKS))), position=False,
         landmarks=np.array(CAR_LANDMARKS),
@@ -243,8 +271,8 @@ def flytrap() -> Scenario:
     (issue 20; ``benchmarks/nonlinear_checks.py --flytrap-moments``).
     """
     r = FLYTRAP_ROBOT_RADIUS
-    robot = NonlinearRobot(
-        model="unicycle", dt=0.2, v_max=0.5, omega_max=np.pi, G=np.eye(3), W=1e-3 * np.eye(3),
+    robot = Unicycle(
+        dt=0.2, v_max=0.5, omega_max=np.pi, G=np.eye(3), W=1e-3 * np.eye(3),
         V=1e-3 * np.eye(3), position=True, heading=True,
     )
     Q = np.diag([10.0, 10.0, FLYTRAP_HEADING_WEIGHT])
@@ -310,7 +338,7 @@ def office_unicycle() -> Scenario:
 
 BUILTIN: dict[str, Callable[[], Scenario]] = {
     "paper": paper, "paper-code": paper_code, "paper-uncertain": paper_uncertain,
-    "crossing": crossing, "unicycle": unicycle, "car": car, "flytrap": flytrap,
+    "crossing": crossing, "unicycle": unicycle, "diffdrive": diffdrive, "car": car, "flytrap": flytrap,
     "office": office, "office-unicycle": office_unicycle,
 }
 

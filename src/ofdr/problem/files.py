@@ -21,7 +21,7 @@ from ofdr.errors import ScenarioError
 from ofdr.problem.checks import check_coordinates, read_text_file
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.mapinfo import MapInfo, map_pieces, piece_obstacles
-from ofdr.problem.robots import NonlinearRobot, nonlinear_robot_from_dict
+from ofdr.problem.robots import MODELS, Robot, model_class, nonlinear_robot_from_dict
 from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
 
 Matrix = list[list[float]]
@@ -34,18 +34,16 @@ class _Strict(BaseModel):
 class _Robot(_Strict):
     """``model = "linear"`` (A, B given) or a nonlinear model (:mod:`ofdr.problem.robots`)."""
 
-    model: Literal["linear", "unicycle", "bicycle"] = "linear"
+    # A nonlinear model's own keys are extra keys here: each model checks its own (with their own
+    # messages) in ofdr.problem.robots, and a linear robot refuses them in _robot.
+    model_config = ConfigDict(extra="allow", strict=True)
+
+    model: str = "linear"
     dt: float = 0.1
     position_index: list[int] | None = None
     A: Matrix | None = None
     B: Matrix | None = None
     G: Matrix
-    # Nonlinear robots' parameters: checked (with their own messages) by ofdr.problem.robots.
-    wheelbase: Any = None
-    v_max: Any = None
-    omega_max: Any = None
-    a_max: Any = None
-    delta_max: Any = None
 
 
 class _Sensor(_Strict):
@@ -239,19 +237,26 @@ def _position_index(value: list[int]) -> tuple[int, int]:
 
 
 _LINEAR_ONLY = (("robot", "A"), ("robot", "B"), ("robot", "position_index"), ("sensor", "C"))
-_NONLINEAR_ONLY = (("robot", "wheelbase"), ("robot", "v_max"), ("robot", "omega_max"), ("robot", "a_max"),
-                   ("robot", "delta_max"), ("sensor", "position"), ("sensor", "heading"),
-                   ("sensor", "landmarks"))
+_NONLINEAR_SENSOR = (("sensor", "position"), ("sensor", "heading"), ("sensor", "landmarks"))
 
 
-def _robot(s: _Scenario) -> RobotModel | NonlinearRobot:
-    """The robot of a schema-checked scenario: linear (A, B, C, H) or a nonlinear model."""
+def _robot(s: _Scenario) -> Robot:
+    """The robot of a schema-checked scenario: linear (A, B, C, H) or a registered nonlinear model."""
     tables = {"robot": s.robot, "sensor": s.sensor}
+    params = dict(s.robot.model_extra or {})
     if s.robot.model == "linear":
-        for t, k in _NONLINEAR_ONLY:
+        models = ", ".join(f'"{m}"' for m in MODELS)
+        for key in params:
+            owner = [m for m, cls in MODELS.items() if key in cls.parameters]
+            if owner:
+                raise ScenarioError(f"robot.{key}: only for a nonlinear robot (a {owner[0]}'s); set "
+                                    f"robot.model = {models} (or remove the key)")
+            raise ScenarioError(f"robot.{key}: unknown key (check its spelling against the keys in "
+                                "docs/scenarios.md)")
+        for t, k in _NONLINEAR_SENSOR:
             if getattr(tables[t], k) is not None:
-                raise ScenarioError(f"{t}.{k}: only for a nonlinear robot; set robot.model = \"unicycle\" "
-                                    "or \"bicycle\" (or remove the key)")
+                raise ScenarioError(f"{t}.{k}: only for a nonlinear robot; set robot.model = {models} "
+                                    "(or remove the key)")
         for t, k in (("robot", "A"), ("robot", "B"), ("sensor", "C"), ("sensor", "H")):
             if getattr(tables[t], k) is None:
                 raise ScenarioError(f"{t}.{k}: required key is missing (a linear robot needs robot.A, "
@@ -263,6 +268,7 @@ def _robot(s: _Scenario) -> RobotModel | NonlinearRobot:
             V=_array("noise.V", s.noise.V), dt=s.robot.dt,
             position_index=_position_index(s.robot.position_index or [0, 1]),
         )
+    model_class(s.robot.model)  # the model's name first, before its keys
     for t, k in _LINEAR_ONLY:
         if getattr(tables[t], k) is not None:
             raise ScenarioError(f"{t}.{k}: a {s.robot.model} robot has no {k} (its model gives the dynamics "

@@ -71,8 +71,18 @@ class StateModel:
 
     @property
     def kind(self) -> str:
-        """``"linear"``, ``"unicycle"`` or ``"bicycle"``."""
+        """The robot's model name: ``"linear"`` or a nonlinear model's (``"unicycle"``, ...)."""
         return "linear" if self.robot is None else self.robot.model
+
+    @property
+    def landmarks(self) -> np.ndarray:
+        """The positions the robot measures range and bearing to, shape (k, 2) (none: (0, 2))."""
+        return self.robot.landmarks if self.robot is not None else np.zeros((0, 2))
+
+    @property
+    def heading_index(self) -> int | None:
+        """The state index of the robot's heading (None: its state has no heading)."""
+        return self.robot.heading_index if self.robot is not None else None
 
     @property
     def nz(self) -> int:
@@ -95,12 +105,8 @@ class StateModel:
         """Stack the robot and every estimated obstacle into ``Z`` (robot first)."""
         r = scenario.robot
         dt = r.dt
-        nonlinear = r if isinstance(r, NonlinearRobot) else None
-        if isinstance(r, NonlinearRobot):
-            rA, rB = r.jacobians(scenario.start_mean, np.zeros(r.m))
-            rC = r.measure_jacobian(scenario.start_mean)
-        else:
-            rA, rB, rC = r.A, r.B, r.C
+        nonlinear = r.nonlinear
+        rA, rB, rC = r.linearised(scenario.start_mean)
         assert r.H is not None
         blocks_A, blocks_G, blocks_W = [rA], [r.G], [r.W]
         means, covs = [scenario.start_mean], [scenario.start_cov]

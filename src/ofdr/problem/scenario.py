@@ -29,149 +29,18 @@ from ofdr.problem.checks import (
     COV_RTOL,
     MAX_MAGNITUDE,
     MEMORY_LIMIT_BYTES,
-    MIN_DT,
     as_int,
-    as_matrix,
-    as_real,
     as_vector,
     check_covariance,
-    check_index,
     planner_reserve_bytes,
-    shape2,
-    shape_text,
-    uncontrollable_position,
-    unobservable_position,
 )
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.mapinfo import PIECE_PREFIX, MapInfo
-from ofdr.problem.robots import NonlinearRobot
+from ofdr.problem.robots import Robot, RobotModel
+
+__all__ = ["LQRWeights", "Obstacle", "RobotModel", "Scenario"]
 
 ROOT_BELIEFS = ("measured", "prior", "stationary")
-
-
-def _blame_dimensions(robot: Any) -> None:
-    """Name the matrix whose size disagrees with the others (not the next one checked).
-
-    The state dimension is voted by ``robot.B``, ``robot.G`` (rows) and ``sensor.C`` (columns):
-    when they agree and ``robot.A`` does not, ``robot.A`` is wrong. A noise covariance that is
-    square gives the column count of its matrix (``noise.W`` of ``robot.G``, ``noise.V`` of
-    ``sensor.H``): when that matrix has another one, that matrix is blamed.
-    """
-    sA, sB, sG, sC, sH, sW, sV = (shape2(getattr(robot, k)) for k in "ABGCHWV")
-    votes = {"robot.B": None if sB is None else sB[0], "robot.G": None if sG is None else sG[0],
-             "sensor.C": None if sC is None else sC[1]}
-    given = {k: v for k, v in votes.items() if v is not None}
-    agreed = set(given.values())
-    if len(given) >= 2 and len(agreed) == 1:
-        j = agreed.pop()
-        if sA != (j, j):
-            names = ", ".join(given)
-            raise ScenarioError(
-                f"robot.A: expected shape {j} x {j} ({names} describe {j} states), got "
-                f"{shape_text(robot.A)}; fix robot.A (one row and column per state)")
-    # The usual forms: noise entering through the inputs (G has B's columns), one noise per output
-    # (H square). A matrix of its usual form is taken as right and its covariance blamed.
-    usual = {"robot.G": sB is not None and sG is not None and sG[1] == sB[1],
-             "sensor.H": sH is not None and sH[0] == sH[1]}
-    for mat, cov, name, label in ((sG, sW, "robot.G", "noise.W"), (sH, sV, "sensor.H", "noise.V")):
-        if mat is None or cov is None or (cov[0] == cov[1] == mat[1]):
-            continue
-        rows = sA[0] if name == "robot.G" and sA is not None else sC[0] if name == "sensor.H" and sC else None
-        if rows is not None and mat[0] != rows:
-            continue  # its rows are wrong too: the checks below name it
-        what = "process" if label == "noise.W" else "measurement"
-        if usual[name] or cov[0] != cov[1]:
-            raise ScenarioError(
-                f"{label}: expected shape {mat[1]} x {mat[1]} (one row and column per {what} noise: {name} "
-                f"is {mat[0]} x {mat[1]}), got {cov[0]} x {cov[1]}; fix {label} (or {name})")
-        raise ScenarioError(
-            f"{name}: expected {cov[0]} column{'s' if cov[0] > 1 else ''} (one per {what} noise: {label} "
-            f"is {cov[0]} x {cov[1]}), got {mat[0]} x {mat[1]}; fix {name} (or {label})")
-
-
-@dataclass(frozen=True, eq=False)
-class RobotModel:
-    """Linear stochastic robot ``x+ = A x + B u + G w``, ``y = C x + H v``.
-
-    Attributes
-    ----------
-    A : numpy.ndarray, shape (n, n)
-    B : numpy.ndarray, shape (n, m)
-    G : numpy.ndarray, shape (n, q)
-    C : numpy.ndarray, shape (p, n)
-    H : numpy.ndarray, shape (p, r)
-    W : numpy.ndarray, shape (q, q)
-        Covariance of the process noise ``w`` (zero mean).
-    V : numpy.ndarray, shape (r, r)
-        Covariance of the measurement noise ``v`` (zero mean).
-    dt : float
-        Time step in seconds (used for reporting only).
-    position_index : tuple of int
-        The two state indices holding the planar position.
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    G: np.ndarray
-    C: np.ndarray
-    H: np.ndarray
-    W: np.ndarray
-    V: np.ndarray
-    dt: float = 0.1
-    position_index: tuple[int, int] = (0, 1)
-
-    def __post_init__(self) -> None:
-        _blame_dimensions(self)
-        A = as_matrix("robot.A", self.A, (None, None))
-        n = A.shape[0]
-        if A.shape[1] != n:
-            raise ScenarioError(f"robot.A: must be square (n x n, n the number of states), got "
-                                f"{A.shape[0]} x {A.shape[1]}; fix robot.A")
-        a_is = f"robot.A is {n} x {n}"
-        B = as_matrix("robot.B", self.B, (n, None), why=f"one row per state: {a_is}")
-        G = as_matrix("robot.G", self.G, (n, None), why=f"one row per state: {a_is}")
-        C = as_matrix("sensor.C", self.C, (None, n), why=f"one column per state: {a_is}")
-        p = C.shape[0]
-        H = as_matrix("sensor.H", self.H, (p, None), why=f"one row per output: sensor.C has {p} rows")
-        W = check_covariance("noise.W", self.W, G.shape[1],
-                             why=f"one row and column per column of robot.G, which is {n} x {G.shape[1]}")
-        V = check_covariance("noise.V", self.V, H.shape[1],
-                             why=f"one row and column per column of sensor.H, which is {p} x {H.shape[1]}")
-        HVH = H @ V @ H.T
-        if C.shape[0] and np.min(np.linalg.eigvalsh(HVH)) <= 1e-12 * max(np.abs(HVH).max(), 1e-300):
-            raise ScenarioError(
-                "noise.V / sensor.H: the measurement noise covariance H V H^T is singular; every "
-                "measured output needs some noise (give V positive variances)"
-            )
-        dt = as_real("robot.dt", self.dt)
-        if not (np.isfinite(dt) and 0 < dt <= MAX_MAGNITUDE):
-            raise ScenarioError(f"robot.dt: must be a positive number of seconds, got {self.dt}")
-        if dt < MIN_DT:
-            raise ScenarioError(f"robot.dt: {self.dt:g} s is below {MIN_DT:g} s (a microsecond), not a "
-                                "time step a robot is controlled at; give dt in seconds (e.g. 0.1)")
-        pos = check_index("robot.position_index", self.position_index, n)
-        if len(pos) != 2:
-            raise ScenarioError("robot.position_index: must name exactly two state indices (x, y)")
-        deficit = uncontrollable_position(A, B, pos)
-        if deficit:
-            what = ("B is zero" if not np.any(B)
-                    else f"{deficit} of the 2 position directions cannot be reached")
-            raise ScenarioError(
-                f"robot.B: (A, B) cannot steer the position (states {pos[0]}, {pos[1]}): the position rows "
-                f"of [B, AB, ..., A^{n - 1}B] have rank {2 - deficit} < 2 ({what}); every planar "
-                "direction needs an input that moves it"
-            )
-        for k, v in dict(A=A, B=B, G=G, C=C, H=H, W=W, V=V, position_index=pos).items():
-            object.__setattr__(self, k, v)
-        object.__setattr__(self, "dt", dt)
-
-    @property
-    def n(self) -> int:
-        return int(self.A.shape[0])
-
-    @property
-    def m(self) -> int:
-        return int(self.B.shape[1])
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,7 +62,7 @@ class LQRWeights:
     R: np.ndarray
     QT: np.ndarray
 
-    def check(self, robot: RobotModel | NonlinearRobot) -> LQRWeights:
+    def check(self, robot: Robot) -> LQRWeights:
         horizon = as_int("controller.horizon", self.horizon)
         if horizon < 1:
             raise ScenarioError(f"controller.horizon: must be an integer >= 1, got {self.horizon}")
@@ -358,8 +227,9 @@ class Scenario:
     Attributes
     ----------
     name : str
-    robot : RobotModel or NonlinearRobot
-        A linear robot, or a unicycle / kinematic bicycle (:mod:`ofdr.problem.robots`).
+    robot : Robot
+        A linear robot, or a nonlinear model (unicycle, kinematic bicycle, differential drive:
+        :mod:`ofdr.problem.robots`).
     controller : LQRWeights
     start_mean : numpy.ndarray, shape (n,)
         Mean of the robot's initial state (prior).
@@ -392,7 +262,7 @@ class Scenario:
     """
 
     name: str
-    robot: RobotModel | NonlinearRobot
+    robot: Robot
     controller: LQRWeights
     start_mean: np.ndarray
     start_cov: np.ndarray
@@ -411,9 +281,9 @@ class Scenario:
                                 f"got {self.name!r}")
         if not isinstance(self.description, str):
             raise ScenarioError(f"description: expected a string, got {self.description!r}")
-        if not isinstance(self.robot, RobotModel | NonlinearRobot):
-            raise ScenarioError(f"robot: expected a RobotModel or a NonlinearRobot, "
-                                f"got {type(self.robot).__name__}")
+        if not isinstance(self.robot, Robot):
+            raise ScenarioError(f"robot: expected a robot (a RobotModel, or a nonlinear model such as "
+                                f"ofdr.problem.robots.Unicycle), got {type(self.robot).__name__}")
         for key, cls in (("controller", LQRWeights), ("workspace", ConvexPolygon), ("goal", ConvexPolygon)):
             if not isinstance(getattr(self, key), cls):
                 got = type(getattr(self, key)).__name__
@@ -592,24 +462,9 @@ class Scenario:
         """
         if any(ob.kind == "estimated" and ob.sensor == "relative" for ob in self.obstacles):
             return
-        r = self.robot
-        if isinstance(r, NonlinearRobot):
-            if not r.position and r.landmarks.shape[0] < 2:
-                warnings.warn(
-                    "sensor: the robot measures neither its position nor two or more landmarks, so its "
-                    "position uncertainty only grows and cc/dr plans will stall after a few edges; set "
-                    "sensor.position = true or give landmarks", ScenarioWarning, stacklevel=4)
-            return
-        missing = unobservable_position(r.A, r.C, r.position_index)
-        if missing:
-            what = "the robot has no sensor rows" if r.C.shape[0] == 0 else (
-                f"{missing} of the 2 position coordinates cannot be inferred from y = C x + H v")
-            warnings.warn(
-                f"sensor.C: (A, C) cannot locate the position (states {r.position_index[0]}, "
-                f"{r.position_index[1]}): {what}, so its uncertainty only grows and cc/dr plans will "
-                "stall after a few edges; measure the position, or an obstacle relative to the robot",
-                ScenarioWarning, stacklevel=4,
-            )
+        text = self.robot.observability_warning()
+        if text is not None:
+            warnings.warn(text, ScenarioWarning, stacklevel=4)
 
     def prior_blocks(self) -> list[tuple[str, slice, np.ndarray]]:
         """The diagonal blocks of the joint prior: ``(key, its slice of Z, its covariance)`` for
@@ -640,8 +495,7 @@ class Scenario:
 
     def _check_memory(self) -> None:
         nz = self.robot.n + sum(ob.state_dim for ob in self.obstacles)
-        p_robot = self.robot.p if isinstance(self.robot, NonlinearRobot) else self.robot.C.shape[0]
-        p = p_robot + sum(2 for ob in self.obstacles
+        p = self.robot.p + sum(2 for ob in self.obstacles
                                         if ob.kind == "estimated" and ob.sensor != "none")
         faces = max((ob.shape.n_faces for ob in self.obstacles), default=0)
         T = self.controller.horizon
@@ -655,30 +509,8 @@ class Scenario:
             )
 
     def _check_gains(self) -> None:
-        """The LQR recursion of the steering law must give finite gains."""
-        from ofdr.belief.lqr import lqr_tracking
-
-        r, c = self.robot, self.controller
-        if isinstance(r, NonlinearRobot):
-            if self.root == "stationary" and r.model == "bicycle" and self.start_mean[3] != 0.0:
-                raise ScenarioError("root: 'stationary' means the robot waited at rest, but start.mean "
-                                    f"has speed {self.start_mean[3]:g}; start at rest or use "
-                                    "root = \"measured\"")
-            return
-        try:
-            with np.errstate(all="ignore"):
-                g = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, c.horizon)
-            finite = all(np.all(np.isfinite(a)) for a in (g.K, g.F, g.P))
-        except np.linalg.LinAlgError:
-            finite = False
-        if not finite:
-            big = max((("robot.A", r.A), ("robot.B", r.B), ("controller.Q", c.Q),
-                       ("controller.QT", c.QT)), key=lambda kv: float(np.abs(kv[1]).max()))
-            raise ScenarioError(
-                f"{big[0]}: the LQR steering gains overflow over the horizon of {c.horizon} steps "
-                f"(largest entry {float(np.abs(big[1]).max()):.3g}); rescale the model's units or "
-                "shorten controller.horizon"
-            )
+        """The robot refuses what it cannot plan from (a linear robot: steering gains that overflow)."""
+        self.robot.check_start(self.root, self.start_mean, self.controller)
 
     def _warn_outside(self) -> None:
         """Warn about obstacles that lie entirely outside the workspace (they still add risk)."""
@@ -751,15 +583,7 @@ class Scenario:
     def to_dict(self) -> dict[str, Any]:
         """Plain, JSON/TOML-serialisable form (the format :func:`scenario_from_dict` reads)."""
         r, c = self.robot, self.controller
-        if isinstance(r, NonlinearRobot):
-            robot_tables = r.to_dict()
-        else:
-            robot_tables = {
-                "robot": {"dt": r.dt, "position_index": list(r.position_index), "A": r.A.tolist(),
-                          "B": r.B.tolist(), "G": r.G.tolist()},
-                "sensor": {"C": r.C.tolist(), "H": r.H.tolist()},
-                "noise": {"W": r.W.tolist(), "V": r.V.tolist()},
-            }
+        robot_tables = r.to_dict()
         return {
             "name": self.name,
             "description": self.description,

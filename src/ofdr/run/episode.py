@@ -33,7 +33,7 @@ from typing import Any, cast
 import numpy as np
 
 from ofdr.controller import Controller
-from ofdr.montecarlo.flight import LinearDynamics, NonlinearDynamics
+from ofdr.montecarlo.flight import LinearDynamics, NonlinearDynamics, dynamics_for
 from ofdr.montecarlo.noise import NoiseFamily
 from ofdr.options import PlannerOptions
 from ofdr.problem.model import StateModel
@@ -141,8 +141,7 @@ class RunContext:
         assert initial.path is not None
         self.scenario, self.options, self.initial, self.settings = scenario, options, initial, settings
         self.model: StateModel = initial.model
-        self.dynamics: LinearDynamics | NonlinearDynamics = (
-            LinearDynamics(self.model) if self.model.robot is None else NonlinearDynamics(self.model))
+        self.dynamics: LinearDynamics | NonlinearDynamics = dynamics_for(self.model)
         self.T = initial.horizon
         self.dt = scenario.robot.dt
         self.path0: PathData = initial.path

@@ -31,12 +31,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ofdr.belief.factory import propagator_for
 from ofdr.belief.linear import LinearPropagator
 from ofdr.belief.nonlinear import NonlinearPropagator
 from ofdr.errors import OfdrError, ScenarioWarning
 from ofdr.options import PlannerOptions
 from ofdr.problem.model import StateModel
-from ofdr.problem.robots import NonlinearRobot
 from ofdr.problem.scenario import Scenario
 from ofdr.results.result import PathData
 
@@ -83,9 +83,7 @@ def belief_propagator(scenario: Scenario, estimator: str = "ekf") -> LinearPropa
     its compiled loop), a :class:`~ofdr.belief.nonlinear.NonlinearPropagator` otherwise."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioWarning)
-        if isinstance(scenario.robot, NonlinearRobot):
-            return NonlinearPropagator(scenario, estimator=estimator)
-        return LinearPropagator(scenario)
+        return propagator_for(scenario, estimator=estimator)
 
 
 @dataclass(frozen=True, eq=False)

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ofdr.belief.factory import propagator_for
 from ofdr.problem.scenario import Scenario
 from ofdr.sweep.records import (
     RecordStore,
@@ -113,13 +114,9 @@ def warm_up(modes: list[tuple[str, str, str]]) -> float:
 def _load_nonlinear_kernels(spec: SweepSpec) -> None:
     """Nonlinear robots' kernels compile (about a minute, with a notice) or load here, once, before
     the workers start: they then find them in numba's disk cache instead of all compiling at once."""
-    from ofdr.problem.robots import NonlinearRobot
-
     for scenario in spec.scenarios.values():
-        if isinstance(scenario.robot, NonlinearRobot):
-            from ofdr.belief.nonlinear import NonlinearPropagator
-
-            NonlinearPropagator(scenario)
+        if scenario.robot.nonlinear is not None:  # the propagator loads (or compiles) the kernels
+            propagator_for(scenario)
             return
 
 

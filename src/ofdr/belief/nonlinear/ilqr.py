@@ -9,7 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ofdr.belief.nonlinear.linalg import _chol_apply, _chol_inplace, _clip
-from ofdr.problem.robots import BICYCLE, LINEAR, UNICYCLE, robot_jacobians, robot_step, wrap_angle
+from ofdr.problem.robots import LINEAR, robot_first_guess, robot_jacobians, robot_step, wrap_angle
 from ofdr.risk._jit import njit
 
 #: The nominal inputs stay within this share of the input limits: the rest is the feedback's
@@ -242,17 +242,7 @@ def _initial_controls(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x
         err = wrap_angle(math.atan2(dy, dx) - x[2])
         dist = math.sqrt(dx * dx + dy * dy)
         left = max(T - t, 1) * dt
-        if code == UNICYCLE:  # (v, ω)
-            U[t, 1] = _clip(err / max(dt * max(T / 3.0, 1.0), dt), ulo[1], uhi[1])
-            U[t, 0] = _clip(dist * math.cos(err) / left, ulo[0], uhi[0])
-        elif code == BICYCLE:  # (a, δ)
-            vdes = dist * math.cos(err) / left
-            U[t, 0] = _clip((vdes - x[3]) / dt, ulo[0], uhi[0])
-            w = err / max(dt * max(T / 3.0, 1.0), dt)
-            v = x[3] if abs(x[3]) > 1e-3 else 1e-3
-            U[t, 1] = _clip(math.atan(w * fp[1] / v), ulo[1], uhi[1])
-        else:  # a model added without its first guess here
-            raise ValueError("_initial_controls: unknown robot code (add the model's first guess)")
+        robot_first_guess(code, fp, x, err, dist, left, T, ulo, uhi, U[t])
         robot_step(code, fp, A, B, x, U[t], nxt)
         x[:] = nxt
 

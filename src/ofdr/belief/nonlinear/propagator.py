@@ -14,8 +14,8 @@ from ofdr.belief.nonlinear.kernel_model import KernelModel
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.errors import ScenarioError
 from ofdr.problem.model import StateModel
-from ofdr.problem.robots import LINEAR, NonlinearRobot
-from ofdr.problem.scenario import RobotModel, Scenario
+from ofdr.problem.robots import Robot
+from ofdr.problem.scenario import Scenario
 from ofdr.risk._jit import HAVE_NUMBA, kernel_sources_fingerprint
 
 ESTIMATORS = ("ekf", "ukf")
@@ -42,7 +42,7 @@ class NonlinearPropagator:
         c = scenario.controller
         self.horizon = T = c.horizon
         self.kernel_model = km = KernelModel.of(model, scenario.robot.dt)
-        nz, n = model.nz, model.n_robot
+        nz = model.nz
         self._Q, self._R, self._QT = (np.ascontiguousarray(a, dtype=float) for a in (c.Q, c.R, c.QT))
         self._edge_kernel = km.edge_kernel(self._Q, self._R, self._QT, estimator == "ukf", T)
         self.store = BeliefStore(nz, model.C.shape[0], capacity=64 * (T + 1))
@@ -52,18 +52,7 @@ class NonlinearPropagator:
         self.root_cov, self.root_gain = S0, L0
         self.root_key = self.store.append(Pi0, S0, L0)
         self.root_mean = model.prior_mean.copy()
-        # The nearest-node metric: the position block of the terminal weight (heading and speed
-        # are not sampled, so they do not enter the distance to a sample).
-        metric = np.zeros((n, n))
-        pos = list(model.position_index)
-        metric[np.ix_(pos, pos)] = c.QT[np.ix_(pos, pos)]
-        if km.code == LINEAR:  # the linear planner's LQR cost-to-go metric
-            from ofdr.belief.lqr import lqr_tracking
-
-            r = scenario.robot
-            assert isinstance(r, RobotModel)
-            metric = lqr_tracking(r.A, r.B, c.Q, c.R, c.QT, T).P[0]
-        self.metric = metric
+        self.metric = scenario.robot.nearest_metric(c)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -175,7 +164,7 @@ class NonlinearPropagator:
 
 
 def nonlinear_root_belief(model: StateModel, prior_cov: np.ndarray, root: str,
-                          robot: NonlinearRobot | RobotModel) -> tuple[np.ndarray, np.ndarray]:
+                          robot: Robot) -> tuple[np.ndarray, np.ndarray]:
     """Root covariance and gain: the prior (``prior``), or conditioned on the first measurement with
     the sensor Jacobian at the prior mean (``measured``), or the filter's steady state at rest
     (``stationary``; refused when the filter at rest has none, e.g. a heading that no sensor sees).
@@ -185,10 +174,6 @@ def nonlinear_root_belief(model: StateModel, prior_cov: np.ndarray, root: str,
         return prior_cov.copy(), np.zeros((model.nz, model.C.shape[0]))
     L0, S0 = kalman_update(prior_cov, model.C, model.H @ model.V @ model.H.T)
     if root == "stationary":
-        if isinstance(robot, RobotModel):
-            from ofdr.belief.linear import root_belief
-
-            return root_belief(model, prior_cov, root, robot)
         n, pr = model.n_robot, robot.p
         assert robot.H is not None
         try:  # the robot at rest: its Jacobians at the prior mean and zero input

@@ -1,0 +1,78 @@
+"""The robots' compiled kernels joined by model code: the one place the kernels ask which robot.
+
+Every kernel of :mod:`ofdr.belief.nonlinear` and the Monte Carlo calls these with the robot's
+``code`` (a model's :attr:`~ofdr.problem.robots.base.Robot.code`); each branch calls the model's
+own kernel. A model added in a module of its own joins here with one branch per kernel (numba
+compiles one loop for every robot this way, instead of one per robot type).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import ofdr.problem.robots.bicycle as bicycle
+import ofdr.problem.robots.diffdrive as diffdrive
+import ofdr.problem.robots.unicycle as unicycle
+from ofdr.problem.robots.linear import CODE as LINEAR
+from ofdr.problem.robots.linear import linear_jacobians, linear_step
+from ofdr.risk._jit import njit
+
+
+@njit
+def robot_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
+               out: np.ndarray) -> None:
+    """One step of the robot's mean dynamics, ``out = f(x, u)`` (no noise).
+
+    Parameters
+    ----------
+    code : int
+        The model's code (``LINEAR`` = 0 reads ``A``, ``B``).
+    fp : numpy.ndarray
+        The model's parameter vector ``(dt, ...)``.
+    A, B : numpy.ndarray, shapes (n, n), (n, m)
+        The linear robot's matrices (read only when ``code == LINEAR``).
+    x : numpy.ndarray, shape (n,)
+    u : numpy.ndarray, shape (m,)
+    out : numpy.ndarray, shape (n,)
+    """
+    if code == unicycle.CODE:
+        unicycle.step(fp, x, u, out)
+    elif code == bicycle.CODE:
+        bicycle.step(fp, x, u, out)
+    elif code == diffdrive.CODE:
+        diffdrive.step(fp, x, u, out)
+    elif code == LINEAR:
+        linear_step(A, B, x, u, out)
+    else:  # a model registered without its branch here: an error, not another robot's motion
+        raise ValueError("robot_step: unknown robot code (add the model's branch)")
+
+
+@njit
+def robot_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
+                    Ax: np.ndarray, Bu: np.ndarray) -> None:
+    """``Ax = ∂f/∂x`` (n, n) and ``Bu = ∂f/∂u`` (n, m) at ``(x, u)``, written in place."""
+    if code == LINEAR:
+        linear_jacobians(A, B, Ax, Bu)
+    elif code == unicycle.CODE:
+        unicycle.jacobians(fp, x, u, Ax, Bu)
+    elif code == bicycle.CODE:
+        bicycle.jacobians(fp, x, u, Ax, Bu)
+    elif code == diffdrive.CODE:
+        diffdrive.jacobians(fp, x, u, Ax, Bu)
+    else:
+        raise ValueError("robot_jacobians: unknown robot code (add the model's branch)")
+
+
+@njit
+def robot_first_guess(code: int, fp: np.ndarray, x: np.ndarray, err: float, dist: float, left: float,
+                      T: int, ulo: np.ndarray, uhi: np.ndarray, u: np.ndarray) -> None:
+    """The steering's first guess of one step's input ``u (m,)``: from state ``x``, a target
+    ``dist`` away at heading error ``err``, ``left`` seconds to go in an edge of ``T`` steps."""
+    if code == unicycle.CODE:
+        unicycle.first_guess(fp, x, err, dist, left, T, ulo, uhi, u)
+    elif code == bicycle.CODE:
+        bicycle.first_guess(fp, x, err, dist, left, T, ulo, uhi, u)
+    elif code == diffdrive.CODE:
+        diffdrive.first_guess(fp, x, err, dist, left, T, ulo, uhi, u)
+    else:  # a model registered without its first guess here
+        raise ValueError("robot_first_guess: unknown robot code (add the model's first guess)")
