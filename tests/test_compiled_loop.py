@@ -349,7 +349,12 @@ def test_background_compile_writes_the_marker():
     assert compiled.is_compiling()  # the lock names the live compiling process
     assert compiled.start_background_compile() is False  # the lock: not twice
     deadline = time.time() + 600
-    while not (marker.exists() and not lock.exists()) and time.time() < deadline:
+
+    def done() -> bool:  # the signal: the marker, no lock, and the process's last line in its log
+        return marker.exists() and not lock.exists() and log.exists() and \
+            "the compiled planner loop is cached" in log.read_text()
+
+    while not done() and time.time() < deadline:
         time.sleep(0.2)
     assert compiled.is_compiled() and not lock.exists() and not compiled.is_compiling()
     assert "the compiled planner loop is cached" in log.read_text()
