@@ -250,6 +250,7 @@ class PlannerOptions:
         for f in fields(self):
             object.__setattr__(self, f.name, _normalise(f.name, getattr(self, f.name)))
         if self.kernel == "numba":
+            # lazy: start-up time (the kernels and the union package, ~50 ms); read when asked
             from ofdr.risk.kernels import HAVE_NUMBA
 
             if not HAVE_NUMBA:

@@ -8,6 +8,7 @@ import numpy as np
 
 from ofdr.risk import bounds
 from ofdr.risk.bounds import tightening
+from ofdr.risk.union import cheap_union_bound
 
 if TYPE_CHECKING:
     from ofdr.belief.propagator import EdgeBeliefs
@@ -138,8 +139,6 @@ def _union_bottleneck(pl: Planner, edges: EdgeBeliefs, chk: EdgeCheck, inside: n
 
 def _union_largest(pl: Planner, mean: np.ndarray, key: int) -> tuple[str, float]:
     """The obstacle or wall with the largest single bound at one belief, and that bound."""
-    from ofdr.risk.union import cheap_union_bound
-
     obs = pl.checker._union_sdp_obstacles
     cb = cheap_union_bound(mean, pl.propagator.store.true_cov(key), obs)
     big = int(np.argmax(cb.r))

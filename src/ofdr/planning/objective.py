@@ -8,6 +8,7 @@ import numpy as np
 
 from ofdr.belief.propagator import BeliefPropagator, EdgeBeliefs
 from ofdr.problem.scenario import LQRWeights
+from ofdr.risk.kernels import path_length_kernel
 
 
 class EdgeCost:
@@ -34,8 +35,6 @@ class EdgeCost:
         self._cov_cost: dict[int, float] = {}
         self._length_kernel = None
         if compiled and kind == "length":
-            from ofdr.risk.kernels import path_length_kernel
-
             self._length_kernel = path_length_kernel
 
     def __call__(self, edges: EdgeBeliefs, targets: np.ndarray) -> np.ndarray:

@@ -22,6 +22,8 @@ import numpy as np
 
 from ofdr.belief.factory import propagator_for
 from ofdr.belief.propagator import BeliefPropagator, EdgeBeliefs
+from ofdr.compile import LOOP_PARTS, notify_first_use
+from ofdr.errors import OptionError
 from ofdr.options import PlannerOptions
 from ofdr.planning import diagnosis
 from ofdr.planning.neighbors import NeighborIndex
@@ -155,24 +157,18 @@ class Planner:
         self.interrupted = False
         self._compiled: Any = None
         if loop not in ("auto", "compiled", "python"):
-            from ofdr.errors import OptionError
-
             raise OptionError(f"loop: must be 'auto', 'compiled' or 'python', got {loop!r}")
         if loop != "python":
-            from ofdr.planning import compiled
+            from ofdr.planning import compiled  # lazy: numba and scipy; loop='python' never loads them
 
             why = compiled.supports(self)
             if why is not None and loop == "compiled":
-                from ofdr.errors import OptionError
-
                 raise OptionError(f"loop: the compiled loop does not support this problem: {why}")
             # Loading the compiled code into a process costs ~0.1 s, ~500 Python iterations: short
             # runs in a fresh process take the Python loop (the same tree either way).
             kind = compiled.kind_of(prop) if why is None else ""
             worth = (compiled.is_loaded(kind) or options.time_budget is not None
                      or options.iterations >= compiled.MIN_ITERATIONS)
-            from ofdr.compile import LOOP_PARTS, notify_first_use
-
             if why is None and (loop == "compiled" or compiled.is_loaded(kind)
                                 or (worth and (compiled.compile_mode() == "foreground"
                                                or compiled.is_compiled(kind)))):

@@ -30,9 +30,12 @@ from ofdr.problem.geometry import (
     whiten_polygons,
 )
 from ofdr.problem.model import StateModel
-from ofdr.risk import bounds
+from ofdr.risk import bounds, kernels
 from ofdr.risk.bounds import risk_from_distance, tightening
 from ofdr.risk.culling import CULL_MIN_OBSTACLES, cull_radius, cull_tail, culls, face_cull, near_obstacles
+from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_INSIDE, M_PENDING, M_SDP, M_SINGLE, M_UNDECIDED
+from ofdr.risk.lower import LawPool
+from ofdr.risk.union import CertificatePool, PreparedUnionSDP, certified_quadratic
 
 #: Culling: prepared SDPs (with their certificates) kept for this many near sets.
 MAX_CULLED_SETS = 256
@@ -267,7 +270,6 @@ class RiskChecker:
         self._ws_offsets = workspace.offsets
         self._limit = bounds.obstacle_limit(allocation, self.alpha, n_obs)
         self._kappa_limit = float(tightening(mode, self._limit))
-        from ofdr.risk import kernels
 
         self.kernel = "numba" if (kernel != "numpy" and kernels.HAVE_NUMBA and bound in ("face", "union")
                                   and n_obs > 0) else "numpy"
@@ -441,7 +443,6 @@ class RiskChecker:
         reaching ``WALL_DEPTH`` room sizes outside the room (its worst-case probability differs from
         the half-plane's by ``O(1 / WALL_DEPTH²)``); the exact SDP uses the half-plane.
         """
-        from ofdr.risk import kernels
 
         m = self.model
         n_obs, F = m.face_offsets.shape
@@ -475,7 +476,6 @@ class RiskChecker:
             F = max(F, 4)
             verts = [np.concatenate([v, np.repeat(v[-1:], F - v.shape[0], axis=0)]) for v in verts]
         self._union_sdp_obstacles = sdp
-        from ofdr.risk.union import PreparedUnionSDP
 
         self._union_sdp = PreparedUnionSDP(sdp, m.nz)
         self._union_rel = np.array(rel).reshape(len(rel), 2, m.nz)
@@ -497,10 +497,8 @@ class RiskChecker:
         self._union_relcov_buf = np.zeros((64, len(rel), 2, 2))
         self._union_relcov_n = 0
         self._union_kernel = kernels.union_check_kernel
-        from ofdr.risk.union import CertificatePool
 
         self.certificates = CertificatePool(m.nz)
-        from ofdr.risk.lower import LawPool
 
         sdp_ = self._union_sdp
         self._laws = None if sdp_._fallback else LawPool(sdp_.k, len(sdp_._kept))
@@ -559,8 +557,6 @@ class RiskChecker:
             self._union_relcov_n = min(self._union_relcov_n, mark)
 
     def _check_union(self, edges: EdgeBeliefs) -> EdgeCheck:
-        from ofdr.risk import kernels
-
         means = np.ascontiguousarray(edges.means)
         keys = np.ascontiguousarray(edges.keys, dtype=np.int64)
         # Steps only: the between-step beliefs and any SDP wait until the planner asks about an
@@ -585,7 +581,6 @@ class RiskChecker:
         und = chk.undecided
         if und is None or not und[n]:
             return bool(chk.feasible[n])
-        from ofdr.risk.kernels import M_INSIDE, M_PENDING, M_SINGLE, M_UNDECIDED
 
         assert chk.step_method is not None and chk.step_risk is not None
         assert chk.between_method is not None and chk.between_risk is not None
@@ -651,8 +646,6 @@ class RiskChecker:
             -1 if every open belief is within α; else the first failing one: its step ``t``, or
             ``T1 + t`` for an interpolated belief after step ``t`` (the rest stay undecided).
         """
-        from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_SDP, M_SINGLE, M_UNDECIDED
-        from ofdr.risk.union import CertificatePool, PreparedUnionSDP, certified_quadratic
 
         store = self.faces.store
 

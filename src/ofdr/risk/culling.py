@@ -32,6 +32,8 @@ from typing import Literal, cast, get_args
 
 import numpy as np
 
+from ofdr.risk.bounds import obstacle_limit, tightening
+
 #: Share of α charged to the obstacles left out (the Chebyshev tail ``2 / r²``).
 CULL_SHARE = 0.1
 #: ``culling = "auto"`` culls when the union has more obstacles than this.
@@ -63,7 +65,6 @@ def face_cull(mode: str, allocation: str, alpha: float, n_obs: int) -> tuple[flo
     bound equals it (``κ(tail)``, so the segment margins, never above ``κ(tail)``, stay inside the
     boxes); ``det``: ``(0, 0)``.
     """
-    from ofdr.risk.bounds import obstacle_limit, tightening
 
     if mode == "det":
         return 0.0, 0.0

@@ -9,6 +9,7 @@ from typing import Any, cast
 
 import numpy as np
 
+from ofdr.risk.lower import law_bound
 from ofdr.risk.union.reduction import _JITTER, _RANK_TOL, ObstacleLike, _as_problem, _reduce, _Reduced
 from ofdr.risk.union.solution import UnionSolution, solver_status_name
 
@@ -385,7 +386,6 @@ class PreparedUnionSDP:
 
         Returns ``(decided, None)``; or ``(None, sol)`` when the solver ended by itself (``sol`` its
         solution); or ``(None, None)`` when neither proof holds (the caller solves again)."""
-        from ofdr.risk.lower import law_bound
 
         lo, hi = alpha * (1.0 - EARLY_MARGIN), alpha * (1.0 + EARLY_MARGIN)
 
