@@ -7,6 +7,7 @@ from typing import Any
 
 from ofdr.options import PlannerOptions
 from ofdr.planning.planner import Callback, Planner
+from ofdr.problem.builtin import get
 from ofdr.problem.scenario import Scenario
 from ofdr.results.result import PlanResult, build_result
 
@@ -52,8 +53,6 @@ def plan(
         For invalid or incompatible options and invalid scenarios.
     """
     if not isinstance(scenario, Scenario):
-        from ofdr.problem.builtin import get
-
         scenario = get(scenario)
     if root is not None:
         scenario = scenario.replace(root=root)

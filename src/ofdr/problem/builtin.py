@@ -11,6 +11,7 @@ from typing import cast
 import numpy as np
 
 from ofdr.errors import ScenarioError
+from ofdr.problem.checks import os_error_text
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.robots import Bicycle, DiffDrive, Unicycle
 from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
@@ -354,14 +355,13 @@ def get(name_or_path: str | Path) -> Scenario:
     try:
         exists = p.exists()
     except OSError as err:  # a name too long, ...
-        from ofdr.problem.checks import os_error_text
-
         raise ScenarioError(f"scenario file {os_error_text(err, p)}") from None
     if p.suffix.lower() != ".toml" and not exists:
         raise ScenarioError(
             f"scenario: {name_or_path!r} is neither a built-in scenario "
             f"({', '.join(BUILTIN)}) nor a .toml file"
         )
+    # lazy: pydantic (the scenario-file reader); the built-ins and `ofdr scenarios` stay light
     from ofdr.problem.files import load_scenario_file
 
     return load_scenario_file(p)

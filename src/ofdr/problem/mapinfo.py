@@ -19,10 +19,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ofdr.errors import ScenarioError
+from ofdr.problem import maps
 from ofdr.problem.geometry import ConvexPolygon
 
 if TYPE_CHECKING:
     from ofdr.problem.maps import OccupancyGrid
+
+    # lazy: breaks the cycle scenario -> mapinfo -> scenario (Obstacle)
     from ofdr.problem.scenario import Obstacle
 
 MAP_KINDS = ("occupancy", "polygons")
@@ -136,9 +139,6 @@ def map_pieces(source: object, unknown: str = "obstacle") -> tuple[list[ConvexPo
     ScenarioError
         One line naming the file or field (missing image, bad YAML, resolution <= 0, ...).
     """
-    # Lazy: maps imports shapely, PIL and yaml, which `import ofdr` does not need.
-    from ofdr.problem import maps
-
     if unknown not in UNKNOWN_CELLS:
         raise ScenarioError(f"map.unknown: must be one of {', '.join(UNKNOWN_CELLS)}, got {unknown!r}")
     if isinstance(source, str | Path):
@@ -170,6 +170,7 @@ def map_pieces(source: object, unknown: str = "obstacle") -> tuple[list[ConvexPo
 
 def piece_obstacles(pieces: list[ConvexPolygon]) -> tuple[Obstacle, ...]:
     """Known obstacles ``map1``, ``map2``, ... for a map's pieces."""
+    # lazy: breaks the cycle scenario -> mapinfo -> scenario (Obstacle)
     from ofdr.problem.scenario import Obstacle
 
     return tuple(Obstacle(p, f"{PIECE_PREFIX}{i + 1}") for i, p in enumerate(pieces))

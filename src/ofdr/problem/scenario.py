@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from ofdr.errors import OfdrError, ScenarioError, ScenarioWarning
+from ofdr.options import PlannerOptions
 from ofdr.problem.checks import (
     COV_RTOL,
     MAX_MAGNITUDE,
@@ -35,7 +36,7 @@ from ofdr.problem.checks import (
     planner_reserve_bytes,
 )
 from ofdr.problem.geometry import ConvexPolygon
-from ofdr.problem.mapinfo import PIECE_PREFIX, MapInfo
+from ofdr.problem.mapinfo import PIECE_PREFIX, MapInfo, map_pieces, piece_obstacles
 from ofdr.problem.robots import Robot, RobotModel
 
 __all__ = ["LQRWeights", "Obstacle", "RobotModel", "Scenario"]
@@ -442,8 +443,6 @@ class Scenario:
 
     def _checked_planner(self) -> dict[str, Any]:
         """The ``planner`` table validated as planner options, values in canonical types."""
-        from ofdr.options import PlannerOptions
-
         if not isinstance(self.planner, Mapping):
             raise ScenarioError(f"planner: expected a table of planner options, got {self.planner!r}")
         try:
@@ -567,8 +566,6 @@ class Scenario:
             The obstacles are the map's pieces, then this scenario's obstacles that are not map
             pieces (a previous map is replaced).
         """
-        from ofdr.problem.mapinfo import map_pieces, piece_obstacles
-
         if workspace not in ("map", "keep"):
             raise ScenarioError(f"workspace: must be \"map\" (the map's extent) or \"keep\", "
                                 f"got {workspace!r}")
