@@ -11,20 +11,27 @@ from typing import Any
 
 import numpy as np
 
+from ofdr import __version__
+from ofdr.api import resolve_options
 from ofdr.errors import OptionError, ScenarioError
 from ofdr.options import PlannerOptions
-from ofdr.problem.files import RUN_TABLE  # noqa: F401  (re-exported: where the [run] table is read from)
+from ofdr.planning.planner import Planner
+from ofdr.problem.builtin import BUILTIN, get
+from ofdr.problem.checks import os_error_text
+from ofdr.problem.files import (
+    RUN_TABLE,  # noqa: F401  (re-exported: where the [run] table is read from)
+    read_scenario_file,
+)
 from ofdr.problem.scenario import Scenario
-from ofdr.results.result import PlanResult
+from ofdr.results.result import PlanResult, build_result
 from ofdr.run.episode import EpisodeRecord, RunContext, wilson
+from ofdr.run.replan import KEPT_OLD_REASONS
 from ofdr.run.settings import RunSettings
 
 
 def kept_old_by_reason(replans: list[dict[str, Any]]) -> dict[str, int]:
     """How many replans kept the old plan, per reason (:data:`~ofdr.run.replan.KEPT_OLD_REASONS`
     order; reasons that did not occur left out; ``unknown`` for records without one)."""
-    from ofdr.run.replan import KEPT_OLD_REASONS
-
     counts: dict[str, int] = {}
     for r in replans:
         if not r["found"]:
@@ -39,8 +46,6 @@ def kept_old_note(summary: Mapping[str, Any]) -> str:
 
     ``"12 of 40 replans (30 %) kept the old plan: 10 goal-not-reached (…), 2 invalid-belief (…)"``.
     """
-    from ofdr.run.replan import KEPT_OLD_REASONS
-
     kept = int(summary.get("replans_kept_old") or 0)
     if not kept:
         return ""
@@ -67,21 +72,15 @@ def load_run_scenario(source: str | Path | Scenario) -> tuple[Scenario, dict[str
     """
     if isinstance(source, Scenario):
         return source, {}
-    from ofdr.problem.builtin import BUILTIN, get
-
     if isinstance(source, str) and source in BUILTIN:
         return get(source), {}
     p = Path(source)
     try:
         is_file = p.is_file()
     except OSError as err:  # a name too long, ...
-        from ofdr.problem.checks import os_error_text
-
         raise ScenarioError(f"scenario file {os_error_text(err, p)}") from None
     if p.suffix.lower() != ".toml" or not is_file:
         return get(source), {}  # the error message of ofdr plan
-    from ofdr.problem.files import read_scenario_file
-
     return read_scenario_file(p)
 
 
@@ -180,8 +179,6 @@ class RunResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The ``run.json`` document."""
-        from ofdr import __version__
-
         path = self.initial.path
         assert path is not None
         return {
@@ -272,13 +269,8 @@ def run(
                           "seed as plan_seed=")
     if "plan_seed" in planner_options:
         planner_options["seed"] = planner_options.pop("plan_seed")
-    from ofdr.api import resolve_options
-
     options = resolve_options(sc, **planner_options)
     if initial is None:
-        from ofdr.planning.planner import Planner
-        from ofdr.results.result import build_result
-
         planner = Planner(sc, options)
         planner.run()
         initial = build_result(planner)

@@ -27,6 +27,7 @@ def write_run(result: RunResult, out_dir: str | Path, figure: bool = True,
     out_dir = Path(out_dir)
     files: dict[str, bytes] = {}
     if figure and result.episodes:
+        # lazy: matplotlib, for the figures only (figure=True)
         from ofdr.plotting import render
         from ofdr.run.figures import episode_gif_bytes, run_figure
 

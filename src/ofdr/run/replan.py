@@ -36,9 +36,10 @@ from ofdr.belief.linear import LinearPropagator
 from ofdr.belief.nonlinear import NonlinearPropagator
 from ofdr.errors import OfdrError, ScenarioWarning
 from ofdr.options import PlannerOptions
+from ofdr.planning.planner import Planner
 from ofdr.problem.model import StateModel
 from ofdr.problem.scenario import Scenario
-from ofdr.results.result import PathData
+from ofdr.results.result import PathData, extract_path
 
 
 def belief_scenario(scenario: Scenario, model: StateModel, zh: np.ndarray, S: np.ndarray) -> Scenario:
@@ -156,9 +157,6 @@ def replan(scenario: Scenario, model: StateModel, options: PlannerOptions, zh: n
     KeyboardInterrupt
         When the replan was interrupted (Ctrl-C).
     """
-    from ofdr.planning.planner import Planner
-    from ofdr.results.result import extract_path
-
     t0 = time.perf_counter()
     try:
         scen = belief_scenario(scenario, model, zh, S)
