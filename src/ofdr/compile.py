@@ -39,8 +39,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import ofdr
 from ofdr.errors import CompileNotice, OptionError
-from ofdr.risk._jit import HAVE_NUMBA
+from ofdr.problem.geometry import ConvexPolygon
+from ofdr.risk._jit import HAVE_NUMBA, kernel_sources_fingerprint
+from ofdr.risk.lower import LawPool
 from ofdr.text import duration_text
 
 #: Seconds each part took to build from an empty numba cache, after the parts before it, on the
@@ -72,9 +75,6 @@ def measured_text(keys: Sequence[str]) -> str:
 # ----------------------------------------------------------------------------- the parts
 def _near_goal(name: str) -> Any:
     """A built-in scenario with its goal next to the start, so that a few iterations find a path."""
-    import ofdr
-    from ofdr.problem.geometry import ConvexPolygon
-
     sc = ofdr.scenarios.get(name)
     x, y = (float(v) for v in sc.start_position)
     goal = ConvexPolygon.box(x - 0.15, x + 0.15, y + 0.05, y + 0.35, "goal")
@@ -83,9 +83,10 @@ def _near_goal(name: str) -> Any:
 
 def _python_plan(scenario: Any, **options: Any) -> Any:
     """A plan by the Python loop (which never starts a background compilation of the loop)."""
+    # lazy: breaks the cycle planner -> compile -> planner (the warm-ups plan; the planner notifies)
     from ofdr.api import resolve_options
     from ofdr.planning.planner import Planner
-    from ofdr.results.result import build_result
+    from ofdr.results.result import build_result  # lazy: start-up time (`ofdr --help` imports this module)
 
     planner = Planner(scenario, resolve_options(scenario, **options), loop="python")
     planner.run()
@@ -100,15 +101,11 @@ def _path_plan(name: str, **options: Any) -> Any:
 
 
 def _build_checks() -> None:
-    import ofdr
-
     sc = ofdr.scenarios.get("paper")
     for mode in ("det", "dr", "cc"):
         _python_plan(sc, mode=mode, iterations=3)
     # The union's law bounds (ofdr.risk.lower): a plan first calls them after its second SDP.
     import numpy as np
-
-    from ofdr.risk.lower import LawPool
 
     pool = LawPool(2, 1)
     pool.add(np.zeros((1, 2)), np.ones(1))
@@ -117,7 +114,7 @@ def _build_checks() -> None:
 
 def _build_loop(kind: str) -> Callable[[], None]:
     def build() -> None:
-        from ofdr.planning import compiled
+        from ofdr.planning import compiled  # lazy: numba and scipy (start-up of `ofdr --help`)
 
         compiled.compile_now((kind,))
 
@@ -125,13 +122,14 @@ def _build_loop(kind: str) -> Callable[[], None]:
 
 
 def _build_nonlinear() -> None:
-    from ofdr.results.schema import load_plan
+    from ofdr.results.schema import load_plan  # lazy: start-up time (`ofdr --help` imports this module)
 
     for estimator in ("ekf", "ukf"):  # one compiled function serves both (the estimator is data)
         load_plan(_path_plan("unicycle", estimator=estimator))  # plan, then re-derive as a reader
 
 
 def _build_montecarlo() -> None:
+    # lazy: start-up time (`ofdr --help` imports this module); Monte Carlo and the result reader
     from ofdr.montecarlo.noise import parse_families
     from ofdr.montecarlo.validate import validate
     from ofdr.results.schema import load_plan
@@ -140,7 +138,7 @@ def _build_montecarlo() -> None:
     plan = load_plan(_path_plan("unicycle"))
     validate(plan, parse_families("gaussian"), samples=16, quiet=True)
     # ofdr.Controller's one-robot steps (EKF and UKF, with a dropout: every branch).
-    from ofdr.controller import Controller
+    from ofdr.controller import Controller  # lazy: start-up time (`ofdr --help` imports this module)
 
     for estimator in ("ekf", "ukf"):
         ctrl = Controller(plan.model, plan, root_mean=plan.root_mean, root_cov=plan.root_cov,
@@ -153,7 +151,7 @@ def _build_montecarlo() -> None:
 
 def _loop_cached(kind: str) -> Callable[[], bool]:
     def cached() -> bool:
-        from ofdr.planning import compiled
+        from ofdr.planning import compiled  # lazy: numba and scipy (start-up of `ofdr --help`)
 
         return compiled.is_compiled(kind)
 
@@ -161,7 +159,7 @@ def _loop_cached(kind: str) -> Callable[[], bool]:
 
 
 def _nonlinear_cached() -> bool:
-    from ofdr.belief import nonlinear
+    from ofdr.belief import nonlinear  # lazy: start-up time (`ofdr --help` imports this module)
 
     return nonlinear.kernels_cached()
 
@@ -215,13 +213,12 @@ ALIASES: dict[str, tuple[str, ...]] = {
 def _fingerprint() -> str:
     """numba, Python and every source file with compiled kernels (path, mtime, size): an edit
     elsewhere (the CLI, the docs) leaves the kernels valid, as it leaves numba's cache valid."""
-    from ofdr.risk._jit import kernel_sources_fingerprint
-
     return kernel_sources_fingerprint()
 
 
 def _kernel_cache() -> Path:
     """The directory of the edge-check kernels in numba's cache (where the markers live)."""
+    # lazy: start-up time (~50 ms of kernels; `ofdr --help` imports this module)
     from ofdr.risk import kernels
 
     dispatcher: Any = kernels.union_screen_steps
