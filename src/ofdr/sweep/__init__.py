@@ -52,6 +52,7 @@ def sweep(spec: str | Path | Mapping[str, Any] | SweepSpec, client: Any = None, 
     -------
     SweepResult
     """
+    # lazy: pydantic, dask and the planner; `import ofdr.sweep` stays light
     from ofdr.sweep.run import run_sweep
 
     return run_sweep(spec, client, out=out, workers=workers, force=force, retry_failed=retry_failed,
@@ -60,6 +61,7 @@ def sweep(spec: str | Path | Mapping[str, Any] | SweepSpec, client: Any = None, 
 
 def read_records(path: str | Path) -> list[dict[str, Any]]:
     """The records of a sweep directory or ``runs.parquet`` (see :func:`ofdr.sweep.records.read_records`)."""
+    # lazy: pydantic (the spec's schema); `import ofdr.sweep` stays light
     from ofdr.sweep.records import read_records as read
 
     return read(path)

@@ -33,6 +33,7 @@ from typing import Any
 from ofdr import __version__
 from ofdr.errors import OutputError
 from ofdr.results.atomic import atomic_write_bytes
+from ofdr.results.files import check_output_dir
 from ofdr.sweep.spec import RunSpec, SweepError, SweepSpec, spec_summary
 
 try:
@@ -292,8 +293,6 @@ class RecordStore:
     """
 
     def __init__(self, out: str | Path, spec: SweepSpec, force: bool = False) -> None:
-        from ofdr.results.files import check_output_dir
-
         self.out = check_output_dir(out, SWEEP_FILES)
         self.spec = spec
         self.families = spec.families

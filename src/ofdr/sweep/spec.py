@@ -46,9 +46,17 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ofdr import __version__
+from ofdr.api import resolve_options
 from ofdr.errors import OfdrError, OptionError, ScenarioError
+from ofdr.montecarlo.noise import parse_families, parse_family
+from ofdr.montecarlo.validate import MAX_SAMPLES
 from ofdr.options import MAX_SEED, PlannerOptions, options_label, parse_planners, planner_key
+from ofdr.problem.builtin import BUILTIN, get
+from ofdr.problem.checks import read_text_file
+from ofdr.problem.files import _format_pydantic as _format_scenario_pydantic
+from ofdr.problem.files import read_scenario_file, run_table_note
 from ofdr.problem.scenario import Scenario
+from ofdr.results.schema import dumps_strict, json_ready
 
 
 class SweepError(OfdrError):
@@ -114,8 +122,6 @@ class ValidateSpec:
 
     def families(self) -> list[Any]:
         """The parsed :class:`~ofdr.montecarlo.noise.NoiseFamily` list."""
-        from ofdr.montecarlo.noise import parse_families
-
         return parse_families(",".join(self.noise))
 
 
@@ -211,8 +217,6 @@ class SweepSpec:
 
 
 def _canonical(obj: Any) -> str:
-    from ofdr.results.schema import dumps_strict, json_ready
-
     return dumps_strict(json_ready(obj), indent=None)
 
 
@@ -225,9 +229,7 @@ def _fail(source: str, key: str, what: str) -> SweepError:
 
 
 def _format_pydantic(err: ValidationError, source: str) -> str:
-    from ofdr.problem.files import _format_pydantic as fmt
-
-    return fmt(err, source).replace("docs/scenarios.md", "docs/sweep.md")
+    return _format_scenario_pydantic(err, source).replace("docs/scenarios.md", "docs/sweep.md")
 
 
 def _is_number(v: Any) -> bool:
@@ -324,9 +326,6 @@ def _variant_text(values: Mapping[str, Any], axes: Mapping[str, list[Any]]) -> s
 
 def _load_scenarios(source: str, names: list[str], base: Path | None,
                     notes: list[str] | None = None) -> dict[str, tuple[Scenario, str | None]]:
-    from ofdr.problem.builtin import BUILTIN, get
-    from ofdr.problem.files import read_scenario_file, run_table_note
-
     if not names:
         raise _fail(source, "sweep.scenarios", "is an empty list; give built-in names (see `ofdr "
                     "scenarios`) or .toml files")
@@ -359,9 +358,6 @@ def _load_scenarios(source: str, names: list[str], base: Path | None,
 def _validate_spec(source: str, v: _Validate | None) -> ValidateSpec | None:
     if v is None:
         return None
-    from ofdr.montecarlo.noise import parse_family
-    from ofdr.montecarlo.validate import MAX_SAMPLES
-
     if not 1 <= v.samples <= MAX_SAMPLES:
         raise _fail(source, "sweep.validate.samples", f"must be in [1, {MAX_SAMPLES:.0e}], got {v.samples}")
     if not 0 <= v.seed <= MAX_SEED:
@@ -422,7 +418,6 @@ def build_spec(document: Mapping[str, Any], source: str = "spec", base: Path | N
     SweepError
         One line naming the key that is wrong and how to fix it.
     """
-    from ofdr.api import resolve_options
     try:
         doc = _File.model_validate(dict(document))
     except ValidationError as err:
@@ -519,8 +514,6 @@ def load_spec(spec: str | Path | Mapping[str, Any] | SweepSpec) -> SweepSpec:
         return spec
     if isinstance(spec, Mapping):
         return build_spec(spec, "spec")
-    from ofdr.problem.checks import read_text_file
-
     path = Path(spec)
     text = read_text_file(path, "spec file", SweepError, "; give the path of a sweep spec (.toml)")
     try:

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from ofdr.errors import OutputError
+from ofdr.montecarlo.validate import wilson_interval
 from ofdr.results.atomic import atomic_write_bytes
 
 GROUP = ("scenario", "planner", "alpha")
@@ -64,8 +65,6 @@ def summarize(records: Sequence[Mapping[str, Any]], families: Sequence[str]) -> 
     families : sequence of str
         The campaign's noise family labels.
     """
-    from ofdr.montecarlo.validate import wilson_interval
-
     groups: dict[tuple[Any, ...], list[Mapping[str, Any]]] = {}
     for r in sorted(records, key=lambda r: r["index"]):
         groups.setdefault(tuple(r[k] for k in GROUP), []).append(r)
@@ -265,6 +264,7 @@ def write_outputs(out: Path, records: Sequence[Mapping[str, Any]], families: Seq
         atomic_write_bytes(target, csv_bytes(rows, families))
         written.append(target)
         if figure_too and rows:
+            # lazy: matplotlib, for the figures only
             from ofdr.plotting import render
 
             png = render(figure(records, rows, families), "png", run_id)
