@@ -24,8 +24,6 @@ from ofdr.problem.geometry import ConvexPolygon
 
 if TYPE_CHECKING:
     from ofdr.problem.maps import OccupancyGrid
-
-    # lazy: breaks the cycle scenario -> mapinfo -> scenario (Obstacle)
     from ofdr.problem.scenario import Obstacle
 
 MAP_KINDS = ("occupancy", "polygons")
