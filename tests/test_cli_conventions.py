@@ -98,7 +98,7 @@ def test_validate_passes_quiet_down(monkeypatch):
         return report
 
     monkeypatch.setitem(sys.modules, "ofdr.montecarlo.validate", types.SimpleNamespace(validate=validate))
-    monkeypatch.setitem(sys.modules, "ofdr.results.schema", types.SimpleNamespace(load_plan=lambda s: s))
+    monkeypatch.setitem(sys.modules, "ofdr.results.reader", types.SimpleNamespace(load_plan=lambda s: s))
     assert cli_validate._validate_one("plan", [], 7, 3, True) is report
     assert seen == {"samples": 7, "seed": 3, "quiet": True}
 

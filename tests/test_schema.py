@@ -19,6 +19,7 @@ from ofdr.problem.model import StateModel
 from ofdr.results.files import write_result
 from ofdr.results.schema import (
     SCHEMA_VERSION,
+    Plan,
     PlanFile,
     dumps_strict,
     json_ready,
@@ -251,9 +252,13 @@ def test_load_plan_of_result_equals_load_plan_of_file(uncertain, tmp_path):
     write_result(uncertain, tmp_path, figure=False)
     a, b = load_plan(uncertain), load_plan(tmp_path / "result.json")
     assert b.path == tmp_path / "result.json" and a.path is None
-    for f in fields(PlanFile):
-        if f.name not in ("source", "path", "sha256"):
+    for f in fields(Plan):
+        if f.name not in ("source", "path", "text_sha256", "scenario_object"):
             assert_same(getattr(a, f.name), getattr(b, f.name), f.name)
+    assert a.text_sha256 is None and a.sha256 == b.sha256 == b.text_sha256
+    # The scenario: the one planned in (memory), and that file's scenario entry read back (file).
+    assert a.scenario is uncertain.scenario and b.scenario_object is None
+    assert_same(a.scenario, b.scenario, "scenario")
 
 
 @pytest.mark.parametrize("name", ["paper", "paper-uncertain", "crossing", "no-obstacles"])
@@ -336,7 +341,7 @@ def test_a_plan_in_memory_and_its_written_file_are_the_same_plan(tmp_path):
     assert mem.path is None and disk.path == tmp_path / "result.json"
     for f in dataclasses.fields(mem):
         a, b = getattr(mem, f.name), getattr(disk, f.name)
-        if f.name in ("source", "path", "model", "workspace", "goal"):
+        if f.name in ("source", "path", "model", "workspace", "goal", "text_sha256", "scenario_object"):
             continue
         if isinstance(a, np.ndarray):
             np.testing.assert_array_equal(a, b, err_msg=f.name)

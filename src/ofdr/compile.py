@@ -125,7 +125,7 @@ def _build_loop(kind: str) -> Callable[[], None]:
 
 
 def _build_nonlinear() -> None:
-    from ofdr.results.schema import load_plan
+    from ofdr.results.reader import load_plan
 
     for estimator in ("ekf", "ukf"):  # one compiled function serves both (the estimator is data)
         load_plan(_path_plan("unicycle", estimator=estimator))  # plan, then re-derive as a reader
@@ -134,7 +134,7 @@ def _build_nonlinear() -> None:
 def _build_montecarlo() -> None:
     from ofdr.montecarlo.noise import parse_families
     from ofdr.montecarlo.validate import validate
-    from ofdr.results.schema import load_plan
+    from ofdr.results.reader import load_plan
 
     # The flight kernels take the estimator as data: an EKF plan's flight builds them all.
     plan = load_plan(_path_plan("unicycle"))

@@ -85,7 +85,7 @@ class ControllerError(OfdrError):
 
 class Schedule(Protocol):
     """What a controller flies: a plan's path and policy (a :class:`~ofdr.results.result.PathData`
-    or a :class:`~ofdr.results.schema.PlanFile`)."""
+    or a :class:`~ofdr.results.plan.Plan`)."""
 
     @property
     def K(self) -> np.ndarray: ...
@@ -181,7 +181,7 @@ class Controller:
         Measurements in the innovation test's sliding window (>= 1).
     false_alarm : float
         Per-test, per-step false-alarm probability under Gaussian noise, in (0, 0.5].
-    plan : PlanFile, optional
+    plan : Plan, optional
         The plan read back (:meth:`from_plan` sets it; :meth:`replan` needs its scenario).
     """
 
@@ -246,8 +246,8 @@ class Controller:
 
         Parameters
         ----------
-        source : PlanResult, PlanFile, str or pathlib.Path
-            What :func:`ofdr.plan` returned, a plan read by :func:`ofdr.results.schema.load_plan`,
+        source : PlanResult, Plan, str or pathlib.Path
+            What :func:`ofdr.plan` returned, a plan read by :func:`ofdr.results.reader.load_plan`,
             or a ``result.json`` (or the run directory holding it). A file is read and checked as
             ``ofdr validate`` reads it (every policy term re-derived from the model).
         gains, window, false_alarm
@@ -261,17 +261,18 @@ class Controller:
         ResultFileError
             An unreadable or inconsistent ``result.json``.
         """
+        from ofdr.results.plan import Plan
+        from ofdr.results.reader import load_plan
         from ofdr.results.result import PlanResult
-        from ofdr.results.schema import PlanFile, load_plan
 
         if isinstance(source, PlanResult) and source.path is None:
             raise ControllerError("plan: it reached no goal, so it has no controller to fly; plan with "
                                   "more iterations or a larger alpha")
-        if not isinstance(source, PlanResult | PlanFile | str | Path):
+        if not isinstance(source, PlanResult | Plan | str | Path):
             raise ControllerError(f"plan: expected what ofdr.plan returned or a result.json path, got "
                                   f"{type(source).__name__}")
-        plan = source if isinstance(source, PlanFile) else load_plan(
-            source if isinstance(source, PlanResult) else Path(source))
+        plan = source if isinstance(source, Plan) else (
+            source.to_plan() if isinstance(source, PlanResult) else load_plan(Path(source)))
         return cls(plan.model, plan, root_mean=plan.root_mean, root_cov=plan.root_cov,
                    root_gain=plan.root_gain, dt=plan.dt,
                    estimator=str(plan.options.get("estimator") or "ekf"), gains=gains, window=window,
@@ -417,7 +418,6 @@ class Controller:
             (the old plan is then kept).
         """
         from ofdr.options import PlannerOptions
-        from ofdr.problem.files import scenario_from_dict
         from ofdr.run.replan import replan
 
         if self.plan is None:
@@ -426,9 +426,8 @@ class Controller:
         if not self._observed:
             raise ControllerError(f"replan: observe the measurement at step {self._elapsed} first: the new "
                                   "plan starts from the belief that holds it")
-        doc = self.plan.doc
-        scenario = scenario_from_dict(doc["scenario"], source="the plan's scenario")
-        options = PlannerOptions.from_mapping(doc["options"])
+        scenario = self.plan.scenario
+        options = PlannerOptions.from_mapping(self.plan.options)
         rp = replan(scenario, self.model, options, self._zh.copy(), self._S.copy(), self._elapsed,
                     seed=seed, budget=budget,
                     iterations=options.iterations if iterations is None else int(iterations))

@@ -40,7 +40,7 @@ def _validate_one(source: Any, families: list[Any], samples: int, seed: int, qui
                   force: bool = False, between: int = 0) -> Any:
     # lazy: start-up time (the Monte Carlo check, the result reader)
     from ofdr.montecarlo.validate import validate
-    from ofdr.results.schema import load_plan
+    from ofdr.results.reader import load_plan
 
     plan = load_plan(source)
     with _step(f"Monte Carlo: {samples} rollouts x {len(families)} noise famil"

@@ -71,18 +71,18 @@ from ofdr.problem.geometry import wrap_differences
 
 if TYPE_CHECKING:
     from ofdr.montecarlo.validate import ClosedLoop
-    from ofdr.results.schema import PlanFile
+    from ofdr.results.plan import Plan
 
 #: Singular values of the sensitivity below this fraction of the largest are treated as zero.
 _RANK_TOL = 1e-12
 
 
-def walls_are_risk(plan: PlanFile) -> bool:
+def walls_are_risk(plan: Plan) -> bool:
     """Whether leaving the room is part of the plan's union (``risk_bound = "union"``, ``walls = "risk"``)."""
     return plan.risk_bound == "union" and plan.walls == "risk"
 
 
-def union_obstacles(plan: PlanFile, *, walls: bool | None = None,
+def union_obstacles(plan: Plan, *, walls: bool | None = None,
                     obstacles: bool = True) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[str]]:
     """The plan's union in ``Z``: ``{Z : R Z <= b}`` pairs and their names.
 
@@ -110,7 +110,7 @@ def union_obstacles(plan: PlanFile, *, walls: bool | None = None,
     return out, names
 
 
-def union_values(plan: PlanFile, obstacles: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+def union_values(plan: Plan, obstacles: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """Exact worst-case probability of the union at every step ``0..N`` (one SDP per step)."""
     from ofdr.risk.union import union_sdp
 

@@ -33,7 +33,7 @@ from ofdr.montecarlo.noise import NoiseFamily, sqrt_factor
 from ofdr.montecarlo.report import WorstCase
 from ofdr.problem.geometry import WHITEN_JITTER, nearest_boundary_point, whiten_polygons, wrap_differences
 from ofdr.problem.model import StateModel
-from ofdr.results.schema import PlanFile
+from ofdr.results.plan import Plan
 from ofdr.risk._jit import HAVE_NUMBA
 
 
@@ -54,7 +54,7 @@ class ClosedLoop:
 
     Parameters
     ----------
-    plan : PlanFile
+    plan : Plan
 
     Raises
     ------
@@ -66,7 +66,7 @@ class ClosedLoop:
     #: False (on an instance or the class) takes the flight pieces, for comparison.
     use_compiled_flight: bool = True
 
-    def __init__(self, plan: PlanFile) -> None:
+    def __init__(self, plan: Plan) -> None:
         self.plan = plan
         self.model = geo = plan.model
         _check_plan_finite(plan, geo)
@@ -472,7 +472,7 @@ class ClosedLoop:
                 **extra, **({"between_counts": between_counts} if between > 1 else {})}
 
 
-def _check_plan_finite(plan: PlanFile, geo: StateModel) -> None:
+def _check_plan_finite(plan: Plan, geo: StateModel) -> None:
     arrays = {
         "model.A": geo.A, "model.B": geo.B, "model.G": geo.G, "model.C": geo.C, "model.H": geo.H,
         "model.W": geo.W, "model.V": geo.V, "model.root_mean": plan.root_mean,

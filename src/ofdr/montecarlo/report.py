@@ -11,7 +11,7 @@ import numpy as np
 
 from ofdr.errors import OfdrError
 from ofdr.montecarlo.attack import UnionAttack
-from ofdr.results.schema import PlanFile
+from ofdr.results.plan import Plan
 
 _Z95 = 1.959963984540054
 
@@ -286,7 +286,7 @@ class ValidationReport:
     reason it was not run (``worst-case`` on a plan without obstacles).
     """
 
-    plan: PlanFile
+    plan: Plan
     samples: int
     seed: int
     families: dict[str, FamilyReport]

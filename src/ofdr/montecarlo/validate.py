@@ -60,7 +60,7 @@ from ofdr.montecarlo.closed_loop import ClosedLoop, NothingToAttack
 from ofdr.montecarlo.flight import NonlinearDynamics
 from ofdr.montecarlo.noise import NoiseFamily
 from ofdr.montecarlo.report import FamilyReport, MonteCarloError, ValidationReport, WorstCase, wilson_interval
-from ofdr.results.schema import PlanFile
+from ofdr.results.plan import Plan
 from ofdr.text import duration_text
 
 __all__ = ["MAX_BETWEEN", "MAX_SAMPLES", "TIME_LIMIT_S", "ClosedLoop", "FamilyReport", "MonteCarloError",
@@ -134,7 +134,7 @@ class _Acc:
         )
 
 
-def _family_report(plan: PlanFile, label: str, acc: _Acc, allocated: np.ndarray,
+def _family_report(plan: Plan, label: str, acc: _Acc, allocated: np.ndarray,
                    wc: WorstCase | UnionAttack | None, exit_bound: np.ndarray | None = None,
                    walls_counted: bool = False) -> FamilyReport:
     n = acc.n
@@ -176,7 +176,7 @@ def _family_report(plan: PlanFile, label: str, acc: _Acc, allocated: np.ndarray,
 
 
 def validate(
-    plan: PlanFile,
+    plan: Plan,
     families: list[NoiseFamily],
     samples: int = 10000,
     seed: int = 0,
@@ -193,8 +193,9 @@ def validate(
 
     Parameters
     ----------
-    plan : PlanFile
-        From :func:`ofdr.results.schema.load_plan`.
+    plan : Plan
+        From :func:`ofdr.results.reader.load_plan` or :meth:`PlanResult.to_plan
+        <ofdr.results.result.PlanResult.to_plan>`.
     families : list of NoiseFamily
         Distinct families. ``worst-case`` is skipped with a note when the plan has nothing to
         attack, unless it is the only one (then :class:`NothingToAttack`). For a nonlinear robot

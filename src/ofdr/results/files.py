@@ -3,7 +3,7 @@
 * :func:`check_output_dir` / :func:`check_output_file` refuse, before any work, a place that
   cannot take the files (an existing regular file or device, ``/proc``, ``/sys``, an unwritable
   directory, a directory where a file of the set should go, ...) with one line naming the path.
-* Every JSON file is strict RFC 8259 JSON (:func:`ofdr.results.schema.dumps_strict`).
+* Every JSON file is strict RFC 8259 JSON (:func:`ofdr.results.strict_json.dumps_strict`).
 * Every set of files is written as one unit (:func:`ofdr.results.atomic.write_set`: a temporary
   directory, a lock and renames) and each of its files records the ``run_id`` that wrote it
   (``result.json``/``validate.json``/``compare.json``: the key ``run_id``; ``tree.npz``: the array
@@ -30,8 +30,9 @@ import numpy as np
 from ofdr import __version__
 from ofdr.errors import OutputError
 from ofdr.results.atomic import atomic_write_bytes, write_set
+from ofdr.results.document import SCHEMA_VERSION
 from ofdr.results.result import PlanResult
-from ofdr.results.schema import SCHEMA_VERSION, dumps_strict
+from ofdr.results.strict_json import json_bytes
 
 if TYPE_CHECKING:
     from ofdr.montecarlo.validate import ValidationReport
@@ -223,13 +224,13 @@ def _fail(where: Path, err: BaseException) -> OutputError:
 
 def _json_bytes(doc: Any, where: Path) -> bytes:
     try:
-        return (dumps_strict(doc) + "\n").encode()
+        return json_bytes(doc)
     except ValueError as err:  # a NaN: never written
         raise OutputError(f"{where}: not written: {err} (a bug: please report it)") from None
 
 
 def write_json(path: str | Path, doc: dict[str, Any]) -> Path:
-    """Write one strict-JSON file atomically (see :func:`ofdr.results.schema.json_ready`)."""
+    """Write one strict-JSON file atomically (see :func:`ofdr.results.strict_json.json_ready`)."""
     path = Path(path)
     data = _json_bytes(doc, path)
     try:

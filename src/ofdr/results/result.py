@@ -2,7 +2,9 @@
 
 A :class:`PlanResult` holds arrays and small dataclasses only (no planner, no caches), so it pickles
 small and can be sent between processes; :func:`build_result` extracts it from a finished planner.
-Its file form (``result.json``) is written and read by :mod:`ofdr.results.schema`.
+Its file form (``result.json``) is written by :mod:`ofdr.results.document`; :meth:`PlanResult.to_plan`
+gives the in-process :class:`~ofdr.results.plan.Plan` that validation, runs, sweeps and the
+controller use (read by :mod:`ofdr.results.reader`, without JSON text).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from ofdr.problem.scenario import Scenario
 
 if TYPE_CHECKING:
     from ofdr.planning.planner import Planner
+    from ofdr.results.plan import Plan
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,10 +255,24 @@ class PlanResult:
         return int(self.tree.means.shape[1] - 1)
 
     def to_dict(self) -> dict[str, Any]:
-        """The ``result.json`` document (strict JSON; see :mod:`ofdr.results.schema`)."""
-        from ofdr.results.schema import result_document
+        """The ``result.json`` document (strict-JSON-ready data; see :mod:`ofdr.results.document`)."""
+        from ofdr.results.document import result_document  # lazy: document imports this module
 
         return result_document(self)
+
+    def to_plan(self) -> Plan:
+        """This result's :class:`~ofdr.results.plan.Plan`, as :func:`ofdr.results.reader.load_plan`
+        of its written ``result.json`` would give it (the same checks and re-derivation; no JSON
+        text is made).
+
+        Raises
+        ------
+        ResultFileError
+            The plan has no path (nothing to fly).
+        """
+        from ofdr.results.reader import plan_of  # lazy: pydantic (and reader imports this module)
+
+        return plan_of(self)
 
 
 def min_clearance(means: np.ndarray, model: StateModel) -> float:

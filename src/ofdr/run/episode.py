@@ -136,7 +136,6 @@ class RunContext:
     def __init__(self, scenario: Scenario, options: PlannerOptions, initial: PlanResult,
                  settings: RunSettings) -> None:
         from ofdr.montecarlo.validate import ClosedLoop
-        from ofdr.results.schema import load_plan
 
         assert initial.path is not None
         self.scenario, self.options, self.initial, self.settings = scenario, options, initial, settings
@@ -148,7 +147,7 @@ class RunContext:
         self.path0: PathData = initial.path
         N = self.path0.steps
         self.max_steps = settings.max_steps if settings.max_steps is not None else 4 * N + 10 * self.T
-        self.loop = ClosedLoop(load_plan(initial))
+        self.loop = ClosedLoop(initial.to_plan())
         self.family: NoiseFamily | None = settings.family
         self.attack: Any = None
         if self.family is not None and self.family.name == "worst-case":

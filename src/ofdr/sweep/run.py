@@ -72,9 +72,8 @@ def execute_run(run: RunSpec, scenario: Scenario) -> dict[str, Any]:
         rec.update(plan_fields(res))
         if run.validate is not None and res.goal_reached:
             from ofdr.montecarlo.validate import validate
-            from ofdr.results.schema import load_plan
 
-            report = validate(load_plan(res), run.validate.families(), samples=run.validate.samples,
+            report = validate(res.to_plan(), run.validate.families(), samples=run.validate.samples,
                               seed=run.validate_seed or 0, quiet=True, time_limit_s=None)
             if report.interrupted:
                 raise KeyboardInterrupt

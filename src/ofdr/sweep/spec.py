@@ -211,7 +211,7 @@ class SweepSpec:
 
 
 def _canonical(obj: Any) -> str:
-    from ofdr.results.schema import dumps_strict, json_ready
+    from ofdr.results.strict_json import dumps_strict, json_ready
 
     return dumps_strict(json_ready(obj), indent=None)
 
