@@ -90,7 +90,7 @@ if TYPE_CHECKING:
     import mujoco
 
     from ofdr.problem.scenario import Scenario
-    from ofdr.results.schema import PlanFile
+    from ofdr.results.plan import Plan
 
 #: The robot's MJCF file (the obstacles are added per plan by :func:`world_spec`).
 XML = Path(__file__).with_name("diffdrive.xml")
@@ -198,7 +198,7 @@ def scenario(name: str) -> Scenario:
                         robot=robot)
 
 
-def plan_kind(plan: PlanFile) -> str:
+def plan_kind(plan: Plan) -> str:
     """Which of :data:`KINDS` a plan is, or :class:`BridgeError` saying why it cannot be flown."""
     m = plan.model
     if any(zi is not None for zi in m.obstacle_z_index):
@@ -227,7 +227,7 @@ def plan_kind(plan: PlanFile) -> str:
     return "double-integrator"
 
 
-def nominal_inputs(plan: PlanFile) -> np.ndarray:
+def nominal_inputs(plan: Plan) -> np.ndarray:
     """The plan's inputs along its mean, shape (N, m): ``ū_t`` (nonlinear) or ``K_t z̄_t + k_t``."""
     if plan.u_nominal is not None:
         return np.array(plan.u_nominal, dtype=float)
@@ -243,10 +243,10 @@ class NominalInputs:
 
     Parameters
     ----------
-    plan : PlanFile
+    plan : Plan
     """
 
-    def __init__(self, plan: PlanFile) -> None:
+    def __init__(self, plan: Plan) -> None:
         self.plan = plan
         self._u = nominal_inputs(plan)
         self.steps = int(self._u.shape[0])
@@ -314,7 +314,7 @@ def _full_inertia(mujoco: Any, model: Any, data: Any) -> np.ndarray:
     return M
 
 
-def world_spec(plan: PlanFile, hw: Hardware | None = None) -> Any:
+def world_spec(plan: Plan, hw: Hardware | None = None) -> Any:
     """The MJCF of the robot and the plan's map, as a ``mujoco.MjSpec`` (not compiled).
 
     The robot comes from ``diffdrive.xml``; this sets its wheel radius (``hw.simulated_radius``:
@@ -371,7 +371,7 @@ def world_spec(plan: PlanFile, hw: Hardware | None = None) -> Any:
     return spec
 
 
-def wheel_speed_limit(plan: PlanFile, hw: Hardware) -> float:
+def wheel_speed_limit(plan: Plan, hw: Hardware) -> float:
     """The wheels' speed limit (the actuators' ctrlrange), rad/s.
 
     A unicycle's limits ``|v| ≤ v_max``, ``|ω| ≤ ω_max`` need at most ``(v_max + ω_max b/2)/r`` of a
@@ -384,7 +384,7 @@ def wheel_speed_limit(plan: PlanFile, hw: Hardware) -> float:
     return hw.max_wheel_speed
 
 
-def _check_timing(plan: PlanFile, hw: Hardware) -> None:
+def _check_timing(plan: Plan, hw: Hardware) -> None:
     n = plan.dt / hw.physics_dt
     s = hw.servo_dt / hw.physics_dt
     if hw.physics_dt <= 0 or abs(n - round(n)) > 1e-6 or round(n) < 2:
@@ -403,7 +403,7 @@ class World:
 
     Attributes
     ----------
-    plan : PlanFile
+    plan : Plan
     kind : str
         One of :data:`KINDS`.
     hw : Hardware
@@ -416,7 +416,7 @@ class World:
         The wheel servo's time constant ``J_eff / kv`` for straight motion, s.
     """
 
-    plan: PlanFile
+    plan: Plan
     kind: str
     hw: Hardware
     model: mujoco.MjModel
@@ -461,13 +461,13 @@ class World:
         return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def build_world(plan: PlanFile, hw: Hardware | None = None) -> World:
+def build_world(plan: Plan, hw: Hardware | None = None) -> World:
     """Compile the MuJoCo world of a plan (:func:`world_spec`) and look up what the bridge uses.
 
     Parameters
     ----------
-    plan : PlanFile
-        ``controller.plan``, or :func:`ofdr.results.schema.load_plan` of a plan.
+    plan : Plan
+        ``controller.plan``, or :func:`ofdr.results.reader.load_plan` of a plan.
     hw : Hardware, optional
 
     Returns
@@ -508,7 +508,7 @@ def build_world(plan: PlanFile, hw: Hardware | None = None) -> World:
 
 
 # ---------------------------------------------------------------------------- geometry helpers
-def inside_obstacles(plan: PlanFile, points: np.ndarray) -> np.ndarray:
+def inside_obstacles(plan: Plan, points: np.ndarray) -> np.ndarray:
     """Which obstacle each point is inside, shape (..., n_obs) bool: ``normals · p ≤ offsets`` on
     every face (the plan's own faces; padded faces have normal 0 and offset 1, always true) — the
     test ``ofdr validate`` applies to a rollout's position."""
@@ -523,7 +523,7 @@ def _rot(theta: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def _initial_heading(plan: PlanFile) -> float:
+def _initial_heading(plan: Plan) -> float:
     """A double integrator's start heading: the direction the planned mean first moves in (the
     model has no heading; facing the way the plan goes keeps the first turn small)."""
     p = plan.mean[:, :2]
@@ -614,7 +614,7 @@ class Episode:
         """Inside an obstacle at any step."""
         return bool(self.inside.any())
 
-    def tracking_error(self, plan: PlanFile) -> np.ndarray:
+    def tracking_error(self, plan: Plan) -> np.ndarray:
         """``|true position − planned mean position|`` per step, m, shape (N + 1,)."""
         return np.linalg.norm(self.positions - plan.mean[: len(self.positions), :2], axis=1)
 
@@ -721,7 +721,7 @@ def fly_episode(world: World, controller: PlanController, seed: int, index: int,
                    clipped=clipped, odometry_error=odo, monitor=monitor)
 
 
-def draw_noise(plan: PlanFile, seed: int, index: int, *, noise: bool = True,
+def draw_noise(plan: Plan, seed: int, index: int, *, noise: bool = True,
                family: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Episode ``index``'s true start and noise, in the model's units.
 
@@ -768,12 +768,12 @@ class WorstCaseNoise:
 
     Parameters
     ----------
-    plan : PlanFile
+    plan : Plan
     attack : {"union", "obstacle"}, optional
         Default: ``union`` for a union plan, else ``obstacle`` (as ``ofdr validate``).
     """
 
-    def __init__(self, plan: PlanFile, attack: str | None = None) -> None:
+    def __init__(self, plan: Plan, attack: str | None = None) -> None:
         from ofdr.montecarlo.noise import NoiseFamily
         from ofdr.montecarlo.validate import ClosedLoop
 
@@ -794,7 +794,7 @@ class WorstCaseNoise:
         return self._loop.draw(self._family, episode_rng(seed, index), 1, self.attack)[:, 0]
 
 
-def fly_model_episode(plan: PlanFile, controller: PlanController, seed: int, index: int, *,
+def fly_model_episode(plan: Plan, controller: PlanController, seed: int, index: int, *,
                       noise: bool = True, family: Any = None) -> Episode:
     """Episode ``index`` flown in ofdr's own model of the robot instead of MuJoCo: the twin.
 
@@ -849,7 +849,7 @@ def fly_model_episode(plan: PlanFile, controller: PlanController, seed: int, ind
                    odometry_error=np.zeros(N + 1))
 
 
-def process_residuals(plan: PlanFile, episodes: Sequence[Episode]) -> np.ndarray:
+def process_residuals(plan: Plan, episodes: Sequence[Episode]) -> np.ndarray:
     """The process noise the truth actually had: ``z_{t+1} − f(z_t, u_t)`` for every step of every
     episode, shape (episodes · N, nz) (``f`` the plan's model without noise: ``A z + B u``, or the
     unicycle's step). For the model twin this is ``G F_w w`` exactly; its covariance against the
@@ -1087,7 +1087,7 @@ class Summary:
         ]
 
 
-def summarise(plan: PlanFile, episodes: Sequence[Episode]) -> Summary:
+def summarise(plan: Plan, episodes: Sequence[Episode]) -> Summary:
     """Rates over ``episodes`` of one plan (:class:`Summary`)."""
     from ofdr.run.episode import wilson
 

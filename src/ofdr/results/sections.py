@@ -205,7 +205,9 @@ def error_line(err: ValidationError) -> tuple[str, str]:
     ctx = first.get("ctx") or {}
     what = "an integer" if isinstance(got, int) else "a number"
     if kind == "greater_than_equal":
-        return key, f"expected {what} >= {ctx.get('ge')}, got {got!r}"
+        ge = ctx.get("ge")
+        ge = int(ge) if isinstance(ge, float) and ge.is_integer() else ge  # 0, not 0.0
+        return key, f"expected {what} >= {ge}, got {got!r}"
     if kind == "greater_than":
         return key, f"expected a positive number, got {got!r}"
     msg = str(first["msg"]).replace("Input should be ", "expected ")  # any other: pydantic's words
