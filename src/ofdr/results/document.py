@@ -3,14 +3,16 @@ the layout that :mod:`ofdr.results.reader` reads (see ``docs/output-files.md``).
 
 from __future__ import annotations
 
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from ofdr import __version__
 from ofdr.problem.geometry import ConvexPolygon
-from ofdr.results.result import PlanResult
 from ofdr.results.strict_json import json_ready
+
+if TYPE_CHECKING:
+    from ofdr.results.result import PlanResult
 
 #: Version of the ``result.json`` layout. 2: ``run_id``; ``model`` is ``StateModel.to_dict()`` (with
 #: ``prior_mean``, ``prior_cov`` and the obstacle polygons) plus the root; strict JSON (null for

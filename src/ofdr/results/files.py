@@ -29,6 +29,7 @@ import numpy as np
 
 from ofdr import __version__
 from ofdr.errors import OutputError
+from ofdr.problem.checks import os_error_text
 from ofdr.results.atomic import atomic_write_bytes, write_set
 from ofdr.results.document import SCHEMA_VERSION
 from ofdr.results.result import PlanResult
@@ -101,8 +102,6 @@ def _stat(p: Path) -> os.stat_result | None:
     except (FileNotFoundError, NotADirectoryError):
         return None
     except OSError as err:  # a name too long, a symlink loop, ...: one line naming the path
-        from ofdr.problem.checks import os_error_text
-
         raise OutputError(os_error_text(err, p)) from None
 
 
@@ -270,7 +269,7 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 def _result_files(result: PlanResult, figure: bool, prefix: str = "") -> dict[str, bytes]:
     files = {f"{prefix}tree.npz": _npz_bytes(tree_arrays(result))}
     if figure:
-        from ofdr.plotting import plan_figure, render
+        from ofdr.plotting import plan_figure, render  # lazy: matplotlib
 
         files[f"{prefix}plan.png"] = render(plan_figure(result), "png", result.run_id)
     files[f"{prefix}result.json"] = _json_bytes(result.to_dict(), Path(prefix) / "result.json")
@@ -323,7 +322,7 @@ def write_validation(report: ValidationReport, out_dir: str | Path, figure: bool
     }
     files: dict[str, bytes] = {}
     if figure:
-        from ofdr.plotting import render, validate_figure
+        from ofdr.plotting import render, validate_figure  # lazy: matplotlib
 
         files["validate.png"] = render(validate_figure(report), "png", run_id)
     files["validate.json"] = _json_bytes(doc, out_dir / "validate.json")

@@ -48,6 +48,11 @@ class Plan:
     risk : numpy.ndarray, shape (N + 1,)
     risk_per_obstacle : numpy.ndarray, shape (N + 1, n_obs)
         The plan's risk bound per step and obstacle.
+    risk_method : tuple of str or None
+        Union bound only: how each step's ``risk`` was decided (see
+        :class:`~ofdr.results.result.PathData`); None for the other bounds.
+    walls : str
+        How the workspace walls were treated (``options.walls``).
     cost : float
     min_clearance : float
         m; ``inf`` when there is nothing to be near (``null`` in the file).
@@ -72,8 +77,6 @@ class Plan:
     text_sha256 : str or None
         SHA-256 of the JSON text the plan was read from; None for a plan from memory, whose
         :attr:`sha256` is computed when first asked for.
-    u_nominal : numpy.ndarray, shape (N, m), or None
-        See above.
     scenario_object : Scenario or None
         The scenario a plan from memory was made in (None for a file: :attr:`scenario` reads it
         from ``doc["scenario"]`` when first asked for).

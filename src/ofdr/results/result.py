@@ -19,6 +19,7 @@ from ofdr.options import PlannerOptions
 from ofdr.problem.geometry import segment_polygon_distance
 from ofdr.problem.model import StateModel
 from ofdr.problem.scenario import Scenario
+from ofdr.results.document import result_document
 
 if TYPE_CHECKING:
     from ofdr.planning.planner import Planner
@@ -256,8 +257,6 @@ class PlanResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The ``result.json`` document (strict-JSON-ready data; see :mod:`ofdr.results.document`)."""
-        from ofdr.results.document import result_document  # lazy: document imports this module
-
         return result_document(self)
 
     def to_plan(self) -> Plan:
@@ -270,7 +269,7 @@ class PlanResult:
         ResultFileError
             The plan has no path (nothing to fly).
         """
-        from ofdr.results.reader import plan_of  # lazy: pydantic (and reader imports this module)
+        from ofdr.results.reader import plan_of  # lazy: pydantic (the reader's section models)
 
         return plan_of(self)
 
@@ -305,7 +304,7 @@ def extract_path(planner: Planner, node: int) -> PathData:
     risk = np.concatenate([tree.risk[0, :1]] + [tree.risk[q, 1:] for q in edges])
     method: tuple[str, ...] | None = None
     if planner.checker.bound == "union":
-        from ofdr.risk.kernels import UNION_METHODS
+        from ofdr.risk.kernels import UNION_METHODS  # lazy: kernels + union package, union plans only
 
         step_risk = np.concatenate([tree.step_risk[0, :1]] + [tree.step_risk[q, 1:] for q in edges])
         step_method = np.concatenate([tree.step_method[0, :1]] + [tree.step_method[q, 1:] for q in edges])
