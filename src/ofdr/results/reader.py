@@ -38,7 +38,7 @@ from ofdr.results.document import SCHEMA_VERSION, result_document
 from ofdr.results.plan import Plan
 from ofdr.results.recheck import CONSISTENCY_RTOL, recheck_policy
 from ofdr.results.result import PlanResult
-from ofdr.results.sections import PolygonSection, ResultDocument, error_line, type_name
+from ofdr.results.sections import PolicySection, PolygonSection, ResultDocument, error_line, type_name
 from ofdr.risk import bounds
 from ofdr.risk.kernels import UNION_METHODS
 
@@ -189,34 +189,11 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
     """
     d = _sections(doc, source)
     c = _Checks(source)
-    if not _RUN_ID.fullmatch(d.run_id):
-        c.fail("run_id", f"expected 32 lowercase hex digits (a uuid4), got {json.dumps(d.run_id)[:40]}")
 
     # The run.
-    mode = c.choice("mode", d.mode, bounds.MODES)
-    alpha = d.alpha
-    if not 0 < alpha < 1:
-        c.fail("alpha", f"expected a number in (0, 1), got {alpha!r}")
-    allocation = c.choice("risk_allocation", d.risk_allocation, bounds.ALLOCATIONS)
-    risk_bound = c.choice("risk_bound", d.risk_bound, bounds.BOUNDS)
-    walls = c.choice("walls", d.walls, bounds.WALLS)
-    # Every planner option as the run used it. Not rebuilt as PlannerOptions: that would refuse
-    # e.g. kernel "numba" on a machine without numba, which does not matter for reading a plan.
+    _run(c, d, doc["options"])
+    mode, alpha, allocation, risk_bound, walls = d.mode, d.alpha, d.risk_allocation, d.risk_bound, d.walls
     options = doc["options"]
-    for key, value in (("mode", mode), ("alpha", alpha), ("risk_allocation", allocation),
-                       ("risk_bound", risk_bound), ("seed", d.seed)):
-        if key not in options:
-            c.fail(f"options.{key}", "missing")
-        got = options[key]
-        if key == "risk_bound" and got == "auto":
-            continue  # the run's risk_bound is the bound "auto" stood for
-        if isinstance(got, bool) or type(got) is not type(value):
-            c.fail(f"options.{key}", f"expected {value!r} (as the run's {key}), got {got!r}")
-        if got != value:
-            # Both are read back and neither is derived from the other: name both.
-            c.fail(f"{key} / options.{key}", f"{key} is {value!r} but options.{key} is {got!r} (the file "
-                   f"states the run's {key} twice; they must agree): the file was edited or damaged; "
-                   "restore the edited one, or plan again")
 
     # The map.
     workspace = c.polygon_entry("workspace", d.workspace)
@@ -250,17 +227,7 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
     k = c.array("policy.k", pol.k, (N, n_m), "(N, m)")
     L = c.array("policy.L", pol.L, (N, nz, n_p), "(N, nz, p)")
 
-    u_nominal = None
-    if model.robot is None and pol.u_nominal is not None:
-        c.fail("model.robot", "missing, but the policy has u_nominal (a nonlinear robot's plan: its "
-               "model name and parameters are needed to fly it)")
-    if model.robot is not None:
-        if pol.u_nominal is None or pol.z_nominal is None:
-            c.fail("policy.u_nominal" if pol.u_nominal is None else "policy.z_nominal", "missing")
-        u_nominal = c.array("policy.u_nominal", pol.u_nominal, (N, n_m), "(N, m)")
-        zn = c.array("policy.z_nominal", pol.z_nominal, (N + 1, nz), "(N+1, nz)")
-        if not np.array_equal(zn, mean):
-            c.fail("policy.z_nominal", "differs from path.mean (the nominal state is the planned mean)")
+    u_nominal = _nominal(c, model, pol, mean)
     recheck_policy(c.fail, doc, model, root_mean, root_cov, mean, covs["cov"], K, k, L, u_nominal)
     return Plan(
         model=model, root_mean=root_mean, root_cov=root_cov, root_gain=root_gain,
@@ -273,6 +240,52 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
         dt=d.model.dt, horizon=horizon, source=source, path=path, doc=doc, text_sha256=sha256,
         scenario_object=scenario,
     )
+
+
+def _run(c: _Checks, d: ResultDocument, options: dict[str, Any]) -> None:
+    """The run's keys: their values, and ``options`` repeating them."""
+    if not _RUN_ID.fullmatch(d.run_id):
+        c.fail("run_id", f"expected 32 lowercase hex digits (a uuid4), got {json.dumps(d.run_id)[:40]}")
+    c.choice("mode", d.mode, bounds.MODES)
+    if not 0 < d.alpha < 1:
+        c.fail("alpha", f"expected a number in (0, 1), got {d.alpha!r}")
+    c.choice("risk_allocation", d.risk_allocation, bounds.ALLOCATIONS)
+    c.choice("risk_bound", d.risk_bound, bounds.BOUNDS)
+    c.choice("walls", d.walls, bounds.WALLS)
+    # Every planner option as the run used it. Not rebuilt as PlannerOptions: that would refuse
+    # e.g. kernel "numba" on a machine without numba, which does not matter for reading a plan.
+    for key, value in (("mode", d.mode), ("alpha", d.alpha), ("risk_allocation", d.risk_allocation),
+                       ("risk_bound", d.risk_bound), ("seed", d.seed)):
+        if key not in options:
+            c.fail(f"options.{key}", "missing")
+        got = options[key]
+        if key == "risk_bound" and got == "auto":
+            continue  # the run's risk_bound is the bound "auto" stood for
+        if isinstance(got, bool) or type(got) is not type(value):
+            c.fail(f"options.{key}", f"expected {value!r} (as the run's {key}), got {got!r}")
+        if got != value:
+            # Both are read back and neither is derived from the other: name both.
+            c.fail(f"{key} / options.{key}", f"{key} is {value!r} but options.{key} is {got!r} (the file "
+                   f"states the run's {key} twice; they must agree): the file was edited or damaged; "
+                   "restore the edited one, or plan again")
+
+
+def _nominal(c: _Checks, model: StateModel, pol: PolicySection, mean: np.ndarray) -> np.ndarray | None:
+    """A nonlinear robot's nominal inputs ``(N, m)`` (its nominal state must be ``path.mean``);
+    None for a linear robot."""
+    N, nz, n_m = mean.shape[0] - 1, model.nz, model.B.shape[1]
+    if model.robot is None:
+        if pol.u_nominal is not None:
+            c.fail("model.robot", "missing, but the policy has u_nominal (a nonlinear robot's plan: its "
+                   "model name and parameters are needed to fly it)")
+        return None
+    if pol.u_nominal is None or pol.z_nominal is None:
+        c.fail("policy.u_nominal" if pol.u_nominal is None else "policy.z_nominal", "missing")
+    u_nominal = c.array("policy.u_nominal", pol.u_nominal, (N, n_m), "(N, m)")
+    zn = c.array("policy.z_nominal", pol.z_nominal, (N + 1, nz), "(N+1, nz)")
+    if not np.array_equal(zn, mean):
+        c.fail("policy.z_nominal", "differs from path.mean (the nominal state is the planned mean)")
+    return u_nominal
 
 
 def _model(c: _Checks, d: ResultDocument, doc: dict[str, Any]) -> tuple[StateModel, np.ndarray,
@@ -338,7 +351,12 @@ def _same_map(c: _Checks, d: ResultDocument, doc: dict[str, Any], model: StateMo
     regions += [(f"obstacles[{i}]", model.vertices[i, : model.n_faces[i]]) for i in range(n_obs)]
     for key, vertices in regions:
         _same_vertices(c, scen, key, vertices)
+    _obstacle_entries(c, d, doc, model)
 
+
+def _obstacle_entries(c: _Checks, d: ResultDocument, doc: dict[str, Any], model: StateModel) -> None:
+    """``obstacles``, as written for other readers, must be the model's obstacles."""
+    n_obs = model.n_obstacles
     if len(d.obstacles) != n_obs:
         c.fail("obstacles", f"expected {n_obs} entries (as model.obstacles), got {len(d.obstacles)}")
     for i, ob in enumerate(d.obstacles):
