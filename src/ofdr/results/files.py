@@ -3,7 +3,7 @@
 * :func:`check_output_dir` / :func:`check_output_file` refuse, before any work, a place that
   cannot take the files (an existing regular file or device, ``/proc``, ``/sys``, an unwritable
   directory, a directory where a file of the set should go, ...) with one line naming the path.
-* Every JSON file is strict RFC 8259 JSON (:func:`ofdr.results.schema.dumps_strict`).
+* Every JSON file is strict RFC 8259 JSON (:func:`ofdr.results.strict_json.dumps_strict`).
 * Every set of files is written as one unit (:func:`ofdr.results.atomic.write_set`: a temporary
   directory, a lock and renames) and each of its files records the ``run_id`` that wrote it
   (``result.json``/``validate.json``/``compare.json``: the key ``run_id``; ``tree.npz``: the array
@@ -29,9 +29,11 @@ import numpy as np
 
 from ofdr import __version__
 from ofdr.errors import OutputError
+from ofdr.problem.checks import os_error_text
 from ofdr.results.atomic import atomic_write_bytes, write_set
+from ofdr.results.document import SCHEMA_VERSION
 from ofdr.results.result import PlanResult
-from ofdr.results.schema import SCHEMA_VERSION, dumps_strict
+from ofdr.results.strict_json import json_bytes
 
 if TYPE_CHECKING:
     from ofdr.montecarlo.validate import ValidationReport
@@ -100,8 +102,6 @@ def _stat(p: Path) -> os.stat_result | None:
     except (FileNotFoundError, NotADirectoryError):
         return None
     except OSError as err:  # a name too long, a symlink loop, ...: one line naming the path
-        from ofdr.problem.checks import os_error_text
-
         raise OutputError(os_error_text(err, p)) from None
 
 
@@ -223,13 +223,13 @@ def _fail(where: Path, err: BaseException) -> OutputError:
 
 def _json_bytes(doc: Any, where: Path) -> bytes:
     try:
-        return (dumps_strict(doc) + "\n").encode()
+        return json_bytes(doc)
     except ValueError as err:  # a NaN: never written
         raise OutputError(f"{where}: not written: {err} (a bug: please report it)") from None
 
 
 def write_json(path: str | Path, doc: dict[str, Any]) -> Path:
-    """Write one strict-JSON file atomically (see :func:`ofdr.results.schema.json_ready`)."""
+    """Write one strict-JSON file atomically (see :func:`ofdr.results.strict_json.json_ready`)."""
     path = Path(path)
     data = _json_bytes(doc, path)
     try:
@@ -269,7 +269,7 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 def _result_files(result: PlanResult, figure: bool, prefix: str = "") -> dict[str, bytes]:
     files = {f"{prefix}tree.npz": _npz_bytes(tree_arrays(result))}
     if figure:
-        from ofdr.plotting import plan_figure, render
+        from ofdr.plotting import plan_figure, render  # lazy: matplotlib
 
         files[f"{prefix}plan.png"] = render(plan_figure(result), "png", result.run_id)
     files[f"{prefix}result.json"] = _json_bytes(result.to_dict(), Path(prefix) / "result.json")
@@ -322,7 +322,7 @@ def write_validation(report: ValidationReport, out_dir: str | Path, figure: bool
     }
     files: dict[str, bytes] = {}
     if figure:
-        from ofdr.plotting import render, validate_figure
+        from ofdr.plotting import render, validate_figure  # lazy: matplotlib
 
         files["validate.png"] = render(validate_figure(report), "png", run_id)
     files["validate.json"] = _json_bytes(doc, out_dir / "validate.json")

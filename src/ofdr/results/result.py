@@ -2,7 +2,9 @@
 
 A :class:`PlanResult` holds arrays and small dataclasses only (no planner, no caches), so it pickles
 small and can be sent between processes; :func:`build_result` extracts it from a finished planner.
-Its file form (``result.json``) is written and read by :mod:`ofdr.results.schema`.
+Its file form (``result.json``) is written by :mod:`ofdr.results.document`; :meth:`PlanResult.to_plan`
+gives the in-process :class:`~ofdr.results.plan.Plan` that validation, runs, sweeps and the
+controller use (read by :mod:`ofdr.results.reader`, without JSON text).
 """
 
 from __future__ import annotations
@@ -17,9 +19,11 @@ from ofdr.options import PlannerOptions
 from ofdr.problem.geometry import segment_polygon_distance
 from ofdr.problem.model import StateModel
 from ofdr.problem.scenario import Scenario
+from ofdr.results.document import result_document
 
 if TYPE_CHECKING:
     from ofdr.planning.planner import Planner
+    from ofdr.results.plan import Plan
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,10 +256,22 @@ class PlanResult:
         return int(self.tree.means.shape[1] - 1)
 
     def to_dict(self) -> dict[str, Any]:
-        """The ``result.json`` document (strict JSON; see :mod:`ofdr.results.schema`)."""
-        from ofdr.results.schema import result_document
-
+        """The ``result.json`` document (strict-JSON-ready data; see :mod:`ofdr.results.document`)."""
         return result_document(self)
+
+    def to_plan(self) -> Plan:
+        """This result's :class:`~ofdr.results.plan.Plan`, as :func:`ofdr.results.reader.load_plan`
+        of its written ``result.json`` would give it (the same checks and re-derivation; no JSON
+        text is made).
+
+        Raises
+        ------
+        ResultFileError
+            The plan has no path (nothing to fly).
+        """
+        from ofdr.results.reader import plan_of  # lazy: pydantic (the reader's section models)
+
+        return plan_of(self)
 
 
 def min_clearance(means: np.ndarray, model: StateModel) -> float:
@@ -288,7 +304,7 @@ def extract_path(planner: Planner, node: int) -> PathData:
     risk = np.concatenate([tree.risk[0, :1]] + [tree.risk[q, 1:] for q in edges])
     method: tuple[str, ...] | None = None
     if planner.checker.bound == "union":
-        from ofdr.risk.kernels import UNION_METHODS
+        from ofdr.risk.kernels import UNION_METHODS  # lazy: kernels + union package, union plans only
 
         step_risk = np.concatenate([tree.step_risk[0, :1]] + [tree.step_risk[q, 1:] for q in edges])
         step_method = np.concatenate([tree.step_method[0, :1]] + [tree.step_method[q, 1:] for q in edges])

@@ -56,7 +56,7 @@ from ofdr.problem.checks import read_text_file
 from ofdr.problem.files import _format_pydantic as _format_scenario_pydantic
 from ofdr.problem.files import read_scenario_file, run_table_note
 from ofdr.problem.scenario import Scenario
-from ofdr.results.schema import dumps_strict, json_ready
+from ofdr.results.strict_json import dumps_strict, json_ready
 
 
 class SweepError(OfdrError):
