@@ -86,20 +86,11 @@ UNMARKED_ALLOWED = frozenset({
     # Being changed on other branches at the time.
     "ofdr/belief/nonlinear/propagator.py",
     "ofdr/belief/nonlinear/recheck.py",
-    "ofdr/controller.py",
     "ofdr/montecarlo/attack.py",
     "ofdr/montecarlo/closed_loop.py",
     "ofdr/montecarlo/flight.py",
     "ofdr/montecarlo/report.py",
     "ofdr/planning/compiled.py",
-    "ofdr/results/files.py",
-    "ofdr/results/result.py",
-    "ofdr/results/schema.py",
-    "ofdr/run/episode.py",
-    "ofdr/sweep/run.py",
-    # Outside that branch's list of files.
-    "ofdr/problem/files.py",
-    "ofdr/run/__init__.py",
 })
 
 

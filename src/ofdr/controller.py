@@ -60,17 +60,21 @@ import numbers
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, cast
+from typing import Any, Protocol, cast
 
 import numpy as np
 
+from ofdr.belief import nonlinear as nl
+from ofdr.belief.nonlinear import KernelModel
+from ofdr.belief.online import online_step
 from ofdr.errors import OfdrError
+from ofdr.options import PlannerOptions
 from ofdr.problem.geometry import wrap_differences
 from ofdr.problem.model import StateModel
-
-if TYPE_CHECKING:
-    from ofdr.belief.nonlinear import KernelModel
-    from ofdr.run.replan import Replan
+from ofdr.results.plan import Plan
+from ofdr.results.reader import load_plan
+from ofdr.results.result import PlanResult
+from ofdr.run.replan import Replan, replan
 
 #: Default sliding window of the innovation test, in measurements.
 DEFAULT_WINDOW = 10
@@ -261,10 +265,6 @@ class Controller:
         ResultFileError
             An unreadable or inconsistent ``result.json``.
         """
-        from ofdr.results.plan import Plan
-        from ofdr.results.reader import load_plan
-        from ofdr.results.result import PlanResult
-
         if isinstance(source, PlanResult) and source.path is None:
             raise ControllerError("plan: it reached no goal, so it has no controller to fly; plan with "
                                   "more iterations or a larger alpha")
@@ -417,8 +417,6 @@ class Controller:
             ``found``, the new ``path``, ``planning_s``, and when nothing was found the ``reason``
             (the old plan is then kept).
         """
-        from ofdr.options import PlannerOptions
-        from ofdr.run.replan import replan
 
         if self.plan is None:
             raise ControllerError("replan: this controller was built from its pieces; build it with "
@@ -669,8 +667,6 @@ class _OnlineFilter:
     monitor's statistics and the next input."""
 
     def __init__(self, model: StateModel, km: KernelModel) -> None:
-        from ofdr.belief.online import online_step
-
         self.km = km
         self._kernel = online_step
         self._head = (km.code, km.fp, km.ip, km.A, km.B, km.C, km.landmarks, km.n, km.pr, km.GWG, km.HVH,
@@ -714,8 +710,6 @@ class _LinearFilter:
     def __init__(self, model: StateModel, GWG: np.ndarray, HVH: np.ndarray) -> None:
         self.A, self.B, self.C = model.A, model.B, model.C
         self.GWG, self.HVH = GWG, HVH
-        from ofdr.belief.nonlinear import KernelModel
-
         self._online = _OnlineFilter(model, KernelModel.of(model))
         self.gain = np.zeros((model.nz, model.C.shape[0]))
 
@@ -804,8 +798,6 @@ class _NonlinearFilter:
     unscented transform) and its saturated policy, on the planner's compiled kernels."""
 
     def __init__(self, model: StateModel, ukf: bool) -> None:
-        from ofdr.belief import nonlinear as nl
-
         self.km = km = nl.KernelModel.of(model)
         self.ukf = ukf
         self.nl = nl

@@ -23,6 +23,7 @@ from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.mapinfo import MapInfo, map_pieces, piece_obstacles
 from ofdr.problem.robots import MODELS, Robot, model_class, nonlinear_robot_from_dict
 from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
+from ofdr.run.settings import RunSettings
 
 Matrix = list[list[float]]
 
@@ -396,8 +397,6 @@ def read_scenario_file(path: str | Path) -> tuple[Scenario, dict[str, Any]]:
         raise ScenarioError(f"scenario file {p}: run: expected a table of run settings ([run] with keys "
                             f"such as episodes = 100), got {_toml_repr(table)}")
     if table:
-        from ofdr.run.settings import RunSettings
-
         RunSettings.from_mapping(table, where=f"scenario file {p}: run")
     return scenario_from_dict(data, source=f"scenario file {p}", base=p.parent), table
 

@@ -33,7 +33,7 @@ __all__ = ["run", "fly", "RunResult", "RunSettings", "RunError", "load_run_scena
 def run(*args: Any, **kwargs: Any) -> RunResult:
     """Plan once and fly episodes in closed loop (see :func:`ofdr.run.core.run`, which documents
     every argument)."""
-    from ofdr.run.core import run as _run
+    from ofdr.run.core import run as _run  # lazy: the package's names load on first use (start-up)
 
     return _run(*args, **kwargs)
 

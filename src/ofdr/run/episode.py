@@ -35,6 +35,7 @@ import numpy as np
 from ofdr.controller import Controller
 from ofdr.montecarlo.flight import LinearDynamics, NonlinearDynamics, dynamics_for
 from ofdr.montecarlo.noise import NoiseFamily
+from ofdr.montecarlo.validate import ClosedLoop
 from ofdr.options import PlannerOptions
 from ofdr.problem.model import StateModel
 from ofdr.problem.scenario import Scenario
@@ -135,8 +136,6 @@ class RunContext:
 
     def __init__(self, scenario: Scenario, options: PlannerOptions, initial: PlanResult,
                  settings: RunSettings) -> None:
-        from ofdr.montecarlo.validate import ClosedLoop
-
         assert initial.path is not None
         self.scenario, self.options, self.initial, self.settings = scenario, options, initial, settings
         self.model: StateModel = initial.model

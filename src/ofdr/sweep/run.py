@@ -34,8 +34,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import ofdr
 from ofdr.belief.factory import propagator_for
+from ofdr.montecarlo.validate import validate
+from ofdr.planning import compiled
 from ofdr.problem.scenario import Scenario
+from ofdr.sweep.benchmark_db import write_database
 from ofdr.sweep.records import (
     RecordStore,
     StoreState,
@@ -46,6 +50,7 @@ from ofdr.sweep.records import (
     validation_fields,
 )
 from ofdr.sweep.spec import RunSpec, SweepError, SweepSpec, load_spec
+from ofdr.sweep.summary import write_outputs
 
 
 def _now() -> datetime.datetime:
@@ -59,8 +64,6 @@ def execute_run(run: RunSpec, scenario: Scenario) -> dict[str, Any]:
     message) instead of raised. A plan or check stopped by Ctrl-C raises KeyboardInterrupt: an
     interrupted run is not finished and is not recorded.
     """
-    import ofdr
-
     rec = base_record(run)
     rec["started"] = _now()
     rec["worker"] = f"{socket.gethostname()}:{os.getpid()}"
@@ -72,8 +75,6 @@ def execute_run(run: RunSpec, scenario: Scenario) -> dict[str, Any]:
             raise KeyboardInterrupt
         rec.update(plan_fields(res))
         if run.validate is not None and res.goal_reached:
-            from ofdr.montecarlo.validate import validate
-
             report = validate(res.to_plan(), run.validate.families(), samples=run.validate.samples,
                               seed=run.validate_seed or 0, quiet=True, time_limit_s=None)
             if report.interrupted:
@@ -92,9 +93,6 @@ def warm_up(modes: list[tuple[str, str, str]]) -> float:
     """Load the compiled planner loop and plan a few iterations in each (mode, bound, allocation):
     numba compiles (or loads from its disk cache) the code these runs use, once per process.
     Returns the seconds it took."""
-    import ofdr
-    from ofdr.planning import compiled
-
     t0 = time.perf_counter()
     if compiled.HAVE_NUMBA:
         try:  # the compiled planner loop: loaded from numba's cache, or compiled (minutes) once
@@ -361,9 +359,6 @@ def run_sweep(
     OutputError
         ``out`` cannot take the files.
     """
-    from ofdr.sweep.benchmark_db import write_database
-    from ofdr.sweep.summary import write_outputs
-
     spec = load_spec(spec)
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
         raise SweepError(f"--workers: must be an integer >= 0 (0: run in this process), got {workers!r}")
