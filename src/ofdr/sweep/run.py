@@ -108,13 +108,15 @@ def warm_up(modes: list[tuple[str, str, str]]) -> float:
     return time.perf_counter() - t0
 
 
-def _load_nonlinear_kernels(spec: SweepSpec) -> None:
-    """Nonlinear robots' kernels compile (about a minute, with a notice) or load here, once, before
-    the workers start: they then find them in numba's disk cache instead of all compiling at once."""
+def _load_belief_kernels(spec: SweepSpec) -> None:
+    """Every scenario's belief propagator, built once here before the workers start: a nonlinear
+    robot's kernels compile (minutes, with a notice) or load now, and the workers then find them in
+    numba's disk cache instead of all compiling at once (a linear robot's costs milliseconds)."""
     for scenario in spec.scenarios.values():
-        if scenario.robot.nonlinear is not None:  # the propagator loads (or compiles) the kernels
+        try:
             propagator_for(scenario)
-            return
+        except Exception:  # noqa: BLE001 - a scenario that cannot be planned: its runs record why
+            pass
 
 
 def _modes(spec: SweepSpec) -> list[tuple[str, str, str]]:
@@ -373,7 +375,7 @@ def run_sweep(
             on_open(spec, store.state)
         todo = [r for r in spec.runs if r.key not in store.done]
         if todo:
-            _load_nonlinear_kernels(spec)
+            _load_belief_kernels(spec)
         interrupted = False
         warm: dict[str, float] = {}
         ran0 = len(store.records)
