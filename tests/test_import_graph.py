@@ -84,8 +84,6 @@ def test_the_cycle_finder_finds_a_cycle():
 #: (``python tests/test_import_graph.py`` prints the counts.)
 UNMARKED_ALLOWED = frozenset({
     # Being changed on other branches at the time.
-    "ofdr/belief/nonlinear/propagator.py",
-    "ofdr/belief/nonlinear/recheck.py",
     "ofdr/montecarlo/attack.py",
     "ofdr/montecarlo/closed_loop.py",
     "ofdr/montecarlo/flight.py",

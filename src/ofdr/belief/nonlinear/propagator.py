@@ -12,6 +12,7 @@ from ofdr.belief.linear import stationary_root
 from ofdr.belief.nonlinear.edges import EdgeKernel, propagate_edges
 from ofdr.belief.nonlinear.kernel_model import KernelModel
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
+from ofdr.compile import notify_first_use
 from ofdr.errors import ScenarioError
 from ofdr.problem.model import StateModel
 from ofdr.problem.robots import Robot
@@ -61,8 +62,6 @@ class NonlinearPropagator:
         if not HAVE_NUMBA or kernels_loaded():
             return
         if not kernels_cached():
-            from ofdr.compile import notify_first_use
-
             notify_first_use("nonlinear", stacklevel=4)
         pos = list(self.model.position_index)
         self._edges(self.root_mean[None], np.array([self.root_key]), self.root_mean[pos] + 0.01)

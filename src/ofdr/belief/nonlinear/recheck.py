@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ofdr.belief.closed_loop import closed_loop
 from ofdr.belief.nonlinear.ekf import _closed_loop_cov
 from ofdr.belief.nonlinear.env import env_jacobians
 from ofdr.belief.nonlinear.kernel_model import KernelModel
@@ -37,8 +38,6 @@ def propagate_nominal_policy(model: StateModel, root_mean: np.ndarray, root_cov:
     mean : numpy.ndarray, shape (N + 1, nz)
     cov : numpy.ndarray, shape (N + 1, nz, nz)
     """
-    from ofdr.belief.closed_loop import closed_loop
-
     robot = model.robot
     assert robot is not None
     nz, n, pr = model.nz, model.n_robot, robot.p
