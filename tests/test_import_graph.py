@@ -88,7 +88,6 @@ UNMARKED_ALLOWED = frozenset({
     "ofdr/montecarlo/closed_loop.py",
     "ofdr/montecarlo/flight.py",
     "ofdr/montecarlo/report.py",
-    "ofdr/planning/compiled.py",
 })
 
 
