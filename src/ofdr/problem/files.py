@@ -20,9 +20,9 @@ from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 from ofdr.errors import ScenarioError
 from ofdr.problem.checks import check_coordinates, read_text_file
 from ofdr.problem.geometry import ConvexPolygon
-from ofdr.problem.mapinfo import MapInfo, map_pieces, piece_obstacles
+from ofdr.problem.mapinfo import MapInfo, map_pieces
 from ofdr.problem.robots import MODELS, Robot, model_class, nonlinear_robot_from_dict
-from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario
+from ofdr.problem.scenario import LQRWeights, Obstacle, RobotModel, Scenario, piece_obstacles
 from ofdr.run.settings import RunSettings
 
 Matrix = list[list[float]]

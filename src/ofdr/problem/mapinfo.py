@@ -24,7 +24,6 @@ from ofdr.problem.geometry import ConvexPolygon
 
 if TYPE_CHECKING:
     from ofdr.problem.maps import OccupancyGrid
-    from ofdr.problem.scenario import Obstacle
 
 MAP_KINDS = ("occupancy", "polygons")
 UNKNOWN_CELLS = ("obstacle", "free")
@@ -164,11 +163,3 @@ def map_pieces(source: object, unknown: str = "obstacle") -> tuple[list[ConvexPo
                             f"{type(source).__name__}")
     pieces = [p for g in geoms for p in maps.decompose(g)]  # type: ignore[arg-type]  # duck-typed above
     return pieces, MapInfo("polygons", "shapely", _polygons_digest(pieces), len(pieces), _extent(pieces))
-
-
-def piece_obstacles(pieces: list[ConvexPolygon]) -> tuple[Obstacle, ...]:
-    """Known obstacles ``map1``, ``map2``, ... for a map's pieces."""
-    # lazy: breaks the cycle scenario -> mapinfo -> scenario (Obstacle)
-    from ofdr.problem.scenario import Obstacle
-
-    return tuple(Obstacle(p, f"{PIECE_PREFIX}{i + 1}") for i, p in enumerate(pieces))

@@ -36,7 +36,7 @@ from ofdr.problem.checks import (
     planner_reserve_bytes,
 )
 from ofdr.problem.geometry import ConvexPolygon
-from ofdr.problem.mapinfo import PIECE_PREFIX, MapInfo, map_pieces, piece_obstacles
+from ofdr.problem.mapinfo import PIECE_PREFIX, MapInfo, map_pieces
 from ofdr.problem.robots import Robot, RobotModel
 
 __all__ = ["LQRWeights", "Obstacle", "RobotModel", "Scenario"]
@@ -600,3 +600,8 @@ class Scenario:
             **({"map": self.map.to_dict()} if self.map is not None else {}),
             **({"prior": {"cov": self.prior_cov.tolist()}} if self.prior_cov is not None else {}),
         }
+
+
+def piece_obstacles(pieces: list[ConvexPolygon]) -> tuple[Obstacle, ...]:
+    """Known obstacles ``map1``, ``map2``, ... for a map's pieces."""
+    return tuple(Obstacle(p, f"{PIECE_PREFIX}{i + 1}") for i, p in enumerate(pieces))
