@@ -246,14 +246,20 @@ def test_ilqr_reaches_a_reachable_target_and_lowers_the_cost(unicycle):
     # ... and within 1 % of the cost iLQR converges to with a tolerance of 1e-12 (the planner
     # stops at a relative decrease of 1e-3 per iteration).
     X, Uc, Kc = np.empty_like(X0), np.empty_like(U0), np.empty((prop.horizon, 2, n))
-    old = nl.ILQR_MAX_ITER, nl.ILQR_RTOL
+    from ofdr.belief.nonlinear import ilqr  # the module whose globals steer_edge's Python form reads
+
+    old = ilqr.ILQR_MAX_ITER, ilqr.ILQR_RTOL
+    steer = getattr(ilqr.steer_edge, "py_func", ilqr.steer_edge)  # the module constants read live
+    args = (k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), tg,
+            prop._Q, prop._R, prop._QT, lo, hi, 2)
     try:
-        nl.ILQR_MAX_ITER, nl.ILQR_RTOL = 200, 1e-12
-        steer = getattr(nl.steer_edge, "py_func", nl.steer_edge)  # the module constants read live
-        steer(k.code, k.fp, k.A[:n, :n].copy(), k.B[:n].copy(), prop.root_mean.copy(), tg,
-              prop._Q, prop._R, prop._QT, lo, hi, 2, X, Uc, Kc)
+        ilqr.ILQR_MAX_ITER = 1  # the patch reaches the steering (it did not when set on the package)
+        assert steer(*args, np.empty_like(X0), np.empty_like(U0), np.empty_like(Kc)) == 1
+        ilqr.ILQR_MAX_ITER, ilqr.ILQR_RTOL = 200, 1e-12
+        iterations = steer(*args, X, Uc, Kc)
     finally:
-        nl.ILQR_MAX_ITER, nl.ILQR_RTOL = old
+        ilqr.ILQR_MAX_ITER, ilqr.ILQR_RTOL = old
+    assert iterations < 200  # converged (or stalled at the optimum), not cut off
     Jc = nl._total_cost(X, Uc, xs, prop._Q, prop._R, prop._QT, 2)
     assert Jc <= J <= 1.01 * Jc
 
