@@ -88,13 +88,9 @@ UNMARKED_ALLOWED = frozenset({
     "ofdr/belief/nonlinear/recheck.py",
     "ofdr/controller.py",
     "ofdr/montecarlo/attack.py",
-    "ofdr/montecarlo/closed_loop.py",
     "ofdr/montecarlo/flight.py",
     "ofdr/montecarlo/report.py",
     "ofdr/planning/compiled.py",
-    "ofdr/results/files.py",
-    "ofdr/results/result.py",
-    "ofdr/results/schema.py",
     "ofdr/run/episode.py",
     "ofdr/sweep/run.py",
     # Outside that branch's list of files.

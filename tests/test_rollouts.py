@@ -102,3 +102,53 @@ def test_validate_reports_the_same_figures_with_the_compiled_rollouts():
     assert fast.keys() == ref.keys()
     for key in ref:
         np.testing.assert_array_equal(fast[key], ref[key], err_msg=key)
+
+
+def test_every_registered_model_is_a_code_the_compiled_loop_knows():
+    """``fly_chunk`` dispatches on its own list of codes (a raise for an unknown one inside the loop
+    would make numba run it serially): a model registered without its branch there must fail here."""
+    from ofdr.montecarlo import rollouts
+    from ofdr.problem.robots import LINEAR, MODELS
+
+    assert {cls.code for cls in MODELS.values()} | {LINEAR} == set(rollouts.CODES)
+
+
+def test_an_unknown_robot_code_is_refused_before_the_loop():
+    import dataclasses
+
+    from ofdr.montecarlo import rollouts
+
+    d, args, _ = _case("unicycle", False, False, R=4, N=3)
+    with pytest.raises(ValueError, match="unknown robot code"):
+        rollouts.fly(dataclasses.replace(d.kernel, code=99), *args)
+
+
+@pytest.mark.parametrize("n_threads", [1, 2])
+def test_the_ukf_raises_as_the_flight_kernels_raise(n_threads):
+    """The UKF's factorisation of a covariance gone NaN raises (LAPACK's Cholesky): the error must
+    reach the caller, as the flight kernels flying the same rollouts step by step raise it (inside
+    numba's threads it would end the thread's share of the loop silently); and a later call flies
+    normally (numba's error state is not left set)."""
+    from ofdr.montecarlo import rollouts
+
+    d, args, ref_ok = _case("unicycle", False, True, R=40, N=10)
+    ukf, zbar, ubar, K, Z0, zh0, S0, W, V = args
+    bad = Z0.copy()
+    bad[:, 25] = np.nan  # rollout 25's measurements, then its estimate and covariance, turn NaN
+    R = Z0.shape[1]
+    Z, Zh, S = np.ascontiguousarray(bad.T), np.repeat(zh0[None], R, axis=0), np.repeat(S0[None], R, axis=0)
+    with pytest.raises(np.linalg.LinAlgError) as ref:
+        for t in range(ubar.shape[0]):
+            d.kernel.fly(ukf, zbar[t], ubar[t], K[t], Z, Zh, S, W[t].T, V[t].T)
+    with pytest.raises(np.linalg.LinAlgError) as got:
+        rollouts.fly(d.kernel, ukf, zbar, ubar, K, bad, zh0, S0, W, V, n_threads=n_threads)
+    assert str(got.value) == str(ref.value)
+    # The guard's replay of a rollout the compiled loop did not finish raises the same error.
+    with pytest.raises(np.linalg.LinAlgError) as replay:
+        rollouts._raise_as_the_pieces(d.kernel, ukf, zbar, ubar, K, bad, zh0, S0, W, V, 25)
+    assert str(replay.value) == str(ref.value)
+    with pytest.raises(RuntimeError, match="flight kernels fly it to the end"):
+        rollouts._raise_as_the_pieces(d.kernel, ukf, zbar, ubar, K, Z0, zh0, S0, W, V, 25)
+    Zs, Zhs = rollouts.fly(d.kernel, ukf, zbar, ubar, K, Z0, zh0, S0, W, V, n_threads=n_threads)
+    np.testing.assert_array_equal(Zs, ref_ok[0])
+    np.testing.assert_array_equal(Zhs, ref_ok[1])

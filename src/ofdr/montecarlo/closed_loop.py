@@ -165,7 +165,7 @@ class ClosedLoop:
         """True states and estimates of every step ``0..N``, shape (N + 1, nz, R) (:func:`rollouts.fly`),
         and the process noise as it entered, ``G F_w w_t``, shape (N, nz, R); with ``upto`` the steps
         ``0..upto`` only (``N`` read as ``upto`` in those shapes)."""
-        from ofdr.montecarlo import rollouts
+        from ofdr.montecarlo import rollouts  # lazy: numba (optional; rollouts compiles with it at import)
 
         p, d = self.plan, self.dynamics
         assert isinstance(d, NonlinearDynamics) and p.u_nominal is not None

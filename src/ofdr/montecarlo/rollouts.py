@@ -18,11 +18,18 @@ applied to the very same Python functions, rebound to each other), which removes
 the array views that the Z-space wrappers make: the source of the arithmetic stays where it is.
 With estimated obstacles the loop calls the Z-space kernels.
 
-The rollouts are split over numba's threads (``prange``; each rollout's flight is independent, so
-the result does not depend on the split). The parallel loop is also what makes one thread fast:
-numba compiles a parallel loop's body knowing that its arrays do not alias (no user-level flag
-does this for a plain loop), which roughly halved the time of a step on one thread when this was
-written. The threads are numba's threading layer's:
+The EKF's rollouts are split over numba's threads (``prange``; each rollout's flight is
+independent, so the result does not depend on the split). numba runs a ``prange`` loop in parallel
+only when it has one entry and one exit: nothing in the loop may raise. (The robots' dispatch on
+the model code ends in a raise for an unknown code; inlined, it made the loop serial with a
+``NumbaPerformanceWarning`` until the loop took its own dispatch, :data:`CODES`, checked before the
+loop.) Nor may anything it calls raise: numba's threads do not pass an error on (it ends the
+thread's share of the loop and leaves numba's error state set, so that later calls fail too). The
+EKF raises nothing (a covariance gone NaN fails its ``d > 0`` test); the UKF's LAPACK
+factorisations do raise, so the UKF's rollouts are flown in a plain loop, one after the other,
+where the error reaches the caller. Every rollout flown to the end is marked (``done``); should one
+not be, :func:`fly` flies it again with the flight kernels and raises their error.
+The threads are numba's threading layer's:
 with GNU OpenMP (the layer numba picks on Linux when no TBB is installed) a process that forks
 after a nonlinear ``validate`` must not run one again in the forked child (OpenMP is not fork-safe;
 start worker processes with ``spawn``, as Dask and ``ofdr sweep`` do). Calls from several Python
@@ -42,6 +49,8 @@ import numpy as np
 from ofdr.belief import nonlinear as nl
 from ofdr.belief import online
 from ofdr.problem import robots
+from ofdr.problem.robots import bicycle, diffdrive, unicycle
+from ofdr.problem.robots.linear import linear_jacobians, linear_step
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 
@@ -63,8 +72,44 @@ def _inline(f: Any, **names: Any) -> Any:
 
 
 _wrap = _inline(robots.wrap_angle)
-_robot_step = _inline(robots.robot_step)
-_robot_jacobians = _inline(robots.robot_jacobians)
+
+#: The robot codes :func:`fly_chunk` flies: those :func:`_robot_step` and :func:`_robot_jacobians`
+#: know (every registered model and the linear robot; a test checks the registry against it).
+CODES = (unicycle.CODE, bicycle.CODE, diffdrive.CODE, robots.LINEAR)
+
+
+# robots.robot_step and robot_jacobians end in a raise for an unknown code. Inlined into the loop over
+# rollouts, that raise is a second exit from the loop, and numba then runs the prange loop serially
+# (a NumbaPerformanceWarning at compile time). These are the same dispatch on the same model
+# kernels without it: fly_chunk checks the code against CODES before its loop.
+@_njit(inline="always")
+def _robot_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
+                out: np.ndarray) -> None:
+    """:func:`ofdr.problem.robots.robot_step` for a code of :data:`CODES` (checked before)."""
+    if code == unicycle.CODE:
+        unicycle.step(fp, x, u, out)
+    elif code == bicycle.CODE:
+        bicycle.step(fp, x, u, out)
+    elif code == diffdrive.CODE:
+        diffdrive.step(fp, x, u, out)
+    else:
+        linear_step(A, B, x, u, out)
+
+
+@_njit(inline="always")
+def _robot_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
+                     Ax: np.ndarray, Bu: np.ndarray) -> None:
+    """:func:`ofdr.problem.robots.robot_jacobians` for a code of :data:`CODES` (checked before)."""
+    if code == unicycle.CODE:
+        unicycle.jacobians(fp, x, u, Ax, Bu)
+    elif code == bicycle.CODE:
+        bicycle.jacobians(fp, x, u, Ax, Bu)
+    elif code == diffdrive.CODE:
+        diffdrive.jacobians(fp, x, u, Ax, Bu)
+    else:
+        linear_jacobians(A, B, Ax, Bu)
+
+
 _robot_measure = _inline(robots.robot_measure, wrap_angle=_wrap)
 _robot_measure_jacobian = _inline(robots.robot_measure_jacobian)
 
@@ -110,7 +155,7 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
               landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ulo: np.ndarray,
               uhi: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, ukf: bool, zbar: np.ndarray,
               ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray,
-              V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray) -> None:
+              V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray, done: np.ndarray) -> None:
     """Fly rollouts of the nonlinear closed loop through every step, in place.
 
     Parameters
@@ -136,13 +181,31 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
     Zhs : numpy.ndarray, shape (N + 1, R, nz)
         Written: true states and estimates at steps ``0..N`` (the layouts the flight pieces
         return; see :func:`fly`).
+    done : numpy.ndarray of bool, shape (R,)
+        Written: True for every rollout flown to the end (a guard: an error inside numba's
+        threads would end a thread's share of the loop without reaching the caller).
+
+    Raises
+    ------
+    ValueError
+        A robot code outside :data:`CODES`.
+    numpy.linalg.LinAlgError
+        The UKF's factorisation of a covariance gone NaN or indefinite.
     """
     nz, R = Z0.shape
     N, m = ubar.shape
     p = C.shape[0]
+    known = False
+    for c in CODES:
+        known = known or code == c
+    if not known:  # here, not in the loop: a raise in it would make numba run the loop serially
+        raise ValueError("fly_chunk: unknown robot code (add the model's branch to rollouts.CODES)")
     robot_only = n == nz and code != robots.LINEAR
-    lam, Wm, Wc = nl.ukf_weights(nz)
-    for r in numba.prange(R):
+    # The EKF on numba's threads. Nothing in this loop raises (a raise would make numba run it
+    # serially, and an error inside numba's threads is not passed on: it ends the thread's share of
+    # the loop and leaves numba's error state set for later calls).
+    for r in numba.prange(0 if ukf else R):
+        done[r] = False
         work = online.ekf_work(nz, p, m)
         z = np.empty(nz)
         for j in range(nz):
@@ -150,6 +213,47 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
         zh = zh0.copy()
         S = S0.copy()
         L = np.empty((nz, p))
+        u = np.empty(m)
+        nxt = np.empty(nz)
+        y = np.empty(p)
+        for j in range(nz):
+            Zs[0, j, r] = z[j]
+            Zhs[0, r, j] = zh[j]
+        for t in range(N):
+            # The same policy, truth and measurement as the UKF's loop below (kept written out: a
+            # helper inlined here costs numba's reference counting of its array arguments).
+            _policy(zbar[t], ubar[t], K[t], ulo, uhi, ang_z, zh, u)
+            if robot_only:
+                _step_robot_only(code, fp, A, B, n, z, u, nxt)
+            else:
+                nl.env_step(code, fp, A, B, n, z, u, nxt)
+            for j in range(nz):
+                z[j] = nxt[j] + W[t, j, r]
+            if robot_only:
+                _measure_robot_only(code, ip, C, landmarks, n, pr, z, y)
+            else:
+                nl.env_measure(code, ip, C, landmarks, n, pr, z, y)
+            for i in range(p):
+                y[i] += V[t, i, r]
+            if robot_only:
+                _ekf_robot_only(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, True,
+                                work, zh, S, L)
+            else:
+                online.ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y,
+                                     True, work, zh, S, L)
+            for j in range(nz):
+                Zs[t + 1, j, r] = z[j]
+                Zhs[t + 1, r, j] = zh[j]
+        done[r] = True
+    # The UKF in a plain loop: its factorisations (LAPACK's Cholesky and solve) raise for a
+    # covariance gone NaN or indefinite, and that error must reach the caller.
+    lam, Wm, Wc = nl.ukf_weights(nz)
+    for r in range(R if ukf else 0):
+        z = np.empty(nz)
+        for j in range(nz):
+            z[j] = Z0[j, r]
+        zh = zh0.copy()
+        S = S0.copy()
         u = np.empty(m)
         nxt = np.empty(nz)
         y = np.empty(p)
@@ -171,28 +275,23 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
                 nl.env_measure(code, ip, C, landmarks, n, pr, z, y)
             for i in range(p):
                 y[i] += V[t, i, r]
-            if ukf:  # as filter_batch: the UKF step, then the update with the wrapped innovation
-                Snew, Lu, fb, yb, _, _, _, _ = nl.ukf_filter_step(
-                    code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, zh.copy(), S.copy(), u, ang_z, ang_y,
-                    lam, Wm, Wc)
+            # As filter_batch: the UKF step, then the update with the wrapped innovation.
+            Snew, Lu, fb, yb, _, _, _, _ = nl.ukf_filter_step(
+                code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, zh.copy(), S.copy(), u, ang_z, ang_y,
+                lam, Wm, Wc)
+            for i in range(p):
+                d = y[i] - yb[i]
+                innov[i] = robots.wrap_angle(d) if ang_y[i] else d
+            for j in range(nz):
+                acc = fb[j]
                 for i in range(p):
-                    d = y[i] - yb[i]
-                    innov[i] = robots.wrap_angle(d) if ang_y[i] else d
-                for j in range(nz):
-                    acc = fb[j]
-                    for i in range(p):
-                        acc += Lu[j, i] * innov[i]
-                    zh[j] = acc
-                S[:, :] = Snew
-            elif robot_only:
-                _ekf_robot_only(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, True,
-                                work, zh, S, L)
-            else:
-                online.ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y,
-                                     True, work, zh, S, L)
+                    acc += Lu[j, i] * innov[i]
+                zh[j] = acc
+            S[:, :] = Snew
             for j in range(nz):
                 Zs[t + 1, j, r] = z[j]
                 Zhs[t + 1, r, j] = zh[j]
+        done[r] = True
 
 
 #: numba's ``workqueue`` threading layer (the fallback when neither OpenMP nor TBB loads) must not be
@@ -226,16 +325,24 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
     Zhs : numpy.ndarray, shape (N + 1, nz, R)
         Estimates: ``Zhs[t]`` is a transposed view of a row-major (R, nz) array, as the pieces'
         filter returns it (numpy's sums over rollouts then add in the same order).
+    
+    Raises
+    ------
+    ValueError
+        A robot code outside :data:`CODES`.
+    numpy.linalg.LinAlgError
+        The UKF's factorisation of a covariance gone NaN or indefinite (as the flight pieces).
     """
     c = np.ascontiguousarray
     nz, R = Z0.shape
     N = ubar.shape[0]
     Zs = np.empty((N + 1, nz, R))
     Zhs = np.empty((N + 1, R, nz))
+    done = np.zeros(R, dtype=bool)
     args: tuple[Any, ...]
     args = (km.code, km.fp, km.ip, km.A, km.B, km.C, km.landmarks, km.n, km.pr, km.GWG, km.HVH, km.ulo,
             km.uhi, km.ang_z, km.ang_y, bool(ukf), c(zbar, dtype=float), c(ubar, dtype=float),
-            c(K, dtype=float), *(c(a, dtype=float) for a in (Z0, zh0, S0, W, V)), Zs, Zhs)
+            c(K, dtype=float), *(c(a, dtype=float) for a in (Z0, zh0, S0, W, V)), Zs, Zhs, done)
     with _LAUNCH:
         before = numba.get_num_threads()
         most = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
@@ -244,4 +351,31 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
             fly_chunk(*args)
         finally:
             numba.set_num_threads(before)
+    if not done.all():
+        _raise_as_the_pieces(km, ukf, zbar, ubar, K, Z0, zh0, S0, W, V, int(np.argmin(done)))
     return Zs, Zhs.transpose(0, 2, 1)
+
+
+def _raise_as_the_pieces(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray,
+                         Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray, V: np.ndarray,
+                         r: int) -> None:
+    """Raise the error that stopped rollout ``r`` of :func:`fly_chunk` (the first not flown to the
+    end: the first that failed, as a serial loop would meet it).
+
+    numba's threads do not pass an error on, so the rollout is flown again step by step by the
+    flight kernels (:meth:`~ofdr.belief.nonlinear.KernelModel.fly`, the same arithmetic to the
+    bit), outside the threads, where the error propagates.
+
+    Raises
+    ------
+    Exception
+        The error of that flight (``numpy.linalg.LinAlgError`` from the UKF's factorisations).
+    RuntimeError
+        If the flight kernels fly the rollout to the end.
+    """
+    # Copies: the flight kernels update Z, Zh and S in place.
+    Z, Zh, S = (np.array(a, dtype=float, order="C") for a in (Z0[:, r][None], np.asarray(zh0)[None], S0[None]))
+    for t in range(ubar.shape[0]):
+        km.fly(bool(ukf), zbar[t], ubar[t], K[t], Z, Zh, S, W[t, :, r][None], V[t, :, r][None])
+    raise RuntimeError(f"rollouts.fly: rollout {r} stopped in the compiled loop, but the flight kernels "
+                       "fly it to the end")
