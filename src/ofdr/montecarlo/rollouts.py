@@ -245,10 +245,27 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
                 Zs[t + 1, j, r] = z[j]
                 Zhs[t + 1, r, j] = zh[j]
         done[r] = True
-    # The UKF in a plain loop: its factorisations (LAPACK's Cholesky and solve) raise for a
-    # covariance gone NaN or indefinite, and that error must reach the caller.
+    # The UKF in a plain loop, in a function of its own: its factorisations (LAPACK's Cholesky and
+    # solve) raise for a covariance gone NaN or indefinite, and that error must reach the caller;
+    # and compiled with parallel=True its array expressions (S[:, :] = Snew, the copies) would each
+    # become a parallel region, launched every step (ten times slower than the flight pieces).
+    if ukf:
+        _fly_ukf(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z, ang_y, robot_only, zbar,
+                 ubar, K, Z0, zh0, S0, W, V, Zs, Zhs, done)
+
+
+@_njit(nogil=True)
+def _fly_ukf(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+             landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ulo: np.ndarray,
+             uhi: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, robot_only: bool, zbar: np.ndarray,
+             ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray,
+             V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray, done: np.ndarray) -> None:
+    """:func:`fly_chunk` with the UKF: every rollout in turn (its arguments)."""
+    nz, R = Z0.shape
+    N, m = ubar.shape
+    p = C.shape[0]
     lam, Wm, Wc = nl.ukf_weights(nz)
-    for r in range(R if ukf else 0):
+    for r in range(R):
         z = np.empty(nz)
         for j in range(nz):
             z[j] = Z0[j, r]
@@ -325,7 +342,7 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
     Zhs : numpy.ndarray, shape (N + 1, nz, R)
         Estimates: ``Zhs[t]`` is a transposed view of a row-major (R, nz) array, as the pieces'
         filter returns it (numpy's sums over rollouts then add in the same order).
-    
+
     Raises
     ------
     ValueError
@@ -374,7 +391,8 @@ def _raise_as_the_pieces(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: 
         If the flight kernels fly the rollout to the end.
     """
     # Copies: the flight kernels update Z, Zh and S in place.
-    Z, Zh, S = (np.array(a, dtype=float, order="C") for a in (Z0[:, r][None], np.asarray(zh0)[None], S0[None]))
+    Z, Zh, S = (np.array(a, dtype=float, order="C")
+                for a in (Z0[:, r][None], np.asarray(zh0)[None], S0[None]))
     for t in range(ubar.shape[0]):
         km.fly(bool(ukf), zbar[t], ubar[t], K[t], Z, Zh, S, W[t, :, r][None], V[t, :, r][None])
     raise RuntimeError(f"rollouts.fly: rollout {r} stopped in the compiled loop, but the flight kernels "
