@@ -26,9 +26,11 @@ the model code ends in a raise for an unknown code; inlined, it made the loop se
 loop.) Nor may anything it calls raise: numba's threads do not pass an error on (it ends the
 thread's share of the loop and leaves numba's error state set, so that later calls fail too). The
 EKF raises nothing (a covariance gone NaN fails its ``d > 0`` test); the UKF's LAPACK
-factorisations do raise, so the UKF's rollouts are flown in a plain loop, one after the other,
-where the error reaches the caller. Every rollout flown to the end is marked (``done``); should one
-not be, :func:`fly` flies it again with the flight kernels and raises their error.
+factorisations do raise, so the UKF's rollouts are flown one after the other, where the error
+reaches the caller, by a function compiled without ``parallel`` (in the parallel one each of its
+array expressions became a parallel region launched every step: ten times the flight pieces'
+time). Every rollout flown to the end is marked (``done``); should one not be, :func:`fly` flies
+it again with the flight kernels and raises their error.
 The threads are numba's threading layer's:
 with GNU OpenMP (the layer numba picks on Linux when no TBB is installed) a process that forks
 after a nonlinear ``validate`` must not run one again in the forked child (OpenMP is not fork-safe;
@@ -153,17 +155,16 @@ _ekf_robot_only = _inline(
 @_njit(cache=True, nogil=True, parallel=True)
 def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
               landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ulo: np.ndarray,
-              uhi: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, ukf: bool, zbar: np.ndarray,
+              uhi: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, zbar: np.ndarray,
               ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray,
               V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray, done: np.ndarray) -> None:
-    """Fly rollouts of the nonlinear closed loop through every step, in place.
+    """Fly rollouts of the nonlinear closed loop with the EKF through every step, in place, on
+    numba's threads (:func:`_fly_ukf` flies the UKF's).
 
     Parameters
     ----------
     code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z, ang_y
         The model as :class:`~ofdr.belief.nonlinear.KernelModel` packs it.
-    ukf : bool
-        The UKF (else the EKF) as the online filter.
     zbar : numpy.ndarray, shape (N + 1, nz)
     ubar : numpy.ndarray, shape (N, m)
     K : numpy.ndarray, shape (N, m, nz)
@@ -189,22 +190,16 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
     ------
     ValueError
         A robot code outside :data:`CODES`.
-    numpy.linalg.LinAlgError
-        The UKF's factorisation of a covariance gone NaN or indefinite.
     """
     nz, R = Z0.shape
     N, m = ubar.shape
     p = C.shape[0]
-    known = False
-    for c in CODES:
-        known = known or code == c
-    if not known:  # here, not in the loop: a raise in it would make numba run the loop serially
-        raise ValueError("fly_chunk: unknown robot code (add the model's branch to rollouts.CODES)")
+    _check_code(code)  # here, not in the loop: a raise in it would make numba run the loop serially
     robot_only = n == nz and code != robots.LINEAR
     # The EKF on numba's threads. Nothing in this loop raises (a raise would make numba run it
     # serially, and an error inside numba's threads is not passed on: it ends the thread's share of
     # the loop and leaves numba's error state set for later calls).
-    for r in numba.prange(0 if ukf else R):
+    for r in numba.prange(R):
         done[r] = False
         work = online.ekf_work(nz, p, m)
         z = np.empty(nz)
@@ -245,22 +240,30 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
                 Zs[t + 1, j, r] = z[j]
                 Zhs[t + 1, r, j] = zh[j]
         done[r] = True
-    # The UKF in a plain loop, in a function of its own: its factorisations (LAPACK's Cholesky and
-    # solve) raise for a covariance gone NaN or indefinite, and that error must reach the caller;
-    # and compiled with parallel=True its array expressions (S[:, :] = Snew, the copies) would each
-    # become a parallel region, launched every step (ten times slower than the flight pieces).
-    if ukf:
-        _fly_ukf(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z, ang_y, robot_only, zbar,
-                 ubar, K, Z0, zh0, S0, W, V, Zs, Zhs, done)
 
 
-@_njit(nogil=True)
+@_njit()
+def _check_code(code: int) -> None:
+    """Raise ValueError unless ``code`` is one of :data:`CODES`."""
+    known = False
+    for c in CODES:
+        known = known or code == c
+    if not known:
+        raise ValueError("fly_chunk: unknown robot code (add the model's branch to rollouts.CODES)")
+
+
+@_njit(cache=True, nogil=True)
 def _fly_ukf(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
              landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ulo: np.ndarray,
              uhi: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, robot_only: bool, zbar: np.ndarray,
              ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray,
              V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray, done: np.ndarray) -> None:
-    """:func:`fly_chunk` with the UKF: every rollout in turn (its arguments)."""
+    """:func:`fly_chunk` with the UKF (its arguments; ``robot_only``: Z is the robot's state alone):
+    every rollout in turn, compiled without ``parallel`` — the UKF's LAPACK factorisations raise,
+    and the error must reach the caller (numba's threads swallow it); and in a parallel function
+    its array expressions (``S[:, :] = Snew``, the copies) each became a parallel region launched
+    every step, ten times the flight pieces' time."""
+    _check_code(code)
     nz, R = Z0.shape
     N, m = ubar.shape
     p = C.shape[0]
@@ -357,9 +360,15 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
     Zhs = np.empty((N + 1, R, nz))
     done = np.zeros(R, dtype=bool)
     args: tuple[Any, ...]
-    args = (km.code, km.fp, km.ip, km.A, km.B, km.C, km.landmarks, km.n, km.pr, km.GWG, km.HVH, km.ulo,
-            km.uhi, km.ang_z, km.ang_y, bool(ukf), c(zbar, dtype=float), c(ubar, dtype=float),
-            c(K, dtype=float), *(c(a, dtype=float) for a in (Z0, zh0, S0, W, V)), Zs, Zhs, done)
+    model = (km.code, km.fp, km.ip, km.A, km.B, km.C, km.landmarks, km.n, km.pr, km.GWG, km.HVH, km.ulo,
+             km.uhi, km.ang_z, km.ang_y)
+    flight = (c(zbar, dtype=float), c(ubar, dtype=float), c(K, dtype=float),
+              *(c(a, dtype=float) for a in (Z0, zh0, S0, W, V)), Zs, Zhs, done)
+    if ukf:
+        robot_only = km.n == nz and km.code != robots.LINEAR
+        _fly_ukf(*model, robot_only, *flight)
+        return Zs, Zhs.transpose(0, 2, 1)
+    args = (*model, *flight)
     with _LAUNCH:
         before = numba.get_num_threads()
         most = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
