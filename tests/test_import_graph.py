@@ -85,7 +85,6 @@ def test_the_cycle_finder_finds_a_cycle():
 UNMARKED_ALLOWED = frozenset({
     # Being changed on other branches at the time.
     "ofdr/montecarlo/attack.py",
-    "ofdr/montecarlo/closed_loop.py",
     "ofdr/montecarlo/flight.py",
     "ofdr/montecarlo/report.py",
 })
