@@ -82,12 +82,7 @@ def test_the_cycle_finder_finds_a_cycle():
 #: rule (issue 23, item 3) left them alone. Move their imports to module level or mark them, then take
 #: the file off this list; the test below fails for a listed file that has nothing left to mark.
 #: (``python tests/test_import_graph.py`` prints the counts.)
-UNMARKED_ALLOWED = frozenset({
-    # Being changed on other branches at the time.
-    "ofdr/montecarlo/attack.py",
-    "ofdr/montecarlo/flight.py",
-    "ofdr/montecarlo/report.py",
-})
+UNMARKED_ALLOWED: frozenset[str] = frozenset()  # files allowed unmarked ones for a while (none now)
 
 
 def _is_ofdr_import(node: ast.stmt) -> bool:

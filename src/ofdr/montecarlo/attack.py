@@ -68,6 +68,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple, cast
 import numpy as np
 
 from ofdr.problem.geometry import wrap_differences
+from ofdr.risk.checker import _wall_name  # the planner's names for the walls
+from ofdr.risk.union import union_sdp, worst_case_law
 
 if TYPE_CHECKING:
     from ofdr.montecarlo.validate import ClosedLoop
@@ -92,7 +94,6 @@ def union_obstacles(plan: Plan, *, walls: bool | None = None,
     across it, ``(−a)·p <= −b`` for the edge ``a·p <= b``. ``obstacles=False`` leaves the obstacles
     out (the walls alone).
     """
-    from ofdr.risk.checker import _wall_name  # the planner's names for the walls
 
     m = plan.model
     out: list[tuple[np.ndarray, np.ndarray]] = []
@@ -112,7 +113,6 @@ def union_obstacles(plan: Plan, *, walls: bool | None = None,
 
 def union_values(plan: Plan, obstacles: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """Exact worst-case probability of the union at every step ``0..N`` (one SDP per step)."""
-    from ofdr.risk.union import union_sdp
 
     if not obstacles:
         return np.zeros(plan.steps + 1)
@@ -268,8 +268,7 @@ def build_union_attack(loop: ClosedLoop) -> UnionAttack:
         If the union is empty (no obstacle, walls not risk) or its worst-case value is 0 at every
         step (no position uncertainty anywhere outside the obstacles).
     """
-    from ofdr.montecarlo.validate import NothingToAttack
-    from ofdr.risk.union import worst_case_law
+    from ofdr.montecarlo.validate import NothingToAttack  # lazy: the cycle validate -> closed_loop -> attack
 
     plan = loop.plan
     obstacles, names = union_obstacles(plan)

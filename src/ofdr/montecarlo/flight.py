@@ -35,6 +35,7 @@ from typing import Protocol, cast
 
 import numpy as np
 
+from ofdr.belief.nonlinear import KernelModel, env_measure_batch, env_step_batch, filter_batch, policy_batch
 from ofdr.montecarlo.noise import sqrt_factor
 from ofdr.problem.model import StateModel
 
@@ -220,8 +221,6 @@ class NonlinearDynamics(_NoiseEntry):
     """
 
     def __init__(self, model: StateModel) -> None:
-        from ofdr.belief.nonlinear import KernelModel
-
         if model.robot is None:
             raise ValueError("NonlinearDynamics needs a model with a nonlinear robot")
         super().__init__(model)
@@ -234,8 +233,6 @@ class NonlinearDynamics(_NoiseEntry):
     def true_step(self, z: np.ndarray, u: np.ndarray, w: np.ndarray,
                   Bu: np.ndarray | None = None) -> np.ndarray:
         """Next true state, shape (nz, R)."""
-        from ofdr.belief.nonlinear import env_step_batch
-
         k = self.kernel
         out = np.empty((z.shape[1], self.nz))
         env_step_batch(k.code, k.fp, k.A, k.B, k.n, np.ascontiguousarray(z.T),
@@ -244,8 +241,6 @@ class NonlinearDynamics(_NoiseEntry):
 
     def measure(self, z: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Measurement, shape (p, R) (bearings in ``[−π, π)`` before the noise)."""
-        from ofdr.belief.nonlinear import env_measure_batch
-
         k = self.kernel
         out = np.empty((z.shape[1], k.C.shape[0]))
         env_measure_batch(k.code, k.ip, k.C, k.landmarks, k.n, k.pr, np.ascontiguousarray(z.T), out)
@@ -281,8 +276,6 @@ class SaturatedPolicy:
         return int(self.K.shape[0])
 
     def __call__(self, zh: np.ndarray, t: int) -> np.ndarray:
-        from ofdr.belief.nonlinear import policy_batch
-
         k = self.dynamics.kernel
         out = np.empty((zh.shape[1], self.K.shape[1]))
         policy_batch(np.ascontiguousarray(self.z_nominal[t]), np.ascontiguousarray(self.u_nominal[t]),
@@ -315,8 +308,6 @@ class OnlineNonlinearFilter:
 
     def filter_step(self, zh: np.ndarray, u: np.ndarray, y: np.ndarray | None, t: int,
                     Bu: np.ndarray | None = None) -> np.ndarray:
-        from ofdr.belief.nonlinear import filter_batch
-
         R = zh.shape[1]
         if self.covariances.shape[0] != R:
             self.covariances = np.repeat(self.covariances[:1], R, axis=0)

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from ofdr import __version__
 from ofdr.errors import OfdrError
 from ofdr.montecarlo.attack import UnionAttack
 from ofdr.results.plan import Plan
@@ -306,7 +307,6 @@ class ValidationReport:
         return {k: v.samples for k, v in self.families.items()}
 
     def to_dict(self) -> dict[str, Any]:
-        from ofdr import __version__
 
         plan = self.plan
         return {
