@@ -134,7 +134,10 @@ def _build_montecarlo() -> None:
     from ofdr.montecarlo.validate import validate
     from ofdr.results.reader import load_plan
 
-    # The flight kernels take the estimator as data: an EKF plan's flight builds them all.
+    # The EKF's rollouts fly on numba's threads, the UKF's in a function of their own
+    # (ofdr.montecarlo.rollouts): one flight of each builds them.
+    validate(load_plan(_path_plan("unicycle", estimator="ukf")), parse_families("gaussian"), samples=16,
+             quiet=True)
     plan = load_plan(_path_plan("unicycle"))
     validate(plan, parse_families("gaussian"), samples=16, quiet=True)
     # ofdr.Controller's one-robot steps (EKF and UKF, with a dropout: every branch).
