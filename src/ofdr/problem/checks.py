@@ -162,6 +162,17 @@ def as_real(name: str, value: object, error: type[Exception] = ScenarioError) ->
     return float(value)
 
 
+def check_dt(value: object) -> float:
+    """``robot.dt``: a positive number of seconds, at least :data:`MIN_DT`."""
+    dt = as_real("robot.dt", value)
+    if not (np.isfinite(dt) and 0 < dt <= MAX_MAGNITUDE):
+        raise ScenarioError(f"robot.dt: must be a positive number of seconds, got {value}")
+    if dt < MIN_DT:
+        raise ScenarioError(f"robot.dt: {value:g} s is below {MIN_DT:g} s (a microsecond), not a "
+                            "time step a robot is controlled at; give dt in seconds (e.g. 0.1)")
+    return dt
+
+
 def as_int(name: str, value: object, error: type[Exception] = ScenarioError) -> int:
     """An integer (Python or numpy, not a boolean, float or string) as ``int``."""
     if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ofdr.problem.robots.nonlinear import NonlinearRobot, length, limit, register_model
+from ofdr.problem.robots.nonlinear import NonlinearRobot, length, limit, register_model, reset_jacobians
 from ofdr.risk._jit import njit
 
 CODE = 3
@@ -39,12 +39,7 @@ def step(fp: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
 def jacobians(fp: np.ndarray, x: np.ndarray, u: np.ndarray, Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = ∂f/∂x``, ``Bu = ∂f/∂u`` at ``(x, u)``, in place."""
     dt, r, b = fp[0], fp[1], fp[2]
-    n, m = Ax.shape[0], Bu.shape[1]
-    for i in range(n):
-        for j in range(n):
-            Ax[i, j] = 1.0 if i == j else 0.0
-        for j in range(m):
-            Bu[i, j] = 0.0
+    reset_jacobians(Ax, Bu)
     v = 0.5 * r * (u[0] + u[1])
     c, s = math.cos(x[2]), math.sin(x[2])
     Ax[0, 2] = -dt * v * s

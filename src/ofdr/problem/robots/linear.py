@@ -10,11 +10,9 @@ import numpy as np
 from ofdr.belief.lqr import lqr_tracking
 from ofdr.errors import ScenarioError
 from ofdr.problem.checks import (
-    MAX_MAGNITUDE,
-    MIN_DT,
     as_matrix,
-    as_real,
     check_covariance,
+    check_dt,
     check_index,
     shape2,
     shape_text,
@@ -150,12 +148,7 @@ class RobotModel(Robot):
                 "noise.V / sensor.H: the measurement noise covariance H V H^T is singular; every "
                 "measured output needs some noise (give V positive variances)"
             )
-        dt = as_real("robot.dt", self.dt)
-        if not (np.isfinite(dt) and 0 < dt <= MAX_MAGNITUDE):
-            raise ScenarioError(f"robot.dt: must be a positive number of seconds, got {self.dt}")
-        if dt < MIN_DT:
-            raise ScenarioError(f"robot.dt: {self.dt:g} s is below {MIN_DT:g} s (a microsecond), not a "
-                                "time step a robot is controlled at; give dt in seconds (e.g. 0.1)")
+        dt = check_dt(self.dt)
         pos = check_index("robot.position_index", self.position_index, n)
         if len(pos) != 2:
             raise ScenarioError("robot.position_index: must name exactly two state indices (x, y)")

@@ -18,7 +18,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from ofdr.errors import ScenarioError
-from ofdr.problem.checks import MAX_MAGNITUDE, MIN_DT, as_matrix, as_real, check_covariance
+from ofdr.problem.checks import MAX_MAGNITUDE, as_matrix, as_real, check_covariance, check_dt
 from ofdr.problem.robots.base import Robot
 from ofdr.problem.robots.sensors import robot_measure, robot_measure_jacobian
 from ofdr.risk._jit import njit
@@ -68,6 +68,18 @@ def length(name: str, value: object) -> float:
 def clip(a: float, lo: float, hi: float) -> float:
     """``a`` clipped to ``[lo, hi]``."""
     return lo if a < lo else (hi if a > hi else a)
+
+
+@njit
+def reset_jacobians(Ax: np.ndarray, Bu: np.ndarray) -> None:
+    """``Ax = I`` (n, n), ``Bu = 0`` (n, m), in plain loops (at these sizes numba's slices cost
+    more than the values); a model's ``jacobians`` then writes its non-trivial entries."""
+    n, m = Ax.shape[0], Bu.shape[1]
+    for i in range(n):
+        for j in range(n):
+            Ax[i, j] = 1.0 if i == j else 0.0
+        for j in range(m):
+            Bu[i, j] = 0.0
 
 
 def finite_or_inf(v: float) -> float | str:
@@ -143,12 +155,7 @@ class NonlinearRobot(Robot):
             raise ScenarioError(
                 f"noise.V: the measurement noise covariance H V H^T is singular; the {p} sensor rows "
                 f"({', '.join(self.measurement_names(p, lm.shape[0]))}) each need some noise")
-        dt = as_real("robot.dt", self.dt)
-        if not (np.isfinite(dt) and 0 < dt <= MAX_MAGNITUDE):
-            raise ScenarioError(f"robot.dt: must be a positive number of seconds, got {self.dt}")
-        if dt < MIN_DT:
-            raise ScenarioError(f"robot.dt: {self.dt:g} s is below {MIN_DT:g} s (a microsecond), not a "
-                                "time step a robot is controlled at; give dt in seconds (e.g. 0.1)")
+        dt = check_dt(self.dt)
         for k, v in {**self.checked_parameters(), **dict(
                 G=G, W=W, V=V, H=H, landmarks=lm, dt=dt, position=bool(self.position),
                 heading=bool(self.heading), position_index=(0, 1))}.items():

@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ofdr.problem.robots.nonlinear import NonlinearRobot, clip, limit, register_model
+from ofdr.problem.robots.nonlinear import NonlinearRobot, clip, limit, register_model, reset_jacobians
 from ofdr.risk._jit import njit
 
 CODE = 1
@@ -31,12 +31,7 @@ def step(fp: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
 def jacobians(fp: np.ndarray, x: np.ndarray, u: np.ndarray, Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = ∂f/∂x``, ``Bu = ∂f/∂u`` at ``(x, u)``, in place."""
     dt = fp[0]
-    n, m = Ax.shape[0], Bu.shape[1]
-    for i in range(n):
-        for j in range(n):
-            Ax[i, j] = 1.0 if i == j else 0.0
-        for j in range(m):
-            Bu[i, j] = 0.0
+    reset_jacobians(Ax, Bu)
     c, s = math.cos(x[2]), math.sin(x[2])
     Ax[0, 2] = -dt * u[0] * s
     Ax[1, 2] = dt * u[0] * c
