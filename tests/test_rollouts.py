@@ -105,12 +105,12 @@ def test_validate_reports_the_same_figures_with_the_compiled_rollouts():
 
 
 def test_every_registered_model_is_a_code_the_compiled_loop_knows():
-    """``fly_chunk`` dispatches on its own list of codes (a raise for an unknown one inside the loop
-    would make numba run it serially): a model registered without its branch there must fail here."""
-    from ofdr.montecarlo import rollouts
-    from ofdr.problem.robots import LINEAR, MODELS
+    """The kernels' raise-free dispatch (what ``fly_chunk`` inlines: a raise inside the loop would
+    make numba run it serially) knows a code per registered model: one registered without its
+    branch there must fail here."""
+    from ofdr.problem.robots import LINEAR, MODELS, kernels
 
-    assert {cls.code for cls in MODELS.values()} | {LINEAR} == set(rollouts.CODES)
+    assert {cls.code for cls in MODELS.values()} | {LINEAR} == set(kernels.CODES)
 
 
 def test_an_unknown_robot_code_is_refused_before_the_loop():

@@ -22,9 +22,10 @@ The EKF's rollouts are split over numba's threads (``prange``; each rollout's fl
 independent, so the result does not depend on the split). numba runs a ``prange`` loop in parallel
 only when it has one entry and one exit: nothing in the loop may raise. (The robots' dispatch on
 the model code ends in a raise for an unknown code; inlined, it made the loop serial with a
-``NumbaPerformanceWarning`` until the loop took its own dispatch, :data:`CODES`, checked before the
-loop.) Nor may anything it calls raise: numba's threads do not pass an error on (it ends the
-thread's share of the loop and leaves numba's error state set, so that later calls fail too). The
+``NumbaPerformanceWarning`` until the loop took their raise-free forms, ``robot_step_known``,
+the code checked before the loop.) Nor may anything it calls raise: numba's threads do not pass
+an error on (it ends the thread's share of the loop and leaves numba's error state set, so that
+later calls fail too). The
 EKF raises nothing (a covariance gone NaN fails its ``d > 0`` test); the UKF's LAPACK
 factorisations do raise, so the UKF's rollouts are flown one after the other, where the error
 reaches the caller, by a function compiled without ``parallel`` (in the parallel one each of its
@@ -51,8 +52,7 @@ import numpy as np
 from ofdr.belief import nonlinear as nl
 from ofdr.belief import online
 from ofdr.problem import robots
-from ofdr.problem.robots import bicycle, diffdrive, unicycle
-from ofdr.problem.robots.linear import linear_jacobians, linear_step
+from ofdr.problem.robots import kernels
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 
@@ -75,43 +75,12 @@ def _inline(f: Any, **names: Any) -> Any:
 
 _wrap = _inline(robots.wrap_angle)
 
-#: The robot codes :func:`fly_chunk` flies: those :func:`_robot_step` and :func:`_robot_jacobians`
-#: know (every registered model and the linear robot; a test checks the registry against it).
-CODES = (unicycle.CODE, bicycle.CODE, diffdrive.CODE, robots.LINEAR)
-
-
-# robots.robot_step and robot_jacobians end in a raise for an unknown code. Inlined into the loop over
+# robots.robot_step and robot_jacobians raise for an unknown code. Inlined into the loop over
 # rollouts, that raise is a second exit from the loop, and numba then runs the prange loop serially
-# (a NumbaPerformanceWarning at compile time). These are the same dispatch on the same model
-# kernels without it: fly_chunk checks the code against CODES before its loop.
-@_njit(inline="always")
-def _robot_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
-                out: np.ndarray) -> None:
-    """:func:`ofdr.problem.robots.robot_step` for a code of :data:`CODES` (checked before)."""
-    if code == unicycle.CODE:
-        unicycle.step(fp, x, u, out)
-    elif code == bicycle.CODE:
-        bicycle.step(fp, x, u, out)
-    elif code == diffdrive.CODE:
-        diffdrive.step(fp, x, u, out)
-    else:
-        linear_step(A, B, x, u, out)
-
-
-@_njit(inline="always")
-def _robot_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
-                     Ax: np.ndarray, Bu: np.ndarray) -> None:
-    """:func:`ofdr.problem.robots.robot_jacobians` for a code of :data:`CODES` (checked before)."""
-    if code == unicycle.CODE:
-        unicycle.jacobians(fp, x, u, Ax, Bu)
-    elif code == bicycle.CODE:
-        bicycle.jacobians(fp, x, u, Ax, Bu)
-    elif code == diffdrive.CODE:
-        diffdrive.jacobians(fp, x, u, Ax, Bu)
-    else:
-        linear_jacobians(A, B, Ax, Bu)
-
-
+# (a NumbaPerformanceWarning at compile time): the loop takes their raise-free forms, the code
+# checked before it.
+_robot_step = _inline(kernels.robot_step_known)
+_robot_jacobians = _inline(kernels.robot_jacobians_known)
 _robot_measure = _inline(robots.robot_measure, wrap_angle=_wrap)
 _robot_measure_jacobian = _inline(robots.robot_measure_jacobian)
 
@@ -189,7 +158,7 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
     Raises
     ------
     ValueError
-        A robot code outside :data:`CODES`.
+        A robot code outside :data:`~ofdr.problem.robots.kernels.CODES`.
     """
     nz, R = Z0.shape
     N, m = ubar.shape
@@ -244,12 +213,10 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
 
 @_njit()
 def _check_code(code: int) -> None:
-    """Raise ValueError unless ``code`` is one of :data:`CODES`."""
-    known = False
-    for c in CODES:
-        known = known or code == c
-    if not known:
-        raise ValueError("fly_chunk: unknown robot code (add the model's branch to rollouts.CODES)")
+    """Raise ValueError unless ``code`` is a robot code the kernels know (:func:`known_code
+    <ofdr.problem.robots.kernels.known_code>`)."""
+    if not kernels.known_code(code):
+        raise ValueError("fly_chunk: unknown robot code (add the model to ofdr.problem.robots.kernels)")
 
 
 @_njit(cache=True, nogil=True)
@@ -349,7 +316,7 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
     Raises
     ------
     ValueError
-        A robot code outside :data:`CODES`.
+        A robot code outside :data:`~ofdr.problem.robots.kernels.CODES`.
     numpy.linalg.LinAlgError
         The UKF's factorisation of a covariance gone NaN or indefinite (as the flight pieces).
     """

@@ -2,8 +2,9 @@
 
 Every kernel of :mod:`ofdr.belief.nonlinear` and the Monte Carlo calls these with the robot's
 ``code`` (a model's :attr:`~ofdr.problem.robots.base.Robot.code`); each branch calls the model's
-own kernel. A model added in a module of its own joins here with one branch per kernel (numba
-compiles one loop for every robot this way, instead of one per robot type).
+own kernel. A model added in a module of its own joins here: its code in :data:`CODES` and one
+branch per kernel (numba compiles one loop for every robot this way, instead of one per robot
+type).
 """
 
 from __future__ import annotations
@@ -16,6 +17,47 @@ import ofdr.problem.robots.unicycle as unicycle
 from ofdr.problem.robots.linear import CODE as LINEAR
 from ofdr.problem.robots.linear import linear_jacobians, linear_step
 from ofdr.risk._jit import njit
+
+#: Every code the kernels below know (the linear robot and each model's).
+CODES = (LINEAR, unicycle.CODE, bicycle.CODE, diffdrive.CODE)
+
+
+@njit
+def known_code(code: int) -> bool:
+    """Whether ``code`` is one of :data:`CODES`."""
+    known = False
+    for c in CODES:
+        known = known or code == c
+    return known
+
+
+@njit
+def robot_step_known(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
+                     out: np.ndarray) -> None:
+    """:func:`robot_step` for a code already checked (:func:`known_code`): no raise, so that a
+    ``prange`` loop calling it keeps one exit and runs in parallel (``ofdr.montecarlo.rollouts``)."""
+    if code == unicycle.CODE:
+        unicycle.step(fp, x, u, out)
+    elif code == bicycle.CODE:
+        bicycle.step(fp, x, u, out)
+    elif code == diffdrive.CODE:
+        diffdrive.step(fp, x, u, out)
+    else:
+        linear_step(A, B, x, u, out)
+
+
+@njit
+def robot_jacobians_known(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray,
+                          u: np.ndarray, Ax: np.ndarray, Bu: np.ndarray) -> None:
+    """:func:`robot_jacobians` for a code already checked (:func:`known_code`), without a raise."""
+    if code == unicycle.CODE:
+        unicycle.jacobians(fp, x, u, Ax, Bu)
+    elif code == bicycle.CODE:
+        bicycle.jacobians(fp, x, u, Ax, Bu)
+    elif code == diffdrive.CODE:
+        diffdrive.jacobians(fp, x, u, Ax, Bu)
+    else:
+        linear_jacobians(A, B, Ax, Bu)
 
 
 @njit
@@ -35,32 +77,18 @@ def robot_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.nd
     u : numpy.ndarray, shape (m,)
     out : numpy.ndarray, shape (n,)
     """
-    if code == unicycle.CODE:
-        unicycle.step(fp, x, u, out)
-    elif code == bicycle.CODE:
-        bicycle.step(fp, x, u, out)
-    elif code == diffdrive.CODE:
-        diffdrive.step(fp, x, u, out)
-    elif code == LINEAR:
-        linear_step(A, B, x, u, out)
-    else:  # a model registered without its branch here: an error, not another robot's motion
+    if not known_code(code):  # a model registered without its branch: an error, not another's motion
         raise ValueError("robot_step: unknown robot code (add the model's branch)")
+    robot_step_known(code, fp, A, B, x, u, out)
 
 
 @njit
 def robot_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
                     Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = ∂f/∂x`` (n, n) and ``Bu = ∂f/∂u`` (n, m) at ``(x, u)``, written in place."""
-    if code == LINEAR:
-        linear_jacobians(A, B, Ax, Bu)
-    elif code == unicycle.CODE:
-        unicycle.jacobians(fp, x, u, Ax, Bu)
-    elif code == bicycle.CODE:
-        bicycle.jacobians(fp, x, u, Ax, Bu)
-    elif code == diffdrive.CODE:
-        diffdrive.jacobians(fp, x, u, Ax, Bu)
-    else:
+    if not known_code(code):
         raise ValueError("robot_jacobians: unknown robot code (add the model's branch)")
+    robot_jacobians_known(code, fp, A, B, x, u, Ax, Bu)
 
 
 @njit
