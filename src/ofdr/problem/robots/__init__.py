@@ -12,8 +12,8 @@
   model code — the one place a kernel asks which robot.
 
 To add a model: a module like ``diffdrive.py`` (a registered :class:`NonlinearRobot` subclass
-with its step, Jacobians and first guess), one branch per kernel in ``kernels.py``, its import
-below (docs/code-map.md).
+with its step, Jacobians and first guess), its code in ``kernels.CODES`` and one branch per kernel
+in ``kernels.py``, its import below (docs/code-map.md).
 """
 
 from ofdr.problem.robots.base import Robot
