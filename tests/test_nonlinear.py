@@ -45,7 +45,9 @@ def car():
 
 @pytest.fixture(scope="module")
 def uni_plan():
-    return ofdr.plan("unicycle", iterations=900, seed=1)
+    # The linearised beliefs: these tests check the linearisation itself (the calibrated default
+    # widens it; tests/test_calibration.py).
+    return ofdr.plan("unicycle", iterations=900, seed=1, belief_bound="linearised")
 
 
 # ----------------------------------------------------------------------------- models

@@ -103,10 +103,16 @@ def test_written_document_is_read(doc, uncertain):
     assert plan.seed == 0 and plan.mode == "det" and plan.horizon == uncertain.horizon
 
 
+#: Keys a file may lack: ``calibration`` (written since the calibrated beliefs; older files read).
+OPTIONAL_KEYS = {"calibration"}
+
+
 def test_every_missing_key_is_named(doc):
     keys = _keys(doc)
     assert len(keys) > 80
     for key, _ in keys:
+        if key in OPTIONAL_KEYS:
+            continue
         d = copy.deepcopy(doc)
         box, idx = _at(d, key)
         del box[idx]

@@ -46,6 +46,8 @@ def plan(
     Returns
     -------
     PlanResult
+        For a nonlinear robot with ``belief_bound = "calibrated"`` (the default) the plan whose
+        beliefs cover its own flights, after up to three plans (``result.calibration`` says which).
 
     Raises
     ------
@@ -57,6 +59,12 @@ def plan(
     if root is not None:
         scenario = scenario.replace(root=root)
     opts = resolve_options(scenario, **options)
-    planner = Planner(scenario, opts)
-    planner.run(callback)
-    return build_result(planner)
+    # lazy: start-up time (the Monte Carlo flights; calibrated nonlinear plans only)
+    from ofdr.montecarlo.calibration import calibrated_plan
+
+    def run_once(o: PlannerOptions) -> PlanResult:
+        planner = Planner(scenario, o)
+        planner.run(callback)
+        return build_result(planner)
+
+    return calibrated_plan(scenario, opts, run_once)

@@ -30,12 +30,16 @@ NearRule = Literal["radius", "knearest"]
 EdgeCost = Literal["length", "lqg"]
 Kernel = Literal["auto", "numba", "numpy"]
 Estimator = Literal["ekf", "ukf"]
+BeliefBound = Literal["calibrated", "linearised"]
 
 #: Most interpolated beliefs per segment under the union bound (each costs a screen per edge).
 MAX_BETWEEN_STEPS = 64
 
 #: Largest seed: ``numpy.random.default_rng`` takes any integer, but ``tree.npz`` stores it as uint64.
 MAX_SEED = 2**64 - 1
+
+#: Most plans ``belief_bound = "calibrated"`` makes before it reports a plan as not certified.
+CALIBRATION_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -237,6 +241,29 @@ class PlannerOptions:
         doc="nonlinear robots: the filter the beliefs are planned for and `validate`/`run` fly — the "
         "EKF (Jacobians) or the UKF (unscented transform, as filterpy computes it); a linear robot's "
         "Kalman filter is exact and ignores it")
+    belief_bound: BeliefBound = _option(
+        "calibrated", kind="choice",
+        help="nonlinear robots: calibrated (beliefs inflated until the plan's own flights fit inside "
+        "them) or linearised",
+        doc="nonlinear robots: `calibrated` — plan, fly the plan's policy on the nonlinear truth "
+        "(`calibration_rollouts` per family: gaussian, laplace, student-t:5), and if the flown "
+        "position moments are not inside the planned beliefs at every step (95 % upper bounds), "
+        "re-plan with the covariances inflated by the factor they need, up to "
+        f"{CALIBRATION_ROUNDS} plans ([Nonlinear robots](nonlinear.md#beliefs-that-bound-the-flight)); "
+        "`linearised` — the linearisation about each edge's nominal, times `inflation`, no flights. "
+        "A linear robot's beliefs are exact and ignore it")
+    inflation: float = _option(
+        1.0, kind="float", low=1.0, high=100.0, metavar="C",
+        help="nonlinear robots: factor on the planned covariances (calibrated: the first plan's)",
+        doc="nonlinear robots: the factor the planned covariances are multiplied by (the noise, "
+        "prior and filter covariances of the belief recursion all scaled by it, so the EKF's gains "
+        "are unchanged); `calibrated` starts from it and raises it, `linearised` keeps it. A "
+        "linear robot ignores it")
+    calibration_rollouts: int = _option(
+        2000, kind="int", low=200, high=100000, metavar="N",
+        help="nonlinear robots, calibrated: flights per noise family that check the beliefs",
+        doc="nonlinear robots with `belief_bound = calibrated`: rollouts per noise family (three "
+        "families) of each plan's calibration flight")
     culling: Culling = _option(
         "auto", kind="choice",
         help="leave out obstacles far from each belief, soundly, when there are more than 64; off",

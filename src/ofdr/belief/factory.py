@@ -9,12 +9,13 @@ from ofdr.errors import OptionError
 from ofdr.problem.scenario import Scenario
 
 
-def propagator_for(scenario: Scenario, estimator: str = "ekf",
-                   edge_cost: str = "length") -> LinearPropagator | NonlinearPropagator:
+def propagator_for(scenario: Scenario, estimator: str = "ekf", edge_cost: str = "length",
+                   inflation: float = 1.0) -> LinearPropagator | NonlinearPropagator:
     """The scenario's belief model: a linear robot's Kalman filter + LQR, propagated exactly
     (:class:`~ofdr.belief.linear.LinearPropagator`), or for a nonlinear model the EKF/UKF about iLQR
     nominals (:class:`~ofdr.belief.nonlinear.NonlinearPropagator`, ``estimator`` ``"ekf"`` or
-    ``"ukf"``).
+    ``"ukf"``, its covariances multiplied by ``inflation``; a linear robot's beliefs are exact and
+    ignore it).
 
     Raises
     ------
@@ -27,4 +28,4 @@ def propagator_for(scenario: Scenario, estimator: str = "ekf",
     if edge_cost == "lqg":
         raise OptionError("edge_cost: 'lqg' is for linear robots (its covariance part is cached per "
                           "depth); use edge_cost 'length' with a nonlinear robot")
-    return NonlinearPropagator(scenario, estimator=estimator)
+    return NonlinearPropagator(scenario, estimator=estimator, inflation=inflation)

@@ -57,6 +57,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
         check_output_dir(args.out)
     res = _run_plan(scenario, opts, args.quiet, force=args.force)
     _print_table([_summary_row(options_label(res.options), res)])
+    if res.calibration is not None:
+        from ofdr.montecarlo.calibration import calibration_text  # lazy: calibrated plans only
+
+        certified = res.calibration["certified"]
+        print(calibration_text(res.calibration), file=sys.stdout if certified else sys.stderr)
     if res.interrupted:
         print(_interrupted_note("", args.out), file=sys.stderr)
     if not res.goal_reached:

@@ -22,13 +22,28 @@ def _run_plan(scenario: Any, opts: dict[str, Any], quiet: bool, label: str = "",
     """Plan; a plan estimated (from its rate over the first second) to take longer than
     :data:`PLAN_TIME_LIMIT_S` stops with an :class:`OptionError` naming ``--iterations``, unless
     ``force`` or a ``time_budget`` within the limit bounds it."""
-    # lazy: start-up time (the planner, its beliefs and risk checks; the result it builds)
+    # lazy: start-up time (the planner, its beliefs and risk checks; the calibration's Monte Carlo)
     from ofdr.api import resolve_options
-    from ofdr.planning.planner import Planner
-    from ofdr.results.result import build_result
+    from ofdr.montecarlo.calibration import calibrated_plan
 
     options = resolve_options(scenario, **opts)
     name = f"{scenario.name}{f', {label}' if label else ''}"
+    rounds = [0]
+
+    def run_once(o: Any) -> Any:
+        rounds[0] += 1
+        again = f" again, beliefs x{o.inflation:.3g} (round {rounds[0]})" if rounds[0] > 1 else ""
+        return _plan_once(scenario, o, quiet, name + again, label, force)
+
+    return calibrated_plan(scenario, options, run_once, step=lambda text: _step(text, quiet))
+
+
+def _plan_once(scenario: Any, options: Any, quiet: bool, name: str, label: str, force: bool) -> Any:
+    """One plan of :func:`_run_plan` (a calibrated nonlinear plan may take several)."""
+    # lazy: start-up time (the planner, its beliefs and risk checks; the result it builds)
+    from ofdr.planning.planner import Planner
+    from ofdr.results.result import build_result
+
     with _step(f"setting up {name} ({len(scenario.obstacles)} obstacles)", quiet):
         planner = Planner(scenario, options)
     show = not quiet and sys.stderr.isatty()

@@ -211,6 +211,30 @@ class ClosedLoop:
             z, zh, _ = flight.step(z, zh, j, eta[ws[j]], eta[vs[j]])
         return cast(np.ndarray, z)
 
+    def true_states(self, eta: np.ndarray) -> np.ndarray:
+        """True states of ``R`` rollouts at every step ``0..N``, shape (N + 1, nz, R): the flight
+        of :meth:`simulate` (compiled when :attr:`compiled_flight`, else the flight pieces), for
+        statistics that need each rollout (:mod:`ofdr.montecarlo.calibration`).
+
+        Parameters
+        ----------
+        eta : numpy.ndarray, shape (D, R)
+            Stacked standardised noise, as :meth:`simulate` takes it.
+        """
+        init, ws, vs = self.slices()
+        p = self.plan
+        z = p.root_mean[:, None] + self.F0 @ eta[init]
+        if self.compiled_flight:
+            return np.asarray(self._fly_compiled(z, eta)[0])
+        out = np.empty((self.N + 1, self.nz, eta.shape[1]))
+        out[0] = z
+        zh = np.repeat(p.root_mean[:, None], eta.shape[1], axis=1)
+        flight = self.flight()
+        for j in range(self.N):
+            z, zh, _ = flight.step(z, zh, j, eta[ws[j]], eta[vs[j]])
+            out[j + 1] = z
+        return out
+
     def substep_maps(self, between: int) -> list[tuple[np.ndarray, np.ndarray]] | np.ndarray:
         """How the state moves between two samples, at the sub-steps ``τ = k / between`` of ``dt``
         (``k = 1 .. between − 1``), for :meth:`simulate`'s between-step check.

@@ -85,7 +85,8 @@ Callback = Callable[[int, "Planner"], bool | None]
 
 def default_propagator(scenario: Scenario, options: PlannerOptions) -> BeliefPropagator:
     """The scenario's belief model for these options (:func:`ofdr.belief.factory.propagator_for`)."""
-    return propagator_for(scenario, estimator=options.estimator, edge_cost=options.edge_cost)
+    return propagator_for(scenario, estimator=options.estimator, edge_cost=options.edge_cost,
+                          inflation=options.inflation)
 
 
 class Planner:

@@ -75,6 +75,7 @@ def result_document(res: PlanResult) -> dict[str, Any]:
         "timing": {"planning_s": res.planning_s},
         "path": None,
         "policy": None,
+        "calibration": res.calibration,
     }
     if res.path is not None:
         p = res.path

@@ -58,11 +58,15 @@ def recheck_policy(fail: Fail, doc: dict[str, Any], model: StateModel, root_mean
         if k_err > CONSISTENCY_RTOL * scale_u:
             fail("policy.k", "inconsistent with policy.u_nominal: expected k = u_nominal - K z_nominal")
         check_nonlinear_robot(fail, doc, model, u_nominal)
-        pm, pc = propagate_nominal_policy(model, root_mean, root_cov, u_nominal, K, L)
+        c = doc["options"].get("inflation", 1.0)  # the plan's belief inflation (1: none)
+        if isinstance(c, bool) or not isinstance(c, int | float) or not (np.isfinite(c) and c >= 1):
+            fail("options.inflation", f"must be a number >= 1 (the plan's belief inflation), got {c!r}")
+        c = float(c)
+        pm, pc = propagate_nominal_policy(model, root_mean, root_cov, u_nominal, K, L, inflation=c)
         if doc["options"].get("estimator") == "ukf":  # the UKF's own gains and statistical linearisation
             from ofdr.belief.nonlinear import ukf_path_beliefs  # lazy: nonlinear plans only
 
-            pc, L_ukf = ukf_path_beliefs(model, root_cov, mean, u_nominal, K)
+            pc, L_ukf = ukf_path_beliefs(model, root_cov, mean, u_nominal, K, inflation=c)
             if N and np.abs(L_ukf - L).max() > CONSISTENCY_RTOL * max(1.0, float(np.abs(L).max())):
                 fail("policy.L", "inconsistent with the UKF along the nominal (options.estimator "
                      "is \"ukf\"; the file was edited or is corrupt)")

@@ -227,6 +227,10 @@ class PlanResult:
     run_id : str
         A fresh ``uuid4`` hex per result; every file written from it records it, so a set of
         files can be checked to come from one run.
+    calibration : dict or None
+        A nonlinear robot's ``belief_bound = "calibrated"`` verdict: whether the plan's beliefs
+        cover its own flights, the inflation, every round
+        (:func:`ofdr.montecarlo.calibration.calibrated_plan`); None when not calibrated.
     """
 
     scenario: Scenario
@@ -242,6 +246,7 @@ class PlanResult:
     message: str = ""
     interrupted: bool = False
     run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    calibration: dict[str, Any] | None = None
 
     @property
     def goal_reached(self) -> bool:
@@ -364,13 +369,21 @@ def tree_data(planner: Planner) -> TreeData:
     )
 
 
+def flown_root_cov(prop: Any) -> np.ndarray:
+    """The true state's covariance at the root, as a flight starts from it: the store's root row,
+    unless the propagator's beliefs are inflated (then its own ``root_cov``), shape (nz, nz)."""
+    if float(getattr(prop, "inflation", 1.0)) != 1.0:
+        return np.array(prop.root_cov, dtype=float)
+    return np.array(prop.store.true_cov(prop.root_key), dtype=float)
+
+
 def build_result(planner: Planner) -> PlanResult:
     """Collect a finished (or interrupted) planner's outcome as plain data."""
     best = planner.best_node()
     prop = planner.propagator
     return PlanResult(
         scenario=planner.scenario, options=planner.options, model=planner.model,
-        root_cov=prop.store.true_cov(prop.root_key).copy(),
+        root_cov=flown_root_cov(prop),
         root_gain=prop.store.gain(prop.root_key).copy(),
         tree=tree_data(planner),
         path=extract_path(planner, best) if best is not None else None,

@@ -153,6 +153,8 @@ class ResultDocument(_Section):
     timing: TimingSection
     path: PathSection | None
     policy: PolicySection | None
+    #: A calibrated nonlinear plan's record (free-form; absent in files written before it existed).
+    calibration: dict[str, Any] | None = None
 
 
 # --------------------------------------------------------------------------- errors

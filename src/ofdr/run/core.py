@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 import uuid
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -290,6 +290,8 @@ def fly(scenario: Scenario, options: PlannerOptions, initial: PlanResult, settin
     if initial.interrupted:
         raise RunError("initial plan: interrupted before the run started")
     t0 = time.perf_counter()
+    # Replans keep the initial plan's belief inflation (calibrated once, for the initial plan).
+    options = replace(options, inflation=initial.options.inflation)
     ctx = RunContext(scenario, options, initial, settings)
     done: list[EpisodeRecord] = []
     interrupted = False

@@ -77,14 +77,16 @@ def belief_scenario(scenario: Scenario, model: StateModel, zh: np.ndarray, S: np
                                 obstacles=tuple(obstacles), root="prior", prior_cov=S)
 
 
-def belief_propagator(scenario: Scenario, estimator: str = "ekf") -> LinearPropagator | NonlinearPropagator:
+def belief_propagator(scenario: Scenario, estimator: str = "ekf",
+                      inflation: float = 1.0) -> LinearPropagator | NonlinearPropagator:
     """The belief propagator of a scenario from :func:`belief_scenario`: rooted at its joint prior
     (cross-covariances included) with no root update, as every scenario with ``root = "prior"``.
     A plain :class:`~ofdr.belief.linear.LinearPropagator` for a linear robot (so the planner runs
-    its compiled loop), a :class:`~ofdr.belief.nonlinear.NonlinearPropagator` otherwise."""
+    its compiled loop), a :class:`~ofdr.belief.nonlinear.NonlinearPropagator` otherwise (its
+    beliefs inflated by ``inflation``: a replan keeps the initial plan's calibrated factor)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioWarning)
-        return propagator_for(scenario, estimator=estimator)
+        return propagator_for(scenario, estimator=estimator, inflation=inflation)
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,7 +163,8 @@ def replan(scenario: Scenario, model: StateModel, options: PlannerOptions, zh: n
     try:
         scen = belief_scenario(scenario, model, zh, S)
         opts = dataclasses.replace(options, seed=int(seed), iterations=int(iterations), time_budget=budget)
-        planner = Planner(scen, opts, propagator=belief_propagator(scen, options.estimator))
+        planner = Planner(scen, opts, propagator=belief_propagator(scen, options.estimator,
+                                                                     options.inflation))
         planner.run()
     except OfdrError as err:
         return Replan(step, False, None, time.perf_counter() - t0, message=" ".join(str(err).split()),

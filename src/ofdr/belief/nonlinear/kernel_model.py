@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -68,6 +68,13 @@ class KernelModel:
                    C=c(model.C), landmarks=c(lm, dtype=float), n=n, pr=pr, G=c(model.G), H=c(model.H),
                    GWG=model.G @ model.W @ model.G.T, HVH=model.H @ model.V @ model.H.T, noise=noise,
                    ulo=c(ulo, dtype=float), uhi=c(uhi, dtype=float), ang=ang, ang_z=ang_z, ang_y=ang_y)
+
+    def inflated(self, c: float) -> KernelModel:
+        """This model with its noise covariances multiplied by ``c`` (:class:`NonlinearPropagator`'s
+        inflated beliefs; ``c = 1`` returns ``self``)."""
+        if c == 1.0:
+            return self
+        return replace(self, GWG=c * self.GWG, HVH=c * self.HVH, noise=c * self.noise)
 
     def edge_kernel(self, Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ukf: bool, T: int) -> EdgeKernel:
         """This model packed for the one-edge kernels (:class:`EdgeKernel`) with the steering

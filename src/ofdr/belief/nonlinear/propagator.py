@@ -33,24 +33,43 @@ class NonlinearPropagator:
         reduces to the linear planner).
     model : StateModel, optional
     estimator : {"ekf", "ukf"}
+    inflation : float
+        ``c >= 1``: the beliefs are computed with the prior, process and measurement covariances
+        all multiplied by ``c``. Under the EKF that multiplies every planned covariance by ``c``
+        exactly and leaves the gains unchanged (the recursions are homogeneous in them); under the
+        UKF the sigma points spread by ``sqrt(c)`` as well. The flown root (:attr:`root_cov`) and
+        the online filter keep the true covariances; only the plan's beliefs are wider
+        (:mod:`ofdr.montecarlo.calibration` picks ``c``).
+
+    Attributes
+    ----------
+    root_cov : numpy.ndarray, shape (nz, nz)
+        The true state's covariance at the root as flown (not inflated; the store's root row is
+        ``inflation * root_cov``).
     """
 
-    def __init__(self, scenario: Scenario, model: StateModel | None = None, estimator: str = "ekf") -> None:
+    def __init__(self, scenario: Scenario, model: StateModel | None = None, estimator: str = "ekf",
+                 inflation: float = 1.0) -> None:
         if estimator not in ESTIMATORS:
             raise ScenarioError(f"estimator: must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+        if not (np.isfinite(inflation) and inflation >= 1.0):
+            raise ScenarioError(f"inflation: must be a finite number >= 1, got {inflation!r}")
         self.estimator = estimator
+        self.inflation = c_inf = float(inflation)
         self.model = model = model if model is not None else StateModel.from_scenario(scenario)
         c = scenario.controller
         self.horizon = T = c.horizon
         self.kernel_model = km = KernelModel.of(model, scenario.robot.dt)
         nz = model.nz
         self._Q, self._R, self._QT = (np.ascontiguousarray(a, dtype=float) for a in (c.Q, c.R, c.QT))
-        self._edge_kernel = km.edge_kernel(self._Q, self._R, self._QT, estimator == "ukf", T)
+        self._edge_kernel = km.inflated(c_inf).edge_kernel(self._Q, self._R, self._QT, estimator == "ukf", T)
         self.store = BeliefStore(nz, model.C.shape[0], capacity=64 * (T + 1))
         S0, L0 = nonlinear_root_belief(model, model.prior_cov, scenario.root, scenario.robot)
+        self.root_cov, self.root_gain = S0, L0
+        # The root rules are homogeneous in the covariances too: c S0 with the same gain L0.
+        S0 = c_inf * S0 if c_inf != 1.0 else S0
         Pi0 = np.zeros((2 * nz, 2 * nz))
         Pi0[:nz, :nz] = S0
-        self.root_cov, self.root_gain = S0, L0
         self.root_key = self.store.append(Pi0, S0, L0)
         self.root_mean = model.prior_mean.copy()
         self.metric = scenario.robot.nearest_metric(c)

@@ -14,8 +14,8 @@ from ofdr.problem.model import StateModel
 
 
 def propagate_nominal_policy(model: StateModel, root_mean: np.ndarray, root_cov: np.ndarray,
-                             u_nominal: np.ndarray, K: np.ndarray, L: np.ndarray
-                             ) -> tuple[np.ndarray, np.ndarray]:
+                             u_nominal: np.ndarray, K: np.ndarray, L: np.ndarray,
+                             inflation: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Mean and covariance of the true state of an exported nonlinear plan, step by step.
 
     The check that a result's policy reproduces its path, independent of the planner's kernels
@@ -32,6 +32,9 @@ def propagate_nominal_policy(model: StateModel, root_mean: np.ndarray, root_cov:
     u_nominal : numpy.ndarray, shape (N, m)
     K : numpy.ndarray, shape (N, m, nz)
     L : numpy.ndarray, shape (N, nz, p)
+    inflation : float
+        The plan's belief inflation: root and noise covariances multiplied by it, as the planner's
+        :class:`~ofdr.belief.nonlinear.NonlinearPropagator` does (``root_cov`` is the flown one).
 
     Returns
     -------
@@ -44,6 +47,8 @@ def propagate_nominal_policy(model: StateModel, root_mean: np.ndarray, root_cov:
     q = model.G.shape[1]
     noise = np.zeros((q + model.H.shape[1],) * 2)
     noise[:q, :q], noise[q:, q:] = model.W, model.V
+    root_cov = _inflated(root_cov, inflation)
+    noise = _inflated(noise, inflation)
     z = np.array(root_mean, dtype=float)
     Pi = np.zeros((2 * nz, 2 * nz))
     Pi[:nz, :nz] = root_cov
@@ -66,17 +71,19 @@ def propagate_nominal_policy(model: StateModel, root_mean: np.ndarray, root_cov:
 
 
 def ukf_path_beliefs(model: StateModel, root_cov: np.ndarray, mean: np.ndarray, u_nominal: np.ndarray,
-                     K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                     K: np.ndarray, inflation: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Covariances of the true state and the gains of a UKF plan along its path, re-derived from
     the nominal ``mean (N+1, nz)``, ``u_nominal (N, m)`` and ``K (N, m, nz)``: what the reader of
-    a UKF plan's ``result.json`` checks its ``path.cov`` and ``policy.L`` against.
+    a UKF plan's ``result.json`` checks its ``path.cov`` and ``policy.L`` against (root and noise
+    covariances multiplied by the plan's ``inflation``, as the planner computed them).
 
     Returns
     -------
     cov : numpy.ndarray, shape (N + 1, nz, nz)
     L : numpy.ndarray, shape (N, nz, p)
     """
-    k = KernelModel.of(model)
+    k = KernelModel.of(model).inflated(float(inflation))
+    root_cov = _inflated(root_cov, inflation)
     nz = model.nz
     lam, Wm, Wc = ukf_weights(nz)
     Pi = np.zeros((2 * nz, 2 * nz))
@@ -96,3 +103,9 @@ def ukf_path_beliefs(model: StateModel, root_cov: np.ndarray, mean: np.ndarray, 
         gains.append(Lt)
     p = model.C.shape[0]
     return np.array(covs), (np.array(gains) if gains else np.zeros((0, nz, p)))
+
+
+def _inflated(a: np.ndarray, c: float) -> np.ndarray:
+    """``c · a`` (``a`` itself, as floats, for ``c = 1``: the same bits as an uninflated plan)."""
+    a = np.asarray(a, dtype=float)
+    return a if c == 1.0 else c * a
