@@ -27,13 +27,14 @@ its standardised coordinates (mean 0, variance 1, independent) are ``gaussian``,
 noise at all: the flight must be the nominal), mapped through a symmetric square root of the
 covariance.
 
-Printed per plan and family (steps are ``t = 1..N``; step 0 is the root, whose law is the plan's
-by construction):
+Printed per plan and family (N steps):
 
-* (a) the worst step's share of rollouts inside any obstacle (inside the union: also outside the
-  room when the plan has ``walls = "risk"``) with its Wilson 95 % interval, the plan's risk
+* (a) over the steps ``t = 0..N``, the worst step's share of rollouts inside any obstacle (inside
+  the union: also outside the room when the plan has ``walls = "risk"``; among steps of equal
+  count the one of the largest planned risk) with its Wilson 95 % interval, the plan's risk
   there, and how many steps have an interval entirely above α (the promise fails there);
-* (b) per step ``ρ_t = λ_max(P_t^{-1/2} S_t P_t^{-1/2})``, ``S_t`` the flown position covariance
+* (b) over the steps ``t = 1..N`` (step 0 is the root, whose law is the plan's by
+  construction), per step ``ρ_t = λ_max(P_t^{-1/2} S_t P_t^{-1/2})``, ``S_t`` the flown position covariance
   (sample covariance of the rollouts), ``P_t`` the planned one: median, max, share of steps with
   ``ρ_t > 1``; the same for a **basic-bootstrap** 95 % upper bound of ``ρ_t`` (``--bootstrap``
   resamples of the rollouts, the quantiles of the resampled ``ρ`` reflected about ``ρ_t``), and
@@ -742,7 +743,8 @@ def judge(plan: TruthPlan, fam: tuple[str, float | None], R: int, rng: np.random
     fly_s = time.perf_counter() - t0
     k = out["inside"].sum(axis=1)
     lo, hi = wilson(k, R)
-    worst = int(np.argmax(k))
+    # The largest count; among equal counts (typically all 0) the step the plan deems riskiest.
+    worst = int(np.lexsort((np.nan_to_num(plan.risk, nan=-1.0), k))[-1])
     cr = covariance_ratios(plan, out["xy"], rng, boot)
     rho, rlo, rhi = cr["rho"], cr["rho_lo"], cr["rho_hi"]
     nominal_dev = float(np.abs(out["xy"] - plan.mean[:, None, :2]).max()) if fam[0] == "zero" else None
@@ -786,18 +788,30 @@ def write_json_atomic(path: str | Path, doc: Any) -> None:
         raise
 
 
-def _print_row(r: dict[str, Any]) -> None:
+HEADER = (f"  {'family':12s} {'steps':>5s} {'worst':>5s} {'P(inside)':>9s} {'[95 %]':17s} {'planned':>7s} "
+          f"{'> α':4s} {'ρ median/max/>1':22s} {'ρ 95 % upper: same':22s} {'lower > 1':>9s} "
+          f"{'mean err σ':>10s} {'(a) holds':>9s} {'fly s':>6s}")
+
+
+def _row(r: dict[str, Any]) -> str:
+    """One family's figures as a line under :data:`HEADER`."""
     lo, hi = r["p_inside_ci95"]
     rh = r["rho_hi95"]
-    boot = (f"  ρ95 {rh['median']:.3f}/{rh['max']:.3f}/{rh['share_above_1']:5.1%}"
-            f"  ρlo>1 {r['share_rho_lo95_above_1']:5.1%}") if rh else ""
+
+    def trio(d: dict[str, float]) -> str:
+        return f"{d['median']:.3f}/{d['max']:.3f}/{d['share_above_1']:6.1%}"
+
     risk = "-" if r["planned_risk_there"] is None else f"{r['planned_risk_there']:.4f}"
-    print(f"  {r['family']:12s} {r['steps']:4d}  step {r['worst_step']:4d} {r['p_inside']:.4f} "
-          f"[{lo:.4f}, {hi:.4f}] (plan {risk}) {'ABOVE α' if r['worst_above_alpha'] else 'ok'}"
-          f" ({r['steps_above_alpha']} steps above)  ρ {r['rho']['median']:.3f}/{r['rho']['max']:.3f}/"
-          f"{r['rho']['share_above_1']:5.1%}{boot}  mean err {r['mean_err_sigma_max']:.3f} σ"
-          + (f"  nominal dev {r['nominal_max_dev']:.1e} m" if r["nominal_max_dev"] is not None else "")
-          + f"  ({r['fly_s']:.1f} s)")
+    above = f"{r['steps_above_alpha']}" if r["steps_above_alpha"] else "0"
+    line = (f"  {r['family']:12s} {r['steps']:5d} {r['worst_step']:5d} {r['p_inside']:9.4f} "
+            f"[{lo:.4f}, {hi:.4f}] {risk:>7s} {above:4s} {trio(r['rho']):22s} "
+            f"{trio(rh) if rh else '-':22s} "
+            f"{'-' if rh is None else format(r['share_rho_lo95_above_1'], '.1%'):>9s} "
+            f"{r['mean_err_sigma_max']:10.3f} {'yes' if r['steps_above_alpha'] == 0 else 'NO':>9s} "
+            f"{r['fly_s']:6.1f}")
+    if r["nominal_max_dev"] is not None:
+        line += f"  (largest deviation from the nominal {r['nominal_max_dev']:.1e} m)"
+    return line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -825,15 +839,17 @@ def main(argv: list[str] | None = None) -> int:
     except JudgeError as e:
         print(f"truth_judge: error: {e}", file=sys.stderr)
         return 2
-    print("per family: steps; (a) worst step, P(inside any obstacle) [Wilson 95 %] (planned risk) vs α; "
-          "(b) ρ = λmax(P^-1/2 S P^-1/2) median/max/share > 1, the same for its 95 % basic-"
-          "bootstrap upper bound, share of steps whose 95 % lower bound > 1; max mean error (planned σ)")
+    print("(a) the worst step's P(inside any obstacle) [Wilson 95 %], the planned risk there, the number "
+          "of steps whose interval lies above α; (b) ρ = λmax(P^-1/2 S P^-1/2), flown over planned position "
+          "covariance, over the steps: median/max/share > 1, the same for its basic-bootstrap 95 % upper "
+          "bound, the share of steps whose 95 % lower bound > 1; the largest mean error (planned σ)")
     seeds = np.random.SeedSequence(args.seed).spawn(len(plans))
     doc: dict[str, Any] = {"rollouts": args.rollouts, "seed": args.seed, "bootstrap": args.bootstrap,
                            "plans": []}
     for plan, ss, d in zip(plans, seeds, args.dirs, strict=True):
         print(f"{plan.name}: {plan.model}, {'UKF (filterpy)' if plan.ukf else 'EKF'}, {plan.steps} steps, "
               f"α = {plan.alpha:g}")
+        print(HEADER)
         rows = []
         for fam, fs in zip(fams, ss.spawn(len(fams)), strict=True):
             try:
@@ -841,7 +857,7 @@ def main(argv: list[str] | None = None) -> int:
             except JudgeError as e:
                 print(f"truth_judge: error: {e}", file=sys.stderr)
                 return 2
-            _print_row(r)
+            print(_row(r))
             rows.append(r)
         doc["plans"].append({"dir": str(d), "name": plan.name, "model": plan.model,
                              "estimator": "ukf" if plan.ukf else "ekf", "families": rows})

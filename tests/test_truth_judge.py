@@ -266,7 +266,7 @@ def test_cli_prints_and_writes_json(uni_dir, tmp_path):
     proc = subprocess.run([sys.executable, str(JUDGE), str(uni_dir), "--rollouts", "300", "--families",
                            "gaussian,zero", "--bootstrap", "50", "--json", str(out)],
                           capture_output=True, text=True, check=True)
-    assert "gaussian" in proc.stdout and "nominal dev" in proc.stdout
+    assert "gaussian" in proc.stdout and "deviation from the nominal" in proc.stdout
     doc = json.loads(out.read_text())
     fams = doc["plans"][0]["families"]
     assert [f["family"] for f in fams] == ["gaussian", "zero"]
