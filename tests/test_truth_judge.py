@@ -146,6 +146,35 @@ def test_flight_of_the_same_noise_is_ofdrs(uni_dir):
         np.testing.assert_allclose(z[t], loop.states_at(t, eta).T, rtol=0, atol=1e-9)
 
 
+def test_union_counts_are_ofdrs(uni_dir):
+    """The same noise, counted by the judge's point-in-polygon and by ofdr's face rows."""
+    plan = tj.read_plan(uni_dir)
+    loop = ClosedLoop(load_plan(uni_dir / "result.json"))
+    eta, x0, w, v = _common_noise(loop, 2000, 5)
+    # Noise 4x the planned standard deviations, so that some rollouts hit.
+    mine = tj.fly(plan, 4 * x0, 4 * w, 4 * v)["inside"].sum(axis=1)
+    theirs = loop.simulate(4 * eta)["any_counts"]
+    assert theirs.sum() > 100
+    np.testing.assert_array_equal(mine, theirs)
+
+
+def test_point_in_polygon_against_shapely():
+    from shapely.geometry import Point, Polygon
+
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        hull = rng.normal(size=(7, 2))
+        poly = Polygon(hull).convex_hull
+        verts = np.array(poly.exterior.coords)[:-1]
+        for v in (verts, verts[::-1]):  # either orientation
+            ccw = tj._convex_ccw(v, "test")
+            q = rng.normal(size=(400, 2)) * 1.5
+            expect = np.array([poly.covers(Point(x, y)) for x, y in q])
+            np.testing.assert_array_equal(tj._in_convex(ccw, q), expect)
+    with pytest.raises(tj.JudgeError, match="not convex"):
+        tj._convex_ccw(np.array([[0.0, 0.0], [2.0, 0.0], [1.0, 0.3], [1.0, 2.0]]), "x")
+
+
 def test_ukf_flight_is_ofdrs(ukf_dir):
     """filterpy's UKF with the documented sigma points flies as ofdr's UKF does."""
     plan = tj.read_plan(ukf_dir)
