@@ -46,7 +46,9 @@ Printed per plan and family (N steps):
   order; measured on synthetic Gaussian steps, ``tests/test_truth_judge.py``);
 * the mean error: ``max_t sqrt(eᵀ P_t⁻¹ e)``, ``e`` the flown minus the planned mean position, in
   planned standard deviations (sampling floor ≈ ``sqrt(6 / R)``, the 95 % point of
-  ``sqrt(χ²₂ / R)``).
+  ``sqrt(χ²₂ / R)``);
+* lost: the share of flights ending more than 10 planned σ (Mahalanobis) from the planned mean —
+  flights that left the nominal for good (under heavy tails a few do, and they dominate ``S_t``).
 
 ``--json FILE`` writes these figures (and the per-step series) atomically (a temporary file in the
 same directory, then ``os.replace``).
@@ -73,6 +75,9 @@ FAMILIES = ("gaussian", "laplace", "student-t", "uniform", "zero")
 #: Merwe scaled sigma points (what ofdr documents for its UKF).
 UKF_ALPHA, UKF_BETA, UKF_KAPPA = 1.0, 2.0, 0.0
 Z95 = 1.959963984540054
+#: A flight ending this many planned standard deviations (Mahalanobis) from the planned mean has
+#: lost the nominal (a Gaussian flight: probability e^-50).
+LOST_SIGMA = 10.0
 
 
 class JudgeError(Exception):
@@ -692,7 +697,8 @@ def covariance_ratios(plan: TruthPlan, xy: np.ndarray, rng: np.random.Generator,
     Returns
     -------
     dict
-        ``rho``, ``rho_lo``, ``rho_hi``, ``mean_err`` (planned σ, Mahalanobis), each shape (N,).
+        ``rho``, ``rho_lo``, ``rho_hi``, ``mean_err`` (planned σ, Mahalanobis), each shape (N,);
+        ``lost``, the share of rollouts ending more than :data:`LOST_SIGMA` planned σ off.
     """
     R = xy.shape[1]
     P = plan.cov[1:][:, :2, :2]
@@ -731,7 +737,10 @@ def covariance_ratios(plan: TruthPlan, xy: np.ndarray, rng: np.random.Generator,
         # bias to first order, where the plain percentiles would count it twice.
         q05, q95 = np.percentile(reps, [5.0, 95.0], axis=0)
         lo, hi = 2.0 * rho - q95, 2.0 * rho - q05
-    return {"rho": rho, "rho_lo": lo, "rho_hi": hi, "mean_err": mean_err}
+    # Flights that ended far off (Mahalanobis distance > LOST_SIGMA in the last step's planned
+    # position covariance): the few that lost the nominal for good dominate S_t under heavy tails.
+    lost = float(np.mean(np.linalg.norm(e[-1], axis=1) > LOST_SIGMA))
+    return {"rho": rho, "rho_lo": lo, "rho_hi": hi, "mean_err": mean_err, "lost": lost}
 
 
 def judge(plan: TruthPlan, fam: tuple[str, float | None], R: int, rng: np.random.Generator,
@@ -764,6 +773,7 @@ def judge(plan: TruthPlan, fam: tuple[str, float | None], R: int, rng: np.random
         "share_rho_lo95_above_1": float(np.mean(rlo > 1.0)) if boot else None,
         "bound_held_share": float(np.mean(rho <= 1.0)),
         "mean_err_sigma_max": float(cr["mean_err"].max()),
+        "lost_share": cr["lost"],
         "nominal_max_dev": nominal_dev,
         "bootstrap": boot, "ratio_bound_method": "basic bootstrap" if boot else None,
         "fly_s": fly_s,
@@ -790,7 +800,7 @@ def write_json_atomic(path: str | Path, doc: Any) -> None:
 
 HEADER = (f"  {'family':12s} {'steps':>5s} {'worst':>5s} {'P(inside)':>9s} {'[95 %]':17s} {'planned':>7s} "
           f"{'> α':4s} {'ρ median/max/>1':22s} {'ρ 95 % upper: same':22s} {'lower > 1':>9s} "
-          f"{'mean err σ':>10s} {'(a) holds':>9s} {'fly s':>6s}")
+          f"{'mean err σ':>10s} {'lost':>7s} {'(a) holds':>9s} {'fly s':>6s}")
 
 
 def _row(r: dict[str, Any]) -> str:
@@ -807,7 +817,8 @@ def _row(r: dict[str, Any]) -> str:
             f"[{lo:.4f}, {hi:.4f}] {risk:>7s} {above:4s} {trio(r['rho']):22s} "
             f"{trio(rh) if rh else '-':22s} "
             f"{'-' if rh is None else format(r['share_rho_lo95_above_1'], '.1%'):>9s} "
-            f"{r['mean_err_sigma_max']:10.3f} {'yes' if r['steps_above_alpha'] == 0 else 'NO':>9s} "
+            f"{r['mean_err_sigma_max']:10.3f} {r['lost_share']:7.3%} "
+            f"{'yes' if r['steps_above_alpha'] == 0 else 'NO':>9s} "
             f"{r['fly_s']:6.1f}")
     if r["nominal_max_dev"] is not None:
         line += f"  (largest deviation from the nominal {r['nominal_max_dev']:.1e} m)"
