@@ -676,7 +676,8 @@ def wilson(k: np.ndarray, R: int, z: float = Z95) -> tuple[np.ndarray, np.ndarra
     den = 1.0 + z * z / R
     c = (ph + z * z / (2 * R)) / den
     h = z * np.sqrt(ph * (1 - ph) / R + z * z / (4 * R * R)) / den
-    return np.maximum(c - h, 0.0), np.minimum(c + h, 1.0)
+    # Exactly 0 (or 1) at the ends, where the formula leaves rounding residue such as 5e-20.
+    return np.where(k == 0, 0.0, np.maximum(c - h, 0.0)), np.where(k == R, 1.0, np.minimum(c + h, 1.0))
 
 
 def lambda_max_2x2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
