@@ -136,10 +136,25 @@ def test_jacobians_are_the_derivatives(model):
 
 
 # ------------------------------------------------------------------------------------- the flight
-def test_flight_of_the_same_noise_is_ofdrs(uni_dir):
+@pytest.fixture(scope="module")
+def other_dirs(tmp_path_factory):
+    """Small plans of the other two models (each finds a path in about a second)."""
+    out = {}
+    for name, it, seed in (("diffdrive", 400, 0), ("car", 600, 1)):
+        res = ofdr.plan(name, iterations=it, seed=seed)
+        assert res.goal_reached
+        out[name] = tmp_path_factory.mktemp(name)
+        write_result(res, out[name], figure=False)
+    return out
+
+
+@pytest.mark.parametrize("name", ["unicycle", "diffdrive", "car"])
+def test_flight_of_the_same_noise_is_ofdrs(name, uni_dir, other_dirs):
     """Given ofdr's noise as it enters, the judge's truth is ofdr's flight's, to rounding."""
-    plan = tj.read_plan(uni_dir)
-    loop = ClosedLoop(load_plan(uni_dir / "result.json"))
+    d = uni_dir if name == "unicycle" else other_dirs[name]
+    plan = tj.read_plan(d)
+    assert plan.model == {"car": "bicycle"}.get(name, name)
+    loop = ClosedLoop(load_plan(d / "result.json"))
     eta, x0, w, v = _common_noise(loop, 200, 3)
     z = tj.fly(plan, x0, w, v, keep_states=True)["z"]
     for t in (1, loop.N // 2, loop.N):
