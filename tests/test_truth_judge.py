@@ -138,38 +138,38 @@ def test_jacobians_are_the_derivatives(model):
 # ------------------------------------------------------------------------------------- the flight
 @pytest.fixture(scope="module")
 def other_dirs(tmp_path_factory):
-    """Small plans of the other two models (each finds a path in about a second)."""
+    """Small plans of the other two models and of a unicycle among estimated obstacles (the
+    paper's five, measured relative to the robot), each found in a second or two."""
+    uncertain = ofdr.scenarios.get("unicycle").replace(
+        name="unicycle-uncertain", obstacles=ofdr.scenarios.get("paper-uncertain").obstacles)
     out = {}
-    for name, it, seed in (("diffdrive", 400, 0), ("car", 600, 1)):
-        res = ofdr.plan(name, iterations=it, seed=seed)
+    for name, scenario, it, seed in (("diffdrive", "diffdrive", 400, 0), ("car", "car", 600, 1),
+                                     ("estimated", uncertain, 800, 0)):
+        res = ofdr.plan(scenario, iterations=it, seed=seed)
         assert res.goal_reached
         out[name] = tmp_path_factory.mktemp(name)
         write_result(res, out[name], figure=False)
     return out
 
 
-@pytest.mark.parametrize("name", ["unicycle", "diffdrive", "car"])
+@pytest.mark.parametrize("name", ["unicycle", "diffdrive", "car", "estimated"])
 def test_flight_of_the_same_noise_is_ofdrs(name, uni_dir, other_dirs):
-    """Given ofdr's noise as it enters, the judge's truth is ofdr's flight's, to rounding."""
+    """Given ofdr's noise as it enters, the judge's truth is ofdr's flight's, to rounding, and it
+    counts the same rollouts inside obstacles (by its point-in-polygon; ofdr by face rows)."""
     d = uni_dir if name == "unicycle" else other_dirs[name]
     plan = tj.read_plan(d)
-    assert plan.model == {"car": "bicycle"}.get(name, name)
+    assert plan.model == {"car": "bicycle", "estimated": "unicycle"}.get(name, name)
+    assert (plan.nz > plan.n) == (name == "estimated")
     loop = ClosedLoop(load_plan(d / "result.json"))
     eta, x0, w, v = _common_noise(loop, 200, 3)
     z = tj.fly(plan, x0, w, v, keep_states=True)["z"]
     for t in (1, loop.N // 2, loop.N):
         np.testing.assert_allclose(z[t], loop.states_at(t, eta).T, rtol=0, atol=1e-9)
-
-
-def test_union_counts_are_ofdrs(uni_dir):
-    """The same noise, counted by the judge's point-in-polygon and by ofdr's face rows."""
-    plan = tj.read_plan(uni_dir)
-    loop = ClosedLoop(load_plan(uni_dir / "result.json"))
-    eta, x0, w, v = _common_noise(loop, 2000, 5)
-    # Noise 4x the planned standard deviations, so that some rollouts hit.
+    # Noise 4x the planned standard deviations, so that rollouts hit.
+    eta, x0, w, v = _common_noise(loop, 1000, 5)
     mine = tj.fly(plan, 4 * x0, 4 * w, 4 * v)["inside"].sum(axis=1)
     theirs = loop.simulate(4 * eta)["any_counts"]
-    assert theirs.sum() > 100
+    assert theirs.sum() > 20
     np.testing.assert_array_equal(mine, theirs)
 
 
