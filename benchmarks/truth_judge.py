@@ -18,7 +18,7 @@ planner and ofdr's Monte Carlo does not hide here. Per rollout:
 * filter: an EKF with the Jacobians at the estimate (written here; Joseph-form update, angle
   innovations wrapped) or, for plans made with ``estimator = "ukf"``, filterpy's
   ``UnscentedKalmanFilter`` with Merwe points α = 1, β = 2, κ = 0 and angle-aware means and
-  residuals (one filter per rollout: slow, about 1 ms per rollout-step);
+  residuals (one filter per rollout: slow, 1–2 ms per rollout-step);
 * start: true state ``root_mean + F₀ ξ``, estimate ``root_mean``, filter covariance ``root_cov``.
 
 Noise: every term (initial state, process, measurement) has the planned mean and covariance;
