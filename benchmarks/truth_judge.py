@@ -686,7 +686,7 @@ def lambda_max_2x2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def covariance_ratios(plan: TruthPlan, xy: np.ndarray, rng: np.random.Generator,
-                      boot: int) -> dict[str, np.ndarray]:
+                      boot: int, trim: float | None = None) -> dict[str, Any]:
     """``ρ_t`` for steps ``1..N`` and its bootstrap 5 % and 95 % percentiles, and the mean error.
 
     Parameters
@@ -694,12 +694,17 @@ def covariance_ratios(plan: TruthPlan, xy: np.ndarray, rng: np.random.Generator,
     xy : numpy.ndarray, shape (N+1, R, 2)
     boot : int
         Bootstrap resamples of the rollouts (multinomial weights: every step resampled alike).
+    trim : float or None
+        If given, each step's moments leave out the flights farther than ``trim`` planned σ
+        (Mahalanobis) from the planned mean at that step (ofdr's calibration counts those as lost
+        instead, ``--trim-sigma``); their largest share over the steps is ``trimmed``.
 
     Returns
     -------
     dict
         ``rho``, ``rho_lo``, ``rho_hi``, ``mean_err`` (planned σ, Mahalanobis), each shape (N,);
-        ``lost``, the share of rollouts ending more than :data:`LOST_SIGMA` planned σ off.
+        ``lost``, the share of rollouts ending more than :data:`LOST_SIGMA` planned σ off;
+        ``trimmed``, the largest share left out at a step (0 without ``trim``).
     """
     R = xy.shape[1]
     P = plan.cov[1:][:, :2, :2]
@@ -710,29 +715,35 @@ def covariance_ratios(plan: TruthPlan, xy: np.ndarray, rng: np.random.Generator,
     Li = np.linalg.inv(Lp)  # (N, 2, 2), lower triangular; ρ = λ_max(L⁻¹ S L⁻ᵀ)
     d = xy[1:] - plan.mean[1:, None, :2]  # deviations from the planned mean, (N, R, 2)
     e = np.einsum("tij,trj->tri", Li, d)  # whitened by the planned covariance
-    mu = e.mean(axis=1)
+    keep = (np.linalg.norm(e, axis=2) <= trim) if trim is not None else np.ones(e.shape[:2], dtype=bool)
+    n = np.maximum(keep.sum(axis=1), 2).astype(float)  # (N,) flights in each step's moments
+    mu = np.where(keep[..., None], e, 0.0).sum(axis=1) / n[:, None]
     mean_err = np.linalg.norm(mu, axis=1)
 
-    def ratio(w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
+    def ratio(w1: np.ndarray, w2: np.ndarray, m: np.ndarray) -> np.ndarray:
         # Sample covariance from first and second moments (weights sum to 1), unbiased form.
         m0, m1 = w1[..., 0], w1[..., 1]
-        a = (w2[..., 0] - m0 * m0) * R / (R - 1)
-        b = (w2[..., 1] - m0 * m1) * R / (R - 1)
-        c = (w2[..., 2] - m1 * m1) * R / (R - 1)
+        f = m / (m - 1)
+        a = (w2[..., 0] - m0 * m0) * f
+        b = (w2[..., 1] - m0 * m1) * f
+        c = (w2[..., 2] - m1 * m1) * f
         return lambda_max_2x2(a, b, c)
 
-    ec = e - mu[:, None, :]  # centred for accuracy (the ratio does not depend on the centre)
+    # Centred for accuracy (the ratio does not depend on the centre); left-out flights weigh 0.
+    ec = np.where(keep[..., None], e - mu[:, None, :], 0.0)
     sq = np.stack([ec[..., 0] ** 2, ec[..., 0] * ec[..., 1], ec[..., 1] ** 2], axis=-1)  # (N, R, 3)
-    rho = ratio(ec.mean(axis=1), sq.mean(axis=1))
+    rho = ratio(ec.sum(axis=1) / n[:, None], sq.sum(axis=1) / n[:, None], n)
     N = e.shape[0]
     lo, hi = np.full(N, np.nan), np.full(N, np.nan)
     if boot > 0:
         feats = np.concatenate([ec, sq], axis=-1).transpose(1, 0, 2).reshape(R, N * 5)
+        kept = keep.T.astype(float)  # (R, N)
         reps = np.empty((boot, N))
         for s in range(0, boot, 100):  # chunks bound the memory
-            cnt = rng.multinomial(R, np.full(R, 1.0 / R), size=min(100, boot - s)) / R
-            mom = (cnt @ feats).reshape(-1, N, 5)
-            reps[s: s + len(cnt)] = ratio(mom[..., :2], mom[..., 2:])
+            cnt = rng.multinomial(R, np.full(R, 1.0 / R), size=min(100, boot - s)).astype(float)
+            den = np.maximum(cnt @ kept, 2.0)  # (b, N) resampled flights kept at each step
+            mom = (cnt @ feats).reshape(-1, N, 5) / den[..., None]
+            reps[s: s + len(cnt)] = ratio(mom[..., :2], mom[..., 2:], den)
         # The basic (reverse-percentile) bootstrap: ρ̂ is biased upward (λ_max of a noisy
         # matrix) and its resamples once more; reflecting the quantiles about ρ̂ removes that
         # bias to first order, where the plain percentiles would count it twice.
@@ -741,11 +752,13 @@ def covariance_ratios(plan: TruthPlan, xy: np.ndarray, rng: np.random.Generator,
     # Flights that ended far off (Mahalanobis distance > LOST_SIGMA in the last step's planned
     # position covariance): the few that lost the nominal for good dominate S_t under heavy tails.
     lost = float(np.mean(np.linalg.norm(e[-1], axis=1) > LOST_SIGMA))
-    return {"rho": rho, "rho_lo": lo, "rho_hi": hi, "mean_err": mean_err, "lost": lost}
+    trimmed = float(1.0 - keep.mean(axis=1).min()) if trim is not None else 0.0
+    return {"rho": rho, "rho_lo": lo, "rho_hi": hi, "mean_err": mean_err, "lost": lost,
+            "trimmed": trimmed}
 
 
 def judge(plan: TruthPlan, fam: tuple[str, float | None], R: int, rng: np.random.Generator,
-          boot: int = 400) -> dict[str, Any]:
+          boot: int = 400, trim: float | None = None) -> dict[str, Any]:
     """Fly ``R`` rollouts of one family and compute the figures (see the module)."""
     t0 = time.perf_counter()
     x0, w, v = draw_noise(plan, fam, rng, R)
@@ -755,7 +768,7 @@ def judge(plan: TruthPlan, fam: tuple[str, float | None], R: int, rng: np.random
     lo, hi = wilson(k, R)
     # The largest count; among equal counts (typically all 0) the step the plan deems riskiest.
     worst = int(np.lexsort((np.nan_to_num(plan.risk, nan=-1.0), k))[-1])
-    cr = covariance_ratios(plan, out["xy"], rng, boot)
+    cr = covariance_ratios(plan, out["xy"], rng, boot, trim)
     rho, rlo, rhi = cr["rho"], cr["rho_lo"], cr["rho_hi"]
     nominal_dev = float(np.abs(out["xy"] - plan.mean[:, None, :2]).max()) if fam[0] == "zero" else None
 
@@ -775,6 +788,7 @@ def judge(plan: TruthPlan, fam: tuple[str, float | None], R: int, rng: np.random
         "bound_held_share": float(np.mean(rho <= 1.0)),
         "mean_err_sigma_max": float(cr["mean_err"].max()),
         "lost_share": cr["lost"],
+        "trim_sigma": trim, "trimmed_share_max": cr["trimmed"],
         "nominal_max_dev": nominal_dev,
         "bootstrap": boot, "ratio_bound_method": "basic bootstrap" if boot else None,
         "fly_s": fly_s,
@@ -823,6 +837,8 @@ def _row(r: dict[str, Any]) -> str:
             f"{r['fly_s']:6.1f}")
     if r["nominal_max_dev"] is not None:
         line += f"  (largest deviation from the nominal {r['nominal_max_dev']:.1e} m)"
+    if r["trim_sigma"] is not None:
+        line += f"  (left out, beyond {r['trim_sigma']:g} σ: up to {r['trimmed_share_max']:.3%} a step)"
     return line
 
 
@@ -836,6 +852,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bootstrap", type=int, default=400,
                     help="bootstrap resamples for ρ's 95 %% bounds; 0: none (default 400)")
     ap.add_argument("--json", metavar="FILE", help="also write the figures to FILE (atomically)")
+    ap.add_argument("--trim-sigma", type=float, default=None, metavar="S",
+                    help="leave out of each step's moments the flights more than S planned σ off "
+                    "(ofdr's calibration counts those as lost: S = 10); default: every flight")
     args = ap.parse_args(argv)
     try:
         if args.rollouts < 2:
@@ -844,6 +863,8 @@ def main(argv: list[str] | None = None) -> int:
             raise JudgeError(f"--bootstrap: expected an integer >= 0, got {args.bootstrap}")
         if args.seed < 0:
             raise JudgeError(f"--seed: expected an integer >= 0, got {args.seed}")
+        if args.trim_sigma is not None and not args.trim_sigma > 0:
+            raise JudgeError(f"--trim-sigma: expected a positive number, got {args.trim_sigma}")
         if args.json and not Path(args.json).resolve().parent.is_dir():
             raise JudgeError(f"--json: {Path(args.json).parent}: no such directory")
         fams = parse_families(args.families)
@@ -865,7 +886,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for fam, fs in zip(fams, ss.spawn(len(fams)), strict=True):
             try:
-                r = judge(plan, fam, args.rollouts, np.random.default_rng(fs), args.bootstrap)
+                r = judge(plan, fam, args.rollouts, np.random.default_rng(fs), args.bootstrap,
+                          args.trim_sigma)
             except JudgeError as e:
                 print(f"truth_judge: error: {e}", file=sys.stderr)
                 return 2

@@ -48,6 +48,8 @@ def _validate_rows(label: str, report: Any) -> list[dict[str, Any]]:
                             + (" searched" if getattr(fr.worst_case, "search", None) else "")),
             "path_collision": round(fr.path_collision, 4),
             "moment_err": f"{fr.mean_error.max():.3f}/{fr.cov_error.max():.3f}",
+            "cov_ratio": ("-" if fr.cov_ratio is None or not np.isfinite(fr.cov_ratio[1:]).any()
+                          else f"{np.nanmax(fr.cov_ratio[1:]):.3f}"),
         })
         worst = fr.between_worst()
         if worst is not None:  # ofdr validate --between: the worst instant between two samples

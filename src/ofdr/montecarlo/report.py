@@ -98,6 +98,9 @@ class FamilyReport:
     the planned moments (the walls' union alone, by the SDP); what the plan allowed the walls."""
     union_planned: np.ndarray | None = None
     """Union plans: ``path.risk``, the per-step union value as the planner decided it (≤ α)."""
+    cov_ratio: np.ndarray | None = None
+    """Per step, ``λ_max(P⁻¹ S)`` of the flown position covariance ``S`` over the planned one ``P``
+    (≤ 1: the flights inside the beliefs; NaN where ``P`` is singular), shape (N+1,)."""
     union_method: tuple[str, ...] | None = None
     between: np.ndarray | None = None
     """``validate(between=S)``: per step ``t`` and sub-step ``k``, the share of rollouts inside the
@@ -231,6 +234,9 @@ class FamilyReport:
                 "cov": self.cov_error.tolist(),
                 "max_mean": float(self.mean_error.max()),
                 "max_cov": float(self.cov_error.max()),
+                **({} if self.cov_ratio is None else {
+                    "cov_ratio": [None if not np.isfinite(x) else float(x) for x in self.cov_ratio],
+                    "max_cov_ratio": float(np.nanmax(self.cov_ratio, initial=0.0))}),
             },
         }
         if self.exit_step is not None:

@@ -134,6 +134,29 @@ class _Acc:
         )
 
 
+def covariance_ratio(flown: np.ndarray, planned: np.ndarray) -> np.ndarray:
+    """Per step, the largest eigenvalue of ``planned⁻¹ flown`` (the flown covariance in the planned
+    metric), NaN where ``planned`` is not positive definite.
+
+    Parameters
+    ----------
+    flown, planned : numpy.ndarray, shape (T, k, k)
+
+    Returns
+    -------
+    numpy.ndarray, shape (T,)
+    """
+    out = np.full(flown.shape[0], np.nan)
+    for t in range(flown.shape[0]):
+        try:
+            Lc = np.linalg.cholesky(planned[t])
+        except np.linalg.LinAlgError:
+            continue
+        Y = np.linalg.solve(Lc, np.linalg.solve(Lc, flown[t]).T)
+        out[t] = float(np.linalg.eigvalsh(0.5 * (Y + Y.T))[-1])
+    return out
+
+
 def _family_report(plan: Plan, label: str, acc: _Acc, allocated: np.ndarray,
                    wc: WorstCase | UnionAttack | None, exit_bound: np.ndarray | None = None,
                    walls_counted: bool = False) -> FamilyReport:
@@ -158,6 +181,8 @@ def _family_report(plan: Plan, label: str, acc: _Acc, allocated: np.ndarray,
     mean_err = np.linalg.norm(mean_dev, axis=1) / scale
     cov_norm = np.maximum(np.linalg.norm(plan.cov, axis=(1, 2)), 1e-300)
     cov_err = np.linalg.norm(cov_emp - plan.cov, axis=(1, 2)) / cov_norm
+    pos = np.asarray(plan.position_index)
+    cov_ratio = covariance_ratio(cov_emp[:, pos][:, :, pos], plan.cov[:, pos][:, :, pos])
     rep = FamilyReport(
         family=label, violation=viol, ci_low=lo, ci_high=hi, allocated=allocated,
         bound=plan.risk_per_obstacle, step_total=tot, step_total_ci=(tlo, thi),
@@ -170,6 +195,7 @@ def _family_report(plan: Plan, label: str, acc: _Acc, allocated: np.ndarray,
         union_method=plan.risk_method if union else None,
         between=None if acc.between is None else acc.between / n,
         between_ci=None if acc.between is None else wilson_interval(acc.between, n),
+        cov_ratio=cov_ratio,
     )
     rep.check_finite()
     return rep

@@ -271,9 +271,15 @@ def run(
         planner_options["seed"] = planner_options.pop("plan_seed")
     options = resolve_options(sc, **planner_options)
     if initial is None:
-        planner = Planner(sc, options)
-        planner.run()
-        initial = build_result(planner)
+        # lazy: start-up time (the Monte Carlo flights; calibrated nonlinear plans only)
+        from ofdr.montecarlo.calibration import calibrated_plan
+
+        def run_once(o: PlannerOptions) -> PlanResult:
+            planner = Planner(sc, o)
+            planner.run()
+            return build_result(planner)
+
+        initial = calibrated_plan(sc, options, run_once)
     return fly(sc, options, initial, settings, trace=trace, progress=progress)
 
 
