@@ -246,3 +246,21 @@ def test_the_linearised_car_is_optimistic_and_the_calibration_sees_it():
     cal = calibrate(res.to_plan(), rollouts=2000, seed=3)
     assert not cal.certified
     assert cal.ratio.max() > 1.4 and np.median(cal.ratio) > 1.05
+
+
+def test_an_inflated_ukf_plan_is_re_derived_by_the_reader(tmp_path):
+    """The UKF's inflated beliefs (its sigma points spread too): the reader re-derives them with the
+    recorded inflation, and refuses them without it."""
+    res = ofdr.plan("unicycle", iterations=800, seed=0, estimator="ukf", belief_bound="linearised",
+                    inflation=1.6)
+    assert res.goal_reached
+    from ofdr.results.files import write_result
+
+    write_result(res, tmp_path, figure=False)
+    plan = load_plan(tmp_path)
+    np.testing.assert_array_equal(plan.cov, res.path.cov)
+    doc = json.loads((tmp_path / "result.json").read_text())
+    doc["options"]["inflation"] = 1.0
+    (tmp_path / "result.json").write_text(json.dumps(doc))
+    with pytest.raises(ResultFileError):
+        load_plan(tmp_path)
