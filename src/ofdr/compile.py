@@ -6,22 +6,32 @@ first use of each part of ofdr pays a compilation — minutes on a busy machine.
 the kernels in **parts**, one at a time, each by running the code that uses them on a small problem
 (so that exactly the signatures a real run needs are compiled):
 
-================ ================================================ ===================================
-key              kernels                                          used by
-================ ================================================ ===================================
-checks           edge checks and union screen                     every plan
-linear           planner loop for linear robots                   ``paper`` and other linear robots
-nonlinear        iLQR steering, EKF and UKF edge beliefs          unicycle and car plans, their reader
-nonlinear-loop   planner loop for nonlinear robots                unicycle and car plans (300+ it)
-montecarlo       nonlinear flight (online EKF/UKF)                ``validate`` / ``run`` of those plans,
-                                                                  ``ofdr.Controller``
-================ ================================================ ===================================
+================== ========================================= ==========================================
+key                kernels                                   used by
+================== ========================================= ==========================================
+checks             edge checks and union screen              every plan
+linear             planner loop for linear robots            ``paper`` and the other linear robots
+nonlinear-ekf      iLQR steering and EKF edge beliefs        nonlinear robots' (unicycle, car,
+                                                             diffdrive) EKF plans, their reader
+nonlinear-ukf      iLQR steering and UKF edge beliefs        their UKF plans (``--estimator ukf``)
+nonlinear-loop-ekf planner loop for nonlinear robots, EKF    their EKF plans of 300+ iterations
+nonlinear-loop-ukf planner loop for nonlinear robots, UKF    their UKF plans of 300+ iterations
+montecarlo         nonlinear flight (online EKF/UKF)         ``validate`` / ``run`` of those plans,
+                                                             ``ofdr.Controller``
+================== ========================================= ==========================================
+
+The EKF and the UKF are parts of their own because numba compiles every branch of a function: the
+estimator is the type of the edge kernel (:mod:`ofdr.belief.nonlinear.edges`), so an EKF plan
+compiles no UKF code, and a UKF plan compiles its kernels when it first needs them. Aliases:
+``nonlinear`` (both estimators' edge kernels), ``nonlinear-loop`` (both loops), ``ekf`` and
+``ukf`` (what a plan of 300+ iterations with that estimator needs), ``unicycle`` (every part of
+the nonlinear robots), ``paper`` (the linear robot's), ``all``.
 
 A part that finishes is in numba's cache at once (numba writes every function as it compiles
 it) and a marker says so; an interrupted ``ofdr compile`` resumes with the part it was building
 (whose functions compiled before the interruption load from the cache), and a part already
 cached is skipped. Asking for one part builds the parts it needs first and nothing else: a user of
-the linear robot builds ``checks`` and ``linear`` only.
+the linear robot builds ``checks`` and ``linear`` only, an EKF user no UKF part.
 
 The times of :data:`MEASURED` are the notices' and ``ofdr compile``'s estimates; they come from
 ``python benchmarks/bench_compile.py`` (an empty numba cache, the parts in order) on the
@@ -52,8 +62,10 @@ from ofdr.text import duration_text
 MEASURED: dict[str, tuple[float, float | None]] = {
     "checks": (15.0, 39.0),
     "linear": (236.0, 555.0),
-    "nonlinear": (180.0, 485.0),
-    "nonlinear-loop": (677.0, 1396.0),
+    "nonlinear-ekf": (180.0, 485.0),
+    "nonlinear-ukf": (180.0, 485.0),
+    "nonlinear-loop-ekf": (677.0, 1396.0),
+    "nonlinear-loop-ukf": (677.0, 1396.0),
     "montecarlo": (135.0, None),  # None: not measured under that load (with the rollouts of issue 20)
 }
 #: The loads of :data:`MEASURED`'s two figures. "quiet": at most one other job (load average
@@ -121,11 +133,13 @@ def _build_loop(kind: str) -> Callable[[], None]:
     return build
 
 
-def _build_nonlinear() -> None:
-    from ofdr.results.reader import load_plan  # lazy: start-up time (`ofdr --help` imports this module)
+def _build_nonlinear(estimator: str) -> Callable[[], None]:
+    def build() -> None:
+        from ofdr.results.reader import load_plan  # lazy: start-up time (`ofdr --help` imports this module)
 
-    for estimator in ("ekf", "ukf"):  # one compiled function serves both (the estimator is data)
         load_plan(_path_plan("unicycle", estimator=estimator))  # plan, then re-derive as a reader
+
+    return build
 
 
 def _build_montecarlo() -> None:
@@ -161,10 +175,13 @@ def _loop_cached(kind: str) -> Callable[[], bool]:
     return cached
 
 
-def _nonlinear_cached() -> bool:
-    from ofdr.belief import nonlinear  # lazy: start-up time (`ofdr --help` imports this module)
+def _nonlinear_cached(estimator: str) -> Callable[[], bool]:
+    def cached() -> bool:
+        from ofdr.belief import nonlinear  # lazy: start-up time (`ofdr --help` imports this module)
 
-    return nonlinear.kernels_cached()
+        return nonlinear.kernels_cached(estimator)
+
+    return cached
 
 
 @dataclass(frozen=True)
@@ -189,27 +206,40 @@ class Part:
             return False
 
 
+_NONLINEAR = "nonlinear robots' (unicycle, car, diffdrive)"
 PARTS: tuple[Part, ...] = (
     Part("checks", "edge checks and union screen", "every plan", (), _build_checks),
     Part("linear", "planner loop, linear robots", "paper and the other linear robots", ("checks",),
          _build_loop("LinearEdges"), _loop_cached("LinearEdges")),
-    Part("nonlinear", "nonlinear robots' edge kernels (iLQR, EKF, UKF)",
-         "unicycle and car plans, reading their result.json", ("checks",), _build_nonlinear,
-         _nonlinear_cached),
-    Part("nonlinear-loop", "planner loop, nonlinear robots", "unicycle and car plans of 300+ iterations",
-         ("checks", "nonlinear"), _build_loop("EdgeKernel"), _loop_cached("EdgeKernel")),
+    Part("nonlinear-ekf", "nonlinear robots' EKF edge kernels (iLQR, EKF)",
+         f"{_NONLINEAR} EKF plans, reading their result.json", ("checks",), _build_nonlinear("ekf"),
+         _nonlinear_cached("ekf")),
+    Part("nonlinear-ukf", "nonlinear robots' UKF edge kernels (iLQR, UKF)",
+         f"{_NONLINEAR} UKF plans (--estimator ukf), reading their result.json", ("checks",),
+         _build_nonlinear("ukf"), _nonlinear_cached("ukf")),
+    Part("nonlinear-loop-ekf", "planner loop, nonlinear robots, EKF",
+         f"{_NONLINEAR} EKF plans of 300+ iterations", ("checks", "nonlinear-ekf"),
+         _build_loop("EdgeKernel"), _loop_cached("EdgeKernel")),
+    Part("nonlinear-loop-ukf", "planner loop, nonlinear robots, UKF",
+         f"{_NONLINEAR} UKF plans of 300+ iterations", ("checks", "nonlinear-ukf"),
+         _build_loop("UkfEdgeKernel"), _loop_cached("UkfEdgeKernel")),
     Part("montecarlo", "nonlinear flight (Monte Carlo, ofdr.Controller)",
-         "validate and run of unicycle and car plans; ofdr.Controller",
-         ("nonlinear",), _build_montecarlo),
+         f"validate and run of {_NONLINEAR} plans; ofdr.Controller",
+         ("nonlinear-ekf", "nonlinear-ukf"), _build_montecarlo),
 )
 _BY_KEY = {p.key: p for p in PARTS}
 #: The part that holds the compiled planner loop of each kind (:data:`ofdr.planning.compiled.KINDS`).
-LOOP_PARTS = {"LinearEdges": "linear", "EdgeKernel": "nonlinear-loop"}
+LOOP_PARTS = {"LinearEdges": "linear", "EdgeKernel": "nonlinear-loop-ekf",
+              "UkfEdgeKernel": "nonlinear-loop-ukf"}
 #: Names :func:`select` accepts besides the keys.
 ALIASES: dict[str, tuple[str, ...]] = {
     "all": tuple(_BY_KEY),
     "paper": ("linear",),
-    "unicycle": ("nonlinear-loop", "montecarlo"),
+    "nonlinear": ("nonlinear-ekf", "nonlinear-ukf"),
+    "nonlinear-loop": ("nonlinear-loop-ekf", "nonlinear-loop-ukf"),
+    "ekf": ("nonlinear-loop-ekf",),
+    "ukf": ("nonlinear-loop-ukf",),
+    "unicycle": ("nonlinear-loop-ekf", "nonlinear-loop-ukf", "montecarlo"),
 }
 
 
@@ -358,8 +388,9 @@ def compile_parts(names: Sequence[str] | None = None, *,
     Parameters
     ----------
     names : sequence of str, optional
-        Part keys (``checks``, ``linear``, ``nonlinear``, ``nonlinear-loop``, ``montecarlo``) or
-        aliases (``all``, ``paper``, ``unicycle``); the parts they need are added.
+        Part keys (:data:`PARTS`: ``checks``, ``linear``, ``nonlinear-ekf``, ``nonlinear-ukf``,
+        ``nonlinear-loop-ekf``, ``nonlinear-loop-ukf``, ``montecarlo``) or aliases
+        (:data:`ALIASES`); the parts they need are added.
     progress : callable, optional
         ``progress(i, n, result)`` before a part is built (``result.status == "running"``) and after
         it is done (``"compiled"`` or ``"cached"``); ``i`` counts from 1.

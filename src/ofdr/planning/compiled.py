@@ -341,8 +341,11 @@ _SOURCES = ("planning/compiled.py", "planning/loop/state.py", "planning/loop/edg
             "planning/loop/checks.py", "planning/loop/rewire.py", "planning/loop/step.py",
             "belief/edge_kernels.py", "risk/_jit.py")
 #: The kinds of propagator the loop is compiled for (one compiled loop each), by the name of
-#: their edge kernel's type, with the scenario :func:`compile_now` plans to compile each.
-KINDS = {"LinearEdges": "paper", "EdgeKernel": "unicycle"}
+#: their edge kernel's type, with the scenario and options :func:`compile_now` plans to compile
+#: each (the EKF and the UKF are kinds of their own, so that an EKF user compiles no UKF).
+KINDS: dict[str, tuple[str, dict[str, str]]] = {
+    "LinearEdges": ("paper", {}), "EdgeKernel": ("unicycle", {}),
+    "UkfEdgeKernel": ("unicycle", {"estimator": "ukf"})}
 _LOADED: set[str] = set()
 
 
@@ -415,9 +418,10 @@ def compile_now(kinds: tuple[str, ...] | None = None) -> None:
     for kind in kinds if kinds is not None else tuple(KINDS):
         if is_loaded(kind):
             continue
-        sc = ofdr.scenarios.get(KINDS[kind])
+        name, options = KINDS[kind]
+        sc = ofdr.scenarios.get(name)
         for mode in ("det", "dr"):
-            Planner(sc, resolve_options(sc, mode=mode, iterations=3), loop="compiled").run()
+            Planner(sc, resolve_options(sc, mode=mode, iterations=3, **options), loop="compiled").run()
         _write_marker(kind)
 
 

@@ -1,6 +1,12 @@
-"""The compiled edge kernel of the nonlinear propagator: :class:`EdgeKernel`, a batch of edges
-(nominal, then beliefs) and the compiled loop's kernels, registered at import
-(:mod:`ofdr.belief.edge_kernels`)."""
+"""The compiled edge kernel of the nonlinear propagator: :class:`EdgeKernel` (EKF) and
+:class:`UkfEdgeKernel` (UKF), a batch of edges (nominal, then beliefs) and the compiled loop's
+kernels, registered at import (:mod:`ofdr.belief.edge_kernels`).
+
+The estimator is the kernel tuple's **type**, not a flag in it: numba compiles every branch of a
+function, so a flag would compile the UKF into every EKF plan (and the EKF into every UKF plan).
+With one type each, an EKF plan's kernels (:func:`propagate_edges`, the compiled loop of
+:class:`EdgeKernel`) never reach :func:`~ofdr.belief.nonlinear.ukf.ukf_edge`, and the UKF is
+compiled when a UKF plan first needs it (``tests/test_compile_selection.py`` checks both)."""
 
 from __future__ import annotations
 
@@ -22,7 +28,8 @@ class EdgeKernel(NamedTuple):
     The Z-space model of :class:`KernelModel`, the robot blocks ``Ar (n, n)``, ``Br (n, m)``, the
     LQR weights, the nominal's input limits (:data:`NOMINAL_LIMIT_SHARE` of the full ones), the
     estimator (``ukf``) and the horizon ``T``. It is also the type by which the compiled planner
-    loop picks this propagator's kernels (:mod:`ofdr.planning.compiled`).
+    loop picks this propagator's kernels (:mod:`ofdr.planning.compiled`): this type's kernels are
+    the EKF's, :class:`UkfEdgeKernel`'s the UKF's (``ukf`` says the same, for Python readers).
     """
 
     code: int
@@ -51,6 +58,13 @@ class EdgeKernel(NamedTuple):
     T: int
     Ar: np.ndarray
     Br: np.ndarray
+
+
+class UkfEdgeKernel(EdgeKernel):
+    """:class:`EdgeKernel` of a UKF propagator: the same fields, its own type (so its own compiled
+    kernels, see the module doc)."""
+
+    __slots__ = ()
 
 
 @njit
@@ -92,19 +106,49 @@ def edge_beliefs(E: EdgeKernel, means: np.ndarray, U: np.ndarray, K: np.ndarray,
 
 
 @njit
+def ekf_beliefs(E: EdgeKernel, means: np.ndarray, U: np.ndarray, K: np.ndarray, Pi0: np.ndarray,
+                S0: np.ndarray, Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
+    """:func:`edge_beliefs` of the EKF only (no UKF code compiled in)."""
+    ekf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+             E.noise, means, U, K, Pi0, S0, Pi_out, S_out, L_out)
+
+
+@njit
+def ukf_beliefs(E: EdgeKernel, means: np.ndarray, U: np.ndarray, K: np.ndarray, Pi0: np.ndarray,
+                S0: np.ndarray, Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
+    """:func:`edge_beliefs` of the UKF only."""
+    ukf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+             E.noise, means, U, K, Pi0, S0, E.ang_z, E.ang_y, Pi_out, S_out, L_out)
+
+
+@njit
 def propagate_edges(E: EdgeKernel, start_means: np.ndarray, start_Pi: np.ndarray, start_S: np.ndarray,
                     targets: np.ndarray, means: np.ndarray, U_out: np.ndarray, K_out: np.ndarray,
                     Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
-    """A batch of edges: nominal means ``(N, T+1, nz)``, inputs, Z-space gains and covariances
-    (:func:`nominal_edge`, then :func:`edge_beliefs`, per edge)."""
+    """A batch of EKF edges: nominal means ``(N, T+1, nz)``, inputs, Z-space gains and covariances
+    (:func:`nominal_edge`, then :func:`ekf_beliefs`, per edge)."""
     N = means.shape[0]
     for e in range(N):
         z0 = start_means[e if start_means.shape[0] > 1 else 0]
         ps = targets[e if targets.shape[0] > 1 else 0]
         nominal_edge(E, z0, ps, means[e], U_out[e], K_out[e])
         k = e if start_Pi.shape[0] > 1 else 0
-        edge_beliefs(E, means[e], U_out[e], K_out[e], start_Pi[k], start_S[k], Pi_out[e], S_out[e],
-                     L_out[e])
+        ekf_beliefs(E, means[e], U_out[e], K_out[e], start_Pi[k], start_S[k], Pi_out[e], S_out[e], L_out[e])
+
+
+@njit
+def propagate_edges_ukf(E: EdgeKernel, start_means: np.ndarray, start_Pi: np.ndarray, start_S: np.ndarray,
+                        targets: np.ndarray, means: np.ndarray, U_out: np.ndarray, K_out: np.ndarray,
+                        Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
+    """:func:`propagate_edges` with the UKF's beliefs (:func:`ukf_beliefs`); a function of its
+    own, so that the EKF's is compiled without the UKF (see the module doc)."""
+    N = means.shape[0]
+    for e in range(N):
+        z0 = start_means[e if start_means.shape[0] > 1 else 0]
+        ps = targets[e if targets.shape[0] > 1 else 0]
+        nominal_edge(E, z0, ps, means[e], U_out[e], K_out[e])
+        k = e if start_Pi.shape[0] > 1 else 0
+        ukf_beliefs(E, means[e], U_out[e], K_out[e], start_Pi[k], start_S[k], Pi_out[e], S_out[e], L_out[e])
 
 
 @njit
@@ -124,12 +168,23 @@ def _loop_nominal(kern: EdgeKernel, m0: np.ndarray, k0: int, px: float, py: floa
 @njit
 def _loop_beliefs(kern: EdgeKernel, Pi0: np.ndarray, S0: np.ndarray, means: np.ndarray, U: np.ndarray,
                   K: np.ndarray, Pi: np.ndarray, Sf: np.ndarray, Lg: np.ndarray) -> int:
-    """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_beliefs` (the parent's belief in
-    row 0, the edge's steps in rows ``1..T``)."""
+    """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_beliefs` of an EKF edge (the
+    parent's belief in row 0, the edge's steps in rows ``1..T``)."""
     Pi[0] = Pi0
     Sf[0] = S0
     Lg[0] = 0.0
-    edge_beliefs(kern, means, U, K, Pi0, S0, Pi[1:], Sf[1:], Lg[1:])
+    ekf_beliefs(kern, means, U, K, Pi0, S0, Pi[1:], Sf[1:], Lg[1:])
+    return 0
+
+
+@njit
+def _loop_beliefs_ukf(kern: EdgeKernel, Pi0: np.ndarray, S0: np.ndarray, means: np.ndarray, U: np.ndarray,
+                      K: np.ndarray, Pi: np.ndarray, Sf: np.ndarray, Lg: np.ndarray) -> int:
+    """:func:`_loop_beliefs` of a UKF edge."""
+    Pi[0] = Pi0
+    Sf[0] = S0
+    Lg[0] = 0.0
+    ukf_beliefs(kern, means, U, K, Pi0, S0, Pi[1:], Sf[1:], Lg[1:])
     return 0
 
 
@@ -140,3 +195,4 @@ def _loop_rows_needed(kern: EdgeKernel, T: int, max_depth: int, rows: int) -> in
 
 
 register_edge_kernel(EdgeKernel, _loop_nominal, _loop_beliefs, _loop_rows_needed, True)
+register_edge_kernel(UkfEdgeKernel, _loop_nominal, _loop_beliefs_ukf, _loop_rows_needed, True)

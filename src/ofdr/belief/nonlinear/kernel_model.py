@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ofdr.belief.nonlinear.edges import EdgeKernel
+from ofdr.belief.nonlinear.edges import EdgeKernel, UkfEdgeKernel
 from ofdr.belief.nonlinear.flight_kernels import fly_step
 from ofdr.belief.nonlinear.ilqr import NOMINAL_LIMIT_SHARE
 from ofdr.problem.model import StateModel
@@ -71,10 +71,11 @@ class KernelModel:
 
     def edge_kernel(self, Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ukf: bool, T: int) -> EdgeKernel:
         """This model packed for the one-edge kernels (:class:`EdgeKernel`) with the steering
-        weights, the estimator and the horizon."""
+        weights, the estimator and the horizon (a :class:`UkfEdgeKernel` for the UKF: the estimator
+        is the type, so that each compiles without the other)."""
         n = self.n
         c = np.ascontiguousarray
-        return EdgeKernel(
+        return (UkfEdgeKernel if ukf else EdgeKernel)(
             code=int(self.code), fp=self.fp, ip=self.ip, A=self.A, B=self.B, C=self.C,
             landmarks=self.landmarks, n=int(n), pr=int(self.pr), Gz=c(self.G), Hz=c(self.H),
             GWG=c(self.GWG), HVH=c(self.HVH), noise=c(self.noise), Q=c(Q, dtype=float),

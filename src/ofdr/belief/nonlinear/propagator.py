@@ -9,7 +9,7 @@ import numpy as np
 
 from ofdr.belief.kalman import kalman_update
 from ofdr.belief.linear import stationary_root
-from ofdr.belief.nonlinear.edges import EdgeKernel, propagate_edges
+from ofdr.belief.nonlinear.edges import EdgeKernel, propagate_edges, propagate_edges_ukf
 from ofdr.belief.nonlinear.kernel_model import KernelModel
 from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.compile import notify_first_use
@@ -59,10 +59,10 @@ class NonlinearPropagator:
     def _warm_up(self) -> None:
         """Load (or, on first use, compile, said by a CompileNotice with the measured time) the
         kernels now, so that a plan's time is planning time."""
-        if not HAVE_NUMBA or kernels_loaded():
+        if not HAVE_NUMBA or kernels_loaded(self.estimator):
             return
-        if not kernels_cached():
-            notify_first_use("nonlinear", stacklevel=4)
+        if not kernels_cached(self.estimator):
+            notify_first_use(f"nonlinear-{self.estimator}", stacklevel=4)
         pos = list(self.model.position_index)
         self._edges(self.root_mean[None], np.array([self.root_key]), self.root_mean[pos] + 0.01)
 
@@ -83,11 +83,11 @@ class NonlinearPropagator:
         S = np.empty((N, T, nz, nz))
         L = np.empty((N, T, nz, p))
         st = self.store
-        first = HAVE_NUMBA and not kernels_loaded()
-        propagate_edges(self._edge_kernel, start_means, np.ascontiguousarray(st.Pi[start_keys]),
-                        np.ascontiguousarray(st.S[start_keys]), targets, means, U, K, Pi, S, L)
+        first = HAVE_NUMBA and not kernels_loaded(self.estimator)
+        _kernel(self.estimator)(self._edge_kernel, start_means, np.ascontiguousarray(st.Pi[start_keys]),
+                                np.ascontiguousarray(st.S[start_keys]), targets, means, U, K, Pi, S, L)
         if first:
-            _mark_cached()
+            _mark_cached(self.estimator)
         return means, U, K, Pi, S, L
 
     def edge_kernel(self) -> EdgeKernel:
@@ -186,31 +186,36 @@ def nonlinear_root_belief(model: StateModel, prior_cov: np.ndarray, root: str,
     return S0, L0
 
 
-def _marker() -> Any:
-    """The file that says the kernels of this install are in numba's cache."""
+def _kernel(estimator: str) -> Any:
+    """The batch kernel of ``estimator``'s edges (a numba dispatcher)."""
+    return propagate_edges_ukf if estimator == "ukf" else propagate_edges
+
+
+def _marker(estimator: str = "ekf") -> Any:
+    """The file that says ``estimator``'s kernels of this install are in numba's cache."""
     from pathlib import Path
 
-    dispatcher: Any = propagate_edges
+    dispatcher: Any = _kernel(estimator)
     key = kernel_sources_fingerprint(("risk/_jit.py",))
-    return Path(dispatcher._cache.cache_path) / f"ofdr-nonlinear-{key}.ok"
+    return Path(dispatcher._cache.cache_path) / f"ofdr-nonlinear-{estimator}-{key}.ok"
 
 
-def kernels_loaded() -> bool:
-    """Whether this process has compiled (or loaded) the planning kernels already."""
-    dispatcher: Any = propagate_edges
+def kernels_loaded(estimator: str = "ekf") -> bool:
+    """Whether this process has compiled (or loaded) ``estimator``'s planning kernels already."""
+    dispatcher: Any = _kernel(estimator)
     return bool(getattr(dispatcher, "signatures", ()))
 
 
-def kernels_cached() -> bool:
-    """Whether the nonlinear kernels were compiled and cached by an earlier process."""
+def kernels_cached(estimator: str = "ekf") -> bool:
+    """Whether ``estimator``'s nonlinear kernels were compiled and cached by an earlier process."""
     try:
-        return bool(_marker().exists())
+        return bool(_marker(estimator).exists())
     except Exception:  # noqa: BLE001 - no cache to ask (JIT disabled, no cache locator): say nothing
         return True
 
 
-def _mark_cached() -> None:
+def _mark_cached(estimator: str = "ekf") -> None:
     try:
-        _marker().touch()
+        _marker(estimator).touch()
     except Exception:  # noqa: BLE001 - a read-only cache: the notice shows again, nothing else
         pass
