@@ -46,13 +46,13 @@ import types
 from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
-import numba
 import numpy as np
 
 from ofdr.belief import nonlinear as nl
 from ofdr.belief import online
 from ofdr.problem import robots
 from ofdr.problem.robots import kernels
+from ofdr.risk._jit import numba  # numba with ofdr's cache location (ofdr.risk._jit)
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 
@@ -338,7 +338,7 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
     args = (*model, *flight)
     with _LAUNCH:
         before = numba.get_num_threads()
-        most = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+        most = int(numba.config.NUMBA_NUM_THREADS)
         numba.set_num_threads(max(1, min(n_threads or most, most)))
         try:
             fly_chunk(*args)

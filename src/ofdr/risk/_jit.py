@@ -11,6 +11,19 @@ first time the function is called, compiled into a caller, or asked for a dispat
 import numba``) imports numba when it is asked for. ``HAVE_NUMBA`` says whether numba is installed
 (found, not imported): an installed numba that fails to import now fails at the first compiled call
 instead of being ignored.
+
+**Where numba caches ofdr's kernels.** numba's own cache checks only the source file of the
+function it loads, not the callees compiled into it from other files: after an edit of
+``belief/nonlinear/ilqr.py`` the cached planner loop would go on linking the old iLQR. So ofdr's
+kernels are cached in a directory of their own per version of the kernel sources,
+``ROOT/ofdr-<install>-<kernel_sources_fingerprint()>`` (:func:`numba_cache_dir`): an edit of any
+kernel source file gives a new, empty directory; the same sources (``ofdr compile``, then the
+tests, as CI runs them) the same directory. ``ROOT`` is ``NUMBA_CACHE_DIR`` when set, else
+``__pycache__/numba`` in the package (a writable install) or ``~/.cache/ofdr/numba`` (or under
+``XDG_CACHE_HOME``). Directories of older sources of the same install are pruned: the newest
+:data:`CACHE_KEEP` stay, and none that a process used in the last :data:`CACHE_GRACE_SECONDS`. numba is
+taught this location (:func:`_install_locator`) when ofdr first imports it — only for functions in
+ofdr's own files; any other numba code of the process caches where numba would put it.
 """
 
 from __future__ import annotations
@@ -39,11 +52,123 @@ HAVE_NUMBA = _numba_wanted()
 _LOCK = threading.Lock()  # one dispatcher per function, also when threads race to the first call
 
 
+#: Directories of older kernel sources (of the same install) kept in numba's cache root.
+CACHE_KEEP = 3
+#: A directory used this recently (s) is never pruned (a process may still be writing to it).
+CACHE_GRACE_SECONDS = 600.0
+_PACKAGE = Path(__file__).resolve().parents[1]
+#: Files compiled into kernels without an ``@njit`` of their own (the compiled loop's tuple types,
+#: the belief seam's overloads): they key the cache directory too.
+COMPILED_ALSO = ("planning/loop/state.py", "belief/edge_kernels.py")
+_INSTALLED = False
+
+
 def _numba() -> Any:
-    """The numba module (imported now if it was not yet)."""
+    """The numba module (imported now if it was not yet), with ofdr's cache locator installed."""
     import numba
 
+    if not _INSTALLED:
+        _install_locator()
     return numba
+
+
+def _cache_root() -> Path:
+    """Where the directories of :func:`numba_cache_dir` live (see the module doc)."""
+    env = os.environ.get("NUMBA_CACHE_DIR", "")
+    if env:
+        return Path(env)
+    if os.access(_PACKAGE, os.W_OK):
+        return _PACKAGE / "__pycache__" / "numba"
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ofdr" / "numba"
+
+
+def _install_key() -> str:
+    """A short hash of the package's location: installs sharing a cache root prune only their own."""
+    import hashlib
+
+    return hashlib.sha256(str(_PACKAGE).encode()).hexdigest()[:8]
+
+
+@functools.cache
+def numba_cache_dir() -> str:
+    """The directory numba caches ofdr's kernels in, for this process (see the module doc): keyed on
+    :func:`kernel_sources_fingerprint` as it was at the first call. Created, marked as used now,
+    and older sources' directories of this install pruned."""
+    root = _cache_root()
+    prefix = f"ofdr-{_install_key()}-"
+    path = root / f"{prefix}{kernel_sources_fingerprint(COMPILED_ALSO)}"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        (path / "last-used").touch()  # the prune's clock (a directory's mtime moves only with its entries)
+        _prune(root, prefix, path)
+    except OSError:  # an unwritable root: numba falls back to its own locations (_OfdrLocator)
+        pass
+    return str(path)
+
+
+def _prune(root: Path, prefix: str, current: Path) -> None:
+    """Remove this install's directories of older sources but the newest :data:`CACHE_KEEP`
+    (and any used within :data:`CACHE_GRACE_SECONDS`)."""
+    import shutil
+    import time
+
+    def used(p: Path) -> float:
+        try:
+            return (p / "last-used").stat().st_mtime
+        except OSError:
+            return 0.0
+
+    others = sorted((p for p in root.glob(f"{prefix}*") if p != current and p.is_dir()), key=used,
+                    reverse=True)
+    now = time.time()
+    for old in others[CACHE_KEEP:]:
+        if now - used(old) >= CACHE_GRACE_SECONDS:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _install_locator() -> None:
+    """Put :func:`numba_cache_dir` first in numba's cache locators, for ofdr's source files only.
+
+    A locator is numba's (semi-private) way to choose a function's cache directory; numba asks its
+    locators in order when a ``cache=True`` function is created, and the first that can (an
+    existing, writable directory) wins. If numba has changed that interface, ofdr's kernels are
+    cached where numba's own locators put them (the old behaviour)."""
+    global _INSTALLED
+    _INSTALLED = True
+    try:
+        from numba.core import caching
+
+        mod: Any = caching
+        # public names in newer numba, "_"-prefixed in older
+        base: Any = getattr(mod, "UserProvidedCacheLocator", None) or mod._UserProvidedCacheLocator
+        impl: Any = getattr(mod, "CacheImpl", None) or mod._CacheImpl
+        locators: list[Any] = impl._locator_classes
+    except (ImportError, AttributeError):  # pragma: no cover - a numba without the interface
+        return
+    package = str(_PACKAGE) + os.sep
+
+    class _OfdrLocator(base):  # type: ignore[misc]  # numba is untyped
+        """numba's user-directory locator with :func:`numba_cache_dir` as the directory."""
+
+        def __init__(self, py_func: Any, py_file: str) -> None:
+            self._py_file = py_file
+            self._lineno = py_func.__code__.co_firstlineno
+            self._cache_path = os.path.join(numba_cache_dir(), self.get_suitable_cache_subpath(py_file))
+
+        @classmethod
+        def from_function(cls, py_func: Any, py_file: str) -> Any:
+            if not os.path.abspath(py_file).startswith(package):
+                return None  # not ofdr's: numba's own locators
+            self = cls(py_func, py_file)
+            try:
+                self.ensure_cache_path()
+            except OSError:  # not writable: numba's own locators
+                return None
+            return self
+
+    if not any(getattr(c, "__name__", "") == "_OfdrLocator" for c in locators):
+        locators.insert(0, _OfdrLocator)
 
 
 def _dispatcher(f: Callable[..., Any]) -> Any:
