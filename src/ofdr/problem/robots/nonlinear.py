@@ -11,6 +11,7 @@ Time is discrete with step ``dt`` (forward Euler), plus ``G w``; the state start
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, TypeVar
@@ -38,11 +39,31 @@ def register_model(cls: _R) -> _R:
         raise TypeError(f"register_model: {cls.__name__}: model name {cls.model!r} or code {cls.code} "
                         "is taken (0 is the linear robot)")
     MODELS[cls.model] = cls
+    _check_keywords(cls)
     # In code order, whatever the import order (messages and documents list them so).
     ordered = sorted(MODELS.items(), key=lambda kv: kv[1].code)
     MODELS.clear()
     MODELS.update(ordered)
     return cls
+
+
+def _check_keywords(cls: type[NonlinearRobot]) -> None:
+    """Make ``cls(...)`` refuse an unknown keyword with a :class:`ScenarioError` naming it and the
+    model's parameters (``DiffDrive(v_max=1.0)``), not the dataclass's bare ``TypeError``."""
+    init = cls.__init__
+    known = {f.name for f in fields(cls) if f.init}
+
+    @functools.wraps(init)
+    def __init__(self: NonlinearRobot, *args: Any, **kwargs: Any) -> None:
+        extra = sorted(set(kwargs) - known)
+        if extra:
+            _foreign_parameters(cls.model, extra)  # another model's parameter: said so
+            raise ScenarioError(f"robot.{extra[0]}: unknown parameter of a {cls.model} robot "
+                                f"(its own: {', '.join(cls.parameters)}; every model's: "
+                                f"{', '.join(sorted(known - set(cls.parameters)))})")
+        init(self, *args, **kwargs)
+
+    cls.__init__ = __init__  # type: ignore[method-assign]
 
 
 def limit(name: str, value: object) -> float:
