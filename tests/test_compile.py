@@ -29,9 +29,15 @@ def test_select_adds_what_a_part_needs_in_build_order():
     assert keys(None) == keys([]) == keys(["all"]) == [p.key for p in compile_mod.PARTS]
     assert keys(["linear"]) == ["checks", "linear"]  # a linear-robot user builds nothing nonlinear
     assert keys(["paper"]) == ["checks", "linear"]
-    assert keys(["nonlinear-loop"]) == ["checks", "nonlinear", "nonlinear-loop"]
-    assert keys(["montecarlo", "checks"]) == ["checks", "nonlinear", "montecarlo"]
+    assert keys(["nonlinear-loop-ekf"]) == ["checks", "nonlinear-ekf", "nonlinear-loop-ekf"]
+    assert keys(["ekf"]) == keys(["nonlinear-loop-ekf"])  # an EKF user builds no UKF part
+    assert keys(["ukf"]) == ["checks", "nonlinear-ukf", "nonlinear-loop-ukf"]
+    assert keys(["nonlinear-loop"]) == ["checks", "nonlinear-ekf", "nonlinear-ukf", "nonlinear-loop-ekf",
+                                        "nonlinear-loop-ukf"]
+    assert keys(["nonlinear"]) == ["checks", "nonlinear-ekf", "nonlinear-ukf"]
+    assert keys(["montecarlo", "checks"]) == ["checks", "nonlinear-ekf", "nonlinear-ukf", "montecarlo"]
     assert "linear" not in keys(["unicycle"])
+    assert [k for k in keys(["all"]) if k not in keys(["unicycle"])] == ["linear"]
     for part in compile_mod.PARTS:  # every need is built before the part
         order = keys([part.key])
         assert order[-1] == part.key and all(order.index(n) < order.index(part.key) for n in part.needs)
@@ -67,6 +73,7 @@ def test_notices_say_the_measured_time_and_the_way_ahead():
         for background in (False, True):
             text = compile_mod.first_use_notice(key, background)
             assert compile_mod.measured_text([key]) in text and "`ofdr compile`" in text
+            assert f"`ofdr compile {key}`" in text  # the smallest build that covers it
     assert "Python loop" in compile_mod.first_use_notice("linear", background=True)
 
 

@@ -30,8 +30,10 @@ the nonlinear robots), ``paper`` (the linear robot's), ``all``.
 A part that finishes is in numba's cache at once (numba writes every function as it compiles
 it) and a marker says so; an interrupted ``ofdr compile`` resumes with the part it was building
 (whose functions compiled before the interruption load from the cache), and a part already
-cached is skipped. Asking for one part builds the parts it needs first and nothing else: a user of
-the linear robot builds ``checks`` and ``linear`` only, an EKF user no UKF part.
+cached is skipped. The cache is a directory per version of the kernel sources
+(:func:`ofdr.risk._jit.numba_cache_dir`): after an edit of any kernel file everything builds
+afresh. Asking for one part builds the parts it needs first and nothing else: a user of the linear
+robot builds ``checks`` and ``linear`` only, an EKF user no UKF part.
 
 The times of :data:`MEASURED` are the notices' and ``ofdr compile``'s estimates; they come from
 ``python benchmarks/bench_compile.py`` (an empty numba cache, the parts in order) on the
@@ -52,7 +54,7 @@ from typing import Any
 import ofdr
 from ofdr.errors import CompileNotice, OptionError
 from ofdr.problem.geometry import ConvexPolygon
-from ofdr.risk._jit import HAVE_NUMBA, kernel_sources_fingerprint
+from ofdr.risk._jit import HAVE_NUMBA, kernel_sources_fingerprint, numba_cache_dir
 from ofdr.risk.lower import LawPool
 from ofdr.text import duration_text
 
@@ -277,11 +279,14 @@ def _write_marker(key: str) -> None:
 
 
 def cache_dir() -> str | None:
-    """Where numba keeps the compiled kernels (None when nothing is compiled here)."""
+    """Where numba keeps the compiled kernels (None when nothing is compiled here): the directory
+    of these kernel sources (:func:`ofdr.risk._jit.numba_cache_dir`), or, where numba could not use
+    it, the edge checks' own cache directory."""
     if unavailable() is not None:
         return None
     try:
-        return str(_kernel_cache())
+        where, ours = _kernel_cache(), Path(numba_cache_dir())
+        return str(ours if ours in where.parents else where)
     except Exception:  # noqa: BLE001 - an unusual numba: say nothing
         return None
 
@@ -448,12 +453,13 @@ def first_use_notice(key: str, background: bool = False) -> str:
     ``background``: the planner loop compiles in a background process while this run takes the
     Python loop (the same tree, slower)."""
     part = _BY_KEY[key]
+    ahead = f"`ofdr compile {key}` builds it and what it needs, `ofdr compile` every part, with progress"
     if background:
         return (f"the compiled {part.title} is not built yet: this run takes the Python loop (the same "
                 f"tree, about 5x slower) while it compiles in a background process "
-                f"({measured_text([key])}); `ofdr compile` builds every part now, with progress")
+                f"({measured_text([key])}); {ahead}")
     return (f"compiling the {part.title} on first use ({measured_text([key])}; cached on disk "
-            f"afterwards; `ofdr compile` builds every part ahead, with progress)")
+            f"afterwards; {ahead})")
 
 
 def notify_first_use(key: str, background: bool = False, stacklevel: int = 2) -> None:

@@ -230,9 +230,11 @@ def build_parser() -> argparse.ArgumentParser:
                        "on-disk cache as it finishes: an interrupted build resumes where it stopped; a "
                        "part already cached is skipped.")
     p.add_argument("parts", nargs="*", metavar="PART",
-                   help="checks, linear, nonlinear, nonlinear-loop, montecarlo, or all, paper (the "
-                   "linear robot's parts), unicycle (the nonlinear robots' parts); the parts they "
-                   "need are added (default: all)")
+                   help="checks, linear, nonlinear-ekf, nonlinear-ukf, nonlinear-loop-ekf, "
+                   "nonlinear-loop-ukf, montecarlo, or all, paper (the linear robot's parts), ekf / "
+                   "ukf (a nonlinear robot's parts for that estimator), nonlinear / nonlinear-loop "
+                   "(both estimators'), unicycle (every nonlinear part); the parts they need are added "
+                   "(default: all)")
     p.add_argument("--list", action="store_true",
                    help="list the parts, whether each is cached and its measured build time; build nothing")
     p.add_argument("--quiet", action="store_true", help="only the final line")
