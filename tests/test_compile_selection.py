@@ -214,3 +214,10 @@ def test_other_numba_code_is_cached_where_numba_puts_it(tmp_path):
     assert out.returncode == 0, out.stderr
     name, path = out.stdout.split()
     assert name != "_OfdrLocator" and Path(path) == tmp_path / "__pycache__"
+
+
+def test_the_parts_name_every_nonlinear_model():
+    from ofdr.problem.robots import MODELS
+
+    assert all(model in compile_mod._NONLINEAR for model in MODELS)
+    assert all(compile_mod._NONLINEAR in p.used_by for p in compile_mod.PARTS if "nonlinear" in p.key)

@@ -11,8 +11,8 @@ key                kernels                                   used by
 ================== ========================================= ==========================================
 checks             edge checks and union screen              every plan
 linear             planner loop for linear robots            ``paper`` and the other linear robots
-nonlinear-ekf      iLQR steering and EKF edge beliefs        nonlinear robots' (unicycle, car,
-                                                             diffdrive) EKF plans, their reader
+nonlinear-ekf      iLQR steering and EKF edge beliefs        EKF plans of the nonlinear robots
+                                                             (unicycle, bicycle, diffdrive), their reader
 nonlinear-ukf      iLQR steering and UKF edge beliefs        their UKF plans (``--estimator ukf``)
 nonlinear-loop-ekf planner loop for nonlinear robots, EKF    their EKF plans of 300+ iterations
 nonlinear-loop-ukf planner loop for nonlinear robots, UKF    their UKF plans of 300+ iterations
@@ -208,7 +208,8 @@ class Part:
             return False
 
 
-_NONLINEAR = "nonlinear robots' (unicycle, car, diffdrive)"
+#: The nonlinear models (``ofdr.problem.robots.MODELS``; a test keeps this true).
+_NONLINEAR = "unicycle, bicycle (car) and diffdrive"
 PARTS: tuple[Part, ...] = (
     Part("checks", "edge checks and union screen", "every plan", (), _build_checks),
     Part("linear", "planner loop, linear robots", "paper and the other linear robots", ("checks",),
