@@ -12,7 +12,7 @@ key                kernels                                   used by
 checks             edge checks and union screen              every plan
 linear             planner loop for linear robots            ``paper`` and the other linear robots
 nonlinear-ekf      iLQR steering and EKF edge beliefs        EKF plans of the nonlinear robots
-                                                             (unicycle, bicycle, diffdrive), their reader
+                                                             (unicycle, bicycle, diffdrive), reader
 nonlinear-ukf      iLQR steering and UKF edge beliefs        their UKF plans (``--estimator ukf``)
 nonlinear-loop-ekf planner loop for nonlinear robots, EKF    their EKF plans of 300+ iterations
 nonlinear-loop-ukf planner loop for nonlinear robots, UKF    their UKF plans of 300+ iterations
