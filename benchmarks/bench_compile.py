@@ -80,15 +80,14 @@ def main(argv: list[str] | None = None) -> int:
                 compile_mod.compile_parts([p.key])  # its needs are cached already: only this part
                 dt = time.perf_counter() - t0
                 times[p.key].append(dt)
-                print(f"repeat {r + 1}: {p.key:<15} {dt:7.1f} s   load average {load0:.2f} -> "
+                print(f"repeat {r + 1}: {p.key:<18} {dt:7.1f} s   load average {load0:.2f} -> "
                       f"{os.getloadavg()[0]:.2f}", flush=True)
     print(f"\nmedians of {args.repeats} cold build(s), seconds (ofdr.compile.MEASURED: "
           f"{' / '.join(compile_mod.CONDITIONS)}):")
     for key, ts in times.items():
-        first, second = compile_mod.MEASURED[key]
-        print(f"  {key:<15} {statistics.median(ts):7.1f}   "
-              f"(recorded: {first:.0f} / {'-' if second is None else f'{second:.0f}'})")
-    print(f"  {'total':<15} {sum(statistics.median(ts) for ts in times.values()):7.1f}")
+        recorded = " / ".join("-" if v is None else f"{v:.0f}" for v in compile_mod.MEASURED[key])
+        print(f"  {key:<18} {statistics.median(ts):7.1f}   (recorded: {recorded})")
+    print(f"  {'total':<18} {sum(statistics.median(ts) for ts in times.values()):7.1f}")
     return 0
 
 

@@ -59,10 +59,14 @@ def test_every_part_and_loop_kind_has_a_measured_time():
     assert set(compile_mod.MEASURED) == {p.key for p in compile_mod.PARTS}
     assert set(compile_mod.LOOP_PARTS) == set(compiled.KINDS)
     for lighter, heavier in compile_mod.MEASURED.values():
-        assert 0 < lighter and (heavier is None or lighter <= heavier)
+        assert lighter is not None or heavier is not None
+        assert all(v is None or v > 0 for v in (lighter, heavier))
+        assert lighter is None or heavier is None or lighter <= heavier
     assert "not measured oversubscribed" in compile_mod.measured_text(["checks", "montecarlo"])
+    assert compile_mod.measured_text(["checks", "nonlinear-loop-ekf"]).startswith(
+        "measured on a 2-core machine: not measured quiet, ")
     text = compile_mod.measured_text(["checks", "linear"])
-    q = sum(compile_mod.MEASURED[k][0] for k in ("checks", "linear"))
+    q = sum(compile_mod.MEASURED[k][0] or 0.0 for k in ("checks", "linear"))
     assert compile_mod.duration_text(q) in text and all(c in text for c in compile_mod.CONDITIONS)
     assert compile_mod.duration_text(59) == "59 s" and compile_mod.duration_text(600) == "10 min"
     assert compile_mod.duration_text(236) == "3.9 min" and compile_mod.duration_text(3600) == "60 min"

@@ -60,15 +60,22 @@ from ofdr.text import duration_text
 
 #: Seconds each part took to build from an empty numba cache, after the parts before it, on the
 #: 2-core development machine (``python benchmarks/bench_compile.py``), under the two loads of
-#: :data:`CONDITIONS`.
-MEASURED: dict[str, tuple[float, float | None]] = {
+#: :data:`CONDITIONS` (None: not measured under that load).
+MEASURED: dict[str, tuple[float | None, float | None]] = {
     "checks": (15.0, 39.0),
     "linear": (236.0, 555.0),
-    "nonlinear-ekf": (180.0, 485.0),
-    "nonlinear-ukf": (180.0, 485.0),
-    "nonlinear-loop-ekf": (677.0, 1396.0),
-    "nonlinear-loop-ukf": (677.0, 1396.0),
-    "montecarlo": (135.0, None),  # None: not measured under that load (with the rollouts of issue 20)
+    # Since the EKF/UKF split (2026-12-18): "oversubscribed" from one `ofdr compile` of every part
+    # into an empty cache at load 2.5-7.6 (heavier than the column's 3.5-4.5 for the loops: an
+    # upper bound); "quiet" for the edge kernels from cold first plans at load 0.8-1.0
+    # (`bench_compile.py --first-plan ekf`: checks + EKF kernels + the plan 54 s; before the split,
+    # checks + EKF and UKF kernels + the plan 96 s: the UKF's 42 s by difference); the loops not
+    # measured quiet since the split (the one loop of both estimators took 677 s).
+    "nonlinear-ekf": (37.0, 93.0),
+    "nonlinear-ukf": (42.0, 104.0),
+    "nonlinear-loop-ekf": (None, 397.0),
+    "nonlinear-loop-ukf": (None, 462.0),
+    # not measured oversubscribed (with issue 20's rollouts); 54 s in the run above, at load ~3
+    "montecarlo": (135.0, None),
 }
 #: The loads of :data:`MEASURED`'s two figures. "quiet": at most one other job (load average
 #: 1–2; numba compiles on one core, so one other job barely slows it: the nonlinear loop took
@@ -79,11 +86,12 @@ CONDITIONS = ("quiet", "oversubscribed")
 
 def measured_text(keys: Sequence[str]) -> str:
     """How long the parts ``keys`` took together from an empty cache, under both loads."""
-    first = sum(MEASURED[k][0] for k in keys)
-    seconds = [MEASURED[k][1] for k in keys]
-    second = "not measured" if None in seconds else duration_text(sum(s or 0.0 for s in seconds))
-    return (f"measured on a 2-core machine: {duration_text(first)} {CONDITIONS[0]}, "
-            f"{second} {CONDITIONS[1]}")
+
+    def total(i: int) -> str:
+        seconds = [MEASURED[k][i] for k in keys]
+        return "not measured" if None in seconds else duration_text(sum(s or 0.0 for s in seconds))
+
+    return f"measured on a 2-core machine: {total(0)} {CONDITIONS[0]}, {total(1)} {CONDITIONS[1]}"
 
 
 # ----------------------------------------------------------------------------- the parts
