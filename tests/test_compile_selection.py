@@ -71,12 +71,14 @@ EKF_EDGE = ("ofdr.belief.nonlinear.ekf", "ekf_edge")
 UKF_EDGE = (UKF, "ukf_edge")
 
 
+@needs_numba  # without numba an @njit function is the plain function (no py_func to follow)
 def test_the_call_graph_sees_every_branch():
     """The reader of the call graph is not blind: the estimator-flag function reaches both."""
     both = _reachable(edges.edge_beliefs)
     assert EKF_EDGE in both and UKF_EDGE in both
 
 
+@needs_numba  # without numba an @njit function is the plain function (no py_func to follow)
 def test_an_ekf_plans_kernels_reach_no_ukf_function():
     nominal, ekf_beliefs, needed, _ = edge_kernels._KINDS[edges.EdgeKernel]
     ekf = _reachable(edges.propagate_edges, nominal, ekf_beliefs, needed)
@@ -91,6 +93,7 @@ def test_an_ekf_plans_kernels_reach_no_ukf_function():
     assert not {k for k in loop if k[0] == UKF} and EKF_EDGE not in loop
 
 
+@needs_numba  # without numba nothing compiles: no notice
 def test_an_ekf_plan_names_only_ekf_parts(monkeypatch):
     """The parts an EKF plan's first use names (its notices, its loop's part) and what `ofdr compile
     ekf` builds hold no UKF part; a UKF plan's do."""
