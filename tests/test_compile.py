@@ -29,9 +29,15 @@ def test_select_adds_what_a_part_needs_in_build_order():
     assert keys(None) == keys([]) == keys(["all"]) == [p.key for p in compile_mod.PARTS]
     assert keys(["linear"]) == ["checks", "linear"]  # a linear-robot user builds nothing nonlinear
     assert keys(["paper"]) == ["checks", "linear"]
-    assert keys(["nonlinear-loop"]) == ["checks", "nonlinear", "nonlinear-loop"]
-    assert keys(["montecarlo", "checks"]) == ["checks", "nonlinear", "montecarlo"]
+    assert keys(["nonlinear-loop-ekf"]) == ["checks", "nonlinear-ekf", "nonlinear-loop-ekf"]
+    assert keys(["ekf"]) == keys(["nonlinear-loop-ekf"])  # an EKF user builds no UKF part
+    assert keys(["ukf"]) == ["checks", "nonlinear-ukf", "nonlinear-loop-ukf"]
+    assert keys(["nonlinear-loop"]) == ["checks", "nonlinear-ekf", "nonlinear-ukf", "nonlinear-loop-ekf",
+                                        "nonlinear-loop-ukf"]
+    assert keys(["nonlinear"]) == ["checks", "nonlinear-ekf", "nonlinear-ukf"]
+    assert keys(["montecarlo", "checks"]) == ["checks", "nonlinear-ekf", "nonlinear-ukf", "montecarlo"]
     assert "linear" not in keys(["unicycle"])
+    assert [k for k in keys(["all"]) if k not in keys(["unicycle"])] == ["linear"]
     for part in compile_mod.PARTS:  # every need is built before the part
         order = keys([part.key])
         assert order[-1] == part.key and all(order.index(n) < order.index(part.key) for n in part.needs)
@@ -53,10 +59,14 @@ def test_every_part_and_loop_kind_has_a_measured_time():
     assert set(compile_mod.MEASURED) == {p.key for p in compile_mod.PARTS}
     assert set(compile_mod.LOOP_PARTS) == set(compiled.KINDS)
     for lighter, heavier in compile_mod.MEASURED.values():
-        assert 0 < lighter and (heavier is None or lighter <= heavier)
+        assert lighter is not None or heavier is not None
+        assert all(v is None or v > 0 for v in (lighter, heavier))
+        assert lighter is None or heavier is None or lighter <= heavier
     assert "not measured oversubscribed" in compile_mod.measured_text(["checks", "montecarlo"])
+    assert compile_mod.measured_text(["checks", "nonlinear-loop-ekf"]).startswith(
+        "measured on a 2-core machine: not measured quiet, ")
     text = compile_mod.measured_text(["checks", "linear"])
-    q = sum(compile_mod.MEASURED[k][0] for k in ("checks", "linear"))
+    q = sum(compile_mod.MEASURED[k][0] or 0.0 for k in ("checks", "linear"))
     assert compile_mod.duration_text(q) in text and all(c in text for c in compile_mod.CONDITIONS)
     assert compile_mod.duration_text(59) == "59 s" and compile_mod.duration_text(600) == "10 min"
     assert compile_mod.duration_text(236) == "3.9 min" and compile_mod.duration_text(3600) == "60 min"
@@ -67,6 +77,7 @@ def test_notices_say_the_measured_time_and_the_way_ahead():
         for background in (False, True):
             text = compile_mod.first_use_notice(key, background)
             assert compile_mod.measured_text([key]) in text and "`ofdr compile`" in text
+            assert f"`ofdr compile {key}`" in text  # the smallest build that covers it
     assert "Python loop" in compile_mod.first_use_notice("linear", background=True)
 
 
