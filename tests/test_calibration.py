@@ -264,3 +264,16 @@ def test_an_inflated_ukf_plan_is_re_derived_by_the_reader(tmp_path):
     (tmp_path / "result.json").write_text(json.dumps(doc))
     with pytest.raises(ResultFileError):
         load_plan(tmp_path)
+
+
+def test_an_interrupted_calibration_keeps_the_plan(monkeypatch):
+    import ofdr.montecarlo.calibration as calmod
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(calmod, "calibrate", stop)
+    res = ofdr.plan("unicycle", iterations=800, seed=0)
+    assert res.goal_reached and res.interrupted
+    assert res.calibration is not None and not res.calibration["certified"]
+    assert "interrupted" in res.calibration["note"]

@@ -302,9 +302,15 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
         t0 = time.perf_counter()
         seed = int(np.random.SeedSequence([options.seed, rnd]).generate_state(1, np.uint64)[0])
         n = len(FAMILIES.split(","))
-        with (step or _no_step)(f"checking the beliefs (x{c:.3g}) against {n} x "
-                                f"{options.calibration_rollouts} flights on the nonlinear truth"):
-            cal = calibrate(res.to_plan(), rollouts=options.calibration_rollouts, seed=seed)
+        try:
+            with (step or _no_step)(f"checking the beliefs (x{c:.3g}) against {n} x "
+                                    f"{options.calibration_rollouts} flights on the nonlinear truth"):
+                cal = calibrate(res.to_plan(), rollouts=options.calibration_rollouts, seed=seed)
+        except KeyboardInterrupt:  # keep the plan: interrupted, not certified
+            res.interrupted = True
+            res.calibration = _record(rounds, False, "not certified: interrupted during the "
+                                      "calibration's flights", spent)
+            return res
         spent["calibration_s"] += time.perf_counter() - t0
         rounds.append(cal.to_dict())
         last = res
