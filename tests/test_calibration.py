@@ -218,6 +218,7 @@ def test_linear_robots_and_linearised_beliefs_are_planned_once():
     assert len(calls) == 1 and res.calibration is None
     res = ofdr.plan("unicycle", iterations=200, seed=0, belief_bound="linearised", inflation=1.3)
     assert res.calibration is None and res.options.inflation == 1.3
+    assert ofdr.plan("unicycle", iterations=200, seed=0, mode="det").calibration is None
 
 
 def test_calibration_is_reproducible(calibrated):

@@ -251,7 +251,7 @@ class PlannerOptions:
         "re-plan with the covariances inflated by the factor they need, up to "
         f"{CALIBRATION_ROUNDS} plans ([Nonlinear robots](nonlinear.md#beliefs-that-bound-the-flight)); "
         "`linearised` — the linearisation about each edge's nominal, times `inflation`, no flights. "
-        "A linear robot's beliefs are exact and ignore it")
+        "A linear robot's beliefs are exact and ignore it, as does `det` (it ignores covariances)")
     inflation: float = _option(
         1.0, kind="float", low=1.0, high=100.0, metavar="C",
         help="nonlinear robots: factor on the planned covariances (calibrated: the first plan's)",

@@ -271,7 +271,8 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
     """Plan until the plan's beliefs cover its flights (``belief_bound = "calibrated"``).
 
     ``run_once(options)`` makes one plan (the caller's planner loop: progress bars, time limits);
-    a linear robot's plan, or ``belief_bound = "linearised"``, is that one plan. Otherwise each
+    a linear robot's plan, a ``det`` plan (it ignores the covariances) or ``belief_bound =
+    "linearised"`` is that one plan. Otherwise each
     plan with a path is calibrated (:func:`calibrate`; its seed from the planner's seed and the
     round), and while a plan is not certified the next one is made with the inflation its flights
     required (times :data:`REPLAN_MARGIN`), at most :data:`~ofdr.options.CALIBRATION_ROUNDS`
@@ -279,7 +280,8 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
     certified; when a wider plan finds no path the last plan with one is returned, not certified.
     ``step(text)``, if given, wraps each calibration flight (the CLI's progress line).
     """
-    if scenario.robot.nonlinear is None or options.belief_bound != "calibrated":
+    # det ignores the covariances: no inflation could change its plan.
+    if scenario.robot.nonlinear is None or options.belief_bound != "calibrated" or options.mode == "det":
         return run_once(options)
     c = options.inflation
     rounds: list[dict[str, Any]] = []
