@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import ofdr
+from ofdr.api import resolve_options
 from ofdr.belief.factory import propagator_for
 from ofdr.errors import OptionError, ResultFileError
 from ofdr.montecarlo.calibration import (
@@ -214,7 +215,7 @@ def test_linear_robots_and_linearised_beliefs_are_planned_once():
         calls.append(o)
         return ofdr.plan("paper", iterations=50, seed=0, belief_bound=o.belief_bound)
 
-    res = calibrated_plan(builtin.get("paper"), ofdr.api.resolve_options(builtin.get("paper")), once)
+    res = calibrated_plan(builtin.get("paper"), resolve_options(builtin.get("paper")), once)
     assert len(calls) == 1 and res.calibration is None
     res = ofdr.plan("unicycle", iterations=200, seed=0, belief_bound="linearised", inflation=1.3)
     assert res.calibration is None and res.options.inflation == 1.3
