@@ -58,7 +58,13 @@ def plan(
         scenario = get(scenario)
     if root is not None:
         scenario = scenario.replace(root=root)
-    opts = resolve_options(scenario, **options)
+    return plan_options(scenario, resolve_options(scenario, **options), callback)
+
+
+def plan_options(scenario: Scenario, options: PlannerOptions,
+                 callback: Callback | None = None) -> PlanResult:
+    """:func:`plan` with the options already resolved: one plan, or for a nonlinear robot the
+    calibrated plans (:func:`ofdr.montecarlo.calibration.calibrated_plan`)."""
     # lazy: start-up time (the Monte Carlo flights; calibrated nonlinear plans only)
     from ofdr.montecarlo.calibration import calibrated_plan
 
@@ -67,4 +73,4 @@ def plan(
         planner.run(callback)
         return build_result(planner)
 
-    return calibrated_plan(scenario, opts, run_once)
+    return calibrated_plan(scenario, options, run_once)

@@ -50,7 +50,7 @@ import numpy as np
 from ofdr.montecarlo.closed_loop import ClosedLoop
 from ofdr.montecarlo.noise import parse_families
 from ofdr.montecarlo.report import MonteCarloError, wilson_interval
-from ofdr.options import CALIBRATION_ROUNDS, PlannerOptions
+from ofdr.options import CALIBRATION_ROUNDS, PlannerOptions, option_specs
 
 if TYPE_CHECKING:
     from ofdr.problem.scenario import Scenario
@@ -60,6 +60,8 @@ if TYPE_CHECKING:
 #: The noise families a calibration flies (heavier tails than Gaussian, lighter than ``sparse``,
 #: whose kurtosis ``1/p`` would need far more rollouts for the same confidence).
 FAMILIES = "gaussian,laplace,student-t:5"
+
+_FAMILY_LABELS = tuple(FAMILIES.split(","))
 
 #: One-sided normal quantile of the per-step upper confidence bounds (95 %).
 Z_UPPER = 1.6448536269514722
@@ -78,7 +80,7 @@ LOST_SIGMA = 10.0
 LOST_SHARE_OF_ALPHA = 0.1
 
 #: The largest inflation a calibration asks for (the option's upper end).
-MAX_INFLATION = 100.0
+MAX_INFLATION = float(option_specs()["inflation"].high or math.inf)
 
 
 @dataclass(frozen=True, eq=False)
@@ -303,9 +305,8 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
             return last
         t0 = time.perf_counter()
         seed = int(np.random.SeedSequence([options.seed, rnd]).generate_state(1, np.uint64)[0])
-        n = len(FAMILIES.split(","))
         try:
-            with (step or _no_step)(f"checking the beliefs (x{c:.3g}) against {n} x "
+            with (step or _no_step)(f"checking the beliefs (x{c:.3g}) against {len(_FAMILY_LABELS)} x "
                                     f"{options.calibration_rollouts} flights on the nonlinear truth"):
                 cal = calibrate(res.to_plan(), rollouts=options.calibration_rollouts, seed=seed)
         except KeyboardInterrupt:  # keep the plan: interrupted, not certified
@@ -352,6 +353,6 @@ def _record(rounds: list[dict[str, Any]], certified: bool, note: str,
             spent: dict[str, float]) -> dict[str, Any]:
     """``result.json``'s ``calibration``: the verdict on the returned plan and every round."""
     return {"certified": certified, "inflation": rounds[-1]["inflation"] if rounds else None,
-            "plans": int(spent["plans"]), "note": note, "families": FAMILIES.split(","),
+            "plans": int(spent["plans"]), "note": note, "families": list(_FAMILY_LABELS),
             "planning_s": spent["planning_s"], "calibration_s": spent["calibration_s"],
             "rounds": rounds}

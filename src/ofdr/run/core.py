@@ -12,10 +12,9 @@ from typing import Any
 import numpy as np
 
 from ofdr import __version__
-from ofdr.api import resolve_options
+from ofdr.api import plan_options, resolve_options
 from ofdr.errors import OptionError, ScenarioError
 from ofdr.options import PlannerOptions
-from ofdr.planning.planner import Planner
 from ofdr.problem.builtin import BUILTIN, get
 from ofdr.problem.checks import os_error_text
 from ofdr.problem.files import (
@@ -23,7 +22,7 @@ from ofdr.problem.files import (
     read_scenario_file,
 )
 from ofdr.problem.scenario import Scenario
-from ofdr.results.result import PlanResult, build_result
+from ofdr.results.result import PlanResult
 from ofdr.run.episode import EpisodeRecord, RunContext, wilson
 from ofdr.run.replan import KEPT_OLD_REASONS
 from ofdr.run.settings import RunSettings
@@ -271,15 +270,7 @@ def run(
         planner_options["seed"] = planner_options.pop("plan_seed")
     options = resolve_options(sc, **planner_options)
     if initial is None:
-        # lazy: start-up time (the Monte Carlo flights; calibrated nonlinear plans only)
-        from ofdr.montecarlo.calibration import calibrated_plan
-
-        def run_once(o: PlannerOptions) -> PlanResult:
-            planner = Planner(sc, o)
-            planner.run()
-            return build_result(planner)
-
-        initial = calibrated_plan(sc, options, run_once)
+        initial = plan_options(sc, options)
     return fly(sc, options, initial, settings, trace=trace, progress=progress)
 
 
