@@ -416,7 +416,10 @@ def test_a_failed_solve_is_named_and_refused(monkeypatch):
     assert sol.status == "MaxIterations" and not sol.solved
     prep = un.PreparedUnionSDP(obstacles, 2)
     assert prep.solve(mean, cov).status == "MaxIterations"
-    # The early stop (alpha given) that cannot run to a decision ends the same way.
+    # The early stop (alpha given) that cannot run to a decision ends the same way (Clarabel's:
+    # the compiled solver, tried first, proves this decision; tests/test_union_ipm.py).
+    assert prep.solve(mean, cov, alpha=0.5).status == "Certified"
+    prep.compiled = False
     assert prep.solve(mean, cov, alpha=0.5).status == "MaxIterations"
     # decide_union refuses a step whose SDP failed, with the cheap bound as its value, even where
     # the solved SDP accepts it (alpha between U and the cheap bound).

@@ -46,17 +46,21 @@ def _numba() -> Any:
     return numba
 
 
-def _dispatcher(f: Callable[..., Any]) -> Any:
-    """numba's dispatcher of ``f`` (compiled lazily by numba, cached on disk).
+def _dispatcher(f: Callable[..., Any], inline: bool = False, nrt: bool = True) -> Any:
+    """numba's dispatcher of ``f`` (compiled lazily by numba, cached on disk); ``inline``: numba
+    inlines it into every compiled caller (``inline="always"``).
 
     Without a writable cache location (a read-only install and no writable home) numba refuses
     ``cache=True``; the function is then compiled per process instead.
     """
     numba = _numba()
+    extra: dict[str, Any] = {"inline": "always"} if inline else {}
+    if not nrt:
+        extra["_nrt"] = False
     try:
-        return numba.njit(cache=True, fastmath=False)(f)
+        return numba.njit(cache=True, fastmath=False, **extra)(f)
     except RuntimeError:  # "cannot cache function ...: no locator available"
-        return numba.njit(cache=False, fastmath=False)(f)
+        return numba.njit(cache=False, fastmath=False, **extra)(f)
 
 
 class LazyDispatcher:
@@ -67,11 +71,13 @@ class LazyDispatcher:
     dispatcher's. ``py_func`` is the Python function (without importing numba).
     """
 
-    __slots__ = ("py_func", "_disp", "__dict__", "__weakref__")
+    __slots__ = ("py_func", "_disp", "_inline", "_nrt", "__dict__", "__weakref__")
 
-    def __init__(self, f: Callable[..., Any]) -> None:
+    def __init__(self, f: Callable[..., Any], inline: bool = False, nrt: bool = True) -> None:
         self.py_func = f
         self._disp: Any = None
+        self._inline = inline
+        self._nrt = nrt
         for name in ("__module__", "__name__", "__qualname__", "__doc__"):
             setattr(self, name, getattr(f, name, None))
         self.__wrapped__ = f
@@ -82,7 +88,7 @@ class LazyDispatcher:
         if d is None:
             with _LOCK:
                 if self._disp is None:
-                    self._disp = _dispatcher(self.py_func)
+                    self._disp = _dispatcher(self.py_func, self._inline, self._nrt)
                 d = self._disp
         return d
 
@@ -117,6 +123,23 @@ def njit(f: F) -> F:
     """Compile ``f`` with numba (cached on disk, on first use) when available; plain Python otherwise."""
     if HAVE_NUMBA:
         return cast(F, LazyDispatcher(f))
+    return f
+
+
+def njit_leaf(f: F) -> F:
+    """:func:`njit` for a function that allocates nothing (no numba runtime: no reference counting
+    of the arrays passed to it, which numba does not always prune in hot loops). Called, not
+    inlined, by compiled code."""
+    if HAVE_NUMBA:
+        return cast(F, LazyDispatcher(f, nrt=False))
+    return f
+
+
+def njit_inline(f: F) -> F:
+    """:func:`njit`, inlined by numba into the compiled functions that call it (small helpers of
+    hot loops: no call, and no reference counting of the array views passed to it)."""
+    if HAVE_NUMBA:
+        return cast(F, LazyDispatcher(f, inline=True))
     return f
 
 

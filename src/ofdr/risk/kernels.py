@@ -13,9 +13,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ofdr.risk._jit import HAVE_NUMBA, njit
+from ofdr.risk._jit import HAVE_NUMBA, njit, njit_inline, njit_leaf
 from ofdr.risk.bounds import allocated_scalar, step_ok_scalar
-from ofdr.risk.union import anchor_bound_kernel, obstacle_bounds_kernel
+from ofdr.risk.union import anchor_bound_kernel, obstacle_bounds_kernel  # noqa: F401 (tests patch them)
+from ofdr.risk.union.screen import anchor_bound_n, obstacle_bounds_n
 
 __all__ = ["HAVE_NUMBA", "CheckProblem", "check_kernel", "path_length_kernel"]
 
@@ -396,33 +397,36 @@ class UnionProblem(NamedTuple):
     i0: int = 0
 
 
-@njit
-def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.ndarray, W: np.ndarray,
-                   rout: np.ndarray, near: np.ndarray, fr: np.ndarray) -> tuple[float, int]:
-    """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``.
+@njit_leaf
+def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndarray, frame: np.ndarray,
+                   bb: np.ndarray, cull_r: float, tail_r: float, shared: bool, i0: int, jitter: float,
+                   alpha: float, q: np.ndarray, W: np.ndarray, rout: np.ndarray, near: np.ndarray,
+                   fr: np.ndarray, r: np.ndarray, dist: np.ndarray, ux: np.ndarray, uy: np.ndarray
+                   ) -> tuple[float, int]:
+    """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``;
+    the problem's fields (:class:`UnionProblem`: ``rel``, ``vertices``, ``frame``, ``bbox``,
+    ``cull_r``, ``tail``, ``shared``, ``i0``, ``jitter``, ``alpha``) passed one by one.
 
     Writes every obstacle's bound into ``rout (n_obs,)`` and returns ``(value, method)`` with
-    ``method`` one of the ``M_*`` codes. ``near``, ``fr`` (int64, ``(n_obs,)``) are scratch.
-    With culling (``problem.cull_r > 0``) the known obstacles outside the box of the ``r``-σ
+    ``method`` one of the ``M_*`` codes. ``near``, ``fr`` (int64) and ``r``, ``dist``, ``ux``,
+    ``uy`` (each ``(n_obs,)``) are scratch: a belief allocates nothing, and numba inlines this
+    function into the edge screens, which unpack the problem once per edge (a tuple of arrays
+    passed per belief costs a reference count of each of its arrays).
+    With culling (``cull_r > 0``) the known obstacles outside the box of the ``r``-σ
     ellipse are not screened: each gets the bound ``1 / (1 + r²)`` (its exact bound is below
-    it) and together they add ``problem.tail`` (the ellipse's Chebyshev tail, which bounds the
+    it) and together they add ``tail_r`` (the ellipse's Chebyshev tail, which bounds the
     worst-case probability of their union) to every value the step is decided by.
     """
-    rel, verts = problem.rel, problem.vertices
     n_obs, F = verts.shape[0], verts.shape[1]
     nz = z.shape[0]
-    cull_r = problem.cull_r
     far_r = 1.0 / (1.0 + cull_r * cull_r)
-    bb = problem.bbox
-    shared = problem.shared
-    i0 = problem.i0
     # The frame-0 position, its whitening and its culling box, once (see UnionProblem.shared).
     px0 = py0 = l000 = l100 = l110 = hx0 = hy0 = 0.0
     if shared:
         for j in range(nz):
             px0 += rel[i0, 0, j] * z[j]
             py0 += rel[i0, 1, j] * z[j]
-        jit = problem.jitter * (c[i0, 0, 0] + c[i0, 1, 1]) + 1e-300
+        jit = jitter * (c[i0, 0, 0] + c[i0, 1, 1]) + 1e-300
         l000 = math.sqrt(c[i0, 0, 0] + jit)
         l100 = c[i0, 1, 0] / l000
         l110 = math.sqrt(max(c[i0, 1, 1] + jit - l100 * l100, jit))
@@ -431,7 +435,8 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.nd
     k = 0
     culled = False
     for i in range(n_obs):
-        mine = shared and problem.frame[i] == 0
+        fi = frame[i]
+        mine = shared and fi == 0
         if mine:
             px, py, hx, hy = px0, py0, hx0, hy0
         else:
@@ -442,17 +447,17 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.nd
                 py += rel[i, 1, j] * z[j]
             hx = cull_r * math.sqrt(max(c[i, 0, 0], 0.0))
             hy = cull_r * math.sqrt(max(c[i, 1, 1], 0.0))
-        if cull_r > 0.0 and problem.frame[i] == 0:
+        if cull_r > 0.0 and fi == 0:
             if bb[i, 0] > px + hx or bb[i, 1] < px - hx or bb[i, 2] > py + hy or bb[i, 3] < py - hy:
                 culled = True
                 rout[i] = far_r
                 continue
         near[k] = i
-        fr[k] = problem.frame[i]
+        fr[k] = fi
         if mine:
             l00, l10, l11 = l000, l100, l110
         else:
-            jit = problem.jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
+            jit = jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
             l00 = math.sqrt(c[i, 0, 0] + jit)
             l10 = c[i, 1, 0] / l00
             l11 = math.sqrt(max(c[i, 1, 1] + jit - l10 * l10, jit))
@@ -463,20 +468,19 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.nd
             W[k, v, 0] = w0
             W[k, v, 1] = (verts[i, v, 1] - l10 * w0) / l11
         k += 1
-    tail = problem.tail if culled else 0.0
+    tail = tail_r if culled else 0.0
     # The per-obstacle bounds decide most beliefs; the anchors' quadratics only the rest (the
     # same tests, in the same order, as ofdr.risk.union.union_screen_python).
-    r, dist, ux, uy, summed, largest, any_inside = obstacle_bounds_kernel(q[:k], W[:k])
+    summed, largest, any_inside = obstacle_bounds_n(q, W, k, r, dist, ux, uy)
     for j in range(k):
         rout[near[j]] = r[j]
-    alpha = problem.alpha
     if any_inside:
         return 1.0, M_INSIDE
     if largest > alpha:
         return largest, M_SINGLE
     if summed + tail <= alpha:
         return summed + tail, M_SUMMED
-    cheap, exact = anchor_bound_kernel(q[:k], W[:k], fr[:k], r, dist, ux, uy)
+    cheap, exact = anchor_bound_n(q, W, fr, k, r, dist, ux, uy)
     if exact:
         cheap = largest
     elif cheap > 1.0:
@@ -516,7 +520,10 @@ def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
         ``refused``: some step is inside an obstacle or has one obstacle's bound above α.
     """
     T1 = means.shape[0]
-    n_obs = problem.vertices.shape[0]
+    rel, verts, frame, bb = problem.rel, problem.vertices, problem.frame, problem.bbox
+    cull_r, tail_r, shared, i0 = problem.cull_r, problem.tail, problem.shared, problem.i0
+    jitter, alpha = problem.jitter, problem.alpha
+    n_obs = verts.shape[0]
     for t in range(T1):
         if _outside_workspace(means[t, problem.pos0], means[t, problem.pos1], problem.ws_normals,
                               problem.ws_offsets, problem.ws_tol):
@@ -524,13 +531,125 @@ def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
     refused = False
     near = np.empty(n_obs, np.int64)
     fr = np.empty(n_obs, np.int64)
+    scr = np.empty((4, n_obs))
+    r, dist, ux, uy = scr[0], scr[1], scr[2], scr[3]
     for t in range(T1):
-        val, meth = _screen_belief(means[t], relcov[keys[t]], problem, q, W, risk[t], near, fr)
+        val, meth = _screen_belief(means[t], relcov[keys[t]], rel, verts, frame, bb, cull_r, tail_r, shared,
+                                   i0, jitter, alpha, q, W, risk[t], near, fr, r, dist, ux, uy)
         step_value[t] = val
         step_method[t] = meth
         if meth == M_SINGLE or meth == M_INSIDE:
             refused = True
     return True, refused
+
+
+#: The interpolated beliefs' certificate bound (union_screen_between) decides only this far
+#: (relative) below alpha: room for its rounding.
+CERT_MARGIN = 1e-9
+
+
+@njit_leaf
+def _mo_certificate(px: float, py: float, c00: float, c10: float, c11: float, verts: np.ndarray, i: int,
+                    jitter: float) -> tuple[float, float, float]:
+    """The Marshall–Olkin certificate of obstacle ``i`` (polygon ``verts[i]``) at a belief whose
+    relative position has mean ``(px, py)`` and covariance ``[[c00, c10], [c10, c11]]``.
+
+    With ``L`` the (jittered, as in the screen) Cholesky factor of the covariance, ``d`` the
+    whitened distance from the mean to the polygon and ``u`` the unit direction to its nearest
+    point, the quadratic ``q(x) = ((vᵀ(x − mean) + 1/d) / (d + 1/d))²`` with ``v = L^-T u`` is
+    ``>= 0`` everywhere and ``>= 1`` on the polygon (which lies beyond ``uᵀ w >= d`` in whitened
+    coordinates ``w``); its expectation is the exact bound ``1 / (1 + d²)`` at this belief and a
+    valid bound at any other. Returns ``(d, v_x, v_y)``; ``d = 0`` when the mean is in (or on)
+    the polygon (no certificate).
+    """
+    F = verts.shape[1]
+    jit = jitter * (c00 + c11) + 1e-300
+    l00 = math.sqrt(c00 + jit)
+    i00 = 1.0 / l00
+    l10 = c10 * i00
+    l11 = math.sqrt(max(c11 + jit - l10 * l10, jit))
+    i11 = 1.0 / l11
+    # whitened coordinates relative to the mean: w = L^-1 (x - mean), the mean at 0
+    best = math.inf
+    nx = ny = 0.0
+    pos = neg = False
+    area2 = 0.0
+    w0x = (verts[i, 0, 0] - px) * i00
+    w0y = (verts[i, 0, 1] - py - l10 * w0x) * i11
+    ax, ay = w0x, w0y
+    for v in range(F):
+        if v + 1 < F:
+            bx = (verts[i, v + 1, 0] - px) * i00
+            by = (verts[i, v + 1, 1] - py - l10 * bx) * i11
+        else:
+            bx, by = w0x, w0y
+        ex = bx - ax
+        ey = by - ay
+        ll = ex * ex + ey * ey
+        t = 0.0
+        if ll > 0.0:
+            t = -(ax * ex + ay * ey) / ll
+            if t < 0.0:
+                t = 0.0
+            elif t > 1.0:
+                t = 1.0
+        cx = ax + t * ex
+        cy = ay + t * ey
+        dd = cx * cx + cy * cy
+        if dd < best:
+            best = dd
+            nx = cx
+            ny = cy
+        cr = ey * ax - ex * ay
+        if cr > 0.0:
+            pos = True
+        elif cr < 0.0:
+            neg = True
+        area2 += ax * by - bx * ay
+        ax, ay = bx, by
+    if (area2 != 0.0 and not (pos and neg)) or not best > 0.0:
+        return 0.0, 0.0, 0.0
+    d = math.sqrt(best)
+    ux = nx / d
+    uy = ny / d
+    return d, (ux - l10 * uy * i11) * i00, uy * i11
+
+
+@njit_leaf
+def _between_bound(t: int, s: float, k0: int, k1: int, relcov: np.ndarray, cd: np.ndarray, cv: np.ndarray,
+                   cm: np.ndarray) -> float:
+    """An upper bound on the union's worst-case probability at the belief a fraction ``s`` of
+    the way from step ``t`` to ``t + 1`` (means and covariances interpolated linearly): the sum
+    over obstacles of the smaller of the two endpoints' Marshall–Olkin certificates
+    (:func:`_mo_certificate`), each evaluated exactly at that belief (inf if an endpoint has none)."""
+    n_obs = cd.shape[1]
+    total = 0.0
+    for i in range(n_obs):
+        best = math.inf
+        for e in range(2):
+            te = t + e
+            d = cd[te, i]
+            if not d > 0.0:
+                continue
+            vx, vy = cv[te, i, 0], cv[te, i, 1]
+            # the belief's relative mean minus the certificate's own mean, and its covariance
+            se = s if e == 0 else s - 1.0  # mean offset: (1 - s) m_t + s m_t1 - m_te
+            mx = se * (cm[t + 1, i, 0] - cm[t, i, 0])
+            my = se * (cm[t + 1, i, 1] - cm[t, i, 1])
+            v0 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
+                  + vy * (relcov[k0, i, 1, 0] * vx + relcov[k0, i, 1, 1] * vy))
+            v1 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
+                  + vy * (relcov[k1, i, 1, 0] * vx + relcov[k1, i, 1, 1] * vy))
+            var = (1.0 - s) * v0 + s * v1
+            lin = vx * mx + vy * my + 1.0 / d
+            den = d + 1.0 / d
+            val = (lin * lin + var) / (den * den)
+            if val < best:
+                best = val
+        total += best
+        if not total < math.inf:
+            return total
+    return total
 
 
 @njit
@@ -543,26 +662,57 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
     ``c (n_obs, 2, 2)`` are scratch. Returns whether some interpolated belief is refused.
     """
     T1, nz = means.shape
-    n_obs = problem.vertices.shape[0]
+    rel, verts, frame, bb = problem.rel, problem.vertices, problem.frame, problem.bbox
+    cull_r, tail_r, shared, i0 = problem.cull_r, problem.tail, problem.shared, problem.i0
+    jitter, alpha = problem.jitter, problem.alpha
+    n_obs = verts.shape[0]
     K = problem.n_between
     refused = False
     rout = np.empty(n_obs)
     near = np.empty(n_obs, np.int64)
     fr = np.empty(n_obs, np.int64)
+    scr = np.empty((4, n_obs))
+    r, dist, ux, uy = scr[0], scr[1], scr[2], scr[3]
+    # Each step's Marshall-Olkin certificates (without culling): a quadratic per obstacle that
+    # bounds it at every belief, evaluated exactly at the interpolated ones (_between_bound).
+    certs = cull_r == 0.0 and K > 0
+    if certs:
+        cd = np.empty((T1, n_obs))
+        cv = np.empty((T1, n_obs, 2))
+        cm = np.empty((T1, n_obs, 2))
+        for t in range(T1):
+            for i in range(n_obs):
+                px = 0.0
+                py = 0.0
+                for j in range(nz):
+                    px += rel[i, 0, j] * means[t, j]
+                    py += rel[i, 1, j] * means[t, j]
+                cm[t, i, 0] = px
+                cm[t, i, 1] = py
+                kt = keys[t]
+                cd[t, i], cv[t, i, 0], cv[t, i, 1] = _mo_certificate(
+                    px, py, relcov[kt, i, 0, 0], relcov[kt, i, 1, 0], relcov[kt, i, 1, 1], verts, i, jitter)
     for t in range(T1 - 1):
-        c0 = relcov[keys[t]]
-        c1 = relcov[keys[t + 1]]
+        k0 = keys[t]
+        k1 = keys[t + 1]
         for j in range(K):
             s = (j + 1.0) / (K + 1.0)
+            if certs:
+                bound = _between_bound(t, s, k0, k1, relcov, cd, cv, cm)
+                if bound <= alpha * (1.0 - CERT_MARGIN):
+                    between_value[t, j] = bound
+                    between_method[t, j] = M_SUMMED
+                    continue
             for k in range(nz):
                 z[k] = (1.0 - s) * means[t, k] + s * means[t + 1, k]
             for i in range(n_obs):
-                if problem.shared and problem.frame[i] == 0 and i != problem.i0:
+                if shared and frame[i] == 0 and i != i0:
                     continue  # read from i0's (UnionProblem.shared)
                 for a in range(2):
                     for b in range(2):
-                        c[i, a, b] = (1.0 - s) * c0[i, a, b] + s * c1[i, a, b]
-            val, meth = _screen_belief(z, c, problem, q, W, rout, near, fr)
+                        c[i, a, b] = (1.0 - s) * relcov[k0, i, a, b] + s * relcov[k1, i, a, b]
+            val, meth = _screen_belief(z, c, rel, verts, frame, bb, cull_r, tail_r, shared, i0, jitter, alpha,
+                                       q, W, rout, near, fr, r, dist, ux, uy)
             between_value[t, j] = val
             between_method[t, j] = meth
             if meth == M_SINGLE or meth == M_INSIDE:

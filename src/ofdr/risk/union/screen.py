@@ -6,19 +6,15 @@ from __future__ import annotations
 import numpy as np
 
 from ofdr.errors import OfdrError
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_inline
 
 
-def _obstacle_bounds(q: np.ndarray, W: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, bool]:
-    """Per-obstacle part of the screen: Marshall--Olkin bound ``r``, whitened distance, unit
-    direction to the nearest point, and whether the mean is inside any polygon."""
-    n = q.shape[0]
+def _obstacle_bounds_n(q: np.ndarray, W: np.ndarray, n: int, r: np.ndarray, dist: np.ndarray,
+                       ux: np.ndarray, uy: np.ndarray) -> tuple[float, float, bool]:
+    """:func:`_obstacle_bounds` of the first ``n`` obstacles into ``r``, ``dist``, ``ux``, ``uy``
+    (each at least ``n`` long; the screen's scratch, so that a belief allocates nothing);
+    returns ``(summed, largest, any_inside)``."""
     nf = W.shape[1]
-    r = np.zeros(n)
-    dist = np.zeros(n)
-    ux = np.zeros(n)
-    uy = np.zeros(n)
     any_inside = False
     summed = 0.0
     largest = 0.0
@@ -66,6 +62,9 @@ def _obstacle_bounds(q: np.ndarray, W: np.ndarray
         if inside or best <= 0.0:
             any_inside = True
             r[i] = 1.0
+            dist[i] = 0.0
+            ux[i] = 0.0
+            uy[i] = 0.0
         else:
             d = np.sqrt(best)
             dist[i] = d
@@ -75,13 +74,12 @@ def _obstacle_bounds(q: np.ndarray, W: np.ndarray
         summed += r[i]
         if r[i] > largest:
             largest = r[i]
-    return r, dist, ux, uy, summed, largest, any_inside
+    return summed, largest, any_inside
 
 
-def _anchor_bound(q: np.ndarray, W: np.ndarray, frame: np.ndarray, r: np.ndarray, dist: np.ndarray,
-                  ux: np.ndarray, uy: np.ndarray) -> tuple[float, bool]:
-    """Nearest-quadratic part of the screen: every obstacle as anchor; ``(cheap, exact)``."""
-    n = q.shape[0]
+def _anchor_bound_n(q: np.ndarray, W: np.ndarray, frame: np.ndarray, n: int, r: np.ndarray,
+                    dist: np.ndarray, ux: np.ndarray, uy: np.ndarray) -> tuple[float, bool]:
+    """:func:`_anchor_bound` of the first ``n`` obstacles."""
     nf = W.shape[1]
     cheap = np.inf
     exact = n <= 1
@@ -116,6 +114,31 @@ def _anchor_bound(q: np.ndarray, W: np.ndarray, frame: np.ndarray, r: np.ndarray
         if all_hit:
             exact = True
     return cheap, exact
+
+
+obstacle_bounds_n = njit_inline(_obstacle_bounds_n)
+"""Compiled :func:`_obstacle_bounds_n`, inlined into its compiled callers (the planner's screen)."""
+anchor_bound_n = njit_inline(_anchor_bound_n)
+"""Compiled :func:`_anchor_bound_n`, inlined into its compiled callers."""
+
+
+def _obstacle_bounds(q: np.ndarray, W: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, bool]:
+    """Per-obstacle part of the screen: Marshall--Olkin bound ``r``, whitened distance, unit
+    direction to the nearest point, and whether the mean is inside any polygon."""
+    n = q.shape[0]
+    r = np.zeros(n)
+    dist = np.zeros(n)
+    ux = np.zeros(n)
+    uy = np.zeros(n)
+    summed, largest, any_inside = obstacle_bounds_n(q, W, n, r, dist, ux, uy)
+    return r, dist, ux, uy, summed, largest, any_inside
+
+
+def _anchor_bound(q: np.ndarray, W: np.ndarray, frame: np.ndarray, r: np.ndarray, dist: np.ndarray,
+                  ux: np.ndarray, uy: np.ndarray) -> tuple[float, bool]:
+    """Nearest-quadratic part of the screen: every obstacle as anchor; ``(cheap, exact)``."""
+    return anchor_bound_n(q, W, frame, q.shape[0], r, dist, ux, uy)  # type: ignore[no-any-return]
 
 
 obstacle_bounds_kernel = njit(_obstacle_bounds)

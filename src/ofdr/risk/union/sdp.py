@@ -9,6 +9,7 @@ from typing import Any, cast
 
 import numpy as np
 
+from ofdr.risk._jit import HAVE_NUMBA
 from ofdr.risk.lower import law_bound
 from ofdr.risk.union.reduction import _JITTER, _RANK_TOL, ObstacleLike, _as_problem, _reduce, _Reduced
 from ofdr.risk.union.solution import UnionSolution, solver_status_name
@@ -259,6 +260,8 @@ class PreparedUnionSDP:
         self._A: Any = None
         self._solver: Any = None  # the last step's solver
         self._inside_rows: np.ndarray | None = None
+        #: Decide with the compiled solver first (:mod:`ofdr.risk.union.ipm`; numba only).
+        self.compiled = HAVE_NUMBA
 
     def _solver_parts(self) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...], tuple[np.ndarray, ...],
                                      np.ndarray, np.ndarray, int]:
@@ -304,6 +307,12 @@ class PreparedUnionSDP:
             self._RV_all = np.vstack(self._RV)
             self._row_obstacle = np.repeat(np.arange(len(self._nf)), self._nf)
             self._RV_nrm2 = np.einsum("fk,fk->f", self._RV_all, self._RV_all)
+            self._starts = np.concatenate([[0], np.cumsum(self._nf)]).astype(np.int64)
+            self._V_c = np.ascontiguousarray(self.V)
+        if alpha is not None and self.compiled:
+            decided = self._compiled_decision(mean, cov, alpha)
+            if decided is not None:
+                return decided
         for _, _, Rk, bk in self._kept:
             if np.all(Rk @ mean <= bk):
                 return self._trivial(1.0, "inside")
@@ -368,6 +377,29 @@ class PreparedUnionSDP:
         return UnionSolution(value=float(min(max(float(sol.obj_val), 0.0), 1.0)), M=0.5 * (M + M.T),
                              tau=tuple(tau_full), status=solver_status_name(sol.status), dim=k,
                              solve_time=float(sol.solve_time))
+
+    def _compiled_decision(self, mean: np.ndarray, cov: np.ndarray, alpha: float) -> UnionSolution | None:
+        """The decision ``U <= alpha`` proved by the compiled solver (:func:`ofdr.risk.union.ipm.ipm_step`:
+        the same reduction, whitening and proofs as this class's Clarabel path), or None when it
+        found no proof (the caller then solves with Clarabel)."""
+        from ofdr.risk.union import ipm
+
+        n, k, n_obs = self.n, self.k, len(self._nf)
+        M = np.empty((n + 1, n + 1))
+        pts = np.zeros((n_obs, k))
+        mass = np.zeros(n_obs)
+        info = np.zeros(4)
+        code = ipm.ipm_step(np.ascontiguousarray(mean), np.ascontiguousarray(cov), self._V_c, self._inside_rows, self._inside_b, self._RV_all, self._RV_nrm2,
+                            self._starts, float(alpha), M, pts, mass, info)
+        if code == ipm.INSIDE:
+            return self._trivial(1.0, "inside")
+        if code == ipm.DETERMINISTIC:
+            return self._trivial(0.0, "deterministic")
+        if code != ipm.CERTIFIED and code != ipm.REFUTED:
+            return None
+        self.last_law = pts, mass
+        return UnionSolution(value=float(info[0]), M=M, tau=tuple(np.zeros(c) for c in self.row_counts),
+                             status="Certified" if code == ipm.CERTIFIED else "Refuted", dim=k, solve_time=0.0)
 
     def _to_original(self, Mz: np.ndarray, ybar: np.ndarray, L: np.ndarray) -> np.ndarray:
         """The quadratic ``[z;1]^T Mz [z;1]`` with ``z = L^{-1}(V^T xi - ybar)`` as a matrix in ``xi``."""
