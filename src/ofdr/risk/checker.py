@@ -35,7 +35,7 @@ from ofdr.risk.bounds import risk_from_distance, tightening
 from ofdr.risk.culling import CULL_MIN_OBSTACLES, cull_radius, cull_tail, culls, face_cull, near_obstacles
 from ofdr.risk.kernels import M_CERTIFICATE, M_CHEAP, M_INSIDE, M_PENDING, M_SDP, M_SINGLE, M_UNDECIDED
 from ofdr.risk.lower import LawPool
-from ofdr.risk.union import CertificatePool, PreparedUnionSDP, certified_quadratic
+from ofdr.risk.union import CertificatePool, PreparedUnionSDP, certified_quadratic, ipm
 
 #: Culling: prepared SDPs (with their certificates) kept for this many near sets.
 MAX_CULLED_SETS = 256
@@ -493,6 +493,7 @@ class RiskChecker:
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
             n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
             bbox=self._union_bbox, cull_r=self.cull_r, tail=self.cull_tail, **self._shared_frame(),
+            **kernels.union_scratch(len(verts), m.nz),
         )
         self._union_relcov_buf = np.zeros((64, len(rel), 2, 2))
         self._union_relcov_n = 0
@@ -502,12 +503,18 @@ class RiskChecker:
 
         sdp_ = self._union_sdp
         self._laws = None if sdp_._fallback else LawPool(sdp_.k, len(sdp_._kept))
+        self._no_laws = LawPool(max(getattr(sdp_, "k", 1), 1), 1, capacity=0)  # (no laws: a placeholder)
+        self._decide_out = np.zeros(2)
 
     def _shared_frame(self) -> dict[str, Any]:
-        """``UnionProblem.shared``: many frame-0 obstacles that all see the robot's own position."""
+        """``UnionProblem.shared``: frame-0 obstacles that all see the robot's own position (the
+        screen whitens their common relative position once). Their relative covariances are then
+        one product per key for many obstacles (``_relcov_shared``); for a few, the per-obstacle
+        product, which gives each of them the same numbers (the same rows of ``rel``)."""
         known = np.flatnonzero(self._union_frame == 0)
-        same = np.all(self._union_rel[known] == self._union_rel[known[:1]])
-        if known.size <= CULL_MIN_OBSTACLES or not same:
+        same = bool(np.all(self._union_rel[known] == self._union_rel[known[:1]]))
+        self._relcov_shared = known.size > CULL_MIN_OBSTACLES and same
+        if known.size < 2 or not same:
             return {}
         return {"shared": True, "i0": int(known[0])}
 
@@ -516,7 +523,7 @@ class RiskChecker:
         position at one belief (frame-0 obstacles sharing the robot's position computed once)."""
         rel = self._union_rel
         up = self._union_problem
-        if not up.shared:
+        if not self._relcov_shared:
             return rel @ mean, np.einsum("iaz,zy,iby->iab", rel, cov, rel)
         own = np.flatnonzero(self._union_frame != 0)
         r0 = rel[up.i0]
@@ -539,7 +546,7 @@ class RiskChecker:
                 self._union_relcov_buf = buf = grown
             cov = self.faces.store.true_cov(np.arange(have, n))
             rel, up = self._union_rel, self._union_problem
-            if up.shared:  # every frame-0 obstacle sees the robot's position: one product
+            if self._relcov_shared:  # every frame-0 obstacle sees the robot's position: one product
                 r0 = rel[up.i0]
                 buf[have:n] = (r0 @ cov @ r0.T)[:, None]
                 own = np.flatnonzero(self._union_frame != 0)
@@ -648,17 +655,45 @@ class RiskChecker:
         """
 
         store = self.faces.store
+        sdp0 = getattr(self, "_union_sdp", None)
+        fast = (self.cull_r == 0 and self.early and sdp0 is not None and sdp0.compiled
+                and not sdp0._fallback)
+        if fast:
+            assert sdp0 is not None
+            sdp_rows = sdp0.rows()
+            law_pool = self._laws if self._laws is not None else self._no_laws
 
         def decide(mean: np.ndarray, cov: np.ndarray) -> tuple[bool, float, int]:
             # The screen left this belief open (its cheap bounds straddle alpha): first the
             # quadratics of earlier SDPs (valid certificates for any step), then a new SDP.
             if self.cull_r > 0:
                 return decide_culled(mean, cov)
+            laws, sdp = self._laws, self._union_sdp
+            if fast:  # the same steps in compiled code (ofdr.risk.union.ipm.decide_belief)
+                t0 = time.perf_counter()
+                out = self._decide_out
+                pool = self.certificates
+                code = ipm.decide_belief(
+                    np.ascontiguousarray(mean), np.ascontiguousarray(cov), self.alpha, pool.M, pool.state,
+                    pool.capacity > 0, laws is not None, law_pool.pts, law_pool.mass, law_pool.state,
+                    *sdp_rows, out)
+                if code == ipm.BY_CERTIFICATE:
+                    self.certified += 1
+                    return True, float(out[0]), M_CERTIFICATE
+                if code == ipm.BY_LAW:
+                    self.refuted += 1
+                    return False, float(out[0]), M_SINGLE
+                self.sdp_solves += 1
+                if code != ipm.SDP_NEEDED:
+                    self.sdp_seconds += time.perf_counter() - t0
+                    if code == ipm.SDP_CERTIFIED:
+                        return True, float(out[0]), M_CERTIFICATE
+                    return False, float(out[0]), M_SINGLE if code == ipm.SDP_REFUTED else M_CHEAP
+                return clarabel(mean, cov, float(out[1]), t0)  # no proof: Clarabel decides
             b = self.certificates.bound(mean, cov)
             if b <= self.alpha:
                 self.certified += 1
                 return True, b, M_CERTIFICATE
-            laws, sdp = self._laws, self._union_sdp
             if laws is not None:
                 # An earlier SDP's worst-case law, re-weighted for this step's moments: a lower
                 # bound above alpha refuses the belief as the SDP would (ofdr.risk.lower).
@@ -667,10 +702,14 @@ class RiskChecker:
                 if lb > self.alpha:
                     self.refuted += 1
                     return False, min(lb, 1.0), M_SINGLE
-            t0 = time.perf_counter()
-            sol = sdp.solve(mean, cov, self.alpha if self.early else None)  # stops once proved
-            self.sdp_seconds += time.perf_counter() - t0
             self.sdp_solves += 1
+            return clarabel(mean, cov, b, time.perf_counter())
+
+        def clarabel(mean: np.ndarray, cov: np.ndarray, b: float, t0: float) -> tuple[bool, float, int]:
+            # The SDP by Clarabel (counted by the caller); b: the certificate pool's bound.
+            laws, sdp = self._laws, self._union_sdp
+            sol = sdp.solve(mean, cov, self.alpha if self.early else None, try_compiled=False)  # stops once proved
+            self.sdp_seconds += time.perf_counter() - t0
             if laws is not None and sdp.last_law is not None:
                 laws.add(*sdp.last_law)
             if sol.status == "Certified":  # an upper bound <= alpha (sol.M is a certificate)

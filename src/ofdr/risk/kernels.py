@@ -395,22 +395,81 @@ class UnionProblem(NamedTuple):
     """Every frame-0 obstacle has the same ``rel`` (the robot's position) and so the same relative
     covariance: the screen computes them once, from obstacle ``i0`` (a map's many pieces)."""
     i0: int = 0
+    iscr: np.ndarray = np.zeros((2, 1), np.int64)
+    """``(2, n_obs)`` int64 scratch of the screens (their near obstacles and frames: an edge's
+    screen allocates nothing; the kernels run one at a time)."""
+    fscr: np.ndarray = np.zeros((10, 1))
+    """``(10, n_obs)`` scratch: bounds, whitened distances and directions of one belief."""
+    cscr: np.ndarray = np.zeros((2, 1, 5))
+    """``(2, n_obs, 5)`` scratch: two steps' Marshall–Olkin certificates (union_screen_between)."""
+    ccache: np.ndarray = np.zeros((1, 1, 5))
+    """``(T_max, n_obs, 5)``: the last edge's steps' certificates, written by its step screen and
+    read by its between-step screen if ``ctag`` says it is the same edge (a few obstacles only)."""
+    ctag: np.ndarray = np.zeros((1, 1))
+    """``(T_max, nz + 5)``: that edge's means, keys and first relative covariance per step, and
+    its step count in ``ctag[0, nz + 4]`` (0: none)."""
+
+
+#: Steps per edge up to which the step screen keeps its certificates for the between-step screen.
+CERT_CACHE_STEPS = 64
+
+
+def union_scratch(n_obs: int, nz: int) -> dict[str, np.ndarray]:
+    """The scratch fields of a :class:`UnionProblem` with ``n_obs`` obstacles in ``nz`` states."""
+    rows = CERT_CACHE_STEPS if n_obs <= 256 else 1
+    return {"iscr": np.zeros((2, n_obs), np.int64), "fscr": np.zeros((10, n_obs)),
+            "cscr": np.zeros((2, n_obs, 5)), "ccache": np.zeros((rows, n_obs, 5)),
+            "ctag": np.zeros((rows, nz + 5))}
 
 
 @njit_leaf
+def _same_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, tag: np.ndarray) -> bool:
+    """Whether ``tag`` (:attr:`UnionProblem.ctag`) records this edge: its step count, means,
+    keys and each step's first relative covariance, bit for bit."""
+    T1, nz = means.shape
+    if T1 > tag.shape[0] or tag[0, nz + 4] != T1:
+        return False
+    for t in range(T1):
+        for j in range(nz):
+            if tag[t, j] != means[t, j]:
+                return False
+        kt = keys[t]
+        if (tag[t, nz] != kt or tag[t, nz + 1] != relcov[kt, 0, 0, 0] or tag[t, nz + 2] != relcov[kt, 0, 1, 0]
+                or tag[t, nz + 3] != relcov[kt, 0, 1, 1]):
+            return False
+    return True
+
+
+@njit_leaf
+def _tag_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, tag: np.ndarray) -> None:
+    T1, nz = means.shape
+    for t in range(T1):
+        for j in range(nz):
+            tag[t, j] = means[t, j]
+        kt = keys[t]
+        tag[t, nz] = kt
+        tag[t, nz + 1] = relcov[kt, 0, 0, 0]
+        tag[t, nz + 2] = relcov[kt, 0, 1, 0]
+        tag[t, nz + 3] = relcov[kt, 0, 1, 1]
+    tag[0, nz + 4] = T1
+
+
+@njit_inline
 def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndarray, frame: np.ndarray,
                    bb: np.ndarray, cull_r: float, tail_r: float, shared: bool, i0: int, jitter: float,
                    alpha: float, q: np.ndarray, W: np.ndarray, rout: np.ndarray, near: np.ndarray,
-                   fr: np.ndarray, r: np.ndarray, dist: np.ndarray, ux: np.ndarray, uy: np.ndarray
-                   ) -> tuple[float, int]:
+                   fr: np.ndarray, r: np.ndarray, dist: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+                   lsc: np.ndarray, want: bool, cert: np.ndarray) -> tuple[float, int]:
     """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``;
     the problem's fields (:class:`UnionProblem`: ``rel``, ``vertices``, ``frame``, ``bbox``,
     ``cull_r``, ``tail``, ``shared``, ``i0``, ``jitter``, ``alpha``) passed one by one.
 
     Writes every obstacle's bound into ``rout (n_obs,)`` and returns ``(value, method)`` with
     ``method`` one of the ``M_*`` codes. ``near``, ``fr`` (int64) and ``r``, ``dist``, ``ux``,
-    ``uy`` (each ``(n_obs,)``) are scratch: a belief allocates nothing, and numba inlines this
-    function into the edge screens, which unpack the problem once per edge (a tuple of arrays
+    ``uy`` (each ``(n_obs,)``), ``lsc (5, n_obs)`` are scratch: a belief allocates nothing. With
+    ``want`` (and no culling) every obstacle's Marshall–Olkin certificate goes into ``cert
+    (n_obs, 5)``, as :func:`_step_certificates` writes it (the between-step screen reuses it).
+    The edge screens unpack the problem once per edge and pass its fields (a tuple of arrays
     passed per belief costs a reference count of each of its arrays).
     With culling (``cull_r > 0``) the known obstacles outside the box of the ``r``-σ
     ellipse are not screened: each gets the bound ``1 / (1 + r²)`` (its exact bound is below
@@ -463,6 +522,8 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndar
             l11 = math.sqrt(max(c[i, 1, 1] + jit - l10 * l10, jit))
         q[k, 0] = px / l00
         q[k, 1] = (py - l10 * q[k, 0]) / l11
+        if want:
+            lsc[0, k], lsc[1, k], lsc[2, k], lsc[3, k], lsc[4, k] = l00, l10, l11, px, py
         for v in range(F):
             w0 = verts[i, v, 0] / l00
             W[k, v, 0] = w0
@@ -474,6 +535,16 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndar
     summed, largest, any_inside = obstacle_bounds_n(q, W, k, r, dist, ux, uy)
     for j in range(k):
         rout[near[j]] = r[j]
+    if want:  # v = L^-T u (see _mo_certificate); d = 0: no certificate (the mean in or on it)
+        for j in range(k):
+            i = near[j]
+            d = dist[j]
+            cert[i, 0] = d
+            l00, l10, l11 = lsc[0, j], lsc[1, j], lsc[2, j]
+            cert[i, 1] = (ux[j] - l10 * uy[j] / l11) / l00 if d > 0.0 else 0.0
+            cert[i, 2] = uy[j] / l11 if d > 0.0 else 0.0
+            cert[i, 3] = lsc[3, j]
+            cert[i, 4] = lsc[4, j]
     if any_inside:
         return 1.0, M_INSIDE
     if largest > alpha:
@@ -495,7 +566,7 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndar
     return cheap, M_UNDECIDED
 
 
-@njit
+@njit_leaf
 def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, problem: UnionProblem,
                        risk: np.ndarray, step_value: np.ndarray, step_method: np.ndarray, q: np.ndarray,
                        W: np.ndarray) -> tuple[bool, bool]:
@@ -529,17 +600,22 @@ def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
                               problem.ws_offsets, problem.ws_tol):
             return False, False
     refused = False
-    near = np.empty(n_obs, np.int64)
-    fr = np.empty(n_obs, np.int64)
-    scr = np.empty((4, n_obs))
-    r, dist, ux, uy = scr[0], scr[1], scr[2], scr[3]
+    iscr, fscr, ccache, ctag = problem.iscr, problem.fscr, problem.ccache, problem.ctag
+    near, fr = iscr[0], iscr[1]
+    r, dist, ux, uy, lsc = fscr[1], fscr[2], fscr[3], fscr[4], fscr[5:10]
+    nz = means.shape[1]
+    ctag[0, nz + 4] = 0.0
+    want = cull_r == 0.0 and problem.n_between > 0 and T1 <= ccache.shape[0]
     for t in range(T1):
         val, meth = _screen_belief(means[t], relcov[keys[t]], rel, verts, frame, bb, cull_r, tail_r, shared,
-                                   i0, jitter, alpha, q, W, risk[t], near, fr, r, dist, ux, uy)
+                                   i0, jitter, alpha, q, W, risk[t], near, fr, r, dist, ux, uy, lsc, want,
+                                   ccache[t if want else 0])
         step_value[t] = val
         step_method[t] = meth
         if meth == M_SINGLE or meth == M_INSIDE:
             refused = True
+    if want:
+        _tag_edge(means, keys, relcov, ctag)
     return True, refused
 
 
@@ -616,32 +692,51 @@ def _mo_certificate(px: float, py: float, c00: float, c10: float, c11: float, ve
 
 
 @njit_leaf
-def _between_bound(t: int, s: float, k0: int, k1: int, relcov: np.ndarray, cd: np.ndarray, cv: np.ndarray,
-                   cm: np.ndarray) -> float:
+def _step_certificates(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, rel: np.ndarray,
+                       verts: np.ndarray, jitter: float, t: int, out: np.ndarray) -> None:
+    """Step ``t``'s certificate of every obstacle into ``out (n_obs, 5)``: ``(d, v_x, v_y)`` of
+    :func:`_mo_certificate` and the relative mean."""
+    nz = means.shape[1]
+    kt = keys[t]
+    for i in range(out.shape[0]):
+        px = 0.0
+        py = 0.0
+        for j in range(nz):
+            px += rel[i, 0, j] * means[t, j]
+            py += rel[i, 1, j] * means[t, j]
+        out[i, 3] = px
+        out[i, 4] = py
+        out[i, 0], out[i, 1], out[i, 2] = _mo_certificate(
+            px, py, relcov[kt, i, 0, 0], relcov[kt, i, 1, 0], relcov[kt, i, 1, 1], verts, i, jitter)
+
+
+@njit_leaf
+def _between_bound(s: float, k0: int, k1: int, relcov: np.ndarray, c0: np.ndarray, c1: np.ndarray) -> float:
     """An upper bound on the union's worst-case probability at the belief a fraction ``s`` of
-    the way from step ``t`` to ``t + 1`` (means and covariances interpolated linearly): the sum
-    over obstacles of the smaller of the two endpoints' Marshall–Olkin certificates
-    (:func:`_mo_certificate`), each evaluated exactly at that belief (inf if an endpoint has none)."""
-    n_obs = cd.shape[1]
+    the way from a step (key ``k0``, certificates ``c0``: :func:`_step_certificates`) to the next
+    (``k1``, ``c1``), means and covariances interpolated linearly: the sum over obstacles of the
+    smaller of the two steps' Marshall–Olkin certificates (:func:`_mo_certificate`), each
+    evaluated exactly at that belief (inf if neither step has one)."""
+    n_obs = c0.shape[0]
     total = 0.0
     for i in range(n_obs):
         best = math.inf
+        dmx = c1[i, 3] - c0[i, 3]
+        dmy = c1[i, 4] - c0[i, 4]
         for e in range(2):
-            te = t + e
-            d = cd[te, i]
+            ce = c0 if e == 0 else c1
+            d = ce[i, 0]
             if not d > 0.0:
                 continue
-            vx, vy = cv[te, i, 0], cv[te, i, 1]
-            # the belief's relative mean minus the certificate's own mean, and its covariance
-            se = s if e == 0 else s - 1.0  # mean offset: (1 - s) m_t + s m_t1 - m_te
-            mx = se * (cm[t + 1, i, 0] - cm[t, i, 0])
-            my = se * (cm[t + 1, i, 1] - cm[t, i, 1])
+            vx, vy = ce[i, 1], ce[i, 2]
+            # the belief's relative mean minus the certificate's own: (1 - s) m0 + s m1 - m_e
+            se = s if e == 0 else s - 1.0
             v0 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
                   + vy * (relcov[k0, i, 1, 0] * vx + relcov[k0, i, 1, 1] * vy))
             v1 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
                   + vy * (relcov[k1, i, 1, 0] * vx + relcov[k1, i, 1, 1] * vy))
             var = (1.0 - s) * v0 + s * v1
-            lin = vx * mx + vy * my + 1.0 / d
+            lin = se * (vx * dmx + vy * dmy) + 1.0 / d
             den = d + 1.0 / d
             val = (lin * lin + var) / (den * den)
             if val < best:
@@ -652,7 +747,7 @@ def _between_bound(t: int, s: float, k0: int, k1: int, relcov: np.ndarray, cd: n
     return total
 
 
-@njit
+@njit_leaf
 def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, problem: UnionProblem,
                          between_value: np.ndarray, between_method: np.ndarray, q: np.ndarray, W: np.ndarray,
                          z: np.ndarray, c: np.ndarray) -> bool:
@@ -668,37 +763,29 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
     n_obs = verts.shape[0]
     K = problem.n_between
     refused = False
-    rout = np.empty(n_obs)
-    near = np.empty(n_obs, np.int64)
-    fr = np.empty(n_obs, np.int64)
-    scr = np.empty((4, n_obs))
-    r, dist, ux, uy = scr[0], scr[1], scr[2], scr[3]
-    # Each step's Marshall-Olkin certificates (without culling): a quadratic per obstacle that
+    iscr, fscr, cscr = problem.iscr, problem.fscr, problem.cscr
+    near, fr = iscr[0], iscr[1]
+    rout, r, dist, ux, uy, lsc = fscr[0], fscr[1], fscr[2], fscr[3], fscr[4], fscr[5:10]
+    # The steps' Marshall-Olkin certificates (without culling): a quadratic per obstacle that
     # bounds it at every belief, evaluated exactly at the interpolated ones (_between_bound).
+    # The step screen of this edge left them in ccache if it ran just before; else they are
+    # made here, two steps' at a time (rows t % 2 and (t + 1) % 2 of cscr).
     certs = cull_r == 0.0 and K > 0
-    if certs:
-        cd = np.empty((T1, n_obs))
-        cv = np.empty((T1, n_obs, 2))
-        cm = np.empty((T1, n_obs, 2))
-        for t in range(T1):
-            for i in range(n_obs):
-                px = 0.0
-                py = 0.0
-                for j in range(nz):
-                    px += rel[i, 0, j] * means[t, j]
-                    py += rel[i, 1, j] * means[t, j]
-                cm[t, i, 0] = px
-                cm[t, i, 1] = py
-                kt = keys[t]
-                cd[t, i], cv[t, i, 0], cv[t, i, 1] = _mo_certificate(
-                    px, py, relcov[kt, i, 0, 0], relcov[kt, i, 1, 0], relcov[kt, i, 1, 1], verts, i, jitter)
+    cached = certs and _same_edge(means, keys, relcov, problem.ctag)
+    if certs and not cached:
+        _step_certificates(means, keys, relcov, rel, verts, jitter, 0, cscr[0])
     for t in range(T1 - 1):
         k0 = keys[t]
         k1 = keys[t + 1]
+        if certs and not cached:
+            _step_certificates(means, keys, relcov, rel, verts, jitter, t + 1, cscr[(t + 1) % 2])
         for j in range(K):
             s = (j + 1.0) / (K + 1.0)
             if certs:
-                bound = _between_bound(t, s, k0, k1, relcov, cd, cv, cm)
+                if cached:
+                    bound = _between_bound(s, k0, k1, relcov, problem.ccache[t], problem.ccache[t + 1])
+                else:
+                    bound = _between_bound(s, k0, k1, relcov, cscr[t % 2], cscr[(t + 1) % 2])
                 if bound <= alpha * (1.0 - CERT_MARGIN):
                     between_value[t, j] = bound
                     between_method[t, j] = M_SUMMED
@@ -712,7 +799,7 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
                     for b in range(2):
                         c[i, a, b] = (1.0 - s) * relcov[k0, i, a, b] + s * relcov[k1, i, a, b]
             val, meth = _screen_belief(z, c, rel, verts, frame, bb, cull_r, tail_r, shared, i0, jitter, alpha,
-                                       q, W, rout, near, fr, r, dist, ux, uy)
+                                       q, W, rout, near, fr, r, dist, ux, uy, lsc, False, cscr[0])
             between_value[t, j] = val
             between_method[t, j] = meth
             if meth == M_SINGLE or meth == M_INSIDE:

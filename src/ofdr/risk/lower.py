@@ -222,6 +222,28 @@ def law_bound(pts: np.ndarray, mass: np.ndarray, size: int, newest: int, ybar: n
     return best
 
 
+@njit
+def law_add(pts_pool: np.ndarray, mass_pool: np.ndarray, state: np.ndarray, pts: np.ndarray,
+            mass: np.ndarray) -> None:
+    """Add one law to a pool's arrays (:meth:`LawPool.add`, also called by compiled code):
+    ``state = [size, next slot]``; nothing if no mass is positive."""
+    cap = pts_pool.shape[0]
+    any_mass = False
+    for j in range(mass.shape[0]):
+        if mass[j] > 0.0:
+            any_mass = True
+    if not any_mass:
+        return
+    i = state[1]
+    m, k = pts.shape[0], pts.shape[1]
+    for j in range(pts_pool.shape[1]):
+        mass_pool[i, j] = mass[j] if j < m else 0.0
+        for a in range(pts_pool.shape[2]):
+            pts_pool[i, j, a] = pts[j, a] if (j < m and a < k) else 0.0
+    state[1] = (i + 1) % cap
+    state[0] = min(state[0] + 1, cap)
+
+
 class LawPool:
     """Point-mass laws of earlier SDPs (one point per obstacle, in the obstacles' coordinates
     ``y = V^T xi``), each a lower bound on the union at any step (module doc).
@@ -234,27 +256,35 @@ class LawPool:
         Points per entry (the obstacles of the SDP).
     capacity : int
         Entries kept (the oldest replaced first).
+
+    Attributes
+    ----------
+    pts, mass : numpy.ndarray, shapes (capacity, n_points, k), (capacity, n_points)
+    state : numpy.ndarray of int64, shape (2,)
+        ``[size, next slot]``, an array so that compiled code (:func:`law_add`) updates it too.
     """
 
     def __init__(self, k: int, n_points: int, capacity: int = 128) -> None:
         self.pts = np.zeros((max(capacity, 1), max(n_points, 1), k))
         self.mass = np.zeros((max(capacity, 1), max(n_points, 1)))
         self.capacity = capacity
-        self.size = 0
-        self._next = 0
+        self.state = np.zeros(2, dtype=np.int64)
+
+    @property
+    def size(self) -> int:
+        """Laws held."""
+        return int(self.state[0])
+
+    @property
+    def _next(self) -> int:
+        return int(self.state[1])
 
     def add(self, pts: np.ndarray, mass: np.ndarray) -> None:
         """Add one law: ``pts (m, k)`` points, each inside its obstacle, ``mass (m,)`` >= 0."""
         if self.capacity == 0 or not np.any(mass > 0.0):
             return
-        i = self._next
-        self.pts[i] = 0.0
-        self.mass[i] = 0.0
-        m = pts.shape[0]
-        self.pts[i, :m] = pts
-        self.mass[i, :m] = mass
-        self._next = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        law_add(self.pts, self.mass, self.state, np.ascontiguousarray(pts, dtype=float),
+                np.ascontiguousarray(mass, dtype=float))
 
     def bound(self, ybar: np.ndarray, C: np.ndarray, alpha: float) -> float:
         """A lower bound on the union's worst-case probability at a step (0.0: none known); the

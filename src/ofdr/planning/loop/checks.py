@@ -4,16 +4,18 @@ Python) the exact decisions of the few beliefs it leaves open."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from ofdr.belief.edge_kernels import per_edge
-from ofdr.planning.loop.edges import _ensure, _pi_source, _rel_source
+from ofdr.planning.loop.edges import _ensure
 from ofdr.planning.loop.state import C_CERT, C_CHECK, C_STOP, EdgeBatch, LoopProblem, LoopState, Scratch
 from ofdr.risk._jit import HAVE_NUMBA, njit, numba
 from ofdr.risk.kernels import (
     M_CERTIFICATE,
     M_UNDECIDED,
+    UnionProblem,
     check_edge,
     union_screen_between,
     union_screen_steps,
@@ -47,78 +49,123 @@ else:  # pragma: no cover - the compiled loop is not used without numba
 
 
 
+# --------------------------------------------------------------------------- the union's edge check
+# The compiled loop passes its state as tuples of arrays (LoopProblem, LoopState, Scratch,
+# EdgeBatch), and numba reference-counts every array of every tuple argument at a function's
+# entry and exit (atomic operations: ~180 of them for these tuples, where numba does not prune
+# them). The union's check therefore runs in array-level functions (_screen_edge, _resolve_edge)
+# that _feasible calls directly; the wrappers the rewiring calls (_union_screen, _union_resolve)
+# unpack their arrays the same way, and the edge's rows are picked by the beliefs' type
+# (_pick) instead of by a function of the tuples.
+
+def _pick(kern: Any, store: np.ndarray, own: np.ndarray, a: int) -> np.ndarray:
+    """The covariances-by-key an edge's checks read: the edge's own rows ``own[a]`` for per-edge
+    beliefs, else the store's ``store`` (numba picks by the type of the edge kernel ``kern``)."""
+    return own[a] if per_edge(kern) else store  # type: ignore[no-any-return]
+
+
+if HAVE_NUMBA:
+    from numba.extending import overload
+
+    from ofdr.belief.edge_kernels import _KINDS
+
+    @overload(_pick, inline="always", strict=False)
+    def _ov_pick(kern: Any, store: Any, own: Any, a: Any) -> Callable[..., Any]:
+        if _KINDS[kern.instance_class][3]:
+            return lambda kern, store, own, a: own[a]
+        return lambda kern, store, own, a: store
+
+
 @njit
-def _union_screen(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
-    """The union screen of edge ``a``'s steps; whether the edge is still open (inside the room,
-    no step refused). Writes its ``risk`` (obstacles only) and ``srisk``/``smeth``."""
-    _ensure(P, B, a)
-    means, risk = B.means[a], B.risk[a]
-    inside, refused = union_screen_steps(means, B.keys[a], _rel_source(P, S, B, a), P.union_problem,
-                                         X.urisk, B.srisk[a], B.smeth[a], X.q, X.W)
+def _screen_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, up: UnionProblem, urisk: np.ndarray,
+                 srisk: np.ndarray, smeth: np.ndarray, q: np.ndarray, W: np.ndarray, risk: np.ndarray,
+                 n_obs: int) -> bool:
+    """:func:`_union_screen` on arrays."""
+    inside, refused = union_screen_steps(means, keys, relcov, up, urisk, srisk, smeth, q, W)
     if not inside:
         return False
     for t in range(means.shape[0]):
-        for i in range(P.n_obs):
-            risk[t, i] = X.urisk[t, i]
+        for i in range(n_obs):
+            risk[t, i] = urisk[t, i]
     return not refused
 
 
 @njit
-def _union_resolve(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
-    """An open edge's between-step screen, then the exact decisions its screens left open."""
-    means, keys, srisk, smeth = B.means[a], B.keys[a], B.srisk[a], B.smeth[a]
+def _resolve_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, Pi: np.ndarray, up: UnionProblem,
+                  srisk: np.ndarray, smeth: np.ndarray, bval: np.ndarray, bmeth: np.ndarray, q: np.ndarray,
+                  W: np.ndarray, z: np.ndarray, c: np.ndarray, cov: np.ndarray, covs: np.ndarray,
+                  cert_M: np.ndarray, cert_state: np.ndarray, counters: np.ndarray, nz: int,
+                  handle: int) -> bool:
+    """:func:`_union_resolve` on arrays (``counters``: the loop's, for certified beliefs and a
+    stop request)."""
     open_ = False
     for t in range(means.shape[0]):
         if smeth[t] == M_UNDECIDED:
             open_ = True
-    if P.union_problem.n_between > 0:
-        if union_screen_between(means, keys, _rel_source(P, S, B, a), P.union_problem, X.bval, X.bmeth,
-                                X.q, X.W, X.z, X.c):
+    if up.n_between > 0:
+        if union_screen_between(means, keys, relcov, up, bval, bmeth, q, W, z, c):
             return False
-        for t in range(X.bmeth.shape[0]):
-            for j in range(X.bmeth.shape[1]):
-                if X.bmeth[t, j] == M_UNDECIDED:
+        for t in range(bmeth.shape[0]):
+            for j in range(bmeth.shape[1]):
+                if bmeth[t, j] == M_UNDECIDED:
                     open_ = True
     if not open_:
         return True
     # The pool of earlier SDPs' quadratics, in the order the exact decisions take the beliefs
     # (steps, then interpolated ones row by row), up to the first it cannot certify: from there on
     # Python decides (the pool again, then an SDP), so the sequence of SDPs is the Python loop's.
-    Pi = _pi_source(P, S, B, a)
-    if _certify_in_order(P, S, means, keys, Pi, srisk, smeth, X.bval, X.bmeth, X.z, X.cov):
+    if _certify_in_order(nz, up.alpha, cert_M, cert_state, counters, means, keys, Pi, srisk, smeth, bval,
+                         bmeth, z, cov):
         return True
-    nz = P.nz
     for t in range(means.shape[0]):
-        X.covs[t] = Pi[keys[t], :nz, :nz]
-    failed = _exact_decisions(P.handle, means, X.covs, srisk, smeth, X.bval, X.bmeth)
+        covs[t] = Pi[keys[t], :nz, :nz]
+    failed = _exact_decisions(handle, means, covs, srisk, smeth, bval, bmeth)
     if failed == -2:
-        S.counters[C_STOP] = 1
+        counters[C_STOP] = 1
     return failed == -1
 
 
 @njit
-def _certify_in_order(P: LoopProblem, S: LoopState, means: np.ndarray, keys: np.ndarray, Pi: np.ndarray,
-                      srisk: np.ndarray, smeth: np.ndarray, bval: np.ndarray, bmeth: np.ndarray,
-                      z: np.ndarray, cov: np.ndarray) -> bool:
+def _union_screen(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
+    """The union screen of edge ``a``'s steps; whether the edge is still open (inside the room,
+    no step refused). Writes its ``risk`` (obstacles only) and ``srisk``/``smeth``."""
+    _ensure(P, B, a)
+    relcov = _pick(P.edges, S.relcov, B.rel, a)
+    return _screen_edge(B.means[a], B.keys[a], relcov, P.union_problem, X.urisk, B.srisk[a], B.smeth[a],
+                        X.q, X.W, B.risk[a], P.n_obs)
+
+
+@njit
+def _union_resolve(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
+    """An open edge's between-step screen, then the exact decisions its screens left open."""
+    _ensure(P, B, a)
+    relcov, Pi = _pick(P.edges, S.relcov, B.rel, a), _pick(P.edges, S.Pi, B.Pi, a)
+    return _resolve_edge(B.means[a], B.keys[a], relcov, Pi, P.union_problem, B.srisk[a], B.smeth[a], X.bval,
+                         X.bmeth, X.q, X.W, X.z, X.c, X.cov, X.covs, S.cert_M, S.cert_state, S.counters,
+                         P.nz, P.handle)
+
+
+@njit
+def _certify_in_order(nz: int, alpha: float, cert_M: np.ndarray, cert_state: np.ndarray, counters: np.ndarray,
+                      means: np.ndarray, keys: np.ndarray, Pi: np.ndarray, srisk: np.ndarray, smeth: np.ndarray,
+                      bval: np.ndarray, bmeth: np.ndarray, z: np.ndarray, cov: np.ndarray) -> bool:
     """Certify open beliefs with the pool until one fails; whether every open belief passed.
 
     ``Pi`` holds the covariances ``keys`` address; ``z (nz,)`` and ``cov (nz, nz)`` are scratch
     for the interpolated beliefs.
     """
-    nz = P.nz
-    alpha = P.union_problem.alpha
-    size = S.cert_state[0]
+    size = cert_state[0]
     if size == 0:
         return False
     for t in range(means.shape[0]):
         if smeth[t] == M_UNDECIDED:
             Pt = Pi[keys[t]]
-            b = certificate_bound(S.cert_M, size, means[t], Pt[:nz, :nz])
+            b = certificate_bound(cert_M, size, means[t], Pt[:nz, :nz])
             if not b <= alpha:
                 return False
             srisk[t] = b
             smeth[t] = M_CERTIFICATE
-            S.counters[C_CERT] += 1
+            counters[C_CERT] += 1
     K = bmeth.shape[1]
     for t in range(bmeth.shape[0]):
         for j in range(K):
@@ -130,12 +177,12 @@ def _certify_in_order(P: LoopProblem, S: LoopState, means: np.ndarray, keys: np.
                 z[a] = (1 - s) * means[t, a] + s * means[t + 1, a]
                 for c in range(nz):
                     cov[a, c] = (1 - s) * P0[a, c] + s * P1[a, c]
-            b = certificate_bound(S.cert_M, size, z, cov)
+            b = certificate_bound(cert_M, size, z, cov)
             if not b <= alpha:
                 return False
             bval[t, j] = b
             bmeth[t, j] = M_CERTIFICATE
-            S.counters[C_CERT] += 1
+            counters[C_CERT] += 1
     return True
 
 
@@ -144,8 +191,8 @@ def _feasible(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) ->
     """Check edge ``a`` of batch ``B``: the face bound, or the union screen then its exact
     decisions (its ``risk`` and, for the union bound, ``srisk``/``smeth`` are written)."""
     S.counters[C_CHECK] += 1
+    _ensure(P, B, a)
     if not P.union:
-        _ensure(P, B, a)
         if per_edge(P.edges):
             fm, ifm = B.fm[a], B.ifm[a]
         else:
@@ -153,6 +200,11 @@ def _feasible(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) ->
         ok, _ = check_edge(B.means[a], B.keys[a], fm, ifm, P.check, B.risk[a], X.step_ok,
                            X.segment_ok, X.s, X.kap)
         return ok
-    if not _union_screen(P, S, X, B, a):
+    # The union: the array-level checks (see above).
+    relcov, Pi = _pick(P.edges, S.relcov, B.rel, a), _pick(P.edges, S.Pi, B.Pi, a)
+    up = P.union_problem
+    means, keys, srisk, smeth = B.means[a], B.keys[a], B.srisk[a], B.smeth[a]
+    if not _screen_edge(means, keys, relcov, up, X.urisk, srisk, smeth, X.q, X.W, B.risk[a], P.n_obs):
         return False
-    return _union_resolve(P, S, X, B, a)
+    return _resolve_edge(means, keys, relcov, Pi, up, srisk, smeth, X.bval, X.bmeth, X.q, X.W, X.z, X.c, X.cov,
+                         X.covs, S.cert_M, S.cert_state, S.counters, P.nz, P.handle)

@@ -61,6 +61,20 @@ def certificate_bound(M: np.ndarray, size: int, mean: np.ndarray, cov: np.ndarra
     return best
 
 
+@njit
+def certificate_add(pool: np.ndarray, state: np.ndarray, M: np.ndarray) -> None:
+    """Add the quadratic ``M`` to a pool's arrays ``pool (capacity, n + 1, n + 1)`` with
+    ``state = [size, next slot]`` (:meth:`CertificatePool.add`, also called by compiled code;
+    the pool's capacity is at least 1)."""
+    cap = pool.shape[0]
+    nxt = state[1]
+    for a in range(M.shape[0]):
+        for b in range(M.shape[1]):
+            pool[nxt, a, b] = M[a, b]
+    state[1] = (nxt + 1) % cap
+    state[0] = min(state[0] + 1, cap)
+
+
 class CertificatePool:
     """Quadratics from earlier SDPs, each a valid upper bound on the union at any step.
 
@@ -95,10 +109,7 @@ class CertificatePool:
     def add(self, M: np.ndarray) -> None:
         if self.capacity == 0:
             return
-        nxt = int(self.state[1])
-        self.M[nxt] = M
-        self.state[1] = (nxt + 1) % self.capacity
-        self.state[0] = min(self.size + 1, self.capacity)
+        certificate_add(self.M, self.state, np.ascontiguousarray(M, dtype=float))
 
     def bound(self, mean: np.ndarray, cov: np.ndarray) -> float:
         """The smallest ``tr(M Omega)`` over the pool (``inf`` when empty)."""

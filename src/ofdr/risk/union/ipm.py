@@ -34,7 +34,8 @@ import math
 import numpy as np
 
 from ofdr.risk._jit import njit, njit_leaf
-from ofdr.risk.lower import law_bound
+from ofdr.risk.lower import law_add, law_bound
+from ofdr.risk.union.certificates import certificate_add, certificate_bound
 
 UNDECIDED, CERTIFIED, REFUTED = 0, 1, 2
 CANDIDATE_UPPER, CANDIDATE_LOWER, STEPPED = 5, 6, 7  # _ipm_run's returns to ipm_decide
@@ -165,11 +166,9 @@ def _eig_min(A: np.ndarray, m: int, B: np.ndarray) -> float:
 
 
 @njit_leaf
-def _max_step(X: np.ndarray, dX: np.ndarray, m: int, L: np.ndarray, T1: np.ndarray, T2: np.ndarray) -> float:
-    # (T1 is reused as the eigenvalue scratch once T2 holds L^-1 dX L^-T)
-    """Largest ``a`` (capped at 1e30) with ``X + a dX >= 0`` for ``X > 0``: ``-1 / lambda_min(L^-1 dX L^-T)``."""
-    if not _chol(X, m, L):
-        return 0.0
+def _max_step(L: np.ndarray, dX: np.ndarray, m: int, T1: np.ndarray, T2: np.ndarray) -> float:
+    """Largest ``a`` (capped at 1e30) with ``X + a dX >= 0`` for ``X = L Lᵀ > 0``, from below:
+    ``-1 / lambda`` with ``lambda <= lambda_min(L^-1 dX L^-T)`` (:func:`_eig_lower`)."""
     # T1 = L^-1 dX, then T2 = T1 L^-T (columns by forward substitution)
     for c in range(m):
         for i in range(m):
@@ -188,10 +187,36 @@ def _max_step(X: np.ndarray, dX: np.ndarray, m: int, L: np.ndarray, T1: np.ndarr
             v = 0.5 * (T2[i, j] + T2[j, i])
             T2[i, j] = v
             T2[j, i] = v
-    lam = _eig_min(T2, m, T1)
+    lam = _eig_lower(T2, m, T1)
     if lam >= 0.0:
         return 1e30
     return -1.0 / lam  # type: ignore[no-any-return, unused-ignore]
+
+
+@njit_leaf
+def _eig_lower(A: np.ndarray, m: int, B: np.ndarray) -> float:
+    """A lower bound on the smallest eigenvalue of the symmetric ``A[:m, :m]`` (a step length
+    needs no more): 3 x 3 by Newton's method on the characteristic polynomial from Gershgorin's
+    bound (monotone from below: the polynomial is convex and decreasing left of its smallest
+    root), else :func:`_eig_min`."""
+    if m != 3:
+        return _eig_min(A, m, B)
+    a00, a01, a02, a11, a12, a22 = A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]
+    lam = min(a00 - abs(a01) - abs(a02), a11 - abs(a01) - abs(a12), a22 - abs(a02) - abs(a12))
+    # p(x) = det(A - x I) = -x^3 + c2 x^2 - c1 x + c0
+    c2 = a00 + a11 + a22
+    c1 = a00 * a11 + a00 * a22 + a11 * a22 - a01 * a01 - a02 * a02 - a12 * a12
+    c0 = (a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02))
+    for _ in range(8):
+        p = ((-lam + c2) * lam - c1) * lam + c0
+        dp = (-3.0 * lam + 2.0 * c2) * lam - c1
+        if not p > 0.0 or not dp < 0.0:
+            break
+        step = p / dp
+        lam -= step
+        if -step <= 1e-9 * (abs(lam) + 1e-300):
+            break
+    return lam  # type: ignore[no-any-return, unused-ignore]
 
 
 @njit
@@ -535,7 +560,8 @@ def _certificate(S: np.ndarray, nb: int, m: int, M: np.ndarray, T1: np.ndarray, 
 def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: np.ndarray, nu: float,
              Bf: np.ndarray, M: np.ndarray, tau: np.ndarray, z: np.ndarray, Z: np.ndarray, S: np.ndarray,
              W: np.ndarray, dS: np.ndarray, dZ: np.ndarray, dSa: np.ndarray, dZa: np.ndarray, Cb: np.ndarray,
-             Lb: np.ndarray, T1: np.ndarray, T2: np.ndarray, Hmm: np.ndarray, Hs: np.ndarray, Ls: np.ndarray,
+             Lb: np.ndarray, LS: np.ndarray, LZ: np.ndarray, T1: np.ndarray, T2: np.ndarray, Hmm: np.ndarray,
+             Hs: np.ndarray, Ls: np.ndarray,
              Hmt: np.ndarray, Htt: np.ndarray, Lt: np.ndarray, Y: np.ndarray, U: np.ndarray, rm: np.ndarray,
              rt: np.ndarray, dm: np.ndarray, dt: np.ndarray, dma: np.ndarray, dta: np.ndarray, dz: np.ndarray,
              dza: np.ndarray, tmp: np.ndarray, Mn: np.ndarray, taun: np.ndarray, Sn: np.ndarray, G: np.ndarray,
@@ -555,9 +581,9 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
         # S^-1 of every block; mu
         gap = 0.0
         for blk in range(nb):
-            if not _chol(S[blk], m, Lb):
+            if not _chol(S[blk], m, LS[blk]) or not _chol(Z[blk], m, LZ[blk]):
                 return UNDECIDED
-            _inv_from_chol(Lb, m, W[blk])
+            _inv_from_chol(LS[blk], m, W[blk])
             for a in range(m):
                 for b in range(m):
                     gap += S[blk, a, b] * Z[blk, a, b]
@@ -609,8 +635,8 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
             dza[j] = -z[j] - z[j] * dta[j] / tau[j]
         ap, ad = 1.0, 1.0
         for blk in range(nb):
-            ap = min(ap, _max_step(S[blk], dSa[blk], m, Lb, T1, T2))
-            ad = min(ad, _max_step(Z[blk], dZa[blk], m, Lb, T1, T2))
+            ap = min(ap, _max_step(LS[blk], dSa[blk], m, T1, T2))
+            ad = min(ad, _max_step(LZ[blk], dZa[blk], m, T1, T2))
         for j in range(T):
             if dta[j] < 0.0:
                 ap = min(ap, -tau[j] / dta[j])
@@ -636,8 +662,8 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
             dz[j] = target / tau[j] - z[j] - z[j] * dt[j] / tau[j] - dza[j] * dta[j] / tau[j]
         ap, ad = 1e30, 1e30
         for blk in range(nb):
-            ap = min(ap, _max_step(S[blk], dS[blk], m, Lb, T1, T2))
-            ad = min(ad, _max_step(Z[blk], dZ[blk], m, Lb, T1, T2))
+            ap = min(ap, _max_step(LS[blk], dS[blk], m, T1, T2))
+            ad = min(ad, _max_step(LZ[blk], dZ[blk], m, T1, T2))
         for j in range(T):
             if dt[j] < 0.0:
                 ap = min(ap, -tau[j] / dt[j])
@@ -761,6 +787,8 @@ def ipm_decide(G: np.ndarray, h: np.ndarray, starts: np.ndarray, alpha: float, y
     dZa = np.empty((nb, m, m))
     Cb = np.empty((nb, m, m))
     Lb = np.empty((m, m))
+    LS = np.zeros((nb, m, m))
+    LZ = np.zeros((nb, m, m))
     T1 = np.empty((m, m))
     T2 = np.empty((m, m))
     Hmm = np.empty((N, N))
@@ -790,7 +818,7 @@ def ipm_decide(G: np.ndarray, h: np.ndarray, starts: np.ndarray, alpha: float, y
     info[3] = math.inf
     check = True
     while True:
-        code = _ipm_run(k, m, n, T, nb, N, P, Q, nu, Bf, M, tau, z, Z, S, W, dS, dZ, dSa, dZa, Cb, Lb, T1, T2, Hmm, Hs, Ls,
+        code = _ipm_run(k, m, n, T, nb, N, P, Q, nu, Bf, M, tau, z, Z, S, W, dS, dZ, dSa, dZa, Cb, Lb, LS, LZ, T1, T2, Hmm, Hs, Ls,
                     Hmt, Htt, Lt, Y, U, rm, rt, dm, dt, dma, dta, dz, dza, tmp, Mn, taun, Sn, G, h, starts, alpha,
                     ybar, cy, L, RV, bb, nrm2, Mout, pts, mass, info, check, MAX_ITERATIONS)
         if code == CANDIDATE_UPPER:
@@ -802,7 +830,7 @@ def ipm_decide(G: np.ndarray, h: np.ndarray, starts: np.ndarray, alpha: float, y
                 # polish: a few more iterations give a tighter certificate (for the pool)
                 it = int(info[1])
                 for extra in range(POLISH):
-                    if _ipm_run(k, m, n, T, nb, N, P, Q, nu, Bf, M, tau, z, Z, S, W, dS, dZ, dSa, dZa, Cb, Lb, T1, T2, Hmm, Hs, Ls,
+                    if _ipm_run(k, m, n, T, nb, N, P, Q, nu, Bf, M, tau, z, Z, S, W, dS, dZ, dSa, dZa, Cb, Lb, LS, LZ, T1, T2, Hmm, Hs, Ls,
                     Hmt, Htt, Lt, Y, U, rm, rt, dm, dt, dma, dta, dz, dza, tmp, Mn, taun, Sn, G, h, starts, alpha,
                     ybar, cy, L, RV, bb, nrm2, Mout, pts, mass, info, False, it + 1 + extra) != STEPPED:
                         break
@@ -977,3 +1005,78 @@ def ipm_step(mean: np.ndarray, cov: np.ndarray, V: np.ndarray, R: np.ndarray, b:
             Mout[a, c] = v
             Mout[c, a] = v
     return code
+
+
+#: :func:`decide_belief`'s outcomes.
+BY_CERTIFICATE, BY_LAW, SDP_CERTIFIED, SDP_REFUTED, SDP_TRIVIAL, SDP_NEEDED = 0, 1, 2, 3, 4, 5
+
+
+@njit
+def decide_belief(mean: np.ndarray, cov: np.ndarray, alpha: float, cert_M: np.ndarray, cert_state: np.ndarray,
+                  cert_keep: bool, laws: bool, law_pts: np.ndarray, law_mass: np.ndarray,
+                  law_state: np.ndarray, V: np.ndarray, R: np.ndarray, b: np.ndarray, RV: np.ndarray,
+                  nrm2: np.ndarray, starts: np.ndarray, out: np.ndarray) -> int:
+    """One belief's exact decision ``U <= alpha`` as :meth:`ofdr.risk.checker.RiskChecker.exact_decisions`
+    takes it, in compiled code: the pool of certificates (``tr(M Omega) <= alpha`` accepts), then
+    the pool of laws (a lower bound ``> alpha`` refuses; if ``laws``), then the compiled SDP
+    (:func:`ipm_step`), whose certificate and law join the pools.
+
+    ``cert_M``/``cert_state`` are a :class:`~ofdr.risk.union.CertificatePool`'s arrays (``cert_keep``:
+    its capacity is positive), ``law_pts``/``law_mass``/``law_state`` a :class:`~ofdr.risk.lower.LawPool`'s;
+    ``V`` … ``starts`` as for :func:`ipm_step`. ``out (2,)`` receives ``[value, pool bound]``: the
+    decided value (the certificate's bound, the law's lower bound capped at 1, the SDP's proved
+    bound) and the certificate pool's bound (``inf`` if empty).
+
+    Returns
+    -------
+    int
+        ``BY_CERTIFICATE`` (feasible), ``BY_LAW`` (infeasible), ``SDP_CERTIFIED`` (feasible),
+        ``SDP_REFUTED`` (infeasible), ``SDP_TRIVIAL`` (the SDP had nothing to solve: the mean in an
+        obstacle, or no uncertainty on the obstacles' span; the checker refuses it, as before)
+        or ``SDP_NEEDED`` (no proof: the caller solves with Clarabel).
+    """
+    bnd = certificate_bound(cert_M, cert_state[0], mean, cov)
+    out[1] = bnd
+    if bnd <= alpha:
+        out[0] = bnd
+        return BY_CERTIFICATE
+    n = mean.shape[0]
+    k = V.shape[1]
+    if laws and law_state[0] > 0:
+        ybar = np.zeros(k)
+        C = np.zeros((k, k))
+        for a in range(k):
+            for c in range(n):
+                ybar[a] += V[c, a] * mean[c]
+        for a in range(k):
+            for c in range(k):
+                s = 0.0
+                for d in range(n):
+                    t = 0.0
+                    for e in range(n):
+                        t += cov[d, e] * V[e, c]
+                    s += V[d, a] * t
+                C[a, c] = s
+        cap = law_pts.shape[0]
+        newest = (law_state[1] - 1) % cap
+        lb = law_bound(law_pts, law_mass, law_state[0], newest, ybar, C, alpha)
+        if lb > alpha:
+            out[0] = min(lb, 1.0)
+            return BY_LAW
+    n_obs = starts.shape[0] - 1
+    Mq = np.empty((n + 1, n + 1))
+    pts = np.zeros((n_obs, k))
+    mass = np.zeros(n_obs)
+    info = np.zeros(4)
+    code = ipm_step(mean, cov, V, R, b, RV, nrm2, starts, alpha, Mq, pts, mass, info)
+    if code == INSIDE or code == DETERMINISTIC:
+        out[0] = min(bnd, 1.0)
+        return SDP_TRIVIAL
+    if code != CERTIFIED and code != REFUTED:
+        return SDP_NEEDED
+    if laws:
+        law_add(law_pts, law_mass, law_state, pts, mass)
+    if cert_keep:
+        certificate_add(cert_M, cert_state, Mq)
+    out[0] = info[0]
+    return SDP_CERTIFIED if code == CERTIFIED else SDP_REFUTED

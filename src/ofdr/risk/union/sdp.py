@@ -280,7 +280,8 @@ class PreparedUnionSDP:
             self._struct = (perm, template, g_slots, h_slots, bvec, qvec, N)
         return self._struct
 
-    def solve(self, mean: np.ndarray, cov: np.ndarray, alpha: float | None = None) -> UnionSolution:
+    def solve(self, mean: np.ndarray, cov: np.ndarray, alpha: float | None = None,
+              try_compiled: bool = True) -> UnionSolution:
         """The exact worst-case probability of the union at one step (see :func:`union_sdp`).
 
         With ``alpha``, only the decision ``U <= alpha`` is wanted: the interior-point method
@@ -292,6 +293,10 @@ class PreparedUnionSDP:
         ``value > alpha`` (:mod:`ofdr.risk.lower`). ``M`` is a valid certificate in both cases.
         If neither proof holds the solve continues to the end (the exact value, as without
         ``alpha``).
+
+        With ``alpha`` and numba the compiled solver (:mod:`ofdr.risk.union.ipm`) is asked first
+        (unless ``try_compiled`` is False or :attr:`compiled` is): it returns the same two proofs
+        from its own iterates, or nothing, and then Clarabel solves as above.
         """
         self.last_law = None
         if self._fallback:
@@ -300,16 +305,9 @@ class PreparedUnionSDP:
         cov = np.asarray(cov, dtype=float)
         cov = 0.5 * (cov + cov.T)
         n, k, V = self.n, self.k, self.V
-        if self._inside_rows is None:  # every kept row stacked (for _law)
-            self._inside_rows = np.vstack([Rk for _, _, Rk, _ in self._kept])
-            self._inside_b = np.concatenate([bk for _, _, _, bk in self._kept])
-            self._inside_starts = np.cumsum((0,) + self._nf[:-1])
-            self._RV_all = np.vstack(self._RV)
-            self._row_obstacle = np.repeat(np.arange(len(self._nf)), self._nf)
-            self._RV_nrm2 = np.einsum("fk,fk->f", self._RV_all, self._RV_all)
-            self._starts = np.concatenate([[0], np.cumsum(self._nf)]).astype(np.int64)
-            self._V_c = np.ascontiguousarray(self.V)
-        if alpha is not None and self.compiled:
+        if self._inside_rows is None:
+            self.rows()
+        if alpha is not None and self.compiled and try_compiled:
             decided = self._compiled_decision(mean, cov, alpha)
             if decided is not None:
                 return decided
@@ -377,6 +375,22 @@ class PreparedUnionSDP:
         return UnionSolution(value=float(min(max(float(sol.obj_val), 0.0), 1.0)), M=0.5 * (M + M.T),
                              tau=tuple(tau_full), status=solver_status_name(sol.status), dim=k,
                              solve_time=float(sol.solve_time))
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The arrays of the compiled decision (:func:`ofdr.risk.union.ipm.ipm_step`), made on the
+        first request: ``(V, R, b, RV, nrm2, starts)`` — the basis of the rows' span
+        (contiguous), every kept row and offset stacked obstacle by obstacle, the rows in the span's
+        coordinates and their squared norms, and each obstacle's first row."""
+        if self._inside_rows is None:  # every kept row stacked (also for _law)
+            self._inside_rows = np.vstack([Rk for _, _, Rk, _ in self._kept])
+            self._inside_b = np.concatenate([bk for _, _, _, bk in self._kept])
+            self._inside_starts = np.cumsum((0,) + self._nf[:-1])
+            self._RV_all = np.vstack(self._RV)
+            self._row_obstacle = np.repeat(np.arange(len(self._nf)), self._nf)
+            self._RV_nrm2 = np.einsum("fk,fk->f", self._RV_all, self._RV_all)
+            self._starts = np.concatenate([[0], np.cumsum(self._nf)]).astype(np.int64)
+            self._V_c = np.ascontiguousarray(self.V)
+        return self._V_c, self._inside_rows, self._inside_b, self._RV_all, self._RV_nrm2, self._starts
 
     def _compiled_decision(self, mean: np.ndarray, cov: np.ndarray, alpha: float) -> UnionSolution | None:
         """The decision ``U <= alpha`` proved by the compiled solver (:func:`ofdr.risk.union.ipm.ipm_step`:
