@@ -4,7 +4,8 @@ Run:  python benchmarks/bench_union.py [--repeats 5] [--iterations 3000]
 
 Both planners run on the paper scenario with seeds 0..repeats-1, interleaved (machine load hits
 both alike). Printed per seed: planning time of each, their ratio, and for the union planner the
-number of exact SDPs solved, their total time, the beliefs decided by an earlier SDP's
+number of exact SDPs solved (by the compiled interior-point method, ``ofdr.risk.union.ipm``, or
+Clarabel where it proves nothing), their total time, the beliefs decided by an earlier SDP's
 quadratic (a certificate, no new solve) and those refused by an earlier SDP's worst-case law (a
 lower bound above alpha, no new solve). The issue's budget is a ratio of medians <= 2.
 """
@@ -25,8 +26,10 @@ def main() -> None:
     ap.add_argument("--scenario", default="paper")
     args = ap.parse_args()
     sc = ofdr.scenarios.get(args.scenario)
-    ofdr.plan(sc, iterations=50)  # warm-up: imports, compiled kernels, the solver
-    ofdr.plan(sc, iterations=50, risk_allocation="per-obstacle")
+    # warm-up: imports and compiled kernels, the exact decisions' too (a plan's first SDPs come
+    # after some hundred iterations)
+    ofdr.plan(sc, iterations=600)
+    ofdr.plan(sc, iterations=600, risk_allocation="per-obstacle")
     print(f"# ofdr {ofdr.__version__}, python {platform.python_version()}, {args.scenario}, "
           f"{args.iterations} iterations")
     print(f"{'seed':>4s} {'union s':>8s} {'per-obs s':>9s} {'ratio':>6s} {'SDPs':>5s} {'SDP s':>6s} "
@@ -54,18 +57,32 @@ def sdp_values(sc: ofdr.Scenario, iterations: int) -> None:
 
     from ofdr.options import PlannerOptions
     from ofdr.planning.planner import Planner
+    from ofdr.risk import checker
+    from ofdr.risk.union import ipm
 
     pl = Planner(sc, PlannerOptions(iterations=iterations, seed=0))
     solver, values = pl.checker._union_sdp, []
-    solve = solver.solve
+    decide, solve = ipm.decide_belief, solver.solve
 
-    def recording(mean, cov, alpha=None):
-        sol = solve(mean, cov)  # solved to the end (not stopped at the decision): the exact value
-        values.append(sol.value)
-        return sol
+    def exact(mean, cov):  # solved to the end (not stopped at the decision): the exact value
+        values.append(solve(mean, cov, None, try_compiled=False).value)
 
+    def recording_compiled(mean, cov, *args):
+        code = decide(mean, cov, *args)
+        if code not in (ipm.BY_CERTIFICATE, ipm.BY_LAW):  # an SDP was needed
+            exact(mean, cov)
+        return code
+
+    def recording(mean, cov, alpha=None, try_compiled=True):  # the Clarabel path (no numba, fallbacks)
+        exact(mean, cov)
+        return solve(mean, cov, alpha, try_compiled)
+
+    checker.ipm.decide_belief = recording_compiled
     solver.solve = recording
-    pl.run()
+    try:
+        pl.run()
+    finally:
+        checker.ipm.decide_belief = decide
     v = np.array(values) / pl.options.alpha
     q = np.percentile(v, [0, 50, 100])
     print(f"SDP values / alpha, seed 0 ({v.size} SDPs): min {q[0]:.2f}, median {q[1]:.2f}, "

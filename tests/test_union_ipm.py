@@ -94,7 +94,7 @@ def test_law_points_lie_in_their_obstacles():
         if sol.status not in ("Certified", "Refuted"):
             continue
         pts, mass = prep.last_law
-        for (_, _, Rk, bk), RV, p, w in zip(prep._kept, prep._RV, pts, mass, strict=True):
+        for (_, _, _, bk), RV, p, w in zip(prep._kept, prep._RV, pts, mass, strict=True):
             if w > 0.0:
                 assert np.all(RV @ p <= bk + 1e-12 * (1 + np.abs(bk)))
 
@@ -124,7 +124,8 @@ def test_trivial_steps():
 
 def _tree(res):
     t = res.tree
-    return t.n_nodes, hashlib.sha256(np.asarray(t.parent, np.int64).tobytes()).hexdigest(), float(np.sum(t.cost))
+    digest = hashlib.sha256(np.asarray(t.parent, np.int64).tobytes()).hexdigest()
+    return t.n_nodes, digest, float(np.sum(t.cost))
 
 
 @pytest.mark.parametrize("scenario", ["paper", "paper-uncertain"])

@@ -493,7 +493,7 @@ class RiskChecker:
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
             n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
             bbox=self._union_bbox, cull_r=self.cull_r, tail=self.cull_tail, **self._shared_frame(),
-            **kernels.union_scratch(len(verts), m.nz),
+            **kernels.union_scratch(len(verts), m.nz, self.between_steps),
         )
         self._union_relcov_buf = np.zeros((64, len(rel), 2, 2))
         self._union_relcov_n = 0
@@ -673,10 +673,11 @@ class RiskChecker:
                 t0 = time.perf_counter()
                 out = self._decide_out
                 pool = self.certificates
+                V, R, rb, RV, nrm2, starts = sdp_rows
                 code = ipm.decide_belief(
                     np.ascontiguousarray(mean), np.ascontiguousarray(cov), self.alpha, pool.M, pool.state,
                     pool.capacity > 0, laws is not None, law_pool.pts, law_pool.mass, law_pool.state,
-                    *sdp_rows, out)
+                    V, R, rb, RV, nrm2, starts, out)
                 if code == ipm.BY_CERTIFICATE:
                     self.certified += 1
                     return True, float(out[0]), M_CERTIFICATE
@@ -708,7 +709,8 @@ class RiskChecker:
         def clarabel(mean: np.ndarray, cov: np.ndarray, b: float, t0: float) -> tuple[bool, float, int]:
             # The SDP by Clarabel (counted by the caller); b: the certificate pool's bound.
             laws, sdp = self._laws, self._union_sdp
-            sol = sdp.solve(mean, cov, self.alpha if self.early else None, try_compiled=False)  # stops once proved
+            # (stops once proved)
+            sol = sdp.solve(mean, cov, self.alpha if self.early else None, try_compiled=False)
             self.sdp_seconds += time.perf_counter() - t0
             if laws is not None and sdp.last_law is not None:
                 laws.add(*sdp.last_law)

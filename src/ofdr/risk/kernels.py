@@ -9,7 +9,7 @@ batches. It is used when numba is installed (``pip install 'ofdr[fast]'``) and t
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -405,6 +405,8 @@ class UnionProblem(NamedTuple):
     ccache: np.ndarray = np.zeros((1, 1, 5))
     """``(T_max, n_obs, 5)``: the last edge's steps' certificates, written by its step screen and
     read by its between-step screen if ``ctag`` says it is the same edge (a few obstacles only)."""
+    bscr: np.ndarray = np.zeros(1)
+    """``(n_between,)`` scratch: the interpolated beliefs' certificate bounds of one segment."""
     ctag: np.ndarray = np.zeros((1, 1))
     """``(T_max, nz + 5)``: that edge's means, keys and first relative covariance per step, and
     its step count in ``ctag[0, nz + 4]`` (0: none)."""
@@ -414,12 +416,13 @@ class UnionProblem(NamedTuple):
 CERT_CACHE_STEPS = 64
 
 
-def union_scratch(n_obs: int, nz: int) -> dict[str, np.ndarray]:
-    """The scratch fields of a :class:`UnionProblem` with ``n_obs`` obstacles in ``nz`` states."""
+def union_scratch(n_obs: int, nz: int, n_between: int) -> dict[str, Any]:
+    """The scratch fields of a :class:`UnionProblem` with ``n_obs`` obstacles in ``nz`` states
+    and ``n_between`` interpolated beliefs per segment."""
     rows = CERT_CACHE_STEPS if n_obs <= 256 else 1
     return {"iscr": np.zeros((2, n_obs), np.int64), "fscr": np.zeros((10, n_obs)),
             "cscr": np.zeros((2, n_obs, 5)), "ccache": np.zeros((rows, n_obs, 5)),
-            "ctag": np.zeros((rows, nz + 5))}
+            "bscr": np.zeros(max(n_between, 1)), "ctag": np.zeros((rows, nz + 5))}
 
 
 @njit_leaf
@@ -594,7 +597,6 @@ def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
     rel, verts, frame, bb = problem.rel, problem.vertices, problem.frame, problem.bbox
     cull_r, tail_r, shared, i0 = problem.cull_r, problem.tail, problem.shared, problem.i0
     jitter, alpha = problem.jitter, problem.alpha
-    n_obs = verts.shape[0]
     for t in range(T1):
         if _outside_workspace(means[t, problem.pos0], means[t, problem.pos1], problem.ws_normals,
                               problem.ws_offsets, problem.ws_tol):
@@ -624,7 +626,7 @@ def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
 CERT_MARGIN = 1e-9
 
 
-@njit_leaf
+@njit_inline
 def _mo_certificate(px: float, py: float, c00: float, c10: float, c11: float, verts: np.ndarray, i: int,
                     jitter: float) -> tuple[float, float, float]:
     """The Marshall–Olkin certificate of obstacle ``i`` (polygon ``verts[i]``) at a belief whose
@@ -691,7 +693,7 @@ def _mo_certificate(px: float, py: float, c00: float, c10: float, c11: float, ve
     return d, (ux - l10 * uy * i11) * i00, uy * i11
 
 
-@njit_leaf
+@njit_inline
 def _step_certificates(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, rel: np.ndarray,
                        verts: np.ndarray, jitter: float, t: int, out: np.ndarray) -> None:
     """Step ``t``'s certificate of every obstacle into ``out (n_obs, 5)``: ``(d, v_x, v_y)`` of
@@ -710,41 +712,55 @@ def _step_certificates(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
             px, py, relcov[kt, i, 0, 0], relcov[kt, i, 1, 0], relcov[kt, i, 1, 1], verts, i, jitter)
 
 
-@njit_leaf
-def _between_bound(s: float, k0: int, k1: int, relcov: np.ndarray, c0: np.ndarray, c1: np.ndarray) -> float:
-    """An upper bound on the union's worst-case probability at the belief a fraction ``s`` of
-    the way from a step (key ``k0``, certificates ``c0``: :func:`_step_certificates`) to the next
-    (``k1``, ``c1``), means and covariances interpolated linearly: the sum over obstacles of the
-    smaller of the two steps' Marshall–Olkin certificates (:func:`_mo_certificate`), each
-    evaluated exactly at that belief (inf if neither step has one)."""
+@njit_inline
+def _between_bounds(K: int, k0: int, k1: int, relcov: np.ndarray, c0: np.ndarray, c1: np.ndarray,
+                    out: np.ndarray) -> None:
+    """Upper bounds on the union's worst-case probability at the ``K`` beliefs a fraction
+    ``s = (j + 1) / (K + 1)`` of the way from a step (key ``k0``, certificates ``c0``:
+    :func:`_step_certificates`) to the next (``k1``, ``c1``), means and covariances interpolated
+    linearly, into ``out[:K]``: the sum over obstacles of the smaller of the two steps'
+    Marshall–Olkin certificates (:func:`_mo_certificate`), each evaluated exactly at the belief
+    (inf if neither step has one)."""
     n_obs = c0.shape[0]
-    total = 0.0
+    for j in range(K):
+        out[j] = 0.0
     for i in range(n_obs):
-        best = math.inf
         dmx = c1[i, 3] - c0[i, 3]
         dmy = c1[i, 4] - c0[i, 4]
-        for e in range(2):
-            ce = c0 if e == 0 else c1
-            d = ce[i, 0]
-            if not d > 0.0:
-                continue
-            vx, vy = ce[i, 1], ce[i, 2]
-            # the belief's relative mean minus the certificate's own: (1 - s) m0 + s m1 - m_e
-            se = s if e == 0 else s - 1.0
-            v0 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
+        # per step e: 1/d, v . (m1 - m0), v^T C0 v, v^T C1 v and (d + 1/d)^2 of its certificate
+        ok0 = c0[i, 0] > 0.0
+        ok1 = c1[i, 0] > 0.0
+        a0 = b0 = p0 = q0 = h0 = a1 = b1 = p1 = q1 = h1 = 0.0
+        if ok0:
+            d, vx, vy = c0[i, 0], c0[i, 1], c0[i, 2]
+            a0 = 1.0 / d
+            b0 = vx * dmx + vy * dmy
+            p0 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
                   + vy * (relcov[k0, i, 1, 0] * vx + relcov[k0, i, 1, 1] * vy))
-            v1 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
+            q0 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
                   + vy * (relcov[k1, i, 1, 0] * vx + relcov[k1, i, 1, 1] * vy))
-            var = (1.0 - s) * v0 + s * v1
-            lin = se * (vx * dmx + vy * dmy) + 1.0 / d
-            den = d + 1.0 / d
-            val = (lin * lin + var) / (den * den)
-            if val < best:
-                best = val
-        total += best
-        if not total < math.inf:
-            return total
-    return total
+            h0 = (d + a0) * (d + a0)
+        if ok1:
+            d, vx, vy = c1[i, 0], c1[i, 1], c1[i, 2]
+            a1 = 1.0 / d
+            b1 = vx * dmx + vy * dmy
+            p1 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
+                  + vy * (relcov[k0, i, 1, 0] * vx + relcov[k0, i, 1, 1] * vy))
+            q1 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
+                  + vy * (relcov[k1, i, 1, 0] * vx + relcov[k1, i, 1, 1] * vy))
+            h1 = (d + a1) * (d + a1)
+        for j in range(K):
+            s = (j + 1.0) / (K + 1.0)
+            best = math.inf
+            if ok0:  # the belief's mean minus step 0's: s (m1 - m0)
+                lin = s * b0 + a0
+                best = (lin * lin + (1.0 - s) * p0 + s * q0) / h0
+            if ok1:  # minus step 1's: (s - 1) (m1 - m0)
+                lin = (s - 1.0) * b1 + a1
+                v = (lin * lin + (1.0 - s) * p1 + s * q1) / h1
+                if v < best:
+                    best = v
+            out[j] += best
 
 
 @njit_leaf
@@ -763,7 +779,7 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
     n_obs = verts.shape[0]
     K = problem.n_between
     refused = False
-    iscr, fscr, cscr = problem.iscr, problem.fscr, problem.cscr
+    iscr, fscr, cscr, bscr = problem.iscr, problem.fscr, problem.cscr, problem.bscr
     near, fr = iscr[0], iscr[1]
     rout, r, dist, ux, uy, lsc = fscr[0], fscr[1], fscr[2], fscr[3], fscr[4], fscr[5:10]
     # The steps' Marshall-Olkin certificates (without culling): a quadratic per obstacle that
@@ -779,13 +795,15 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
         k1 = keys[t + 1]
         if certs and not cached:
             _step_certificates(means, keys, relcov, rel, verts, jitter, t + 1, cscr[(t + 1) % 2])
+        if certs:
+            if cached:
+                _between_bounds(K, k0, k1, relcov, problem.ccache[t], problem.ccache[t + 1], bscr)
+            else:
+                _between_bounds(K, k0, k1, relcov, cscr[t % 2], cscr[(t + 1) % 2], bscr)
         for j in range(K):
             s = (j + 1.0) / (K + 1.0)
             if certs:
-                if cached:
-                    bound = _between_bound(s, k0, k1, relcov, problem.ccache[t], problem.ccache[t + 1])
-                else:
-                    bound = _between_bound(s, k0, k1, relcov, cscr[t % 2], cscr[(t + 1) % 2])
+                bound = bscr[j]
                 if bound <= alpha * (1.0 - CERT_MARGIN):
                     between_value[t, j] = bound
                     between_method[t, j] = M_SUMMED

@@ -180,11 +180,25 @@ def law_bound(pts: np.ndarray, mass: np.ndarray, size: int, newest: int, ybar: n
     p = np.zeros(m_max)
     A = np.zeros((k1, k1))
     v = np.zeros(k1)
+    skip_below = REWEIGHT_FROM * alpha
     for r in range(size):
         e = (newest - r) % cap
         m = _whiten_entry(pts, mass, e, Li, k, Et, p)
         if m == 0:
             continue
+        # The entry's bound is at most k1 sum p / tr(A) (the largest eigenvalue is at least the
+        # mean one): when that is neither above the best so far nor enough to be re-weighted,
+        # its eigenvalue is not needed (the result is the same).
+        tot = 0.0
+        tr = 0.0
+        for j in range(m):
+            tot += p[j]
+            for a in range(k1):
+                tr += p[j] * Et[a, j] * Et[a, j]
+        if tr > 0.0:
+            ub = tot * k1 / tr
+            if ub <= best and ub <= skip_below:
+                continue
         lb = _entry_bound(Et, p, m, k1, A, v)
         scores[r] = lb
         if lb > best:

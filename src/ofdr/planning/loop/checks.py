@@ -11,7 +11,7 @@ import numpy as np
 from ofdr.belief.edge_kernels import per_edge
 from ofdr.planning.loop.edges import _ensure
 from ofdr.planning.loop.state import C_CERT, C_CHECK, C_STOP, EdgeBatch, LoopProblem, LoopState, Scratch
-from ofdr.risk._jit import HAVE_NUMBA, njit, numba
+from ofdr.risk._jit import HAVE_NUMBA, njit, njit_leaf, numba
 from ofdr.risk.kernels import (
     M_CERTIFICATE,
     M_UNDECIDED,
@@ -61,7 +61,7 @@ else:  # pragma: no cover - the compiled loop is not used without numba
 def _pick(kern: Any, store: np.ndarray, own: np.ndarray, a: int) -> np.ndarray:
     """The covariances-by-key an edge's checks read: the edge's own rows ``own[a]`` for per-edge
     beliefs, else the store's ``store`` (numba picks by the type of the edge kernel ``kern``)."""
-    return own[a] if per_edge(kern) else store  # type: ignore[no-any-return]
+    return own[a] if per_edge(kern) else store
 
 
 if HAVE_NUMBA:
@@ -76,7 +76,7 @@ if HAVE_NUMBA:
         return lambda kern, store, own, a: store
 
 
-@njit
+@njit_leaf
 def _screen_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, up: UnionProblem, urisk: np.ndarray,
                  srisk: np.ndarray, smeth: np.ndarray, q: np.ndarray, W: np.ndarray, risk: np.ndarray,
                  n_obs: int) -> bool:
@@ -90,33 +90,45 @@ def _screen_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, up: Un
     return not refused
 
 
-@njit
+#: :func:`_resolve_edge`'s outcomes.
+INFEASIBLE, FEASIBLE, EXACT = 0, 1, 2
+
+
+@njit_leaf
 def _resolve_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, Pi: np.ndarray, up: UnionProblem,
                   srisk: np.ndarray, smeth: np.ndarray, bval: np.ndarray, bmeth: np.ndarray, q: np.ndarray,
-                  W: np.ndarray, z: np.ndarray, c: np.ndarray, cov: np.ndarray, covs: np.ndarray,
-                  cert_M: np.ndarray, cert_state: np.ndarray, counters: np.ndarray, nz: int,
-                  handle: int) -> bool:
-    """:func:`_union_resolve` on arrays (``counters``: the loop's, for certified beliefs and a
-    stop request)."""
+                  W: np.ndarray, z: np.ndarray, c: np.ndarray, cov: np.ndarray, cert_M: np.ndarray,
+                  cert_state: np.ndarray, counters: np.ndarray, nz: int) -> int:
+    """:func:`_union_resolve` on arrays, up to the exact decisions: ``FEASIBLE``, ``INFEASIBLE``
+    or ``EXACT`` (some belief needs them: :func:`_exact_edge`). ``counters``: the loop's (the
+    beliefs certified)."""
     open_ = False
     for t in range(means.shape[0]):
         if smeth[t] == M_UNDECIDED:
             open_ = True
     if up.n_between > 0:
         if union_screen_between(means, keys, relcov, up, bval, bmeth, q, W, z, c):
-            return False
+            return INFEASIBLE
         for t in range(bmeth.shape[0]):
             for j in range(bmeth.shape[1]):
                 if bmeth[t, j] == M_UNDECIDED:
                     open_ = True
     if not open_:
-        return True
+        return FEASIBLE
     # The pool of earlier SDPs' quadratics, in the order the exact decisions take the beliefs
     # (steps, then interpolated ones row by row), up to the first it cannot certify: from there on
     # Python decides (the pool again, then an SDP), so the sequence of SDPs is the Python loop's.
     if _certify_in_order(nz, up.alpha, cert_M, cert_state, counters, means, keys, Pi, srisk, smeth, bval,
                          bmeth, z, cov):
-        return True
+        return FEASIBLE
+    return EXACT
+
+
+@njit
+def _exact_edge(means: np.ndarray, keys: np.ndarray, Pi: np.ndarray, srisk: np.ndarray, smeth: np.ndarray,
+                bval: np.ndarray, bmeth: np.ndarray, covs: np.ndarray, counters: np.ndarray, nz: int,
+                handle: int) -> bool:
+    """The exact decisions of an edge's open beliefs (in Python, object mode); whether all hold."""
     for t in range(means.shape[0]):
         covs[t] = Pi[keys[t], :nz, :nz]
     failed = _exact_decisions(handle, means, covs, srisk, smeth, bval, bmeth)
@@ -140,15 +152,19 @@ def _union_resolve(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: in
     """An open edge's between-step screen, then the exact decisions its screens left open."""
     _ensure(P, B, a)
     relcov, Pi = _pick(P.edges, S.relcov, B.rel, a), _pick(P.edges, S.Pi, B.Pi, a)
-    return _resolve_edge(B.means[a], B.keys[a], relcov, Pi, P.union_problem, B.srisk[a], B.smeth[a], X.bval,
-                         X.bmeth, X.q, X.W, X.z, X.c, X.cov, X.covs, S.cert_M, S.cert_state, S.counters,
-                         P.nz, P.handle)
+    means, keys, srisk, smeth = B.means[a], B.keys[a], B.srisk[a], B.smeth[a]
+    code = _resolve_edge(means, keys, relcov, Pi, P.union_problem, srisk, smeth, X.bval, X.bmeth, X.q, X.W,
+                         X.z, X.c, X.cov, S.cert_M, S.cert_state, S.counters, P.nz)
+    if code != EXACT:
+        return code == FEASIBLE
+    return _exact_edge(means, keys, Pi, srisk, smeth, X.bval, X.bmeth, X.covs, S.counters, P.nz, P.handle)
 
 
-@njit
-def _certify_in_order(nz: int, alpha: float, cert_M: np.ndarray, cert_state: np.ndarray, counters: np.ndarray,
-                      means: np.ndarray, keys: np.ndarray, Pi: np.ndarray, srisk: np.ndarray, smeth: np.ndarray,
-                      bval: np.ndarray, bmeth: np.ndarray, z: np.ndarray, cov: np.ndarray) -> bool:
+@njit_leaf
+def _certify_in_order(nz: int, alpha: float, cert_M: np.ndarray, cert_state: np.ndarray,
+                      counters: np.ndarray, means: np.ndarray, keys: np.ndarray, Pi: np.ndarray,
+                      srisk: np.ndarray, smeth: np.ndarray, bval: np.ndarray, bmeth: np.ndarray,
+                      z: np.ndarray, cov: np.ndarray) -> bool:
     """Certify open beliefs with the pool until one fails; whether every open belief passed.
 
     ``Pi`` holds the covariances ``keys`` address; ``z (nz,)`` and ``cov (nz, nz)`` are scratch
@@ -206,5 +222,8 @@ def _feasible(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) ->
     means, keys, srisk, smeth = B.means[a], B.keys[a], B.srisk[a], B.smeth[a]
     if not _screen_edge(means, keys, relcov, up, X.urisk, srisk, smeth, X.q, X.W, B.risk[a], P.n_obs):
         return False
-    return _resolve_edge(means, keys, relcov, Pi, up, srisk, smeth, X.bval, X.bmeth, X.q, X.W, X.z, X.c, X.cov,
-                         X.covs, S.cert_M, S.cert_state, S.counters, P.nz, P.handle)
+    code = _resolve_edge(means, keys, relcov, Pi, up, srisk, smeth, X.bval, X.bmeth, X.q, X.W, X.z, X.c,
+                         X.cov, S.cert_M, S.cert_state, S.counters, P.nz)
+    if code != EXACT:
+        return code == FEASIBLE
+    return _exact_edge(means, keys, Pi, srisk, smeth, X.bval, X.bmeth, X.covs, S.counters, P.nz, P.handle)

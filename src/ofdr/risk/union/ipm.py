@@ -41,7 +41,7 @@ UNDECIDED, CERTIFIED, REFUTED = 0, 1, 2
 CANDIDATE_UPPER, CANDIDATE_LOWER, STEPPED = 5, 6, 7  # _ipm_run's returns to ipm_decide
 #: Iterations after a proof that polish its certificate or law for the pools (the one proof is
 #: kept that holds with the tightest value).
-POLISH = 3
+POLISH = 1
 #: Iterations before giving up (the caller then solves with Clarabel).
 MAX_ITERATIONS = 60
 #: Fraction of the step to the boundary of the cones taken.
@@ -72,23 +72,43 @@ def _chol(A: np.ndarray, n: int, L: np.ndarray) -> bool:
 
 
 @njit_leaf
+def _cholr(A: np.ndarray, n: int, L: np.ndarray) -> bool:
+    """:func:`_chol` with the reciprocal of the diagonal on the diagonal (``L[i, i] = 1 / l_ii``:
+    the solves below multiply instead of dividing)."""
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[i, j]
+            for q in range(j):
+                s -= L[i, q] * L[j, q]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i, i] = 1.0 / math.sqrt(s)
+            else:
+                L[i, j] = s * L[j, j]
+        for j in range(i + 1, n):
+            L[i, j] = 0.0
+    return True
+
+
+@njit_leaf
 def _chol_solve(L: np.ndarray, n: int, b: np.ndarray) -> None:
-    """Solve ``L Lᵀ x = b`` in place (``b (n,)``)."""
+    """Solve ``L Lᵀ x = b`` in place (``b (n,)``) with ``L`` from :func:`_cholr`."""
     for i in range(n):
         s = b[i]
         for q in range(i):
             s -= L[i, q] * b[q]
-        b[i] = s / L[i, i]
+        b[i] = s * L[i, i]
     for i in range(n - 1, -1, -1):
         s = b[i]
         for q in range(i + 1, n):
             s -= L[q, i] * b[q]
-        b[i] = s / L[i, i]
+        b[i] = s * L[i, i]
 
 
 @njit_leaf
 def _inv_from_chol(L: np.ndarray, m: int, out: np.ndarray) -> None:
-    """``(L Lᵀ)^-1`` into ``out (m, m)``."""
+    """``(L Lᵀ)^-1`` into ``out (m, m)`` (``L`` from :func:`_cholr`)."""
     for c in range(m):
         for i in range(m):
             out[i, c] = 1.0 if i == c else 0.0
@@ -167,21 +187,22 @@ def _eig_min(A: np.ndarray, m: int, B: np.ndarray) -> float:
 
 @njit_leaf
 def _max_step(L: np.ndarray, dX: np.ndarray, m: int, T1: np.ndarray, T2: np.ndarray) -> float:
-    """Largest ``a`` (capped at 1e30) with ``X + a dX >= 0`` for ``X = L Lᵀ > 0``, from below:
-    ``-1 / lambda`` with ``lambda <= lambda_min(L^-1 dX L^-T)`` (:func:`_eig_lower`)."""
+    """Largest ``a`` (capped at 1e30) with ``X + a dX >= 0`` for ``X = L Lᵀ > 0`` (``L`` from
+    :func:`_cholr`), from below: ``-1 / lambda`` with ``lambda <= lambda_min(L^-1 dX L^-T)``
+    (:func:`_eig_lower`)."""
     # T1 = L^-1 dX, then T2 = T1 L^-T (columns by forward substitution)
     for c in range(m):
         for i in range(m):
             s = dX[i, c]
             for q in range(i):
                 s -= L[i, q] * T1[q, c]
-            T1[i, c] = s / L[i, i]
+            T1[i, c] = s * L[i, i]
     for r in range(m):
         for i in range(m):
             s = T1[r, i]
             for q in range(i):
                 s -= L[i, q] * T2[r, q]
-            T2[r, i] = s / L[i, i]
+            T2[r, i] = s * L[i, i]
     for i in range(m):
         for j in range(i):
             v = 0.5 * (T2[i, j] + T2[j, i])
@@ -194,16 +215,56 @@ def _max_step(L: np.ndarray, dX: np.ndarray, m: int, T1: np.ndarray, T2: np.ndar
 
 
 @njit_leaf
-def _eig_lower(A: np.ndarray, m: int, B: np.ndarray) -> float:
-    """A lower bound on the smallest eigenvalue of the symmetric ``A[:m, :m]`` (a step length
-    needs no more): 3 x 3 by Newton's method on the characteristic polynomial from Gershgorin's
-    bound (monotone from below: the polynomial is convex and decreasing left of its smallest
-    root), else :func:`_eig_min`."""
-    if m != 3:
-        return _eig_min(A, m, B)
-    a00, a01, a02, a11, a12, a22 = A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]
+def _max_step3(L: np.ndarray, dX: np.ndarray) -> float:
+    """:func:`_max_step` for 3 x 3 blocks, in scalars (``L`` from :func:`_cholr`)."""
+    r0, l10, r1, l20, l21, r2 = L[0, 0], L[1, 0], L[1, 1], L[2, 0], L[2, 1], L[2, 2]
+    d00, d01, d02, d11, d12, d22 = dX[0, 0], dX[0, 1], dX[0, 2], dX[1, 1], dX[1, 2], dX[2, 2]
+    # T1 = L^-1 dX, column by column
+    a00 = d00 * r0
+    a10 = (d01 - l10 * a00) * r1
+    a20 = (d02 - l20 * a00 - l21 * a10) * r2
+    a01 = d01 * r0
+    a11 = (d11 - l10 * a01) * r1
+    a21 = (d12 - l20 * a01 - l21 * a11) * r2
+    a02 = d02 * r0
+    a12 = (d12 - l10 * a02) * r1
+    a22 = (d22 - l20 * a02 - l21 * a12) * r2
+    # T2 = T1 L^-T, row by row
+    b00 = a00 * r0
+    b01 = (a01 - l10 * b00) * r1
+    b02 = (a02 - l20 * b00 - l21 * b01) * r2
+    b10 = a10 * r0
+    b11 = (a11 - l10 * b10) * r1
+    b12 = (a12 - l20 * b10 - l21 * b11) * r2
+    b20 = a20 * r0
+    b21 = (a21 - l10 * b20) * r1
+    b22 = (a22 - l20 * b20 - l21 * b21) * r2
+    lam = _eig_lower3(b00, 0.5 * (b01 + b10), 0.5 * (b02 + b20), b11, 0.5 * (b12 + b21), b22)
+    if lam >= 0.0:
+        return 1e30
+    return -1.0 / lam
+
+
+@njit_leaf
+def _inv3(L: np.ndarray, out: np.ndarray) -> None:
+    """``(L Lᵀ)^-1`` for 3 x 3 ``L`` from :func:`_cholr`, in scalars."""
+    r0, l10, r1, l20, l21, r2 = L[0, 0], L[1, 0], L[1, 1], L[2, 0], L[2, 1], L[2, 2]
+    i10 = -l10 * r0 * r1
+    i21 = -l21 * r1 * r2
+    i20 = (l10 * l21 * r1 - l20) * r0 * r2
+    # out = L^-T L^-1 with L^-1 = [[r0, 0, 0], [i10, r1, 0], [i20, i21, r2]]
+    out[0, 0] = r0 * r0 + i10 * i10 + i20 * i20
+    out[0, 1] = out[1, 0] = i10 * r1 + i20 * i21
+    out[0, 2] = out[2, 0] = i20 * r2
+    out[1, 1] = r1 * r1 + i21 * i21
+    out[1, 2] = out[2, 1] = i21 * r2
+    out[2, 2] = r2 * r2
+
+
+@njit_leaf
+def _eig_lower3(a00: float, a01: float, a02: float, a11: float, a12: float, a22: float) -> float:
+    """:func:`_eig_lower` of a 3 x 3 matrix given by its upper triangle."""
     lam = min(a00 - abs(a01) - abs(a02), a11 - abs(a01) - abs(a12), a22 - abs(a02) - abs(a12))
-    # p(x) = det(A - x I) = -x^3 + c2 x^2 - c1 x + c0
     c2 = a00 + a11 + a22
     c1 = a00 * a11 + a00 * a22 + a11 * a22 - a01 * a01 - a02 * a02 - a12 * a12
     c0 = (a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02))
@@ -216,7 +277,19 @@ def _eig_lower(A: np.ndarray, m: int, B: np.ndarray) -> float:
         lam -= step
         if -step <= 1e-9 * (abs(lam) + 1e-300):
             break
-    return lam  # type: ignore[no-any-return, unused-ignore]
+    return lam
+
+
+@njit_leaf
+def _eig_lower(A: np.ndarray, m: int, B: np.ndarray) -> float:
+    """A lower bound on the smallest eigenvalue of the symmetric ``A[:m, :m]`` (a step length
+    needs no more): 3 x 3 by Newton's method on the characteristic polynomial from Gershgorin's
+    bound (monotone from below: the polynomial is convex and decreasing left of its smallest
+    root), else :func:`_eig_min`."""
+    if m != 3:
+        return _eig_min(A, m, B)
+    # p(x) = det(A - x I) = -x^3 + c2 x^2 - c1 x + c0
+    return _eig_lower3(A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2])
 
 
 @njit
@@ -330,23 +403,37 @@ def _newton(k: int, n: int, N: int, P: np.ndarray, Q: np.ndarray, starts: np.nda
     for i in range(n):
         j0, j1 = starts[i], starts[i + 1]
         F = j1 - j0
+        Zi, Wi = Z[i + 1], W[i + 1]
         for jj in range(F):
-            _prod3(Z[i + 1], Bf[j0 + jj], W[i + 1], m, Tm, U[jj])
+            # U = Z B W with B = [[0, g/2], [gᵀ/2, -h]]: B W first (its nonzeros only)
+            Bj = Bf[j0 + jj]
+            for c in range(m):
+                acc = Bj[k, k] * Wi[k, c]
+                for a in range(k):
+                    Tm[a, c] = Bj[a, k] * Wi[k, c]
+                    acc += Bj[a, k] * Wi[a, c]
+                Tm[k, c] = acc
+            Uj = U[jj]
+            for a in range(m):
+                for c in range(m):
+                    acc = 0.0
+                    for q in range(m):
+                        acc += Zi[a, q] * Tm[q, c]
+                    Uj[a, c] = acc
             for a in range(N):
-                Hmt[i, a, jj] = _sym_pair(U[jj], P[a], Q[a])
+                Hmt[i, a, jj] = _sym_pair(Uj, P[a], Q[a])
         for jj in range(F):
+            Bj = Bf[j0 + jj]
             for ll in range(jj, F):
-                s = 0.0
-                Bj = Bf[j0 + jj]
                 Ul = U[ll]
-                for a in range(m):
-                    for b in range(m):
-                        s += Bj[a, b] * Ul[a, b]
+                s = Bj[k, k] * Ul[k, k]
+                for a in range(k):
+                    s += Bj[a, k] * (Ul[a, k] + Ul[k, a])
                 if jj == ll:
                     s += z[j0 + jj] / tau[j0 + jj]
                 Htt[i, jj, ll] = s
                 Htt[i, ll, jj] = s
-        if not _chol(Htt[i], F, Lt[i]):
+        if not _cholr(Htt[i], F, Lt[i]):
             return False
         for a in range(N):
             col = Y[i, a]
@@ -366,7 +453,7 @@ def _newton(k: int, n: int, N: int, P: np.ndarray, Q: np.ndarray, starts: np.nda
             v = 0.5 * (Hs[a, b] + Hs[b, a])
             Hs[a, b] = v
             Hs[b, a] = v
-    return _chol(Hs, N, Ls)
+    return _cholr(Hs, N, Ls)
 
 
 @njit_leaf
@@ -416,10 +503,12 @@ def _directions(k: int, n: int, N: int, P: np.ndarray, Q: np.ndarray, starts: np
         for a in range(m):
             for b in range(m):
                 dS[i + 1, a, b] = dS[0, a, b]
-        for j in range(starts[i], starts[i + 1]):
-            for a in range(m):
-                for b in range(m):
-                    dS[i + 1, a, b] += dt[j] * Bf[j, a, b]
+        for j in range(starts[i], starts[i + 1]):  # the nonzeros of B_j
+            for a in range(k):
+                v = dt[j] * Bf[j, a, k]
+                dS[i + 1, a, k] += v
+                dS[i + 1, k, a] += v
+            dS[i + 1, k, k] += dt[j] * Bf[j, k, k]
 
 
 @njit_leaf
@@ -465,10 +554,9 @@ def _rhs(k: int, n: int, N: int, P: np.ndarray, Q: np.ndarray, starts: np.ndarra
         rm[a] = s
     for i in range(n):
         for j in range(starts[i], starts[i + 1]):
-            s = 0.0
-            for a in range(m):
-                for b in range(m):
-                    s += Bf[j, a, b] * C[i + 1, a, b]
+            s = Bf[j, k, k] * C[i + 1, k, k]  # <B_j, C>: its nonzeros
+            for a in range(k):
+                s += Bf[j, a, k] * (C[i + 1, a, k] + C[i + 1, k, a])
             s += target / tau[j]
             if corr:
                 s -= dza[j] * dta[j] / tau[j]
@@ -564,10 +652,10 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
              Hs: np.ndarray, Ls: np.ndarray,
              Hmt: np.ndarray, Htt: np.ndarray, Lt: np.ndarray, Y: np.ndarray, U: np.ndarray, rm: np.ndarray,
              rt: np.ndarray, dm: np.ndarray, dt: np.ndarray, dma: np.ndarray, dta: np.ndarray, dz: np.ndarray,
-             dza: np.ndarray, tmp: np.ndarray, Mn: np.ndarray, taun: np.ndarray, Sn: np.ndarray, G: np.ndarray,
-             h: np.ndarray, starts: np.ndarray, alpha: float, ybar: np.ndarray, cy: np.ndarray, L: np.ndarray,
-             RV: np.ndarray, bb: np.ndarray, nrm2: np.ndarray, Mout: np.ndarray, pts: np.ndarray,
-             mass: np.ndarray, info: np.ndarray, check: bool, stop_at: int) -> int:
+             dza: np.ndarray, tmp: np.ndarray, Mn: np.ndarray, taun: np.ndarray, Sn: np.ndarray,
+             G: np.ndarray, h: np.ndarray, starts: np.ndarray, alpha: float, ybar: np.ndarray, cy: np.ndarray,
+             L: np.ndarray, RV: np.ndarray, bb: np.ndarray, nrm2: np.ndarray, Mout: np.ndarray,
+             pts: np.ndarray, mass: np.ndarray, info: np.ndarray, check: bool, stop_at: int) -> int:
     """:func:`ipm_decide`'s iterations over its scratch, from the iterate ``(M, tau, Z, z)``
     (and ``S``) and the iteration count ``info[1]``: no allocation and no reference counting
     (the views of the blocks cost nothing here). Returns ``CANDIDATE_UPPER`` when the primal
@@ -581,9 +669,12 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
         # S^-1 of every block; mu
         gap = 0.0
         for blk in range(nb):
-            if not _chol(S[blk], m, LS[blk]) or not _chol(Z[blk], m, LZ[blk]):
+            if not _cholr(S[blk], m, LS[blk]) or not _cholr(Z[blk], m, LZ[blk]):
                 return UNDECIDED
-            _inv_from_chol(LS[blk], m, W[blk])
+            if m == 3:
+                _inv3(LS[blk], W[blk])
+            else:
+                _inv_from_chol(LS[blk], m, W[blk])
             for a in range(m):
                 for b in range(m):
                     gap += S[blk, a, b] * Z[blk, a, b]
@@ -606,10 +697,9 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
                 res = max(res, abs(s))
         for i in range(n):
             for j in range(starts[i], starts[i + 1]):
-                s = z[j]
-                for a in range(m):
-                    for b in range(m):
-                        s += Bf[j, a, b] * Z[i + 1, a, b]
+                s = z[j] + Bf[j, k, k] * Z[i + 1, k, k]
+                for a in range(k):
+                    s += Bf[j, a, k] * (Z[i + 1, a, k] + Z[i + 1, k, a])
                 res = max(res, abs(s))
         info[0] = primal
         info[2] = abs(primal - dual) / max(1.0, abs(primal))
@@ -635,8 +725,12 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
             dza[j] = -z[j] - z[j] * dta[j] / tau[j]
         ap, ad = 1.0, 1.0
         for blk in range(nb):
-            ap = min(ap, _max_step(LS[blk], dSa[blk], m, T1, T2))
-            ad = min(ad, _max_step(LZ[blk], dZa[blk], m, T1, T2))
+            if m == 3:
+                ap = min(ap, _max_step3(LS[blk], dSa[blk]))
+                ad = min(ad, _max_step3(LZ[blk], dZa[blk]))
+            else:
+                ap = min(ap, _max_step(LS[blk], dSa[blk], m, T1, T2))
+                ad = min(ad, _max_step(LZ[blk], dZa[blk], m, T1, T2))
         for j in range(T):
             if dta[j] < 0.0:
                 ap = min(ap, -tau[j] / dta[j])
@@ -662,8 +756,12 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
             dz[j] = target / tau[j] - z[j] - z[j] * dt[j] / tau[j] - dza[j] * dta[j] / tau[j]
         ap, ad = 1e30, 1e30
         for blk in range(nb):
-            ap = min(ap, _max_step(LS[blk], dS[blk], m, T1, T2))
-            ad = min(ad, _max_step(LZ[blk], dZ[blk], m, T1, T2))
+            if m == 3:
+                ap = min(ap, _max_step3(LS[blk], dS[blk]))
+                ad = min(ad, _max_step3(LZ[blk], dZ[blk]))
+            else:
+                ap = min(ap, _max_step(LS[blk], dS[blk], m, T1, T2))
+                ad = min(ad, _max_step(LZ[blk], dZ[blk], m, T1, T2))
         for j in range(T):
             if dt[j] < 0.0:
                 ap = min(ap, -tau[j] / dt[j])
@@ -687,7 +785,7 @@ def _ipm_run(k: int, m: int, n: int, T: int, nb: int, N: int, P: np.ndarray, Q: 
                     good = False
             if good:
                 for blk in range(nb):
-                    if not _chol(Sn[blk], m, Lb):
+                    if not _cholr(Sn[blk], m, Lb):
                         good = False
                         break
             if good:
@@ -818,9 +916,10 @@ def ipm_decide(G: np.ndarray, h: np.ndarray, starts: np.ndarray, alpha: float, y
     info[3] = math.inf
     check = True
     while True:
-        code = _ipm_run(k, m, n, T, nb, N, P, Q, nu, Bf, M, tau, z, Z, S, W, dS, dZ, dSa, dZa, Cb, Lb, LS, LZ, T1, T2, Hmm, Hs, Ls,
-                    Hmt, Htt, Lt, Y, U, rm, rt, dm, dt, dma, dta, dz, dza, tmp, Mn, taun, Sn, G, h, starts, alpha,
-                    ybar, cy, L, RV, bb, nrm2, Mout, pts, mass, info, check, MAX_ITERATIONS)
+        code = _ipm_run(k, m, n, T, nb, N, P, Q, nu, Bf, M, tau, z, Z, S, W, dS, dZ, dSa, dZa, Cb, Lb, LS, LZ,
+                        T1, T2, Hmm, Hs, Ls, Hmt, Htt, Lt, Y, U, rm, rt, dm, dt, dma, dta, dz, dza, tmp, Mn,
+                        taun, Sn, G, h, starts, alpha, ybar, cy, L, RV, bb, nrm2, Mout, pts, mass, info,
+                        check, MAX_ITERATIONS)
         if code == CANDIDATE_UPPER:
             # the primal iterate is interior: its shift by the eigenvalue deficit is a certificate
             upper = info[0] + m * _certificate(S, nb, m, M, T1, Mout)
@@ -830,9 +929,10 @@ def ipm_decide(G: np.ndarray, h: np.ndarray, starts: np.ndarray, alpha: float, y
                 # polish: a few more iterations give a tighter certificate (for the pool)
                 it = int(info[1])
                 for extra in range(POLISH):
-                    if _ipm_run(k, m, n, T, nb, N, P, Q, nu, Bf, M, tau, z, Z, S, W, dS, dZ, dSa, dZa, Cb, Lb, LS, LZ, T1, T2, Hmm, Hs, Ls,
-                    Hmt, Htt, Lt, Y, U, rm, rt, dm, dt, dma, dta, dz, dza, tmp, Mn, taun, Sn, G, h, starts, alpha,
-                    ybar, cy, L, RV, bb, nrm2, Mout, pts, mass, info, False, it + 1 + extra) != STEPPED:
+                    if _ipm_run(k, m, n, T, nb, N, P, Q, nu, Bf, M, tau, z, Z, S, W, dS, dZ, dSa, dZa, Cb, Lb,
+                                LS, LZ, T1, T2, Hmm, Hs, Ls, Hmt, Htt, Lt, Y, U, rm, rt, dm, dt, dma, dta, dz,
+                                dza, tmp, Mn, taun, Sn, G, h, starts, alpha, ybar, cy, L, RV, bb, nrm2, Mout,
+                                pts, mass, info, False, it + 1 + extra) != STEPPED:
                         break
                     v = info[0] + m * _certificate(S, nb, m, M, T1, Mn)
                     if not v <= best:

@@ -138,7 +138,7 @@ def _obstacle_bounds(q: np.ndarray, W: np.ndarray
 def _anchor_bound(q: np.ndarray, W: np.ndarray, frame: np.ndarray, r: np.ndarray, dist: np.ndarray,
                   ux: np.ndarray, uy: np.ndarray) -> tuple[float, bool]:
     """Nearest-quadratic part of the screen: every obstacle as anchor; ``(cheap, exact)``."""
-    return anchor_bound_n(q, W, frame, q.shape[0], r, dist, ux, uy)  # type: ignore[no-any-return]
+    return anchor_bound_n(q, W, frame, q.shape[0], r, dist, ux, uy)
 
 
 obstacle_bounds_kernel = njit(_obstacle_bounds)

@@ -403,8 +403,9 @@ class PreparedUnionSDP:
         pts = np.zeros((n_obs, k))
         mass = np.zeros(n_obs)
         info = np.zeros(4)
-        code = ipm.ipm_step(np.ascontiguousarray(mean), np.ascontiguousarray(cov), self._V_c, self._inside_rows, self._inside_b, self._RV_all, self._RV_nrm2,
-                            self._starts, float(alpha), M, pts, mass, info)
+        V, R, b, RV, nrm2, starts = self.rows()
+        code = ipm.ipm_step(np.ascontiguousarray(mean), np.ascontiguousarray(cov), V, R, b, RV, nrm2, starts,
+                            float(alpha), M, pts, mass, info)
         if code == ipm.INSIDE:
             return self._trivial(1.0, "inside")
         if code == ipm.DETERMINISTIC:
@@ -412,8 +413,9 @@ class PreparedUnionSDP:
         if code != ipm.CERTIFIED and code != ipm.REFUTED:
             return None
         self.last_law = pts, mass
+        status = "Certified" if code == ipm.CERTIFIED else "Refuted"
         return UnionSolution(value=float(info[0]), M=M, tau=tuple(np.zeros(c) for c in self.row_counts),
-                             status="Certified" if code == ipm.CERTIFIED else "Refuted", dim=k, solve_time=0.0)
+                             status=status, dim=k, solve_time=0.0)
 
     def _to_original(self, Mz: np.ndarray, ybar: np.ndarray, L: np.ndarray) -> np.ndarray:
         """The quadratic ``[z;1]^T Mz [z;1]`` with ``z = L^{-1}(V^T xi - ybar)`` as a matrix in ``xi``."""
