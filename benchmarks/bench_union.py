@@ -42,12 +42,13 @@ def main() -> None:
         tp.append(p.planning_s)
         st = u.stats
         per = 1e3 * st["sdp_seconds"] / max(st["sdp_solves"], 1)
-        print(f"{seed:4d} {u.planning_s:8.2f} {p.planning_s:9.2f} {u.planning_s / p.planning_s:6.2f} "
+        print(f"{seed:4d} {u.planning_s:8.3f} {p.planning_s:9.3f} {u.planning_s / p.planning_s:6.2f} "
               f"{st['sdp_solves']:5d} {st['sdp_seconds']:6.2f} {per:7.2f} {st['certified']:9d} "
               f"{st.get('refuted', 0):7d} "
               f"{'yes' if u.goal_reached else 'no':>5s} {u.path.cost if u.path else float('nan'):7.3f}")
-    print(f"median: union {statistics.median(tu):.2f} s, per-obstacle {statistics.median(tp):.2f} s, "
-          f"ratio of medians {statistics.median(tu) / statistics.median(tp):.2f}")
+    mu, mp = statistics.median(tu), statistics.median(tp)
+    print(f"median: union {mu:.3f} s ({args.iterations / mu:,.0f} it/s), per-obstacle {mp:.3f} s "
+          f"({args.iterations / mp:,.0f} it/s), ratio of medians {mu / mp:.2f}")
     sdp_values(sc, args.iterations)
 
 

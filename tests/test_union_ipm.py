@@ -106,7 +106,7 @@ def test_no_proof_falls_back_to_clarabel(monkeypatch):
     prep = un.PreparedUnionSDP(obstacles, 2)
     U = un.union_sdp(mean, cov, obstacles).value
     assert prep.solve(mean, cov, 0.5 * U).status == "Refuted"
-    monkeypatch.setattr(ipm, "ipm_step", lambda *args: ipm.UNDECIDED)
+    monkeypatch.setattr(un.sdp, "ipm_step", lambda *args: ipm.UNDECIDED)
     sol = prep.solve(mean, cov, 0.5 * U)
     assert sol.status in ("Refuted", "Solved", "AlmostSolved") and sol.value > 0.5 * U  # Clarabel's
     prep.compiled = False

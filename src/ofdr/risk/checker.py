@@ -505,6 +505,13 @@ class RiskChecker:
         self._laws = None if sdp_._fallback else LawPool(sdp_.k, len(sdp_._kept))
         self._no_laws = LawPool(max(getattr(sdp_, "k", 1), 1), 1, capacity=0)  # (no laws: a placeholder)
         self._decide_out = np.zeros(2)
+        if kernels.HAVE_NUMBA and sdp_.compiled and not sdp_._fallback:
+            # Load (or compile) the compiled exact decision now, so that planning time does not
+            # include it: one decision of a dummy belief, against pools of its own.
+            nz = m.nz
+            ipm.decide_belief(np.zeros(nz), np.eye(nz), self.alpha, np.zeros((1, nz + 1, nz + 1)),
+                              np.zeros(2, np.int64), False, False, self._no_laws.pts, self._no_laws.mass,
+                              np.zeros(2, np.int64), *sdp_.rows(), np.zeros(2))
 
     def _shared_frame(self) -> dict[str, Any]:
         """``UnionProblem.shared``: frame-0 obstacles that all see the robot's own position (the

@@ -24,7 +24,16 @@ Clarabel's iterates:
 If neither proof is found (``|U - alpha|`` within the solver's accuracy, or a numerical
 failure) it returns ``UNDECIDED`` and the caller solves with Clarabel as before. So every
 decision it returns is the exact one, and the planner's trees do not depend on which solver
-decided.
+decided (tested: ``tests/test_union_ipm.py``). After a certificate, :data:`POLISH` more
+iterations tighten it (for the pool of certificates: measured, one is worth its cost).
+
+:func:`ipm_step` does what :meth:`PreparedUnionSDP.solve` does before its solve (the inside
+test, the reduction to the obstacles' span, the whitening) and returns the certificate in the
+original coordinates; :func:`decide_belief` is a belief's whole exact decision as
+:meth:`~ofdr.risk.checker.RiskChecker.exact_decisions` takes it — the pool of certificates, the
+pool of laws, then :func:`ipm_step`, whose certificate and law join the pools. The solver runs
+in numba "leaf" functions (no numba runtime: no reference counting of the many arrays its
+iterations pass around); about 10 iterations of 10 µs for a 3 x 3 problem with 5 obstacles.
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ import numpy as np
 
 from ofdr.risk._jit import HAVE_NUMBA
 from ofdr.risk.lower import law_bound
+from ofdr.risk.union.ipm import CERTIFIED, DETERMINISTIC, INSIDE, REFUTED, ipm_step
 from ofdr.risk.union.reduction import _JITTER, _RANK_TOL, ObstacleLike, _as_problem, _reduce, _Reduced
 from ofdr.risk.union.solution import UnionSolution, solver_status_name
 
@@ -249,6 +250,8 @@ class PreparedUnionSDP:
         self._fallback = self._whole or not self._kept
         #: The last solve's worst-case law ``(points (m, k), masses (m,))`` (:meth:`_law`), or None.
         self.last_law: tuple[np.ndarray, np.ndarray] | None = None
+        #: Decide with the compiled solver first (:mod:`ofdr.risk.union.ipm`; numba only).
+        self.compiled = HAVE_NUMBA
         if self._fallback:  # degenerate obstacle sets: the general path handles them
             return
         allrows = np.vstack([Rk / np.linalg.norm(Rk, axis=1, keepdims=True) for _, _, Rk, _ in self._kept])
@@ -260,8 +263,6 @@ class PreparedUnionSDP:
         self._A: Any = None
         self._solver: Any = None  # the last step's solver
         self._inside_rows: np.ndarray | None = None
-        #: Decide with the compiled solver first (:mod:`ofdr.risk.union.ipm`; numba only).
-        self.compiled = HAVE_NUMBA
 
     def _solver_parts(self) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...], tuple[np.ndarray, ...],
                                      np.ndarray, np.ndarray, int]:
@@ -396,24 +397,22 @@ class PreparedUnionSDP:
         """The decision ``U <= alpha`` proved by the compiled solver (:func:`ofdr.risk.union.ipm.ipm_step`:
         the same reduction, whitening and proofs as this class's Clarabel path), or None when it
         found no proof (the caller then solves with Clarabel)."""
-        from ofdr.risk.union import ipm
-
         n, k, n_obs = self.n, self.k, len(self._nf)
         M = np.empty((n + 1, n + 1))
         pts = np.zeros((n_obs, k))
         mass = np.zeros(n_obs)
         info = np.zeros(4)
         V, R, b, RV, nrm2, starts = self.rows()
-        code = ipm.ipm_step(np.ascontiguousarray(mean), np.ascontiguousarray(cov), V, R, b, RV, nrm2, starts,
+        code = ipm_step(np.ascontiguousarray(mean), np.ascontiguousarray(cov), V, R, b, RV, nrm2, starts,
                             float(alpha), M, pts, mass, info)
-        if code == ipm.INSIDE:
+        if code == INSIDE:
             return self._trivial(1.0, "inside")
-        if code == ipm.DETERMINISTIC:
+        if code == DETERMINISTIC:
             return self._trivial(0.0, "deterministic")
-        if code != ipm.CERTIFIED and code != ipm.REFUTED:
+        if code != CERTIFIED and code != REFUTED:
             return None
         self.last_law = pts, mass
-        status = "Certified" if code == ipm.CERTIFIED else "Refuted"
+        status = "Certified" if code == CERTIFIED else "Refuted"
         return UnionSolution(value=float(info[0]), M=M, tau=tuple(np.zeros(c) for c in self.row_counts),
                              status=status, dim=k, solve_time=0.0)
 
