@@ -417,8 +417,9 @@ def test_a_failed_solve_is_named_and_refused(monkeypatch):
     prep = un.PreparedUnionSDP(obstacles, 2)
     assert prep.solve(mean, cov).status == "MaxIterations"
     # The early stop (alpha given) that cannot run to a decision ends the same way (Clarabel's:
-    # the compiled solver, tried first, proves this decision; tests/test_union_ipm.py).
-    assert prep.solve(mean, cov, alpha=0.5).status == "Certified"
+    # with numba the compiled solver, tried first, proves this decision; tests/test_union_ipm.py).
+    if prep.compiled:
+        assert prep.solve(mean, cov, alpha=0.5).status == "Certified"
     prep.compiled = False
     assert prep.solve(mean, cov, alpha=0.5).status == "MaxIterations"
     # decide_union refuses a step whose SDP failed, with the cheap bound as its value, even where
