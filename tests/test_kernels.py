@@ -112,7 +112,7 @@ def test_length_kernel_equals_numpy():
 def test_union_kernel_equals_its_python_twin(monkeypatch, scenario, walls):
     """The compiled union screen of whole edges (steps and between steps) against the same code
     run as plain Python (every inner function too)."""
-    from ofdr.risk import union
+    from ofdr.risk.union import screen
 
     sc = ofdr.scenarios.get(scenario).replace(root="stationary")
     pl = Planner(sc, PlannerOptions(walls=walls))
@@ -129,8 +129,8 @@ def test_union_kernel_equals_its_python_twin(monkeypatch, scenario, walls):
     monkeypatch.setattr(kernels, "_screen_belief", kernels._screen_belief.py_func)
     monkeypatch.setattr(kernels, "union_screen_steps", kernels.union_screen_steps.py_func)
     monkeypatch.setattr(kernels, "union_screen_between", kernels.union_screen_between.py_func)
-    monkeypatch.setattr(kernels, "obstacle_bounds_kernel", union._obstacle_bounds)
-    monkeypatch.setattr(kernels, "anchor_bound_kernel", union._anchor_bound)
+    monkeypatch.setattr(kernels, "obstacle_bounds_n", screen._obstacle_bounds_n)
+    monkeypatch.setattr(kernels, "anchor_bound_n", screen._anchor_bound_n)
     slow = kernels.union_check_kernel.py_func(*args)
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)

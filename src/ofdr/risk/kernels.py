@@ -9,13 +9,13 @@ batches. It is used when numba is installed (``pip install 'ofdr[fast]'``) and t
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from ofdr.risk._jit import HAVE_NUMBA, njit
+from ofdr.risk._jit import HAVE_NUMBA, njit, njit_inline, njit_leaf
 from ofdr.risk.bounds import allocated_scalar, step_ok_scalar
-from ofdr.risk.union import anchor_bound_kernel, obstacle_bounds_kernel
+from ofdr.risk.union.screen import anchor_bound_n, obstacle_bounds_n
 
 __all__ = ["HAVE_NUMBA", "CheckProblem", "check_kernel", "path_length_kernel"]
 
@@ -394,35 +394,100 @@ class UnionProblem(NamedTuple):
     """Every frame-0 obstacle has the same ``rel`` (the robot's position) and so the same relative
     covariance: the screen computes them once, from obstacle ``i0`` (a map's many pieces)."""
     i0: int = 0
+    iscr: np.ndarray = np.zeros((2, 1), np.int64)
+    """``(2, n_obs)`` int64 scratch of the screens (their near obstacles and frames: an edge's
+    screen allocates nothing; the kernels run one at a time)."""
+    fscr: np.ndarray = np.zeros((10, 1))
+    """``(10, n_obs)`` scratch: bounds, whitened distances and directions of one belief."""
+    cscr: np.ndarray = np.zeros((2, 1, 5))
+    """``(2, n_obs, 5)`` scratch: two steps' Marshall–Olkin certificates (union_screen_between)."""
+    ccache: np.ndarray = np.zeros((1, 1, 5))
+    """``(T_max, n_obs, 5)``: the last edge's steps' certificates, written by its step screen and
+    read by its between-step screen if ``ctag`` says it is the same edge (a few obstacles only)."""
+    bscr: np.ndarray = np.zeros(1)
+    """``(n_between,)`` scratch: the interpolated beliefs' certificate bounds of one segment."""
+    ctag: np.ndarray = np.zeros((1, 1))
+    """``(T_max, nz + 5)``: that edge's means, keys and first relative covariance per step, and
+    its step count in ``ctag[0, nz + 4]`` (0: none)."""
 
 
-@njit
-def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.ndarray, W: np.ndarray,
-                   rout: np.ndarray, near: np.ndarray, fr: np.ndarray) -> tuple[float, int]:
-    """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``.
+#: Steps per edge up to which the step screen keeps its certificates for the between-step screen.
+CERT_CACHE_STEPS = 64
+
+
+def union_scratch(n_obs: int, nz: int, n_between: int) -> dict[str, Any]:
+    """The scratch fields of a :class:`UnionProblem` with ``n_obs`` obstacles in ``nz`` states
+    and ``n_between`` interpolated beliefs per segment."""
+    rows = CERT_CACHE_STEPS if n_obs <= 256 else 1
+    return {"iscr": np.zeros((2, n_obs), np.int64), "fscr": np.zeros((10, n_obs)),
+            "cscr": np.zeros((2, n_obs, 5)), "ccache": np.zeros((rows, n_obs, 5)),
+            "bscr": np.zeros(max(n_between, 1)), "ctag": np.zeros((rows, nz + 5))}
+
+
+@njit_leaf
+def _same_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, tag: np.ndarray) -> bool:
+    """Whether ``tag`` (:attr:`UnionProblem.ctag`) records this edge: its step count, means,
+    keys and each step's first relative covariance, bit for bit."""
+    T1, nz = means.shape
+    if T1 > tag.shape[0] or tag[0, nz + 4] != T1:
+        return False
+    for t in range(T1):
+        for j in range(nz):
+            if tag[t, j] != means[t, j]:
+                return False
+        kt = keys[t]
+        if (tag[t, nz] != kt or tag[t, nz + 1] != relcov[kt, 0, 0, 0] or tag[t, nz + 2] != relcov[kt, 0, 1, 0]
+                or tag[t, nz + 3] != relcov[kt, 0, 1, 1]):
+            return False
+    return True
+
+
+@njit_leaf
+def _tag_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, tag: np.ndarray) -> None:
+    T1, nz = means.shape
+    for t in range(T1):
+        for j in range(nz):
+            tag[t, j] = means[t, j]
+        kt = keys[t]
+        tag[t, nz] = kt
+        tag[t, nz + 1] = relcov[kt, 0, 0, 0]
+        tag[t, nz + 2] = relcov[kt, 0, 1, 0]
+        tag[t, nz + 3] = relcov[kt, 0, 1, 1]
+    tag[0, nz + 4] = T1
+
+
+@njit_inline
+def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndarray, frame: np.ndarray,
+                   bb: np.ndarray, cull_r: float, tail_r: float, shared: bool, i0: int, jitter: float,
+                   alpha: float, q: np.ndarray, W: np.ndarray, rout: np.ndarray, near: np.ndarray,
+                   fr: np.ndarray, r: np.ndarray, dist: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+                   lsc: np.ndarray, want: bool, cert: np.ndarray) -> tuple[float, int]:
+    """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``;
+    the problem's fields (:class:`UnionProblem`: ``rel``, ``vertices``, ``frame``, ``bbox``,
+    ``cull_r``, ``tail``, ``shared``, ``i0``, ``jitter``, ``alpha``) passed one by one.
 
     Writes every obstacle's bound into ``rout (n_obs,)`` and returns ``(value, method)`` with
-    ``method`` one of the ``M_*`` codes. ``near``, ``fr`` (int64, ``(n_obs,)``) are scratch.
-    With culling (``problem.cull_r > 0``) the known obstacles outside the box of the ``r``-σ
+    ``method`` one of the ``M_*`` codes. ``near``, ``fr`` (int64) and ``r``, ``dist``, ``ux``,
+    ``uy`` (each ``(n_obs,)``), ``lsc (5, n_obs)`` are scratch: a belief allocates nothing. With
+    ``want`` (and no culling) every obstacle's Marshall–Olkin certificate goes into ``cert
+    (n_obs, 5)``, as :func:`_step_certificates` writes it (the between-step screen reuses it).
+    The edge screens unpack the problem once per edge and pass its fields (a tuple of arrays
+    passed per belief costs a reference count of each of its arrays).
+    With culling (``cull_r > 0``) the known obstacles outside the box of the ``r``-σ
     ellipse are not screened: each gets the bound ``1 / (1 + r²)`` (its exact bound is below
-    it) and together they add ``problem.tail`` (the ellipse's Chebyshev tail, which bounds the
+    it) and together they add ``tail_r`` (the ellipse's Chebyshev tail, which bounds the
     worst-case probability of their union) to every value the step is decided by.
     """
-    rel, verts = problem.rel, problem.vertices
     n_obs, F = verts.shape[0], verts.shape[1]
     nz = z.shape[0]
-    cull_r = problem.cull_r
     far_r = 1.0 / (1.0 + cull_r * cull_r)
-    bb = problem.bbox
-    shared = problem.shared
-    i0 = problem.i0
     # The frame-0 position, its whitening and its culling box, once (see UnionProblem.shared).
     px0 = py0 = l000 = l100 = l110 = hx0 = hy0 = 0.0
     if shared:
         for j in range(nz):
             px0 += rel[i0, 0, j] * z[j]
             py0 += rel[i0, 1, j] * z[j]
-        jit = problem.jitter * (c[i0, 0, 0] + c[i0, 1, 1]) + 1e-300
+        jit = jitter * (c[i0, 0, 0] + c[i0, 1, 1]) + 1e-300
         l000 = math.sqrt(c[i0, 0, 0] + jit)
         l100 = c[i0, 1, 0] / l000
         l110 = math.sqrt(max(c[i0, 1, 1] + jit - l100 * l100, jit))
@@ -431,7 +496,8 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.nd
     k = 0
     culled = False
     for i in range(n_obs):
-        mine = shared and problem.frame[i] == 0
+        fi = frame[i]
+        mine = shared and fi == 0
         if mine:
             px, py, hx, hy = px0, py0, hx0, hy0
         else:
@@ -442,41 +508,52 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.nd
                 py += rel[i, 1, j] * z[j]
             hx = cull_r * math.sqrt(max(c[i, 0, 0], 0.0))
             hy = cull_r * math.sqrt(max(c[i, 1, 1], 0.0))
-        if cull_r > 0.0 and problem.frame[i] == 0:
+        if cull_r > 0.0 and fi == 0:
             if bb[i, 0] > px + hx or bb[i, 1] < px - hx or bb[i, 2] > py + hy or bb[i, 3] < py - hy:
                 culled = True
                 rout[i] = far_r
                 continue
         near[k] = i
-        fr[k] = problem.frame[i]
+        fr[k] = fi
         if mine:
             l00, l10, l11 = l000, l100, l110
         else:
-            jit = problem.jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
+            jit = jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
             l00 = math.sqrt(c[i, 0, 0] + jit)
             l10 = c[i, 1, 0] / l00
             l11 = math.sqrt(max(c[i, 1, 1] + jit - l10 * l10, jit))
         q[k, 0] = px / l00
         q[k, 1] = (py - l10 * q[k, 0]) / l11
+        if want:
+            lsc[0, k], lsc[1, k], lsc[2, k], lsc[3, k], lsc[4, k] = l00, l10, l11, px, py
         for v in range(F):
             w0 = verts[i, v, 0] / l00
             W[k, v, 0] = w0
             W[k, v, 1] = (verts[i, v, 1] - l10 * w0) / l11
         k += 1
-    tail = problem.tail if culled else 0.0
+    tail = tail_r if culled else 0.0
     # The per-obstacle bounds decide most beliefs; the anchors' quadratics only the rest (the
     # same tests, in the same order, as ofdr.risk.union.union_screen_python).
-    r, dist, ux, uy, summed, largest, any_inside = obstacle_bounds_kernel(q[:k], W[:k])
+    summed, largest, any_inside = obstacle_bounds_n(q, W, k, r, dist, ux, uy)
     for j in range(k):
         rout[near[j]] = r[j]
-    alpha = problem.alpha
+    if want:  # v = L^-T u (see _mo_certificate); d = 0: no certificate (the mean in or on it)
+        for j in range(k):
+            i = near[j]
+            d = dist[j]
+            cert[i, 0] = d
+            l00, l10, l11 = lsc[0, j], lsc[1, j], lsc[2, j]
+            cert[i, 1] = (ux[j] - l10 * uy[j] / l11) / l00 if d > 0.0 else 0.0
+            cert[i, 2] = uy[j] / l11 if d > 0.0 else 0.0
+            cert[i, 3] = lsc[3, j]
+            cert[i, 4] = lsc[4, j]
     if any_inside:
         return 1.0, M_INSIDE
     if largest > alpha:
         return largest, M_SINGLE
     if summed + tail <= alpha:
         return summed + tail, M_SUMMED
-    cheap, exact = anchor_bound_kernel(q[:k], W[:k], fr[:k], r, dist, ux, uy)
+    cheap, exact = anchor_bound_n(q, W, fr, k, r, dist, ux, uy)
     if exact:
         cheap = largest
     elif cheap > 1.0:
@@ -491,7 +568,7 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, problem: UnionProblem, q: np.nd
     return cheap, M_UNDECIDED
 
 
-@njit
+@njit_leaf
 def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, problem: UnionProblem,
                        risk: np.ndarray, step_value: np.ndarray, step_method: np.ndarray, q: np.ndarray,
                        W: np.ndarray) -> tuple[bool, bool]:
@@ -516,24 +593,176 @@ def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
         ``refused``: some step is inside an obstacle or has one obstacle's bound above α.
     """
     T1 = means.shape[0]
-    n_obs = problem.vertices.shape[0]
+    rel, verts, frame, bb = problem.rel, problem.vertices, problem.frame, problem.bbox
+    cull_r, tail_r, shared, i0 = problem.cull_r, problem.tail, problem.shared, problem.i0
+    jitter, alpha = problem.jitter, problem.alpha
     for t in range(T1):
         if _outside_workspace(means[t, problem.pos0], means[t, problem.pos1], problem.ws_normals,
                               problem.ws_offsets, problem.ws_tol):
             return False, False
     refused = False
-    near = np.empty(n_obs, np.int64)
-    fr = np.empty(n_obs, np.int64)
+    iscr, fscr, ccache, ctag = problem.iscr, problem.fscr, problem.ccache, problem.ctag
+    near, fr = iscr[0], iscr[1]
+    r, dist, ux, uy, lsc = fscr[1], fscr[2], fscr[3], fscr[4], fscr[5:10]
+    nz = means.shape[1]
+    ctag[0, nz + 4] = 0.0
+    want = cull_r == 0.0 and problem.n_between > 0 and T1 <= ccache.shape[0]
     for t in range(T1):
-        val, meth = _screen_belief(means[t], relcov[keys[t]], problem, q, W, risk[t], near, fr)
+        val, meth = _screen_belief(means[t], relcov[keys[t]], rel, verts, frame, bb, cull_r, tail_r, shared,
+                                   i0, jitter, alpha, q, W, risk[t], near, fr, r, dist, ux, uy, lsc, want,
+                                   ccache[t if want else 0])
         step_value[t] = val
         step_method[t] = meth
         if meth == M_SINGLE or meth == M_INSIDE:
             refused = True
+    if want:
+        _tag_edge(means, keys, relcov, ctag)
     return True, refused
 
 
-@njit
+#: The interpolated beliefs' certificate bound (union_screen_between) decides only this far
+#: (relative) below alpha: room for its rounding.
+CERT_MARGIN = 1e-9
+
+
+@njit_inline
+def _mo_certificate(px: float, py: float, c00: float, c10: float, c11: float, verts: np.ndarray, i: int,
+                    jitter: float) -> tuple[float, float, float]:
+    """The Marshall–Olkin certificate of obstacle ``i`` (polygon ``verts[i]``) at a belief whose
+    relative position has mean ``(px, py)`` and covariance ``[[c00, c10], [c10, c11]]``.
+
+    With ``L`` the (jittered, as in the screen) Cholesky factor of the covariance, ``d`` the
+    whitened distance from the mean to the polygon and ``u`` the unit direction to its nearest
+    point, the quadratic ``q(x) = ((vᵀ(x − mean) + 1/d) / (d + 1/d))²`` with ``v = L^-T u`` is
+    ``>= 0`` everywhere and ``>= 1`` on the polygon (which lies beyond ``uᵀ w >= d`` in whitened
+    coordinates ``w``); its expectation is the exact bound ``1 / (1 + d²)`` at this belief and a
+    valid bound at any other. Returns ``(d, v_x, v_y)``; ``d = 0`` when the mean is in (or on)
+    the polygon (no certificate).
+    """
+    F = verts.shape[1]
+    jit = jitter * (c00 + c11) + 1e-300
+    l00 = math.sqrt(c00 + jit)
+    i00 = 1.0 / l00
+    l10 = c10 * i00
+    l11 = math.sqrt(max(c11 + jit - l10 * l10, jit))
+    i11 = 1.0 / l11
+    # whitened coordinates relative to the mean: w = L^-1 (x - mean), the mean at 0
+    best = math.inf
+    nx = ny = 0.0
+    pos = neg = False
+    area2 = 0.0
+    w0x = (verts[i, 0, 0] - px) * i00
+    w0y = (verts[i, 0, 1] - py - l10 * w0x) * i11
+    ax, ay = w0x, w0y
+    for v in range(F):
+        if v + 1 < F:
+            bx = (verts[i, v + 1, 0] - px) * i00
+            by = (verts[i, v + 1, 1] - py - l10 * bx) * i11
+        else:
+            bx, by = w0x, w0y
+        ex = bx - ax
+        ey = by - ay
+        ll = ex * ex + ey * ey
+        t = 0.0
+        if ll > 0.0:
+            t = -(ax * ex + ay * ey) / ll
+            if t < 0.0:
+                t = 0.0
+            elif t > 1.0:
+                t = 1.0
+        cx = ax + t * ex
+        cy = ay + t * ey
+        dd = cx * cx + cy * cy
+        if dd < best:
+            best = dd
+            nx = cx
+            ny = cy
+        cr = ey * ax - ex * ay
+        if cr > 0.0:
+            pos = True
+        elif cr < 0.0:
+            neg = True
+        area2 += ax * by - bx * ay
+        ax, ay = bx, by
+    if (area2 != 0.0 and not (pos and neg)) or not best > 0.0:
+        return 0.0, 0.0, 0.0
+    d = math.sqrt(best)
+    ux = nx / d
+    uy = ny / d
+    return d, (ux - l10 * uy * i11) * i00, uy * i11
+
+
+@njit_inline
+def _step_certificates(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, rel: np.ndarray,
+                       verts: np.ndarray, jitter: float, t: int, out: np.ndarray) -> None:
+    """Step ``t``'s certificate of every obstacle into ``out (n_obs, 5)``: ``(d, v_x, v_y)`` of
+    :func:`_mo_certificate` and the relative mean."""
+    nz = means.shape[1]
+    kt = keys[t]
+    for i in range(out.shape[0]):
+        px = 0.0
+        py = 0.0
+        for j in range(nz):
+            px += rel[i, 0, j] * means[t, j]
+            py += rel[i, 1, j] * means[t, j]
+        out[i, 3] = px
+        out[i, 4] = py
+        out[i, 0], out[i, 1], out[i, 2] = _mo_certificate(
+            px, py, relcov[kt, i, 0, 0], relcov[kt, i, 1, 0], relcov[kt, i, 1, 1], verts, i, jitter)
+
+
+@njit_inline
+def _between_bounds(K: int, k0: int, k1: int, relcov: np.ndarray, c0: np.ndarray, c1: np.ndarray,
+                    out: np.ndarray) -> None:
+    """Upper bounds on the union's worst-case probability at the ``K`` beliefs a fraction
+    ``s = (j + 1) / (K + 1)`` of the way from a step (key ``k0``, certificates ``c0``:
+    :func:`_step_certificates`) to the next (``k1``, ``c1``), means and covariances interpolated
+    linearly, into ``out[:K]``: the sum over obstacles of the smaller of the two steps'
+    Marshall–Olkin certificates (:func:`_mo_certificate`), each evaluated exactly at the belief
+    (inf if neither step has one)."""
+    n_obs = c0.shape[0]
+    for j in range(K):
+        out[j] = 0.0
+    for i in range(n_obs):
+        dmx = c1[i, 3] - c0[i, 3]
+        dmy = c1[i, 4] - c0[i, 4]
+        # per step e: 1/d, v . (m1 - m0), v^T C0 v, v^T C1 v and (d + 1/d)^2 of its certificate
+        ok0 = c0[i, 0] > 0.0
+        ok1 = c1[i, 0] > 0.0
+        a0 = b0 = p0 = q0 = h0 = a1 = b1 = p1 = q1 = h1 = 0.0
+        if ok0:
+            d, vx, vy = c0[i, 0], c0[i, 1], c0[i, 2]
+            a0 = 1.0 / d
+            b0 = vx * dmx + vy * dmy
+            p0 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
+                  + vy * (relcov[k0, i, 1, 0] * vx + relcov[k0, i, 1, 1] * vy))
+            q0 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
+                  + vy * (relcov[k1, i, 1, 0] * vx + relcov[k1, i, 1, 1] * vy))
+            h0 = (d + a0) * (d + a0)
+        if ok1:
+            d, vx, vy = c1[i, 0], c1[i, 1], c1[i, 2]
+            a1 = 1.0 / d
+            b1 = vx * dmx + vy * dmy
+            p1 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
+                  + vy * (relcov[k0, i, 1, 0] * vx + relcov[k0, i, 1, 1] * vy))
+            q1 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
+                  + vy * (relcov[k1, i, 1, 0] * vx + relcov[k1, i, 1, 1] * vy))
+            h1 = (d + a1) * (d + a1)
+        for j in range(K):
+            s = (j + 1.0) / (K + 1.0)
+            best = math.inf
+            if ok0:  # the belief's mean minus step 0's: s (m1 - m0)
+                lin = s * b0 + a0
+                best = (lin * lin + (1.0 - s) * p0 + s * q0) / h0
+            if ok1:  # minus step 1's: (s - 1) (m1 - m0)
+                lin = (s - 1.0) * b1 + a1
+                v = (lin * lin + (1.0 - s) * p1 + s * q1) / h1
+                if v < best:
+                    best = v
+            out[j] += best
+
+
+@njit_leaf
 def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, problem: UnionProblem,
                          between_value: np.ndarray, between_method: np.ndarray, q: np.ndarray, W: np.ndarray,
                          z: np.ndarray, c: np.ndarray) -> bool:
@@ -543,26 +772,51 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
     ``c (n_obs, 2, 2)`` are scratch. Returns whether some interpolated belief is refused.
     """
     T1, nz = means.shape
-    n_obs = problem.vertices.shape[0]
+    rel, verts, frame, bb = problem.rel, problem.vertices, problem.frame, problem.bbox
+    cull_r, tail_r, shared, i0 = problem.cull_r, problem.tail, problem.shared, problem.i0
+    jitter, alpha = problem.jitter, problem.alpha
+    n_obs = verts.shape[0]
     K = problem.n_between
     refused = False
-    rout = np.empty(n_obs)
-    near = np.empty(n_obs, np.int64)
-    fr = np.empty(n_obs, np.int64)
+    iscr, fscr, cscr, bscr = problem.iscr, problem.fscr, problem.cscr, problem.bscr
+    near, fr = iscr[0], iscr[1]
+    rout, r, dist, ux, uy, lsc = fscr[0], fscr[1], fscr[2], fscr[3], fscr[4], fscr[5:10]
+    # The steps' Marshall-Olkin certificates (without culling): a quadratic per obstacle that
+    # bounds it at every belief, evaluated exactly at the interpolated ones (_between_bound).
+    # The step screen of this edge left them in ccache if it ran just before; else they are
+    # made here, two steps' at a time (rows t % 2 and (t + 1) % 2 of cscr).
+    certs = cull_r == 0.0 and K > 0
+    cached = certs and _same_edge(means, keys, relcov, problem.ctag)
+    if certs and not cached:
+        _step_certificates(means, keys, relcov, rel, verts, jitter, 0, cscr[0])
     for t in range(T1 - 1):
-        c0 = relcov[keys[t]]
-        c1 = relcov[keys[t + 1]]
+        k0 = keys[t]
+        k1 = keys[t + 1]
+        if certs and not cached:
+            _step_certificates(means, keys, relcov, rel, verts, jitter, t + 1, cscr[(t + 1) % 2])
+        if certs:
+            if cached:
+                _between_bounds(K, k0, k1, relcov, problem.ccache[t], problem.ccache[t + 1], bscr)
+            else:
+                _between_bounds(K, k0, k1, relcov, cscr[t % 2], cscr[(t + 1) % 2], bscr)
         for j in range(K):
             s = (j + 1.0) / (K + 1.0)
+            if certs:
+                bound = bscr[j]
+                if bound <= alpha * (1.0 - CERT_MARGIN):
+                    between_value[t, j] = bound
+                    between_method[t, j] = M_SUMMED
+                    continue
             for k in range(nz):
                 z[k] = (1.0 - s) * means[t, k] + s * means[t + 1, k]
             for i in range(n_obs):
-                if problem.shared and problem.frame[i] == 0 and i != problem.i0:
+                if shared and frame[i] == 0 and i != i0:
                     continue  # read from i0's (UnionProblem.shared)
                 for a in range(2):
                     for b in range(2):
-                        c[i, a, b] = (1.0 - s) * c0[i, a, b] + s * c1[i, a, b]
-            val, meth = _screen_belief(z, c, problem, q, W, rout, near, fr)
+                        c[i, a, b] = (1.0 - s) * relcov[k0, i, a, b] + s * relcov[k1, i, a, b]
+            val, meth = _screen_belief(z, c, rel, verts, frame, bb, cull_r, tail_r, shared, i0, jitter, alpha,
+                                       q, W, rout, near, fr, r, dist, ux, uy, lsc, False, cscr[0])
             between_value[t, j] = val
             between_method[t, j] = meth
             if meth == M_SINGLE or meth == M_INSIDE:

@@ -9,7 +9,9 @@ from typing import Any, cast
 
 import numpy as np
 
+from ofdr.risk._jit import HAVE_NUMBA
 from ofdr.risk.lower import law_bound
+from ofdr.risk.union.ipm import CERTIFIED, DETERMINISTIC, INSIDE, REFUTED, ipm_step
 from ofdr.risk.union.reduction import _JITTER, _RANK_TOL, ObstacleLike, _as_problem, _reduce, _Reduced
 from ofdr.risk.union.solution import UnionSolution, solver_status_name
 
@@ -248,6 +250,8 @@ class PreparedUnionSDP:
         self._fallback = self._whole or not self._kept
         #: The last solve's worst-case law ``(points (m, k), masses (m,))`` (:meth:`_law`), or None.
         self.last_law: tuple[np.ndarray, np.ndarray] | None = None
+        #: Decide with the compiled solver first (:mod:`ofdr.risk.union.ipm`; numba only).
+        self.compiled = HAVE_NUMBA
         if self._fallback:  # degenerate obstacle sets: the general path handles them
             return
         allrows = np.vstack([Rk / np.linalg.norm(Rk, axis=1, keepdims=True) for _, _, Rk, _ in self._kept])
@@ -277,7 +281,8 @@ class PreparedUnionSDP:
             self._struct = (perm, template, g_slots, h_slots, bvec, qvec, N)
         return self._struct
 
-    def solve(self, mean: np.ndarray, cov: np.ndarray, alpha: float | None = None) -> UnionSolution:
+    def solve(self, mean: np.ndarray, cov: np.ndarray, alpha: float | None = None,
+              try_compiled: bool = True) -> UnionSolution:
         """The exact worst-case probability of the union at one step (see :func:`union_sdp`).
 
         With ``alpha``, only the decision ``U <= alpha`` is wanted: the interior-point method
@@ -289,6 +294,10 @@ class PreparedUnionSDP:
         ``value > alpha`` (:mod:`ofdr.risk.lower`). ``M`` is a valid certificate in both cases.
         If neither proof holds the solve continues to the end (the exact value, as without
         ``alpha``).
+
+        With ``alpha`` and numba the compiled solver (:mod:`ofdr.risk.union.ipm`) is asked first
+        (unless ``try_compiled`` is False or :attr:`compiled` is): it returns the same two proofs
+        from its own iterates, or nothing, and then Clarabel solves as above.
         """
         self.last_law = None
         if self._fallback:
@@ -297,13 +306,12 @@ class PreparedUnionSDP:
         cov = np.asarray(cov, dtype=float)
         cov = 0.5 * (cov + cov.T)
         n, k, V = self.n, self.k, self.V
-        if self._inside_rows is None:  # every kept row stacked (for _law)
-            self._inside_rows = np.vstack([Rk for _, _, Rk, _ in self._kept])
-            self._inside_b = np.concatenate([bk for _, _, _, bk in self._kept])
-            self._inside_starts = np.cumsum((0,) + self._nf[:-1])
-            self._RV_all = np.vstack(self._RV)
-            self._row_obstacle = np.repeat(np.arange(len(self._nf)), self._nf)
-            self._RV_nrm2 = np.einsum("fk,fk->f", self._RV_all, self._RV_all)
+        if self._inside_rows is None:
+            self.rows()
+        if alpha is not None and self.compiled and try_compiled:
+            decided = self._compiled_decision(mean, cov, alpha)
+            if decided is not None:
+                return decided
         for _, _, Rk, bk in self._kept:
             if np.all(Rk @ mean <= bk):
                 return self._trivial(1.0, "inside")
@@ -368,6 +376,45 @@ class PreparedUnionSDP:
         return UnionSolution(value=float(min(max(float(sol.obj_val), 0.0), 1.0)), M=0.5 * (M + M.T),
                              tau=tuple(tau_full), status=solver_status_name(sol.status), dim=k,
                              solve_time=float(sol.solve_time))
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The arrays of the compiled decision (:func:`ofdr.risk.union.ipm.ipm_step`), made on the
+        first request: ``(V, R, b, RV, nrm2, starts)`` — the basis of the rows' span
+        (contiguous), every kept row and offset stacked obstacle by obstacle, the rows in the span's
+        coordinates and their squared norms, and each obstacle's first row."""
+        if self._inside_rows is None:  # every kept row stacked (also for _law)
+            self._inside_rows = np.vstack([Rk for _, _, Rk, _ in self._kept])
+            self._inside_b = np.concatenate([bk for _, _, _, bk in self._kept])
+            self._inside_starts = np.cumsum((0,) + self._nf[:-1])
+            self._RV_all = np.vstack(self._RV)
+            self._row_obstacle = np.repeat(np.arange(len(self._nf)), self._nf)
+            self._RV_nrm2 = np.einsum("fk,fk->f", self._RV_all, self._RV_all)
+            self._starts = np.concatenate([[0], np.cumsum(self._nf)]).astype(np.int64)
+            self._V_c = np.ascontiguousarray(self.V)
+        return self._V_c, self._inside_rows, self._inside_b, self._RV_all, self._RV_nrm2, self._starts
+
+    def _compiled_decision(self, mean: np.ndarray, cov: np.ndarray, alpha: float) -> UnionSolution | None:
+        """The decision ``U <= alpha`` proved by the compiled solver (:func:`ofdr.risk.union.ipm.ipm_step`:
+        the same reduction, whitening and proofs as this class's Clarabel path), or None when it
+        found no proof (the caller then solves with Clarabel)."""
+        n, k, n_obs = self.n, self.k, len(self._nf)
+        M = np.empty((n + 1, n + 1))
+        pts = np.zeros((n_obs, k))
+        mass = np.zeros(n_obs)
+        info = np.zeros(4)
+        V, R, b, RV, nrm2, starts = self.rows()
+        code = ipm_step(np.ascontiguousarray(mean), np.ascontiguousarray(cov), V, R, b, RV, nrm2, starts,
+                            float(alpha), M, pts, mass, info)
+        if code == INSIDE:
+            return self._trivial(1.0, "inside")
+        if code == DETERMINISTIC:
+            return self._trivial(0.0, "deterministic")
+        if code != CERTIFIED and code != REFUTED:
+            return None
+        self.last_law = pts, mass
+        status = "Certified" if code == CERTIFIED else "Refuted"
+        return UnionSolution(value=float(info[0]), M=M, tau=tuple(np.zeros(c) for c in self.row_counts),
+                             status=status, dim=k, solve_time=0.0)
 
     def _to_original(self, Mz: np.ndarray, ybar: np.ndarray, L: np.ndarray) -> np.ndarray:
         """The quadratic ``[z;1]^T Mz [z;1]`` with ``z = L^{-1}(V^T xi - ybar)`` as a matrix in ``xi``."""
