@@ -158,7 +158,9 @@ def test_a_calibrated_plan_records_its_rounds_and_is_certified(calibrated):
     assert res.goal_reached
     cal = res.calibration
     assert cal is not None and cal["certified"], cal["note"]
-    assert cal["plans"] >= len(cal["rounds"]) >= 1
+    hows = [r["plan"] for r in cal["rounds"]]  # a search, or the last tree re-checked wider
+    assert hows[0] == "planned" and hows.count("planned") == cal["plans"]
+    assert cal["rechecks"] >= hows.count("re-checked") and set(hows) <= {"planned", "re-checked"}
     last = cal["rounds"][-1]
     assert res.options.inflation == last["inflation"] == cal["inflation"]
     assert last["required"] <= last["inflation"]

@@ -211,8 +211,8 @@ def step_needs(flown: np.ndarray, mean: np.ndarray, cov: np.ndarray, alpha: floa
     return need, rho, beta, 1.0 - keep.mean(axis=1)
 
 
-def calibrate(plan: Plan, rollouts: int = 2000, seed: int = 0, families: str = FAMILIES) -> Calibration:
-    """Fly ``plan`` on the nonlinear truth and say how well its beliefs cover the flights.
+def fly(plan: Plan, rollouts: int = 2000, seed: int = 0, families: str = FAMILIES) -> list[np.ndarray]:
+    """Fly ``plan``'s policy on the nonlinear truth, ``rollouts`` times per family.
 
     Parameters
     ----------
@@ -227,24 +227,59 @@ def calibrate(plan: Plan, rollouts: int = 2000, seed: int = 0, families: str = F
 
     Returns
     -------
-    Calibration
+    list of numpy.ndarray, each shape (N + 1, 2, rollouts)
+        Per family, the true positions at every step.
     """
     fams = parse_families(families)
     if any(f.name == "worst-case" for f in fams):
         raise MonteCarloError("calibration: the worst-case family is a search, not a law to calibrate on")
     loop = ClosedLoop(plan)
     pos = list(plan.position_index)
-    mean = np.asarray(plan.mean)[:, pos]
-    cov = np.asarray(plan.cov)[:, pos][:, :, pos]
-    children = np.random.SeedSequence(seed).spawn(len(fams))
-    c = float(plan.options.get("inflation", 1.0))
-    needs, ratios, errors, losts = [], [], [], []
-    for fam, child in zip(fams, children, strict=True):
+    out = []
+    for fam, child in zip(fams, np.random.SeedSequence(seed).spawn(len(fams)), strict=True):
         rng = np.random.default_rng(child)
         with np.errstate(over="ignore", invalid="ignore"):
             eta = loop.draw(fam, rng, rollouts, None)
-            flown = loop.true_states(eta)[:, pos, :]
-        need, rho, beta, lost = step_needs(flown, mean, cov, plan.alpha)
+            out.append(loop.true_states(eta)[:, pos, :])
+    return out
+
+
+def calibrate(plan: Plan, rollouts: int = 2000, seed: int = 0, families: str = FAMILIES,
+              flown: list[np.ndarray] | None = None) -> Calibration:
+    """Fly ``plan`` on the nonlinear truth and say how well its beliefs cover the flights.
+
+    Parameters
+    ----------
+    plan : Plan
+        A nonlinear robot's plan (``plan.u_nominal`` set), with a path.
+    rollouts : int
+        Per family, >= 2.
+    seed : int
+        Root of the flights' noise (one ``SeedSequence`` child per family).
+    families : str
+        Noise families as ``ofdr validate --noise`` takes them (not ``worst-case``).
+    flown : list of numpy.ndarray, optional
+        :func:`fly`'s output for these ``rollouts``, ``seed`` and ``families`` on a plan with the
+        same policy (nominal, gains, root): its beliefs are judged against these flights, not new ones.
+
+    Returns
+    -------
+    Calibration
+    """
+    fams = parse_families(families)
+    if flown is None:
+        flown = fly(plan, rollouts, seed, families)
+    shape = (plan.steps + 1, 2, rollouts)
+    if len(flown) != len(fams) or any(f.shape != shape for f in flown):
+        raise MonteCarloError(f"calibration: flown must be {len(fams)} arrays of shape {shape} (one per "
+                              "family, fly()'s output for this plan)")
+    pos = list(plan.position_index)
+    mean = np.asarray(plan.mean)[:, pos]
+    cov = np.asarray(plan.cov)[:, pos][:, :, pos]
+    c = float(plan.options.get("inflation", 1.0))
+    needs, ratios, errors, losts = [], [], [], []
+    for positions in flown:
+        need, rho, beta, lost = step_needs(positions, mean, cov, plan.alpha)
         # Step 0 is the root: flown from the root covariance itself, planned as c times it — known,
         # not estimated (its sample would only add noise to the verdict).
         need[0], rho[0], beta[0], lost[0] = 1.0 / c, 1.0 / c, 0.0, 0.0
@@ -278,8 +313,11 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
     plan with a path is calibrated (:func:`calibrate`; its seed from the planner's seed and the
     round), and while a plan is not certified the next one is made with the inflation its flights
     required (times :data:`REPLAN_MARGIN`), at most :data:`~ofdr.options.CALIBRATION_ROUNDS`
-    plans. The result's ``calibration`` records every round and whether the returned plan is
-    certified; when a wider plan finds no path the last plan with one is returned, not certified.
+    rounds: first by re-checking the last plan's tree at that inflation (:func:`rechecked`, no new
+    search), and only when no goal path survives that by a new search. The result's
+    ``calibration`` records every round (``plan``: ``"planned"`` or ``"re-checked"``) and whether
+    the returned plan is certified; when a wider plan finds no path the last plan with one is
+    returned, not certified.
     ``step(text)``, if given, wraps each calibration flight (the CLI's progress line).
     """
     # det ignores the covariances: no inflation could change its plan.
@@ -288,11 +326,20 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
     c = options.inflation
     rounds: list[dict[str, Any]] = []
     last: PlanResult | None = None
-    spent = {"planning_s": 0.0, "calibration_s": 0.0, "plans": 0}
+    spent = {"planning_s": 0.0, "calibration_s": 0.0, "plans": 0, "rechecks": 0}
+    flights: tuple[tuple[np.ndarray, ...], int, list[np.ndarray]] | None = None  # policy, seed, flown
     for rnd in range(1, CALIBRATION_ROUNDS + 1):
-        res = run_once(replace(options, inflation=c))
-        spent["planning_s"] += res.planning_s
-        spent["plans"] += 1
+        res, how = None, "re-checked"
+        if last is not None:  # the last plan's tree at the wider beliefs first: no new search
+            res = rechecked(scenario, replace(options, inflation=c), last)
+            spent["planning_s"] += res.planning_s - last.planning_s
+            spent["rechecks"] += 1
+            if res.path is None:
+                res = None
+        if res is None:
+            res, how = run_once(replace(options, inflation=c)), "planned"
+            spent["planning_s"] += res.planning_s
+            spent["plans"] += 1
         if res.path is None or res.interrupted:
             why = "was interrupted" if res.interrupted else "found no path to the goal"
             if last is None or res.interrupted:
@@ -305,17 +352,27 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
             return last
         t0 = time.perf_counter()
         seed = int(np.random.SeedSequence([options.seed, rnd]).generate_state(1, np.uint64)[0])
+        policy = _policy(res)
+        reuse = flights is not None and _same(flights[0], policy)
         try:
             with (step or _no_step)(f"checking the beliefs (x{c:.3g}) against {len(_FAMILY_LABELS)} x "
-                                    f"{options.calibration_rollouts} flights on the nonlinear truth"):
-                cal = calibrate(res.to_plan(), rollouts=options.calibration_rollouts, seed=seed)
+                                    f"{options.calibration_rollouts} flights on the nonlinear truth"
+                                    + (" (the last round's: the same policy)" if reuse else "")):
+                plan = res.to_plan()
+                if reuse:
+                    assert flights is not None
+                    seed, flown = flights[1], flights[2]
+                else:
+                    flown = fly(plan, options.calibration_rollouts, seed)
+                flights = (policy, seed, flown)
+                cal = calibrate(plan, rollouts=options.calibration_rollouts, seed=seed, flown=flown)
         except KeyboardInterrupt:  # keep the plan: interrupted, not certified
             res.interrupted = True
             res.calibration = _record(rounds, False, "not certified: interrupted during the "
                                       "calibration's flights", spent)
             return res
         spent["calibration_s"] += time.perf_counter() - t0
-        rounds.append(cal.to_dict())
+        rounds.append({**cal.to_dict(), "plan": how, "flights": "reused" if reuse else "flown"})
         last = res
         if cal.certified or rnd == CALIBRATION_ROUNDS or c >= MAX_INFLATION:
             note = "" if cal.certified else (
@@ -331,17 +388,53 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
     raise AssertionError("unreachable: the last round returns")  # pragma: no cover
 
 
+def rechecked(scenario: Scenario, options: PlannerOptions, previous: PlanResult) -> PlanResult:
+    """``previous``'s tree re-checked under ``options``' beliefs (a wider ``inflation``): every
+    edge propagated and risk-checked again, parents first, the failing ones dropped with their
+    subtrees (:meth:`~ofdr.planning.planner.Planner.replay`); the best goal node of what remains is
+    the path. One plan's search serves several inflations while its path stays feasible: for the
+    EKF the nominal and the gains do not depend on the inflation, so the path flies as before.
+
+    The result's ``stats`` are ``previous``'s search's (plus ``rechecked_nodes``), its
+    ``planning_s`` the search's and the re-check's.
+    """
+    # lazy: the planner and the result builder import the belief and risk packages (this module
+    # is also the reader's, through ofdr validate)
+    from ofdr.planning.planner import Planner
+    from ofdr.results.result import build_result
+
+    planner = Planner(scenario, options, loop="python")
+    kept = planner.replay(previous.tree.parent, previous.tree.target)
+    res = build_result(planner)
+    res.stats = {**previous.stats, "rechecked_nodes": kept, "loop": "python"}
+    res.planning_s = previous.planning_s + planner.elapsed
+    return res
+
+
+def _policy(res: PlanResult) -> tuple[np.ndarray, ...]:
+    """What a nonlinear plan's flights depend on: the flown root, the nominal states and inputs and
+    the feedback gains (the online filter runs on the model's true noise, not on the beliefs)."""
+    p = res.path
+    assert p is not None and p.u_nominal is not None
+    return (res.root_cov, p.mean, p.u_nominal, p.K)
+
+
+def _same(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> bool:
+    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
 def calibration_text(record: dict[str, Any]) -> str:
     """One line on a result's ``calibration`` record (the CLI prints it under the plan's table)."""
     if not record.get("rounds"):
         return f"beliefs: not calibrated ({record.get('note') or 'no flights'})"
     last = record["rounds"][-1]
     flights = f"{len(last['families'])} families x {last['rollouts']} flights"
-    plans = record["plans"]
+    plans, rechecks = record["plans"], record.get("rechecks", 0)
+    work = f"{plans} plan{'s' if plans > 1 else ''}" + (
+        f" + {rechecks} re-check{'s' if rechecks > 1 else ''} of a tree" if rechecks else "")
     if record["certified"]:
         return (f"beliefs: calibrated, the linearisation x{last['inflation']:.3g} covers the plan's "
-                f"{flights} at every step ({plans} plan{'s' if plans > 1 else ''}, "
-                f"{record['calibration_s']:.1f} s of flights)")
+                f"{flights} at every step ({work}, {record['calibration_s']:.1f} s of flights)")
     return f"beliefs: NOT certified: {record['note'].removeprefix('not certified: ')}"
 
 
@@ -353,6 +446,7 @@ def _record(rounds: list[dict[str, Any]], certified: bool, note: str,
             spent: dict[str, float]) -> dict[str, Any]:
     """``result.json``'s ``calibration``: the verdict on the returned plan and every round."""
     return {"certified": certified, "inflation": rounds[-1]["inflation"] if rounds else None,
-            "plans": int(spent["plans"]), "note": note, "families": list(_FAMILY_LABELS),
+            "plans": int(spent["plans"]), "rechecks": int(spent["rechecks"]), "note": note,
+            "families": list(_FAMILY_LABELS),
             "planning_s": spent["planning_s"], "calibration_s": spent["calibration_s"],
             "rounds": rounds}

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -241,14 +243,20 @@ class Planner:
             if self._compiled.run_chunk(1)[1]:
                 raise KeyboardInterrupt  # a stop request during an SDP: end the run as Ctrl-C does
             return
+        with self._kept_rows():
+            self._step(iteration)
+
+    @contextmanager
+    def _kept_rows(self) -> Iterator[None]:
+        """Around work that propagates edges: with per-edge covariances (a nonlinear robot) the
+        store rows of edges the tree did not keep are dropped afterwards."""
         compact = getattr(self.propagator, "compact", None)
         if compact is None:
-            self._step(iteration)
+            yield
             return
-        # Per-edge covariances (a nonlinear robot): rows of edges not kept are dropped.
         mark = self.propagator.store.size
         try:
-            self._step(iteration)
+            yield
         finally:
             tree = self.tree
             keys = tree.keys[: tree.n]
@@ -258,6 +266,60 @@ class Planner:
             else:
                 compact(mark, keys[:0])
             self.checker.forget(mark)
+
+    def replay(self, parent: np.ndarray, target: np.ndarray) -> int:
+        """Grow this planner's tree as another tree's edges, each propagated and risk-checked
+        again under this planner's beliefs (e.g. a plan's tree re-checked with wider covariances).
+
+        Parents come before children (breadth first from the root); an edge that fails its check
+        is dropped with everything below it. No sampling and no rewiring: the result is the other
+        tree's feasible part, with its costs and the best goal node recomputed.
+
+        Parameters
+        ----------
+        parent : numpy.ndarray, shape (n,)
+            The other tree's parent ids (``-1`` at its root, node 0).
+        target : numpy.ndarray, shape (n, 2)
+            Its nodes' targets (the sampled points their edges steer to).
+
+        Returns
+        -------
+        int
+            Nodes added (the root not counted).
+        """
+        if self._compiled is not None:
+            raise OptionError("replay: needs a planner with loop='python'")
+        t0 = time.perf_counter()
+        tree, st = self.tree, self.stats
+        children: dict[int, list[int]] = {}
+        for j, p in enumerate(np.asarray(parent, dtype=np.intp).tolist()):
+            if j:
+                children.setdefault(int(p), []).append(j)
+        order = deque((c, 0) for c in children.get(0, []))  # (node of the other tree, its parent here)
+        added = 0
+        while order:
+            j, here = order.popleft()
+            if not self.root_feasible:
+                break
+            goal = np.asarray(target[j], dtype=float)[None]
+            with self._kept_rows():
+                edges, chk = self.steer_and_check(tree.means[here, -1][None], tree.keys[here, -1:], goal)
+                if not (chk.feasible[0] if chk.undecided is None else self.checker.resolve(edges, chk, 0)):
+                    continue
+                ecost = float(self.edge_cost(edges, goal)[0])
+                in_goal = bool(self.scenario.goal.contains(edges.means[0, -1, self.pos]))
+                srisk, smeth = self.checker.step_record(chk, 0)
+                new = tree.add(here, goal[0], edges.means[0], edges.keys[0], chk.risk[0], srisk, smeth,
+                               ecost, in_goal)
+            st.nodes_added += 1
+            added += 1
+            self.index.add(new, self._coords(edges.means[0, -1][None])[0])
+            if in_goal:
+                self._offer_best(new)
+            order.extend((c, new) for c in children.get(j, []))
+        self._record_best(0)
+        self.elapsed += time.perf_counter() - t0
+        return added
 
     def _step(self, iteration: int) -> None:
         tree, st, o = self.tree, self.stats, self.options
