@@ -124,3 +124,27 @@ def test_rechecked_keeps_the_search_and_the_calibration_uses_it():
             assert after["seed"] != before["seed"]
     assert res.options.inflation == cal["rounds"][-1]["inflation"]
     assert res.to_plan().steps == res.path.mean.shape[0] - 1  # the reader re-derives it
+
+
+def test_require_certified_gives_exit_3_without_a_path_and_0_with_a_certified_plan(tmp_path, capsys):
+    from ofdr.cli import main
+
+    out = tmp_path / "none"
+    assert main(["plan", "--scenario", "unicycle", "--iterations", "2", "--quiet", "--no-figure",
+                 "--out", str(out), "--require-certified"]) == 3
+    assert (out / "result.json").exists()  # written all the same
+    assert main(["plan", "--scenario", "unicycle", "--iterations", "2", "--quiet", "--no-figure"]) == 0
+    assert main(["plan", "--scenario", "unicycle", "--iterations", "1500", "--seed", "2", "--quiet",
+                 "--no-figure", "--require-certified"]) == 0
+    assert "beliefs: calibrated" in capsys.readouterr().out
+
+
+def test_require_certified_gives_exit_3_for_a_path_whose_beliefs_are_not_certified(monkeypatch, capsys):
+    from ofdr.cli import main
+    from ofdr.montecarlo import calibration
+
+    monkeypatch.setattr(calibration, "LOST_SHARE_OF_ALPHA", -1.0)  # no plan can be certified
+    assert main(["plan", "--scenario", "unicycle", "--iterations", "1500", "--seed", "2", "--quiet",
+                 "--no-figure", "--require-certified"]) == 3
+    captured = capsys.readouterr()
+    assert "goal" in captured.out and "NOT certified" in captured.err

@@ -18,6 +18,8 @@ from ofdr.errors import OptionError
 #: Exit status of every command stopped by Ctrl-C (128 + SIGINT, the shell's convention), whether
 #: it wrote what finished (marked ``"interrupted": true``) or was aborted by a second Ctrl-C.
 EXIT_INTERRUPTED = 130
+#: ``ofdr plan --require-certified``: no path, or a nonlinear plan whose beliefs are not certified.
+EXIT_NOT_CERTIFIED = 3
 
 
 class _Stopper:

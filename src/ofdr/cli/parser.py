@@ -123,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="risk check: distributionally robust, Gaussian, deterministic (default dr)")
     p.add_argument("--out", help="directory for result.json, tree.npz and plan.png")
     p.add_argument("--force", action="store_true", help=FORCE_PLAN_HELP)
+    p.add_argument("--require-certified", action="store_true",
+                   help="exit status 3 (after writing --out) when no path was found or a nonlinear "
+                   "robot's calibrated beliefs are not certified, for scripts (default: 0 either way)")
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("compare", help="plan det, cc, dr (and dr/per-obstacle) with the same seed")

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ofdr.cli.common import EXIT_INTERRUPTED, _interrupted_note, _step
+from ofdr.cli.common import EXIT_INTERRUPTED, EXIT_NOT_CERTIFIED, _interrupted_note, _step
 from ofdr.cli.flags import _option_values
 from ofdr.cli.planning import _run_plan
 from ofdr.cli.scenario import _load_scenario, _resolve, _scenario_where
@@ -73,7 +73,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
             written = write_result(res, Path(args.out), figure=not args.no_figure)
         for p in written:
             print(f"wrote {p}")
-    return EXIT_INTERRUPTED if res.interrupted else 0
+    if res.interrupted:
+        return EXIT_INTERRUPTED
+    uncertified = res.calibration is not None and not res.calibration["certified"]
+    return EXIT_NOT_CERTIFIED if args.require_certified and (uncertified or not res.goal_reached) else 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
