@@ -53,7 +53,7 @@ def test_unknown_part_is_one_line_naming_it(names, fragment, capsys):
     assert len(err) == 1 and err[0].startswith("ofdr: error: compile: ") and "checks, linear" in err[0]
 
 
-def test_every_part_and_loop_kind_has_a_measured_time():
+def test_every_part_and_loop_kind_has_a_measured_time(monkeypatch):
     from ofdr.planning import compiled
 
     assert set(compile_mod.MEASURED) == {p.key for p in compile_mod.PARTS}
@@ -63,6 +63,7 @@ def test_every_part_and_loop_kind_has_a_measured_time():
         assert all(v is None or v > 0 for v in (lighter, heavier))
         assert lighter is None or heavier is None or lighter <= heavier
     assert "not measured oversubscribed" in compile_mod.measured_text(["checks", "montecarlo"])
+    monkeypatch.setitem(compile_mod.MEASURED, "nonlinear-loop-ekf", (None, 397.0))  # a part not timed quiet
     assert compile_mod.measured_text(["checks", "nonlinear-loop-ekf"]).startswith(
         "measured on a 2-core machine: not measured quiet, ")
     text = compile_mod.measured_text(["checks", "linear"])

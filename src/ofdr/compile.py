@@ -62,20 +62,21 @@ from ofdr.text import duration_text
 #: 2-core development machine (``python benchmarks/bench_compile.py``), under the two loads of
 #: :data:`CONDITIONS` (None: not measured under that load).
 MEASURED: dict[str, tuple[float | None, float | None]] = {
-    "checks": (15.0, 39.0),
-    "linear": (236.0, 555.0),
+    # "quiet" since the union's compiled solver (2026-12-18): one `ofdr compile` of every part into
+    # an empty cache in a fresh clone (the CI recipe) beside one other job, 681 s in all; the checks
+    # now include the union's interior-point decision (15 s before it). "oversubscribed" from the
+    # runs described below (before the solver: the checks' and the linear loop's are older).
+    "checks": (55.0, None),
+    "linear": (95.0, 555.0),
     # Since the EKF/UKF split (2026-12-18): "oversubscribed" from one `ofdr compile` of every part
     # into an empty cache at load 2.5-7.6 (heavier than the column's 3.5-4.5 for the loops: an
-    # upper bound); "quiet" for the edge kernels from cold first plans at load 0.8-1.0
-    # (`bench_compile.py --first-plan ekf`: checks + EKF kernels + the plan 54 s; before the split,
-    # checks + EKF and UKF kernels + the plan 96 s: the UKF's 42 s by difference); the loops not
-    # measured quiet since the split (the one loop of both estimators took 677 s).
-    "nonlinear-ekf": (37.0, 93.0),
-    "nonlinear-ukf": (42.0, 104.0),
-    "nonlinear-loop-ekf": (None, 397.0),
-    "nonlinear-loop-ukf": (None, 462.0),
-    # not measured oversubscribed (with issue 20's rollouts); 54 s in the run above, at load ~3
-    "montecarlo": (135.0, None),
+    # upper bound).
+    "nonlinear-ekf": (45.0, 93.0),
+    "nonlinear-ukf": (46.0, 104.0),
+    "nonlinear-loop-ekf": (190.0, 397.0),
+    "nonlinear-loop-ukf": (205.0, 462.0),
+    # not measured oversubscribed (with issue 20's rollouts)
+    "montecarlo": (46.0, None),
 }
 #: The loads of :data:`MEASURED`'s two figures. "quiet": at most one other job (load average
 #: 1–2; numba compiles on one core, so one other job barely slows it: the nonlinear loop took
