@@ -51,6 +51,8 @@ from ofdr.montecarlo.closed_loop import ClosedLoop
 from ofdr.montecarlo.noise import parse_families
 from ofdr.montecarlo.report import MonteCarloError, wilson_interval
 from ofdr.options import CALIBRATION_ROUNDS, PlannerOptions, option_specs
+from ofdr.planning.planner import Planner
+from ofdr.results.result import build_result
 
 if TYPE_CHECKING:
     from ofdr.problem.scenario import Scenario
@@ -398,11 +400,6 @@ def rechecked(scenario: Scenario, options: PlannerOptions, previous: PlanResult)
     The result's ``stats`` are ``previous``'s search's (plus ``rechecked_nodes``), its
     ``planning_s`` the search's and the re-check's.
     """
-    # lazy: the planner and the result builder import the belief and risk packages (this module
-    # is also the reader's, through ofdr validate)
-    from ofdr.planning.planner import Planner
-    from ofdr.results.result import build_result
-
     planner = Planner(scenario, options, loop="python")
     kept = planner.replay(previous.tree.parent, previous.tree.target)
     res = build_result(planner)
