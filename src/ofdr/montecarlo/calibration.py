@@ -394,8 +394,9 @@ def rechecked(scenario: Scenario, options: PlannerOptions, previous: PlanResult)
     """``previous``'s tree re-checked under ``options``' beliefs (a wider ``inflation``): every
     edge propagated and risk-checked again, parents first, the failing ones dropped with their
     subtrees (:meth:`~ofdr.planning.planner.Planner.replay`); the best goal node of what remains is
-    the path. One plan's search serves several inflations while its path stays feasible: for the
-    EKF the nominal and the gains do not depend on the inflation, so the path flies as before.
+    the path. One plan's search serves several inflations while its path stays feasible: the
+    nominal (iLQR) and the gains (TV-LQR) do not depend on the inflation and the online filter flies
+    with the true noise, so a surviving path flies as before (EKF or UKF).
 
     The result's ``stats`` are ``previous``'s search's (plus ``rechecked_nodes``), its
     ``planning_s`` the search's and the re-check's.
