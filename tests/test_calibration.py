@@ -281,3 +281,21 @@ def test_an_interrupted_calibration_keeps_the_plan(monkeypatch):
     assert res.goal_reached and res.interrupted
     assert res.calibration is not None and not res.calibration["certified"]
     assert "interrupted" in res.calibration["note"]
+
+
+def test_validate_notes_a_covariance_outside_the_beliefs_and_says_which_laws_were_calibrated(calibrated):
+    _, out = calibrated
+    plan = load_plan(out)
+    report = validate(plan, parse_families("gaussian,sparse:0.05"), samples=300, seed=3, quiet=True)
+    fams = plan.doc["calibration"]["families"]
+    assert "gaussian" in fams and "sparse:0.05" not in fams
+    for name, fam in report.families.items():  # the note follows the measured ratio, not the name
+        assert fam.cov_ratio is not None
+        said = [n for n in report.notes if n.startswith(f"{name}:")]
+        assert bool(said) == bool(np.nanmax(fam.cov_ratio) > 1.0)
+    report.families["gaussian"].cov_ratio = np.array([0.5, 1.2])
+    report.families["sparse:0.05"].cov_ratio = np.array([0.5, 1.5])
+    notes = report.notes
+    assert any(n.startswith("gaussian:") and "calibrated on" in n and "--calibration-rollouts" in n
+               for n in notes)
+    assert any(n.startswith("sparse:0.05:") and "1.5" in n and "not on this law" in n for n in notes)

@@ -305,8 +305,28 @@ class ValidationReport:
 
     @property
     def notes(self) -> list[str]:
-        """One line per skipped family, for the user."""
-        return [f"{name} skipped: {why}" for name, why in self.skipped.items()]
+        """One line per skipped family, and for a calibrated plan one per family whose flown
+        position covariance leaves the planned one at some step (``cov_ratio`` > 1), for the user."""
+        out = [f"{name} skipped: {why}" for name, why in self.skipped.items()]
+        cal = (getattr(self.plan, "doc", None) or {}).get("calibration") or {}
+        if not cal.get("rounds"):
+            return out
+        covered = list(cal.get("families") or [])
+        for name, fam in self.families.items():
+            worst = np.nanmax(fam.cov_ratio, initial=0.0) if fam.cov_ratio is not None else 0.0
+            if not worst > 1.0:
+                continue
+            if name in covered:
+                out.append(f"{name}: the flown position covariance exceeds the planned one at some "
+                           f"step (cov_ratio {worst:.3g}), a family the beliefs were calibrated on: "
+                           "within the calibration's per-step 95 % confidence, or plan again with "
+                           "more --calibration-rollouts")
+            else:
+                out.append(f"{name}: the flown position covariance exceeds the planned one at some "
+                           f"step (cov_ratio {worst:.3g}); the beliefs were calibrated on "
+                           f"{', '.join(covered)}, not on this law: for it, the risk columns are "
+                           "what is checked")
+        return out
 
     @property
     def samples_run(self) -> dict[str, int]:
