@@ -252,14 +252,8 @@ def calibrate(plan: Plan, rollouts: int = 2000, seed: int = 0, families: str = F
 
     Parameters
     ----------
-    plan : Plan
-        A nonlinear robot's plan (``plan.u_nominal`` set), with a path.
-    rollouts : int
-        Per family, >= 2.
-    seed : int
-        Root of the flights' noise (one ``SeedSequence`` child per family).
-    families : str
-        Noise families as ``ofdr validate --noise`` takes them (not ``worst-case``).
+    plan, rollouts, seed, families
+        As :func:`fly` takes them.
     flown : list of numpy.ndarray, optional
         :func:`fly`'s output for these ``rollouts``, ``seed`` and ``families`` on a plan with the
         same policy (nominal, gains, root): its beliefs are judged against these flights, not new ones.
