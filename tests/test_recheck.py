@@ -148,3 +148,16 @@ def test_require_certified_gives_exit_3_for_a_path_whose_beliefs_are_not_certifi
                  "--no-figure", "--require-certified"]) == 3
     captured = capsys.readouterr()
     assert "goal" in captured.out and "NOT certified" in captured.err
+
+
+def test_an_interrupted_re_check_keeps_the_last_plan(monkeypatch):
+    from ofdr.montecarlo import calibration
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(calibration, "rechecked", stop)
+    res = ofdr.plan("unicycle", iterations=1500, seed=2)  # its first round is not certified
+    assert res.goal_reached and res.interrupted and res.options.inflation == 1.0
+    cal = res.calibration
+    assert not cal["certified"] and "re-checked" in cal["note"] and len(cal["rounds"]) == 1

@@ -327,7 +327,13 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
     for rnd in range(1, CALIBRATION_ROUNDS + 1):
         res, how = None, "re-checked"
         if last is not None:  # the last plan's tree at the wider beliefs first: no new search
-            res = rechecked(scenario, replace(options, inflation=c), last)
+            try:
+                res = rechecked(scenario, replace(options, inflation=c), last)
+            except KeyboardInterrupt:  # keep the last plan: interrupted, not certified
+                last.interrupted = True
+                last.calibration = _record(rounds, False, "not certified: interrupted while its "
+                                           f"tree was re-checked at inflation {c:.3g}", spent)
+                return last
             spent["planning_s"] += res.planning_s - last.planning_s
             spent["rechecks"] += 1
             if res.path is None:
