@@ -161,3 +161,19 @@ def test_an_interrupted_re_check_keeps_the_last_plan(monkeypatch):
     assert res.goal_reached and res.interrupted and res.options.inflation == 1.0
     cal = res.calibration
     assert not cal["certified"] and "re-checked" in cal["note"] and len(cal["rounds"]) == 1
+
+
+def test_a_surviving_ukf_path_keeps_its_policy_so_its_flights_are_the_same():
+    """The UKF's planned covariances are not c x the linearised ones (its sigma points spread), but
+    the nominal and the gains do not depend on c, and the online UKF flies with the true noise: a
+    path that survives the re-check flies bit for bit as before."""
+    sc = builtin.get("unicycle")
+    opts = resolve_options(sc, iterations=600, seed=2, belief_bound="linearised", estimator="ukf")
+    first = ofdr.plan(sc, iterations=600, seed=2, belief_bound="linearised", estimator="ukf")
+    wide = rechecked(sc, dataclasses.replace(opts, inflation=1.3), first)
+    assert first.path is not None and wide.path is not None  # (this seed's path survives x1.3)
+    np.testing.assert_array_equal(wide.path.mean, first.path.mean)
+    assert _same(_policy(first), _policy(wide))
+    assert not np.allclose(wide.path.cov[1:], first.path.cov[1:])  # the beliefs did widen
+    for x, y in zip(fly(first.to_plan(), 50, 4), fly(wide.to_plan(), 50, 4), strict=True):
+        np.testing.assert_array_equal(x, y)
