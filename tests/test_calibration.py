@@ -299,3 +299,29 @@ def test_validate_notes_a_covariance_outside_the_beliefs_and_says_which_laws_wer
     assert any(n.startswith("gaussian:") and "calibrated on" in n and "--calibration-rollouts" in n
                for n in notes)
     assert any(n.startswith("sparse:0.05:") and "1.5" in n and "not on this law" in n for n in notes)
+
+
+def test_the_calibration_flies_at_least_the_flights_that_can_certify(monkeypatch):
+    """With R flights and none lost, the lost share's Wilson bound is z²/(R + z²): below
+    ``rollouts_to_certify(α)`` it exceeds α/10 and no plan could be certified, so the calibration
+    flies at least that many whatever ``calibration_rollouts`` says."""
+    from ofdr.montecarlo import calibration as calmod
+    from ofdr.montecarlo.report import wilson_interval
+
+    for a in (0.5, 0.05, 0.01):
+        n = calmod.rollouts_to_certify(a)
+        s = calmod.LOST_SHARE_OF_ALPHA * a
+        assert n == math.ceil(calmod.Z95**2 * (1 - s) / s)  # the closed form at zero lost
+        assert wilson_interval(np.zeros(1), n)[1][0] <= s < wilson_interval(np.zeros(1), n - 1)[1][0]
+    assert calmod.rollouts_to_certify(0.05) == 765 and calmod.rollouts_to_certify(0.01) == 3838
+    seen = []
+    real = calmod.fly
+
+    def spy(plan, rollouts, seed, *rest):
+        seen.append(rollouts)
+        return real(plan, rollouts, seed, *rest)
+
+    monkeypatch.setattr(calmod, "fly", spy)
+    res = ofdr.plan("unicycle", iterations=800, seed=0, calibration_rollouts=200)
+    assert seen and set(seen) == {765}
+    assert {r["rollouts"] for r in res.calibration["rounds"]} == {765}

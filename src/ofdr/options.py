@@ -263,7 +263,9 @@ class PlannerOptions:
         2000, kind="int", low=200, high=100000, metavar="N",
         help="nonlinear robots, calibrated: flights per noise family that check the beliefs",
         doc="nonlinear robots with `belief_bound = calibrated`: rollouts per noise family (three "
-        "families) of each plan's calibration flight")
+        "families) of each plan's calibration flight; at least the number with which a plan at "
+        "`alpha` can be certified is flown (its lost-flight bound must reach alpha/10: 765 at "
+        "alpha = 0.05, 3 838 at 0.01; `result.json`'s `calibration.rounds[].rollouts` says how many)")
     culling: Culling = _option(
         "auto", kind="choice",
         help="leave out obstacles far from each belief, soundly, when there are more than 64; off",

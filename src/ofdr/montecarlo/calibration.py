@@ -49,7 +49,7 @@ import numpy as np
 
 from ofdr.montecarlo.closed_loop import ClosedLoop
 from ofdr.montecarlo.noise import parse_families
-from ofdr.montecarlo.report import MonteCarloError, wilson_interval
+from ofdr.montecarlo.report import Z95, MonteCarloError, wilson_interval
 from ofdr.options import CALIBRATION_ROUNDS, PlannerOptions, option_specs
 from ofdr.planning.planner import Planner
 from ofdr.results.result import build_result
@@ -298,6 +298,18 @@ def calibrate(plan: Plan, rollouts: int = 2000, seed: int = 0, families: str = F
     )
 
 
+def rollouts_to_certify(alpha: float) -> int:
+    """The fewest flights per family with which a plan at ``alpha`` can be certified: with none
+    lost, the lost share's Wilson 95 % upper bound ``z² / (R + z²)`` must be at most
+    :data:`LOST_SHARE_OF_ALPHA` · α (765 at α = 0.05, 3 838 at α = 0.01). :func:`calibrated_plan`
+    flies at least this many, whatever ``calibration_rollouts`` says."""
+    share = LOST_SHARE_OF_ALPHA * alpha
+    n = max(2, math.ceil(Z95**2 * (1.0 - share) / share) - 2)
+    while float(wilson_interval(np.zeros(1), n)[1][0]) > share:
+        n += 1
+    return n
+
+
 def calibrated_plan(scenario: Scenario, options: PlannerOptions,
                     run_once: Callable[[PlannerOptions], PlanResult],
                     step: Callable[[str], AbstractContextManager[Any]] | None = None) -> PlanResult:
@@ -320,6 +332,8 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
     if scenario.robot.nonlinear is None or options.belief_bound != "calibrated" or options.mode == "det":
         return run_once(options)
     c = options.inflation
+    # Fewer flights could never certify: their lost share's bound would exceed α/10 with none lost.
+    rollouts = max(options.calibration_rollouts, rollouts_to_certify(options.alpha))
     rounds: list[dict[str, Any]] = []
     last: PlanResult | None = None
     spent = {"planning_s": 0.0, "calibration_s": 0.0, "plans": 0, "rechecks": 0}
@@ -358,16 +372,16 @@ def calibrated_plan(scenario: Scenario, options: PlannerOptions,
         reuse = flights is not None and _same(flights[0], policy)
         try:
             with (step or _no_step)(f"checking the beliefs (x{c:.3g}) against {len(_FAMILY_LABELS)} x "
-                                    f"{options.calibration_rollouts} flights on the nonlinear truth"
+                                    f"{rollouts} flights on the nonlinear truth"
                                     + (" (the last round's: the same policy)" if reuse else "")):
                 plan = res.to_plan()
                 if reuse:
                     assert flights is not None
                     seed, flown = flights[1], flights[2]
                 else:
-                    flown = fly(plan, options.calibration_rollouts, seed)
+                    flown = fly(plan, rollouts, seed)
                 flights = (policy, seed, flown)
-                cal = calibrate(plan, rollouts=options.calibration_rollouts, seed=seed, flown=flown)
+                cal = calibrate(plan, rollouts=rollouts, seed=seed, flown=flown)
         except KeyboardInterrupt:  # keep the plan: interrupted, not certified
             res.interrupted = True
             res.calibration = _record(rounds, False, "not certified: interrupted during the "

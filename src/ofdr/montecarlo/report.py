@@ -14,14 +14,15 @@ from ofdr.errors import OfdrError
 from ofdr.montecarlo.attack import UnionAttack
 from ofdr.results.plan import Plan
 
-_Z95 = 1.959963984540054
+Z95 = 1.959963984540054
+
 
 
 class MonteCarloError(OfdrError):
     """A Monte Carlo run produced (or was given) a non-finite number: never reported as safe."""
 
 
-def wilson_interval(k: np.ndarray, n: int, z: float = _Z95) -> tuple[np.ndarray, np.ndarray]:
+def wilson_interval(k: np.ndarray, n: int, z: float = Z95) -> tuple[np.ndarray, np.ndarray]:
     """Wilson score interval of a binomial proportion ``k / n`` (elementwise)."""
     k = np.asarray(k, dtype=float)
     p = k / n
