@@ -314,6 +314,10 @@ def test_the_calibration_flies_at_least_the_flights_that_can_certify(monkeypatch
         assert n == math.ceil(calmod.Z95**2 * (1 - s) / s)  # the closed form at zero lost
         assert wilson_interval(np.zeros(1), n)[1][0] <= s < wilson_interval(np.zeros(1), n - 1)[1][0]
     assert calmod.rollouts_to_certify(0.05) == 765 and calmod.rollouts_to_certify(0.01) == 3838
+    monkeypatch.setattr(calmod, "LOST_SHARE_OF_ALPHA", 0.0)  # no number of flights could certify
+    with pytest.raises(ValueError, match="lost share"):
+        calmod.rollouts_to_certify(0.05)
+    monkeypatch.undo()
     seen = []
     real = calmod.fly
 

@@ -144,6 +144,7 @@ def test_require_certified_gives_exit_3_for_a_path_whose_beliefs_are_not_certifi
     from ofdr.montecarlo import calibration
 
     monkeypatch.setattr(calibration, "LOST_SHARE_OF_ALPHA", -1.0)  # no plan can be certified
+    monkeypatch.setattr(calibration, "rollouts_to_certify", lambda alpha: 765)  # (its floor, as at 0.05)
     assert main(["plan", "--scenario", "unicycle", "--iterations", "1500", "--seed", "2", "--quiet",
                  "--no-figure", "--require-certified"]) == 3
     captured = capsys.readouterr()
@@ -177,3 +178,13 @@ def test_a_surviving_ukf_path_keeps_its_policy_so_its_flights_are_the_same():
     assert not np.allclose(wide.path.cov[1:], first.path.cov[1:])  # the beliefs did widen
     for x, y in zip(fly(first.to_plan(), 50, 4), fly(wide.to_plan(), 50, 4), strict=True):
         np.testing.assert_array_equal(x, y)
+
+
+def test_compare_says_each_calibrated_planners_verdict(capsys):
+    from ofdr.cli import main
+
+    assert main(["compare", "--scenario", "unicycle", "--modes", "det,dr", "--iterations", "1500",
+                 "--seed", "2", "--quiet", "--no-figure"]) == 0
+    out = capsys.readouterr().out
+    assert "dr: beliefs: calibrated" in out  # dr is calibrated, det is not (it ignores covariances)
+    assert "det: beliefs" not in out

@@ -125,6 +125,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     interrupted = any(res.interrupted for _, res in results)
     _print_table(rows)
     for label, res in results:
+        if res.calibration is not None:
+            from ofdr.montecarlo.calibration import calibration_text  # lazy: calibrated plans only
+
+            stream = sys.stdout if res.calibration["certified"] else sys.stderr
+            print(f"{label}: {calibration_text(res.calibration)}", file=stream)
         if not res.goal_reached:
             print(f"ofdr: {label}: no path to the goal: {res.message}", file=sys.stderr)
     vrows: list[dict[str, Any]] = []

@@ -304,10 +304,14 @@ def rollouts_to_certify(alpha: float) -> int:
     :data:`LOST_SHARE_OF_ALPHA` · α (765 at α = 0.05, 3 838 at α = 0.01). :func:`calibrated_plan`
     flies at least this many, whatever ``calibration_rollouts`` says."""
     share = LOST_SHARE_OF_ALPHA * alpha
+    if not 0.0 < share < 1.0:
+        raise ValueError(f"rollouts_to_certify: the lost share allowed, {share!r}, must be in (0, 1)")
     n = max(2, math.ceil(Z95**2 * (1.0 - share) / share) - 2)
-    while float(wilson_interval(np.zeros(1), n)[1][0]) > share:
+    for _ in range(8):  # the closed form is exact up to rounding: a step or two at most
+        if float(wilson_interval(np.zeros(1), n)[1][0]) <= share:
+            return n
         n += 1
-    return n
+    raise AssertionError("unreachable: the Wilson bound at zero falls below the share")  # pragma: no cover
 
 
 def calibrated_plan(scenario: Scenario, options: PlannerOptions,
