@@ -295,12 +295,11 @@ class Planner:
         for j, p in enumerate(np.asarray(parent, dtype=np.intp).tolist()):
             if j:
                 children.setdefault(int(p), []).append(j)
-        order = deque((c, 0) for c in children.get(0, []))  # (node of the other tree, its parent here)
+        # (node of the other tree, its parent here); an infeasible root keeps nothing
+        order = deque((c, 0) for c in children.get(0, [])) if self.root_feasible else deque()
         added = 0
         while order:
             j, here = order.popleft()
-            if not self.root_feasible:
-                break
             goal = np.asarray(target[j], dtype=float)[None]
             with self._kept_rows():
                 edges, chk = self.steer_and_check(tree.means[here, -1][None], tree.keys[here, -1:], goal)
