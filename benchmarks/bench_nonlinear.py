@@ -13,6 +13,10 @@ and checked per iteration in the compiled loop, whether both loops grew the same
 array), and how many seeds found a path.
 
 Also the linear paper scenario in the same run (the linear compiled loop for comparison).
+
+``--kernels`` first prints the edge kernels alone (the nonlinear rows): microseconds per edge of
+the iLQR nominal (a compiled loop over 400 random edges from near the root) and of the nominal
+with its beliefs (the propagator's batch kernel), medians of 7 runs.
 """
 
 from __future__ import annotations
@@ -22,12 +26,15 @@ import hashlib
 import os
 import platform
 import statistics
+import time
 
 import numpy as np
 
 import ofdr
 from ofdr.api import resolve_options
-from ofdr.planning.planner import Planner
+from ofdr.belief.nonlinear.edges import EdgeKernel, nominal_edge
+from ofdr.planning.planner import Planner, default_propagator
+from ofdr.risk._jit import njit
 
 CONFIGS = [
     ("unicycle", "ekf"), ("unicycle", "ukf"), ("car", "ekf"), ("car", "ukf"), ("flytrap", "ekf"),
@@ -49,15 +56,57 @@ def one(name: str, estimator: str, iterations: int, seed: int, loop: str) -> dic
             "checked": st.edges_checked / max(st.iterations, 1)}
 
 
+@njit
+def _nominals(E: EdgeKernel, starts: np.ndarray, targets: np.ndarray, means: np.ndarray, U: np.ndarray,
+              K: np.ndarray) -> int:
+    it = 0
+    for e in range(starts.shape[0]):
+        it += nominal_edge(E, starts[e], targets[e], means, U, K)
+    return it
+
+
+def kernels(n_edges: int = 400, repeats: int = 7) -> None:
+    """Print µs per edge of the nominal alone and of the nominal with its beliefs."""
+    print(f"{'scenario':10} {'filter':6} {'nominal µs':>10} {'+ beliefs µs':>12} {'iLQR it':>7}")
+    for name, est in CONFIGS:
+        if name == "paper":
+            continue
+        scn = ofdr.scenarios.get(name)
+        prop = default_propagator(scn, resolve_options(scn, iterations=10, seed=0, estimator=est))
+        E = prop.edge_kernel()  # type: ignore[attr-defined]  # a nonlinear propagator's
+        rng = np.random.default_rng(1)
+        root = prop.root_mean
+        starts = np.ascontiguousarray(root + rng.normal(0, 0.3, (n_edges, root.shape[0])))
+        targets = np.ascontiguousarray(starts[:, :2] + rng.normal(0, 0.6, (n_edges, 2)))
+        keys = np.full(n_edges, prop.root_key)
+        T, nz, m = E.T, root.shape[0], E.ulo.shape[0]
+        means, U, K = np.empty((T + 1, nz)), np.empty((T, m)), np.empty((T, m, nz))
+        its = _nominals(E, starts, targets, means, U, K)
+        nom, full = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            _nominals(E, starts, targets, means, U, K)
+            t1 = time.perf_counter()
+            prop.nominal_inputs(starts, keys, targets)
+            t2 = time.perf_counter()
+            nom.append(t1 - t0)
+            full.append(t2 - t1)
+        print(f"{name:10} {est:6} {statistics.median(nom) / n_edges * 1e6:10.1f} "
+              f"{statistics.median(full) / n_edges * 1e6:12.1f} {its / n_edges:7.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--iterations", type=int, default=1200)
     ap.add_argument("--no-python", action="store_true", help="skip the Python loop (it is slow)")
+    ap.add_argument("--kernels", action="store_true", help="first time the edge kernels alone")
     args = ap.parse_args()
     os.environ.setdefault("OFDR_COMPILE", "foreground")
     print(f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
           f"{args.iterations} iterations, {args.repeats} seeds, load average {os.getloadavg()[0]:.1f}")
+    if args.kernels:
+        kernels()
     loops = ("compiled",) if args.no_python else ("compiled", "python")
     for name, est in CONFIGS:  # warm-up: load (or compile) the kernels and the compiled loop
         for loop in loops:

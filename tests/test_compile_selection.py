@@ -82,7 +82,7 @@ def test_the_call_graph_sees_every_branch():
 def test_an_ekf_plans_kernels_reach_no_ukf_function():
     nominal, ekf_beliefs, needed, _ = edge_kernels._KINDS[edges.EdgeKernel]
     ekf = _reachable(edges.propagate_edges, nominal, ekf_beliefs, needed)
-    assert EKF_EDGE in ekf and ("ofdr.belief.nonlinear.ilqr", "steer_edge") in ekf
+    assert EKF_EDGE in ekf and ("ofdr.belief.nonlinear.ilqr", "steer_into") in ekf
     assert not {k for k in ekf if k[0] == UKF}, "an EKF plan would compile UKF code"
     ukf = _reachable(edges.propagate_edges_ukf, *edge_kernels._KINDS[edges.UkfEdgeKernel][:3])
     assert UKF_EDGE in ukf and EKF_EDGE not in ukf

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_leaf
 
 
 @njit
@@ -18,7 +18,8 @@ def closed_loop_blocks(A: np.ndarray, BK: np.ndarray, LC: np.ndarray, LCA: np.nd
 
     ``BK = B K``, ``LC = L C``, ``LCA = L C A``, ``LCG = L C G``, ``LH = L H``: computed by the
     caller (numpy's ``@`` in :func:`closed_loop`, the compiled kernels' own products in
-    :mod:`ofdr.belief.nonlinear`), so that each keeps its arithmetic to the last bit.
+    :mod:`ofdr.belief.nonlinear`), so that each keeps its arithmetic to the last bit. The compiled
+    kernels write the same blocks in place (:func:`closed_loop_blocks_into`).
     """
     nz, q = G.shape
     Abar = np.empty((2 * nz, 2 * nz))
@@ -31,6 +32,27 @@ def closed_loop_blocks(A: np.ndarray, BK: np.ndarray, LC: np.ndarray, LCA: np.nd
     Gbar[nz:, :q] = LCG
     Gbar[nz:, q:] = LH
     return Abar, Gbar
+
+
+@njit_leaf
+def closed_loop_blocks_into(A: np.ndarray, BK: np.ndarray, LCA: np.ndarray, G: np.ndarray, LCG: np.ndarray,
+                            LH: np.ndarray, Abar: np.ndarray, Gbar: np.ndarray) -> None:
+    """:func:`closed_loop_blocks` written into ``Abar (2nz, 2nz)`` and ``Gbar (2nz, q + r)`` in
+    plain loops (the compiled kernels' form: no allocation; the same layout and the same
+    ``A − LCA + BK``, so the same bits)."""
+    nz, q = G.shape
+    for i in range(nz):
+        for j in range(nz):
+            Abar[i, j] = A[i, j]
+            Abar[i, nz + j] = BK[i, j]
+            Abar[nz + i, j] = LCA[i, j]
+            Abar[nz + i, nz + j] = A[i, j] - LCA[i, j] + BK[i, j]
+        for j in range(q):
+            Gbar[i, j] = G[i, j]
+            Gbar[nz + i, j] = LCG[i, j]
+        for j in range(LH.shape[1]):
+            Gbar[i, q + j] = 0.0
+            Gbar[nz + i, q + j] = LH[i, j]
 
 
 #: :func:`closed_loop_blocks` as plain Python (numpy callers need no compiled code).

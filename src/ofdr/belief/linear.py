@@ -24,7 +24,7 @@ from ofdr.belief.propagator import BeliefStore, EdgeBeliefs
 from ofdr.errors import ScenarioError
 from ofdr.problem.model import StateModel
 from ofdr.problem.scenario import RobotModel, Scenario
-from ofdr.risk._jit import HAVE_NUMBA, njit
+from ofdr.risk._jit import HAVE_NUMBA, njit, njit_leaf
 
 
 def embed_gains(env: StateModel, gains: LQRGains) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +44,7 @@ def embed_gains(env: StateModel, gains: LQRGains) -> tuple[np.ndarray, np.ndarra
     return Kz, Fp
 
 
-@njit
+@njit_leaf
 def affine_means(m0: np.ndarray, px: float, py: float, PhiT: np.ndarray, PsiT: np.ndarray,
                  out: np.ndarray) -> None:
     """One edge's per-step means ``out (T + 1, nz) = m0 @ PhiT + (px, py) @ PsiT`` in plain loops.
@@ -85,7 +85,7 @@ class LinearEdges(NamedTuple):
 
 
 
-@njit
+@njit_leaf
 def _linear_nominal(kern: LinearEdges, m0: np.ndarray, k0: int, px: float, py: float, means: np.ndarray,
                     keys: np.ndarray, U: np.ndarray, K: np.ndarray) -> int:
     affine_means(m0, px, py, kern.PhiT, kern.PsiT, means)

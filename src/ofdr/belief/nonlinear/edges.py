@@ -17,9 +17,28 @@ import numpy as np
 from ofdr.belief.edge_kernels import register as register_edge_kernel
 from ofdr.belief.nonlinear.ekf import ekf_edge
 from ofdr.belief.nonlinear.env import env_step
-from ofdr.belief.nonlinear.ilqr import steer_edge
+from ofdr.belief.nonlinear.ilqr import ILQR_MAX_ITER, ILQR_RTOL, SteerWork, steer_into, steer_work
 from ofdr.belief.nonlinear.ukf import ukf_edge
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_leaf
+
+
+class NominalWork(NamedTuple):
+    """Scratch of :func:`nominal_edge` (one per :class:`EdgeKernel`, so that the steering of an
+    edge allocates nothing): the steering's, the robot's nominal ``X (T+1, n)``, its gains
+    ``Kr (T, m, n)``, its start ``x0 (n,)``, one Z-space state ``nxt (nz,)`` and a target ``ps (2,)``."""
+
+    steer: SteerWork
+    X: np.ndarray
+    Kr: np.ndarray
+    x0: np.ndarray
+    nxt: np.ndarray
+    ps: np.ndarray
+
+
+def nominal_work(T: int, n: int, m: int, nz: int) -> NominalWork:
+    """A :class:`NominalWork` for ``T`` steps, ``n`` robot states, ``m`` inputs, ``nz`` states."""
+    return NominalWork(steer_work(T, n, m), np.empty((T + 1, n)), np.empty((T, m, n)), np.empty(n),
+                       np.empty(nz), np.empty(2))
 
 
 class EdgeKernel(NamedTuple):
@@ -30,6 +49,8 @@ class EdgeKernel(NamedTuple):
     estimator (``ukf``) and the horizon ``T``. It is also the type by which the compiled planner
     loop picks this propagator's kernels (:mod:`ofdr.planning.compiled`): this type's kernels are
     the EKF's, :class:`UkfEdgeKernel`'s the UKF's (``ukf`` says the same, for Python readers).
+    ``work`` is the steering's scratch (:class:`NominalWork`): one kernel steers one edge at a
+    time (a planner's kernels are not shared between threads).
     """
 
     code: int
@@ -58,6 +79,7 @@ class EdgeKernel(NamedTuple):
     T: int
     Ar: np.ndarray
     Br: np.ndarray
+    work: NominalWork
 
 
 class UkfEdgeKernel(EdgeKernel):
@@ -67,28 +89,37 @@ class UkfEdgeKernel(EdgeKernel):
     __slots__ = ()
 
 
-@njit
+@njit_leaf
 def nominal_edge(E: EdgeKernel, z0: np.ndarray, ps: np.ndarray, means: np.ndarray, U: np.ndarray,
                  K: np.ndarray) -> int:
     """The nominal of one edge from ``z0 (nz,)`` to the target position ``ps (2,)``: means
     ``(T + 1, nz)`` (the obstacle block by its linear model), inputs ``U (T, m)`` and the Z-space
-    TV-LQR gains ``K (T, m, nz)`` (zero on the obstacle block). Returns the iLQR iterations."""
+    TV-LQR gains ``K (T, m, nz)`` (zero on the obstacle block). Returns the iLQR iterations.
+
+    On the kernel's scratch (``E.work``): no allocation, no reference counting."""
     T = E.T
     n = E.n
     nz = z0.shape[0]
-    X = np.empty((T + 1, n))
-    Kr = np.empty((T, U.shape[1], n))
-    it = steer_edge(E.code, E.fp, E.Ar, E.Br, z0[:n].copy(), ps, E.Q, E.R, E.QT, E.ulo, E.uhi, E.ang,
-                    X, U, Kr)
-    means[:, :n] = X
-    means[0] = z0
-    nxt = np.empty(nz)
+    m = U.shape[1]
+    W = E.work
+    X, Kr, x0, nxt = W.X, W.Kr, W.x0, W.nxt
+    for i in range(n):
+        x0[i] = z0[i]
+    it = steer_into(E.code, E.fp, E.Ar, E.Br, x0, ps, E.Q, E.R, E.QT, E.ulo, E.uhi, E.ang, X, U, Kr,
+                    W.steer, ILQR_MAX_ITER, ILQR_RTOL)
+    for t in range(T + 1):
+        for i in range(n):
+            means[t, i] = X[t, i]
+    for i in range(nz):
+        means[0, i] = z0[i]
     for t in range(T):
         env_step(E.code, E.fp, E.A, E.B, n, means[t], U[t], nxt)
         for i in range(n, nz):
             means[t + 1, i] = nxt[i]
-    K[:] = 0.0
-    K[:, :, :n] = Kr
+    for t in range(T):
+        for a in range(m):
+            for j in range(nz):
+                K[t, a, j] = Kr[t, a, j] if j < n else 0.0
     return it
 
 
@@ -151,12 +182,12 @@ def propagate_edges_ukf(E: EdgeKernel, start_means: np.ndarray, start_Pi: np.nda
         ukf_beliefs(E, means[e], U_out[e], K_out[e], start_Pi[k], start_S[k], Pi_out[e], S_out[e], L_out[e])
 
 
-@njit
+@njit_leaf
 def _loop_nominal(kern: EdgeKernel, m0: np.ndarray, k0: int, px: float, py: float, means: np.ndarray,
                   keys: np.ndarray, U: np.ndarray, K: np.ndarray) -> int:
     """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_nominal`: the edge's own rows
     ``0..T`` (row 0 the parent's terminal belief, see :func:`_loop_beliefs`)."""
-    ps = np.empty(2)
+    ps = kern.work.ps
     ps[0] = px
     ps[1] = py
     nominal_edge(kern, m0, ps, means, U, K)

@@ -12,10 +12,10 @@ from ofdr.problem.robots import (
     robot_measure_jacobian,
     robot_step,
 )
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_leaf
 
 
-@njit
+@njit_leaf
 def env_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, z: np.ndarray, u: np.ndarray,
              out: np.ndarray) -> None:
     """``out = F(z, u)``: the robot by its model, the obstacle block linearly (``A[n:, n:]``)."""

@@ -10,7 +10,7 @@ import numpy as np
 
 from ofdr.belief.nonlinear.linalg import _chol_apply, _chol_inplace, _clip
 from ofdr.problem.robots import LINEAR, robot_first_guess, robot_jacobians, robot_step, wrap_angle
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_inline, njit_leaf
 
 #: The nominal inputs stay within this share of the input limits: the rest is the feedback's
 #: room, so that the policy rarely saturates about the nominal and the linearised beliefs hold.
@@ -20,7 +20,7 @@ ILQR_MAX_ITER = 12
 ILQR_RTOL = 1e-3
 
 
-@njit
+@njit_inline
 def _quad_err(x: np.ndarray, xs: np.ndarray, M: np.ndarray, ang: int) -> float:
     """``eᵀ M e`` with ``e = x − xs`` (the heading difference wrapped)."""
     n = x.shape[0]
@@ -35,14 +35,15 @@ def _quad_err(x: np.ndarray, xs: np.ndarray, M: np.ndarray, ang: int) -> float:
     return c
 
 
-@njit
+@njit_leaf
 def _rollout(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, Xref: np.ndarray,
              Uref: np.ndarray, kff: np.ndarray, Kfb: np.ndarray, alpha: float, ulo: np.ndarray,
              uhi: np.ndarray, ang: int, X: np.ndarray, U: np.ndarray) -> None:
     """Forward pass: ``u_t = clip(ū_t + α k_t + K_t (x_t − x̄_t))``; returns nothing (X, U written)."""
     T, m = U.shape
     n = x0.shape[0]
-    X[0] = x0
+    for j in range(n):
+        X[0, j] = x0[j]
     for t in range(T):
         # The heading difference wrapped once per step (the same numbers as per input).
         da = wrap_angle(X[t, ang] - Xref[t, ang]) if ang >= 0 else 0.0
@@ -55,7 +56,7 @@ def _rollout(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.nda
         robot_step(code, fp, A, B, X[t], U[t], X[t + 1])
 
 
-@njit
+@njit_leaf
 def _total_cost(X: np.ndarray, U: np.ndarray, xs: np.ndarray, Q: np.ndarray, R: np.ndarray, QT: np.ndarray,
                 ang: int) -> float:
     T, m = U.shape
@@ -100,7 +101,7 @@ def backward_work(n: int, m: int) -> BackwardWork:
                         np.empty(m, dtype=np.int64), np.empty((m, m)), np.zeros((m, m)), np.empty(m))
 
 
-@njit
+@njit_leaf
 def _backward(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.ndarray, U: np.ndarray,
               xs: np.ndarray, Q: np.ndarray, R: np.ndarray, QT: np.ndarray, mu: float, ulo: np.ndarray,
               uhi: np.ndarray, ang: int, kff: np.ndarray, Kfb: np.ndarray, W: BackwardWork) -> bool:
@@ -185,7 +186,19 @@ def _backward(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.nda
             kff[t, a] = 0.0
             for j in range(n):
                 Kfb[t, a, j] = 0.0
-        if nf:
+        if nf == m:
+            # Every input free: the restricted problem is the full one, whose factor (Lc) and
+            # feedforward (kf) are already computed — the same numbers a second factorisation
+            # and solve would give, so the gains are solved with Lc directly.
+            for a in range(m):
+                kff[t, a] = kf[a]
+            for c in range(1, n + 1):
+                for a in range(m):
+                    col[a] = -Qux[a, c - 1]
+                _chol_apply(Lc, col)
+                for a in range(m):
+                    Kfb[t, a, c - 1] = col[a]
+        elif nf:
             Qs = Qf[:nf, :nf]
             Ls = Lf[:nf, :nf]
             for a in range(nf):
@@ -226,16 +239,43 @@ def _backward(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.nda
     return True
 
 
+class SteerWork(NamedTuple):
+    """Scratch of one edge's steering (:func:`steer_into`): the backward pass's, the feedforward
+    ``kff (T, m)``, the line search's trial ``Xn (T+1, n)``, ``Un (T, m)``, the target state
+    ``xs (n,)``, unbounded limits ``free_lo``, ``free_hi (m,)`` and two states for the first guess."""
+
+    back: BackwardWork
+    kff: np.ndarray
+    Xn: np.ndarray
+    Un: np.ndarray
+    xs: np.ndarray
+    free_lo: np.ndarray
+    free_hi: np.ndarray
+    x: np.ndarray
+    nxt: np.ndarray
+
+
 @njit
-def _initial_controls(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
-                      ulo: np.ndarray, uhi: np.ndarray, U: np.ndarray) -> None:
-    """A first guess: turn toward the target and drive at the speed that reaches it in time."""
-    T = U.shape[0]
-    U[:, :] = 0.0
+def steer_work(T: int, n: int, m: int) -> SteerWork:
+    """A :class:`SteerWork` for ``T`` steps, ``n`` states and ``m`` inputs."""
+    return SteerWork(backward_work(n, m), np.zeros((T, m)), np.empty((T + 1, n)), np.empty((T, m)),
+                     np.zeros(n), np.full(m, -np.inf), np.full(m, np.inf), np.empty(n), np.empty(n))
+
+
+@njit_leaf
+def _initial_controls_into(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray,
+                           ps: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, U: np.ndarray, x: np.ndarray,
+                           nxt: np.ndarray) -> None:
+    """:func:`_initial_controls` with the states ``x``, ``nxt (n,)`` as scratch."""
+    T, m = U.shape
+    for t in range(T):
+        for i in range(m):
+            U[t, i] = 0.0
     if code == LINEAR:
         return
-    x = x0.copy()
-    nxt = np.empty_like(x)
+    n = x0.shape[0]
+    for i in range(n):
+        x[i] = x0[i]
     dt = fp[0]
     for t in range(T):
         dx, dy = ps[0] - x[0], ps[1] - x[1]
@@ -244,36 +284,53 @@ def _initial_controls(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x
         left = max(T - t, 1) * dt
         robot_first_guess(code, fp, x, err, dist, left, T, ulo, uhi, U[t])
         robot_step(code, fp, A, B, x, U[t], nxt)
-        x[:] = nxt
+        for i in range(n):
+            x[i] = nxt[i]
 
 
 @njit
-def steer_edge(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
-               Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, ang: int,
-               X: np.ndarray, U: np.ndarray, Kfb: np.ndarray) -> int:
-    """Nominal ``X (T+1, n)``, ``U (T, m)`` and TV-LQR gains ``Kfb (T, m, n)`` of one edge.
+def _initial_controls(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
+                      ulo: np.ndarray, uhi: np.ndarray, U: np.ndarray) -> None:
+    """A first guess: turn toward the target and drive at the speed that reaches it in time."""
+    _initial_controls_into(code, fp, A, B, x0, ps, ulo, uhi, U, np.empty_like(x0), np.empty_like(x0))
 
-    Returns the number of iLQR iterations taken.
-    """
+
+@njit_leaf
+def _copy_into(src: np.ndarray, dst: np.ndarray) -> None:
+    """``dst[:] = src`` for 2-D arrays (a leaf function cannot assign arrays)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@njit_leaf
+def steer_into(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
+               Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, ang: int,
+               X: np.ndarray, U: np.ndarray, Kfb: np.ndarray, W: SteerWork, max_iter: int,
+               rtol: float) -> int:
+    """:func:`steer_edge` on scratch ``W`` (:func:`steer_work`): no allocation, no reference
+    counting (the steering is most of a nonlinear plan's time). Returns the iLQR iterations."""
     T, m = U.shape
     n = x0.shape[0]
-    xs = np.zeros(n)
+    xs, kff, Xn, Un, Wb = W.xs, W.kff, W.Xn, W.Un, W.back
+    for i in range(n):
+        xs[i] = 0.0
     xs[0], xs[1] = ps[0], ps[1]
     if ang >= 0:
         xs[ang] = math.atan2(ps[1] - x0[1], ps[0] - x0[0])
-    kff = np.zeros((T, m))
-    Xn = np.empty((T + 1, n))
-    Un = np.empty((T, m))
-    W = backward_work(n, m)
-    _initial_controls(code, fp, A, B, x0, ps, ulo, uhi, U)
-    Kfb[:] = 0.0
+    for t in range(T):
+        for i in range(m):
+            kff[t, i] = 0.0
+            for j in range(n):
+                Kfb[t, i, j] = 0.0
+    _initial_controls_into(code, fp, A, B, x0, ps, ulo, uhi, U, W.x, W.nxt)
     _rollout(code, fp, A, B, x0, X, U, kff, Kfb, 0.0, ulo, uhi, ang, X, U)
     J = _total_cost(X, U, xs, Q, R, QT, ang)
     mu = 0.0
     it = 0
-    for _ in range(ILQR_MAX_ITER):
+    for _ in range(max_iter):
         it += 1
-        if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W):
+        if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, Wb):
             mu = max(1e-6, 10.0 * mu)
             continue
         accepted = False
@@ -290,17 +347,30 @@ def steer_edge(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.n
                 break
             mu = max(1e-6, 10.0 * mu)
             continue
-        X[:] = Xn
-        U[:] = Un
-        done = J - Jn <= ILQR_RTOL * max(J, 1e-300)
+        _copy_into(Xn, X)
+        _copy_into(Un, U)
+        done = J - Jn <= rtol * max(J, 1e-300)
         J = Jn
         mu = mu * 0.1 if mu > 1e-6 else 0.0
         if done:
             break
     # The policy: the unregularised LQR gains about the final nominal, on every input (the
     # nominal keeps a margin from the limits, so the feedback has room).
-    free_lo = np.full(m, -np.inf)
-    free_hi = np.full(m, np.inf)
-    if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, 0.0, free_lo, free_hi, ang, kff, Kfb, W):
-        _backward(code, fp, A, B, X, U, xs, Q, R, QT, max(mu, 1e-6), free_lo, free_hi, ang, kff, Kfb, W)
+    free_lo, free_hi = W.free_lo, W.free_hi
+    if not _backward(code, fp, A, B, X, U, xs, Q, R, QT, 0.0, free_lo, free_hi, ang, kff, Kfb, Wb):
+        _backward(code, fp, A, B, X, U, xs, Q, R, QT, max(mu, 1e-6), free_lo, free_hi, ang, kff, Kfb, Wb)
     return it
+
+
+@njit
+def steer_edge(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
+               Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, ang: int,
+               X: np.ndarray, U: np.ndarray, Kfb: np.ndarray) -> int:
+    """Nominal ``X (T+1, n)``, ``U (T, m)`` and TV-LQR gains ``Kfb (T, m, n)`` of one edge.
+
+    Returns the number of iLQR iterations taken (:data:`ILQR_MAX_ITER` at most; the iLQR stops
+    at a relative cost decrease of :data:`ILQR_RTOL`).
+    """
+    T, m = U.shape
+    return steer_into(code, fp, A, B, x0, ps, Q, R, QT, ulo, uhi, ang, X, U, Kfb,
+                      steer_work(T, x0.shape[0], m), ILQR_MAX_ITER, ILQR_RTOL)

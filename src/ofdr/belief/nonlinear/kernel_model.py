@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ofdr.belief.nonlinear.edges import EdgeKernel, UkfEdgeKernel
+from ofdr.belief.nonlinear.edges import EdgeKernel, UkfEdgeKernel, nominal_work
 from ofdr.belief.nonlinear.flight_kernels import fly_step
 from ofdr.belief.nonlinear.ilqr import NOMINAL_LIMIT_SHARE
 from ofdr.problem.model import StateModel
@@ -88,7 +88,8 @@ class KernelModel:
             GWG=c(self.GWG), HVH=c(self.HVH), noise=c(self.noise), Q=c(Q, dtype=float),
             R=c(R, dtype=float), QT=c(QT, dtype=float), ulo=c(NOMINAL_LIMIT_SHARE * self.ulo),
             uhi=c(NOMINAL_LIMIT_SHARE * self.uhi), ang=int(self.ang), ang_z=c(self.ang_z),
-            ang_y=c(self.ang_y), ukf=bool(ukf), T=int(T), Ar=c(self.A[:n, :n]), Br=c(self.B[:n]))
+            ang_y=c(self.ang_y), ukf=bool(ukf), T=int(T), Ar=c(self.A[:n, :n]), Br=c(self.B[:n]),
+            work=nominal_work(int(T), int(n), int(self.B.shape[1]), int(self.A.shape[0])))
 
     def fly(self, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, Z: np.ndarray,
             Zh: np.ndarray, S: np.ndarray, w: np.ndarray, v: np.ndarray) -> None:

@@ -7,15 +7,15 @@ import math
 
 import numpy as np
 
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_inline, njit_leaf
 
 
-@njit
+@njit_inline
 def _clip(a: float, lo: float, hi: float) -> float:
     return lo if a < lo else (hi if a > hi else a)
 
 
-@njit
+@njit_leaf
 def mm_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
     """``out = A @ B`` in plain loops: for the few-by-few matrices here a BLAS call costs more than
     the arithmetic."""
@@ -32,7 +32,7 @@ def mm_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
                     out[i, j] += a * B[l, j]
 
 
-@njit
+@njit_leaf
 def mmt_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
     """``out = A @ B.T`` in plain loops."""
     n, k = A.shape
@@ -61,7 +61,7 @@ def mmt(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit
+@njit_inline
 def _chol_inplace(M: np.ndarray, Lc: np.ndarray) -> bool:
     """Cholesky factor of ``M`` into ``Lc`` (lower); False unless ``M`` is positive definite."""
     n = M.shape[0]
@@ -80,7 +80,7 @@ def _chol_inplace(M: np.ndarray, Lc: np.ndarray) -> bool:
     return True
 
 
-@njit
+@njit_inline
 def _chol_apply(Lc: np.ndarray, x: np.ndarray) -> None:
     """``x ← (Lc Lcᵀ)⁻¹ x`` in place (one right-hand side)."""
     n = Lc.shape[0]

@@ -9,7 +9,7 @@ import numpy as np
 
 from ofdr.belief.edge_kernels import edge_beliefs, edge_nominal, per_edge
 from ofdr.planning.loop.state import C_PROP, EdgeBatch, LoopProblem, LoopState
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_leaf
 from ofdr.risk.checker import MIN_SIGMA
 
 
@@ -54,7 +54,7 @@ def _sample(rng: np.random.Generator, P: LoopProblem) -> np.ndarray:
     return p
 
 
-@njit
+@njit_leaf
 def _query_coords(P: LoopProblem, px: float, py: float, out: np.ndarray) -> None:
     """Metric coordinates of a target position (other state coordinates zero)."""
     if P.lqr_metric:
@@ -65,7 +65,7 @@ def _query_coords(P: LoopProblem, px: float, py: float, out: np.ndarray) -> None
         out[1] = py
 
 
-@njit
+@njit_leaf
 def _node_coords(P: LoopProblem, z: np.ndarray, out: np.ndarray) -> None:
     """Metric coordinates of a terminal mean ``z (nz,)``."""
     if P.lqr_metric:
@@ -99,7 +99,7 @@ def _batch(P: LoopProblem, n: int) -> EdgeBatch:
         np.empty((b, R, nf)), np.zeros(b, np.bool_))
 
 
-@njit
+@njit_leaf
 def _propagate(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int, m0: np.ndarray, k0: int, px: float,
                py: float) -> None:
     """Edge ``a`` of batch ``B`` from a parent's terminal mean ``m0 (nz,)`` (key ``k0``) to
@@ -112,24 +112,32 @@ def _propagate(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int, m0: np.ndarra
         edge_nominal(P.edges, m0, k0, px, py, B.means[a], B.keys[a], B.U[0], B.K[0])
 
 
-@njit
+@njit_leaf
+def _copy2(src: np.ndarray, dst: np.ndarray) -> None:
+    """``dst[:, :] = src`` (a leaf function cannot assign arrays)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@njit_leaf
 def _start_from_store(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int, k0: int) -> None:
     """Per-edge beliefs: edge ``a`` starts from the store's row ``k0`` (a tree node's end)."""
     if per_edge(P.edges):
-        B.Pi[a, 0] = S.Pi[k0]
-        B.Sf[a, 0] = S.Sf[k0]
+        _copy2(S.Pi[k0], B.Pi[a, 0])
+        _copy2(S.Sf[k0], B.Sf[a, 0])
 
 
-@njit
+@njit_leaf
 def _start_from_edge(P: LoopProblem, B: EdgeBatch, a: int, C: EdgeBatch, c: int) -> None:
     """Per-edge beliefs: edge ``a`` of ``B`` starts where edge ``c`` of batch ``C`` ends."""
     if per_edge(P.edges):
         T = P.T
-        B.Pi[a, 0] = C.Pi[c, T]
-        B.Sf[a, 0] = C.Sf[c, T]
+        _copy2(C.Pi[c, T], B.Pi[a, 0])
+        _copy2(C.Sf[c, T], B.Sf[a, 0])
 
 
-@njit
+@njit_leaf
 def _derive(P: LoopProblem, B: EdgeBatch, a: int) -> None:
     """What the risk check reads of edge ``a``'s own rows: relative-position covariances of every
     union obstacle and the deviations of every face (as :class:`ofdr.risk.checker.RiskChecker`)."""
@@ -187,7 +195,7 @@ def _pi_source(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int) -> np.ndarray
     return S.Pi
 
 
-@njit
+@njit_leaf
 def _length(P: LoopProblem, means: np.ndarray) -> float:
     """Length of an edge's mean polyline, ``means (T + 1, nz)`` (the ``length`` edge cost)."""
     acc = 0.0
@@ -198,7 +206,7 @@ def _length(P: LoopProblem, means: np.ndarray) -> float:
     return acc
 
 
-@njit
+@njit_leaf
 def _in_goal(P: LoopProblem, z: np.ndarray) -> bool:
     """Whether a mean ``z (nz,)`` lies in the goal polygon (boundary included)."""
     for k in range(P.goal_offsets.shape[0]):

@@ -14,6 +14,7 @@ from ofdr.planning.grid import (
 from ofdr.planning.loop.checks import _feasible, _union_resolve, _union_screen
 from ofdr.planning.loop.edges import (
     _batch,
+    _copy2,
     _in_goal,
     _length,
     _node_coords,
@@ -38,7 +39,7 @@ from ofdr.planning.loop.state import (
     Scratch,
 )
 from ofdr.planning.tree import attach_child, detach_child
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_leaf
 
 
 @njit
@@ -63,7 +64,7 @@ def _detach(S: LoopState, i: int) -> None:
     detach_child(S.first_child, S.next_sibling, S.last_child, S.parent, i)
 
 
-@njit
+@njit_leaf
 def _write_edge(P: LoopProblem, S: LoopState, node: int, B: EdgeBatch, a: int, new: bool) -> None:
     """Store edge ``a`` of ``B`` as node ``node``'s (the union's step records only under the union
     bound, as :meth:`BeliefTree.add`); ``S.parent[node]`` must be set.
@@ -72,13 +73,15 @@ def _write_edge(P: LoopProblem, S: LoopState, node: int, B: EdgeBatch, a: int, n
     node, its own again when a rewire re-propagates it — and its keys are its parent's last row,
     then its own rows.
     """
-    S.means[node] = B.means[a]
-    S.risk[node] = B.risk[a]
+    _copy2(B.means[a], S.means[node])
+    _copy2(B.risk[a], S.risk[node])
     if P.union:
-        S.step_risk[node] = B.srisk[a]
-        S.step_method[node] = B.smeth[a]
+        for t in range(B.srisk.shape[1]):
+            S.step_risk[node, t] = B.srisk[a, t]
+            S.step_method[node, t] = B.smeth[a, t]
     if not per_edge(P.edges):
-        S.keys[node] = B.keys[a]
+        for t in range(B.keys.shape[1]):
+            S.keys[node, t] = B.keys[a, t]
         return
     T = P.T
     if new:
@@ -89,9 +92,9 @@ def _write_edge(P: LoopProblem, S: LoopState, node: int, B: EdgeBatch, a: int, n
     S.keys[node, 0] = S.keys[S.parent[node], T]
     for t in range(T):
         S.keys[node, t + 1] = base + t
-        S.Pi[base + t] = B.Pi[a, t + 1]
-        S.Sf[base + t] = B.Sf[a, t + 1]
-        S.Lg[base + t] = B.Lg[a, t + 1]
+        _copy2(B.Pi[a, t + 1], S.Pi[base + t])
+        _copy2(B.Sf[a, t + 1], S.Sf[base + t])
+        _copy2(B.Lg[a, t + 1], S.Lg[base + t])
 
 
 @njit

@@ -13,14 +13,14 @@ import numpy as np
 
 from ofdr.errors import ScenarioError
 from ofdr.problem.robots.nonlinear import NonlinearRobot, clip, length, limit, register_model, reset_jacobians
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit_leaf
 
 CODE = 2
 #: Steering angles at or beyond this are refused (tan δ is unbounded at π/2).
 MAX_STEER = 1.4
 
 
-@njit
+@njit_leaf
 def step(fp: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
     """``out = f(x, u)``; ``fp = (dt, L)``."""
     dt = fp[0]
@@ -32,7 +32,7 @@ def step(fp: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
     out[3] = v + dt * u[0]
 
 
-@njit
+@njit_leaf
 def jacobians(fp: np.ndarray, x: np.ndarray, u: np.ndarray, Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = ∂f/∂x``, ``Bu = ∂f/∂u`` at ``(x, u)``, in place."""
     dt = fp[0]
@@ -49,7 +49,7 @@ def jacobians(fp: np.ndarray, x: np.ndarray, u: np.ndarray, Ax: np.ndarray, Bu: 
     Bu[2, 1] = dt * v * (1.0 + t * t) / L
 
 
-@njit
+@njit_leaf
 def first_guess(fp: np.ndarray, x: np.ndarray, err: float, dist: float, left: float, T: int,
                 ulo: np.ndarray, uhi: np.ndarray, u: np.ndarray) -> None:
     """Accelerate to the speed that covers ``dist`` in ``left`` and steer at the turn rate that

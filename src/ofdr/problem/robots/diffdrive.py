@@ -18,12 +18,12 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ofdr.problem.robots.nonlinear import NonlinearRobot, length, limit, register_model, reset_jacobians
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit_leaf
 
 CODE = 3
 
 
-@njit
+@njit_leaf
 def step(fp: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
     """``out = f(x, u)``; ``fp = (dt, r, b)``."""
     dt, r, b = fp[0], fp[1], fp[2]
@@ -35,7 +35,7 @@ def step(fp: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
     out[2] = x[2] + dt * w
 
 
-@njit
+@njit_leaf
 def jacobians(fp: np.ndarray, x: np.ndarray, u: np.ndarray, Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = ∂f/∂x``, ``Bu = ∂f/∂u`` at ``(x, u)``, in place."""
     dt, r, b = fp[0], fp[1], fp[2]
@@ -50,7 +50,7 @@ def jacobians(fp: np.ndarray, x: np.ndarray, u: np.ndarray, Ax: np.ndarray, Bu: 
     Bu[2, 1] = dt * r / b
 
 
-@njit
+@njit_leaf
 def first_guess(fp: np.ndarray, x: np.ndarray, err: float, dist: float, left: float, T: int,
                 ulo: np.ndarray, uhi: np.ndarray, u: np.ndarray) -> None:
     """The unicycle's guess (turn toward the target, cover ``dist`` in ``left``) in wheel speeds,

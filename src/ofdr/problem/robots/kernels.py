@@ -16,13 +16,13 @@ import ofdr.problem.robots.diffdrive as diffdrive
 import ofdr.problem.robots.unicycle as unicycle
 from ofdr.problem.robots.linear import CODE as LINEAR
 from ofdr.problem.robots.linear import linear_jacobians, linear_step
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit_leaf
 
 #: Every code the kernels below know (the linear robot and each model's).
 CODES = (LINEAR, unicycle.CODE, bicycle.CODE, diffdrive.CODE)
 
 
-@njit
+@njit_leaf
 def known_code(code: int) -> bool:
     """Whether ``code`` is one of :data:`CODES`."""
     known = False
@@ -31,7 +31,7 @@ def known_code(code: int) -> bool:
     return known
 
 
-@njit
+@njit_leaf
 def robot_step_known(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
                      out: np.ndarray) -> None:
     """:func:`robot_step` for a code already checked (:func:`known_code`): no raise, so that a
@@ -46,7 +46,7 @@ def robot_step_known(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x:
         linear_step(A, B, x, u, out)
 
 
-@njit
+@njit_leaf
 def robot_jacobians_known(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray,
                           u: np.ndarray, Ax: np.ndarray, Bu: np.ndarray) -> None:
     """:func:`robot_jacobians` for a code already checked (:func:`known_code`), without a raise."""
@@ -60,7 +60,7 @@ def robot_jacobians_known(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarra
         linear_jacobians(A, B, Ax, Bu)
 
 
-@njit
+@njit_leaf
 def robot_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
                out: np.ndarray) -> None:
     """One step of the robot's mean dynamics, ``out = f(x, u)`` (no noise).
@@ -82,7 +82,7 @@ def robot_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.nd
     robot_step_known(code, fp, A, B, x, u, out)
 
 
-@njit
+@njit_leaf
 def robot_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray,
                     Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = ∂f/∂x`` (n, n) and ``Bu = ∂f/∂u`` (n, m) at ``(x, u)``, written in place."""
@@ -91,7 +91,7 @@ def robot_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x: 
     robot_jacobians_known(code, fp, A, B, x, u, Ax, Bu)
 
 
-@njit
+@njit_leaf
 def robot_first_guess(code: int, fp: np.ndarray, x: np.ndarray, err: float, dist: float, left: float,
                       T: int, ulo: np.ndarray, uhi: np.ndarray, u: np.ndarray) -> None:
     """The steering's first guess of one step's input ``u (m,)``: from state ``x``, a target

@@ -20,14 +20,14 @@ from ofdr.problem.checks import (
     unobservable_position,
 )
 from ofdr.problem.robots.base import Robot
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit_leaf
 
 #: The kernels' code of the linear robot (the nonlinear kernels run it too: estimated obstacles
 #: with a linear robot, the Monte Carlo's common path).
 CODE = 0
 
 
-@njit
+@njit_leaf
 def linear_step(A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
     """``out (n,) = A x + B u``."""
     n, m = A.shape[0], B.shape[1]
@@ -40,7 +40,7 @@ def linear_step(A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray, out:
         out[i] = acc
 
 
-@njit
+@njit_leaf
 def linear_jacobians(A: np.ndarray, B: np.ndarray, Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = A``, ``Bu = B`` (plain loops: at these sizes numba's slices cost more than the values)."""
     n, m = Ax.shape[0], Bu.shape[1]

@@ -22,7 +22,7 @@ from ofdr.errors import ScenarioError
 from ofdr.problem.checks import MAX_MAGNITUDE, as_matrix, as_real, check_covariance, check_dt
 from ofdr.problem.robots.base import Robot
 from ofdr.problem.robots.sensors import robot_measure, robot_measure_jacobian
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit_inline, njit_leaf
 
 #: The registered models by ``[robot] model`` name (:func:`register_model`).
 MODELS: dict[str, type[NonlinearRobot]] = {}
@@ -85,13 +85,13 @@ def length(name: str, value: object) -> float:
     return v
 
 
-@njit
+@njit_inline
 def clip(a: float, lo: float, hi: float) -> float:
     """``a`` clipped to ``[lo, hi]``."""
     return lo if a < lo else (hi if a > hi else a)
 
 
-@njit
+@njit_leaf
 def reset_jacobians(Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = I`` (n, n), ``Bu = 0`` (n, m), in plain loops (at these sizes numba's slices cost
     more than the values); a model's ``jacobians`` then writes its non-trivial entries."""

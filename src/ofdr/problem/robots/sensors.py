@@ -13,13 +13,16 @@ import math
 import numpy as np
 
 from ofdr.problem.robots.linear import CODE as LINEAR
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit, njit_inline
 
 
-@njit
+@njit_inline
 def wrap_angle(a: float) -> float:
     """``a`` wrapped to ``[−π, π)``."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+    x = a + math.pi
+    if 0.0 <= x < 2.0 * math.pi:  # Python's x % 2π is x itself here (the same bits, no fmod call)
+        return x - math.pi
+    return x % (2.0 * math.pi) - math.pi
 
 
 @njit

@@ -12,12 +12,12 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ofdr.problem.robots.nonlinear import NonlinearRobot, clip, limit, register_model, reset_jacobians
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import njit_leaf
 
 CODE = 1
 
 
-@njit
+@njit_leaf
 def step(fp: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
     """``out = f(x, u)``; ``fp = (dt,)``."""
     dt = fp[0]
@@ -27,7 +27,7 @@ def step(fp: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
     out[2] = x[2] + dt * u[1]
 
 
-@njit
+@njit_leaf
 def jacobians(fp: np.ndarray, x: np.ndarray, u: np.ndarray, Ax: np.ndarray, Bu: np.ndarray) -> None:
     """``Ax = ∂f/∂x``, ``Bu = ∂f/∂u`` at ``(x, u)``, in place."""
     dt = fp[0]
@@ -40,7 +40,7 @@ def jacobians(fp: np.ndarray, x: np.ndarray, u: np.ndarray, Ax: np.ndarray, Bu: 
     Bu[2, 1] = dt
 
 
-@njit
+@njit_leaf
 def first_guess(fp: np.ndarray, x: np.ndarray, err: float, dist: float, left: float, T: int,
                 ulo: np.ndarray, uhi: np.ndarray, u: np.ndarray) -> None:
     """Turn toward the target (heading error ``err``) and drive at the speed that covers ``dist``
