@@ -125,7 +125,7 @@ def test_the_ekf_step_on_scratch_is_the_joseph_form_update():
         np.testing.assert_allclose(Snew, 0.5 * (Sw + Sw.T), rtol=1e-9, atol=1e-12)
         assert _bits(Snew) == _bits(Snew.T)  # exactly symmetric
         # In place (S_out is S) gives the same bits as into a new array.
-        W = ekf_mod.ekf_work(nz, p, 1, 1)
+        W = ekf_mod.ekf_edge_work(nz, p, 1, 1)
         L2, S2 = np.empty((nz, p)), S.copy()
         ekf_mod.predict_update_into(A, S2, GWG, C, HVH, W, L2, S2)
         assert _bits(L2) == _bits(L) and _bits(S2) == _bits(Snew)

@@ -8,7 +8,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ofdr.belief.nonlinear.linalg import _chol_apply, _chol_inplace, _clip
+from ofdr.belief.nonlinear.linalg import _chol_apply, _chol_inplace, _clip, copy_into
 from ofdr.problem.robots import LINEAR, robot_first_guess, robot_jacobians, robot_step, wrap_angle
 from ofdr.risk._jit import njit, njit_inline, njit_leaf
 
@@ -266,7 +266,9 @@ def steer_work(T: int, n: int, m: int) -> SteerWork:
 def _initial_controls_into(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray,
                            ps: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, U: np.ndarray, x: np.ndarray,
                            nxt: np.ndarray) -> None:
-    """:func:`_initial_controls` with the states ``x``, ``nxt (n,)`` as scratch."""
+    """The steering's first guess ``U (T, m)``: from ``x0 (n,)``, turn toward the target ``ps (2,)``
+    and drive at the speed that reaches it in time (each model's ``first_guess``), clipped to
+    ``[ulo, uhi]``; ``x``, ``nxt (n,)`` are scratch. A linear robot's guess is zero."""
     T, m = U.shape
     for t in range(T):
         for i in range(m):
@@ -291,16 +293,8 @@ def _initial_controls_into(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarr
 @njit
 def _initial_controls(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, ps: np.ndarray,
                       ulo: np.ndarray, uhi: np.ndarray, U: np.ndarray) -> None:
-    """A first guess: turn toward the target and drive at the speed that reaches it in time."""
+    """:func:`_initial_controls_into` with its scratch allocated."""
     _initial_controls_into(code, fp, A, B, x0, ps, ulo, uhi, U, np.empty_like(x0), np.empty_like(x0))
-
-
-@njit_leaf
-def _copy_into(src: np.ndarray, dst: np.ndarray) -> None:
-    """``dst[:] = src`` for 2-D arrays (a leaf function cannot assign arrays)."""
-    for i in range(src.shape[0]):
-        for j in range(src.shape[1]):
-            dst[i, j] = src[i, j]
 
 
 @njit_leaf
@@ -308,8 +302,33 @@ def steer_into(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.n
                Q: np.ndarray, R: np.ndarray, QT: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, ang: int,
                X: np.ndarray, U: np.ndarray, Kfb: np.ndarray, W: SteerWork, max_iter: int,
                rtol: float) -> int:
-    """:func:`steer_edge` on scratch ``W`` (:func:`steer_work`): no allocation, no reference
-    counting (the steering is most of a nonlinear plan's time). Returns the iLQR iterations."""
+    """:func:`steer_edge` on scratch: no allocation, no reference counting (the steering is most
+    of a nonlinear plan's time).
+
+    Parameters
+    ----------
+    code, fp, A, B : int, numpy.ndarray
+        The robot's model code, parameters and (linear robot) matrices ``A (n, n)``, ``B (n, m)``.
+    x0 : numpy.ndarray, shape (n,)
+    ps : numpy.ndarray, shape (2,)
+        Start state and target position.
+    Q, R, QT : numpy.ndarray, shapes (n, n), (m, m), (n, n)
+    ulo, uhi : numpy.ndarray, shape (m,)
+        The nominal's input limits.
+    ang : int
+        The heading's index (−1: none).
+    X, U, Kfb : numpy.ndarray, shapes (T + 1, n), (T, m), (T, m, n)
+        Written: the nominal and its TV-LQR gains.
+    W : SteerWork
+        Scratch (:func:`steer_work`); nothing in it is read before it is written.
+    max_iter, rtol : int, float
+        :data:`ILQR_MAX_ITER`, :data:`ILQR_RTOL` (arguments, so that Python callers can vary them).
+
+    Returns
+    -------
+    int
+        The iLQR iterations taken.
+    """
     T, m = U.shape
     n = x0.shape[0]
     xs, kff, Xn, Un, Wb = W.xs, W.kff, W.Xn, W.Un, W.back
@@ -347,8 +366,8 @@ def steer_into(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.n
                 break
             mu = max(1e-6, 10.0 * mu)
             continue
-        _copy_into(Xn, X)
-        _copy_into(Un, U)
+        copy_into(Xn, X)
+        copy_into(Un, U)
         done = J - Jn <= rtol * max(J, 1e-300)
         J = Jn
         mu = mu * 0.1 if mu > 1e-6 else 0.0

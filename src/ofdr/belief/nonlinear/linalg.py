@@ -45,6 +45,14 @@ def mmt_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
             out[i, j] = acc
 
 
+@njit_leaf
+def copy_into(src: np.ndarray, dst: np.ndarray) -> None:
+    """``dst[:, :] = src`` for 2-D arrays in plain loops (a leaf function cannot assign arrays)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
 @njit
 def mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``A @ B`` (:func:`mm_into` into a new array)."""

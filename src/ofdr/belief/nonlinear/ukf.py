@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ofdr.belief.nonlinear.ekf import _closed_loop_cov
+from ofdr.belief.nonlinear.ekf import closed_loop_cov_into, ekf_edge_work
 from ofdr.belief.nonlinear.env import env_jacobians, env_measure, env_step
+from ofdr.belief.nonlinear.linalg import mm_into
 from ofdr.problem.robots import wrap_angle
 from ofdr.risk._jit import njit
 
@@ -146,12 +147,13 @@ def ukf_edge(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nda
     lam, Wm, Wc = ukf_weights(nz)
     Az = np.empty((nz, nz))
     Bz = np.empty((nz, U.shape[1]))
-    Pi, S = Pi0, S0
+    W = ekf_edge_work(nz, C.shape[0], Gz.shape[1], Hz.shape[1])
+    S = S0
     for t in range(T):
         env_jacobians(code, fp, A, B, n, Z[t], U[t], Az, Bz)
         S, L, At, Ct, _, _ = ukf_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, Z[t], S, U[t],
                                 ang_z, ang_y, lam, Wm, Wc)
-        Pi = _closed_loop_cov(At, Bz, Ct, Kz[t], L, Gz, Hz, noise, Pi)
-        Pi_out[t] = Pi
+        mm_into(L, Ct, W.LC)
+        closed_loop_cov_into(At, Bz, Kz[t], L, Gz, Hz, noise, Pi0 if t == 0 else Pi_out[t - 1], W, Pi_out[t])
         S_out[t] = S
         L_out[t] = L

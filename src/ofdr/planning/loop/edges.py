@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from ofdr.belief.edge_kernels import edge_beliefs, edge_nominal, per_edge
+from ofdr.belief.nonlinear.linalg import copy_into
 from ofdr.planning.loop.state import C_PROP, EdgeBatch, LoopProblem, LoopState
 from ofdr.risk._jit import njit, njit_leaf
 from ofdr.risk.checker import MIN_SIGMA
@@ -113,19 +114,11 @@ def _propagate(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int, m0: np.ndarra
 
 
 @njit_leaf
-def _copy2(src: np.ndarray, dst: np.ndarray) -> None:
-    """``dst[:, :] = src`` (a leaf function cannot assign arrays)."""
-    for i in range(src.shape[0]):
-        for j in range(src.shape[1]):
-            dst[i, j] = src[i, j]
-
-
-@njit_leaf
 def _start_from_store(P: LoopProblem, S: LoopState, B: EdgeBatch, a: int, k0: int) -> None:
     """Per-edge beliefs: edge ``a`` starts from the store's row ``k0`` (a tree node's end)."""
     if per_edge(P.edges):
-        _copy2(S.Pi[k0], B.Pi[a, 0])
-        _copy2(S.Sf[k0], B.Sf[a, 0])
+        copy_into(S.Pi[k0], B.Pi[a, 0])
+        copy_into(S.Sf[k0], B.Sf[a, 0])
 
 
 @njit_leaf
@@ -133,8 +126,8 @@ def _start_from_edge(P: LoopProblem, B: EdgeBatch, a: int, C: EdgeBatch, c: int)
     """Per-edge beliefs: edge ``a`` of ``B`` starts where edge ``c`` of batch ``C`` ends."""
     if per_edge(P.edges):
         T = P.T
-        _copy2(C.Pi[c, T], B.Pi[a, 0])
-        _copy2(C.Sf[c, T], B.Sf[a, 0])
+        copy_into(C.Pi[c, T], B.Pi[a, 0])
+        copy_into(C.Sf[c, T], B.Sf[a, 0])
 
 
 @njit_leaf

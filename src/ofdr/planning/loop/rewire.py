@@ -8,13 +8,13 @@ import math
 import numpy as np
 
 from ofdr.belief.edge_kernels import per_edge
+from ofdr.belief.nonlinear.linalg import copy_into
 from ofdr.planning.grid import (
     grid_move,
 )
 from ofdr.planning.loop.checks import _feasible, _union_resolve, _union_screen
 from ofdr.planning.loop.edges import (
     _batch,
-    _copy2,
     _in_goal,
     _length,
     _node_coords,
@@ -73,8 +73,8 @@ def _write_edge(P: LoopProblem, S: LoopState, node: int, B: EdgeBatch, a: int, n
     node, its own again when a rewire re-propagates it — and its keys are its parent's last row,
     then its own rows.
     """
-    _copy2(B.means[a], S.means[node])
-    _copy2(B.risk[a], S.risk[node])
+    copy_into(B.means[a], S.means[node])
+    copy_into(B.risk[a], S.risk[node])
     if P.union:
         for t in range(B.srisk.shape[1]):
             S.step_risk[node, t] = B.srisk[a, t]
@@ -92,9 +92,9 @@ def _write_edge(P: LoopProblem, S: LoopState, node: int, B: EdgeBatch, a: int, n
     S.keys[node, 0] = S.keys[S.parent[node], T]
     for t in range(T):
         S.keys[node, t + 1] = base + t
-        _copy2(B.Pi[a, t + 1], S.Pi[base + t])
-        _copy2(B.Sf[a, t + 1], S.Sf[base + t])
-        _copy2(B.Lg[a, t + 1], S.Lg[base + t])
+        copy_into(B.Pi[a, t + 1], S.Pi[base + t])
+        copy_into(B.Sf[a, t + 1], S.Sf[base + t])
+        copy_into(B.Lg[a, t + 1], S.Lg[base + t])
 
 
 @njit
