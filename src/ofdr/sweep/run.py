@@ -205,6 +205,30 @@ def _children_ignore_ctrl_c() -> Iterator[None]:
         signal.signal(signal.SIGINT, old)
 
 
+class _NoHeartbeatNoise(logging.Filter):
+    """Drops a local sweep's workers' "Failed to communicate with scheduler during heartbeat"
+    record: when the sweep ends (Ctrl-C above all) the scheduler, in this process, closes while a
+    worker it is stopping may still be sending its heartbeat, and the worker then logs a traceback
+    that reports nothing (CI saw it on a loaded box). A remote cluster's workers are not touched."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Failed to communicate with scheduler during heartbeat")
+
+
+def _quiet_heartbeat_plugin() -> Any:
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class QuietHeartbeat(WorkerPlugin):
+        """:class:`_NoHeartbeatNoise` on each worker's ``distributed.worker`` logger."""
+
+        name = "ofdr-quiet-heartbeat"
+
+        def setup(self, worker: Any) -> None:
+            logging.getLogger("distributed.worker").addFilter(_NoHeartbeatNoise())
+
+    return QuietHeartbeat()
+
+
 @contextmanager
 def _local_client(workers: int) -> Iterator[Any]:
     import dask
@@ -220,6 +244,7 @@ def _local_client(workers: int) -> Iterator[Any]:
         try:
             client = Client(cluster)  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
             try:
+                client.register_plugin(_quiet_heartbeat_plugin())
                 yield client
             finally:
                 client.close()  # type: ignore[no-untyped-call, unused-ignore]  # distributed is untyped
