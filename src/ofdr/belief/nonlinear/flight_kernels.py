@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ofdr.belief.nonlinear.ekf import ekf_predict_update
+from ofdr.belief.nonlinear.ekf import ekf_edge_work, predict_update_into
 from ofdr.belief.nonlinear.env import env_jacobians, env_measure, env_measure_jacobian, env_step
 from ofdr.belief.nonlinear.linalg import _clip, mm, mmt
 from ofdr.belief.nonlinear.ukf import ukf_filter_step, ukf_predict, ukf_weights
@@ -86,6 +86,10 @@ def filter_batch(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np
     yp = np.empty(p)
     innov = np.empty(p)
     lam, Wm, Wc = ukf_weights(nz)
+    # The EKF step's scratch and outputs, once per batch (not per rollout).
+    W = ekf_edge_work(nz, p, 1, 1)
+    Lw = np.empty((nz, p))
+    Sw = np.empty((nz, nz))
     for r in range(R):
         if ukf and measured:
             Snew, L, fb, yb, _, _, _, _ = ukf_filter_step(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH,
@@ -104,7 +108,8 @@ def filter_batch(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np
             if measured:
                 env_measure_jacobian(code, ip, C, landmarks, n, pr, xp, Cz)
                 env_measure(code, ip, C, landmarks, n, pr, xp, yp)
-                L, Snew = ekf_predict_update(Az, S[r], GWG, Cz, HVH)
+                predict_update_into(Az, S[r], GWG, Cz, HVH, W, Lw, Sw)
+                L, Snew = Lw, Sw
             else:
                 Snew = mmt(mm(Az, S[r]), Az) + GWG
                 Snew = 0.5 * (Snew + Snew.T)
