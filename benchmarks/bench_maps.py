@@ -2,6 +2,7 @@
 the set-up of a large occupancy grid, and the office crossing per seed.
 
 Run:  python benchmarks/bench_maps.py [--repeats 3] [--iterations 1200] [--seeds 5]
+      python benchmarks/bench_maps.py --big-grid 4000 [--big-iterations 400]
 
 Maps: the built-in office (paper robot, 248 boxes at 0.05 m, including its speckle cells) and nine
 offices in a 3 x 3 block (36 m x 24 m, 2 232 boxes). Per map and configuration — ``det``, ``cc``,
@@ -10,7 +11,8 @@ time of ``--repeats`` seeds of the compiled loop with culling (``auto``), and of
 seeds without (``off``), interleaved so machine load hits all alike; ratios are of medians in the
 same run. Then the set-up of a 4 000 x 4 000 grid (grid to pieces to a scenario to a planner),
 and the default ``dr`` across the office for ``--seeds`` seeds: goal reached, planning seconds,
-path length.
+path length. ``--big-grid SIDE`` instead plans on a ``SIDE``² tiled office with each planner in a
+fresh process: iterations per second and the process's peak resident memory.
 """
 
 from __future__ import annotations
@@ -77,6 +79,46 @@ def setup_time(side: int = 4000) -> dict[str, float]:
     return out
 
 
+def _big_grid_run(side: int, iterations: int, kw: dict) -> dict[str, float]:
+    """In a fresh process: plan ``iterations`` on the ``side``² tiled office; seconds, nodes, peak RSS."""
+    import resource
+
+    base = maps.office_grid()
+    reps = (-(-side // base.shape[0]), -(-side // base.shape[1]))
+    grid = maps.OccupancyGrid(np.tile(base.occupied, reps)[:side, :side],
+                              np.tile(base.unknown, reps)[:side, :side], 0.05, (-0.2, -0.2),
+                              source="bench:tiled-office")
+    sc = ofdr.scenarios.get("office").with_map(grid)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = {"pieces": float(len(sc.obstacles)), "rss_setup_mib": before}
+    if kw is not None:
+        t = time.perf_counter()
+        pl = Planner(sc, resolve_options(sc, iterations=iterations, seed=0, **kw))
+        out["planner_setup_s"] = time.perf_counter() - t
+        pl.run()
+        out.update(planning_s=pl.elapsed, nodes=float(pl.tree.n))
+    out["rss_peak_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def big_grid(side: int, iterations: int) -> None:
+    """Plan on the ``side``² tiled office (92 348 pieces at 4 000): each planner in a fresh process,
+    so that its peak resident memory is its own (the first row: the map and scenario alone)."""
+    import concurrent.futures
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    print(f"\n## planning on a {side} x {side} grid (office tiled, 0.05 m), {iterations} iterations, seed 0")
+    print(f"{'planner':20s} {'pieces':>7s} {'it/s':>8s} {'nodes':>6s} {'set-up s':>9s} {'peak RSS MiB':>13s}")
+    for name, kw in [("(map only)", None)] + CONFIGS:
+        with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx) as ex:
+            r = ex.submit(_big_grid_run, side, iterations, kw).result()
+        rate = f"{iterations / r['planning_s']:8.0f}" if "planning_s" in r else f"{'':8s}"
+        nodes = f"{r['nodes']:6.0f}" if "nodes" in r else f"{'':6s}"
+        setup = f"{r['planner_setup_s']:9.2f}" if "planner_setup_s" in r else f"{'':9s}"
+        print(f"{name:20s} {r['pieces']:7.0f} {rate} {nodes} {setup} {r['rss_peak_mib']:13.0f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
@@ -85,7 +127,13 @@ def main() -> None:
     ap.add_argument("--off-repeats", type=int, default=1,
                     help="seeds of the culling-off rows (the union without culling is slow: default 1)")
     ap.add_argument("--no-setup", action="store_true", help="skip the 4 000 x 4 000 set-up")
+    ap.add_argument("--big-grid", type=int, default=0, metavar="SIDE",
+                    help="only plan on a SIDE x SIDE tiled office (e.g. 4000): it/s and peak memory")
+    ap.add_argument("--big-iterations", type=int, default=400, help="iterations of --big-grid (default 400)")
     args = ap.parse_args()
+    if args.big_grid:
+        big_grid(args.big_grid, args.big_iterations)
+        return
     maps_ = {"office": ofdr.scenarios.get("office"), "nine offices": map_2000()}
     for sc in maps_.values():  # warm-up: imports, compiled code from the cache
         for _, kw in CONFIGS:

@@ -38,7 +38,7 @@ def _assert_same_tree(a: Planner, b: Planner, same_keys: bool = True) -> None:
         np.testing.assert_array_equal(getattr(ta, name)[:n], getattr(tb, name)[:n], err_msg=name)
     # Both loops run the same compiled arithmetic (means, lengths, checks, the same SDP inputs):
     # every number is bit-identical, not only the decisions.
-    for name in ("cost", "edge_cost", "means", "target", "risk", "step_risk"):
+    for name in ("cost", "edge_cost", "means", "target", "step_risk"):
         np.testing.assert_array_equal(getattr(ta, name)[:n], getattr(tb, name)[:n], err_msg=name)
     assert [ta.children(i) for i in range(n)] == [tb.children(i) for i in range(n)]
     assert a.goal_nodes == b.goal_nodes and a.best_node() == b.best_node()

@@ -126,7 +126,7 @@ def test_culled_obstacles_lie_outside_the_ellipse(beliefs):
     r = chk.cull_r
     out = _screen(culled, edges)
     risk = out[1]
-    relcov = chk._relcov()
+    relcov = chk._relcov()[:, chk._union_problem.urow]  # per obstacle (the checker keeps shared rows once)
     verts = chk._union_problem.vertices
     rng = np.random.default_rng(0)
     checked = 0
@@ -320,5 +320,5 @@ def test_culling_with_walls_as_risk_and_with_an_estimated_obstacle(office, case)
     rel = chk._union_rel
     np.testing.assert_allclose(pos, rel @ mean, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(rcov, np.einsum("iaz,zy,iby->iab", rel, cov, rel), rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(chk._relcov()[edges.keys[0, 1]], np.einsum("iaz,zy,iby->iab", rel, cov, rel),
-                               rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(chk._relcov()[edges.keys[0, 1]][up.urow],
+                               np.einsum("iaz,zy,iby->iab", rel, cov, rel), rtol=1e-12, atol=1e-15)

@@ -247,7 +247,7 @@ class CompiledLoop:
             n_keys = faces._n if chk.bound != "union" else min(faces._n, relcov.shape[0])
             face_sd, inv_face_sd = faces.sd, faces.inv_sd
         return LoopState(
-            target=t.target, parent=t.parent, depth=t.depth, means=t.means, keys=t.keys, risk=t.risk,
+            target=t.target, parent=t.parent, depth=t.depth, means=t.means, keys=t.keys,
             step_risk=t.step_risk, step_method=t.step_method, edge_cost=t.edge_cost, cost=t.cost,
             in_goal=t.in_goal, first_child=t.first_child, next_sibling=t.next_sibling,
             last_child=t.last_child, meta=self.meta, best_cost=self.best_cost, counters=c,

@@ -141,16 +141,13 @@ class Planner:
         else:
             self._metric = None
             self.index = NeighborIndex(2)
-        self.tree = BeliefTree(self.T, model.nz, model.n_obstacles)
+        self.tree = BeliefTree(self.T, model.nz)
         m0, k0 = prop.root_mean, prop.root_key
         root_risk, self.root_feasible, root_value, root_method = self.checker.root_check(m0, k0)
         self.root_risk = root_risk
-        union = self.checker.bound == "union"
         self.tree.add(
             -1, m0[self.pos], np.repeat(m0[None], self.T + 1, axis=0), np.full(self.T + 1, k0),
-            np.repeat(root_risk[None], self.T + 1, axis=0),
-            np.full(self.T + 1, root_value) if union else None,
-            np.full(self.T + 1, root_method) if union else None,
+            np.full(self.T + 1, root_value), np.full(self.T + 1, root_method, np.int8),
             0.0, bool(scenario.goal.contains(m0[self.pos])),
         )
         self.index.add(0, self._coords(m0[None])[0])
@@ -308,8 +305,7 @@ class Planner:
                 ecost = float(self.edge_cost(edges, goal)[0])
                 in_goal = bool(self.scenario.goal.contains(edges.means[0, -1, self.pos]))
                 srisk, smeth = self.checker.step_record(chk, 0)
-                new = tree.add(here, goal[0], edges.means[0], edges.keys[0], chk.risk[0], srisk, smeth,
-                               ecost, in_goal)
+                new = tree.add(here, goal[0], edges.means[0], edges.keys[0], srisk, smeth, ecost, in_goal)
             st.nodes_added += 1
             added += 1
             self.index.add(new, self._coords(edges.means[0, -1][None])[0])
@@ -346,7 +342,7 @@ class Planner:
         parent = int(cand[b])
         in_goal = bool(self.scenario.goal.contains(edges.means[b, -1, self.pos]))
         srisk, smeth = self.checker.step_record(chk, b)
-        new = tree.add(parent, p, edges.means[b], edges.keys[b], chk.risk[b], srisk, smeth,
+        new = tree.add(parent, p, edges.means[b], edges.keys[b], srisk, smeth,
                        float(costs[b] - tree.cost[parent]), in_goal)
         st.nodes_added += 1
         self.index.add(new, self._coords(edges.means[b, -1][None])[0])
@@ -391,12 +387,10 @@ class Planner:
                 continue
             st.rewires_tried += 1
             srisk, smeth = self.checker.step_record(chk, int(k))
-            self._try_reparent(j, new, edges.means[k], edges.keys[k],
-                               (chk.risk[k], srisk, smeth), float(ecost[k]))
+            self._try_reparent(j, new, edges.means[k], edges.keys[k], (srisk, smeth), float(ecost[k]))
 
     def _try_reparent(self, j: int, new: int, means_j: np.ndarray, keys_j: np.ndarray,
-                      risk_j: tuple[np.ndarray, np.ndarray | None, np.ndarray | None],
-                      ecost_j: float) -> bool:
+                      risk_j: tuple[np.ndarray, np.ndarray], ecost_j: float) -> bool:
         """Re-propagate ``j``'s subtree under parent ``new``; commit if all feasible and no cost rises.
 
         Nothing in the tree changes unless the whole subtree passes.
@@ -404,11 +398,8 @@ class Planner:
         tree, st = self.tree, self.stats
         levels = [np.array([j])]
         upd_means, upd_keys = [means_j[None]], [keys_j[None]]
-        r0, s0, m0 = risk_j
-        union = s0 is not None and m0 is not None
-        upd_risk = [r0[None]]
-        upd_srisk: list[np.ndarray] = [s0[None]] if s0 is not None else []
-        upd_smeth: list[np.ndarray] = [m0[None]] if m0 is not None else []
+        s0, m0 = risk_j
+        upd_srisk, upd_smeth = [s0[None]], [m0[None]]
         upd_ecost = [np.array([ecost_j])]
         upd_cost = [np.array([tree.cost[new] + ecost_j])]
         frontier = levels[0]
@@ -436,24 +427,21 @@ class Planner:
             levels.append(kids_a)
             upd_means.append(edges.means)
             upd_keys.append(edges.keys)
-            upd_risk.append(chk.risk)
-            if union:
-                assert chk.step_risk is not None and chk.step_method is not None
-                upd_srisk.append(chk.step_risk)
-                upd_smeth.append(chk.step_method)
+            for row in range(kids_a.shape[0]):
+                srisk, smeth = self.checker.step_record(chk, row)
+                upd_srisk.append(srisk[None])
+                upd_smeth.append(smeth[None])
             upd_ecost.append(ecost)
             upd_cost.append(cost)
             frontier, f_means, f_keys, f_cost = kids_a, edges.means[:, -1], edges.keys[:, -1], cost
         self._commit_subtree(j, new, levels, np.concatenate(upd_means), np.concatenate(upd_keys),
-                             (np.concatenate(upd_risk),
-                              np.concatenate(upd_srisk) if union else None,
-                              np.concatenate(upd_smeth) if union else None),
+                             (np.concatenate(upd_srisk), np.concatenate(upd_smeth)),
                              np.concatenate(upd_ecost), np.concatenate(upd_cost))
         st.rewires_accepted += 1
         return True
 
     def _commit_subtree(self, j: int, new: int, levels: list[np.ndarray], means: np.ndarray,
-                        keys: np.ndarray, risk: tuple[np.ndarray, np.ndarray | None, np.ndarray | None],
+                        keys: np.ndarray, risk: tuple[np.ndarray, np.ndarray],
                         ecost: np.ndarray,
                         cost: np.ndarray) -> None:
         """Write a re-propagated subtree (rooted at ``j``, now a child of ``new``) into the tree."""
@@ -462,9 +450,7 @@ class Planner:
         tree.reparent(j, new)
         tree.means[ids] = means
         tree.keys[ids] = keys
-        tree.risk[ids] = risk[0]
-        if risk[1] is not None and risk[2] is not None:
-            tree.step_risk[ids], tree.step_method[ids] = risk[1], risk[2]
+        tree.step_risk[ids], tree.step_method[ids] = risk
         tree.edge_cost[ids] = ecost
         tree.cost[ids] = cost
         depth = int(tree.depth[new]) + 1

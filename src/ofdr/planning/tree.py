@@ -45,8 +45,13 @@ class BeliefTree:
     Row ``i`` holds node ``i``: the target it steers to, its parent, its depth (edges from the
     root), its edge's per-step true-state means (index 0 = the parent's terminal mean; for the
     root, the root mean repeated) and the keys of their covariances in the belief propagator's
-    store, the edge's risk bounds per step and obstacle, the edge cost and the cost-to-come.
-    Children are kept as lists (rewiring moves subtrees).
+    store, each step's risk as checked (``step_risk``: under the union bound the union's value as
+    decided, with ``step_method`` its :data:`~ofdr.risk.kernels.UNION_METHODS` index; else the
+    obstacles' bounds summed, method 0), the edge cost and the cost-to-come. Children are kept
+    as lists (rewiring moves subtrees).
+
+    Each obstacle's own bound is not kept (on a map that would be the tree's largest array, by
+    far): :func:`ofdr.results.result.extract_path` re-derives them for the path it exports.
 
     Parameters
     ----------
@@ -55,15 +60,14 @@ class BeliefTree:
     n_obs : int
     """
 
-    def __init__(self, horizon: int, nz: int, n_obs: int, capacity: int = 1024) -> None:
-        self.T, self.nz, self.n_obs = horizon, nz, n_obs
+    def __init__(self, horizon: int, nz: int, capacity: int = 1024) -> None:
+        self.T, self.nz = horizon, nz
         self.n = 0
         self.target = np.zeros((capacity, 2))
         self.parent = np.full(capacity, -1, dtype=np.intp)
         self.depth = np.zeros(capacity, dtype=np.intp)
         self.means = np.zeros((capacity, horizon + 1, nz))
         self.keys = np.zeros((capacity, horizon + 1), dtype=np.intp)
-        self.risk = np.zeros((capacity, horizon + 1, n_obs))
         self.step_risk = np.zeros((capacity, horizon + 1))
         self.step_method = np.zeros((capacity, horizon + 1), dtype=np.int8)
         self.edge_cost = np.zeros(capacity)
@@ -75,7 +79,7 @@ class BeliefTree:
         self.max_depth = 0
         """An upper bound of every node's depth (exact unless rewiring made subtrees shallower)."""
 
-    _ARRAYS = ("target", "parent", "depth", "means", "keys", "risk", "step_risk", "step_method",
+    _ARRAYS = ("target", "parent", "depth", "means", "keys", "step_risk", "step_method",
                "edge_cost", "cost", "in_goal", "first_child", "next_sibling", "last_child")
 
     @property
@@ -104,13 +108,13 @@ class BeliefTree:
         target: np.ndarray,
         means: np.ndarray,
         keys: np.ndarray,
-        risk: np.ndarray,
-        step_risk: np.ndarray | None,
-        step_method: np.ndarray | None,
+        step_risk: np.ndarray,
+        step_method: np.ndarray,
         edge_cost: float,
         in_goal: bool,
     ) -> int:
-        """Append a node and return its id."""
+        """Append a node and return its id (``step_risk``/``step_method`` ``(T + 1,)``: as the
+        checker's :meth:`~ofdr.risk.checker.RiskChecker.step_record`)."""
         if self.n == self.target.shape[0]:
             self._grow()
         i = self.n
@@ -119,10 +123,8 @@ class BeliefTree:
         self.depth[i] = 0 if parent < 0 else self.depth[parent] + 1
         self.means[i] = means
         self.keys[i] = keys
-        self.risk[i] = risk
-        if step_risk is not None and step_method is not None:  # union: decided values, else the sum
-            self.step_risk[i] = step_risk
-            self.step_method[i] = step_method
+        self.step_risk[i] = step_risk
+        self.step_method[i] = step_method
         self.edge_cost[i] = edge_cost
         self.cost[i] = edge_cost + (self.cost[parent] if parent >= 0 else 0.0)
         self.in_goal[i] = in_goal

@@ -268,18 +268,19 @@ def unobservable_position(A: np.ndarray, C: np.ndarray, position_index: Sequence
     return int(np.sum(np.linalg.norm(residual, axis=1) > 1e-6))
 
 
-def planner_reserve_bytes(horizon: int, nz: int, n_obs: int, n_faces: int, p: int) -> int:
+def planner_reserve_bytes(horizon: int, nz: int, face_rows: int, p: int) -> int:
     """Memory the planner reserves before its first iteration, roughly, in bytes.
 
     The covariance cache holds per time index the joint covariance of true state and estimate
     ``(2 nz)²``, the filter covariance ``nz²``, the Kalman gain ``nz p`` and three copies of the
-    face standard deviations ``n_obs F`` (at most: faces sharing a normal share a column), for
-    ``8 T + 1`` indices (eight edges deep; it doubles as the tree deepens). The tree reserves 1024
-    nodes of ``T + 1`` means ``nz`` and risks ``n_obs``.
+    face standard deviations, one per distinct face row (``face_rows``: on a map the pieces'
+    faces share a few normals, :class:`ofdr.risk.checker.FaceStatistics`), for ``8 T + 1``
+    indices (eight edges deep; it doubles as the tree deepens). The tree reserves 1024 nodes of
+    ``T + 1`` means ``nz`` and step risks (it keeps no per-obstacle bounds).
     Everything is float64 (8 bytes).
     """
-    cache = (8 * horizon + 1) * ((2 * nz) ** 2 + nz * nz + nz * p + 3 * n_obs * n_faces)
-    tree = 1024 * (horizon + 1) * (nz + n_obs)
+    cache = (8 * horizon + 1) * ((2 * nz) ** 2 + nz * nz + nz * p + 3 * face_rows)
+    tree = 1024 * (horizon + 1) * (nz + 2)
     return 8 * (cache + tree)
 
 

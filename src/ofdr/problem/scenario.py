@@ -496,9 +496,8 @@ class Scenario:
         nz = self.robot.n + sum(ob.state_dim for ob in self.obstacles)
         p = self.robot.p + sum(2 for ob in self.obstacles
                                         if ob.kind == "estimated" and ob.sensor != "none")
-        faces = max((ob.shape.n_faces for ob in self.obstacles), default=0)
         T = self.controller.horizon
-        need = planner_reserve_bytes(T, nz, len(self.obstacles), faces, p)
+        need = planner_reserve_bytes(T, nz, self._face_rows(), p)
         if need > MEMORY_LIMIT_BYTES:
             raise ScenarioError(
                 f"controller.horizon: {T} steps per edge need about {need / 2**30:.1f} GiB before "
@@ -506,6 +505,15 @@ class Scenario:
                 f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB; use fewer steps per edge (a horizon of "
                 f"{int(T * MEMORY_LIMIT_BYTES / need)} or less fits)"
             )
+
+    def _face_rows(self) -> int:
+        """Distinct face rows the face statistics keep, roughly: a known obstacle's face per
+        distinct normal (on a map the pieces share a few, :class:`ofdr.risk.checker.FaceStatistics`;
+        a handful of obstacles, which share nothing, need a few kilobytes either way) and every
+        face of the estimated ones."""
+        known = [ob.shape.normals for ob in self.obstacles if ob.kind != "estimated"]
+        normals = np.unique(np.round(np.concatenate(known), 12), axis=0).shape[0] if known else 0
+        return normals + sum(ob.shape.n_faces for ob in self.obstacles if ob.kind == "estimated")
 
     def _check_gains(self) -> None:
         """The robot refuses what it cannot plan from (a linear robot: steering gains that overflow)."""

@@ -18,6 +18,9 @@ if TYPE_CHECKING:
 #: ``prior_mean``, ``prior_cov`` and the obstacle polygons) plus the root; strict JSON (null for
 #: infinite values); polygons also as ``vertices``.
 SCHEMA_VERSION = 2
+#: ``tree.npz``'s layout version: 3 since its ``risk`` holds each step's total ``(n, T+1)`` (2: every
+#: obstacle's bound, ``(n, T+1, n_obs)``).
+TREE_SCHEMA_VERSION = 3
 
 
 def _arr(a: np.ndarray) -> list[Any]:

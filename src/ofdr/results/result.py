@@ -48,7 +48,9 @@ class PathData:
         Risk of every step as checked: under the union bound the worst-case probability of the
         union as decided (see ``risk_method``), else the obstacles' bounds summed.
     risk_per_obstacle : numpy.ndarray, shape (N + 1, n_obs)
-        Each obstacle's own bound (the exact polytope bound under ``union``).
+        Each obstacle's own bound (the exact polytope bound under ``union``), re-derived after
+        planning from the path's beliefs by the checker's own kernels
+        (:meth:`ofdr.risk.checker.RiskChecker.path_risk`: the tree keeps only each step's total).
     risk_method : tuple of str or None
         Union bound only: how each step's ``risk`` was decided — ``"sdp"`` or ``"slab"`` (the exact
         value), ``"summed"``, ``"cheap"`` or ``"certificate"`` (an upper bound that proved the step
@@ -104,8 +106,10 @@ class TreeData:
     means : numpy.ndarray, shape (n, T + 1, nz)
         The edge's true-state means; index 0 is the parent's terminal mean (the root repeats its
         mean).
-    risk : numpy.ndarray, shape (n, T + 1, n_obs)
-        Risk bound of every obstacle at every step of the edge, as checked.
+    risk : numpy.ndarray, shape (n, T + 1)
+        Each step's risk as checked: under the union bound the union's value as decided, else
+        the obstacles' bounds summed (each obstacle's own bound is kept for the best path only,
+        :attr:`PathData.risk_per_obstacle`).
     cov_index : numpy.ndarray of int, shape (n, T + 1)
         Row of ``covariances`` for every step of every edge.
     covariances : numpy.ndarray, shape (n_cov, nz, nz)
@@ -306,16 +310,14 @@ def extract_path(planner: Planner, node: int) -> PathData:
     edges = nodes[1:]
     mean = np.concatenate([tree.means[0, :1]] + [tree.means[q, 1:] for q in edges])
     keys = np.concatenate([tree.keys[0, :1]] + [tree.keys[q, 1:] for q in edges])
-    risk = np.concatenate([tree.risk[0, :1]] + [tree.risk[q, 1:] for q in edges])
+    risk = planner.checker.path_risk(mean, keys)
+    step_risk = np.concatenate([tree.step_risk[0, :1]] + [tree.step_risk[q, 1:] for q in edges])
     method: tuple[str, ...] | None = None
     if planner.checker.bound == "union":
         from ofdr.risk.kernels import UNION_METHODS  # lazy: kernels + union package, union plans only
 
-        step_risk = np.concatenate([tree.step_risk[0, :1]] + [tree.step_risk[q, 1:] for q in edges])
         step_method = np.concatenate([tree.step_method[0, :1]] + [tree.step_method[q, 1:] for q in edges])
         method = tuple(UNION_METHODS[int(c)] for c in step_method)
-    else:
-        step_risk = risk.sum(axis=-1)
     m = planner.model.B.shape[1]
     nz = planner.model.nz
     if edges:
@@ -364,7 +366,7 @@ def tree_data(planner: Planner) -> TreeData:
     return TreeData(
         parent=t.parent[:n].copy(), depth=t.depth[:n].copy(), target=t.target[:n].copy(),
         cost=t.cost[:n].copy(), edge_cost=t.edge_cost[:n].copy(), in_goal=t.in_goal[:n].copy(),
-        means=t.means[:n].copy(), risk=t.risk[:n].copy(),
+        means=t.means[:n].copy(), risk=t.step_risk[:n].copy(),
         cov_index=inverse.reshape(keys.shape), covariances=planner.propagator.store.true_cov(uniq).copy(),
     )
 

@@ -77,6 +77,25 @@ def obstacle_limit(allocation: str, alpha: float, n_obs: int) -> float:
     return alpha / max(n_obs, 1) if allocation == "uniform" else alpha
 
 
+def step_totals(risk: np.ndarray) -> np.ndarray:
+    """Each step's obstacle bounds summed in obstacle order (what the tree keeps of a face-bound
+    check: the compiled check adds them in this order, so the sums are the same bits).
+
+    Parameters
+    ----------
+    risk : numpy.ndarray, shape (..., n_obs)
+
+    Returns
+    -------
+    numpy.ndarray, shape (...)
+    """
+    risk = np.asarray(risk, dtype=float)
+    if risk.shape[-1] == 0:
+        return np.zeros(risk.shape[:-1])
+    # cumsum adds left to right (np.sum adds pairwise, which rounds differently)
+    return np.array(np.cumsum(risk, axis=-1)[..., -1])
+
+
 def step_ok(risk: np.ndarray, allocation: str, alpha: float) -> np.ndarray:
     """Whether each step's obstacle bounds fit the allocation.
 

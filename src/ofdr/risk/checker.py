@@ -215,6 +215,10 @@ class FaceStatistics:
         return self._whitened  # type: ignore[return-value]
 
 
+#: Values (steps × faces of every obstacle) per chunk of :meth:`RiskChecker.path_risk`.
+PATH_CHUNK_VALUES = 1 << 20
+
+
 class RiskChecker:
     """Checks batches of edges against the obstacles and the workspace.
 
@@ -493,9 +497,9 @@ class RiskChecker:
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
             n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
             bbox=self._union_bbox, cull_r=self.cull_r, tail=self.cull_tail, **self._shared_frame(),
-            **kernels.union_scratch(len(verts), m.nz, self.between_steps),
+            **self._relcov_rows(), **kernels.union_scratch(len(verts), m.nz, self.between_steps),
         )
-        self._union_relcov_buf = np.zeros((64, len(rel), 2, 2))
+        self._union_relcov_buf = np.zeros((64, self._union_problem.rep.shape[0], 2, 2))
         self._union_relcov_n = 0
         self._union_kernel = kernels.union_check_kernel
 
@@ -525,6 +529,25 @@ class RiskChecker:
             return {}
         return {"shared": True, "i0": int(known[0])}
 
+    def _relcov_rows(self) -> dict[str, Any]:
+        """``UnionProblem.urow``/``rep``: with ``_relcov_shared`` every frame-0 obstacle reads one
+        row of the relative covariances (they are the same numbers: a map's thousands of pieces
+        would otherwise keep thousands of copies per key), every other obstacle its own; else
+        one row per obstacle. Rows in the order of their first obstacle."""
+        urow: list[int] = []
+        rep: list[int] = []
+        shared_row = -1
+        for i, f in enumerate(self._union_frame.tolist()):
+            if self._relcov_shared and f == 0:
+                if shared_row < 0:
+                    shared_row = len(rep)
+                    rep.append(i)
+                urow.append(shared_row)
+            else:
+                urow.append(len(rep))
+                rep.append(i)
+        return {"urow": np.array(urow, dtype=np.int64), "rep": np.array(rep, dtype=np.int64)}
+
     def _relative_moments(self, mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean ``(n_obs, 2)`` and covariance ``(n_obs, 2, 2)`` of every union obstacle's relative
         position at one belief (frame-0 obstacles sharing the robot's position computed once)."""
@@ -542,7 +565,8 @@ class RiskChecker:
         return pos, rcov
 
     def _relcov(self) -> np.ndarray:
-        """Covariance of every obstacle's relative position at every key, (n_keys, n_obs, 2, 2)."""
+        """Covariance of every obstacle's relative position at every key, (n_keys, n_rows, 2, 2):
+        obstacle ``i``'s in row ``UnionProblem.urow[i]`` (:meth:`_relcov_rows`)."""
         n = self.faces.store.size
         have = self._union_relcov_n
         if have < n:
@@ -555,10 +579,10 @@ class RiskChecker:
             rel, up = self._union_rel, self._union_problem
             if self._relcov_shared:  # every frame-0 obstacle sees the robot's position: one product
                 r0 = rel[up.i0]
-                buf[have:n] = (r0 @ cov @ r0.T)[:, None]
+                buf[have:n, up.urow[up.i0]] = r0 @ cov @ r0.T
                 own = np.flatnonzero(self._union_frame != 0)
                 if own.size:
-                    buf[have:n, own] = np.einsum("iaz,kzy,iby->kiab", rel[own], cov, rel[own])
+                    buf[have:n, up.urow[own]] = np.einsum("iaz,kzy,iby->kiab", rel[own], cov, rel[own])
             else:
                 buf[have:n] = np.einsum("iaz,kzy,iby->kiab", rel, cov, rel)
             self._union_relcov_n = n
@@ -795,16 +819,49 @@ class RiskChecker:
             return False
         return all(self.resolve(edges, chk, i) for i in range(chk.feasible.shape[0]))
 
-    def step_record(self, chk: EdgeCheck, row: int | None = None
-                    ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Union bound: each step's risk as decided and its method index, to store with accepted
-        edges — shape (T + 1,) for one ``row`` of the batch, else (N, T + 1). Other bounds:
-        ``(None, None)`` (a step's risk is then the sum of its obstacles' bounds)."""
-        if chk.step_risk is None or chk.step_method is None:
-            return None, None
-        if row is None:
-            return chk.step_risk, chk.step_method
-        return chk.step_risk[row], chk.step_method[row]
+    def step_record(self, chk: EdgeCheck, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """Each step's risk as checked and its method index, to store with an accepted edge,
+        shapes ``(T + 1,)``: under the union bound the decided value and its
+        :data:`~ofdr.risk.kernels.UNION_METHODS` index; otherwise the obstacles' bounds summed in
+        obstacle order (:func:`ofdr.risk.bounds.step_totals`, as the compiled check adds them) and
+        method 0 (``"summed"``)."""
+        if chk.step_risk is not None and chk.step_method is not None:
+            return chk.step_risk[row], chk.step_method[row]
+        total = bounds.step_totals(chk.risk[row])
+        return total, np.zeros(total.shape, np.int8)
+
+    def path_risk(self, means: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """Every obstacle's bound at every belief of a path, as the edge check computes them
+        (its kernels, its culling: a left-out obstacle gets the tail it was charged).
+
+        The tree keeps only each step's total (:class:`ofdr.planning.tree.BeliefTree`); an
+        exported path's per-obstacle bounds are re-derived here from its beliefs. For beliefs
+        the compiled loop propagates per edge (nonlinear robots) the covariances are read back
+        from the store, so the bounds can differ from the loop's in the last bits.
+
+        Parameters
+        ----------
+        means : numpy.ndarray, shape (N, nz)
+        keys : numpy.ndarray of int, shape (N,)
+            Store keys of their covariances.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n_obs)
+        """
+        means = np.asarray(means, dtype=float)
+        keys = np.asarray(keys, dtype=np.int64)
+        out = np.zeros((means.shape[0], self.n_obs))
+        if self.n_obs == 0:
+            return out
+        # A chunk of steps at a time, checked as one edge (each step's bounds are its own): the
+        # check's work arrays grow with steps × faces of every obstacle.
+        chunk = max(1, PATH_CHUNK_VALUES // (self.n_obs * max(self._F, 1)))
+        for a in range(0, means.shape[0], chunk):
+            b = min(a + chunk, means.shape[0])
+            chk = self.check(EdgeBeliefs(means[None, a:b], keys[None, a:b]))
+            out[a:b] = chk.risk[0]
+        return out
 
     def root_check(self, mean: np.ndarray, key: int) -> tuple[np.ndarray, bool, float, int]:
         """Risk bound of every obstacle at one belief and whether the belief is feasible.
@@ -822,7 +879,8 @@ class RiskChecker:
         """
         if self.bound != "union":
             risk = self.point_risk(mean[None], np.array([key]))[0]
-            return risk, bool(bounds.step_ok(risk, self.allocation, self.alpha)), float(risk.sum()), -1
+            return (risk, bool(bounds.step_ok(risk, self.allocation, self.alpha)),
+                    float(bounds.step_totals(risk)), 0)
         edges = EdgeBeliefs(mean[None, None], np.array([[key]]))
         chk = self.check(edges)
         ok = self.resolve(edges, chk, 0)

@@ -394,6 +394,12 @@ class UnionProblem(NamedTuple):
     """Every frame-0 obstacle has the same ``rel`` (the robot's position) and so the same relative
     covariance: the screen computes them once, from obstacle ``i0`` (a map's many pieces)."""
     i0: int = 0
+    urow: np.ndarray = np.zeros(1, np.int64)
+    """``(n_obs,)`` int64: the row of the relative covariances (``relcov[key, urow[i]]``) obstacle
+    ``i`` reads. Obstacles with the same relative rows share one (a map's pieces all see the robot's
+    position: one row for all of them instead of one each); else ``urow[i] = i``."""
+    rep: np.ndarray = np.zeros(1, np.int64)
+    """``(n_rows,)`` int64: an obstacle of each row (the row is made from ``rel[rep[r]]``)."""
     iscr: np.ndarray = np.zeros((2, 1), np.int64)
     """``(2, n_obs)`` int64 scratch of the screens (their near obstacles and frames: an edge's
     screen allocates nothing; the kernels run one at a time)."""
@@ -458,13 +464,14 @@ def _tag_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, tag: np.n
 
 @njit_inline
 def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndarray, frame: np.ndarray,
-                   bb: np.ndarray, cull_r: float, tail_r: float, shared: bool, i0: int, jitter: float,
-                   alpha: float, q: np.ndarray, W: np.ndarray, rout: np.ndarray, near: np.ndarray,
-                   fr: np.ndarray, r: np.ndarray, dist: np.ndarray, ux: np.ndarray, uy: np.ndarray,
-                   lsc: np.ndarray, want: bool, cert: np.ndarray) -> tuple[float, int]:
-    """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_obs, 2, 2)``;
-    the problem's fields (:class:`UnionProblem`: ``rel``, ``vertices``, ``frame``, ``bbox``,
-    ``cull_r``, ``tail``, ``shared``, ``i0``, ``jitter``, ``alpha``) passed one by one.
+                   bb: np.ndarray, cull_r: float, tail_r: float, shared: bool, i0: int, urow: np.ndarray,
+                   jitter: float, alpha: float, q: np.ndarray, W: np.ndarray, rout: np.ndarray,
+                   near: np.ndarray, fr: np.ndarray, r: np.ndarray, dist: np.ndarray, ux: np.ndarray,
+                   uy: np.ndarray, lsc: np.ndarray, want: bool, cert: np.ndarray) -> tuple[float, int]:
+    """Union screen of one belief: mean ``z (nz,)``, relative covariances ``c (n_rows, 2, 2)``
+    (obstacle ``i`` reads row ``urow[i]``); the problem's fields (:class:`UnionProblem`: ``rel``,
+    ``vertices``, ``frame``, ``bbox``, ``cull_r``, ``tail``, ``shared``, ``i0``, ``urow``,
+    ``jitter``, ``alpha``) passed one by one.
 
     Writes every obstacle's bound into ``rout (n_obs,)`` and returns ``(value, method)`` with
     ``method`` one of the ``M_*`` codes. ``near``, ``fr`` (int64) and ``r``, ``dist``, ``ux``,
@@ -483,20 +490,22 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndar
     far_r = 1.0 / (1.0 + cull_r * cull_r)
     # The frame-0 position, its whitening and its culling box, once (see UnionProblem.shared).
     px0 = py0 = l000 = l100 = l110 = hx0 = hy0 = 0.0
+    u0 = urow[i0]
     if shared:
         for j in range(nz):
             px0 += rel[i0, 0, j] * z[j]
             py0 += rel[i0, 1, j] * z[j]
-        jit = jitter * (c[i0, 0, 0] + c[i0, 1, 1]) + 1e-300
-        l000 = math.sqrt(c[i0, 0, 0] + jit)
-        l100 = c[i0, 1, 0] / l000
-        l110 = math.sqrt(max(c[i0, 1, 1] + jit - l100 * l100, jit))
-        hx0 = cull_r * math.sqrt(max(c[i0, 0, 0], 0.0))
-        hy0 = cull_r * math.sqrt(max(c[i0, 1, 1], 0.0))
+        jit = jitter * (c[u0, 0, 0] + c[u0, 1, 1]) + 1e-300
+        l000 = math.sqrt(c[u0, 0, 0] + jit)
+        l100 = c[u0, 1, 0] / l000
+        l110 = math.sqrt(max(c[u0, 1, 1] + jit - l100 * l100, jit))
+        hx0 = cull_r * math.sqrt(max(c[u0, 0, 0], 0.0))
+        hy0 = cull_r * math.sqrt(max(c[u0, 1, 1], 0.0))
     k = 0
     culled = False
     for i in range(n_obs):
         fi = frame[i]
+        ui = urow[i]
         mine = shared and fi == 0
         if mine:
             px, py, hx, hy = px0, py0, hx0, hy0
@@ -506,8 +515,8 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndar
             for j in range(nz):
                 px += rel[i, 0, j] * z[j]
                 py += rel[i, 1, j] * z[j]
-            hx = cull_r * math.sqrt(max(c[i, 0, 0], 0.0))
-            hy = cull_r * math.sqrt(max(c[i, 1, 1], 0.0))
+            hx = cull_r * math.sqrt(max(c[ui, 0, 0], 0.0))
+            hy = cull_r * math.sqrt(max(c[ui, 1, 1], 0.0))
         if cull_r > 0.0 and fi == 0:
             if bb[i, 0] > px + hx or bb[i, 1] < px - hx or bb[i, 2] > py + hy or bb[i, 3] < py - hy:
                 culled = True
@@ -518,10 +527,10 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndar
         if mine:
             l00, l10, l11 = l000, l100, l110
         else:
-            jit = jitter * (c[i, 0, 0] + c[i, 1, 1]) + 1e-300
-            l00 = math.sqrt(c[i, 0, 0] + jit)
-            l10 = c[i, 1, 0] / l00
-            l11 = math.sqrt(max(c[i, 1, 1] + jit - l10 * l10, jit))
+            jit = jitter * (c[ui, 0, 0] + c[ui, 1, 1]) + 1e-300
+            l00 = math.sqrt(c[ui, 0, 0] + jit)
+            l10 = c[ui, 1, 0] / l00
+            l11 = math.sqrt(max(c[ui, 1, 1] + jit - l10 * l10, jit))
         q[k, 0] = px / l00
         q[k, 1] = (py - l10 * q[k, 0]) / l11
         if want:
@@ -578,7 +587,7 @@ def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
     ----------
     means : numpy.ndarray, shape (T1, nz)
     keys : numpy.ndarray of int64, shape (T1,)
-    relcov : numpy.ndarray, shape (n_keys, n_obs, 2, 2)
+    relcov : numpy.ndarray, shape (n_keys, n_rows, 2, 2)
     problem : UnionProblem
     risk : numpy.ndarray, shape (T1, n_obs)
         Output: per-obstacle (and wall) bounds.
@@ -609,8 +618,8 @@ def union_screen_steps(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
     want = cull_r == 0.0 and problem.n_between > 0 and T1 <= ccache.shape[0]
     for t in range(T1):
         val, meth = _screen_belief(means[t], relcov[keys[t]], rel, verts, frame, bb, cull_r, tail_r, shared,
-                                   i0, jitter, alpha, q, W, risk[t], near, fr, r, dist, ux, uy, lsc, want,
-                                   ccache[t if want else 0])
+                                   i0, problem.urow, jitter, alpha, q, W, risk[t], near, fr, r, dist, ux, uy,
+                                   lsc, want, ccache[t if want else 0])
         step_value[t] = val
         step_method[t] = meth
         if meth == M_SINGLE or meth == M_INSIDE:
@@ -693,10 +702,10 @@ def _mo_certificate(px: float, py: float, c00: float, c10: float, c11: float, ve
 
 
 @njit_inline
-def _step_certificates(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, rel: np.ndarray,
-                       verts: np.ndarray, jitter: float, t: int, out: np.ndarray) -> None:
+def _step_certificates(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, urow: np.ndarray,
+                       rel: np.ndarray, verts: np.ndarray, jitter: float, t: int, out: np.ndarray) -> None:
     """Step ``t``'s certificate of every obstacle into ``out (n_obs, 5)``: ``(d, v_x, v_y)`` of
-    :func:`_mo_certificate` and the relative mean."""
+    :func:`_mo_certificate` and the relative mean (obstacle ``i``'s covariance ``relcov[·, urow[i]]``)."""
     nz = means.shape[1]
     kt = keys[t]
     for i in range(out.shape[0]):
@@ -707,13 +716,14 @@ def _step_certificates(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
             py += rel[i, 1, j] * means[t, j]
         out[i, 3] = px
         out[i, 4] = py
+        u = urow[i]
         out[i, 0], out[i, 1], out[i, 2] = _mo_certificate(
-            px, py, relcov[kt, i, 0, 0], relcov[kt, i, 1, 0], relcov[kt, i, 1, 1], verts, i, jitter)
+            px, py, relcov[kt, u, 0, 0], relcov[kt, u, 1, 0], relcov[kt, u, 1, 1], verts, i, jitter)
 
 
 @njit_inline
-def _between_bounds(K: int, k0: int, k1: int, relcov: np.ndarray, c0: np.ndarray, c1: np.ndarray,
-                    out: np.ndarray) -> None:
+def _between_bounds(K: int, k0: int, k1: int, relcov: np.ndarray, urow: np.ndarray, c0: np.ndarray,
+                    c1: np.ndarray, out: np.ndarray) -> None:
     """Upper bounds on the union's worst-case probability at the ``K`` beliefs a fraction
     ``s = (j + 1) / (K + 1)`` of the way from a step (key ``k0``, certificates ``c0``:
     :func:`_step_certificates`) to the next (``k1``, ``c1``), means and covariances interpolated
@@ -724,6 +734,7 @@ def _between_bounds(K: int, k0: int, k1: int, relcov: np.ndarray, c0: np.ndarray
     for j in range(K):
         out[j] = 0.0
     for i in range(n_obs):
+        u = urow[i]
         dmx = c1[i, 3] - c0[i, 3]
         dmy = c1[i, 4] - c0[i, 4]
         # per step e: 1/d, v . (m1 - m0), v^T C0 v, v^T C1 v and (d + 1/d)^2 of its certificate
@@ -734,19 +745,19 @@ def _between_bounds(K: int, k0: int, k1: int, relcov: np.ndarray, c0: np.ndarray
             d, vx, vy = c0[i, 0], c0[i, 1], c0[i, 2]
             a0 = 1.0 / d
             b0 = vx * dmx + vy * dmy
-            p0 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
-                  + vy * (relcov[k0, i, 1, 0] * vx + relcov[k0, i, 1, 1] * vy))
-            q0 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
-                  + vy * (relcov[k1, i, 1, 0] * vx + relcov[k1, i, 1, 1] * vy))
+            p0 = (vx * (relcov[k0, u, 0, 0] * vx + relcov[k0, u, 0, 1] * vy)
+                  + vy * (relcov[k0, u, 1, 0] * vx + relcov[k0, u, 1, 1] * vy))
+            q0 = (vx * (relcov[k1, u, 0, 0] * vx + relcov[k1, u, 0, 1] * vy)
+                  + vy * (relcov[k1, u, 1, 0] * vx + relcov[k1, u, 1, 1] * vy))
             h0 = (d + a0) * (d + a0)
         if ok1:
             d, vx, vy = c1[i, 0], c1[i, 1], c1[i, 2]
             a1 = 1.0 / d
             b1 = vx * dmx + vy * dmy
-            p1 = (vx * (relcov[k0, i, 0, 0] * vx + relcov[k0, i, 0, 1] * vy)
-                  + vy * (relcov[k0, i, 1, 0] * vx + relcov[k0, i, 1, 1] * vy))
-            q1 = (vx * (relcov[k1, i, 0, 0] * vx + relcov[k1, i, 0, 1] * vy)
-                  + vy * (relcov[k1, i, 1, 0] * vx + relcov[k1, i, 1, 1] * vy))
+            p1 = (vx * (relcov[k0, u, 0, 0] * vx + relcov[k0, u, 0, 1] * vy)
+                  + vy * (relcov[k0, u, 1, 0] * vx + relcov[k0, u, 1, 1] * vy))
+            q1 = (vx * (relcov[k1, u, 0, 0] * vx + relcov[k1, u, 0, 1] * vy)
+                  + vy * (relcov[k1, u, 1, 0] * vx + relcov[k1, u, 1, 1] * vy))
             h1 = (d + a1) * (d + a1)
         for j in range(K):
             s = (j + 1.0) / (K + 1.0)
@@ -769,12 +780,12 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
     """Union screen of the ``K`` interpolated beliefs between each pair of one edge's steps.
 
     ``between_value``, ``between_method`` (shape ``(T1 - 1, K)``) are written; ``z (nz,)`` and
-    ``c (n_obs, 2, 2)`` are scratch. Returns whether some interpolated belief is refused.
+    ``c (n_rows, 2, 2)`` are scratch. Returns whether some interpolated belief is refused.
     """
     T1, nz = means.shape
     rel, verts, frame, bb = problem.rel, problem.vertices, problem.frame, problem.bbox
     cull_r, tail_r, shared, i0 = problem.cull_r, problem.tail, problem.shared, problem.i0
-    jitter, alpha = problem.jitter, problem.alpha
+    jitter, alpha, urow = problem.jitter, problem.alpha, problem.urow
     n_obs = verts.shape[0]
     K = problem.n_between
     refused = False
@@ -788,17 +799,17 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
     certs = cull_r == 0.0 and K > 0
     cached = certs and _same_edge(means, keys, relcov, problem.ctag)
     if certs and not cached:
-        _step_certificates(means, keys, relcov, rel, verts, jitter, 0, cscr[0])
+        _step_certificates(means, keys, relcov, urow, rel, verts, jitter, 0, cscr[0])
     for t in range(T1 - 1):
         k0 = keys[t]
         k1 = keys[t + 1]
         if certs and not cached:
-            _step_certificates(means, keys, relcov, rel, verts, jitter, t + 1, cscr[(t + 1) % 2])
+            _step_certificates(means, keys, relcov, urow, rel, verts, jitter, t + 1, cscr[(t + 1) % 2])
         if certs:
             if cached:
-                _between_bounds(K, k0, k1, relcov, problem.ccache[t], problem.ccache[t + 1], bscr)
+                _between_bounds(K, k0, k1, relcov, urow, problem.ccache[t], problem.ccache[t + 1], bscr)
             else:
-                _between_bounds(K, k0, k1, relcov, cscr[t % 2], cscr[(t + 1) % 2], bscr)
+                _between_bounds(K, k0, k1, relcov, urow, cscr[t % 2], cscr[(t + 1) % 2], bscr)
         for j in range(K):
             s = (j + 1.0) / (K + 1.0)
             if certs:
@@ -812,11 +823,12 @@ def union_screen_between(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray
             for i in range(n_obs):
                 if shared and frame[i] == 0 and i != i0:
                     continue  # read from i0's (UnionProblem.shared)
+                u = urow[i]
                 for a in range(2):
                     for b in range(2):
-                        c[i, a, b] = (1.0 - s) * relcov[k0, i, a, b] + s * relcov[k1, i, a, b]
-            val, meth = _screen_belief(z, c, rel, verts, frame, bb, cull_r, tail_r, shared, i0, jitter, alpha,
-                                       q, W, rout, near, fr, r, dist, ux, uy, lsc, False, cscr[0])
+                        c[u, a, b] = (1.0 - s) * relcov[k0, u, a, b] + s * relcov[k1, u, a, b]
+            val, meth = _screen_belief(z, c, rel, verts, frame, bb, cull_r, tail_r, shared, i0, urow, jitter,
+                                       alpha, q, W, rout, near, fr, r, dist, ux, uy, lsc, False, cscr[0])
             between_value[t, j] = val
             between_method[t, j] = meth
             if meth == M_SINGLE or meth == M_INSIDE:
@@ -834,8 +846,9 @@ def union_check_kernel(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, 
     ----------
     means : numpy.ndarray, shape (N, T1, nz)
     keys : numpy.ndarray of int64, shape (N, T1)
-    relcov : numpy.ndarray, shape (n_keys, n_obs, 2, 2)
-        Covariance of every obstacle's relative position at every store key.
+    relcov : numpy.ndarray, shape (n_keys, n_rows, 2, 2)
+        Covariance of every obstacle's relative position at every store key (obstacle ``i``'s
+        in row ``problem.urow[i]``).
     problem : UnionProblem
     between : bool
         Also screen the interpolated beliefs between steps (the planner asks for them only for

@@ -78,16 +78,21 @@ if HAVE_NUMBA:
 
 @njit_leaf
 def _screen_edge(means: np.ndarray, keys: np.ndarray, relcov: np.ndarray, up: UnionProblem, urisk: np.ndarray,
-                 srisk: np.ndarray, smeth: np.ndarray, q: np.ndarray, W: np.ndarray, risk: np.ndarray,
-                 n_obs: int) -> bool:
-    """:func:`_union_screen` on arrays."""
+                 srisk: np.ndarray, smeth: np.ndarray, q: np.ndarray, W: np.ndarray) -> bool:
+    """:func:`_union_screen` on arrays (each obstacle's bound into the scratch ``urisk``)."""
     inside, refused = union_screen_steps(means, keys, relcov, up, urisk, srisk, smeth, q, W)
-    if not inside:
-        return False
-    for t in range(means.shape[0]):
-        for i in range(n_obs):
-            risk[t, i] = urisk[t, i]
-    return not refused
+    return inside and not refused
+
+
+@njit_leaf
+def _step_totals_into(risk: np.ndarray, out: np.ndarray) -> None:
+    """``out[t] = Σ_i risk[t, i]`` in obstacle order (:func:`ofdr.risk.bounds.step_totals`: the
+    same bits), ``risk (T1, n_obs)``, ``out (T1,)``."""
+    for t in range(risk.shape[0]):
+        acc = 0.0
+        for i in range(risk.shape[1]):
+            acc += risk[t, i]
+        out[t] = acc
 
 
 #: :func:`_resolve_edge`'s outcomes.
@@ -140,11 +145,11 @@ def _exact_edge(means: np.ndarray, keys: np.ndarray, Pi: np.ndarray, srisk: np.n
 @njit
 def _union_screen(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
     """The union screen of edge ``a``'s steps; whether the edge is still open (inside the room,
-    no step refused). Writes its ``risk`` (obstacles only) and ``srisk``/``smeth``."""
+    no step refused). Writes its ``srisk``/``smeth``."""
     _ensure(P, B, a)
     relcov = _pick(P.edges, S.relcov, B.rel, a)
     return _screen_edge(B.means[a], B.keys[a], relcov, P.union_problem, X.urisk, B.srisk[a], B.smeth[a],
-                        X.q, X.W, B.risk[a], P.n_obs)
+                        X.q, X.W)
 
 
 @njit
@@ -205,7 +210,7 @@ def _certify_in_order(nz: int, alpha: float, cert_M: np.ndarray, cert_state: np.
 @njit
 def _feasible(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
     """Check edge ``a`` of batch ``B``: the face bound, or the union screen then its exact
-    decisions (its ``risk`` and, for the union bound, ``srisk``/``smeth`` are written)."""
+    decisions (its ``srisk``/``smeth`` are written: :class:`~ofdr.planning.loop.state.EdgeBatch`)."""
     S.counters[C_CHECK] += 1
     _ensure(P, B, a)
     if not P.union:
@@ -213,14 +218,16 @@ def _feasible(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) ->
             fm, ifm = B.fm[a], B.ifm[a]
         else:
             fm, ifm = S.face_sd, S.inv_face_sd
-        ok, _ = check_edge(B.means[a], B.keys[a], fm, ifm, P.check, B.risk[a], X.step_ok,
+        ok, _ = check_edge(B.means[a], B.keys[a], fm, ifm, P.check, X.prisk, X.step_ok,
                            X.segment_ok, X.s, X.kap)
+        if ok:
+            _step_totals_into(X.prisk, B.srisk[a])
         return ok
     # The union: the array-level checks (see above).
     relcov, Pi = _pick(P.edges, S.relcov, B.rel, a), _pick(P.edges, S.Pi, B.Pi, a)
     up = P.union_problem
     means, keys, srisk, smeth = B.means[a], B.keys[a], B.srisk[a], B.smeth[a]
-    if not _screen_edge(means, keys, relcov, up, X.urisk, srisk, smeth, X.q, X.W, B.risk[a], P.n_obs):
+    if not _screen_edge(means, keys, relcov, up, X.urisk, srisk, smeth, X.q, X.W):
         return False
     code = _resolve_edge(means, keys, relcov, Pi, up, srisk, smeth, X.bval, X.bmeth, X.q, X.W, X.z, X.c,
                          X.cov, S.cert_M, S.cert_state, S.counters, P.nz)

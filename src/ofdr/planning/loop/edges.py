@@ -90,14 +90,13 @@ def _batch(P: LoopProblem, n: int) -> EdgeBatch:
     b = n if own else 1
     R = T1 if own else 1
     Tm = P.T if own else 1
-    n_u = P.union_problem.rel.shape[0]
+    n_u = P.union_problem.rep.shape[0]  # relative-covariance rows (UnionProblem.urow)
     nf = P.check.sd_rows.shape[1]
     return EdgeBatch(
-        np.empty((n, T1, nz)), np.empty((n, T1), np.int64), np.zeros((n, T1, P.n_obs)),
-        np.zeros((n, T1)), np.zeros((n, T1), np.int8), np.empty((b, Tm, P.n_in)),
-        np.empty((b, Tm, P.n_in, nz)), np.empty((b, R, 2 * nz, 2 * nz)), np.empty((b, R, nz, nz)),
-        np.empty((b, R, nz, P.n_meas)), np.empty((b, R, n_u, 2, 2)), np.empty((b, R, nf)),
-        np.empty((b, R, nf)), np.zeros(b, np.bool_))
+        np.empty((n, T1, nz)), np.empty((n, T1), np.int64), np.zeros((n, T1)), np.zeros((n, T1), np.int8),
+        np.empty((b, Tm, P.n_in)), np.empty((b, Tm, P.n_in, nz)), np.empty((b, R, 2 * nz, 2 * nz)),
+        np.empty((b, R, nz, nz)), np.empty((b, R, nz, P.n_meas)), np.empty((b, R, n_u, 2, 2)),
+        np.empty((b, R, nf)), np.empty((b, R, nf)), np.zeros(b, np.bool_))
 
 
 @njit_leaf
@@ -133,14 +132,17 @@ def _start_from_edge(P: LoopProblem, B: EdgeBatch, a: int, C: EdgeBatch, c: int)
 @njit_leaf
 def _derive(P: LoopProblem, B: EdgeBatch, a: int) -> None:
     """What the risk check reads of edge ``a``'s own rows: relative-position covariances of every
-    union obstacle and the deviations of every face (as :class:`ofdr.risk.checker.RiskChecker`)."""
+    row of the union's obstacles (``UnionProblem.rep``: a map's pieces share one) and the
+    deviations of every face (as :class:`ofdr.risk.checker.RiskChecker`)."""
     nz = P.nz
     rel = P.union_problem.rel
+    rep = P.union_problem.rep
     rows = P.check.sd_rows
     for t in range(P.T + 1):
         Pt = B.Pi[a, t]
         if P.union:
-            for i in range(rel.shape[0]):
+            for u in range(rep.shape[0]):
+                i = rep[u]
                 for r in range(2):
                     for c in range(2):
                         acc = 0.0
@@ -149,7 +151,7 @@ def _derive(P: LoopProblem, B: EdgeBatch, a: int) -> None:
                             for y in range(nz):
                                 tz += Pt[z, y] * rel[i, c, y]
                             acc += rel[i, r, z] * tz
-                        B.rel[a, t, i, r, c] = acc
+                        B.rel[a, t, u, r, c] = acc
         else:
             for f in range(rows.shape[1]):
                 acc = 0.0

@@ -66,19 +66,17 @@ def _detach(S: LoopState, i: int) -> None:
 
 @njit_leaf
 def _write_edge(P: LoopProblem, S: LoopState, node: int, B: EdgeBatch, a: int, new: bool) -> None:
-    """Store edge ``a`` of ``B`` as node ``node``'s (the union's step records only under the union
-    bound, as :meth:`BeliefTree.add`); ``S.parent[node]`` must be set.
+    """Store edge ``a`` of ``B`` as node ``node``'s (as :meth:`BeliefTree.add`); ``S.parent[node]``
+    must be set.
 
     Per-edge beliefs: a node owns ``T`` rows of the store — taken from its end for a ``new``
     node, its own again when a rewire re-propagates it — and its keys are its parent's last row,
     then its own rows.
     """
     copy_into(B.means[a], S.means[node])
-    copy_into(B.risk[a], S.risk[node])
-    if P.union:
-        for t in range(B.srisk.shape[1]):
-            S.step_risk[node, t] = B.srisk[a, t]
-            S.step_method[node, t] = B.smeth[a, t]
+    for t in range(B.srisk.shape[1]):
+        S.step_risk[node, t] = B.srisk[a, t]
+        S.step_method[node, t] = B.smeth[a, t]
     if not per_edge(P.edges):
         for t in range(B.keys.shape[1]):
             S.keys[node, t] = B.keys[a, t]
@@ -130,10 +128,8 @@ def _try_reparent(P: LoopProblem, S: LoopState, X: Scratch, j: int, new: int, E:
     slot[0] = -1
     B.means[0] = E.means[k]
     B.keys[0] = E.keys[k]
-    B.risk[0] = E.risk[k]
-    if P.union:
-        B.srisk[0] = E.srisk[k]
-        B.smeth[0] = E.smeth[k]
+    B.srisk[0] = E.srisk[k]
+    B.smeth[0] = E.smeth[k]
     if per_edge(P.edges):
         B.Pi[0] = E.Pi[k]
         B.Sf[0] = E.Sf[k]

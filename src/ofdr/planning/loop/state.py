@@ -99,7 +99,6 @@ class LoopState(NamedTuple):
     depth: np.ndarray
     means: np.ndarray
     keys: np.ndarray
-    risk: np.ndarray
     step_risk: np.ndarray
     step_method: np.ndarray
     edge_cost: np.ndarray
@@ -146,8 +145,10 @@ class LoopState(NamedTuple):
 class EdgeBatch(NamedTuple):
     """Work arrays of a batch of ``n`` edges (candidate parents, rewire candidates, a subtree).
 
-    ``means (n, T1, nz)``, ``keys (n, T1)``, per-obstacle ``risk (n, T1, n_obs)``, the union's
-    step values ``srisk (n, T1)`` and methods ``smeth (n, T1)``; for a propagator with per-edge
+    ``means (n, T1, nz)``, ``keys (n, T1)``, each step's risk as checked ``srisk (n, T1)`` (the
+    union's value as decided, or the face bounds summed) and its method ``smeth (n, T1)``
+    (:meth:`~ofdr.risk.checker.RiskChecker.step_record`; each obstacle's own bound lives only in
+    the check's scratch, :attr:`Scratch.prisk`); for a propagator with per-edge
     covariances (:func:`~ofdr.belief.edge_kernels.per_edge`) also each edge's own belief rows
     ``0..T`` (row 0 the parent's): nominal inputs ``U (n, T, m)``, gains ``K (n, T, m, nz)``,
     ``Pi (n, T1, 2nz, 2nz)``, ``Sf (n, T1, nz, nz)``, ``Lg (n, T1, nz, p)``, what the risk check
@@ -158,7 +159,6 @@ class EdgeBatch(NamedTuple):
 
     means: np.ndarray
     keys: np.ndarray
-    risk: np.ndarray
     srisk: np.ndarray
     smeth: np.ndarray
     U: np.ndarray
@@ -192,3 +192,5 @@ class Scratch(NamedTuple):
     cm: np.ndarray
     cov: np.ndarray
     covs: np.ndarray
+    prisk: np.ndarray
+    """``(T1, n_obs)`` the face check's bound of every obstacle at every step of the edge it checks."""

@@ -190,7 +190,7 @@ def run_iterations(rng: np.random.Generator, P: LoopProblem, S: LoopState, first
         q=np.empty((n_u, 2)), W=np.empty((n_u, F, 2)), z=np.empty(nz), c=np.empty((n_u, 2, 2)),
         bval=np.zeros((max(T1 - 1, 0), K)), bmeth=np.zeros((max(T1 - 1, 0), K), np.int8),
         urisk=np.zeros((T1, n_u)), qm=np.empty(dim), cm=np.empty(dim), cov=np.empty((nz, nz)),
-        covs=np.empty((T1, nz, nz)),
+        covs=np.empty((T1, nz, nz)), prisk=np.zeros((T1, n_obs)),
     )
     cap = S.target.shape[0]
     near_buf = np.empty(cap, np.int64)
