@@ -244,7 +244,7 @@ def test_inconsistencies_are_named(doc):
 
 
 def test_versions_and_non_documents(doc):
-    for v, msg in [(SCHEMA_VERSION + 1, "newer"), (1, "older"), ("2", "expected an integer")]:
+    for v, msg in [(SCHEMA_VERSION + 1, "newer"), (1, "older"), ("3", "expected an integer")]:
         d = copy.deepcopy(doc)
         d["schema_version"] = v
         _expect(d, "schema_version", msg)
@@ -354,3 +354,43 @@ def test_a_plan_in_memory_and_its_written_file_are_the_same_plan(tmp_path):
         else:
             assert a == b, f.name
     np.testing.assert_array_equal(mem.model.prior_cov, disk.model.prior_cov)
+
+
+def test_sparse_per_obstacle_bounds_read_back(doc):
+    """``path.risk_per_obstacle`` written sparse (as a big map's are) reads back to the same array;
+    a malformed sparse entry gets one line naming the key."""
+    from ofdr.results.document import sparse_entry
+
+    dense = np.array(doc["path"]["risk_per_obstacle"])
+    fill = 0.5  # a value no entry has: every entry is listed
+    rows, cols = np.nonzero(dense != fill)
+    d = copy.deepcopy(doc)
+    d["path"]["risk_per_obstacle"] = {"shape": list(dense.shape), "fill": fill,
+                                      "index": np.stack([rows, cols], 1).tolist(),
+                                      "value": dense[rows, cols].tolist()}
+    np.testing.assert_array_equal(plan_from_document(d).risk_per_obstacle, dense)
+    for key, val, msg in [("shape", [dense.shape[0] + 1, dense.shape[1]], "risk_per_obstacle.shape"),
+                          ("index", [[dense.shape[0], 0]], "risk_per_obstacle.index[0]"),
+                          ("index", [[0]], "risk_per_obstacle.index[0]"),
+                          ("value", [], "risk_per_obstacle.value: expected one value per index entry"),
+                          ("fill", None, "risk_per_obstacle")]:
+        bad = copy.deepcopy(d)
+        bad["path"]["risk_per_obstacle"][key] = val
+        if key == "index":
+            bad["path"]["risk_per_obstacle"]["value"] = [0.5]
+        _expect(bad, msg)
+    # the writer: dense for small arrays, sparse when most entries share a value, and exact
+    rng = np.random.default_rng(0)
+    big = np.full((300, 400), 0.0125)
+    big[rng.integers(0, 300, 900), rng.integers(0, 400, 900)] = rng.random(900)
+    entry = sparse_entry(big)
+    assert isinstance(entry, dict) and entry["fill"] == 0.0125
+    back = np.full(entry["shape"], entry["fill"])
+    idx = np.array(entry["index"])
+    back[idx[:, 0], idx[:, 1]] = entry["value"]
+    np.testing.assert_array_equal(back, big)
+    assert isinstance(sparse_entry(rng.random((300, 400))), list)  # nothing shared: dense
+    assert isinstance(sparse_entry(np.zeros((3, 5))), list)  # small: dense
+    old = copy.deepcopy(doc)
+    old["schema_version"] = 2  # version 2 files (dense only) are read too
+    np.testing.assert_array_equal(plan_from_document(old).risk_per_obstacle, dense)

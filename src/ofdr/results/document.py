@@ -17,14 +17,35 @@ if TYPE_CHECKING:
 #: Version of the ``result.json`` layout. 2: ``run_id``; ``model`` is ``StateModel.to_dict()`` (with
 #: ``prior_mean``, ``prior_cov`` and the obstacle polygons) plus the root; strict JSON (null for
 #: infinite values); polygons also as ``vertices``.
-SCHEMA_VERSION = 2
-#: ``tree.npz``'s layout version: 3 since its ``risk`` holds each step's total ``(n, T+1)`` (2: every
-#: obstacle's bound, ``(n, T+1, n_obs)``).
-TREE_SCHEMA_VERSION = 3
+#: 3: ``path.risk_per_obstacle`` may be written sparse (:func:`sparse_entry`) and ``tree.npz``'s
+#: ``risk`` holds each step's total ``(n, T+1)`` (2: every obstacle's bound, ``(n, T+1, n_obs)``).
+SCHEMA_VERSION = 3
+#: The oldest ``result.json`` the reader takes: 2 is 3 without sparse arrays.
+OLDEST_SCHEMA_VERSION = 2
+
+#: Entries from which an array may be written sparse (:func:`sparse_entry`).
+SPARSE_MIN_ENTRIES = 4096
 
 
 def _arr(a: np.ndarray) -> list[Any]:
     return cast(list[Any], np.asarray(a, dtype=float).tolist())
+
+
+def sparse_entry(a: np.ndarray) -> list[Any] | dict[str, Any]:
+    """A 2-D array as nested lists, or — when it is large and at least two thirds of its entries
+    share one value (a map's pieces outside every step's culling box all get the same bound) —
+    ``{"shape": [rows, cols], "fill": v, "index": [[row, col], ...], "value": [...]}``: every
+    entry is ``fill`` but those listed. The reader accepts both."""
+    a = np.asarray(a, dtype=float)
+    if a.size < SPARSE_MIN_ENTRIES:
+        return _arr(a)
+    vals, counts = np.unique(a, return_counts=True)
+    fill = vals[int(np.argmax(counts))]
+    rows, cols = np.nonzero(a != fill)
+    if 3 * rows.size > a.size:
+        return _arr(a)
+    return {"shape": [int(n) for n in a.shape], "fill": float(fill),
+            "index": np.stack([rows, cols], axis=1).tolist(), "value": a[rows, cols].tolist()}
 
 
 def _polygon_entry(poly: ConvexPolygon) -> dict[str, Any]:
@@ -92,7 +113,7 @@ def result_document(res: PlanResult) -> dict[str, Any]:
             "estimate_cov": _arr(p.estimate_cov),
             "filter_cov": _arr(p.filter_cov),
             "risk": _arr(p.risk),
-            "risk_per_obstacle": _arr(p.risk_per_obstacle),
+            "risk_per_obstacle": sparse_entry(p.risk_per_obstacle),
             "risk_method": None if p.risk_method is None else list(p.risk_method),
         }
         doc["policy"] = {"K": _arr(p.K), "k": _arr(p.k), "L": _arr(p.L)}

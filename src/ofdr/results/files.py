@@ -31,7 +31,7 @@ from ofdr import __version__
 from ofdr.errors import OutputError
 from ofdr.problem.checks import os_error_text
 from ofdr.results.atomic import atomic_write_bytes, write_set
-from ofdr.results.document import TREE_SCHEMA_VERSION
+from ofdr.results.document import SCHEMA_VERSION
 from ofdr.results.result import PlanResult
 from ofdr.results.strict_json import json_bytes
 
@@ -250,7 +250,7 @@ def tree_arrays(result: PlanResult) -> dict[str, np.ndarray]:
         ``covs (n, T+1, nz, nz)`` true-state covariances, ``risk (n, T+1)`` each step's risk as
         checked (:attr:`ofdr.results.result.TreeData.risk`), ``seed``,
         ``best_node`` (-1: no path), ``run_id`` (str), ``schema_version``
-        (:data:`~ofdr.results.document.TREE_SCHEMA_VERSION`).
+        (:data:`~ofdr.results.document.SCHEMA_VERSION`).
     """
     t = result.tree
     return {
@@ -258,7 +258,7 @@ def tree_arrays(result: PlanResult) -> dict[str, np.ndarray]:
         "edge_cost": t.edge_cost, "in_goal": t.in_goal, "means": t.means, "covs": t.step_covs(),
         "risk": t.risk, "seed": np.array(result.options.seed),
         "best_node": np.array(-1 if result.path is None else result.path.nodes[-1]),
-        "run_id": np.array(result.run_id), "schema_version": np.array(TREE_SCHEMA_VERSION),
+        "run_id": np.array(result.run_id), "schema_version": np.array(SCHEMA_VERSION),
     }
 
 

@@ -34,11 +34,18 @@ from ofdr.errors import OfdrError, ResultFileError
 from ofdr.problem.checks import os_error_text, read_text_file
 from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.model import StateModel
-from ofdr.results.document import SCHEMA_VERSION, result_document
+from ofdr.results.document import OLDEST_SCHEMA_VERSION, SCHEMA_VERSION, result_document
 from ofdr.results.plan import Plan
 from ofdr.results.recheck import CONSISTENCY_RTOL, recheck_policy
 from ofdr.results.result import PlanResult
-from ofdr.results.sections import PolicySection, PolygonSection, ResultDocument, error_line, type_name
+from ofdr.results.sections import (
+    PolicySection,
+    PolygonSection,
+    ResultDocument,
+    SparseArray2,
+    error_line,
+    type_name,
+)
 from ofdr.risk import bounds
 from ofdr.risk.kernels import UNION_METHODS
 
@@ -82,6 +89,24 @@ class _Checks:
         if 0 in full:
             return np.zeros(full)
         return np.array(v, dtype=float)
+
+    def dense(self, key: str, v: Any, shape: tuple[int, int], names: str) -> np.ndarray:
+        """:meth:`array` of a 2-D array that may be written sparse (:class:`SparseArray2`)."""
+        if not isinstance(v, SparseArray2):
+            return self.array(key, v, shape, names)
+        if tuple(v.shape) != shape:
+            self.fail(f"{key}.shape", f"expected {names} = {list(shape)}, got {list(v.shape)}")
+        if len(v.value) != len(v.index):
+            self.fail(f"{key}.value", f"expected one value per index entry ({len(v.index)}), "
+                      f"got {len(v.value)}")
+        out = np.full(shape, v.fill)
+        for j, ij in enumerate(v.index):
+            if len(ij) != 2 or ij[0] >= shape[0] or ij[1] >= shape[1]:
+                self.fail(f"{key}.index[{j}]", f"expected [row, col] within {list(shape)}, got {ij}")
+        if v.index:
+            idx = np.asarray(v.index, dtype=np.int64)
+            out[idx[:, 0], idx[:, 1]] = v.value
+        return out
 
     def _walk(self, v: Any, key: str, depth: int) -> tuple[int | None, ...]:
         """Shape of nested lists of the given depth; a length below an empty list is None."""
@@ -154,9 +179,10 @@ def _sections(doc: Any, source: str) -> ResultDocument:
     if version > SCHEMA_VERSION:
         raise ResultFileError(f"{source}: schema_version: {version} is newer than this ofdr reads "
                               f"({SCHEMA_VERSION}); upgrade ofdr")
-    if version < SCHEMA_VERSION:
+    if version < OLDEST_SCHEMA_VERSION:
         raise ResultFileError(f"{source}: schema_version: {version} was written by an older ofdr; this "
-                              f"one reads {SCHEMA_VERSION} (plan again to rewrite it)")
+                              f"one reads {OLDEST_SCHEMA_VERSION} to {SCHEMA_VERSION} (plan again to "
+                              "rewrite it)")
     try:
         return ResultDocument.model_validate(doc)
     except ValidationError as err:
@@ -221,7 +247,7 @@ def plan_from_document(doc: Any, source: str = "result", *, path: Path | None = 
     covs = {k: c.array(f"path.{k}", getattr(p, k), (N + 1, nz, nz), "(N+1, nz, nz)")
             for k in ("cov", "estimate_cov", "filter_cov")}
     risk = c.array("path.risk", p.risk, (N + 1,), "(N+1,)")
-    rpo = c.array("path.risk_per_obstacle", p.risk_per_obstacle, (N + 1, n_obs), "(N+1, n_obs)")
+    rpo = c.dense("path.risk_per_obstacle", p.risk_per_obstacle, (N + 1, n_obs), "(N+1, n_obs)")
     risk_method = _risk_method(c, p.risk_method, N, risk_bound)
     K = c.array("policy.K", pol.K, (N, n_m, nz), "(N, m, nz)")
     k = c.array("policy.k", pol.k, (N, n_m), "(N, m)")

@@ -14,7 +14,7 @@ the layout changes).
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -99,6 +99,16 @@ class TimingSection(_Section):
     planning_s: NonNegative
 
 
+class SparseArray2(_Section):
+    """A 2-D array written sparse (:func:`ofdr.results.document.sparse_entry`): every entry is
+    ``fill`` but ``value[j]`` at ``index[j] = [row, col]``."""
+
+    shape: list[Index]
+    fill: Number
+    index: list[list[Index]]
+    value: list[Number]
+
+
 class PathSection(_Section):
     """``path``: the planned moments and risks, step by step (shapes checked by the reader)."""
 
@@ -111,7 +121,7 @@ class PathSection(_Section):
     estimate_cov: Array3
     filter_cov: Array3
     risk: Array1
-    risk_per_obstacle: Array2
+    risk_per_obstacle: Array2 | SparseArray2
     risk_method: list[str] | None
 
 
@@ -182,12 +192,40 @@ def type_name(v: Any) -> str:
     return repr(v)
 
 
+#: pydantic's names of the members of ``Array2 | SparseArray2`` in an error's location.
+_MEMBERS = ("list[list[float]]", "SparseArray2")
+
+
 def key_path(loc: tuple[int | str, ...]) -> str:
-    """``("model", "obstacles", 2, "z_index", 0)`` → ``model.obstacles[2].z_index[0]``."""
+    """``("model", "obstacles", 2, "z_index", 0)`` → ``model.obstacles[2].z_index[0]`` (the names
+    pydantic gives a union's members are left out)."""
     out = ""
     for part in loc:
+        if part in _MEMBERS:
+            continue
         out += f"[{part}]" if isinstance(part, int) else ("." if out else "") + str(part)
     return out
+
+
+def _first_error(err: ValidationError) -> dict[str, Any]:
+    """The error to report: a value that may be nested lists or a sparse object
+    (``Array2 | SparseArray2``) fails both; the member of the value's own JSON type speaks (a
+    list's number, a sparse object's field), not the other's "expected an object/a list"."""
+    errs = err.errors()
+    first = errs[0]
+    tags = [p for p in first["loc"] if p in _MEMBERS]
+    if not tags:
+        return cast(dict[str, Any], first)
+    at = first["loc"][: first["loc"].index(tags[0])]
+    same = [e for e in errs if tuple(e["loc"][: len(at)]) == tuple(at)]
+    wrong_kind = ("list_type", "model_type", "model_attributes_type", "dict_type")
+    whole = [e.get("input") for e in same if e["loc"][-1] in _MEMBERS]
+    value = whole[0] if whole else first.get("input")
+    own = [e for e in same if not (e["type"] in wrong_kind and e["loc"][-1] in _MEMBERS)]
+    if own and not (isinstance(value, dict) and not set(value) & set(SparseArray2.model_fields)):
+        return cast(dict[str, Any], own[0])
+    # neither nested lists nor an object with any of the sparse form's keys
+    return {"loc": at, "type": "sparse_or_list", "input": value, "msg": ""}
 
 
 def error_line(err: ValidationError) -> tuple[str, str]:
@@ -195,11 +233,15 @@ def error_line(err: ValidationError) -> tuple[str, str]:
 
     ``path.mean[3][1]``, ``expected a finite number, got nan``; ``tree.nodes``, ``missing``.
     """
-    first = err.errors()[0]
+    first = _first_error(err)
     key = key_path(tuple(first["loc"])) or "document"
-    kind, got = first["type"], first.get("input")
+    kind = first["type"]
+    got: Any = first.get("input")
     if kind == "missing":
         return key, "missing"
+    if kind == "sparse_or_list":
+        return key, ("expected nested lists of numbers or a sparse object (shape, fill, index, value), "
+                     f"got {type_name(got)}")
     if kind in _EXPECTED:
         return key, f"expected {_EXPECTED[kind]}, got {type_name(got)}"
     if kind == "finite_number":
