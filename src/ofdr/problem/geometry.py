@@ -6,6 +6,7 @@ normals: inside ⇔ ``normals @ p <= offsets``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -159,6 +160,28 @@ class ConvexPolygon:
 
     def to_dict(self) -> dict[str, Any]:
         return {"normals": self.normals.tolist(), "offsets": self.offsets.tolist()}
+
+
+#: One group of :func:`stack_polygons`: ``(index, vertices, normals, offsets)``.
+PolygonGroup = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def stack_polygons(polys: Sequence[ConvexPolygon]) -> list[PolygonGroup]:
+    """Polygons grouped by their number of faces, as arrays (a map's thousands of pieces tested at
+    once instead of one by one).
+
+    Returns
+    -------
+    list of (index, vertices, normals, offsets)
+        Per group: ``index (k,)`` the polygons' positions in ``polys`` (ascending), ``vertices``
+        and ``normals`` ``(k, F, 2)``, ``offsets`` ``(k, F)``.
+    """
+    groups: dict[int, list[int]] = {}
+    for i, poly in enumerate(polys):
+        groups.setdefault(poly.vertices.shape[0], []).append(i)
+    return [(np.array(idx, dtype=np.intp), np.stack([polys[i].vertices for i in idx]),
+             np.stack([polys[i].normals for i in idx]), np.stack([polys[i].offsets for i in idx]))
+            for idx in groups.values()]
 
 
 def point_segment_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

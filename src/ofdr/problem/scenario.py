@@ -35,7 +35,7 @@ from ofdr.problem.checks import (
     check_covariance,
     planner_reserve_bytes,
 )
-from ofdr.problem.geometry import ConvexPolygon
+from ofdr.problem.geometry import ConvexPolygon, PolygonGroup, stack_polygons
 from ofdr.problem.mapinfo import PIECE_PREFIX, MapInfo, map_pieces
 from ofdr.problem.robots import Robot, RobotModel
 
@@ -101,6 +101,9 @@ def _disjoint(region: ConvexPolygon, vertices: np.ndarray, shape: ConvexPolygon)
     offsets = shape.offsets + shape.normals @ (vertices[0] - shape.vertices[0])
     return bool(np.any(np.min(region.vertices @ shape.normals.T - offsets, axis=0) >= 0))
 
+
+#: The array pre-tests' tolerance (relative to the workspace): wider than the exact tests' own.
+_LOOSE = 1e-9
 
 OBSTACLE_KINDS = ("known", "estimated")
 MOTIONS = ("static", "random-walk", "constant-velocity")
@@ -312,8 +315,13 @@ class Scenario:
         object.__setattr__(self, "planner", self._checked_planner())
         for key in ("workspace", "goal"):
             _check_polygon_magnitude(key, getattr(self, key))
-        for i, ob in enumerate(self.obstacles):
-            _check_polygon_magnitude(f"obstacles[{i}]", ob.shape)
+        # The obstacles' polygons as arrays, grouped by face count: a map's thousands of pieces are
+        # checked at once below (the same tests as one by one, the first offender named).
+        stacks = stack_polygons([ob.shape for ob in self.obstacles])
+        big = [int(idx[np.abs(v).max(axis=(1, 2)) > MAX_MAGNITUDE].min(initial=len(self.obstacles)))
+               for idx, v, _, _ in stacks]
+        if big and min(big) < len(self.obstacles):
+            _check_polygon_magnitude(f"obstacles[{min(big)}]", self.obstacles[min(big)].shape)
         p = self.start_mean[list(self.robot.position_index)]
         if not self.workspace.contains(p):
             raise ScenarioError(
@@ -328,7 +336,15 @@ class Scenario:
                 "move it inside (on the boundary half of the start's uncertainty lies outside the "
                 "workspace, as touching an obstacle counts as inside it)"
             )
-        for ob in self.obstacles:
+        # The arrays pick the candidates (a tolerance wider than the tests' own, so that none is
+        # missed); each candidate, in order, then takes the test it always took.
+        loose = _LOOSE * max(size, 1.0)
+        known = np.array([ob.kind == "known" for ob in self.obstacles], dtype=bool)
+        hit = np.zeros(len(self.obstacles), dtype=bool)  # the start inside (or on) a known obstacle
+        for idx, _, nrm, off in stacks:
+            hit[idx] = np.all(nrm @ p - off <= loose, axis=1)
+        for i in np.flatnonzero(~known | hit).tolist():
+            ob = self.obstacles[i]
             label = ob.name
             if ob.kind == "known" and ob.shape.contains(p):
                 if self._is_map_piece(ob):
@@ -352,40 +368,47 @@ class Scenario:
         self._check_scale(p)
         if not self.workspace.contains_polygon(self.goal):
             raise ScenarioError("goal: the goal region must lie inside the workspace")
-        free = [ob for ob in self.obstacles
-                if ob.kind == "known" and ob.shape.contains_polygon(self.goal)]
+        covers = np.zeros(len(self.obstacles), dtype=bool)  # known obstacles the goal may lie in
+        gv = self.goal.vertices
+        for idx, _, nrm, off in stacks:
+            covers[idx] = np.all(np.einsum("kfa,ga->kgf", nrm, gv) - off[:, None, :] <= loose, axis=(1, 2))
+        free = [self.obstacles[i] for i in np.flatnonzero(covers & known).tolist()
+                if self.obstacles[i].shape.contains_polygon(self.goal)]
         if free and self._is_map_piece(free[0]):
             raise ScenarioError(f"goal: the goal region lies entirely in occupied cells of the map (piece "
                                 f"{free[0].name}); move the goal to free space")
         if free:
             raise ScenarioError(f"goal: the goal region lies entirely inside obstacle {free[0].name}")
-        self._check_goal_covered()
+        self._check_goal_covered(stacks, known)
         self._check_observable()
         self._check_memory()
         self._check_gains()
-        self._warn_outside()
+        self._warn_outside(stacks, known, loose)
 
     def _is_map_piece(self, ob: Obstacle) -> bool:
         """Whether ``ob`` is one of the map's pieces (the first ``map.pieces`` obstacles)."""
         return self.map is not None and any(ob is p for p in self.obstacles[: self.map.pieces])
 
-    def _check_goal_covered(self) -> None:
+    def _check_goal_covered(self, stacks: list[PolygonGroup], known: np.ndarray) -> None:
         """Refuse a goal region covered by several known obstacles together (a goal in a map's
-        occupied cells), tested on a grid of points in the goal: no mean could end there."""
-        known = [ob.shape for ob in self.obstacles if ob.kind == "known"]
-        if len(known) < 2:
+        occupied cells), tested on a grid of points in the goal: no mean could end there.
+        ``stacks``: the obstacles' polygons (:func:`~ofdr.problem.geometry.stack_polygons`),
+        ``known (n_obs,)`` which are known."""
+        if known.sum() < 2:
             return
         g = self.goal
         xmin, xmax, ymin, ymax = g.bounds
         gx, gy = np.meshgrid(np.linspace(xmin, xmax, 9), np.linspace(ymin, ymax, 9))
         pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
         pts = pts[g.contains(pts)]
-        lo = np.array([[sh.bounds[0], sh.bounds[2]] for sh in known])
-        hi = np.array([[sh.bounds[1], sh.bounds[3]] for sh in known])
+        lo = np.zeros((len(self.obstacles), 2))
+        hi = np.zeros((len(self.obstacles), 2))
+        for idx, v, _, _ in stacks:
+            lo[idx], hi[idx] = v.min(axis=1), v.max(axis=1)
         covered = np.zeros(len(pts), bool)
-        near = (lo[:, 0] <= xmax) & (hi[:, 0] >= xmin) & (lo[:, 1] <= ymax) & (hi[:, 1] >= ymin)
+        near = known & (lo[:, 0] <= xmax) & (hi[:, 0] >= xmin) & (lo[:, 1] <= ymax) & (hi[:, 1] >= ymin)
         for k in np.flatnonzero(near):
-            covered |= known[k].contains(pts)
+            covered |= self.obstacles[k].shape.contains(pts)
         if len(pts) and covered.all():
             where = "occupied cells of the map" if self.map is not None else "the obstacles"
             raise ScenarioError(f"goal: the goal region lies entirely in {where}; move the goal to "
@@ -519,9 +542,19 @@ class Scenario:
         """The robot refuses what it cannot plan from (a linear robot: steering gains that overflow)."""
         self.robot.check_start(self.root, self.start_mean, self.controller)
 
-    def _warn_outside(self) -> None:
-        """Warn about obstacles that lie entirely outside the workspace (they still add risk)."""
-        for i, ob in enumerate(self.obstacles):
+    def _warn_outside(self, stacks: list[PolygonGroup], known: np.ndarray, loose: float) -> None:
+        """Warn about obstacles that lie entirely outside the workspace (they still add risk).
+
+        The separating-axis test of :func:`_disjoint` picks the candidates among the known
+        obstacles all at once (within ``loose``), then decides for each."""
+        ws = self.workspace
+        outside = np.zeros(len(self.obstacles), dtype=bool)
+        for idx, v, nrm, off in stacks:
+            by_ws = np.any(np.min(v @ ws.normals.T - ws.offsets, axis=1) >= -loose, axis=1)
+            rel = np.einsum("wa,kfa->kwf", ws.vertices, nrm) - off[:, None, :]
+            outside[idx] = by_ws | np.any(np.min(rel, axis=1) >= -loose, axis=1)
+        for i in np.flatnonzero(~known | outside).tolist():
+            ob = self.obstacles[i]
             if ob.kind == "known":
                 shape = ob.shape.vertices
             elif ob.motion == "static":

@@ -454,13 +454,12 @@ class RiskChecker:
         verts = [m.vertices[i] for i in range(n_obs)]
         frame = [0 if zi is None else 1 + i for i, zi in enumerate(m.obstacle_z_index)]
         # Exact SDP: obstacles as polyhedra in Z, {Z : rows Z <= offsets}, padding rows dropped.
-        sdp = []
-        for i in range(n_obs):
-            keep = np.linalg.norm(m.face_normals[i], axis=1) > 0
-            sdp.append((m.face_rows[i][keep], m.face_offsets[i][keep]))
+        keep = np.linalg.norm(m.face_normals, axis=2) > 0  # (n_obs, F), all obstacles at once
+        sdp = [(m.face_rows[i][keep[i]], m.face_offsets[i][keep[i]]) for i in range(n_obs)]
         P = m.position_selector
         self.union_names = list(m.obstacle_names)
-        boxes = [np.r_[v[:, 0].min(), v[:, 0].max(), v[:, 1].min(), v[:, 1].max()] for v in verts]
+        lo, hi = m.vertices.min(axis=1), m.vertices.max(axis=1)  # (n_obs, 2)
+        boxes = list(np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]], axis=1))
         if self.walls == "risk":
             xmin, xmax, ymin, ymax = workspace.bounds
             depth = WALL_DEPTH * max(xmax - xmin, ymax - ymin)

@@ -152,6 +152,24 @@ class _Reduced:
     jitter: float
 
 
+def _well_formed(obstacles: Sequence[ObstacleLike], n: int) -> bool:
+    """Whether every obstacle is already a pair of float arrays ``R (F, n)``, ``b (F,)``, all
+    finite — what the checks of :func:`_as_problem` would pass unchanged (any other input takes
+    them one by one, for their messages)."""
+    f64 = np.dtype(float)
+    for item in obstacles:
+        if not (type(item) is tuple and len(item) == 2):
+            return False
+        R, b = item
+        if not (isinstance(R, np.ndarray) and isinstance(b, np.ndarray) and R.dtype == f64
+                and b.dtype == f64 and R.ndim == 2 and b.ndim == 1 and R.shape == (b.size, n)):
+            return False
+    if not obstacles:
+        return True
+    return bool(np.isfinite(np.concatenate([R.ravel() for R, _ in obstacles])).all()
+                and np.isfinite(np.concatenate([b for _, b in obstacles])).all())
+
+
 def _as_problem(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[ObstacleLike]
                 ) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     mean = np.asarray(mean, dtype=float).reshape(-1)
@@ -162,6 +180,8 @@ def _as_problem(mean: np.ndarray, cov: np.ndarray, obstacles: Sequence[ObstacleL
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
         raise OfdrError("mean and cov must be finite")
     cov = 0.5 * (cov + cov.T)
+    if _well_formed(obstacles, n):  # (a map's thousands of pieces: one finiteness test for all)
+        return mean, cov, list(obstacles)  # pairs of float arrays, checked
     obs = []
     for i, item in enumerate(obstacles):
         try:

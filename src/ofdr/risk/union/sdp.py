@@ -238,11 +238,27 @@ class PreparedUnionSDP:
         self.obstacles = obs
         self.row_counts = tuple(len(b) for _, b in obs)
         kept = []
+        # Each row's norm and each obstacle's largest, for all obstacles at once (a map's
+        # thousands of pieces): a row is padding when its norm is ~0 against its obstacle's.
+        counts = np.array(self.row_counts, dtype=np.intp)
+        zero_all = empty = np.zeros(0, bool)
+        if obs and counts.min() > 0:
+            norms = np.linalg.norm(np.concatenate([R for R, _ in obs]), axis=1)
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            largest = np.maximum.reduceat(norms, starts)
+            zero_all = norms <= 1e-12 * np.repeat(np.maximum(largest, 1e-300), counts)
+            empty = np.logical_or.reduceat(zero_all & (np.concatenate([b for _, b in obs]) < 0.0), starts)
+        at = 0
         for i, (R, b) in enumerate(obs):
-            norms = np.linalg.norm(R, axis=1)
-            zero = norms <= 1e-12 * max(float(norms.max(initial=0.0)), 1e-300)
-            if np.any(zero & (b < 0.0)):
-                continue
+            if zero_all.size:
+                zero, at = zero_all[at:at + len(b)], at + len(b)
+                if empty[i]:
+                    continue
+            else:
+                norms_i = np.linalg.norm(R, axis=1)
+                zero = norms_i <= 1e-12 * max(float(norms_i.max(initial=0.0)), 1e-300)
+                if np.any(zero & (b < 0.0)):
+                    continue
             rows = np.flatnonzero(~zero)
             kept.append((i, rows, R[rows], b[rows]))
         self._whole = any(len(rows) == 0 for _, rows, _, _ in kept)
@@ -254,7 +270,8 @@ class PreparedUnionSDP:
         self.compiled = HAVE_NUMBA
         if self._fallback:  # degenerate obstacle sets: the general path handles them
             return
-        allrows = np.vstack([Rk / np.linalg.norm(Rk, axis=1, keepdims=True) for _, _, Rk, _ in self._kept])
+        Rs = np.concatenate([Rk for _, _, Rk, _ in self._kept])
+        allrows = Rs / np.linalg.norm(Rs, axis=1, keepdims=True)
         _, sv, vt = np.linalg.svd(allrows, full_matrices=False)
         self.k = k = int(np.sum(sv > _RANK_TOL * sv[0]))
         self.V = vt[:k].T
