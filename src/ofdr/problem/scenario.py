@@ -535,7 +535,9 @@ class Scenario:
         a handful of obstacles, which share nothing, need a few kilobytes either way) and every
         face of the estimated ones."""
         known = [ob.shape.normals for ob in self.obstacles if ob.kind != "estimated"]
-        normals = np.unique(np.round(np.concatenate(known), 12), axis=0).shape[0] if known else 0
+        # distinct (x, y) pairs, each read as one complex number (a 1-D sort, not a row sort)
+        pairs = np.ascontiguousarray(np.round(np.concatenate(known), 12) + 0.0) if known else np.zeros((0, 2))
+        normals = int(np.unique(pairs.view(np.complex128)).shape[0])
         return normals + sum(ob.shape.n_faces for ob in self.obstacles if ob.kind == "estimated")
 
     def _check_gains(self) -> None:

@@ -455,7 +455,10 @@ class RiskChecker:
         frame = [0 if zi is None else 1 + i for i, zi in enumerate(m.obstacle_z_index)]
         # Exact SDP: obstacles as polyhedra in Z, {Z : rows Z <= offsets}, padding rows dropped.
         keep = np.linalg.norm(m.face_normals, axis=2) > 0  # (n_obs, F), all obstacles at once
-        sdp = [(m.face_rows[i][keep[i]], m.face_offsets[i][keep[i]]) for i in range(n_obs)]
+        if keep.all():  # no padding rows (a map's boxes): the model's rows as they are
+            sdp = list(zip(m.face_rows, m.face_offsets, strict=True))
+        else:
+            sdp = [(m.face_rows[i][keep[i]], m.face_offsets[i][keep[i]]) for i in range(n_obs)]
         P = m.position_selector
         self.union_names = list(m.obstacle_names)
         lo, hi = m.vertices.min(axis=1), m.vertices.max(axis=1)  # (n_obs, 2)

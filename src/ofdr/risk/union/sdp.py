@@ -241,18 +241,26 @@ class PreparedUnionSDP:
         # Each row's norm and each obstacle's largest, for all obstacles at once (a map's
         # thousands of pieces): a row is padding when its norm is ~0 against its obstacle's.
         counts = np.array(self.row_counts, dtype=np.intp)
-        zero_all = empty = np.zeros(0, bool)
+        zero_all = empty = padded = np.zeros(0, bool)
         if obs and counts.min() > 0:
             norms = np.linalg.norm(np.concatenate([R for R, _ in obs]), axis=1)
             starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
             largest = np.maximum.reduceat(norms, starts)
             zero_all = norms <= 1e-12 * np.repeat(np.maximum(largest, 1e-300), counts)
             empty = np.logical_or.reduceat(zero_all & (np.concatenate([b for _, b in obs]) < 0.0), starts)
+            padded = np.logical_or.reduceat(zero_all, starts)
         at = 0
+        every: dict[int, np.ndarray] = {}  # all rows kept: one index array per row count
         for i, (R, b) in enumerate(obs):
             if zero_all.size:
                 zero, at = zero_all[at:at + len(b)], at + len(b)
                 if empty[i]:
+                    continue
+                if not padded[i]:
+                    rows = every.get(len(b))
+                    if rows is None:
+                        rows = every[len(b)] = np.arange(len(b))
+                    kept.append((i, rows, R, b))
                     continue
             else:
                 norms_i = np.linalg.norm(R, axis=1)
