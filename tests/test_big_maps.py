@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import ofdr
+from ofdr.errors import ScenarioWarning
 from ofdr.options import PlannerOptions
 from ofdr.planning.planner import Planner
 from ofdr.problem import maps
@@ -179,3 +180,67 @@ def test_a_twenty_thousand_piece_grid_plans_in_bounded_memory(kw):
     assert per_node < 2_000  # nothing per piece in the tree
     if "risk_allocation" not in kw:
         assert pl.checker._relcov().shape[1] == 1  # one relative covariance per key, not per piece
+
+
+def test_prepared_union_sdp_of_many_pieces_is_the_one_by_one_preparation():
+    """The union's SDP preparation on all pieces at once (pairs of float arrays) keeps the same rows,
+    reduction and products, bit for bit, as the path that takes each obstacle apart (lists)."""
+    from ofdr.risk.union.sdp import PreparedUnionSDP
+
+    rng = np.random.default_rng(2)
+    obs = []
+    for i in range(300):
+        R = rng.normal(size=(4, 4))
+        b = rng.normal(size=4)
+        if i % 7 == 0:
+            R[2] = 0.0  # a padding row (kept out), b >= 0
+            b[2] = 1.0
+        if i % 50 == 3:
+            R[1], b[1] = 0.0, -1.0  # an unsatisfiable padding row: the obstacle is empty
+        obs.append((R, b))
+    fast = PreparedUnionSDP(obs, 4)
+    slow = PreparedUnionSDP([(R.tolist(), b.tolist()) for R, b in obs], 4)
+    assert len(fast._kept) == len(slow._kept) == 300 - 6
+    for a, b in zip(fast._kept, slow._kept, strict=True):
+        assert a[0] == b[0]
+        np.testing.assert_array_equal(a[1], b[1])
+        np.testing.assert_array_equal(a[2], b[2])
+        np.testing.assert_array_equal(a[3], b[3])
+    np.testing.assert_array_equal(fast.V, slow.V)
+    for a, b in zip(fast._RV, slow._RV, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def _office_with(start_xy=None, goal_box=None):
+    sc = ofdr.scenarios.get("office")
+    kw = {}
+    if start_xy is not None:
+        kw["start_mean"] = np.array([*start_xy, 0.0, 0.0])
+    if goal_box is not None:
+        kw["goal"] = ConvexPolygon.box(*goal_box, "goal")
+    return sc.replace(**kw)
+
+
+def test_map_checks_name_the_first_piece_as_one_by_one():
+    """The scenario's checks over all pieces at once refuse what the one-by-one checks refused and
+    name the same (first) piece."""
+    sc = ofdr.scenarios.get("office")
+    pieces = sc.obstacles[: sc.map.pieces]
+    # a point inside a piece (its centre), and the pieces containing it, in order
+    k = len(pieces) // 2
+    c = pieces[k].shape.vertices.mean(axis=0)
+    first = next(i for i, ob in enumerate(pieces) if ob.shape.contains(c))
+    with pytest.raises(ofdr.ScenarioError, match=rf"piece {pieces[first].name}\b"):
+        _office_with(start_xy=c)
+    lo = pieces[first].shape.vertices.min(axis=0)
+    hi = pieces[first].shape.vertices.max(axis=0)
+    w = 0.25 * (hi - lo)
+    with pytest.raises(ofdr.ScenarioError, match="goal: the goal region lies entirely in occupied cells"):
+        _office_with(goal_box=(lo[0] + w[0], hi[0] - w[0], lo[1] + w[1], hi[1] - w[1]))
+    # a piece outside the workspace warns, naming it (the first of two such)
+    far = (ofdr.Obstacle(ConvexPolygon.box(100, 101, 100, 101), "far1"),
+           ofdr.Obstacle(ConvexPolygon.box(-50, -49, 0, 1), "far2"))
+    with pytest.warns(ScenarioWarning) as rec:
+        sc.replace(obstacles=sc.obstacles + far)
+    names = [str(r.message) for r in rec if "outside the workspace" in str(r.message)]
+    assert len(names) == 2 and "(far1)" in names[0] and "(far2)" in names[1]
