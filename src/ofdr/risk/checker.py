@@ -839,17 +839,8 @@ class RiskChecker:
         The tree keeps only each step's total (:class:`ofdr.planning.tree.BeliefTree`); an
         exported path's per-obstacle bounds are re-derived here from its beliefs. For beliefs
         the compiled loop propagates per edge (nonlinear robots) the covariances are read back
-        from the store, so the bounds can differ from the loop's in the last bits.
-
-        Parameters
-        ----------
-        means : numpy.ndarray, shape (N, nz)
-        keys : numpy.ndarray of int, shape (N,)
-            Store keys of their covariances.
-
-        Returns
-        -------
-        numpy.ndarray, shape (N, n_obs)
+        from the store, so the bounds can differ from the loop's in the last bits. Arguments and
+        result as :meth:`point_risk` (which evaluates every obstacle, without the check's culling).
         """
         means = np.asarray(means, dtype=float)
         keys = np.asarray(keys, dtype=np.int64)
