@@ -244,3 +244,15 @@ def test_map_checks_name_the_first_piece_as_one_by_one():
         sc.replace(obstacles=sc.obstacles + far)
     names = [str(r.message) for r in rec if "outside the workspace" in str(r.message)]
     assert len(names) == 2 and "(far1)" in names[0] and "(far2)" in names[1]
+
+
+def test_many_pieces_outside_the_workspace_warn_once():
+    """A map larger than the workspace: one warning naming the count and the first pieces."""
+    sc = ofdr.scenarios.get("office")
+    with pytest.warns(ScenarioWarning) as rec:
+        sc.replace(workspace=ConvexPolygon.box(-0.2, 6.0, -0.2, 8.2, "workspace"),
+                   goal=ConvexPolygon.box(4.5, 5.0, 6.5, 7.0, "goal"))
+    lines = [str(r.message) for r in rec if "outside the workspace" in str(r.message)]
+    assert len(lines) == 1
+    n = int(lines[0].split()[0])
+    assert n > 5 and "obstacles lie entirely outside the workspace (obstacles[" in lines[0]

@@ -102,6 +102,9 @@ def _disjoint(region: ConvexPolygon, vertices: np.ndarray, shape: ConvexPolygon)
     return bool(np.any(np.min(region.vertices @ shape.normals.T - offsets, axis=0) >= 0))
 
 
+#: Obstacles outside the workspace warned about one by one; more get one warning together.
+MAX_OUTSIDE_WARNINGS = 5
+
 #: The array pre-tests' tolerance (relative to the workspace): wider than the exact tests' own.
 _LOOSE = 1e-9
 
@@ -555,6 +558,7 @@ class Scenario:
             by_ws = np.any(np.min(v @ ws.normals.T - ws.offsets, axis=1) >= -loose, axis=1)
             rel = np.einsum("wa,kfa->kwf", ws.vertices, nrm) - off[:, None, :]
             outside[idx] = by_ws | np.any(np.min(rel, axis=1) >= -loose, axis=1)
+        out: list[int] = []
         for i in np.flatnonzero(~known | outside).tolist():
             ob = self.obstacles[i]
             if ob.kind == "known":
@@ -565,12 +569,17 @@ class Scenario:
             else:
                 continue  # a moving obstacle may enter later
             if _disjoint(self.workspace, shape, ob.shape):
-                warnings.warn(
-                    f"obstacles[{i}] ({ob.name}): lies entirely outside the workspace; the mean path "
-                    "cannot reach it but its risk still counts near the boundary (fine for a wall "
-                    "beyond the boundary, otherwise check its coordinates)",
-                    ScenarioWarning, stacklevel=4,
-                )
+                out.append(i)
+        why = ("the mean path cannot reach {} but {} risk still counts near the boundary (fine for a "
+               "wall beyond the boundary, otherwise check {} coordinates)")
+        if len(out) <= MAX_OUTSIDE_WARNINGS:
+            for i in out:
+                warnings.warn(f"obstacles[{i}] ({self.obstacles[i].name}): lies entirely outside the "
+                              f"workspace; {why.format('it', 'its', 'its')}", ScenarioWarning, stacklevel=4)
+        elif out:  # a map larger than the workspace: one line, not one per piece
+            first = ", ".join(f"obstacles[{i}] ({self.obstacles[i].name})" for i in out[:3])
+            warnings.warn(f"{len(out)} obstacles lie entirely outside the workspace ({first}, ...); "
+                          f"{why.format('them', 'their', 'their')}", ScenarioWarning, stacklevel=4)
 
     @property
     def position_index(self) -> tuple[int, int]:
