@@ -76,10 +76,13 @@ def test_compiled_rollouts_equal_the_flight_pieces(name, estimated, ukf):
     np.testing.assert_array_equal(Zhs, Zhs_ref)
 
 
-def test_the_split_over_threads_changes_nothing():
+@pytest.mark.parametrize("name,estimated", [("car", False), ("unicycle", True)])
+def test_the_split_over_threads_changes_nothing(name, estimated):
+    """Both paths of the EKF's loop: the robot alone (a leaf function per rollout) and with an
+    estimated obstacle in the state (the Z-space kernels)."""
     from ofdr.montecarlo import rollouts
 
-    d, args, _ = _case("car", False, False, R=300)
+    d, args, _ = _case(name, estimated, False, R=300)
     one = rollouts.fly(d.kernel, *args, n_threads=1)
     two = rollouts.fly(d.kernel, *args, n_threads=2)
     for a, b in zip(one, two, strict=True):

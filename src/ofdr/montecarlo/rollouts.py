@@ -16,7 +16,12 @@ When the state is the robot alone (no estimated obstacle, the usual case) the ro
 and the EKF's small-matrix helpers are compiled *into* the loop (numba's ``inline="always"``
 applied to the very same Python functions, rebound to each other), which removes the calls and
 the array views that the Z-space wrappers make: the source of the arithmetic stays where it is.
-With estimated obstacles the loop calls the Z-space kernels.
+Each rollout's steps run in a numba *leaf* function (:func:`_fly_rollout_robot`, compiled without
+numba's runtime) on the scratch the loop allocates for it: in the runtime every array view
+(``zbar[t]``, ``K[t]``) and the scratch tuple were reference counted in and out at every step,
+atomically (without them one thread flies a rollout-step 1.14× faster on the car, 1.33× on the
+unicycle; docs/performance.md). With estimated obstacles the loop calls the Z-space kernels
+(which assign whole arrays: not leaf functions).
 
 The EKF's rollouts are split over numba's threads (``prange``; each rollout's flight is
 independent, so the result does not depend on the split). numba runs a ``prange`` loop in parallel
@@ -121,6 +126,47 @@ _ekf_robot_only = _inline(
 )
 
 
+@_njit(cache=True, nogil=True, _nrt=False)
+def _fly_rollout_robot(r: int, code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray,
+                       C: np.ndarray, landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray,
+                       HVH: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, ang_z: np.ndarray,
+                       ang_y: np.ndarray, zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray,
+                       Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray, V: np.ndarray,
+                       Zs: np.ndarray, Zhs: np.ndarray, work: online.EkfWork, z: np.ndarray,
+                       zh: np.ndarray, S: np.ndarray, L: np.ndarray, u: np.ndarray, nxt: np.ndarray,
+                       y: np.ndarray) -> None:
+    """Rollout ``r`` of :func:`fly_chunk` through every step when Z is the robot's state alone: a
+    numba leaf (no runtime, so no reference counting of the views and the scratch tuple, which
+    numba did not prune in the prange loop), on the caller's scratch
+    (``work``: :func:`~ofdr.belief.online.ekf_work`'s; ``z, zh, S, L, u, nxt, y`` shapes (nz,),
+    (nz,), (nz, nz), (nz, p), (m,), (nz,), (p,)). The arithmetic of the loop in :func:`fly_chunk`
+    (the robot's functions and the EKF inlined)."""
+    nz = z.shape[0]
+    N = ubar.shape[0]
+    p = y.shape[0]
+    for j in range(nz):
+        z[j] = Z0[j, r]
+        zh[j] = zh0[j]
+        for i in range(nz):
+            S[j, i] = S0[j, i]
+    for j in range(nz):
+        Zs[0, j, r] = z[j]
+        Zhs[0, r, j] = zh[j]
+    for t in range(N):
+        _policy(zbar[t], ubar[t], K[t], ulo, uhi, ang_z, zh, u)
+        _step_robot_only(code, fp, A, B, n, z, u, nxt)
+        for j in range(nz):
+            z[j] = nxt[j] + W[t, j, r]
+        _measure_robot_only(code, ip, C, landmarks, n, pr, z, y)
+        for i in range(p):
+            y[i] += V[t, i, r]
+        _ekf_robot_only(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, True,
+                        work, zh, S, L)
+        for j in range(nz):
+            Zs[t + 1, j, r] = z[j]
+            Zhs[t + 1, r, j] = zh[j]
+
+
 @_njit(cache=True, nogil=True, parallel=True)
 def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
               landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ulo: np.ndarray,
@@ -170,44 +216,42 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
     # the loop and leaves numba's error state set for later calls).
     for r in numba.prange(R):
         done[r] = False
+        # Scratch once per rollout (allocated here, in numba's runtime); the steps run in a leaf.
         work = online.ekf_work(nz, p, m)
         z = np.empty(nz)
-        for j in range(nz):
-            z[j] = Z0[j, r]
-        zh = zh0.copy()
-        S = S0.copy()
+        zh = np.empty(nz)
+        S = np.empty((nz, nz))
         L = np.empty((nz, p))
         u = np.empty(m)
         nxt = np.empty(nz)
         y = np.empty(p)
-        for j in range(nz):
-            Zs[0, j, r] = z[j]
-            Zhs[0, r, j] = zh[j]
-        for t in range(N):
-            # The same policy, truth and measurement as the UKF's loop below (kept written out: a
-            # helper inlined here costs numba's reference counting of its array arguments).
-            _policy(zbar[t], ubar[t], K[t], ulo, uhi, ang_z, zh, u)
-            if robot_only:
-                _step_robot_only(code, fp, A, B, n, z, u, nxt)
-            else:
-                nl.env_step(code, fp, A, B, n, z, u, nxt)
+        if robot_only:
+            _fly_rollout_robot(r, code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z, ang_y,
+                               zbar, ubar, K, Z0, zh0, S0, W, V, Zs, Zhs, work, z, zh, S, L, u, nxt, y)
+        else:
             for j in range(nz):
-                z[j] = nxt[j] + W[t, j, r]
-            if robot_only:
-                _measure_robot_only(code, ip, C, landmarks, n, pr, z, y)
-            else:
+                z[j] = Z0[j, r]
+                zh[j] = zh0[j]
+                for i in range(nz):
+                    S[j, i] = S0[j, i]
+            for j in range(nz):
+                Zs[0, j, r] = z[j]
+                Zhs[0, r, j] = zh[j]
+            for t in range(N):
+                # The same policy, truth and measurement as the leaf's and the UKF's loop below (kept
+                # written out: a helper inlined here costs numba's reference counting of its arguments).
+                _policy(zbar[t], ubar[t], K[t], ulo, uhi, ang_z, zh, u)
+                nl.env_step(code, fp, A, B, n, z, u, nxt)
+                for j in range(nz):
+                    z[j] = nxt[j] + W[t, j, r]
                 nl.env_measure(code, ip, C, landmarks, n, pr, z, y)
-            for i in range(p):
-                y[i] += V[t, i, r]
-            if robot_only:
-                _ekf_robot_only(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, True,
-                                work, zh, S, L)
-            else:
+                for i in range(p):
+                    y[i] += V[t, i, r]
                 online.ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y,
                                      True, work, zh, S, L)
-            for j in range(nz):
-                Zs[t + 1, j, r] = z[j]
-                Zhs[t + 1, r, j] = zh[j]
+                for j in range(nz):
+                    Zs[t + 1, j, r] = z[j]
+                    Zhs[t + 1, r, j] = zh[j]
         done[r] = True
 
 
