@@ -256,3 +256,24 @@ def test_many_pieces_outside_the_workspace_warn_once():
     assert len(lines) == 1
     n = int(lines[0].split()[0])
     assert n > 5 and "obstacles lie entirely outside the workspace (obstacles[" in lines[0]
+
+
+@pytest.mark.parametrize("name", ["paper", "paper-uncertain", "office"])
+def test_min_clearance_is_the_dense_minimum(name):
+    """The pruned clearance (far pieces never measured) equals the minimum over every obstacle and
+    every segment, computed densely, on random polylines."""
+    from ofdr.problem.geometry import segment_polygon_distance
+    from ofdr.problem.model import StateModel
+    from ofdr.results.result import min_clearance
+
+    sc = ofdr.scenarios.get(name)
+    model = StateModel.from_scenario(sc)
+    xmin, xmax, ymin, ymax = sc.workspace.bounds
+    rng = np.random.default_rng(5)
+    for n in (2, 7, 80):
+        means = np.tile(model.prior_mean, (n, 1))
+        means[:, :2] = rng.uniform([xmin, ymin], [xmax, ymax], size=(n, 2))
+        rel = np.einsum("iaz,tz->tia", model.rel, means)
+        dense = segment_polygon_distance(rel[:-1], rel[1:], model.vertices[None], model.face_normals[None],
+                                         model.face_offsets[None]).min()
+        assert min_clearance(means, model) == pytest.approx(float(dense), rel=1e-12, abs=1e-15)

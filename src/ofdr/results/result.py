@@ -295,11 +295,46 @@ def min_clearance(means: np.ndarray, model: StateModel) -> float:
     """
     if model.n_obstacles == 0 or means.shape[0] < 2:
         return float("inf")
-    rel = np.einsum("iaz,tz->tia", model.rel, means)  # (N+1, n_obs, 2)
-    d = segment_polygon_distance(
-        rel[:-1], rel[1:], model.vertices[None], model.face_normals[None], model.face_offsets[None],
-    )
-    return float(d.min())
+    moving = np.array([zi is not None for zi in model.obstacle_z_index], dtype=bool)
+    best = float("inf")
+    if moving.any():  # each in its own frame
+        rel = np.einsum("iaz,tz->tia", model.rel[moving], means)  # (N+1, n_moving, 2)
+        d = segment_polygon_distance(rel[:-1], rel[1:], model.vertices[moving][None],
+                                     model.face_normals[moving][None], model.face_offsets[moving][None])
+        best = float(d.min())
+    if not moving.all():
+        best = min(best, _clearance_known(means[:, list(model.position_index)], model, ~moving))
+    return best
+
+
+#: Path segments measured against the pieces at a time (:func:`_clearance_known`).
+CLEARANCE_CHUNK = 32
+
+
+def _clearance_known(pos: np.ndarray, model: StateModel, which: np.ndarray) -> float:
+    """Smallest distance from the polyline ``pos (N+1, 2)`` to the known obstacles ``which``: a
+    chunk of segments at a time, measured exactly only against the obstacles whose bounding box
+    is within the best distance so far of the chunk's (the box distance is a lower bound, so the
+    minimum is exact; a map's thousands of far pieces are never measured)."""
+    verts, nrm, off = model.vertices[which], model.face_normals[which], model.face_offsets[which]
+    lo, hi = verts.min(axis=1), verts.max(axis=1)  # (k, 2)
+    best = float("inf")
+    for a in range(0, pos.shape[0] - 1, CLEARANCE_CHUNK):
+        seg = pos[a:a + CLEARANCE_CHUNK + 1]
+        gap = np.maximum(np.maximum(lo - seg.max(axis=0), seg.min(axis=0) - hi), 0.0)
+        box = np.hypot(gap[:, 0], gap[:, 1])  # (k,) box-to-box distance <= the true distance
+        order = np.argsort(box, kind="stable")
+        # the nearest boxes first (a bound to prune with), then every box within the bound
+        near = order[:8] if np.isinf(best) else order[:0]
+        for idx in (near, None):
+            if idx is None:
+                idx = np.flatnonzero(box <= best)
+            if idx.size == 0:
+                continue
+            d = segment_polygon_distance(seg[:-1, None], seg[1:, None], verts[idx][None], nrm[idx][None],
+                                         off[idx][None])
+            best = min(best, float(d.min()))
+    return best
 
 
 def extract_path(planner: Planner, node: int) -> PathData:
