@@ -277,3 +277,30 @@ def test_min_clearance_is_the_dense_minimum(name):
         dense = segment_polygon_distance(rel[:-1], rel[1:], model.vertices[None], model.face_normals[None],
                                          model.face_offsets[None]).min()
         assert min_clearance(means, model) == pytest.approx(float(dense), rel=1e-12, abs=1e-15)
+
+
+def test_a_culled_face_bound_path_reports_what_was_checked():
+    """On a map the face check leaves far pieces out (each charged the tail); the exported path's
+    per-piece bounds are the check's — the root's as its own check computed them (every piece) —
+    and each step's total is theirs summed."""
+    sc = ofdr.scenarios.get("office")
+    pl = Planner(sc, PlannerOptions(mode="cc", risk_bound="face", iterations=1500, seed=0))
+    pl.run()
+    assert pl.checker.cull_r > 0
+    res = build_result(pl)
+    assert res.path is not None
+    rpo = res.path.risk_per_obstacle
+    np.testing.assert_array_equal(rpo[0], pl.root_risk)
+    np.testing.assert_array_equal(res.path.risk, bounds.step_totals(rpo))
+    assert np.any(rpo[1:] == pl.checker.cull_tail)  # culled pieces carry the tail they were charged
+
+
+def test_the_memory_estimate_counts_distinct_face_rows():
+    office = ofdr.scenarios.get("office")
+    assert office._face_rows() == 4  # boxes: ±x, ±y, however many
+    paper = ofdr.scenarios.get("paper")
+    normals = np.concatenate([ob.shape.normals for ob in paper.obstacles])
+    assert paper._face_rows() == len({tuple(np.round(n, 12) + 0.0) for n in normals})
+    unc = ofdr.scenarios.get("paper-uncertain")
+    est = sum(ob.shape.n_faces for ob in unc.obstacles if ob.kind == "estimated")
+    assert est > 0 and unc._face_rows() >= est

@@ -111,6 +111,10 @@ def test_unconditioned_root_is_explained(paper):
     assert "root belief is infeasible" in res.message and "O3" in res.message
     face = ofdr.plan(paper.replace(root="prior"), mode="dr", risk_bound="face", iterations=20)
     assert "root belief is infeasible" in face.message and "obstacle O3" in face.message
+    # no obstacles, only the walls (walls = 'risk'): the union's message names a wall
+    walls = ofdr.plan(paper.replace(root="prior", obstacles=()), mode="dr", walls="risk", alpha=1e-3,
+                      iterations=20)
+    assert "root belief is infeasible" in walls.message and "wall" in walls.message
 
 
 def test_stuck_root_is_explained(paper):

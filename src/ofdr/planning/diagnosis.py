@@ -25,7 +25,6 @@ def explain(planner: Planner) -> str:
     o = pl.options
     if not pl.root_feasible:
         r = pl.root_risk
-        worst = int(np.argmax(r))
         std = np.sqrt(np.diag(pl.propagator.store.true_cov(pl.propagator.root_key))[pl.pos])
         if pl.checker.bound == "union":
             name, rmax = _union_largest(pl, pl.tree.means[0, 0], int(pl.tree.keys[0, 0]))
@@ -36,6 +35,7 @@ def explain(planner: Planner) -> str:
                 + ("; the walls count as obstacles (walls = 'risk')" if o.walls == "risk" else "")
                 + f"); the root position std is ({std[0]:.3g}, {std[1]:.3g}) m"
             )
+        worst = int(np.argmax(r))  # (the face bound: an infeasible root has an obstacle)
         if o.risk_allocation == "optimal":
             against = f"(total {r.sum():.3g}) > alpha {o.alpha:g}"
         else:

@@ -57,7 +57,6 @@ class BeliefTree:
     ----------
     horizon : int
     nz : int
-    n_obs : int
     """
 
     def __init__(self, horizon: int, nz: int, capacity: int = 1024) -> None:

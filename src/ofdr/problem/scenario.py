@@ -341,7 +341,8 @@ class Scenario:
             )
         # The arrays pick the candidates (a tolerance wider than the tests' own, so that none is
         # missed); each candidate, in order, then takes the test it always took.
-        loose = _LOOSE * max(size, 1.0)
+        mag = max([float(np.abs(off).max()) for _, _, _, off in stacks] + [float(np.abs(p).max()), size, 1.0])
+        loose = _LOOSE * mag
         known = np.array([ob.kind == "known" for ob in self.obstacles], dtype=bool)
         hit = np.zeros(len(self.obstacles), dtype=bool)  # the start inside (or on) a known obstacle
         for idx, _, nrm, off in stacks:

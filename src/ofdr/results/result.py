@@ -346,6 +346,9 @@ def extract_path(planner: Planner, node: int) -> PathData:
     mean = np.concatenate([tree.means[0, :1]] + [tree.means[q, 1:] for q in edges])
     keys = np.concatenate([tree.keys[0, :1]] + [tree.keys[q, 1:] for q in edges])
     risk = planner.checker.path_risk(mean, keys)
+    # Row 0 is the root, checked by RiskChecker.root_check (under the face bound every piece
+    # evaluated, no culling): its bounds as that check computed them.
+    risk[0] = planner.root_risk
     step_risk = np.concatenate([tree.step_risk[0, :1]] + [tree.step_risk[q, 1:] for q in edges])
     method: tuple[str, ...] | None = None
     if planner.checker.bound == "union":

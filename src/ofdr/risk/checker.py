@@ -492,13 +492,14 @@ class RiskChecker:
         self.cull_r = cull_radius(self.alpha) if culls(self.culling, n_known) else 0.0
         self.cull_tail = cull_tail(self.cull_r)
         self._subset_sdps: dict[frozenset[int], Any] = {}
+        shared = self._shared_frame()  # sets _relcov_shared, which _relcov_rows reads
         self._union_problem = kernels.UnionProblem(
             rel=self._union_rel,
             vertices=np.ascontiguousarray(np.array(verts, dtype=float).reshape(len(verts), F, 2)),
             frame=np.array(frame, dtype=np.int64), ws_normals=self._ws_normals,
             ws_offsets=self._ws_offsets, pos0=self._pos[0], pos1=self._pos[1], alpha=self.alpha,
             n_between=self.between_steps, ws_tol=WORKSPACE_TOL, jitter=1e-12,
-            bbox=self._union_bbox, cull_r=self.cull_r, tail=self.cull_tail, **self._shared_frame(),
+            bbox=self._union_bbox, cull_r=self.cull_r, tail=self.cull_tail, **shared,
             **self._relcov_rows(), **kernels.union_scratch(len(verts), m.nz, self.between_steps),
         )
         self._union_relcov_buf = np.zeros((64, self._union_problem.rep.shape[0], 2, 2))

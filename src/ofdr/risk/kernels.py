@@ -490,8 +490,9 @@ def _screen_belief(z: np.ndarray, c: np.ndarray, rel: np.ndarray, verts: np.ndar
     far_r = 1.0 / (1.0 + cull_r * cull_r)
     # The frame-0 position, its whitening and its culling box, once (see UnionProblem.shared).
     px0 = py0 = l000 = l100 = l110 = hx0 = hy0 = 0.0
-    u0 = urow[i0]
+    u0 = 0
     if shared:
+        u0 = urow[i0]
         for j in range(nz):
             px0 += rel[i0, 0, j] * z[j]
             py0 += rel[i0, 1, j] * z[j]

@@ -152,7 +152,8 @@ class EdgeBatch(NamedTuple):
     covariances (:func:`~ofdr.belief.edge_kernels.per_edge`) also each edge's own belief rows
     ``0..T`` (row 0 the parent's): nominal inputs ``U (n, T, m)``, gains ``K (n, T, m, nz)``,
     ``Pi (n, T1, 2nz, 2nz)``, ``Sf (n, T1, nz, nz)``, ``Lg (n, T1, nz, p)``, what the risk check
-    derives from them (``rel (n, T1, n_u, 2, 2)`` relative covariances, ``fm``/``ifm (n, T1, n_sd)``
+    derives from them (``rel (n, T1, n_rows, 2, 2)`` relative covariances, one per
+    ``UnionProblem.rep`` row, ``fm``/``ifm (n, T1, n_sd)``
     face deviations and their inverses) and ``ready (n,)`` (beliefs computed). Depth-cached
     propagators get one-row placeholders there.
     """
