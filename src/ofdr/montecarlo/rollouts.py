@@ -127,6 +127,28 @@ _ekf_robot_only = _inline(
 
 
 @_njit(cache=True, nogil=True, _nrt=False)
+def _start_rollout(r: int, Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, z: np.ndarray, zh: np.ndarray,
+                   S: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray) -> None:
+    """Rollout ``r``'s start into its scratch (``z = Z0[:, r]``, ``zh = zh0``, ``S = S0``), recorded
+    as step 0 of ``Zs``/``Zhs`` (a leaf: plain loops)."""
+    nz = z.shape[0]
+    for j in range(nz):
+        z[j] = Z0[j, r]
+        zh[j] = zh0[j]
+        for i in range(nz):
+            S[j, i] = S0[j, i]
+    _record_step(0, r, z, zh, Zs, Zhs)
+
+
+@_njit(cache=True, nogil=True, _nrt=False)
+def _record_step(t: int, r: int, z: np.ndarray, zh: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray) -> None:
+    """``Zs[t, :, r] = z`` and ``Zhs[t, r] = zh`` (the outputs' layouts, in plain loops)."""
+    for j in range(z.shape[0]):
+        Zs[t, j, r] = z[j]
+        Zhs[t, r, j] = zh[j]
+
+
+@_njit(cache=True, nogil=True, _nrt=False)
 def _fly_rollout_robot(r: int, code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray,
                        C: np.ndarray, landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray,
                        HVH: np.ndarray, ulo: np.ndarray, uhi: np.ndarray, ang_z: np.ndarray,
@@ -144,14 +166,7 @@ def _fly_rollout_robot(r: int, code: int, fp: np.ndarray, ip: np.ndarray, A: np.
     nz = z.shape[0]
     N = ubar.shape[0]
     p = y.shape[0]
-    for j in range(nz):
-        z[j] = Z0[j, r]
-        zh[j] = zh0[j]
-        for i in range(nz):
-            S[j, i] = S0[j, i]
-    for j in range(nz):
-        Zs[0, j, r] = z[j]
-        Zhs[0, r, j] = zh[j]
+    _start_rollout(r, Z0, zh0, S0, z, zh, S, Zs, Zhs)
     for t in range(N):
         _policy(zbar[t], ubar[t], K[t], ulo, uhi, ang_z, zh, u)
         _step_robot_only(code, fp, A, B, n, z, u, nxt)
@@ -162,9 +177,7 @@ def _fly_rollout_robot(r: int, code: int, fp: np.ndarray, ip: np.ndarray, A: np.
             y[i] += V[t, i, r]
         _ekf_robot_only(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y, True,
                         work, zh, S, L)
-        for j in range(nz):
-            Zs[t + 1, j, r] = z[j]
-            Zhs[t + 1, r, j] = zh[j]
+        _record_step(t + 1, r, z, zh, Zs, Zhs)
 
 
 @_njit(cache=True, nogil=True, parallel=True)
@@ -229,14 +242,7 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
             _fly_rollout_robot(r, code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ulo, uhi, ang_z, ang_y,
                                zbar, ubar, K, Z0, zh0, S0, W, V, Zs, Zhs, work, z, zh, S, L, u, nxt, y)
         else:
-            for j in range(nz):
-                z[j] = Z0[j, r]
-                zh[j] = zh0[j]
-                for i in range(nz):
-                    S[j, i] = S0[j, i]
-            for j in range(nz):
-                Zs[0, j, r] = z[j]
-                Zhs[0, r, j] = zh[j]
+            _start_rollout(r, Z0, zh0, S0, z, zh, S, Zs, Zhs)
             for t in range(N):
                 # The same policy, truth and measurement as the leaf's and the UKF's loop below (kept
                 # written out: a helper inlined here costs numba's reference counting of its arguments).
@@ -249,9 +255,7 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
                     y[i] += V[t, i, r]
                 online.ekf_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_y, zh, S, u, y,
                                      True, work, zh, S, L)
-                for j in range(nz):
-                    Zs[t + 1, j, r] = z[j]
-                    Zhs[t + 1, r, j] = zh[j]
+                _record_step(t + 1, r, z, zh, Zs, Zhs)
         done[r] = True
 
 
@@ -281,17 +285,13 @@ def _fly_ukf(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nda
     lam, Wm, Wc = nl.ukf_weights(nz)
     for r in range(R):
         z = np.empty(nz)
-        for j in range(nz):
-            z[j] = Z0[j, r]
-        zh = zh0.copy()
-        S = S0.copy()
+        zh = np.empty(nz)
+        S = np.empty((nz, nz))
         u = np.empty(m)
         nxt = np.empty(nz)
         y = np.empty(p)
         innov = np.empty(p)
-        for j in range(nz):
-            Zs[0, j, r] = z[j]
-            Zhs[0, r, j] = zh[j]
+        _start_rollout(r, Z0, zh0, S0, z, zh, S, Zs, Zhs)
         for t in range(N):
             _policy(zbar[t], ubar[t], K[t], ulo, uhi, ang_z, zh, u)
             if robot_only:
@@ -319,9 +319,7 @@ def _fly_ukf(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nda
                     acc += Lu[j, i] * innov[i]
                 zh[j] = acc
             S[:, :] = Snew
-            for j in range(nz):
-                Zs[t + 1, j, r] = z[j]
-                Zhs[t + 1, r, j] = zh[j]
+            _record_step(t + 1, r, z, zh, Zs, Zhs)
         done[r] = True
 
 
