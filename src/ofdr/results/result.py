@@ -318,22 +318,20 @@ def _clearance_known(pos: np.ndarray, model: StateModel, which: np.ndarray) -> f
     minimum is exact; a map's thousands of far pieces are never measured)."""
     verts, nrm, off = model.vertices[which], model.face_normals[which], model.face_offsets[which]
     lo, hi = verts.min(axis=1), verts.max(axis=1)  # (k, 2)
+
+    def nearest(seg: np.ndarray, idx: np.ndarray) -> float:
+        d = segment_polygon_distance(seg[:-1, None], seg[1:, None], verts[idx][None], nrm[idx][None],
+                                     off[idx][None])
+        return float(d.min(initial=np.inf))
+
     best = float("inf")
     for a in range(0, pos.shape[0] - 1, CLEARANCE_CHUNK):
         seg = pos[a:a + CLEARANCE_CHUNK + 1]
         gap = np.maximum(np.maximum(lo - seg.max(axis=0), seg.min(axis=0) - hi), 0.0)
         box = np.hypot(gap[:, 0], gap[:, 1])  # (k,) box-to-box distance <= the true distance
-        order = np.argsort(box, kind="stable")
-        # the nearest boxes first (a bound to prune with), then every box within the bound
-        near = order[:8] if np.isinf(best) else order[:0]
-        for idx in (near, None):
-            if idx is None:
-                idx = np.flatnonzero(box <= best)
-            if idx.size == 0:
-                continue
-            d = segment_polygon_distance(seg[:-1, None], seg[1:, None], verts[idx][None], nrm[idx][None],
-                                         off[idx][None])
-            best = min(best, float(d.min()))
+        if best == float("inf"):  # a first bound: the few nearest boxes' pieces
+            best = nearest(seg, np.argpartition(box, min(7, box.size - 1))[:8])
+        best = min(best, nearest(seg, np.flatnonzero(box <= best)))
     return best
 
 
