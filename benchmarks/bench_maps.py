@@ -2,7 +2,7 @@
 the set-up of a large occupancy grid, and the office crossing per seed.
 
 Run:  python benchmarks/bench_maps.py [--repeats 3] [--iterations 1200] [--seeds 5]
-      python benchmarks/bench_maps.py --big-grid 4000 [--big-iterations 400]
+      python benchmarks/bench_maps.py --big-grid 4000 [--big-iterations 400] [--big-cli]
 
 Maps: the built-in office (paper robot, 248 boxes at 0.05 m, including its speckle cells) and nine
 offices in a 3 x 3 block (36 m x 24 m, 2 232 boxes). Per map and configuration — ``det``, ``cc``,
@@ -119,6 +119,42 @@ def big_grid(side: int, iterations: int) -> None:
         print(f"{name:20s} {r['pieces']:7.0f} {rate} {nodes} {setup} {r['rss_peak_mib']:13.0f}")
 
 
+def big_grid_cli(side: int) -> None:
+    """As a user with a large SLAM map: the ``side``² tiled office written as a map_server PGM +
+    YAML, ``examples/maps/office.toml`` pointed at it with the first office as workspace, then
+    ``ofdr plan --no-figure`` in a subprocess: wall time, planning time, goal, ``result.json``'s size."""
+    import json
+    import re
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    base = maps.office_grid()
+    reps = (-(-side // base.shape[0]), -(-side // base.shape[1]))
+    grid = maps.OccupancyGrid(np.tile(base.occupied, reps)[:side, :side],
+                              np.tile(base.unknown, reps)[:side, :side], 0.05, (-0.2, -0.2),
+                              source="bench:tiled-office")
+    toml = (Path(__file__).resolve().parents[1] / "examples" / "maps" / "office.toml").read_text()
+    toml = re.sub(r'file = "office.yaml".*', 'file = "big.yaml"', toml)
+    xmin, xmax, ymin, ymax = base.extent
+    toml += f"\n[workspace]\nbox = [{xmin}, {xmax}, {ymin}, {ymax}]\n"
+    with tempfile.TemporaryDirectory() as d:
+        maps.write_map_yaml(grid, Path(d) / "big.yaml")
+        (Path(d) / "big.toml").write_text(toml)
+        t = time.perf_counter()
+        cmd = ["plan", "--scenario", str(Path(d) / "big.toml"), "--out", str(Path(d) / "run"), "--seed", "0",
+               "--no-figure", "--quiet"]
+        subprocess.run([sys.executable, "-m", "ofdr", *cmd], check=True)
+        wall = time.perf_counter() - t
+        res = Path(d) / "run" / "result.json"
+        doc = json.loads(res.read_text())
+        print(f"\n## ofdr plan on a {side} x {side} map_server map (the first office as workspace, seed 0)")
+        print(f"wall {wall:.1f} s, planning {doc['timing']['planning_s']:.1f} s, "
+              f"goal {'reached' if doc['goal_reached'] else 'NOT reached'}, "
+              f"result.json {res.stat().st_size / 2**20:.0f} MiB")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
@@ -130,9 +166,13 @@ def main() -> None:
     ap.add_argument("--big-grid", type=int, default=0, metavar="SIDE",
                     help="only plan on a SIDE x SIDE tiled office (e.g. 4000): it/s and peak memory")
     ap.add_argument("--big-iterations", type=int, default=400, help="iterations of --big-grid (default 400)")
+    ap.add_argument("--big-cli", action="store_true",
+                    help="with --big-grid: also run `ofdr plan` on it, written as a map_server map")
     args = ap.parse_args()
     if args.big_grid:
         big_grid(args.big_grid, args.big_iterations)
+        if args.big_cli:
+            big_grid_cli(args.big_grid)
         return
     maps_ = {"office": ofdr.scenarios.get("office"), "nine offices": map_2000()}
     for sc in maps_.values():  # warm-up: imports, compiled code from the cache
