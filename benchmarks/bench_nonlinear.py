@@ -34,7 +34,7 @@ import ofdr
 from ofdr.api import resolve_options
 from ofdr.belief.nonlinear.edges import EdgeKernel, nominal_edge
 from ofdr.planning.planner import Planner, default_propagator
-from ofdr.risk._jit import njit
+from ofdr.risk._jit import numba
 
 CONFIGS = [
     ("unicycle", "ekf"), ("unicycle", "ukf"), ("car", "ekf"), ("car", "ukf"), ("flytrap", "ekf"),
@@ -56,7 +56,9 @@ def one(name: str, estimator: str, iterations: int, seed: int, loop: str) -> dic
             "checked": st.edges_checked / max(st.iterations, 1)}
 
 
-@njit
+# Not cached: numba's cache of a function outside the package does not see edits of the kernels it
+# inlines (ofdr's own cache does, see ofdr.risk._jit), and would time an old steering.
+@numba.njit(cache=False)
 def _nominals(E: EdgeKernel, starts: np.ndarray, targets: np.ndarray, means: np.ndarray, U: np.ndarray,
               K: np.ndarray) -> int:
     it = 0

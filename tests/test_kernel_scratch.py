@@ -143,3 +143,208 @@ def test_the_closed_loop_covariance_on_scratch_is_the_stacked_closed_loop():
         want = Ab @ Pi @ Ab.T + Gb @ N @ Gb.T
         np.testing.assert_allclose(got, 0.5 * (want + want.T), rtol=1e-9, atol=1e-11)
         assert _bits(got) == _bits(got.T)
+
+
+def _dense_backward(E, X, U, xs, mu, ulo, uhi):
+    """The iLQR backward pass in Python, its loops over the sizes read from the arrays: the oracle
+    of the compiled pass, whose copies for the built-in sizes (``ilqr._backward_sized`` with
+    constant sizes, loops unrolled by the compiler) must give the same numbers to the bit."""
+    from ofdr.problem.robots import robot_jacobians
+
+    T, m = U.shape
+    n = X.shape[1]
+    Q, R, QT, ang = E.Q, E.R, E.QT, E.ang
+
+    def err(x):
+        e = [x[i] - xs[i] for i in range(n)]
+        if ang >= 0:
+            e[ang] = wrap_angle(e[ang])
+        return e
+
+    def chol(M):
+        k = M.shape[0]
+        Lc = np.zeros((k, k))
+        for j in range(k):
+            s = M[j, j]
+            for c in range(j):
+                s -= Lc[j, c] * Lc[j, c]
+            if not s > 0.0:
+                return None
+            Lc[j, j] = math.sqrt(s)
+            for i in range(j + 1, k):
+                s = M[i, j]
+                for c in range(j):
+                    s -= Lc[i, c] * Lc[j, c]
+                Lc[i, j] = s / Lc[j, j]
+        return Lc
+
+    def solve(Lc, x):
+        from ofdr.belief.nonlinear.linalg import _chol_apply
+        x = np.array(x, dtype=float)
+        getattr(_chol_apply, "py_func", _chol_apply)(Lc, x)
+        return x
+
+    kff, Kfb = np.zeros((T, m)), np.zeros((T, m, n))
+    e = err(X[T])
+    Vx = np.empty(n)
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += QT[i, j] * e[j]
+        Vx[i] = acc
+    Vxx = QT.copy()
+    Ax, Bu = np.empty((n, n)), np.empty((n, m))
+    for t in range(T - 1, -1, -1):
+        robot_jacobians(E.code, E.fp, E.Ar, E.Br, X[t], U[t], Ax, Bu)
+        e = err(X[t])
+        Qx, Qu = np.empty(n), np.empty(m)
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += Q[i, j] * e[j] + Ax[j, i] * Vx[j]
+            Qx[i] = acc
+        for a in range(m):
+            acc = 0.0
+            for b in range(m):
+                acc += R[a, b] * U[t, b]
+            for j in range(n):
+                acc += Bu[j, a] * Vx[j]
+            Qu[a] = acc
+        VA, VB = np.empty((n, n)), np.empty((n, m))
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += Vxx[i, k] * Ax[k, j]
+                VA[i, j] = acc
+            for a in range(m):
+                acc = 0.0
+                for k in range(n):
+                    acc += Vxx[i, k] * Bu[k, a]
+                VB[i, a] = acc
+        Qxx, Qux, Quu = np.empty((n, n)), np.empty((m, n)), np.empty((m, m))
+        for i in range(n):
+            for j in range(n):
+                acc = Q[i, j]
+                for k in range(n):
+                    acc += Ax[k, i] * VA[k, j]
+                Qxx[i, j] = acc
+        for a in range(m):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += Bu[k, a] * VA[k, j]
+                Qux[a, j] = acc
+            for b in range(m):
+                acc = R[a, b]
+                for k in range(n):
+                    acc += Bu[k, a] * VB[k, b]
+                Quu[a, b] = acc
+            Quu[a, a] += mu
+        Lc = chol(Quu)
+        if Lc is None:
+            return None
+        kf = solve(Lc, -Qu)
+        free = [a for a in range(m)
+                if not ((U[t, a] >= uhi[a] and kf[a] > 0) or (U[t, a] <= ulo[a] and kf[a] < 0))]
+        if len(free) == m:
+            kff[t] = kf
+            for c in range(n):
+                Kfb[t, :, c] = solve(Lc, -Qux[:, c])
+        elif free:
+            Ls = chol(Quu[np.ix_(free, free)])
+            kff[t, free] = solve(Ls, -Qu[free])
+            for c in range(n):
+                Kfb[t, free, c] = solve(Ls, -Qux[free, c])
+        k, K = kff[t], Kfb[t]
+        kq = np.empty(m)
+        for a in range(m):
+            acc = Qu[a]
+            for b in range(m):
+                acc += Quu[a, b] * k[b]
+            kq[a] = acc
+        for i in range(n):
+            acc = Qx[i]
+            for a in range(m):
+                acc += K[a, i] * kq[a] + Qux[a, i] * k[a]
+            Vx[i] = acc
+        for i in range(n):
+            for j in range(i, n):
+                acc = Qxx[i, j]
+                for a in range(m):
+                    acc += K[a, i] * Qux[a, j] + Qux[a, i] * K[a, j]
+                    for b in range(m):
+                        acc += K[a, i] * Quu[a, b] * K[b, j]
+                Vxx[i, j] = acc
+                Vxx[j, i] = acc
+    return kff, Kfb
+
+
+@pytest.mark.parametrize("name", ["unicycle", "car", "diffdrive", "flytrap"])
+def test_the_sized_backward_pass_equals_the_dense_loops_to_the_bit(name):
+    """The compiled backward pass (a copy per built-in size: 3 states for the unicycle, diffdrive
+    and flytrap, 4 for the car); on random nominals (some inputs on their limits, so that the
+    clamped branch runs too) its gains are the Python loops' to the bit."""
+    from ofdr.belief.nonlinear.ilqr import _backward, backward_work
+
+    scn = builtin.get(name)
+    E = default_propagator(scn, resolve_options(scn, iterations=10, seed=0)).edge_kernel()
+    n, m, T = E.n, E.ulo.shape[0], E.T
+    rng = np.random.default_rng(4)
+    clamped = 0
+    for trial in range(12):
+        U = rng.uniform(E.ulo, E.uhi, (T, m))
+        if trial % 3 == 1:  # some inputs on their limits
+            U[rng.random((T, m)) < 0.3] = E.uhi[0] if m == 1 else np.take(E.uhi, rng.integers(0, m))
+            U = np.clip(U, E.ulo, E.uhi)
+            U[rng.random((T, m)) < 0.2, ...] = 0.0
+        X = np.empty((T + 1, n))
+        X[0] = rng.normal(0, 0.5, n)
+        from ofdr.problem.robots import robot_step
+        for t in range(T):
+            robot_step(E.code, E.fp, E.Ar, E.Br, X[t], U[t], X[t + 1])
+        xs = np.zeros(n)
+        xs[:2] = X[T, :2] + rng.normal(0, 0.3, 2)
+        mu = 0.0 if trial % 2 == 0 else 1e-3
+        want = _dense_backward(E, X, U, xs, mu, E.ulo, E.uhi)
+        kff, Kfb = np.full((T, m), np.nan), np.full((T, m, n), np.nan)
+        ok = _backward(E.code, E.fp, E.Ar, E.Br, X, U, xs, E.Q, E.R, E.QT, mu, E.ulo, E.uhi, E.ang, kff, Kfb,
+                       backward_work(n, m))
+        assert ok == (want is not None)
+        if want is not None:
+            assert _bits(kff) == _bits(want[0]) and _bits(Kfb) == _bits(want[1])
+            clamped += int((kff == 0.0).any())
+    assert clamped  # the clamped branch was reached
+
+
+
+@pytest.mark.parametrize("name", ["unicycle", "car", "flytrap"])
+def test_the_sized_ekf_edge_equals_the_generic_one_to_the_bit(name):
+    """An edge's EKF beliefs through the copy for its state size (``ekf._ekf_edge_sized`` inlined
+    with a constant size) and through the same function called with the size as a runtime value
+    (its generic compilation): the same covariances and gains, bit for bit."""
+    from ofdr.belief.nonlinear.ekf import _ekf_edge_sized, ekf_edge
+
+    scn = builtin.get(name)
+    E = default_propagator(scn, resolve_options(scn, iterations=10, seed=0)).edge_kernel()
+    rng = np.random.default_rng(6)
+    root = default_propagator(scn, resolve_options(scn, iterations=10, seed=0)).root_mean
+    nz, p = root.shape[0], E.C.shape[0]
+    for _ in range(3):
+        z0 = root + rng.normal(0, 0.3, nz)
+        _, means, U, K = _nominal(E, z0, z0[:2] + rng.normal(0, 0.6, 2))
+        Pi0, S0 = _random_spd(rng, 2 * nz), _random_spd(rng, nz)
+        T = U.shape[0]
+        outs = []
+        for sized in (True, False):
+            Pi, S, L = np.empty((T, 2 * nz, 2 * nz)), np.empty((T, nz, nz)), np.empty((T, nz, p))
+            args = (E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+                    E.noise, means, U, K, Pi0, S0, Pi, S, L)
+            if sized:
+                ekf_edge(*args)
+            else:
+                W = ekf_mod.ekf_edge_work(nz, p, E.Gz.shape[1], E.Hz.shape[1])
+                _ekf_edge_sized(*args, W, np.empty((nz, nz)), np.empty((nz, U.shape[1])), np.empty((p, nz)),
+                                nz)
+            outs.append((_bits(Pi), _bits(S), _bits(L)))
+        assert outs[0] == outs[1]

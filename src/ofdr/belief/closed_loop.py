@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ofdr.risk._jit import njit, njit_leaf
+from ofdr.risk._jit import njit, njit_inline, njit_leaf
 
 
 @njit
@@ -40,7 +40,15 @@ def closed_loop_blocks_into(A: np.ndarray, BK: np.ndarray, LCA: np.ndarray, G: n
     """:func:`closed_loop_blocks` written into ``Abar (2nz, 2nz)`` and ``Gbar (2nz, q + r)`` in
     plain loops (the compiled kernels' form: no allocation; the same layout and the same
     ``A − LCA + BK``, so the same bits)."""
-    nz, q = G.shape
+    closed_loop_blocks_sized(A, BK, LCA, G, LCG, LH, Abar, Gbar, G.shape[0], G.shape[1], LH.shape[1])
+
+
+@njit_inline
+def closed_loop_blocks_sized(A: np.ndarray, BK: np.ndarray, LCA: np.ndarray, G: np.ndarray, LCG: np.ndarray,
+                             LH: np.ndarray, Abar: np.ndarray, Gbar: np.ndarray, nz: int, q: int,
+                             r: int) -> None:
+    """:func:`closed_loop_blocks_into` with its sizes as arguments (inlined where they are known
+    constants: :mod:`ofdr.belief.nonlinear.ekf`)."""
     for i in range(nz):
         for j in range(nz):
             Abar[i, j] = A[i, j]
@@ -50,7 +58,7 @@ def closed_loop_blocks_into(A: np.ndarray, BK: np.ndarray, LCA: np.ndarray, G: n
         for j in range(q):
             Gbar[i, j] = G[i, j]
             Gbar[nz + i, j] = LCG[i, j]
-        for j in range(LH.shape[1]):
+        for j in range(r):
             Gbar[i, q + j] = 0.0
             Gbar[nz + i, q + j] = LH[i, j]
 

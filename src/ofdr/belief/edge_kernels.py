@@ -7,6 +7,7 @@ propagator's implementations of three functions, when numba compiles the loop â€
 loop per kind of propagator, no branch on a kind code inside it:
 
 ``edge_nominal(kern, m0, k0, px, py, means, keys, U, K)``
+    (compiled without numba's runtime: it must not allocate or assign arrays)
     The edge's per-step means ``means (T + 1, nz)`` from the parent's terminal mean ``m0`` (key
     ``k0``) to the target ``(px, py)``, and the keys with which the risk check finds its
     covariances, ``keys (T + 1,)``; for a propagator with per-edge covariances also what
@@ -96,7 +97,10 @@ def install() -> None:
         return (getattr(nominal, "py_func", nominal), getattr(beliefs, "py_func", beliefs),
                 getattr(needed, "py_func", needed), rows)
 
-    @ov(edge_nominal, strict=False)
+    # The nominal runs for every candidate edge (a dozen or more per iteration): compiled as a
+    # leaf (no numba runtime, so no reference counting of the kernel tuple's arrays per call),
+    # which every kind's nominal must allow (no allocation, no array assignment).
+    @ov(edge_nominal, strict=False, jit_options={"_nrt": False})
     def _ov_nominal(kern: Any, m0: Any, k0: Any, px: Any, py: Any, means: Any, keys: Any, U: Any,
                     K: Any) -> Callable[..., int] | None:
         if isinstance(kern, types.BaseNamedTuple):

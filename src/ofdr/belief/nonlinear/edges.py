@@ -15,17 +15,20 @@ from typing import NamedTuple
 import numpy as np
 
 from ofdr.belief.edge_kernels import register as register_edge_kernel
-from ofdr.belief.nonlinear.ekf import ekf_edge
+from ofdr.belief.nonlinear.ekf import EkfEdgeWork, ekf_edge, ekf_edge_into, ekf_edge_work
 from ofdr.belief.nonlinear.env import env_step
 from ofdr.belief.nonlinear.ilqr import ILQR_MAX_ITER, ILQR_RTOL, SteerWork, steer_into, steer_work
+from ofdr.belief.nonlinear.linalg import copy_into
 from ofdr.belief.nonlinear.ukf import ukf_edge
 from ofdr.risk._jit import njit, njit_leaf
 
 
 class NominalWork(NamedTuple):
-    """Scratch of :func:`nominal_edge` (one per :class:`EdgeKernel`, so that the steering of an
-    edge allocates nothing): the steering's, the robot's nominal ``X (T+1, n)``, its gains
-    ``Kr (T, m, n)``, its start ``x0 (n,)``, one Z-space state ``nxt (nz,)`` and a target ``ps (2,)``."""
+    """Scratch of one edge's kernels (one per :class:`EdgeKernel`, so that an edge allocates
+    nothing): :func:`nominal_edge`'s — the steering's, the robot's nominal ``X (T+1, n)``, its gains
+    ``Kr (T, m, n)``, its start ``x0 (n,)``, one Z-space state ``nxt (nz,)``, a target ``ps (2,)``
+    — and the compiled loop's EKF beliefs' (:func:`_loop_beliefs`: ``ekf``, the Jacobians
+    ``Az (nz, nz)``, ``Bz (nz, m)``, ``Cz (p, nz)``)."""
 
     steer: SteerWork
     X: np.ndarray
@@ -33,12 +36,22 @@ class NominalWork(NamedTuple):
     x0: np.ndarray
     nxt: np.ndarray
     ps: np.ndarray
+    ekf: EkfEdgeWork
+    Az: np.ndarray
+    Bz: np.ndarray
+    Cz: np.ndarray
 
 
-def nominal_work(T: int, n: int, m: int, nz: int) -> NominalWork:
-    """A :class:`NominalWork` for ``T`` steps, ``n`` robot states, ``m`` inputs, ``nz`` states."""
+#: :func:`ekf_edge_work` as plain Python (the scratch is built where the kernel tuple is, in Python).
+_ekf_work = getattr(ekf_edge_work, "py_func", ekf_edge_work)
+
+
+def nominal_work(T: int, n: int, m: int, nz: int, p: int, q: int, r: int) -> NominalWork:
+    """A :class:`NominalWork` for ``T`` steps, ``n`` robot states, ``m`` inputs, ``nz`` states,
+    ``p`` measurements, ``q`` process and ``r`` measurement noise columns."""
     return NominalWork(steer_work(T, n, m), np.empty((T + 1, n)), np.empty((T, m, n)), np.empty(n),
-                       np.empty(nz), np.empty(2))
+                       np.empty(nz), np.empty(2), _ekf_work(nz, p, q, r), np.empty((nz, nz)),
+                       np.empty((nz, m)), np.empty((p, nz)))
 
 
 class EdgeKernel(NamedTuple):
@@ -196,15 +209,21 @@ def _loop_nominal(kern: EdgeKernel, m0: np.ndarray, k0: int, px: float, py: floa
     return 0
 
 
-@njit
+@njit_leaf
 def _loop_beliefs(kern: EdgeKernel, Pi0: np.ndarray, S0: np.ndarray, means: np.ndarray, U: np.ndarray,
                   K: np.ndarray, Pi: np.ndarray, Sf: np.ndarray, Lg: np.ndarray) -> int:
     """The compiled loop's :func:`~ofdr.belief.edge_kernels.edge_beliefs` of an EKF edge (the
-    parent's belief in row 0, the edge's steps in rows ``1..T``)."""
-    Pi[0] = Pi0
-    Sf[0] = S0
-    Lg[0] = 0.0
-    ekf_beliefs(kern, means, U, K, Pi0, S0, Pi[1:], Sf[1:], Lg[1:])
+    parent's belief in row 0, the edge's steps in rows ``1..T``), on the kernel's scratch
+    (:class:`NominalWork`): the same numbers as :func:`ekf_beliefs`."""
+    copy_into(Pi0, Pi[0])
+    copy_into(S0, Sf[0])
+    L0 = Lg[0]
+    for i in range(L0.shape[0]):
+        for j in range(L0.shape[1]):
+            L0[i, j] = 0.0
+    E, w = kern, kern.work
+    ekf_edge_into(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+                  E.noise, means, U, K, Pi0, S0, Pi[1:], Sf[1:], Lg[1:], w.ekf, w.Az, w.Bz, w.Cz)
     return 0
 
 

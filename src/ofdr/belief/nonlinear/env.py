@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ofdr.belief.nonlinear.linalg import copy_into
 from ofdr.problem.robots import (
     LINEAR,
     robot_jacobians,
@@ -12,7 +13,7 @@ from ofdr.problem.robots import (
     robot_measure_jacobian,
     robot_step,
 )
-from ofdr.risk._jit import njit, njit_leaf
+from ofdr.risk._jit import njit_leaf
 
 
 @njit_leaf
@@ -31,17 +32,17 @@ def env_step(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, z:
         out[i] = acc
 
 
-@njit
+@njit_leaf
 def env_jacobians(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, n: int, z: np.ndarray,
                   u: np.ndarray, Az: np.ndarray, Bz: np.ndarray) -> None:
     """``Az = ∂F/∂z`` (nz, nz), ``Bz = ∂F/∂u`` (nz, m)."""
-    Az[:, :] = A
-    Bz[:, :] = B
+    copy_into(A, Az)
+    copy_into(B, Bz)
     if code != LINEAR:
         robot_jacobians(code, fp, A, B, z[:n], u, Az[:n, :n], Bz[:n, :])
 
 
-@njit
+@njit_leaf
 def env_measure(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, n: int, pr: int,
                 z: np.ndarray, out: np.ndarray) -> None:
     """``out = h(z)``: the robot's ``pr`` sensor rows by its model, obstacle rows ``C[pr:] z``."""
@@ -56,11 +57,13 @@ def env_measure(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray,
         out[i] = acc
 
 
-@njit
+@njit_leaf
 def env_measure_jacobian(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, n: int, pr: int,
                          z: np.ndarray, out: np.ndarray) -> None:
     """``out = ∂h/∂z`` (p, nz)."""
-    out[:, :] = C
+    copy_into(C, out)
     if code != LINEAR:
-        out[:pr, :] = 0.0
+        for i in range(pr):
+            for j in range(out.shape[1]):
+                out[i, j] = 0.0
         robot_measure_jacobian(code, ip, C, landmarks, z[:n], out[:pr, :n])

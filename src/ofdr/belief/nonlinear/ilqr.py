@@ -21,17 +21,18 @@ ILQR_RTOL = 1e-3
 
 
 @njit_inline
-def _quad_err(x: np.ndarray, xs: np.ndarray, M: np.ndarray, ang: int) -> float:
-    """``eᵀ M e`` with ``e = x − xs`` (the heading difference wrapped)."""
-    n = x.shape[0]
+def _quad_err(x: np.ndarray, xs: np.ndarray, M: np.ndarray, ang: int, n: int) -> float:
+    """``eᵀ M e`` with ``e = x − xs`` (the heading difference wrapped), ``n`` states."""
     c = 0.0
     # The heading difference is wrapped once (the same numbers as wrapping it at every use).
     ea = wrap_angle(x[ang] - xs[ang]) if ang >= 0 else 0.0
     for i in range(n):
         ei = ea if i == ang else x[i] - xs[i]
         for j in range(n):
-            ej = ea if j == ang else x[j] - xs[j]
-            c += ei * M[i, j] * ej
+            mij = M[i, j]
+            if mij != 0.0:  # a zero weight adds an exact ±0: skipped, the same sum (M is diagonal mostly)
+                ej = ea if j == ang else x[j] - xs[j]
+                c += ei * mij * ej
     return c
 
 
@@ -39,9 +40,23 @@ def _quad_err(x: np.ndarray, xs: np.ndarray, M: np.ndarray, ang: int) -> float:
 def _rollout(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, Xref: np.ndarray,
              Uref: np.ndarray, kff: np.ndarray, Kfb: np.ndarray, alpha: float, ulo: np.ndarray,
              uhi: np.ndarray, ang: int, X: np.ndarray, U: np.ndarray) -> None:
-    """Forward pass: ``u_t = clip(ū_t + α k_t + K_t (x_t − x̄_t))``; returns nothing (X, U written)."""
-    T, m = U.shape
-    n = x0.shape[0]
+    """Forward pass: ``u_t = clip(ū_t + α k_t + K_t (x_t − x̄_t))``; returns nothing (X, U written).
+    Sized copies as :func:`_backward`'s."""
+    n, m = x0.shape[0], U.shape[1]
+    if n == 3 and m == 2:
+        _rollout_sized(code, fp, A, B, x0, Xref, Uref, kff, Kfb, alpha, ulo, uhi, ang, X, U, 3, 2)
+    elif n == 4 and m == 2:
+        _rollout_sized(code, fp, A, B, x0, Xref, Uref, kff, Kfb, alpha, ulo, uhi, ang, X, U, 4, 2)
+    else:
+        _rollout_sized(code, fp, A, B, x0, Xref, Uref, kff, Kfb, alpha, ulo, uhi, ang, X, U, n, m)
+
+
+@njit_inline
+def _rollout_sized(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.ndarray, Xref: np.ndarray,
+                   Uref: np.ndarray, kff: np.ndarray, Kfb: np.ndarray, alpha: float, ulo: np.ndarray,
+                   uhi: np.ndarray, ang: int, X: np.ndarray, U: np.ndarray, n: int, m: int) -> None:
+    """:func:`_rollout` for ``n`` states and ``m`` inputs."""
+    T = U.shape[0]
     for j in range(n):
         X[0, j] = x0[j]
     for t in range(T):
@@ -59,14 +74,26 @@ def _rollout(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, x0: np.nda
 @njit_leaf
 def _total_cost(X: np.ndarray, U: np.ndarray, xs: np.ndarray, Q: np.ndarray, R: np.ndarray, QT: np.ndarray,
                 ang: int) -> float:
-    T, m = U.shape
+    """The steering's cost of ``X (T+1, n)``, ``U (T, m)`` (sized copies as :func:`_backward`'s)."""
+    n, m = X.shape[1], U.shape[1]
+    if n == 3 and m == 2:
+        return _total_cost_sized(X, U, xs, Q, R, QT, ang, 3, 2)
+    if n == 4 and m == 2:
+        return _total_cost_sized(X, U, xs, Q, R, QT, ang, 4, 2)
+    return _total_cost_sized(X, U, xs, Q, R, QT, ang, n, m)
+
+
+@njit_inline
+def _total_cost_sized(X: np.ndarray, U: np.ndarray, xs: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                      QT: np.ndarray, ang: int, n: int, m: int) -> float:
+    T = U.shape[0]
     c = 0.0
     for t in range(T):
-        c += _quad_err(X[t], xs, Q, ang)
+        c += _quad_err(X[t], xs, Q, ang, n)
         for i in range(m):
             for j in range(m):
                 c += U[t, i] * R[i, j] * U[t, j]
-    return c + _quad_err(X[T], xs, QT, ang)
+    return c + _quad_err(X[T], xs, QT, ang, n)
 
 
 class BackwardWork(NamedTuple):
@@ -108,10 +135,26 @@ def _backward(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.nda
     """Gauss–Newton backward pass with clamped inputs; False if ``Q_uu`` is not positive definite.
 
     All in plain loops over preallocated scratch ``W`` (:class:`BackwardWork`; the matrices are
-    2-4 wide: allocation and BLAS calls would cost more than the arithmetic).
+    2-4 wide: allocation and BLAS calls would cost more than the arithmetic). The built-in
+    models' sizes get a copy of the pass with the sizes as constants (numba inlines
+    :func:`_backward_sized` with them; the compiler then unrolls the small loops): the same
+    operations in the same order, so the same numbers.
     """
-    T, m = U.shape
-    n = X.shape[1]
+    n, m = X.shape[1], U.shape[1]
+    if n == 3 and m == 2:
+        return _backward_sized(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W, 3, 2)
+    if n == 4 and m == 2:
+        return _backward_sized(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W, 4, 2)
+    return _backward_sized(code, fp, A, B, X, U, xs, Q, R, QT, mu, ulo, uhi, ang, kff, Kfb, W, n, m)
+
+
+@njit_inline
+def _backward_sized(code: int, fp: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.ndarray, U: np.ndarray,
+                    xs: np.ndarray, Q: np.ndarray, R: np.ndarray, QT: np.ndarray, mu: float, ulo: np.ndarray,
+                    uhi: np.ndarray, ang: int, kff: np.ndarray, Kfb: np.ndarray, W: BackwardWork, n: int,
+                    m: int) -> bool:
+    """:func:`_backward` for ``n`` states and ``m`` inputs."""
+    T = U.shape[0]
     Ax, Bu, e, Vx, Vxx, Qx, Qu, VA, VB = W.Ax, W.Bu, W.e, W.Vx, W.Vxx, W.Qx, W.Qu, W.VA, W.VB
     Qxx, Qux, Quu, Lc, kf, idx, Qf, Lf, col = W.Qxx, W.Qux, W.Quu, W.Lc, W.kf, W.idx, W.Qf, W.Lf, W.col
     for i in range(n):

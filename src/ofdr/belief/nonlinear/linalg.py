@@ -19,8 +19,13 @@ def _clip(a: float, lo: float, hi: float) -> float:
 def mm_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
     """``out = A @ B`` in plain loops: for the few-by-few matrices here a BLAS call costs more than
     the arithmetic."""
-    n, k = A.shape
-    m = B.shape[1]
+    mm_sized(A, B, out, A.shape[0], A.shape[1], B.shape[1])
+
+
+@njit_inline
+def mm_sized(A: np.ndarray, B: np.ndarray, out: np.ndarray, n: int, k: int, m: int) -> None:
+    """:func:`mm_into` of an ``(n, k)`` by a ``(k, m)`` matrix: inlined with sizes that callers
+    know as constants (the compiler then unrolls the loops), the same numbers."""
     for i in range(n):
         for j in range(m):
             out[i, j] = 0.0
@@ -35,8 +40,12 @@ def mm_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
 @njit_leaf
 def mmt_into(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
     """``out = A @ B.T`` in plain loops."""
-    n, k = A.shape
-    m = B.shape[0]
+    mmt_sized(A, B, out, A.shape[0], A.shape[1], B.shape[0])
+
+
+@njit_inline
+def mmt_sized(A: np.ndarray, B: np.ndarray, out: np.ndarray, n: int, k: int, m: int) -> None:
+    """:func:`mmt_into` of an ``(n, k)`` by the transpose of an ``(m, k)`` matrix (see :func:`mm_sized`)."""
     for i in range(n):
         for j in range(m):
             acc = 0.0
@@ -72,7 +81,12 @@ def mmt(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 @njit_inline
 def _chol_inplace(M: np.ndarray, Lc: np.ndarray) -> bool:
     """Cholesky factor of ``M`` into ``Lc`` (lower); False unless ``M`` is positive definite."""
-    n = M.shape[0]
+    return chol_sized(M, Lc, M.shape[0])
+
+
+@njit_inline
+def chol_sized(M: np.ndarray, Lc: np.ndarray, n: int) -> bool:
+    """:func:`_chol_inplace` of an ``(n, n)`` matrix (see :func:`mm_sized`)."""
     for j in range(n):
         d = M[j, j]
         for k in range(j):
@@ -91,7 +105,12 @@ def _chol_inplace(M: np.ndarray, Lc: np.ndarray) -> bool:
 @njit_inline
 def _chol_apply(Lc: np.ndarray, x: np.ndarray) -> None:
     """``x ← (Lc Lcᵀ)⁻¹ x`` in place (one right-hand side)."""
-    n = Lc.shape[0]
+    chol_apply_sized(Lc, x, Lc.shape[0])
+
+
+@njit_inline
+def chol_apply_sized(Lc: np.ndarray, x: np.ndarray, n: int) -> None:
+    """:func:`_chol_apply` with an ``(n, n)`` factor (see :func:`mm_sized`)."""
     for i in range(n):
         acc = x[i]
         for k in range(i):

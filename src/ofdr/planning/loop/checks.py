@@ -11,7 +11,7 @@ import numpy as np
 from ofdr.belief.edge_kernels import per_edge
 from ofdr.planning.loop.edges import _ensure
 from ofdr.planning.loop.state import C_CERT, C_CHECK, C_STOP, EdgeBatch, LoopProblem, LoopState, Scratch
-from ofdr.risk._jit import HAVE_NUMBA, njit, njit_leaf, numba
+from ofdr.risk._jit import HAVE_NUMBA, njit, njit_inline, njit_leaf, numba
 from ofdr.risk.kernels import (
     M_CERTIFICATE,
     M_UNDECIDED,
@@ -56,7 +56,9 @@ else:  # pragma: no cover - the compiled loop is not used without numba
 # them). The union's check therefore runs in array-level functions (_screen_edge, _resolve_edge)
 # that _feasible calls directly; the wrappers the rewiring calls (_union_screen, _union_resolve)
 # unpack their arrays the same way, and the edge's rows are picked by the beliefs' type
-# (_pick) instead of by a function of the tuples.
+# (_pick) instead of by a function of the tuples. _feasible and the wrappers are inlined by numba
+# into their callers (and _ensure into them): a call of one of them per checked edge would count
+# the four tuples' arrays in and out again.
 
 def _pick(kern: Any, store: np.ndarray, own: np.ndarray, a: int) -> np.ndarray:
     """The covariances-by-key an edge's checks read: the edge's own rows ``own[a]`` for per-edge
@@ -142,7 +144,7 @@ def _exact_edge(means: np.ndarray, keys: np.ndarray, Pi: np.ndarray, srisk: np.n
     return failed == -1
 
 
-@njit
+@njit_inline
 def _union_screen(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
     """The union screen of edge ``a``'s steps; whether the edge is still open (inside the room,
     no step refused). Writes its ``srisk``/``smeth``."""
@@ -152,7 +154,7 @@ def _union_screen(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int
                         X.q, X.W)
 
 
-@njit
+@njit_inline
 def _union_resolve(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
     """An open edge's between-step screen, then the exact decisions its screens left open."""
     _ensure(P, B, a)
@@ -207,7 +209,7 @@ def _certify_in_order(nz: int, alpha: float, cert_M: np.ndarray, cert_state: np.
     return True
 
 
-@njit
+@njit_inline
 def _feasible(P: LoopProblem, S: LoopState, X: Scratch, B: EdgeBatch, a: int) -> bool:
     """Check edge ``a`` of batch ``B``: the face bound, or the union screen then its exact
     decisions (its ``srisk``/``smeth`` are written: :class:`~ofdr.planning.loop.state.EdgeBatch`)."""

@@ -10,7 +10,7 @@ import numpy as np
 from ofdr.belief.edge_kernels import edge_beliefs, edge_nominal, per_edge
 from ofdr.belief.nonlinear.linalg import copy_into
 from ofdr.planning.loop.state import C_PROP, EdgeBatch, LoopProblem, LoopState
-from ofdr.risk._jit import njit, njit_leaf
+from ofdr.risk._jit import njit, njit_inline, njit_leaf
 from ofdr.risk.checker import MIN_SIGMA
 
 
@@ -165,7 +165,7 @@ def _derive(P: LoopProblem, B: EdgeBatch, a: int) -> None:
                 B.ifm[a, t, f] = 1.0 / max(sd, MIN_SIGMA)
 
 
-@njit
+@njit_inline
 def _ensure(P: LoopProblem, B: EdgeBatch, a: int) -> None:
     """Per-edge beliefs: compute edge ``a``'s rows (EKF/UKF about its nominal) unless done."""
     if per_edge(P.edges) and not B.ready[a]:

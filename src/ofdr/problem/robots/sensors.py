@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from ofdr.problem.robots.linear import CODE as LINEAR
-from ofdr.risk._jit import njit, njit_inline
+from ofdr.risk._jit import njit_inline, njit_leaf
 
 
 @njit_inline
@@ -25,7 +25,7 @@ def wrap_angle(a: float) -> float:
     return x % (2.0 * math.pi) - math.pi
 
 
-@njit
+@njit_leaf
 def robot_measure(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, x: np.ndarray,
                   out: np.ndarray) -> None:
     """The robot's sensor rows ``out (p_r,) = h(x)``.
@@ -55,7 +55,7 @@ def robot_measure(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarra
         k += 2
 
 
-@njit
+@njit_leaf
 def robot_measure_jacobian(code: int, ip: np.ndarray, C: np.ndarray, landmarks: np.ndarray, x: np.ndarray,
                            out: np.ndarray) -> None:
     """``out (p_r, n) = ∂h/∂x`` at ``x``."""
