@@ -55,6 +55,7 @@ import numpy as np
 
 from ofdr.belief import nonlinear as nl
 from ofdr.belief import online
+from ofdr.montecarlo import lanes
 from ofdr.problem import robots
 from ofdr.problem.robots import kernels
 from ofdr.risk._jit import numba  # numba with ofdr's cache location (ofdr.risk._jit)
@@ -180,12 +181,92 @@ def _fly_rollout_robot(r: int, code: int, fp: np.ndarray, ip: np.ndarray, A: np.
         _record_step(t + 1, r, z, zh, Zs, Zhs)
 
 
+@_njit(cache=True, nogil=True, _nrt=False)
+def _fly_lanes_robot(r0: int, code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray,
+                     C: np.ndarray, landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray,
+                     hdiag: bool, ulo: np.ndarray, uhi: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray,
+                     zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray, zh0: np.ndarray,
+                     S0: np.ndarray, W: np.ndarray, V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray,
+                     lane: tuple[np.ndarray, ...], work: tuple[np.ndarray, ...]) -> None:
+    """Rollouts ``r0 .. r0 + LANES − 1`` of :func:`fly_chunk` (those below ``R``) through every step
+    side by side (:mod:`ofdr.montecarlo.lanes`), robot state alone, nonlinear sensors: per lane
+    the policy, the truth, the sensors and the Jacobians (the robot's scalar kernels, inlined),
+    then the filter's covariances of all lanes at once (:func:`~ofdr.montecarlo.lanes.lane_update`).
+    A numba leaf on the caller's scratch (``lane``: :func:`_lane_scratch`'s, ``work``:
+    :func:`~ofdr.montecarlo.lanes.lane_work`'s). Each lane's arithmetic is that of
+    :func:`_fly_rollout_robot` to the bit."""
+    z, zh, u, y, xp, yp, nxt, Azl, Bzl, Czl, innov, S, Az, Cz, Lg = lane
+    nb, nz = z.shape
+    N = ubar.shape[0]
+    p = y.shape[1]
+    R = Z0.shape[1]
+    nc = 3 if nz > 3 else nz  # the nonlinear sensors' Jacobian has columns for (px, py, θ) only
+    for i in range(p):
+        for j in range(nz):
+            Czl[i, j] = 0.0
+    for b in range(nb):
+        r = r0 + b if r0 + b < R else r0  # lanes past the last rollout fly a copy of the first
+        for j in range(nz):
+            z[b, j] = Z0[j, r]
+            zh[b, j] = zh0[j]
+            for i in range(nz):
+                S[j, i, b] = S0[j, i]
+        for i in range(p):
+            for j in range(nz):
+                Cz[i, j, b] = 0.0
+        if r0 + b < R:
+            _record_step(0, r, z[b], zh[b], Zs, Zhs)
+    for t in range(N):
+        for b in range(nb):
+            r = r0 + b if r0 + b < R else r0
+            zb, zhb, ub, yb = z[b], zh[b], u[b], y[b]
+            _policy(zbar[t], ubar[t], K[t], ulo, uhi, ang_z, zhb, ub)
+            _step_robot_only(code, fp, A, B, n, zb, ub, nxt)
+            for j in range(nz):
+                zb[j] = nxt[j] + W[t, j, r]
+            _measure_robot_only(code, ip, C, landmarks, n, pr, zb, yb)
+            for i in range(p):
+                yb[i] += V[t, i, r]
+            lanes.step_jacobian(code, fp, A, B, zhb, ub, xp[b], Azl, Bzl)
+            lanes.measure_jacobian(ip, landmarks, xp[b], yp[b], Czl)
+            for i in range(nz):
+                for j in range(nz):
+                    Az[i, j, b] = Azl[i, j]
+            for i in range(p):
+                for j in range(nc):
+                    Cz[i, j, b] = Czl[i, j]
+        lanes.lane_update(nc, GWG, HVH, hdiag, S, Az, Cz, Lg, work)
+        for b in range(nb):
+            for i in range(p):
+                d = y[b, i] - yp[b, i]
+                innov[i] = _wrap(d) if ang_y[i] else d
+            for j in range(nz):
+                acc = xp[b, j]
+                for i in range(p):
+                    acc += Lg[j, i, b] * innov[i]
+                zh[b, j] = acc
+            if r0 + b < R:
+                _record_step(t + 1, r0 + b, z[b], zh[b], Zs, Zhs)
+
+
+@_njit(inline="always")
+def _lane_scratch(nz: int, p: int, m: int) -> tuple[np.ndarray, ...]:
+    """Scratch of :func:`_fly_lanes_robot`: per lane ``z, ẑ, u, y, x̂⁻, ŷ`` (LANES, ·), one lane's
+    ``F(z, u)``, ``Ã``, ``B̃``, ``C̃`` and innovation, and the lanes' ``S``, ``Ã``, ``C̃``, ``L``."""
+    B = lanes.LANES
+    return (np.empty((B, nz)), np.empty((B, nz)), np.empty((B, m)), np.empty((B, p)), np.empty((B, nz)),
+            np.empty((B, p)), np.empty(nz), np.empty((nz, nz)), np.empty((nz, m)), np.empty((p, nz)),
+            np.empty(p), np.empty((nz, nz, B)), np.empty((nz, nz, B)), np.empty((p, nz, B)),
+            np.empty((nz, p, B)))
+
+
 @_njit(cache=True, nogil=True, parallel=True)
 def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
               landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray, HVH: np.ndarray, ulo: np.ndarray,
               uhi: np.ndarray, ang_z: np.ndarray, ang_y: np.ndarray, zbar: np.ndarray,
               ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray,
-              V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray, done: np.ndarray) -> None:
+              V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray, done: np.ndarray,
+              in_lanes: bool = True) -> None:
     """Fly rollouts of the nonlinear closed loop with the EKF through every step, in place, on
     numba's threads (:func:`_fly_ukf` flies the UKF's).
 
@@ -213,6 +294,10 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
     done : numpy.ndarray of bool, shape (R,)
         Written: True for every rollout flown to the end (a guard: an error inside numba's
         threads would end a thread's share of the loop without reaching the caller).
+    in_lanes : bool
+        With the robot's state alone, fly :data:`~ofdr.montecarlo.lanes.LANES` rollouts side by
+        side (:func:`_fly_lanes_robot`, the same flights to the bit, about 1.8x faster on the car);
+        False: one at a time (:func:`_fly_rollout_robot`, for comparison).
 
     Raises
     ------
@@ -224,6 +309,25 @@ def fly_chunk(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nd
     p = C.shape[0]
     _check_code(code)  # here, not in the loop: a raise in it would make numba run the loop serially
     robot_only = n == nz and code != robots.LINEAR
+    if robot_only and in_lanes:
+        hdiag = True  # HVH diagonal: L HVH one product per entry (lanes.lane_update)
+        for i in range(p):
+            for j in range(p):
+                if i != j and HVH[i, j] != 0.0:
+                    hdiag = False
+        nb = lanes.LANES
+        for g in numba.prange((R + nb - 1) // nb):
+            for b in range(nb):
+                if g * nb + b < R:
+                    done[g * nb + b] = False
+            lane = _lane_scratch(nz, p, m)
+            work = lanes.lane_work(nz, p)
+            _fly_lanes_robot(g * nb, code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, hdiag, ulo, uhi,
+                             ang_z, ang_y, zbar, ubar, K, Z0, zh0, S0, W, V, Zs, Zhs, lane, work)
+            for b in range(nb):
+                if g * nb + b < R:
+                    done[g * nb + b] = True
+        return
     # The EKF on numba's threads. Nothing in this loop raises (a raise would make numba run it
     # serially, and an error inside numba's threads is not passed on: it ends the thread's share of
     # the loop and leaves numba's error state set for later calls).
@@ -330,7 +434,7 @@ _LAUNCH = threading.Lock()
 
 def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray,
         zh0: np.ndarray, S0: np.ndarray, W: np.ndarray, V: np.ndarray,
-        n_threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        n_threads: int | None = None, in_lanes: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """True states and estimates of ``R`` rollouts at every step (:func:`fly_chunk`).
 
     Parameters
@@ -346,6 +450,8 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
     n_threads : int, optional
         numba threads to split the rollouts over (default: numba's, the CPUs; the result does not
         depend on it).
+    in_lanes : bool
+        See :func:`fly_chunk` (the same flights either way).
 
     Returns
     -------
@@ -377,13 +483,19 @@ def fly(km: nl.KernelModel, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np
         robot_only = km.n == nz and km.code != robots.LINEAR
         _fly_ukf(*model, robot_only, *flight)
         return Zs, Zhs.transpose(0, 2, 1)
-    args = (*model, *flight)
+    args = (*model, *flight, in_lanes)
     with _LAUNCH:
         before = numba.get_num_threads()
         most = int(numba.config.NUMBA_NUM_THREADS)
         numba.set_num_threads(max(1, min(n_threads or most, most)))
         try:
-            fly_chunk(*args)
+            # Small shares of the loop handed out as threads free up (numba's default is one equal
+            # share per thread: on a shared machine the slower thread then finishes alone).
+            chunksize = numba.set_parallel_chunksize(4)
+            try:
+                fly_chunk(*args)
+            finally:
+                numba.set_parallel_chunksize(chunksize)
         finally:
             numba.set_num_threads(before)
     if not done.all():

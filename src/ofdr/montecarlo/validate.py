@@ -49,6 +49,7 @@ import numbers
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -320,49 +321,73 @@ def validate(
     from tqdm import tqdm
 
     show = not quiet and sys.stderr.isatty()
-    with tqdm(total=total, disable=not show, unit="rollout", unit_scale=True, leave=False,
-              file=sys.stderr, desc="validate") as bar:
-        for fi, fam in enumerate(run):
-            bar.set_description(fam.label)
-            rng = np.random.default_rng(children[fam.label])
-            wc = wcs.get(fam.label)
-            acc = _Acc()
-            try:
-                while acc.n < samples:
-                    probing = fi == 0 and acc.n == 0
-                    R = min(chunk, samples - acc.n)
-                    tc = time.perf_counter()
-                    # Overflow and NaN are caught by the explicit check below, not as warnings.
-                    with np.errstate(over="ignore", invalid="ignore"):
-                        eta = loop.draw(fam, rng, R, wc)
-                        # ``between`` only when asked: a simulate replaced for a test need not take it.
-                        extra = {"between": between} if between else {}
-                        out = loop.simulate(eta, keep=keep if acc.n == 0 else 0, **extra)
-                    _check_chunk_finite(eta, out, fam.label)
-                    acc = acc.add(R, out)
-                    bar.update(R)
-                    if probing and not force and time_limit_s is not None:
-                        per = (time.perf_counter() - tc) / R
-                        est = per * (total - R)
-                        if est > time_limit_s:
-                            raise OptionError(
-                                f"--samples: {samples:,} rollouts x {len(run)} "
-                                f"{'family' if len(run) == 1 else 'families'} would take "
-                                f"about {duration_text(est)} at the measured "
-                                f"{(plan.steps + 1) / per / 1e6:.2g} M rollout-steps/s, over the "
-                                f"limit of {duration_text(time_limit_s)}; lower --samples or pass --force"
-                            )
-                    if progress is not None and progress(fam.label, acc.n, samples):
-                        interrupted = True
-                        break
-            except KeyboardInterrupt:
-                interrupted = True
-            if acc.n:
-                reports[fam.label] = _family_report(plan, fam.label, acc, allocated, wc, exit_bound,
-                                                    walls_counted)
-            if interrupted:
-                not_run = [f.label for f in run[fi + (1 if acc.n else 0):]]
-                break
+    # With the compiled nonlinear flight (numba's threads, without the GIL) the next chunk's noise
+    # is drawn in a thread of its own while this chunk flies: the same draws from the same
+    # generator in the same order (one at a time), so the same noise, on the core the flight
+    # leaves idle between its steps and while the chunk's figures are summed.
+    ahead = ThreadPoolExecutor(1, thread_name_prefix="ofdr-noise") if loop.compiled_flight else None
+
+    def draw(fam: NoiseFamily, rng: np.random.Generator, R: int,
+             wc: WorstCase | UnionAttack | None) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):  # thread-local: set in the drawing thread
+            return loop.draw(fam, rng, R, wc)
+
+    try:
+        with tqdm(total=total, disable=not show, unit="rollout", unit_scale=True, leave=False,
+                  file=sys.stderr, desc="validate") as bar:
+            for fi, fam in enumerate(run):
+                bar.set_description(fam.label)
+                rng = np.random.default_rng(children[fam.label])
+                wc = wcs.get(fam.label)
+                acc = _Acc()
+                pending: Future[np.ndarray] | None = None
+                try:
+                    while acc.n < samples:
+                        probing = fi == 0 and acc.n == 0
+                        R = min(chunk, samples - acc.n)
+                        tc = time.perf_counter()
+                        # Overflow and NaN are caught by the explicit check below, not as warnings.
+                        with np.errstate(over="ignore", invalid="ignore"):
+                            eta = pending.result() if pending is not None else draw(fam, rng, R, wc)
+                            pending = None
+                            R_next = min(chunk, samples - acc.n - R)
+                            if ahead is not None and R_next > 0:
+                                pending = ahead.submit(draw, fam, rng, R_next, wc)
+                            # ``between`` only when asked: a simulate replaced for a test need not take it.
+                            extra = {"between": between} if between else {}
+                            out = loop.simulate(eta, keep=keep if acc.n == 0 else 0, **extra)
+                        _check_chunk_finite(eta, out, fam.label)
+                        acc = acc.add(R, out)
+                        bar.update(R)
+                        if probing and not force and time_limit_s is not None:
+                            per = (time.perf_counter() - tc) / R
+                            est = per * (total - R)
+                            if est > time_limit_s:
+                                raise OptionError(
+                                    f"--samples: {samples:,} rollouts x {len(run)} "
+                                    f"{'family' if len(run) == 1 else 'families'} would take "
+                                    f"about {duration_text(est)} at the measured "
+                                    f"{(plan.steps + 1) / per / 1e6:.2g} M rollout-steps/s, over the "
+                                    f"limit of {duration_text(time_limit_s)}; lower --samples or pass --force"
+                                )
+                        if progress is not None and progress(fam.label, acc.n, samples):
+                            interrupted = True
+                            break
+                except KeyboardInterrupt:
+                    interrupted = True
+                finally:
+                    if pending is not None:  # stopped early: the draw ahead is not used
+                        pending.cancel()
+                        wait([pending])
+                if acc.n:
+                    reports[fam.label] = _family_report(plan, fam.label, acc, allocated, wc, exit_bound,
+                                                        walls_counted)
+                if interrupted:
+                    not_run = [f.label for f in run[fi + (1 if acc.n else 0):]]
+                    break
+    finally:
+        if ahead is not None:
+            ahead.shutdown(cancel_futures=True)
     elapsed = time.perf_counter() - t0
     steps = sum(r.samples for r in reports.values()) * (plan.steps + 1)
     return ValidationReport(plan, samples, seed, reports, steps / max(elapsed, 1e-12), elapsed,
