@@ -12,8 +12,11 @@ policy and the collision test against every obstacle, plus drawing its noise. Th
 With many obstacles (``--scenario office``) each family also runs with the full inside test (every
 face of every piece at every rollout, :data:`ofdr.montecarlo.inside.BUCKET_MIN_OBSTACLES` lifted),
 interleaved, for the ratio. For a nonlinear robot (``--scenario unicycle``, ``car``) each family
-also runs with the flight pieces (policy, truth, sensors and online filter called step by step for
-all rollouts) instead of the compiled rollouts of :mod:`ofdr.montecarlo.rollouts`, interleaved.
+also runs with the compiled rollouts flown one at a time and the noise drawn between chunks
+(``(one at a time)``: :mod:`ofdr.montecarlo.rollouts` without its lanes and
+:func:`~ofdr.montecarlo.validate.validate` without its draw ahead, as before issue 20 item 4) and,
+unless ``--no-pieces``, with the flight pieces (policy, truth, sensors and online filter called
+step by step for all rollouts), interleaved.
 ``--kernel`` (a nonlinear robot's EKF plan) also times the compiled flight alone on one thread
 (:func:`ofdr.montecarlo.rollouts.fly` of 2 000 rollouts with the first family's noise), its
 rollouts in lanes against one at a time (``in_lanes=False``), interleaved: less noisy than the
@@ -30,6 +33,7 @@ import numpy as np
 
 import ofdr
 from ofdr.montecarlo import inside
+from ofdr.montecarlo import validate as mc_validate
 from ofdr.montecarlo.flight import NonlinearDynamics
 from ofdr.montecarlo.noise import parse_families
 from ofdr.montecarlo.validate import ClosedLoop, validate
@@ -47,6 +51,7 @@ def main() -> None:
     ap.add_argument("--estimator", default=None, choices=["ekf", "ukf"],
                     help="a nonlinear robot's filter (default: the scenario's)")
     ap.add_argument("--plan", default=None, help="a result.json (or its directory) to validate instead")
+    ap.add_argument("--no-pieces", action="store_true", help="without the flight pieces (the slowest)")
     ap.add_argument("--kernel", action="store_true",
                     help="also time the compiled flight alone on one thread, in lanes and one at a time")
     args = ap.parse_args()
@@ -62,18 +67,22 @@ def main() -> None:
     variants = [("", inside.BUCKET_MIN_OBSTACLES, True)]
     if plan.n_obstacles > inside.BUCKET_MIN_OBSTACLES:
         variants.append((" (full test)", 10**9, True))
-    if plan.model.robot is not None:  # a nonlinear robot: also the flight pieces, step by step
-        variants.append((" (flight pieces)", inside.BUCKET_MIN_OBSTACLES, False))
+    if plan.model.robot is not None:  # a nonlinear robot: the compiled flight before issue 20 item 4
+        variants.append((" (one at a time)", inside.BUCKET_MIN_OBSTACLES, True))
+        if not args.no_pieces:  # and the flight pieces, step by step
+            variants.append((" (flight pieces)", inside.BUCKET_MIN_OBSTACLES, False))
     for fam in args.families.split(","):
         rates: dict[str, list[float]] = {label: [] for label, _, _ in variants}
         for r in range(args.repeats):
             for label, limit, compiled in variants:
                 inside.BUCKET_MIN_OBSTACLES = limit
                 ClosedLoop.use_compiled_flight = compiled
+                # " (one at a time)": the rollouts one at a time, the noise drawn between chunks.
+                ClosedLoop.use_lanes = mc_validate.DRAW_AHEAD = label != " (one at a time)"
                 rep = validate(plan, parse_families(fam), samples=args.samples, seed=r, keep=0)
                 rates[label].append(rep.rollout_steps_per_s / 1e6)
         inside.BUCKET_MIN_OBSTACLES = variants[0][1]
-        ClosedLoop.use_compiled_flight = True
+        ClosedLoop.use_compiled_flight = ClosedLoop.use_lanes = mc_validate.DRAW_AHEAD = True
         for label, rs in rates.items():
             print(f"{fam + label:26s} {statistics.median(rs):14.2f} {min(rs):6.2f}..{max(rs):6.2f}")
     if args.kernel and plan.model.robot is not None:

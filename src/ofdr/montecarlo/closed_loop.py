@@ -66,6 +66,9 @@ class ClosedLoop:
     #: Fly nonlinear rollouts in one compiled call when numba is there (:attr:`compiled_flight`);
     #: False (on an instance or the class) takes the flight pieces, for comparison.
     use_compiled_flight: bool = True
+    #: The compiled EKF flight's rollouts in lanes (:mod:`ofdr.montecarlo.lanes`; the same flights to
+    #: the bit); False flies them one at a time, for comparison.
+    use_lanes: bool = True
 
     def __init__(self, plan: Plan) -> None:
         self.plan = plan
@@ -94,6 +97,8 @@ class ClosedLoop:
         # plan's moments wrap it (else one flight circling once shows as a 2π moment error).
         self._angles = (np.flatnonzero(self.dynamics.kernel.ang_z)
                         if isinstance(self.dynamics, NonlinearDynamics) else np.zeros(0, dtype=np.int64))
+        # Flights flown ahead (fly_ahead) for the simulate of the same noise array, by its id.
+        self._ahead: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
 
     @property
     def angles(self) -> np.ndarray:
@@ -177,8 +182,19 @@ class ClosedLoop:
             np.matmul(d.GFw, eta[ws[t]], out=W[t])
             np.matmul(d.HFv, eta[vs[t]], out=V[t])
         Zs, Zhs = rollouts.fly(d.kernel, p.options.get("estimator") == "ukf", p.mean[: N + 1],
-                               p.u_nominal[:N], p.K[:N], z0, p.root_mean, p.root_cov, W, V)
+                               p.u_nominal[:N], p.K[:N], z0, p.root_mean, p.root_cov, W, V,
+                               in_lanes=self.use_lanes)
         return Zs, Zhs, W
+
+    def fly_ahead(self, eta: np.ndarray) -> None:
+        """Fly the rollouts of ``eta`` (D, R) now, for the :meth:`simulate` of this very array
+        (:attr:`compiled_flight` only; otherwise nothing): ``validate`` flies the next chunk in a
+        thread while this one's figures are summed. The same flight :meth:`simulate` would fly."""
+        if not self.compiled_flight:
+            return
+        init, _, _ = self.slices()
+        z = self.plan.root_mean[:, None] + self.F0 @ eta[init]
+        self._ahead[id(eta)] = (eta, self._fly_compiled(z, eta))
 
     def states_at(self, t: int, eta: np.ndarray) -> np.ndarray:
         """True states of ``R`` rollouts at step ``t`` (flown no further), shape (nz, R).
@@ -448,7 +464,11 @@ class ClosedLoop:
         k = min(keep, R)
         xy = np.zeros((k, N + 1, 2))
         pos_idx = self._pos
-        flown = self._fly_compiled(z, eta) if self.compiled_flight else None
+        ahead = self._ahead.pop(id(eta), None)
+        if ahead is not None and ahead[0] is not eta:  # another array of the same id: flown for it
+            ahead = None
+        flown = ahead[1] if ahead is not None else (self._fly_compiled(z, eta) if self.compiled_flight
+                                                     else None)
         maps = self.substep_maps(between) if between > 1 else None
         between_counts = np.zeros((N, max(between - 1, 0)), dtype=np.int64)
         for t in range(N + 1):

@@ -202,6 +202,11 @@ def _family_report(plan: Plan, label: str, acc: _Acc, allocated: np.ndarray,
     return rep
 
 
+#: Draw and fly the next chunk in a thread while a chunk's figures are summed (the compiled
+#: nonlinear flight only; the same noise and flights either way). False: one after the other.
+DRAW_AHEAD = True
+
+
 def validate(
     plan: Plan,
     families: list[NoiseFamily],
@@ -322,15 +327,19 @@ def validate(
 
     show = not quiet and sys.stderr.isatty()
     # With the compiled nonlinear flight (numba's threads, without the GIL) the next chunk's noise
-    # is drawn in a thread of its own while this chunk flies: the same draws from the same
-    # generator in the same order (one at a time), so the same noise, on the core the flight
-    # leaves idle between its steps and while the chunk's figures are summed.
-    ahead = ThreadPoolExecutor(1, thread_name_prefix="ofdr-noise") if loop.compiled_flight else None
+    # is drawn and flown in a thread of its own while this chunk's figures are summed (numpy, one
+    # core): the same draws from the same generator in the same order (one at a time), so the same
+    # noise and the same flights, with no core idle while the figures or the noise are computed.
+    ahead = (ThreadPoolExecutor(1, thread_name_prefix="ofdr-ahead") if loop.compiled_flight and DRAW_AHEAD
+             else None)
 
     def draw(fam: NoiseFamily, rng: np.random.Generator, R: int,
-             wc: WorstCase | UnionAttack | None) -> np.ndarray:
+             wc: WorstCase | UnionAttack | None, fly: bool = False) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"):  # thread-local: set in the drawing thread
-            return loop.draw(fam, rng, R, wc)
+            eta = loop.draw(fam, rng, R, wc)
+            if fly:
+                loop.fly_ahead(eta)
+            return eta
 
     try:
         with tqdm(total=total, disable=not show, unit="rollout", unit_scale=True, leave=False,
@@ -352,7 +361,7 @@ def validate(
                             pending = None
                             R_next = min(chunk, samples - acc.n - R)
                             if ahead is not None and R_next > 0:
-                                pending = ahead.submit(draw, fam, rng, R_next, wc)
+                                pending = ahead.submit(draw, fam, rng, R_next, wc, True)
                             # ``between`` only when asked: a simulate replaced for a test need not take it.
                             extra = {"between": between} if between else {}
                             out = loop.simulate(eta, keep=keep if acc.n == 0 else 0, **extra)
@@ -376,9 +385,10 @@ def validate(
                 except KeyboardInterrupt:
                     interrupted = True
                 finally:
-                    if pending is not None:  # stopped early: the draw ahead is not used
+                    if pending is not None:  # stopped early: the chunk ahead is not used
                         pending.cancel()
                         wait([pending])
+                    loop._ahead.clear()
                 if acc.n:
                     reports[fam.label] = _family_report(plan, fam.label, acc, allocated, wc, exit_bound,
                                                         walls_counted)
