@@ -21,7 +21,11 @@ numba's runtime) on the scratch the loop allocates for it: in the runtime every 
 (``zbar[t]``, ``K[t]``) and the scratch tuple were reference counted in and out at every step,
 atomically (without them one thread flies a rollout-step 1.14× faster on the car, 1.33× on the
 unicycle; docs/performance.md). With estimated obstacles the loop calls the Z-space kernels
-(which assign whole arrays: not leaf functions).
+(which assign whole arrays: not leaf functions). Since issue 20 item 4 the EKF's rollouts of the
+robot alone fly :data:`~ofdr.montecarlo.lanes.LANES` at a time (:func:`_fly_lanes_robot`: the
+policy, truth, sensors and Jacobians per rollout, the filter's covariance algebra of all of them
+at once, :mod:`ofdr.montecarlo.lanes`), the same flights to the bit, about 2x faster on the car;
+``in_lanes=False`` flies them one at a time (:func:`_fly_rollout_robot`), for comparison.
 
 The EKF's rollouts are split over numba's threads (``prange``; each rollout's flight is
 independent, so the result does not depend on the split). numba runs a ``prange`` loop in parallel
