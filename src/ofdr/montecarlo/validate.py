@@ -49,6 +49,7 @@ import numbers
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -201,6 +202,11 @@ def _family_report(plan: Plan, label: str, acc: _Acc, allocated: np.ndarray,
     return rep
 
 
+#: Draw and fly the next chunk in a thread while a chunk's figures are summed (the compiled
+#: nonlinear flight only; the same noise and flights either way). False: one after the other.
+DRAW_AHEAD = True
+
+
 def validate(
     plan: Plan,
     families: list[NoiseFamily],
@@ -320,49 +326,78 @@ def validate(
     from tqdm import tqdm
 
     show = not quiet and sys.stderr.isatty()
-    with tqdm(total=total, disable=not show, unit="rollout", unit_scale=True, leave=False,
-              file=sys.stderr, desc="validate") as bar:
-        for fi, fam in enumerate(run):
-            bar.set_description(fam.label)
-            rng = np.random.default_rng(children[fam.label])
-            wc = wcs.get(fam.label)
-            acc = _Acc()
-            try:
-                while acc.n < samples:
-                    probing = fi == 0 and acc.n == 0
-                    R = min(chunk, samples - acc.n)
-                    tc = time.perf_counter()
-                    # Overflow and NaN are caught by the explicit check below, not as warnings.
-                    with np.errstate(over="ignore", invalid="ignore"):
-                        eta = loop.draw(fam, rng, R, wc)
-                        # ``between`` only when asked: a simulate replaced for a test need not take it.
-                        extra = {"between": between} if between else {}
-                        out = loop.simulate(eta, keep=keep if acc.n == 0 else 0, **extra)
-                    _check_chunk_finite(eta, out, fam.label)
-                    acc = acc.add(R, out)
-                    bar.update(R)
-                    if probing and not force and time_limit_s is not None:
-                        per = (time.perf_counter() - tc) / R
-                        est = per * (total - R)
-                        if est > time_limit_s:
-                            raise OptionError(
-                                f"--samples: {samples:,} rollouts x {len(run)} "
-                                f"{'family' if len(run) == 1 else 'families'} would take "
-                                f"about {duration_text(est)} at the measured "
-                                f"{(plan.steps + 1) / per / 1e6:.2g} M rollout-steps/s, over the "
-                                f"limit of {duration_text(time_limit_s)}; lower --samples or pass --force"
-                            )
-                    if progress is not None and progress(fam.label, acc.n, samples):
-                        interrupted = True
-                        break
-            except KeyboardInterrupt:
-                interrupted = True
-            if acc.n:
-                reports[fam.label] = _family_report(plan, fam.label, acc, allocated, wc, exit_bound,
-                                                    walls_counted)
-            if interrupted:
-                not_run = [f.label for f in run[fi + (1 if acc.n else 0):]]
-                break
+    # With the compiled nonlinear flight (numba's threads, without the GIL) the next chunk's noise
+    # is drawn and flown in a thread of its own while this chunk's figures are summed (numpy, one
+    # core): the same draws from the same generator in the same order (one at a time), so the same
+    # noise and the same flights, with no core idle while the figures or the noise are computed.
+    ahead = (ThreadPoolExecutor(1, thread_name_prefix="ofdr-ahead") if loop.compiled_flight and DRAW_AHEAD
+             else None)
+
+    def draw(fam: NoiseFamily, rng: np.random.Generator, R: int,
+             wc: WorstCase | UnionAttack | None, fly: bool = False) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):  # thread-local: set in the drawing thread
+            eta = loop.draw(fam, rng, R, wc)
+            if fly:
+                loop.fly_ahead(eta)
+            return eta
+
+    try:
+        with tqdm(total=total, disable=not show, unit="rollout", unit_scale=True, leave=False,
+                  file=sys.stderr, desc="validate") as bar:
+            for fi, fam in enumerate(run):
+                bar.set_description(fam.label)
+                rng = np.random.default_rng(children[fam.label])
+                wc = wcs.get(fam.label)
+                acc = _Acc()
+                pending: Future[np.ndarray] | None = None
+                try:
+                    while acc.n < samples:
+                        probing = fi == 0 and acc.n == 0
+                        R = min(chunk, samples - acc.n)
+                        tc = time.perf_counter()
+                        # Overflow and NaN are caught by the explicit check below, not as warnings.
+                        with np.errstate(over="ignore", invalid="ignore"):
+                            eta = pending.result() if pending is not None else draw(fam, rng, R, wc)
+                            pending = None
+                            R_next = min(chunk, samples - acc.n - R)
+                            if ahead is not None and R_next > 0:
+                                pending = ahead.submit(draw, fam, rng, R_next, wc, True)
+                            # ``between`` only when asked: a simulate replaced for a test need not take it.
+                            extra = {"between": between} if between else {}
+                            out = loop.simulate(eta, keep=keep if acc.n == 0 else 0, **extra)
+                        _check_chunk_finite(eta, out, fam.label)
+                        acc = acc.add(R, out)
+                        bar.update(R)
+                        if probing and not force and time_limit_s is not None:
+                            per = (time.perf_counter() - tc) / R
+                            est = per * (total - R)
+                            if est > time_limit_s:
+                                raise OptionError(
+                                    f"--samples: {samples:,} rollouts x {len(run)} "
+                                    f"{'family' if len(run) == 1 else 'families'} would take "
+                                    f"about {duration_text(est)} at the measured "
+                                    f"{(plan.steps + 1) / per / 1e6:.2g} M rollout-steps/s, over the "
+                                    f"limit of {duration_text(time_limit_s)}; lower --samples or pass --force"
+                                )
+                        if progress is not None and progress(fam.label, acc.n, samples):
+                            interrupted = True
+                            break
+                except KeyboardInterrupt:
+                    interrupted = True
+                finally:
+                    if pending is not None:  # stopped early: the chunk ahead is not used
+                        pending.cancel()
+                        wait([pending])
+                    loop._ahead.clear()
+                if acc.n:
+                    reports[fam.label] = _family_report(plan, fam.label, acc, allocated, wc, exit_bound,
+                                                        walls_counted)
+                if interrupted:
+                    not_run = [f.label for f in run[fi + (1 if acc.n else 0):]]
+                    break
+    finally:
+        if ahead is not None:
+            ahead.shutdown(cancel_futures=True)
     elapsed = time.perf_counter() - t0
     steps = sum(r.samples for r in reports.values()) * (plan.steps + 1)
     return ValidationReport(plan, samples, seed, reports, steps / max(elapsed, 1e-12), elapsed,
