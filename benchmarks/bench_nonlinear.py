@@ -2,6 +2,7 @@
 compiled loop and in the Python loop, measured side by side.
 
 Run:  pip install -e '.[test]' && python benchmarks/bench_nonlinear.py [--repeats 5] [--iterations 1200]
+      python benchmarks/bench_nonlinear.py --no-python --cpu --scenarios unicycle,car,paper
 
 For each scenario and estimator and seed ``0..repeats-1`` (interleaved, so that machine load hits
 all alike) one plan of ``--iterations`` iterations with the scenario's own planner defaults
@@ -42,15 +43,27 @@ CONFIGS = [
 ]
 
 
+#: The clock of the rates: wall time (``Planner.elapsed``) or, with ``--cpu``, this thread's CPU time
+#: (``time.thread_time``: the loop runs in the calling thread; time spent waiting for a core that
+#: another job holds is not counted, so runs on a shared, loaded box compare).
+CLOCK = {"cpu": False}
+
+
+def _now() -> float:
+    return time.thread_time() if CLOCK["cpu"] else time.perf_counter()
+
+
 def one(name: str, estimator: str, iterations: int, seed: int, loop: str) -> dict[str, object]:
     scn = ofdr.scenarios.get(name)
     opts = resolve_options(scn, iterations=iterations, seed=seed, estimator=estimator)
     pl = Planner(scn, opts, loop=loop)
     assert pl.loop == loop, (name, loop)
+    t0 = time.thread_time()
     pl.run()
+    spent = time.thread_time() - t0 if CLOCK["cpu"] else pl.elapsed
     n = pl.tree.n
     st = pl.stats
-    return {"rate": iterations / max(pl.elapsed, 1e-12), "nodes": n,
+    return {"rate": iterations / max(spent, 1e-12), "nodes": n,
             "parents": hashlib.sha256(np.asarray(pl.tree.parent[:n], np.int64).tobytes()).hexdigest(),
             "found": pl.best_node() is not None, "edges": st.edges_propagated / max(st.iterations, 1),
             "checked": st.edges_checked / max(st.iterations, 1)}
@@ -86,11 +99,11 @@ def kernels(n_edges: int = 400, repeats: int = 7) -> None:
         its = _nominals(E, starts, targets, means, U, K)
         nom, full = [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0 = _now()
             _nominals(E, starts, targets, means, U, K)
-            t1 = time.perf_counter()
+            t1 = _now()
             prop.nominal_inputs(starts, keys, targets)
-            t2 = time.perf_counter()
+            t2 = _now()
             nom.append(t1 - t0)
             full.append(t2 - t1)
         print(f"{name:10} {est:6} {statistics.median(nom) / n_edges * 1e6:10.1f} "
@@ -103,10 +116,19 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=1200)
     ap.add_argument("--no-python", action="store_true", help="skip the Python loop (it is slow)")
     ap.add_argument("--kernels", action="store_true", help="first time the edge kernels alone")
+    ap.add_argument("--cpu", action="store_true",
+                    help="rates by this thread's CPU time, not wall time (for a shared, loaded box)")
+    ap.add_argument("--scenarios", default=None,
+                    help="comma-separated names to run (default: all of unicycle, car, flytrap, paper)")
     args = ap.parse_args()
+    CLOCK["cpu"] = args.cpu
+    if args.scenarios:
+        keep = set(args.scenarios.split(","))
+        CONFIGS[:] = [c for c in CONFIGS if c[0] in keep]
     os.environ.setdefault("OFDR_COMPILE", "foreground")
     print(f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
-          f"{args.iterations} iterations, {args.repeats} seeds, load average {os.getloadavg()[0]:.1f}")
+          f"{args.iterations} iterations, {args.repeats} seeds, load average {os.getloadavg()[0]:.1f}, "
+          f"{'CPU' if args.cpu else 'wall'} time")
     if args.kernels:
         kernels()
     loops = ("compiled",) if args.no_python else ("compiled", "python")
