@@ -6,7 +6,8 @@ Run:  pip install -e '.[test]' && python benchmarks/bench_nonlinear.py [--repeat
 
 For each scenario and estimator and seed ``0..repeats-1`` (interleaved, so that machine load hits
 all alike) one plan of ``--iterations`` iterations with the scenario's own planner defaults
-(``dr``, the union bound) in each loop; planning time only (``Planner.elapsed``), after a warm-up
+(``dr``, the union bound) in each loop; planning time only (``Planner.elapsed``; with ``--cpu`` this
+thread's CPU time over ``Planner.run``), after a warm-up
 plan that loads (or compiles) the compiled code. Printed per row: median iterations/s of the
 compiled loop and of the Python loop, their ratio (median of the per-seed ratios, each measured
 in the same run), nodes, edges whose nominal was computed and edges whose beliefs were computed
@@ -17,7 +18,8 @@ Also the linear paper scenario in the same run (the linear compiled loop for com
 
 ``--kernels`` first prints the edge kernels alone (the nonlinear rows): microseconds per edge of
 the iLQR nominal (a compiled loop over 400 random edges from near the root) and of the nominal
-with its beliefs (the propagator's batch kernel), medians of 7 runs.
+with its beliefs (the propagator's batch kernel, ``propagate_edges``: the EKF edge with its scratch
+allocated per edge, where the compiled loop reuses the kernel's), medians of 7 runs.
 """
 
 from __future__ import annotations
@@ -124,6 +126,10 @@ def main() -> None:
     CLOCK["cpu"] = args.cpu
     if args.scenarios:
         keep = set(args.scenarios.split(","))
+        unknown = keep - {c[0] for c in CONFIGS}
+        if unknown:
+            ap.error(f"--scenarios: unknown {', '.join(sorted(unknown))} "
+                     f"(choose from {', '.join(sorted({c[0] for c in CONFIGS}))})")
         CONFIGS[:] = [c for c in CONFIGS if c[0] in keep]
     os.environ.setdefault("OFDR_COMPILE", "foreground")
     print(f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "

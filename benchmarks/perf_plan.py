@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import subprocess
 import tempfile
 import time
@@ -34,7 +35,7 @@ def keep_object_code() -> None:
     """Keep each numba code library's object code as it is loaded or compiled (call first)."""
     from numba.core import codegen
 
-    orig = codegen.CPUCodeLibrary._set_compiled_object
+    orig: Any = codegen.CPUCodeLibrary._set_compiled_object
 
     def keep(self: Any, value: bytes) -> None:
         _OBJECTS.append((self, bytes(value)))
@@ -117,35 +118,58 @@ def main() -> None:
         return pl
 
     plan(args.seed, 20)  # load every kernel
-    n = write_perf_map(f"/tmp/perf-{os.getpid()}.map")
-    with tempfile.TemporaryDirectory() as tmp:
-        ctl, ack, data = (os.path.join(tmp, x) for x in ("ctl", "ack", "perf.data"))
-        os.mkfifo(ctl)
-        os.mkfifo(ack)
-        rec = subprocess.Popen(["perf", "record", "-F", "2000", "-g", "-o", data, "--control",
-                                f"fifo:{ctl},{ack}", "-D", "-1", "-p", str(os.getpid())],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        with open(ctl, "w") as c, open(ack) as a:
-            c.write("enable\n")
-            c.flush()
-            a.readline()
-            t0 = time.perf_counter()
-            rates = []
-            for s in range(args.repeats):
-                pl = plan(args.seed + s, args.iterations)
-                rates.append(args.iterations / pl.elapsed)
-            wall = time.perf_counter() - t0
-            c.write("disable\n")
-            c.flush()
-            a.readline()
-        rec.terminate()
-        rec.wait()
-        print(f"# {args.scenario}: {n} numba symbols mapped; {args.repeats} plans of {args.iterations} "
-              f"iterations in {wall:.2f} s; it/s {', '.join(f'{r:.0f}' for r in rates)}")
-        rep = subprocess.run(["perf", "report", "-i", data, "--no-children", "--stdio", "--sort", "symbol",
-                              "-g", "none", "--percent-limit", "0.3"], capture_output=True, text=True).stdout
-        lines = [ln for ln in rep.splitlines() if ln.strip() and not ln.startswith("#")]
-        print("\n".join(lines[:args.top]))
+    for tool in ("perf", "nm"):
+        if shutil.which(tool) is None:
+            raise SystemExit(f"perf_plan: `{tool}` is not on the PATH (install linux-tools / binutils)")
+    map_path = f"/tmp/perf-{os.getpid()}.map"
+    n = write_perf_map(map_path)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            ctl, ack, data, log = (os.path.join(tmp, x) for x in ("ctl", "ack", "perf.data", "perf.log"))
+            os.mkfifo(ctl)
+            os.mkfifo(ack)
+            with open(log, "w") as err:
+                rec = subprocess.Popen(["perf", "record", "-F", "2000", "-g", "-o", data, "--control",
+                                        f"fifo:{ctl},{ack}", "-D", "-1", "-p", str(os.getpid())],
+                                       stdout=subprocess.DEVNULL, stderr=err)
+            # perf opens the control FIFO once it runs; if it exits first (perf_event_paranoid, a
+            # perf without --control), opening the FIFO would block for ever: poll instead.
+            fd = -1
+            deadline = time.monotonic() + 30.0
+            while fd < 0:
+                if rec.poll() is not None or time.monotonic() > deadline:
+                    rec.kill()
+                    with open(log) as fh:
+                        raise SystemExit("perf_plan: perf record did not start: " + fh.read().strip()[-500:])
+                try:
+                    fd = os.open(ctl, os.O_WRONLY | os.O_NONBLOCK)
+                except OSError:  # no reader yet
+                    time.sleep(0.05)
+            with os.fdopen(fd, "w") as c, open(ack) as a:
+                c.write("enable\n")
+                c.flush()
+                a.readline()
+                t0 = time.perf_counter()
+                rates = []
+                for s in range(args.repeats):
+                    pl = plan(args.seed + s, args.iterations)
+                    rates.append(args.iterations / pl.elapsed)
+                wall = time.perf_counter() - t0
+                c.write("disable\n")
+                c.flush()
+                a.readline()
+            rec.terminate()
+            rec.wait()
+            print(f"# {args.scenario}: {n} numba symbols mapped; {args.repeats} plans of {args.iterations} "
+                  f"iterations in {wall:.2f} s; it/s {', '.join(f'{r:.0f}' for r in rates)}")
+            rep = subprocess.run(["perf", "report", "-i", data, "--no-children", "--stdio", "--sort",
+                                  "symbol", "-g", "none", "--percent-limit", "0.3"],
+                                 capture_output=True, text=True).stdout
+            lines = [ln for ln in rep.splitlines() if ln.strip() and not ln.startswith("#")]
+            print("\n".join(lines[:args.top]))
+    finally:
+        if os.path.exists(map_path):
+            os.remove(map_path)
 
 
 if __name__ == "__main__":

@@ -313,38 +313,187 @@ def test_the_sized_backward_pass_equals_the_dense_loops_to_the_bit(name):
         assert ok == (want is not None)
         if want is not None:
             assert _bits(kff) == _bits(want[0]) and _bits(Kfb) == _bits(want[1])
-            clamped += int((kff == 0.0).any())
-    assert clamped  # the clamped branch was reached
+            # Steps with some but not all inputs held (the restricted factorisation's branch).
+            held = (Kfb == 0.0).all(axis=2)
+            clamped += int((held.any(axis=1) & ~held.all(axis=1)).sum())
+    assert clamped  # the partly clamped branch was reached
 
+
+
+def _py_mm(A, B):
+    """``A @ B`` in the loops of the products' first form (zero, then rows of ``A`` skipping its
+    zeros), sizes read from the arrays."""
+    n, k = A.shape
+    m = B.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for l in range(k):
+            a = A[i, l]
+            if a != 0.0:
+                for j in range(m):
+                    out[i, j] += a * B[l, j]
+    return out
+
+
+def _py_mmt(A, B):
+    n, k = A.shape
+    out = np.empty((n, B.shape[0]))
+    for i in range(n):
+        for j in range(B.shape[0]):
+            acc = 0.0
+            for l in range(k):
+                acc += A[i, l] * B[j, l]
+            out[i, j] = acc
+    return out
+
+
+def _py_sym(A):
+    n = A.shape[0]
+    return np.array([[0.5 * (A[i, j] + A[j, i]) for j in range(n)] for i in range(n)])
+
+
+def _py_sandwich(A, X, B, Y):
+    AXA = _py_mmt(_py_mm(A, X), A)
+    BYB = _py_mmt(_py_mm(B, Y), B)
+    return _py_sym(AXA + BYB)
+
+
+def _py_ekf_edge(E, Z, U, Kz, Pi0, S0):
+    """One edge's EKF beliefs in Python loops, sizes read from the arrays: the oracle of the
+    compiled edge's sized copies."""
+    from ofdr.belief.nonlinear.env import env_jacobians, env_measure_jacobian
+    from ofdr.belief.nonlinear.linalg import _chol_apply
+
+    T, m = U.shape
+    nz, p = Z.shape[1], E.C.shape[0]
+    apply = getattr(_chol_apply, "py_func", _chol_apply)
+    Az, Bz, Cz = np.empty((nz, nz)), np.empty((nz, m)), np.empty((p, nz))
+    S, Pi = S0, Pi0
+    out_S, out_Pi, out_L = [], [], []
+    for t in range(T):
+        env_jacobians(E.code, E.fp, E.A, E.B, E.n, Z[t], U[t], Az, Bz)
+        env_measure_jacobian(E.code, E.ip, E.C, E.landmarks, E.n, E.pr, Z[t + 1], Cz)
+        Sp = _py_sym(_py_mmt(_py_mm(Az, S), Az) + E.GWG)
+        CS = _py_mm(Cz, Sp)
+        M = _py_mmt(CS, Cz) + E.HVH
+        Lc = np.zeros((p, p))
+        ok = True
+        for j in range(p):  # the Cholesky factor in the kernels' order
+            d = M[j, j]
+            for k in range(j):
+                d -= Lc[j, k] * Lc[j, k]
+            if not d > 0.0:
+                ok = False
+                break
+            Lc[j, j] = math.sqrt(d)
+            for i in range(j + 1, p):
+                acc = M[i, j]
+                for k in range(j):
+                    acc -= Lc[i, k] * Lc[j, k]
+                Lc[i, j] = acc / Lc[j, j]
+        L = np.empty((nz, p))
+        for c in range(nz):
+            col = CS[:, c].copy()
+            if ok:
+                apply(Lc, col)
+            L[c] = col
+        LC = _py_mm(L, Cz)
+        IKC = np.array([[(1.0 if i == j else 0.0) - LC[i, j] for j in range(nz)] for i in range(nz)])
+        S = _py_sandwich(IKC, Sp, L, E.HVH)
+        BK, LCA, LCG, LH = _py_mm(Bz, Kz[t]), _py_mm(LC, Az), _py_mm(LC, E.Gz), _py_mm(L, E.Hz)
+        q = E.Gz.shape[1]
+        Ab, Gb = np.empty((2 * nz, 2 * nz)), np.zeros((2 * nz, q + LH.shape[1]))
+        for i in range(nz):
+            for j in range(nz):
+                Ab[i, j], Ab[i, nz + j], Ab[nz + i, j] = Az[i, j], BK[i, j], LCA[i, j]
+                Ab[nz + i, nz + j] = Az[i, j] - LCA[i, j] + BK[i, j]
+            Gb[i, :q], Gb[nz + i, :q], Gb[nz + i, q:] = E.Gz[i], LCG[i], LH[i]
+        Pi = _py_sandwich(Ab, Pi, Gb, E.noise)
+        out_S.append(S)
+        out_Pi.append(Pi)
+        out_L.append(L)
+    return np.array(out_Pi), np.array(out_S), np.array(out_L)
 
 
 @pytest.mark.parametrize("name", ["unicycle", "car", "flytrap"])
-def test_the_sized_ekf_edge_equals_the_generic_one_to_the_bit(name):
-    """An edge's EKF beliefs through the copy for its state size (``ekf._ekf_edge_sized`` inlined
-    with a constant size) and through the same function called with the size as a runtime value
-    (its generic compilation): the same covariances and gains, bit for bit."""
-    from ofdr.belief.nonlinear.ekf import _ekf_edge_sized, ekf_edge
+def test_the_sized_ekf_edge_equals_python_loops_to_the_bit(name):
+    """An edge's EKF beliefs through the compiled copy for its state size (``ekf._ekf_edge_sized``
+    with a constant size: 3 on unicycle and flytrap, 4 on the car) equal the same algebra written
+    in Python loops over the arrays' sizes, bit for bit."""
+    from ofdr.belief.nonlinear.ekf import ekf_edge
 
     scn = builtin.get(name)
-    E = default_propagator(scn, resolve_options(scn, iterations=10, seed=0)).edge_kernel()
+    prop = default_propagator(scn, resolve_options(scn, iterations=10, seed=0))
+    E = prop.edge_kernel()
     rng = np.random.default_rng(6)
-    root = default_propagator(scn, resolve_options(scn, iterations=10, seed=0)).root_mean
+    root = prop.root_mean
     nz, p = root.shape[0], E.C.shape[0]
     for _ in range(3):
         z0 = root + rng.normal(0, 0.3, nz)
         _, means, U, K = _nominal(E, z0, z0[:2] + rng.normal(0, 0.6, 2))
         Pi0, S0 = _random_spd(rng, 2 * nz), _random_spd(rng, nz)
         T = U.shape[0]
-        outs = []
-        for sized in (True, False):
-            Pi, S, L = np.empty((T, 2 * nz, 2 * nz)), np.empty((T, nz, nz)), np.empty((T, nz, p))
-            args = (E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
-                    E.noise, means, U, K, Pi0, S0, Pi, S, L)
-            if sized:
-                ekf_edge(*args)
-            else:
-                W = ekf_mod.ekf_edge_work(nz, p, E.Gz.shape[1], E.Hz.shape[1])
-                _ekf_edge_sized(*args, W, np.empty((nz, nz)), np.empty((nz, U.shape[1])), np.empty((p, nz)),
-                                nz)
-            outs.append((_bits(Pi), _bits(S), _bits(L)))
-        assert outs[0] == outs[1]
+        Pi, S, L = np.empty((T, 2 * nz, 2 * nz)), np.empty((T, nz, nz)), np.empty((T, nz, p))
+        ekf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+                 E.noise, means, U, K, Pi0, S0, Pi, S, L)
+        want = _py_ekf_edge(E, means, U, K, Pi0, S0)
+        assert _bits(Pi) == _bits(want[0]) and _bits(S) == _bits(want[1]) and _bits(L) == _bits(want[2])
+
+
+@pytest.mark.parametrize("name", ["unicycle", "car"])
+def test_the_sized_rollout_and_cost_equal_python_loops_to_the_bit(name):
+    """The forward pass (clipped inputs, wrapped heading) and the steering's cost through their
+    sized copies equal the same loops in Python, bit for bit."""
+    from ofdr.belief.nonlinear.ilqr import _rollout, _total_cost
+    from ofdr.belief.nonlinear.linalg import _clip
+    from ofdr.problem.robots import robot_step
+
+    scn = builtin.get(name)
+    E = default_propagator(scn, resolve_options(scn, iterations=10, seed=0)).edge_kernel()
+    n, m, T = E.n, E.ulo.shape[0], E.T
+    clip = getattr(_clip, "py_func", _clip)
+    rng = np.random.default_rng(7)
+    hit = 0
+    for _ in range(6):
+        x0 = rng.normal(0, 0.5, n)
+        Xref = rng.normal(0, 0.5, (T + 1, n))
+        Uref = rng.uniform(E.ulo, E.uhi, (T, m))
+        kff, Kfb = rng.normal(0, 0.5, (T, m)), rng.normal(0, 2.0, (T, m, n))
+        alpha = float(rng.uniform(0.1, 1.0))
+        X, U = np.empty((T + 1, n)), np.empty((T, m))
+        _rollout(E.code, E.fp, E.Ar, E.Br, x0, Xref, Uref, kff, Kfb, alpha, E.ulo, E.uhi, E.ang, X, U)
+        Xw, Uw = np.empty((T + 1, n)), np.empty((T, m))
+        Xw[0] = x0
+        for t in range(T):
+            da = wrap_angle(Xw[t, E.ang] - Xref[t, E.ang]) if E.ang >= 0 else 0.0
+            for i in range(m):
+                v = Uref[t, i] + alpha * kff[t, i]
+                for j in range(n):
+                    d = da if j == E.ang else Xw[t, j] - Xref[t, j]
+                    v += Kfb[t, i, j] * d
+                Uw[t, i] = clip(v, E.ulo[i], E.uhi[i])
+            robot_step(E.code, E.fp, E.Ar, E.Br, Xw[t], Uw[t], Xw[t + 1])
+        assert _bits(X) == _bits(Xw) and _bits(U) == _bits(Uw)
+        hit += int(((U == E.ulo) | (U == E.uhi)).any())
+        xs = rng.normal(0, 0.5, n)
+
+        def quad(x, M, xs=xs):
+            ea = wrap_angle(x[E.ang] - xs[E.ang]) if E.ang >= 0 else 0.0
+            c = 0.0
+            for i in range(n):
+                ei = ea if i == E.ang else x[i] - xs[i]
+                for j in range(n):
+                    ej = ea if j == E.ang else x[j] - xs[j]
+                    c += ei * M[i, j] * ej
+            return c
+
+        want = 0.0
+        for t in range(T):
+            want += quad(X[t], E.Q)
+            for i in range(m):
+                for j in range(m):
+                    want += U[t, i] * E.R[i, j] * U[t, j]
+        want += quad(X[T], E.QT)
+        got = _total_cost(X, U, xs, E.Q, E.R, E.QT, E.ang)
+        assert np.float64(got).tobytes() == np.float64(want).tobytes()
+    assert hit  # some inputs were clipped
