@@ -145,6 +145,26 @@ def test_the_closed_loop_covariance_on_scratch_is_the_stacked_closed_loop():
         assert _bits(got) == _bits(got.T)
 
 
+def _py_chol(M):
+    """The Cholesky factor of ``M`` in the kernels' order of operations (None unless positive
+    definite), in Python."""
+    k = M.shape[0]
+    Lc = np.zeros((k, k))
+    for j in range(k):
+        s = M[j, j]
+        for c in range(j):
+            s -= Lc[j, c] * Lc[j, c]
+        if not s > 0.0:
+            return None
+        Lc[j, j] = math.sqrt(s)
+        for i in range(j + 1, k):
+            s = M[i, j]
+            for c in range(j):
+                s -= Lc[i, c] * Lc[j, c]
+            Lc[i, j] = s / Lc[j, j]
+    return Lc
+
+
 def _dense_backward(E, X, U, xs, mu, ulo, uhi):
     """The iLQR backward pass in Python, its loops over the sizes read from the arrays: the oracle
     of the compiled pass, whose copies for the built-in sizes (``ilqr._backward_sized`` with
@@ -160,23 +180,6 @@ def _dense_backward(E, X, U, xs, mu, ulo, uhi):
         if ang >= 0:
             e[ang] = wrap_angle(e[ang])
         return e
-
-    def chol(M):
-        k = M.shape[0]
-        Lc = np.zeros((k, k))
-        for j in range(k):
-            s = M[j, j]
-            for c in range(j):
-                s -= Lc[j, c] * Lc[j, c]
-            if not s > 0.0:
-                return None
-            Lc[j, j] = math.sqrt(s)
-            for i in range(j + 1, k):
-                s = M[i, j]
-                for c in range(j):
-                    s -= Lc[i, c] * Lc[j, c]
-                Lc[i, j] = s / Lc[j, j]
-        return Lc
 
     def solve(Lc, x):
         from ofdr.belief.nonlinear.linalg import _chol_apply
@@ -241,7 +244,7 @@ def _dense_backward(E, X, U, xs, mu, ulo, uhi):
                     acc += Bu[k, a] * VB[k, b]
                 Quu[a, b] = acc
             Quu[a, a] += mu
-        Lc = chol(Quu)
+        Lc = _py_chol(Quu)
         if Lc is None:
             return None
         kf = solve(Lc, -Qu)
@@ -252,7 +255,7 @@ def _dense_backward(E, X, U, xs, mu, ulo, uhi):
             for c in range(n):
                 Kfb[t, :, c] = solve(Lc, -Qux[:, c])
         elif free:
-            Ls = chol(Quu[np.ix_(free, free)])
+            Ls = _py_chol(Quu[np.ix_(free, free)])
             kff[t, free] = solve(Ls, -Qu[free])
             for c in range(n):
                 Kfb[t, free, c] = solve(Ls, -Qux[free, c])
@@ -376,21 +379,8 @@ def _py_ekf_edge(E, Z, U, Kz, Pi0, S0):
         Sp = _py_sym(_py_mmt(_py_mm(Az, S), Az) + E.GWG)
         CS = _py_mm(Cz, Sp)
         M = _py_mmt(CS, Cz) + E.HVH
-        Lc = np.zeros((p, p))
-        ok = True
-        for j in range(p):  # the Cholesky factor in the kernels' order
-            d = M[j, j]
-            for k in range(j):
-                d -= Lc[j, k] * Lc[j, k]
-            if not d > 0.0:
-                ok = False
-                break
-            Lc[j, j] = math.sqrt(d)
-            for i in range(j + 1, p):
-                acc = M[i, j]
-                for k in range(j):
-                    acc -= Lc[i, k] * Lc[j, k]
-                Lc[i, j] = acc / Lc[j, j]
+        Lc = _py_chol(M)
+        ok = Lc is not None
         L = np.empty((nz, p))
         for c in range(nz):
             col = CS[:, c].copy()
