@@ -109,7 +109,10 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=40)
     args = ap.parse_args()
     keep_object_code()
-    scn = ofdr.scenarios.get(args.scenario)
+    try:
+        scn = ofdr.scenarios.get(args.scenario)
+    except ofdr.ScenarioError as e:
+        ap.error(str(e))
 
     def plan(seed: int, iterations: int) -> Planner:
         kw = {} if args.estimator is None else {"estimator": args.estimator}
