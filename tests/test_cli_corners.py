@@ -88,6 +88,15 @@ def test_integer_flags_accept_integral_floats():
         assert getattr(ap.parse_args(argv), dest) == want, argv
 
 
+def test_families_is_another_spelling_of_noise():
+    """``--families`` (the benchmarks' word) names the Monte Carlo's families as ``--noise`` does."""
+    ap = cli.build_parser()
+    for argv in (["validate", "r.json", "--families", "gaussian,laplace"],
+                 ["compare", "--validate", "--families", "gaussian,laplace"]):
+        assert ap.parse_args(argv).noise == "gaussian,laplace", argv
+    assert ap.parse_args(["validate", "r.json", "--noise", "laplace"]).noise == "laplace"
+
+
 def test_huge_integer_is_one_short_line(capsys, no_planning):
     msg = cli_error(capsys, ["run", "--episodes", "1e400"], "--episodes")
     assert len(msg) < 200

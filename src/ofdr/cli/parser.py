@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--force", action="store_true",
                        help="run however long it is estimated to take (without it, a Monte Carlo check, "
                        "or a plan, estimated over an hour is refused)")
-        p.add_argument("--noise", default=None,
+        p.add_argument("--noise", "--families", dest="noise", default=None,
                        help="comma-separated families: gaussian, uniform, laplace, student-t[:nu], "
                        "sparse[:p], worst-case[:union|obstacle] (worst-case: the union attack on a "
                        f"union plan, the single-obstacle attack otherwise) (default {DEFAULT_FAMILIES})")

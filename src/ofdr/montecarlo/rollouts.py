@@ -382,15 +382,17 @@ def _fly_ukf(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nda
              ubar: np.ndarray, K: np.ndarray, Z0: np.ndarray, zh0: np.ndarray, S0: np.ndarray, W: np.ndarray,
              V: np.ndarray, Zs: np.ndarray, Zhs: np.ndarray, done: np.ndarray) -> None:
     """:func:`fly_chunk` with the UKF (its arguments; ``robot_only``: Z is the robot's state alone):
-    every rollout in turn, compiled without ``parallel`` — the UKF's LAPACK factorisations raise,
-    and the error must reach the caller (numba's threads swallow it); and in a parallel function
+    every rollout in turn, compiled without ``parallel`` — the UKF's fallback to numpy's
+    factorisations (a covariance that is not positive definite) raises, and the error must reach
+    the caller (numba's threads swallow it); and in a parallel function
     its array expressions (``S[:, :] = Snew``, the copies) each became a parallel region launched
     every step, ten times the flight pieces' time."""
     _check_code(code)
     nz, R = Z0.shape
     N, m = ubar.shape
     p = C.shape[0]
-    lam, Wm, Wc = nl.ukf_weights(nz)
+    lam = nl.ukf_weights(nz)[0]
+    Wu = nl.ukf_work(nz, p)
     for r in range(R):
         z = np.empty(nz)
         zh = np.empty(nz)
@@ -414,10 +416,10 @@ def _fly_ukf(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nda
                 nl.env_measure(code, ip, C, landmarks, n, pr, z, y)
             for i in range(p):
                 y[i] += V[t, i, r]
-            # As filter_batch: the UKF step, then the update with the wrapped innovation.
-            Snew, Lu, fb, yb, _, _, _, _ = nl.ukf_filter_step(
-                code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, zh.copy(), S.copy(), u, ang_z, ang_y,
-                lam, Wm, Wc)
+            # As filter_batch: the UKF step (on scratch), then the update with the wrapped innovation.
+            nl.ukf_filter_step_into(code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, zh, S, u, ang_z, ang_y,
+                                    lam, Wu)
+            Snew, Lu, fb, yb = Wu.S, Wu.L, Wu.fbar, Wu.ybar
             for i in range(p):
                 d = y[i] - yb[i]
                 innov[i] = robots.wrap_angle(d) if ang_y[i] else d

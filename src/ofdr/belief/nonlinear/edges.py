@@ -19,7 +19,7 @@ from ofdr.belief.nonlinear.ekf import EkfEdgeWork, ekf_edge, ekf_edge_into, ekf_
 from ofdr.belief.nonlinear.env import env_step
 from ofdr.belief.nonlinear.ilqr import ILQR_MAX_ITER, ILQR_RTOL, SteerWork, steer_into, steer_work
 from ofdr.belief.nonlinear.linalg import copy_into
-from ofdr.belief.nonlinear.ukf import ukf_edge
+from ofdr.belief.nonlinear.ukf import UkfWork, ukf_edge_into, ukf_work
 from ofdr.risk._jit import njit, njit_leaf
 
 
@@ -27,8 +27,8 @@ class NominalWork(NamedTuple):
     """Scratch of one edge's kernels (one per :class:`EdgeKernel`, so that an edge allocates
     nothing): :func:`nominal_edge`'s — the steering's, the robot's nominal ``X (T+1, n)``, its gains
     ``Kr (T, m, n)``, its start ``x0 (n,)``, one Z-space state ``nxt (nz,)``, a target ``ps (2,)``
-    — and the compiled loop's EKF beliefs' (:func:`_loop_beliefs`: ``ekf``, the Jacobians
-    ``Az (nz, nz)``, ``Bz (nz, m)``, ``Cz (p, nz)``)."""
+    — and the beliefs' (:func:`_loop_beliefs`, :func:`ukf_beliefs`: ``ekf``, the UKF's ``ukf``,
+    the Jacobians ``Az (nz, nz)``, ``Bz (nz, m)``, ``Cz (p, nz)``)."""
 
     steer: SteerWork
     X: np.ndarray
@@ -40,10 +40,13 @@ class NominalWork(NamedTuple):
     Az: np.ndarray
     Bz: np.ndarray
     Cz: np.ndarray
+    ukf: UkfWork
 
 
-#: :func:`ekf_edge_work` as plain Python (the scratch is built where the kernel tuple is, in Python).
+#: :func:`ekf_edge_work`, :func:`ukf_work` as plain Python (the scratch is built where the kernel
+#: tuple is, in Python).
 _ekf_work = getattr(ekf_edge_work, "py_func", ekf_edge_work)
+_ukf_work = getattr(ukf_work, "py_func", ukf_work)
 
 
 def nominal_work(T: int, n: int, m: int, nz: int, p: int, q: int, r: int) -> NominalWork:
@@ -51,7 +54,7 @@ def nominal_work(T: int, n: int, m: int, nz: int, p: int, q: int, r: int) -> Nom
     ``p`` measurements, ``q`` process and ``r`` measurement noise columns."""
     return NominalWork(steer_work(T, n, m), np.empty((T + 1, n)), np.empty((T, m, n)), np.empty(n),
                        np.empty(nz), np.empty(2), _ekf_work(nz, p, q, r), np.empty((nz, nz)),
-                       np.empty((nz, m)), np.empty((p, nz)))
+                       np.empty((nz, m)), np.empty((p, nz)), _ukf_work(nz, p))
 
 
 class EdgeKernel(NamedTuple):
@@ -142,8 +145,7 @@ def edge_beliefs(E: EdgeKernel, means: np.ndarray, U: np.ndarray, K: np.ndarray,
     """Per-step ``Π (T, 2nz, 2nz)``, ``S (T, nz, nz)`` and ``L (T, nz, p)`` of one edge about its
     nominal (:func:`nominal_edge`), from the parent's terminal ``Π0``, ``S0``: EKF or UKF."""
     if E.ukf:
-        ukf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
-                 E.noise, means, U, K, Pi0, S0, E.ang_z, E.ang_y, Pi_out, S_out, L_out)
+        ukf_beliefs(E, means, U, K, Pi0, S0, Pi_out, S_out, L_out)
     else:
         ekf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
                  E.noise, means, U, K, Pi0, S0, Pi_out, S_out, L_out)
@@ -160,9 +162,11 @@ def ekf_beliefs(E: EdgeKernel, means: np.ndarray, U: np.ndarray, K: np.ndarray, 
 @njit
 def ukf_beliefs(E: EdgeKernel, means: np.ndarray, U: np.ndarray, K: np.ndarray, Pi0: np.ndarray,
                 S0: np.ndarray, Pi_out: np.ndarray, S_out: np.ndarray, L_out: np.ndarray) -> None:
-    """:func:`edge_beliefs` of the UKF only."""
-    ukf_edge(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
-             E.noise, means, U, K, Pi0, S0, E.ang_z, E.ang_y, Pi_out, S_out, L_out)
+    """:func:`edge_beliefs` of the UKF only, on the kernel's scratch (:class:`NominalWork`)."""
+    w = E.work
+    ukf_edge_into(E.code, E.fp, E.ip, E.A, E.B, E.C, E.landmarks, E.n, E.pr, E.Gz, E.Hz, E.GWG, E.HVH,
+                  E.noise, means, U, K, Pi0, S0, E.ang_z, E.ang_y, Pi_out, S_out, L_out, w.ukf, w.ekf, w.Az,
+                  w.Bz)
 
 
 @njit

@@ -177,12 +177,12 @@ def closed_loop_cov_into(Az: np.ndarray, Bz: np.ndarray, Kz: np.ndarray, L: np.n
     W : EkfEdgeWork
     out : numpy.ndarray, shape (2nz, 2nz)
     """
-    _closed_loop_cov_sized(Az, Bz, Kz, L, Gz, Hz, noise, Pi, W, out, Az.shape[0], Bz.shape[1], L.shape[1],
+    closed_loop_cov_sized(Az, Bz, Kz, L, Gz, Hz, noise, Pi, W, out, Az.shape[0], Bz.shape[1], L.shape[1],
                            Gz.shape[1], Hz.shape[1])
 
 
 @njit_inline
-def _closed_loop_cov_sized(Az: np.ndarray, Bz: np.ndarray, Kz: np.ndarray, L: np.ndarray, Gz: np.ndarray,
+def closed_loop_cov_sized(Az: np.ndarray, Bz: np.ndarray, Kz: np.ndarray, L: np.ndarray, Gz: np.ndarray,
                            Hz: np.ndarray, noise: np.ndarray, Pi: np.ndarray, W: EkfEdgeWork, out: np.ndarray,
                            nz: int, m: int, p: int, q: int, r: int) -> None:
     """:func:`closed_loop_cov_into` for ``nz`` states, ``m`` inputs, ``p`` measurements, ``q``
@@ -272,5 +272,5 @@ def _ekf_edge_sized(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B:
         env_jacobians(code, fp, A, B, n, Z[t], U[t], Az, Bz)
         env_measure_jacobian(code, ip, C, landmarks, n, pr, Z[t + 1], Cz)
         _predict_update_sized(Az, S0 if t == 0 else S_out[t - 1], GWG, Cz, HVH, W, L_out[t], S_out[t], nz, p)
-        _closed_loop_cov_sized(Az, Bz, Kz[t], L_out[t], Gz, Hz, noise, Pi0 if t == 0 else Pi_out[t - 1], W,
+        closed_loop_cov_sized(Az, Bz, Kz[t], L_out[t], Gz, Hz, noise, Pi0 if t == 0 else Pi_out[t - 1], W,
                                Pi_out[t], nz, m, p, q, r)
