@@ -68,7 +68,7 @@ def _reachable(*fns: object) -> set[tuple[str, str]]:
 
 UKF = "ofdr.belief.nonlinear.ukf"
 EKF_EDGE = ("ofdr.belief.nonlinear.ekf", "ekf_edge")
-UKF_EDGE = (UKF, "ukf_edge")
+UKF_EDGE = (UKF, "ukf_edge_into")
 
 
 @needs_numba  # without numba an @njit function is the plain function (no py_func to follow)

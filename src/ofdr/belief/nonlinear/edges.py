@@ -49,12 +49,20 @@ _ekf_work = getattr(ekf_edge_work, "py_func", ekf_edge_work)
 _ukf_work = getattr(ukf_work, "py_func", ukf_work)
 
 
-def nominal_work(T: int, n: int, m: int, nz: int, p: int, q: int, r: int) -> NominalWork:
+def nominal_work(T: int, n: int, m: int, nz: int, p: int, q: int, r: int, ukf: bool) -> NominalWork:
     """A :class:`NominalWork` for ``T`` steps, ``n`` robot states, ``m`` inputs, ``nz`` states,
-    ``p`` measurements, ``q`` process and ``r`` measurement noise columns."""
+    ``p`` measurements, ``q`` process and ``r`` measurement noise columns; the UKF's scratch is
+    sized for a UKF kernel (``ukf``) only (an EKF kernel's is empty: its plan compiles nothing of
+    the UKF, not even the weights)."""
     return NominalWork(steer_work(T, n, m), np.empty((T + 1, n)), np.empty((T, m, n)), np.empty(n),
                        np.empty(nz), np.empty(2), _ekf_work(nz, p, q, r), np.empty((nz, nz)),
-                       np.empty((nz, m)), np.empty((p, nz)), _ukf_work(nz, p))
+                       np.empty((nz, m)), np.empty((p, nz)), _ukf_work(nz, p) if ukf else _no_ukf_work())
+
+
+def _no_ukf_work() -> UkfWork:
+    """An empty :class:`UkfWork` (its fields' types, no room)."""
+    one, two = np.empty(0), np.empty((0, 0))
+    return UkfWork(*(one if f in ("Wm", "Wc", "fbar", "ybar", "cz", "cp") else two for f in UkfWork._fields))
 
 
 class EdgeKernel(NamedTuple):

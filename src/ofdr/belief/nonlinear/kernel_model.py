@@ -90,7 +90,7 @@ class KernelModel:
             uhi=c(NOMINAL_LIMIT_SHARE * self.uhi), ang=int(self.ang), ang_z=c(self.ang_z),
             ang_y=c(self.ang_y), ukf=bool(ukf), T=int(T), Ar=c(self.A[:n, :n]), Br=c(self.B[:n]),
             work=nominal_work(int(T), int(n), int(self.B.shape[1]), int(self.A.shape[0]),
-                              int(self.C.shape[0]), int(self.G.shape[1]), int(self.H.shape[1])))
+                              int(self.C.shape[0]), int(self.G.shape[1]), int(self.H.shape[1]), bool(ukf)))
 
     def fly(self, ukf: bool, zbar: np.ndarray, ubar: np.ndarray, K: np.ndarray, Z: np.ndarray,
             Zh: np.ndarray, S: np.ndarray, w: np.ndarray, v: np.ndarray) -> None:
