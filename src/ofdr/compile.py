@@ -72,13 +72,15 @@ MEASURED: dict[str, tuple[float | None, float | None]] = {
     # into an empty cache at load 2.5-7.6 (heavier than the column's 3.5-4.5 for the loops: an
     # upper bound).
     "nonlinear-ekf": (102.0, None),
-    "nonlinear-ukf": (46.0, 104.0),
+    # Since the UKF's plain loops with copies for 3 and 4 states (2026-12-18): one `ofdr compile` of
+    # every part beside one other job (a CI clone compiling); not re-measured oversubscribed.
+    "nonlinear-ukf": (180.0, None),
     # Since the steering's and the EKF's copies for the robots' sizes (2026-12-18): "quiet" from one
     # `ofdr compile` of every part in a fresh clone (the CI recipe), 866 s in all; the parts with
     # those copies (and the Monte Carlo's eight-lane rollouts) not re-measured oversubscribed
     # (before them: 93, 397, 462 s).
     "nonlinear-loop-ekf": (258.0, None),
-    "nonlinear-loop-ukf": (237.0, None),
+    "nonlinear-loop-ukf": (348.0, None),
     "montecarlo": (78.0, None),
 }
 #: The loads of :data:`MEASURED`'s two figures. "quiet": at most one other job (load average
