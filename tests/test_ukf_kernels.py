@@ -14,11 +14,19 @@ from ofdr.belief.nonlinear import ukf as ukf_mod
 from ofdr.belief.nonlinear.edges import ukf_beliefs
 from ofdr.belief.nonlinear.ekf import _closed_loop_cov
 from ofdr.problem import builtin
+from ofdr.problem.geometry import ConvexPolygon
 from ofdr.problem.robots import wrap_angle
+from ofdr.problem.scenario import Obstacle
 
 
-def _model(name):
-    prop = nl.NonlinearPropagator(builtin.get(name), estimator="ukf")
+def _model(name, estimated=False):
+    sc = builtin.get(name)
+    if estimated:  # a cart measured relative to the robot: two obstacle states, nz = 5 (the generic copy)
+        cart = Obstacle(ConvexPolygon.box(-0.2, 0.2, -0.2, 0.2), "cart", kind="estimated",
+                        motion="random-walk", mean=np.array([1.0, 1.0]), cov=1e-2 * np.eye(2),
+                        process_cov=1e-4 * np.eye(2), sensor="relative", sensor_cov=1e-3 * np.eye(2))
+        sc = sc.replace(obstacles=(*sc.obstacles, cart))
+    prop = nl.NonlinearPropagator(sc, estimator="ukf")
     return prop, nl.KernelModel.of(prop.model)
 
 
@@ -127,19 +135,81 @@ def test_an_ill_conditioned_covariance_takes_numpys_pinv(small, by_pinv):
         assert np.abs(got[2][:, 2]).max() < 1e-6
 
 
-def test_a_well_conditioned_covariance_is_solved_by_cholesky_not_pinv():
-    """The fast path is the one taken for planning's covariances (numpy's ``pinv`` would give the same
-    matrix; this checks the bound admits ordinary beliefs: their bound is far below it)."""
+def _inverse_rows(Mat, Rhs, monkeypatch):
+    """``_inverse_rows_into`` run as Python (its helpers compiled), counting numpy ``pinv`` calls:
+    which branch the kernel's condition bound chose."""
+    calls = []
+    real = np.linalg.pinv
+    monkeypatch.setattr(np.linalg, "pinv", lambda a: calls.append(1) or real(a))
+    nz, k = Rhs.shape
+    W = getattr(ukf_mod.ukf_work, "py_func", ukf_mod.ukf_work)(nz, 1)
+    out = np.empty((k, nz))
+    getattr(ukf_mod._inverse_rows_into, "py_func", ukf_mod._inverse_rows_into)(Mat, Rhs, out, W, nz, k)
+    return out, bool(calls)
+
+
+def _spd(rng, nz, cond):
+    Q = np.linalg.qr(rng.normal(size=(nz, nz)))[0]
+    lam = np.geomspace(1.0, 1.0 / cond, nz) * rng.uniform(0.01, 1.0)
+    return (Q * lam) @ Q.T
+
+
+@pytest.mark.parametrize("nz", [3, 4, 5])
+def test_the_condition_bound_decides_cholesky_or_pinv(nz, monkeypatch):
+    """Dense covariances (every forward-substitution term in play): the kernel solves by Cholesky
+    exactly when ``trace(S) · trace(S⁻¹)`` (= ``trace · ‖L⁻¹‖²_F``) is below :data:`COND_BOUND`,
+    and either way returns ``(pinv(S) R)ᵀ`` — to rounding of order the condition number times
+    machine precision on the Cholesky side."""
+    rng = np.random.default_rng(nz)
+    seen = {True: 0, False: 0}
+    for cond in (1e1, 1e4, 1e8, 1e10, 1e11, 1e13, 1e14, 1e16):
+        for _ in range(4):
+            S = _spd(rng, nz, cond)
+            S = 0.5 * (S + S.T)
+            R = rng.normal(size=(nz, nz + 1))
+            bound = np.trace(S) * np.trace(np.linalg.inv(S)) if cond < 1e15 else np.inf
+            if 0.5 * ukf_mod.COND_BOUND < bound < 2 * ukf_mod.COND_BOUND:
+                continue  # at the bound the two computations of it may disagree by rounding
+            try:
+                np.linalg.cholesky(S)
+                factored = True
+            except np.linalg.LinAlgError:
+                factored = False
+            got, by_pinv = _inverse_rows(S, R, monkeypatch)
+            assert by_pinv == (not factored or bound >= ukf_mod.COND_BOUND), (cond, bound)
+            seen[by_pinv] += 1
+            want = (np.linalg.pinv(S) @ R).T
+            tol = 1e-9 if by_pinv else max(1e-9, 1e3 * np.finfo(float).eps * bound)
+            np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
+    assert seen[True] and seen[False]  # both branches ran
+
+
+def test_planning_covariances_are_solved_by_cholesky(monkeypatch):
+    """The fast path is the one planning takes: the filter covariances along a planned ``car`` edge
+    are certified (no ``pinv`` call), far inside the bound."""
     prop, k = _model("car")
-    S = prop.store.S[prop.root_key]
-    fro = np.linalg.norm(np.linalg.inv(np.linalg.cholesky(S))) ** 2
-    assert fro * np.trace(S) < 1e-3 * ukf_mod.COND_BOUND
+    E = prop.edge_kernel()
+    nz, T, m, p = prop.model.nz, E.T, E.ulo.shape[0], E.C.shape[0]
+    z0 = prop.root_mean.copy()
+    means, U, K = np.empty((T + 1, nz)), np.empty((T, m)), np.empty((T, m, nz))
+    nl.nominal_edge(E, z0, z0[:2] + np.array([0.6, 0.2]), means, U, K)
+    S0 = prop.store.S[prop.root_key].copy()
+    Pi0 = np.zeros((2 * nz, 2 * nz))
+    Pi0[:nz, :nz] = S0
+    Pi, S, L = np.empty((T, 2 * nz, 2 * nz)), np.empty((T, nz, nz)), np.empty((T, nz, p))
+    ukf_beliefs(E, means, U, K, Pi0, S0, Pi, S, L)
+    for St in (S0, *S):
+        _, by_pinv = _inverse_rows(St, np.eye(nz), monkeypatch)
+        assert not by_pinv
+        assert np.trace(St) * np.trace(np.linalg.inv(St)) < 1e-3 * ukf_mod.COND_BOUND
 
 
-def test_the_edge_on_used_scratch_equals_the_step_by_step_composition():
+@pytest.mark.parametrize("name,estimated", [("unicycle", False), ("car", False), ("unicycle", True)])
+def test_the_edge_on_used_scratch_equals_the_step_by_step_composition(name, estimated):
     """``ukf_edge_into`` on the kernel's scratch, run on another edge first, equals ``ukf_step`` and
-    the closed loop's covariance composed step by step (the reader's re-derivation) to the bit."""
-    prop, k = _model("car")
+    the closed loop's covariance composed step by step (the reader's re-derivation) to the bit —
+    the copies for 3 (unicycle) and 4 (car) states and the generic one (5: an estimated cart)."""
+    prop, k = _model(name, estimated)
     E = prop.edge_kernel()
     nz = prop.model.nz
     z0 = prop.root_mean.copy()
