@@ -128,10 +128,10 @@ def test_an_unknown_robot_code_is_refused_before_the_loop():
 
 @pytest.mark.parametrize("n_threads", [1, 2])
 def test_the_ukf_raises_as_the_flight_kernels_raise(n_threads):
-    """The UKF's factorisation of a covariance gone NaN raises (LAPACK's Cholesky): the error must
-    reach the caller, as the flight kernels flying the same rollouts step by step raise it (inside
-    numba's threads it would end the thread's share of the loop silently); and a later call flies
-    normally (numba's error state is not left set)."""
+    """The UKF's factorisation of a covariance gone NaN raises (its fallback, numpy's Cholesky): the
+    error must reach the caller, as the flight kernels flying the same rollouts step by step raise
+    it (inside numba's threads it would end the thread's share of the loop silently); and a later
+    call flies normally (numba's error state is not left set)."""
     from ofdr.montecarlo import rollouts
 
     d, args, ref_ok = _case("unicycle", False, True, R=40, N=10)

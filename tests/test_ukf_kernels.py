@@ -239,3 +239,18 @@ def test_the_edge_on_used_scratch_equals_the_step_by_step_composition(name, esti
         assert Sw.tobytes() == S[t].tobytes(), t
         assert Lt.tobytes() == L[t].tobytes(), t
         assert Pw.tobytes() == Pi[t].tobytes(), t
+
+
+def test_an_ekf_kernels_empty_ukf_scratch_has_the_ukf_scratchs_types():
+    """An EKF kernel's ``NominalWork.ukf`` is empty but typed as a UKF kernel's (the same numba type
+    of ``NominalWork`` for both kinds): every field's dimensions as :func:`ukf_work` makes them."""
+    from ofdr.belief.nonlinear.edges import _no_ukf_work
+
+    full = getattr(ukf_mod.ukf_work, "py_func", ukf_mod.ukf_work)(3, 2)
+    empty = _no_ukf_work()
+    for f in ukf_mod.UkfWork._fields:
+        a, b = getattr(full, f), getattr(empty, f)
+        assert (a.ndim, a.dtype) == (b.ndim, b.dtype) and b.size == 0, f
+    ekf = nl.NonlinearPropagator(builtin.get("unicycle"), estimator="ekf")
+    assert ekf.edge_kernel().work.ukf.Wm.size == 0  # the EKF's kernel: empty
+    assert _model("unicycle")[0].edge_kernel().work.ukf.Wm.size == 7  # the UKF's: 2 nz + 1 weights

@@ -35,8 +35,9 @@ the model code ends in a raise for an unknown code; inlined, it made the loop se
 the code checked before the loop.) Nor may anything it calls raise: numba's threads do not pass
 an error on (it ends the thread's share of the loop and leaves numba's error state set, so that
 later calls fail too). The
-EKF raises nothing (a covariance gone NaN fails its ``d > 0`` test); the UKF's LAPACK
-factorisations do raise, so the UKF's rollouts are flown one after the other, where the error
+EKF raises nothing (a covariance gone NaN fails its ``d > 0`` test); the UKF's fallback to numpy's
+factorisations (when its own Cholesky fails) does raise, so the UKF's rollouts are flown one after
+the other, where the error
 reaches the caller, by a function compiled without ``parallel`` (in the parallel one each of its
 array expressions became a parallel region launched every step: ten times the flight pieces'
 time). Every rollout flown to the end is marked (``done``); should one not be, :func:`fly` flies
@@ -385,8 +386,8 @@ def _fly_ukf(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: np.nda
     every rollout in turn, compiled without ``parallel`` — the UKF's fallback to numpy's
     factorisations (a covariance that is not positive definite) raises, and the error must reach
     the caller (numba's threads swallow it); and in a parallel function
-    its array expressions (``S[:, :] = Snew``, the copies) each became a parallel region launched
-    every step, ten times the flight pieces' time."""
+    its array expressions (``S[:, :] = Snew``) each became a parallel region launched every step,
+    ten times the flight pieces' time."""
     _check_code(code)
     nz, R = Z0.shape
     N, m = ubar.shape

@@ -5,7 +5,7 @@ kernels, registered at import (:mod:`ofdr.belief.edge_kernels`).
 The estimator is the kernel tuple's **type**, not a flag in it: numba compiles every branch of a
 function, so a flag would compile the UKF into every EKF plan (and the EKF into every UKF plan).
 With one type each, an EKF plan's kernels (:func:`propagate_edges`, the compiled loop of
-:class:`EdgeKernel`) never reach :func:`~ofdr.belief.nonlinear.ukf.ukf_edge`, and the UKF is
+:class:`EdgeKernel`) never reach :func:`~ofdr.belief.nonlinear.ukf.ukf_edge_into`, and the UKF is
 compiled when a UKF plan first needs it (``tests/test_compile_selection.py`` checks both)."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from ofdr.belief.nonlinear.ekf import EkfEdgeWork, ekf_edge, ekf_edge_into, ekf_
 from ofdr.belief.nonlinear.env import env_step
 from ofdr.belief.nonlinear.ilqr import ILQR_MAX_ITER, ILQR_RTOL, SteerWork, steer_into, steer_work
 from ofdr.belief.nonlinear.linalg import copy_into
-from ofdr.belief.nonlinear.ukf import UkfWork, ukf_edge_into, ukf_work
+from ofdr.belief.nonlinear.ukf import UKF_WORK_VECTORS, UkfWork, ukf_edge_into, ukf_work
 from ofdr.risk._jit import njit, njit_leaf
 
 
@@ -62,7 +62,7 @@ def nominal_work(T: int, n: int, m: int, nz: int, p: int, q: int, r: int, ukf: b
 def _no_ukf_work() -> UkfWork:
     """An empty :class:`UkfWork` (its fields' types, no room)."""
     one, two = np.empty(0), np.empty((0, 0))
-    return UkfWork(*(one if f in ("Wm", "Wc", "fbar", "ybar", "cz", "cp") else two for f in UkfWork._fields))
+    return UkfWork(*(one if f in UKF_WORK_VECTORS else two for f in UkfWork._fields))
 
 
 class EdgeKernel(NamedTuple):

@@ -178,13 +178,13 @@ def closed_loop_cov_into(Az: np.ndarray, Bz: np.ndarray, Kz: np.ndarray, L: np.n
     out : numpy.ndarray, shape (2nz, 2nz)
     """
     closed_loop_cov_sized(Az, Bz, Kz, L, Gz, Hz, noise, Pi, W, out, Az.shape[0], Bz.shape[1], L.shape[1],
-                           Gz.shape[1], Hz.shape[1])
+                          Gz.shape[1], Hz.shape[1])
 
 
 @njit_inline
 def closed_loop_cov_sized(Az: np.ndarray, Bz: np.ndarray, Kz: np.ndarray, L: np.ndarray, Gz: np.ndarray,
-                           Hz: np.ndarray, noise: np.ndarray, Pi: np.ndarray, W: EkfEdgeWork, out: np.ndarray,
-                           nz: int, m: int, p: int, q: int, r: int) -> None:
+                          Hz: np.ndarray, noise: np.ndarray, Pi: np.ndarray, W: EkfEdgeWork, out: np.ndarray,
+                          nz: int, m: int, p: int, q: int, r: int) -> None:
     """:func:`closed_loop_cov_into` for ``nz`` states, ``m`` inputs, ``p`` measurements, ``q``
     process and ``r`` measurement noise columns (see :func:`_predict_update_sized`)."""
     mm_sized(Bz, Kz, W.BK, nz, m, nz)
@@ -273,4 +273,4 @@ def _ekf_edge_sized(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B:
         env_measure_jacobian(code, ip, C, landmarks, n, pr, Z[t + 1], Cz)
         _predict_update_sized(Az, S0 if t == 0 else S_out[t - 1], GWG, Cz, HVH, W, L_out[t], S_out[t], nz, p)
         closed_loop_cov_sized(Az, Bz, Kz[t], L_out[t], Gz, Hz, noise, Pi0 if t == 0 else Pi_out[t - 1], W,
-                               Pi_out[t], nz, m, p, q, r)
+                              Pi_out[t], nz, m, p, q, r)

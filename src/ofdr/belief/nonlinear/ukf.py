@@ -69,6 +69,10 @@ class UkfWork(NamedTuple):
     cp: np.ndarray    # (p,)
 
 
+#: The one-dimensional fields of :class:`UkfWork` (the others are matrices).
+UKF_WORK_VECTORS = ("Wm", "Wc", "fbar", "ybar", "cz", "cp")
+
+
 @njit
 def ukf_weights(nz: int) -> tuple[float, np.ndarray, np.ndarray]:
     """Merwe scaled sigma-point weights ``(λ, Wm (2nz+1,), Wc (2nz+1,))``."""
@@ -82,7 +86,8 @@ def ukf_weights(nz: int) -> tuple[float, np.ndarray, np.ndarray]:
 
 @njit
 def ukf_work(nz: int, p: int) -> UkfWork:
-    """A :class:`UkfWork` for ``nz`` states and ``p`` measurements, its weights :func:`ukf_weights`'."""
+    """A :class:`UkfWork` for ``nz`` states and ``p`` measurements (``2 nz + 1`` sigma points), its
+    weights :func:`ukf_weights`'."""
     ns = 2 * nz + 1
     e = np.empty
     _, Wm, Wc = ukf_weights(nz)
@@ -300,8 +305,26 @@ def ukf_filter_step_into(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarra
                          C: np.ndarray, landmarks: np.ndarray, n: int, pr: int, GWG: np.ndarray,
                          HVH: np.ndarray, x: np.ndarray, S: np.ndarray, u: np.ndarray, ang_z: np.ndarray,
                          ang_y: np.ndarray, lam: float, W: UkfWork) -> None:
-    """:func:`ukf_filter_step` on scratch ``W`` (:func:`ukf_work`, its weights used): ``S⁺, L, x⁻,
-    ŷ`` left in ``W.S``, ``W.L``, ``W.fbar``, ``W.ybar`` (a rollout's filter: nothing allocated)."""
+    """:func:`ukf_filter_step` on scratch (a rollout's filter: nothing allocated).
+
+    Parameters
+    ----------
+    code, fp, ip, A, B, C, landmarks, n, pr, GWG, HVH, ang_z, ang_y
+        The Z-space model as :func:`ukf_filter_step` takes it (``C (p, nz)``, ``GWG (nz, nz)``,
+        ``HVH (p, p)``).
+    x : numpy.ndarray, shape (nz,)
+        The estimate before the step.
+    S : numpy.ndarray, shape (nz, nz)
+        Its covariance. ``x`` and ``S`` are read before ``W`` is written: they may be ``W.fbar``,
+        ``W.S`` of the step before.
+    u : numpy.ndarray, shape (m,)
+    lam : float
+        :func:`ukf_weights`' ``λ``.
+    W : UkfWork
+        Scratch for ``nz`` states, ``p`` measurements (:func:`ukf_work`; its weights are used).
+        After the call ``W.S (nz, nz)``, ``W.L (nz, p)``, ``W.fbar (nz,)``, ``W.ybar (p,)`` hold
+        ``S⁺, L, x⁻, ŷ``.
+    """
     _predict_into(code, fp, A, B, n, GWG, x, S, u, ang_z, lam, W, x.shape[0])
     _update_into(code, ip, C, landmarks, n, pr, HVH, ang_z, ang_y, lam, W, x.shape[0], C.shape[0])
 
@@ -345,10 +368,32 @@ def ukf_edge_into(code: int, fp: np.ndarray, ip: np.ndarray, A: np.ndarray, B: n
                   S_out: np.ndarray, L_out: np.ndarray, W: UkfWork, EW: EkfEdgeWork, Az: np.ndarray,
                   Bz: np.ndarray) -> None:
     """Per-step ``Π, S, L`` of one edge with the UKF about the nominal (:func:`ukf_step`'s
-    numbers), on scratch ``W``, the closed loop's ``EW`` and the Jacobians ``Az (nz, nz)``,
-    ``Bz (nz, m)`` (the input Jacobian enters the closed loop; the dynamics' is the regression's).
-    The built-in robots' state sizes (3, 4) get a copy with the size as a constant, as
-    :func:`~ofdr.belief.nonlinear.ekf.ekf_edge_into` does (the same operations, the same numbers)."""
+    numbers, on scratch). The built-in robots' state sizes (3, 4) get a copy with the size as a
+    constant, as :func:`~ofdr.belief.nonlinear.ekf.ekf_edge_into` does (the same operations, the
+    same numbers).
+
+    Parameters
+    ----------
+    code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, ang_z, ang_y
+        The Z-space model (``C (p, nz)``, ``Gz (nz, q)``, ``Hz (p, r)``, ``noise (q + r, q + r)``).
+    Z : numpy.ndarray, shape (T + 1, nz)
+        The nominal states.
+    U : numpy.ndarray, shape (T, m)
+        The nominal inputs.
+    Kz : numpy.ndarray, shape (T, m, nz)
+        The policy's gains.
+    Pi0, S0 : numpy.ndarray, shapes (2nz, 2nz), (nz, nz)
+        The joint and the filter covariance at the edge's start.
+    Pi_out, S_out, L_out : numpy.ndarray, shapes (T, 2nz, 2nz), (T, nz, nz), (T, nz, p)
+        Written: each step's joint covariance, filter covariance and gain.
+    W : UkfWork
+        The UKF's scratch for ``nz`` states and ``p`` measurements (:func:`ukf_work`).
+    EW : EkfEdgeWork
+        The closed loop's scratch (:func:`~ofdr.belief.nonlinear.ekf.ekf_edge_work`).
+    Az, Bz : numpy.ndarray, shapes (nz, nz), (nz, m)
+        Scratch for the Jacobians (the input Jacobian enters the closed loop; the dynamics' is the
+        statistical linearisation's ``Ã``).
+    """
     nz = Z.shape[1]
     if nz == 3:
         _ukf_edge_sized(code, fp, ip, A, B, C, landmarks, n, pr, Gz, Hz, GWG, HVH, noise, Z, U, Kz, Pi0, S0,
